@@ -1,0 +1,78 @@
+"""What defines a campaign's content: the typed config every layer agrees on.
+
+Two campaigns with equal :class:`CampaignSpec` produce the same store (up to wall
+times), whatever the chunking or the cluster.  How a campaign is *executed* (store
+URL, chunk size, Dask address, workers) is not part of it.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from control.model import PlantModel, get_model
+
+IpoptValue = int | float | str
+
+
+class CampaignSpec(BaseModel):
+    """A campaign of deterministic OCP solves, one per sampled (x0, w)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: str = Field("parallel_reactor", description="Registered plant model name.")
+    n_scenarios: Annotated[int, Field(ge=1, le=10_000_000)] = Field(
+        48, description="Number of sampled (x0, w) scenarios, each one NLP solve."
+    )
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = Field(
+        0, description="Campaign seed; scenario i draws from the stream (seed, i)."
+    )
+    horizon: Annotated[int, Field(ge=1, le=100_000)] | None = Field(
+        None, description="Prediction horizon N in steps; the model's default if empty."
+    )
+    dt: Annotated[float, Field(gt=0)] | None = Field(
+        None, description="Sampling period in model time units; the model's default if empty."
+    )
+    substeps: Annotated[int, Field(ge=1, le=1000)] | None = Field(
+        None, description="RK4 substeps per sampling period; the model's proven default if empty."
+    )
+    w_sigma: list[Annotated[float, Field(ge=0)]] | None = Field(
+        None, description="Relative standard deviations of w, one per parameter; the model's if empty."
+    )
+    nominal_w: bool = Field(
+        False, description="Fix w at its nominal value (training data of the nominal controller)."
+    )
+    ipopt_options: dict[str, IpoptValue] = Field(
+        default_factory=dict, description="Extra IPOPT options, e.g. {\"tol\": 1e-8}."
+    )
+
+    @model_validator(mode="after")
+    def _check_against_model(self) -> "CampaignSpec":
+        plant = get_model(self.model)
+        if self.w_sigma is not None and len(self.w_sigma) != plant.n_w:
+            raise ValueError(
+                f"w_sigma: model {plant.name!r} has {plant.n_w} parameters "
+                f"{list(plant.param_names)}, got {len(self.w_sigma)} values"
+            )
+        return self
+
+    @property
+    def plant(self) -> PlantModel:
+        return get_model(self.model)
+
+    def resolved(self) -> "CampaignSpec":
+        """The same campaign with every model default written out."""
+        plant = self.plant
+        return self.model_copy(
+            update={
+                "horizon": plant.horizon if self.horizon is None else self.horizon,
+                "dt": plant.dt if self.dt is None else self.dt,
+                "substeps": plant.substeps if self.substeps is None else self.substeps,
+                "w_sigma": list(plant.w_sigma) if self.w_sigma is None else list(self.w_sigma),
+            }
+        )
+
+    def to_json(self) -> str:
+        return json.dumps(self.resolved().model_dump(mode="json"), sort_keys=True)

@@ -1,0 +1,122 @@
+"""Closed-loop simulation of an output feedback on a batch of (x0, w).
+
+The feedback maps a batch of windows (B, (M+1) n_y) to a batch of inputs (B, n_u);
+it is called once per time step for the whole batch and never sees w.  The plant is
+the same discretization as the NLP's (control.discretization).
+
+Before M + 1 measurements exist (k < M) there is no full window.  The policy is
+configurable (:class:`Warmup`):
+
+* ``pad`` (default): the window is completed with copies of the first measurement
+  y_0, as if the plant had sat at y_0 before t = 0, and the feedback is applied.  It
+  needs nothing the controller would not have on a real plant.
+* ``constant``: a fixed input (``value``, e.g. u_max) until k = M.
+* ``sequence``: a given open-loop input per scenario for k < M (e.g. the nominal
+  open-loop optimum from x0), shape (B, M, n_u) or (M, n_u).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import numpy as np
+
+from control.discretization import batch_plant
+from control.model import PlantModel
+from control.windows import latest_window
+
+Feedback = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Warmup:
+    policy: Literal["pad", "constant", "sequence"] = "pad"
+    value: tuple[float, ...] | None = None
+    sequence: np.ndarray | None = None
+
+
+@dataclass
+class ClosedLoopResult:
+    x: np.ndarray  # (B, N+1, n_x)
+    u: np.ndarray  # (B, N, n_u)
+    y: np.ndarray  # (B, N+1, n_y)
+    cost: np.ndarray  # (B,)
+    left_validity: np.ndarray  # (B,) bool: a state left the model's validity bounds
+
+
+def _warmup_input(warmup: Warmup, k: int, batch: int, n_u: int) -> np.ndarray | None:
+    if warmup.policy == "pad":
+        return None
+    if warmup.policy == "constant":
+        if warmup.value is None or len(warmup.value) != n_u:
+            raise ValueError(f"warmup.value: need {n_u} input values for the constant policy")
+        return np.broadcast_to(np.asarray(warmup.value, dtype=float), (batch, n_u))
+    if warmup.policy == "sequence":
+        seq = np.asarray(warmup.sequence, dtype=float)
+        if seq.ndim == 2:
+            seq = np.broadcast_to(seq, (batch, *seq.shape))
+        return seq[:, k]
+    raise ValueError(f"warmup.policy: must be one of pad, constant, sequence; got {warmup.policy!r}")
+
+
+def simulate_closed_loop(
+    model: PlantModel,
+    feedback: Feedback,
+    x0: np.ndarray,
+    w: np.ndarray,
+    *,
+    M: int,
+    horizon: int | None = None,
+    dt: float | None = None,
+    substeps: int | None = None,
+    warmup: Warmup = Warmup(),
+) -> ClosedLoopResult:
+    x0 = np.atleast_2d(np.asarray(x0, dtype=float))
+    w = np.atleast_2d(np.asarray(w, dtype=float))
+    horizon = model.horizon if horizon is None else int(horizon)
+    if M < 0:
+        raise ValueError(f"M: must be >= 0, got {M}")
+    if x0.shape != (x0.shape[0], model.n_x) or w.shape != (x0.shape[0], model.n_w):
+        raise ValueError(
+            f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}"
+        )
+    if warmup.policy == "sequence":
+        seq = np.asarray(warmup.sequence)
+        if seq.shape[-2:] != (M, model.n_u) and not (M == 0):
+            raise ValueError(f"warmup.sequence: expected (B, {M}, {model.n_u}), got {seq.shape}")
+    plant = batch_plant(model, model.dt if dt is None else float(dt),
+                        model.substeps if substeps is None else int(substeps))
+    batch = x0.shape[0]
+    lower = np.asarray(model.input_lower, dtype=float)
+    upper = np.asarray(model.input_upper, dtype=float)
+    x = np.empty((batch, horizon + 1, model.n_x))
+    u = np.empty((batch, horizon, model.n_u))
+    y = np.empty((batch, horizon + 1, model.n_y))
+    cost = np.zeros(batch)
+    x[:, 0] = x0
+    # The measurement is taken before the input is chosen, so it cannot depend on it;
+    # models whose output depends on u are measured under the previous input.
+    previous_u = np.broadcast_to(0.5 * (lower + upper), (batch, model.n_u))
+    for k in range(horizon):
+        y[:, k] = plant.measure(x[:, k], previous_u, w)
+        fixed = _warmup_input(warmup, k, batch, model.n_u) if k < M else None
+        if fixed is not None:
+            u_k = fixed
+        else:
+            if k >= M:
+                history = y[:, k - M : k + 1]
+            else:
+                padding = np.repeat(y[:, :1], M - k, axis=1)
+                history = np.concatenate([padding, y[:, : k + 1]], axis=1)
+            u_k = np.asarray(feedback(latest_window(history, M)), dtype=float).reshape(batch, model.n_u)
+        u[:, k] = np.clip(u_k, lower, upper)
+        x[:, k + 1] = plant.step(x[:, k], u[:, k], w)
+        cost += plant.stage_cost(x[:, k + 1], u[:, k], w)
+        previous_u = u[:, k]
+    y[:, horizon] = plant.measure(x[:, horizon], previous_u, w)
+    left = np.any(
+        (x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x),
+        axis=(1, 2),
+    )
+    return ClosedLoopResult(x=x, u=u, y=y, cost=cost, left_validity=left)

@@ -1,0 +1,1 @@
+"""Built-in plant models; every module here is imported by the registry."""

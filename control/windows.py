@@ -1,0 +1,40 @@
+"""The measurement window of the paper, shared by training and by the controller.
+
+For a time k >= M the window is ``[y_k, y_{k-1}, ..., y_{k-M}]`` flattened over
+outputs: feature ``j * n_y + o`` is output ``o`` at lag ``j``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def window_feature_names(output_names, M: int) -> list[str]:
+    return [f"{name}[k-{lag}]" if lag else f"{name}[k]" for lag in range(M + 1) for name in output_names]
+
+
+def output_windows(y: np.ndarray, M: int) -> np.ndarray:
+    """All windows of a batch of output histories.
+
+    ``y`` is (batch, T, n_y); the result is (batch, T - M, (M+1) n_y), whose entry
+    ``[b, i]`` is the window ending at time ``k = M + i``.  No copy per sample: the
+    windows are a strided view, reordered so the newest output comes first.
+    """
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 3:
+        raise ValueError(f"y: expected (batch, time, output), got shape {y.shape}")
+    if M < 0:
+        raise ValueError(f"M: must be >= 0, got {M}")
+    batch, length, n_y = y.shape
+    if length < M + 1:
+        raise ValueError(f"y: need at least M + 1 = {M + 1} times, got {length}")
+    view = np.lib.stride_tricks.sliding_window_view(y, M + 1, axis=1)  # (b, T-M, n_y, M+1)
+    newest_first = view[..., ::-1]
+    return np.ascontiguousarray(np.swapaxes(newest_first, 2, 3)).reshape(
+        batch, length - M, (M + 1) * n_y
+    )
+
+
+def latest_window(y_history: np.ndarray, M: int) -> np.ndarray:
+    """The window ending at the last time of ``y_history`` (batch, T >= M+1, n_y)."""
+    return output_windows(y_history[:, -(M + 1) :], M)[:, 0]

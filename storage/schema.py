@@ -1,0 +1,78 @@
+"""The store contract (DESIGN.md): names, dims, codes and attributes of a campaign."""
+
+from __future__ import annotations
+
+from importlib import metadata
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+PENDING, SOLVED, SOLVED_ON_FALLBACK, FAILED = 0, 1, 2, 3
+STATUS_MEANINGS = ("pending", "solved", "solved_on_fallback", "failed")
+SOLVED_CODES = (SOLVED, SOLVED_ON_FALLBACK)
+STATUS_BY_OUTCOME = {"solved": SOLVED, "solved_on_fallback": SOLVED_ON_FALLBACK, "failed": FAILED}
+
+# IPOPT's return statuses that a campaign records, as CF flags; anything else is "other".
+IPOPT_STATUSES = (
+    "not_run",
+    "Solve_Succeeded",
+    "Solved_To_Acceptable_Level",
+    "Infeasible_Problem_Detected",
+    "Search_Direction_Becomes_Too_Small",
+    "Diverging_Iterates",
+    "User_Requested_Stop",
+    "Feasible_Point_Found",
+    "Maximum_Iterations_Exceeded",
+    "Restoration_Failed",
+    "Error_In_Step_Computation",
+    "Maximum_CpuTime_Exceeded",
+    "Not_Enough_Degrees_Of_Freedom",
+    "Invalid_Problem_Definition",
+    "Invalid_Option",
+    "Invalid_Number_Detected",
+    "Unrecoverable_Exception",
+    "NonIpopt_Exception_Thrown",
+    "Insufficient_Memory",
+    "Internal_Error",
+    "other",
+)
+
+
+def ipopt_status_code(return_status: str) -> int:
+    try:
+        return IPOPT_STATUSES.index(return_status)
+    except ValueError:
+        return IPOPT_STATUSES.index("other")
+
+
+# Variables written by a solve task, per chunk of scenarios; ``status`` goes last.
+RESULT_VARIABLES = ("x", "u", "y", "cost", "iterations", "solve_time", "attempts", "ipopt_status")
+
+PACKAGES_RECORDED = ("mpc-data-factory", "casadi", "numpy", "xarray", "zarr")
+
+
+def writer_versions() -> dict[str, str]:
+    versions = {}
+    for name in PACKAGES_RECORDED:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def status_attrs() -> dict:
+    return {
+        "long_name": "solve outcome",
+        "flag_values": np.arange(len(STATUS_MEANINGS), dtype=np.int8).tolist(),
+        "flag_meanings": " ".join(STATUS_MEANINGS),
+    }
+
+
+def ipopt_status_attrs() -> dict:
+    return {
+        "long_name": "IPOPT return status of the last attempt",
+        "flag_values": list(range(len(IPOPT_STATUSES))),
+        "flag_meanings": " ".join(IPOPT_STATUSES),
+    }

@@ -1,0 +1,282 @@
+"""The trajectory store: one campaign = one zarr v3 store = one xarray Dataset.
+
+Template first, then regions: :meth:`TrajectoryStore.create` writes all metadata,
+the coordinates, the scenario plan (x0, w) and a ``pending`` status for every
+scenario; solve tasks then write only ``region={"scenario": slice(a, b)}`` aligned
+to chunks, result variables first and ``status`` last, so a chunk reads as done
+only once all of its data is in.  Any fsspec URL works (``s3://bucket/key`` with
+``storage_options``); a plain path is a local directory.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+
+import dask.array as da
+import numpy as np
+import xarray as xr
+import zarr
+
+from control.campaign import CampaignSpec
+from control.sampling import draw_scenarios
+from storage import schema
+
+# zarr warns that consolidated metadata is not in the v3 spec yet; xarray users
+# still get faster opens from it, and the store stays readable without it.
+warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
+
+
+class StoreConfigMismatch(ValueError):
+    """The store exists and was made for another campaign."""
+
+
+@dataclass(frozen=True)
+class ChunkResults:
+    """Numeric results of one chunk of scenarios, in scenario order."""
+
+    x: np.ndarray  # (n, N+1, n_x)
+    u: np.ndarray  # (n, N, n_u)
+    y: np.ndarray  # (n, N+1, n_y)
+    cost: np.ndarray
+    status: np.ndarray  # int8 codes of storage.schema
+    iterations: np.ndarray
+    solve_time: np.ndarray
+    attempts: np.ndarray
+    ipopt_status: np.ndarray
+
+
+def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
+    spec = spec.resolved()
+    plant = spec.plant
+    n, horizon = spec.n_scenarios, spec.horizon
+    draws = draw_scenarios(
+        plant, spec.seed, np.arange(n), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+    )
+    chunks = min(chunk_size, n)
+
+    def lazy(shape, dtype, fill):
+        return da.full(shape, fill, dtype=dtype, chunks=(chunks,) + shape[1:])
+
+    ds = xr.Dataset(
+        {
+            "x": (("scenario", "time", "state"), lazy((n, horizon + 1, plant.n_x), "f8", np.nan)),
+            "u": (("scenario", "time", "input"), lazy((n, horizon + 1, plant.n_u), "f8", np.nan)),
+            "y": (("scenario", "time", "output"), lazy((n, horizon + 1, plant.n_y), "f8", np.nan)),
+            "x0": (("scenario", "state"), draws.x0),
+            "w": (("scenario", "param"), draws.w),
+            "w_redraws": ("scenario", draws.w_redraws),
+            "cost": ("scenario", lazy((n,), "f8", np.nan)),
+            "status": ("scenario", np.full(n, schema.PENDING, dtype=np.int8)),
+            "iterations": ("scenario", lazy((n,), "i4", 0)),
+            "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
+            "attempts": ("scenario", lazy((n,), "i1", 0)),
+            "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
+        },
+        coords={
+            "scenario": np.arange(n, dtype=np.int64),
+            "time": np.arange(horizon + 1) * spec.dt,
+            "state": np.array(plant.state_names, dtype=object),
+            "input": np.array(plant.input_names, dtype=object),
+            "output": np.array(plant.output_names, dtype=object),
+            "param": np.array(plant.param_names, dtype=object),
+        },
+        attrs={
+            "title": f"mpc-data-factory campaign of {plant.name}",
+            "model": plant.name,
+            "schema_version": schema.SCHEMA_VERSION,
+            "campaign_config": spec.to_json(),
+            "written_by": json.dumps(schema.writer_versions(), sort_keys=True),
+            "chunk_size": chunks,
+        },
+    )
+    ds["time"].attrs.update(long_name="time", units="model time units")
+    ds["x"].attrs.update(long_name="optimal state trajectory")
+    ds["u"].attrs.update(long_name="optimal input, held on [t_k, t_k+1); NaN at the last time")
+    ds["y"].attrs.update(long_name="measured output along the optimal trajectory")
+    ds["x0"].attrs.update(long_name="sampled initial state")
+    ds["w"].attrs.update(long_name="sampled (true) parameters")
+    ds["w_redraws"].attrs.update(
+        long_name="redraws of w until every w_i > 0 (normal truncated to w > 0)"
+    )
+    ds["cost"].attrs.update(long_name="optimal cost J* of the re-simulated optimal inputs")
+    ds["status"].attrs.update(schema.status_attrs())
+    ds["iterations"].attrs.update(long_name="IPOPT iterations over all attempts")
+    ds["solve_time"].attrs.update(long_name="wall seconds over all attempts", units="s")
+    ds["attempts"].attrs.update(long_name="solver attempts (2 means the fallback ran)")
+    ds["ipopt_status"].attrs.update(schema.ipopt_status_attrs())
+
+    encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
+    return ds, encoding
+
+
+def _mismatch_message(url: str, stored: dict, given: dict) -> str:
+    fields = sorted(set(stored) | set(given))
+    diffs = [
+        f"{name}: stored {stored.get(name)!r}, given {given.get(name)!r}"
+        for name in fields
+        if stored.get(name) != given.get(name)
+    ]
+    return (
+        f"store {url} was made for another campaign ({'; '.join(diffs)}); "
+        "nothing was written. Resume with the stored config or use a new store URL."
+    )
+
+
+def normalize_url(url) -> str:
+    """``file://`` URLs become plain paths: zarr's local store creates directories,
+    fsspec's local filesystem does not."""
+    url = str(url)
+    return url[len("file://") :] if url.startswith("file://") else url
+
+
+class TrajectoryStore:
+    """Handle on one campaign store; cheap to create, holds no open arrays."""
+
+    def __init__(self, url: str, storage_options: dict | None = None):
+        self.url = normalize_url(url)
+        self.storage_options = storage_options or None
+        try:
+            group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
+        except (FileNotFoundError, zarr.errors.GroupNotFoundError) as error:
+            raise FileNotFoundError(f"store: no campaign store at {self.url}") from error
+        attrs = dict(group.attrs)
+        if "campaign_config" not in attrs:
+            raise ValueError(
+                f"store: {self.url} is not a complete mpc-data-factory store "
+                "(no campaign_config attribute; its creation was interrupted or it is foreign)"
+            )
+        self.attrs = attrs
+        self.spec = CampaignSpec.model_validate_json(attrs["campaign_config"])
+        self.chunk_size = int(attrs["chunk_size"])
+
+    # -- creation ------------------------------------------------------------------
+
+    @staticmethod
+    def exists(url: str, storage_options: dict | None = None) -> bool:
+        try:
+            zarr.open_group(normalize_url(url), mode="r", storage_options=storage_options or None)
+        except (FileNotFoundError, zarr.errors.GroupNotFoundError):
+            return False
+        return True
+
+    @classmethod
+    def create(
+        cls,
+        url: str,
+        spec: CampaignSpec,
+        chunk_size: int,
+        storage_options: dict | None = None,
+    ) -> "TrajectoryStore":
+        """Write the template of ``spec``; refuses to touch an existing store."""
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
+        ds, encoding = _template(spec, chunk_size)
+        ds.to_zarr(
+            normalize_url(url),
+            mode="w-",
+            compute=False,
+            zarr_format=3,
+            encoding=encoding,
+            storage_options=storage_options or None,
+        )
+        return cls(url, storage_options)
+
+    @classmethod
+    def open_or_create(
+        cls,
+        url: str,
+        spec: CampaignSpec,
+        chunk_size: int,
+        storage_options: dict | None = None,
+    ) -> "TrajectoryStore":
+        """Open ``url`` for resuming ``spec``, or create it; a mismatch raises before any write."""
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
+        if not cls.exists(url, storage_options):
+            return cls.create(url, spec, chunk_size, storage_options)
+        store = cls(url, storage_options)
+        stored = json.loads(store.attrs["campaign_config"])
+        given = json.loads(spec.to_json())
+        if stored != given:
+            raise StoreConfigMismatch(_mismatch_message(store.url, stored, given))
+        expected_chunk = min(chunk_size, spec.n_scenarios)
+        if store.chunk_size != expected_chunk:
+            raise StoreConfigMismatch(
+                f"chunk_size: store {store.url} is chunked by {store.chunk_size} scenarios, "
+                f"given {chunk_size}; nothing was written. Resume with --chunk-size "
+                f"{store.chunk_size} or use a new store URL."
+            )
+        return store
+
+    # -- reading -------------------------------------------------------------------
+
+    def dataset(self) -> xr.Dataset:
+        return xr.open_zarr(self.url, storage_options=self.storage_options, zarr_format=3)
+
+    def status(self) -> np.ndarray:
+        group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
+        return np.asarray(group["status"][:])
+
+    @property
+    def n_scenarios(self) -> int:
+        return self.spec.n_scenarios
+
+    def chunk_bounds(self, chunk_index: int) -> tuple[int, int]:
+        n_chunks = self.n_chunks
+        if not 0 <= chunk_index < n_chunks:
+            raise ValueError(f"chunk_index: must be in [0, {n_chunks - 1}], got {chunk_index}")
+        start = chunk_index * self.chunk_size
+        return start, min(start + self.chunk_size, self.n_scenarios)
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_scenarios // self.chunk_size)
+
+    def pending_chunks(self) -> list[int]:
+        """Chunks with at least one pending scenario: the work left to resume."""
+        status = self.status()
+        return [
+            index
+            for index in range(self.n_chunks)
+            if np.any(status[slice(*self.chunk_bounds(index))] == schema.PENDING)
+        ]
+
+    def counts(self) -> dict[str, int]:
+        status = self.status()
+        return {
+            meaning: int(np.sum(status == code))
+            for code, meaning in enumerate(schema.STATUS_MEANINGS)
+        }
+
+    # -- writing -------------------------------------------------------------------
+
+    def write_chunk(self, chunk_index: int, results: ChunkResults) -> None:
+        """Write one chunk's results: data first, ``status`` last (the commit mark)."""
+        start, stop = self.chunk_bounds(chunk_index)
+        n = stop - start
+        horizon = self.spec.resolved().horizon
+        u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
+        u_full[:, :horizon] = results.u
+        if results.x.shape[:2] != (n, horizon + 1):
+            raise ValueError(
+                f"results: chunk {chunk_index} holds {n} scenarios of {horizon + 1} times, "
+                f"got x of shape {results.x.shape}"
+            )
+        region = {"scenario": slice(start, stop)}
+        data = xr.Dataset(
+            {
+                "x": (("scenario", "time", "state"), results.x),
+                "u": (("scenario", "time", "input"), u_full),
+                "y": (("scenario", "time", "output"), results.y),
+                "cost": ("scenario", np.asarray(results.cost, dtype="f8")),
+                "iterations": ("scenario", np.asarray(results.iterations, dtype="i4")),
+                "solve_time": ("scenario", np.asarray(results.solve_time, dtype="f8")),
+                "attempts": ("scenario", np.asarray(results.attempts, dtype="i1")),
+                "ipopt_status": ("scenario", np.asarray(results.ipopt_status, dtype="i1")),
+            }
+        )
+        data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
+        status = xr.Dataset({"status": ("scenario", np.asarray(results.status, dtype="i1"))})
+        status.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)

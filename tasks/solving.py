@@ -1,0 +1,71 @@
+"""Solve one chunk of a campaign: draw, solve, write.  Plain Python, called by the
+Prefect task of the generate flow and usable without Prefect.
+
+A worker process keeps one :class:`~control.ocp.OcpSolver` per campaign config, so
+the NLP is built (and compiled) once per process, never per scenario.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+
+import numpy as np
+
+from control.campaign import CampaignSpec
+from control.ocp import OcpSolver
+from control.sampling import draw_scenarios
+from storage import schema
+from storage.store import ChunkResults, TrajectoryStore
+
+
+@lru_cache(maxsize=4)
+def _solver_for(spec_json: str) -> OcpSolver:
+    spec = CampaignSpec.model_validate_json(spec_json)
+    return OcpSolver(
+        spec.plant,
+        horizon=spec.horizon,
+        dt=spec.dt,
+        substeps=spec.substeps,
+        ipopt_options=dict(spec.ipopt_options),
+    )
+
+
+def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray) -> ChunkResults:
+    spec = spec.resolved()
+    solver = _solver_for(spec.to_json())
+    draws = draw_scenarios(
+        spec.plant, spec.seed, scenario_ids, nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+    )
+    solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
+    return ChunkResults(
+        x=np.stack([s.x for s in solutions]),
+        u=np.stack([s.u for s in solutions]),
+        y=np.stack([s.y for s in solutions]),
+        cost=np.array([s.cost for s in solutions]),
+        status=np.array([schema.STATUS_BY_OUTCOME[s.outcome] for s in solutions], dtype=np.int8),
+        iterations=np.array([s.iterations for s in solutions], dtype=np.int32),
+        solve_time=np.array([s.solve_time for s in solutions]),
+        attempts=np.array([s.attempts for s in solutions], dtype=np.int8),
+        ipopt_status=np.array(
+            [schema.ipopt_status_code(s.return_status) for s in solutions], dtype=np.int8
+        ),
+    )
+
+
+def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None = None) -> dict:
+    """Solve and write chunk ``chunk_index``; returns a small summary, never arrays."""
+    started = time.perf_counter()
+    store = TrajectoryStore(store_url, storage_options)
+    start, stop = store.chunk_bounds(chunk_index)
+    results = solve_scenarios(store.spec, np.arange(start, stop))
+    store.write_chunk(chunk_index, results)
+    return {
+        "chunk": chunk_index,
+        "scenarios": stop - start,
+        "solved": int(np.isin(results.status, schema.SOLVED_CODES).sum()),
+        "solved_on_fallback": int(np.sum(results.status == schema.SOLVED_ON_FALLBACK)),
+        "failed": int(np.sum(results.status == schema.FAILED)),
+        "solve_times": [float(t) for t in results.solve_time],
+        "wall_time": time.perf_counter() - started,
+    }

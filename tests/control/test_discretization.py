@@ -1,0 +1,54 @@
+"""The discrete plant against scipy's Radau (rtol 1e-10) on the sampled distribution."""
+
+import numpy as np
+
+from control.discretization import BatchPlant
+from control.sampling import draw_scenarios
+from tests.reference import radau_trajectories, reactor_jacobian, reactor_rhs, van_der_pol_rhs
+
+TOLERANCE = 1e-4
+
+
+def _random_admissible_inputs(model, n, horizon, rng):
+    """Half uniform in U, half bang-bang (the optimal inputs' shape): both stress it."""
+    lo, hi = model.input_lower[0], model.input_upper[0]
+    u = rng.uniform(lo, hi, size=(n, horizon))
+    bang = rng.random((n // 2, horizon)) < 0.5
+    u[: n // 2] = np.where(bang, lo, hi)
+    return u
+
+
+def test_reactor_discretization_matches_radau_on_sampled_distribution(reactor):
+    n = 50
+    draws = draw_scenarios(reactor, seed=2024, scenario_ids=range(n))
+    u = _random_admissible_inputs(reactor, n, reactor.horizon, np.random.default_rng(7))
+    reference = radau_trajectories(
+        reactor_rhs, draws.x0, u, draws.w, reactor.dt, jacobian=reactor_jacobian
+    )
+    x, _, _ = BatchPlant(reactor).simulate(draws.x0, u[..., None], draws.w)
+    error = np.abs(x - reference).max(axis=(1, 2))
+    print(f"reactor: worst max-abs state error {error.max():.3e}, median {np.median(error):.3e}")
+    assert error.max() < TOLERANCE
+
+
+def test_reactor_single_rk4_step_per_period_is_not_enough(reactor):
+    """The check above can fail: one RK4 step per 0.02 s diverges on this distribution."""
+    n = 50
+    draws = draw_scenarios(reactor, seed=2024, scenario_ids=range(n))
+    u = np.full((n, 60, 1), reactor.input_upper[0])
+    x, _, _ = BatchPlant(reactor, substeps=1).simulate(draws.x0, u, draws.w)
+    reference = radau_trajectories(
+        reactor_rhs, draws.x0, u[..., 0], draws.w, reactor.dt, jacobian=reactor_jacobian
+    )
+    with np.errstate(invalid="ignore"):
+        error = np.nan_to_num(np.abs(x - reference), nan=np.inf).max()
+    assert error > TOLERANCE
+
+
+def test_van_der_pol_discretization_matches_radau(van_der_pol):
+    n = 50
+    draws = draw_scenarios(van_der_pol, seed=5, scenario_ids=range(n))
+    u = _random_admissible_inputs(van_der_pol, n, van_der_pol.horizon, np.random.default_rng(3))
+    reference = radau_trajectories(van_der_pol_rhs, draws.x0, u, draws.w, van_der_pol.dt)
+    x, _, _ = BatchPlant(van_der_pol).simulate(draws.x0, u[..., None], draws.w)
+    assert np.abs(x - reference).max() < TOLERANCE

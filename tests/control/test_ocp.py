@@ -1,0 +1,70 @@
+"""The deterministic OCP: a reactor solve checked by an independent re-simulation."""
+
+import numpy as np
+import pytest
+
+from control.ocp import FAILED, SOLVED, OcpSolver
+from tests.reference import radau_trajectories, reactor_jacobian, reactor_rhs
+
+X0 = np.array([0.256, 0.190, 0.036])
+W = np.array([5700.0, 519.5, 0.631])
+
+
+@pytest.fixture(scope="module")
+def reactor_solver(reactor):
+    return OcpSolver(reactor)
+
+
+def test_reactor_solve_cost_agrees_with_independent_resimulation(reactor, reactor_solver):
+    solution = reactor_solver.solve(X0, W)
+    assert solution.outcome == SOLVED, solution.messages
+    assert solution.u.shape == (reactor.horizon, 1)
+    assert np.all(solution.u >= reactor.input_lower[0] - 1e-9)
+    assert np.all(solution.u <= reactor.input_upper[0] + 1e-9)
+    # Re-simulate the optimal inputs with scipy's Radau and sum the paper's cost.
+    x_ref = radau_trajectories(
+        reactor_rhs, X0[None], solution.u[None, :, 0], W[None], reactor.dt, jacobian=reactor_jacobian
+    )[0]
+    cost_ref = -x_ref[1:, 1].sum()
+    print(f"J* = {solution.cost:.6f}, independent re-simulation {cost_ref:.6f}")
+    assert solution.cost == pytest.approx(cost_ref, rel=1e-5)
+    np.testing.assert_allclose(solution.x, x_ref, atol=1e-4)
+    np.testing.assert_array_equal(solution.y[:, 0], solution.x[:, 1])
+    assert solution.iterations > 0 and solution.solve_time > 0
+
+
+def test_reactor_optimum_beats_every_constant_input(reactor, reactor_solver):
+    """A solver that returns a feasible but poor point would fail this."""
+    solution = reactor_solver.solve(X0, W)
+    for level in np.linspace(reactor.input_lower[0], reactor.input_upper[0], 9):
+        u = np.full((1, reactor.horizon, 1), level)
+        _, _, cost = reactor_solver.plant.simulate(X0[None], u, W[None])
+        assert solution.cost < cost[0]
+
+
+def test_solver_is_reused_across_scenarios(reactor_solver):
+    first = reactor_solver._solvers.get("primary")
+    reactor_solver.solve(X0 * 0.5, W)
+    assert reactor_solver._solvers["primary"] is first
+
+
+def test_numerical_failure_is_recorded_not_raised(van_der_pol):
+    solver = OcpSolver(van_der_pol, ipopt_options={"max_iter": 1})
+    solution = solver.solve(np.array([1.0, -0.5]), np.array([1.0]))
+    assert solution.outcome == FAILED
+    assert solution.attempts == 2
+    assert [m.split(":")[0] for m in solution.messages] == ["primary", "fallback"]
+    assert "Maximum_Iterations_Exceeded" in solution.return_status
+    assert np.all(np.isnan(solution.u)) and np.isnan(solution.cost)
+
+
+def test_fallback_rescues_a_failed_primary(van_der_pol):
+    """max_iter 5 stops the primary; the fallback doubles the budget and restarts."""
+    solver = OcpSolver(van_der_pol, horizon=10, ipopt_options={"max_iter": 6})
+    outcomes = {solver.solve(np.array([a, 0.0]), np.array([1.0])).outcome for a in (0.2, 0.6, 1.0)}
+    assert outcomes & {"solved_on_fallback"}, outcomes
+
+
+def test_bad_horizon_is_rejected(van_der_pol):
+    with pytest.raises(ValueError, match="horizon: must be >= 1"):
+        OcpSolver(van_der_pol, horizon=0)
