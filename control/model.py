@@ -152,7 +152,9 @@ def get_model(name: str) -> PlantModel:
     if name not in _REGISTRY and ":" in name:
         module_name, _, attr = name.partition(":")
         model = getattr(importlib.import_module(module_name), attr)
-        return register_model(model) if model.name == name else model
+        if not isinstance(model, PlantModel):
+            raise ValueError(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
+        return register_model(model)
     try:
         return _REGISTRY[name]
     except KeyError:
