@@ -1,0 +1,102 @@
+"""The generate flow's single parameter: a campaign plus how to execute it.
+
+:class:`GenerateConfig` *is* a :class:`~control.campaign.CampaignSpec` (it inherits
+every content field, its defaults, descriptions and model checks) with the execution
+fields added: where the store lives, how it is chunked, and which Dask cluster solves
+it.  One flat pydantic model gives the Prefect UI one flat form; :attr:`campaign`
+gives back the pure content, which is what the store records and compares on resume.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Annotated
+
+from pydantic import Field, field_validator, model_validator
+
+from control.campaign import CampaignSpec
+
+EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "storage_options")
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (affinity-aware, at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class GenerateConfig(CampaignSpec):
+    """A campaign of deterministic OCP solves and where and how to run it."""
+
+    store: str = Field(
+        "runs/campaign.zarr",
+        min_length=1,
+        description=(
+            "Store path or fsspec URL (s3://bucket/key, ...); created if missing, "
+            "resumed if it holds the same campaign, refused otherwise."
+        ),
+    )
+    chunk_size: Annotated[int, Field(ge=1, le=1_000_000)] = Field(
+        8,
+        description=(
+            "Scenarios per chunk: one chunk is one Prefect task, one zarr write and the "
+            "unit of retry and resume. Must match the store's when resuming."
+        ),
+    )
+    workers: Annotated[int, Field(ge=1, le=4096)] | None = Field(
+        None,
+        description=(
+            "Worker processes of the temporary Dask LocalCluster (one thread each); "
+            "empty: one per CPU core of the machine running the flow. "
+            "Not used with a Dask address."
+        ),
+    )
+    dask_address: str | None = Field(
+        None,
+        description=(
+            "Address of an existing Dask scheduler, e.g. tcp://scheduler:8786; "
+            "empty: start a temporary LocalCluster for this run."
+        ),
+    )
+    storage_options: dict[str, Any] | None = Field(
+        None, description="fsspec storage options for the store URL (credentials, endpoint...)."
+    )
+
+    @field_validator("store")
+    @classmethod
+    def _store_not_blank(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("must be a path or an fsspec URL, got a blank string")
+        return value.strip()
+
+    @field_validator("dask_address")
+    @classmethod
+    def _address_shape(cls, value: str | None) -> str | None:
+        if value is None or not value.strip():
+            return None
+        value = value.strip()
+        rest = value.split("://", 1)[1] if "://" in value else value
+        if not rest or any(ch.isspace() for ch in value):
+            raise ValueError(f"must look like tcp://host:port, got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _workers_need_local_cluster(self) -> "GenerateConfig":
+        if self.dask_address is not None and self.workers is not None:
+            raise ValueError(
+                "workers: sizes the temporary LocalCluster only; with dask_address "
+                f"{self.dask_address!r} the cluster's own workers run the chunks, leave it empty"
+            )
+        return self
+
+    @property
+    def campaign(self) -> CampaignSpec:
+        """The content of the campaign alone: what the store records."""
+        return CampaignSpec(**self.model_dump(exclude=set(EXECUTION_FIELDS)))
+
+    @property
+    def n_workers(self) -> int:
+        """The LocalCluster size this config asks for."""
+        return self.workers if self.workers is not None else available_cores()
