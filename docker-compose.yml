@@ -1,0 +1,115 @@
+# The distributed mpc-data-factory stack:
+#
+#   postgres        Prefect's database
+#   prefect-server  Prefect API + UI (and its scheduler / late-run services), :4200
+#   dask-scheduler  Dask scheduler :8786, its dashboard :8787
+#   dask-worker     Dask workers (replicas; one process, one thread each: IPOPT/MUMPS
+#                   is not thread-safe), write their chunks into the `stores` volume
+#   runner          `mpc-factory serve`: serves every flow's deployment (and the nightly
+#                   schedule); its flow runs submit their chunk tasks to dask-scheduler
+#   dashboard       the Panel dashboard over the stores, :5006
+#
+#   docker compose up --build -d        then open http://localhost:4200
+#   docker compose up -d --scale dask-worker=8
+#
+# Names, paths and ports agree with flows/deploy_settings.py; tests/test_compose.py
+# checks this file against the code without a Docker engine.
+
+x-factory-image: &factory-image
+  image: mpc-data-factory:0.1.0
+  build:
+    context: .
+    dockerfile: Dockerfile
+
+services:
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: prefect
+      POSTGRES_PASSWORD: prefect
+      POSTGRES_DB: prefect
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U prefect -d prefect"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    restart: unless-stopped
+
+  prefect-server:
+    <<: *factory-image
+    command: prefect server start --host 0.0.0.0 --port 4200
+    environment:
+      PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://prefect:prefect@postgres:5432/prefect
+      PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+      # The UI runs in the user's browser, which reaches the API through the published port.
+      PREFECT_UI_API_URL: http://localhost:4200/api
+    ports:
+      - "4200:4200"
+    depends_on:
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://localhost:4200/api/health', timeout=4)"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+      start_period: 20s
+    restart: unless-stopped
+
+  dask-scheduler:
+    <<: *factory-image
+    command: dask scheduler --host 0.0.0.0 --port 8786 --dashboard-address :8787
+    ports:
+      - "8786:8786"
+      - "8787:8787"
+    restart: unless-stopped
+
+  dask-worker:
+    <<: *factory-image
+    command: dask worker tcp://dask-scheduler:8786 --nworkers 1 --nthreads 1
+    environment:
+      MPC_FACTORY_STORE_ROOT: /data/stores
+      PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+      # Tasks running in the workers report their states to the Prefect server.
+      PREFECT_API_URL: http://prefect-server:4200/api
+    volumes:
+      - stores:/data/stores
+    depends_on:
+      - dask-scheduler
+    deploy:
+      replicas: 2
+    restart: unless-stopped
+
+  runner:
+    <<: *factory-image
+    command: mpc-factory serve
+    environment:
+      PREFECT_API_URL: http://prefect-server:4200/api
+      PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+      MPC_FACTORY_DASK_ADDRESS: tcp://dask-scheduler:8786
+      MPC_FACTORY_STORE_ROOT: /data/stores
+    volumes:
+      - stores:/data/stores
+    depends_on:
+      prefect-server:
+        condition: service_healthy
+      dask-scheduler:
+        condition: service_started
+    restart: unless-stopped
+
+  dashboard:
+    <<: *factory-image
+    command: mpc-factory dashboard --port 5006 --address 0.0.0.0
+    environment:
+      MPC_FACTORY_STORE_ROOT: /data/stores
+    volumes:
+      - stores:/data/stores:ro
+    ports:
+      - "5006:5006"
+    restart: unless-stopped
+
+volumes:
+  postgres-data:
+  stores:
