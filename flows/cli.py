@@ -73,5 +73,149 @@ def solve_local(
     console.print(handle.counts())
 
 
+def _field_help(name: str, extra: str = "") -> str:
+    from flows.config import GenerateConfig
+
+    description = GenerateConfig.model_fields[name].description or ""
+    return f"{description} {extra}".strip()
+
+
+def _field_default(name: str):
+    from flows.config import GenerateConfig
+
+    return GenerateConfig.model_fields[name].default
+
+
+def _read_config_file(path: Path) -> dict:
+    import yaml
+
+    try:
+        fields = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as error:
+        raise typer.BadParameter(f"{path}: not JSON/YAML ({error})", param_hint="--config")
+    if not isinstance(fields, dict):
+        raise typer.BadParameter(f"{path}: must hold a mapping of config fields", param_hint="--config")
+    return fields
+
+
+def _print_validation_error(error) -> None:
+    console.print("[red]invalid generate config:[/red]")
+    for item in error.errors():
+        where = ".".join(str(part) for part in item["loc"]) or "config"
+        console.print(f"  {where}: {item['msg']}")
+
+
+@app.command()
+def generate(
+    store: Annotated[Optional[str], typer.Option(
+        help=_field_help("store", "Required unless the --config file sets it."),
+        show_default=False)] = None,
+    n_scenarios: Annotated[Optional[int], typer.Option(
+        help=_field_help("n_scenarios", "Required unless the --config file sets it."),
+        show_default=False)] = None,
+    seed: Annotated[Optional[int], typer.Option(
+        help=_field_help("seed", "Required unless the --config file sets it."),
+        show_default=False)] = None,
+    model: Annotated[Optional[str], typer.Option(
+        help=_field_help("model"), show_default=str(_field_default("model")))] = None,
+    nominal_w: Annotated[Optional[bool], typer.Option(
+        "--nominal-w/--sampled-w", help=_field_help("nominal_w"),
+        show_default="--sampled-w")] = None,
+    horizon: Annotated[Optional[int], typer.Option(
+        help=_field_help("horizon"), show_default="the model's")] = None,
+    chunk_size: Annotated[Optional[int], typer.Option(
+        help=_field_help("chunk_size"), show_default=str(_field_default("chunk_size")))] = None,
+    workers: Annotated[Optional[int], typer.Option(
+        help=_field_help("workers"), show_default="one per CPU core")] = None,
+    dask_address: Annotated[Optional[str], typer.Option(
+        help=_field_help("dask_address"), envvar="MPC_FACTORY_DASK_ADDRESS",
+        show_default="none: a temporary LocalCluster")] = None,
+    config: Annotated[Optional[Path], typer.Option(
+        help="JSON or YAML file with generate config fields (campaign and execution: "
+             "model, n_scenarios, seed, horizon, dt, w_sigma, ipopt_options, store, "
+             "chunk_size, ...); the flags above override it.",
+        exists=True, dir_okay=False, show_default="none")] = None,
+) -> None:
+    """Run the generate flow: solve a campaign's pending chunks on Dask, under Prefect; resumes.
+
+    With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
+    """
+    import os
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    from pydantic import ValidationError
+
+    from flows.config import GenerateConfig
+
+    fields = _read_config_file(config) if config else {}
+    given = dict(store=store, n_scenarios=n_scenarios, seed=seed, model=model,
+                 nominal_w=nominal_w, horizon=horizon, chunk_size=chunk_size,
+                 workers=workers, dask_address=dask_address)
+    fields.update({name: value for name, value in given.items() if value is not None})
+    missing = [name for name in ("store", "n_scenarios", "seed") if name not in fields]
+    if missing:
+        flags = ", ".join("--" + name.replace("_", "-") for name in missing)
+        raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
+    try:
+        cfg = GenerateConfig(**fields)
+    except ValidationError as error:
+        _print_validation_error(error)
+        raise typer.Exit(2)
+
+    from prefect.settings import (PREFECT_API_URL, PREFECT_HOME,
+                                  PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings)
+
+    from flows.generate import generate as generate_flow, listening
+    from storage.store import StoreConfigMismatch
+
+    api_url = PREFECT_API_URL.value()
+    if api_url:
+        console.print(f"Prefect: reporting to {api_url}")
+        settings = temporary_settings()
+    else:
+        console.print("Prefect: no PREFECT_API_URL, running on a temporary local server "
+                      f"(runs recorded under {PREFECT_HOME.value()})")
+        settings = temporary_settings(updates={PREFECT_SERVER_EPHEMERAL_ENABLED: True})
+    console.print(f"cluster: {cfg.dask_address or f'LocalCluster of {cfg.n_workers} workers'}")
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn())
+    with settings, Progress(*columns, console=console, transient=False) as progress:
+        bar = progress.add_task("planning", total=None)
+
+        def on_event(event: str, payload: dict) -> None:
+            if event == "planned":
+                progress.update(bar, total=len(payload["pending"]), completed=0,
+                                description=f"chunks of {payload['store']}")
+            elif event == "chunk":
+                progress.advance(bar)
+
+        try:
+            with listening(on_event):
+                summary = generate_flow(cfg)
+        except StoreConfigMismatch as error:
+            console.print(f"[red]{error}[/red]")
+            raise typer.Exit(2)
+        except ValidationError as error:
+            _print_validation_error(error)
+            raise typer.Exit(2)
+        except Exception as error:  # failed chunks: the rest is written, a re-run resumes
+            console.print(f"[red]generate failed: {error}[/red]")
+            raise typer.Exit(1)
+
+    table = Table("status", "scenarios", title=f"{summary['store']}")
+    for name, count in summary["counts"].items():
+        table.add_row(name, str(count))
+    console.print(table)
+    times = summary["solve_time"]
+    if times:
+        console.print(f"solve time: median {times['q50']:.3g} s, p90 {times['q90']:.3g} s, "
+                      f"max {times['q100']:.3g} s, sum {times['sum']:.3g} s over {times['n']}")
+    console.print(f"{len(summary['chunks_solved'])} chunks solved in this run "
+                  f"({summary['scenarios_solved']} scenarios), wall {summary['wall_time']:.1f} s")
+    console.print(f"open it with: xarray.open_zarr({summary['store']!r})")
+
+
 if __name__ == "__main__":
     app()
