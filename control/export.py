@@ -1,0 +1,103 @@
+"""Exported controllers: a safe-to-load file pair a user runs on their own plant.
+
+A controller directory holds
+
+* ``model.skops``: the fitted scikit-learn estimator in skops' format, which is loaded
+  without executing arbitrary code (only scikit-learn and numpy types are trusted);
+* ``controller.json``: everything needed to use it: the window length M and the
+  feature order, the output names, the sampling period, input bounds, the class
+  values of a classifier, the warm-up policy, and the campaign that trained it.
+
+:class:`OutputFeedback` is the runtime: feed it one measurement per sampling period
+with :meth:`OutputFeedback.step`, apply the input it returns.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import skops.io
+
+from control.labels import InputBins
+from control.learning import FittedController
+
+FORMAT_VERSION = 1
+_TRUSTED_PREFIXES = ("sklearn.", "numpy.")
+
+
+def export_controller(controller: FittedController, directory, *, output_names, dt: float,
+                      warmup: str = "pad", training: dict | None = None) -> Path:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    skops.io.dump(controller.estimator, directory / "model.skops")
+    description = {
+        "format_version": FORMAT_VERSION,
+        "learner": controller.learner,
+        "target_kind": controller.target_kind,
+        "M": controller.M,
+        "output_names": list(output_names),
+        "feature_order": "newest first: [y_k, y_(k-1), ..., y_(k-M)], outputs inner",
+        "dt": dt,
+        "input_lower": controller.input_lower.tolist(),
+        "input_upper": controller.input_upper.tolist(),
+        "bins": None if controller.bins is None else {
+            "thresholds": list(controller.bins.thresholds), "values": list(controller.bins.values)},
+        "warmup": warmup,
+        "training": training or {},
+        "scores": [
+            {"split": s.split, "metric": s.metric, "train": s.train_score, "test": s.test_score}
+            for s in controller.scores
+        ],
+    }
+    (directory / "controller.json").write_text(json.dumps(description, indent=2))
+    return directory
+
+
+def load_controller(directory) -> FittedController:
+    """Load an exported controller, refusing any type outside scikit-learn and numpy."""
+    directory = Path(directory)
+    description = json.loads((directory / "controller.json").read_text())
+    if description.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"format_version: expected {FORMAT_VERSION}, got {description.get('format_version')!r}")
+    model_file = directory / "model.skops"
+    untrusted = skops.io.get_untrusted_types(file=model_file)
+    foreign = [name for name in untrusted if not name.startswith(_TRUSTED_PREFIXES)]
+    if foreign:
+        raise ValueError(f"model.skops: refuses to load types outside scikit-learn/numpy: {foreign}")
+    estimator = skops.io.load(model_file, trusted=untrusted)
+    bins = description["bins"]
+    return FittedController(
+        estimator=estimator,
+        learner=description["learner"],
+        target_kind=description["target_kind"],
+        M=int(description["M"]),
+        bins=None if bins is None else InputBins(tuple(bins["thresholds"]), tuple(bins["values"])),
+        input_lower=np.asarray(description["input_lower"], dtype=float),
+        input_upper=np.asarray(description["input_upper"], dtype=float),
+    )
+
+
+@dataclass
+class OutputFeedback:
+    """Stateful runtime of a controller on a real plant, with the ``pad`` warm-up."""
+
+    controller: FittedController
+
+    def __post_init__(self) -> None:
+        self._history: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self._history.clear()
+
+    def step(self, y) -> np.ndarray:
+        """Take the measurement y_k, return u_k."""
+        y = np.atleast_1d(np.asarray(y, dtype=float))
+        self._history.append(y)
+        M = self.controller.M
+        recent = self._history[-(M + 1):]
+        padded = [recent[0]] * (M + 1 - len(recent)) + recent
+        window = np.concatenate(padded[::-1])[None]
+        return self.controller(window)[0]
