@@ -15,6 +15,8 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from control.labels import InputBins
+
 # f(x, u, w) -> dx/dt ;  h(x, u, w) -> y ;  l(x_next, u, w) -> stage cost of one interval
 Expression = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
 
@@ -52,6 +54,8 @@ class PlantModel:
     # Integrator substeps per sampling period, chosen per model and proven by the
     # model's tests against an independent stiff integrator.
     substeps: int = 1
+    # Classes of the input for classifiers (paper eq. 18); None: regression only.
+    input_bins: InputBins | None = None
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:

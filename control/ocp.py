@@ -69,6 +69,9 @@ class OcpSolution:
 class OcpSolver:
     """A reusable, parametric multiple-shooting NLP for one (model, N, dt, substeps)."""
 
+    # Scenarios solved by any solver of this process: lets callers prove they solved none.
+    solves_in_process = 0
+
     def __init__(
         self,
         model: PlantModel,
@@ -154,6 +157,7 @@ class OcpSolver:
 
     def solve(self, x0, w) -> OcpSolution:
         """Solve one scenario; never raises on a numerical failure."""
+        OcpSolver.solves_in_process += 1
         x0 = np.asarray(x0, dtype=float).reshape(self.model.n_x)
         w = np.asarray(w, dtype=float).reshape(self.model.n_w)
         lower = np.asarray(self.model.input_lower, dtype=float)

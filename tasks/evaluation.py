@@ -7,6 +7,7 @@ ideal validation store, and the nominal controller from the nominal validation s
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,38 +31,47 @@ class CellResult:
     j_ideal: np.ndarray
     j_nominal: np.ndarray
     j_learned: np.ndarray
+    n_samples: int
 
 
 def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
-                 n_q: int | None = None, bins: InputBins = PAPER_BINS,
-                 evaluate_splits: bool = True) -> FittedController:
-    """Fit ``learner`` on the (M, m) training set of the first ``n_q`` solved scenarios."""
+                 n_q: int | None = None, bins: InputBins | None = None,
+                 evaluate_splits: bool = True) -> tuple[FittedController, int]:
+    """Fit ``learner`` on the (M, m) training set of the first ``n_q`` solved scenarios.
+
+    Classes are the model's ``input_bins`` unless ``bins`` is given.
+    """
+    plant = get_model(ds.attrs["model"])
+    bins = bins or plant.input_bins
+    if learner_target_kind(learner) == "classes" and bins is None:
+        raise ValueError(f"learner: model {plant.name!r} declares no input_bins; use a regressor")
     scenarios = None
     if n_q is not None:
         solved = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
         if n_q > solved.size:
             raise ValueError(f"n_q: must be <= {solved.size} (solved scenarios in the store), got {n_q}")
         scenarios = solved[:n_q]
-    train = derive_training_set(ds, M, m, targets=learner_target_kind(learner), bins=bins,
-                                scenarios=scenarios)
-    plant = get_model(ds.attrs["model"])
-    return fit_controller(train.features, train.targets, train.scenario, M=M,
-                          input_lower=plant.input_lower, input_upper=plant.input_upper,
-                          learner=learner, bins=bins, seed=seed, evaluate_splits=evaluate_splits)
+    train = derive_training_set(ds, M, m, targets=learner_target_kind(learner),
+                                bins=bins or PAPER_BINS, scenarios=scenarios)
+    controller = fit_controller(train.features, train.targets, train.scenario, M=M,
+                                input_lower=plant.input_lower, input_upper=plant.input_upper,
+                                learner=learner, bins=bins, seed=seed,
+                                evaluate_splits=evaluate_splits)
+    return controller, len(train)
 
 
 def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, *,
                   M: int, m: int, learner: str = "rf_classifier", seed: int = 0,
                   n_q: int | None = None, warmup: Warmup = Warmup()) -> CellResult:
     plant = get_model(ideal_ds.attrs["model"])
-    learned = fit_on_store(train_ds, M, m, learner, seed, n_q=n_q)
-    nominal = fit_on_store(nominal_ds, M, m, learner, seed, evaluate_splits=False)
+    learned, n_samples = fit_on_store(train_ds, M, m, learner, seed, n_q=n_q)
+    nominal, _ = fit_on_store(nominal_ds, M, m, learner, seed, evaluate_splits=False)
     solved = np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)
     ideal = ideal_ds.isel(scenario=np.flatnonzero(solved))
     x0, w = ideal["x0"].values, ideal["w"].values
     horizon = ideal.sizes["time"] - 1
     dt = float(ideal["time"].values[1] - ideal["time"].values[0])
-    substeps = int(__import__("json").loads(ideal.attrs["campaign_config"])["substeps"])
+    substeps = int(json.loads(ideal.attrs["campaign_config"])["substeps"])
 
     def run(controller):
         return simulate_closed_loop(plant, controller, x0, w, M=M, horizon=horizon, dt=dt,
@@ -72,5 +82,5 @@ def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dat
     return CellResult(
         metrics=closed_loop_metrics(j_ideal, j_nominal, j_learned, seed=seed),
         learned=learned, nominal=nominal, scenario=ideal["scenario"].values,
-        j_ideal=j_ideal, j_nominal=j_nominal, j_learned=j_learned,
+        j_ideal=j_ideal, j_nominal=j_nominal, j_learned=j_learned, n_samples=n_samples,
     )

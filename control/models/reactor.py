@@ -13,6 +13,7 @@ scheme against scipy's Radau on the whole sampled parameter distribution.
 
 import casadi as ca
 
+from control.labels import PAPER_BINS
 from control.model import PlantModel, register_model
 
 
@@ -55,5 +56,6 @@ PARALLEL_REACTOR = register_model(
         state_lower=(0.0, 0.0, 1e-5),
         state_upper=(2.0, 2.0, 2.0),
         substeps=12,
+        input_bins=PAPER_BINS,
     )
 )

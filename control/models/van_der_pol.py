@@ -13,6 +13,7 @@ milliseconds per solve.  It is the template for adding a plant: one file, one
 
 import casadi as ca
 
+from control.labels import InputBins
 from control.model import PlantModel, register_model
 
 _DT = 0.1
@@ -50,5 +51,7 @@ VAN_DER_POL = register_model(
         dt=_DT,
         horizon=40,
         substeps=4,
+        # Optimal forces sit mostly at the bounds: push left, coast, push right.
+        input_bins=InputBins(thresholds=(-0.5, 0.5), values=(-1.0, 0.0, 1.0)),
     )
 )

@@ -1,0 +1,91 @@
+"""Sweep results: one record per grid cell, assembled into one xarray Dataset.
+
+A cell is (M, m, n_q, learner, seed) on given training / validation stores.  Each
+finished cell is written as its own small JSON record under ``<results>/cells/``
+(atomic rename), so a sweep that is interrupted or extended recomputes nothing it
+already has.  ``<results>/sweep.zarr`` is the Dataset of all records, rewritten from
+them after every sweep: dims (M, m, n_q, learner, seed), plus ``validation_scenario``
+for the per-scenario costs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+GRID_DIMS = ("M", "m", "n_q", "learner", "seed")
+SCALAR_VARIABLES = (
+    "recovered_advantage", "recovered_advantage_low", "recovered_advantage_high",
+    "recovered_ratio_of_means", "recovered_ratio_of_means_low", "recovered_ratio_of_means_high",
+    "recovered_median_per_scenario", "gain_ideal", "gain_learned",
+    "test_accuracy", "train_accuracy", "test_accuracy_by_sample", "train_accuracy_by_sample",
+    "learned_beats_ideal", "nominal_beats_ideal", "n_samples", "solves_during_cell",
+)
+PER_SCENARIO_VARIABLES = ("J_ideal", "J_nominal", "J_learned")
+
+
+def cell_key(context: dict, cell: dict) -> str:
+    """Stable name of a cell on given stores (``context``: store URLs, configs, warm-up)."""
+    text = json.dumps({"context": context, "cell": cell}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def cells_directory(results_dir) -> Path:
+    path = Path(results_dir) / "cells"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def save_cell(results_dir, key: str, record: dict) -> None:
+    directory = cells_directory(results_dir)
+    partial = directory / f".{key}.partial"
+    partial.write_text(json.dumps(record, sort_keys=True))
+    os.replace(partial, directory / f"{key}.json")
+
+
+def load_cell(results_dir, key: str) -> dict | None:
+    path = cells_directory(results_dir) / f"{key}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def assemble(records: list[dict]) -> xr.Dataset:
+    """The Dataset of ``records`` (each with the GRID_DIMS, scalars and per-scenario costs)."""
+    if not records:
+        raise ValueError("records: nothing to assemble")
+    axes = {dim: sorted({r["cell"][dim] for r in records}) for dim in GRID_DIMS}
+    scenarios = np.asarray(records[0]["scenario"], dtype=np.int64)
+    shape = tuple(len(axes[d]) for d in GRID_DIMS)
+    scalars = {name: np.full(shape, np.nan) for name in SCALAR_VARIABLES}
+    per_scenario = {name: np.full(shape + (scenarios.size,), np.nan) for name in PER_SCENARIO_VARIABLES}
+    for record in records:
+        if not np.array_equal(record["scenario"], scenarios):
+            raise ValueError("records: cells were evaluated on different validation scenarios")
+        index = tuple(axes[d].index(record["cell"][d]) for d in GRID_DIMS)
+        for name in SCALAR_VARIABLES:
+            scalars[name][index] = record["metrics"].get(name, np.nan)
+        for name in PER_SCENARIO_VARIABLES:
+            per_scenario[name][index] = record[name]
+    coords = {dim: np.asarray(values, dtype=object if dim == "learner" else None)
+              for dim, values in axes.items()}
+    coords["validation_scenario"] = scenarios
+    data = {name: (GRID_DIMS, values) for name, values in scalars.items()}
+    data.update({name: (GRID_DIMS + ("validation_scenario",), values)
+                 for name, values in per_scenario.items()})
+    ds = xr.Dataset(data, coords=coords)
+    ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
+    ds["recovered_advantage"].attrs["long_name"] = "mean(gain_learned) / mean(gain_ideal), the paper's reading"
+    ds["recovered_ratio_of_means"].attrs["long_name"] = "(mean J_nom - mean J_ML) / (mean J_nom - mean J*)"
+    ds["test_accuracy"].attrs["long_name"] = "test accuracy, 33 % split by scenario (no leakage)"
+    ds["test_accuracy_by_sample"].attrs["long_name"] = "test accuracy, 33 % split by sample (the paper's)"
+    return ds
+
+
+def write_results(results_dir, records: list[dict]) -> str:
+    url = str(Path(results_dir) / "sweep.zarr")
+    assemble(records).to_zarr(url, mode="w", zarr_format=3)
+    return url

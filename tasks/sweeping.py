@@ -1,0 +1,79 @@
+"""One sweep cell as plain Python: derive, fit, evaluate in closed loop, make a record.
+
+Called by the sweep flow's Prefect task inside a Dask worker; solves no NLP (the
+record carries the number of solves the worker made meanwhile, which must be 0).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import xarray as xr
+
+from control.closed_loop import Warmup
+from control.ocp import OcpSolver
+from storage.store import TrajectoryStore
+from tasks.evaluation import evaluate_cell
+
+
+@lru_cache(maxsize=8)
+def _loaded(url: str) -> xr.Dataset:
+    """A worker loads each (small) store once and keeps it for the cells it runs."""
+    return TrajectoryStore(url).dataset().load()
+
+
+def sweep_context(train_url: str, ideal_url: str, nominal_url: str, warmup: str) -> dict:
+    return {
+        "train": TrajectoryStore(train_url).attrs["campaign_config"],
+        "ideal": TrajectoryStore(ideal_url).attrs["campaign_config"],
+        "nominal": TrajectoryStore(nominal_url).attrs["campaign_config"],
+        "warmup": warmup,
+    }
+
+
+def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
+             warmup: str = "pad", context: dict | None = None) -> dict:
+    solves_before = OcpSolver.solves_in_process
+    result = evaluate_cell(
+        _loaded(train_url), _loaded(ideal_url), _loaded(nominal_url),
+        M=int(cell["M"]), m=int(cell["m"]), learner=cell["learner"], seed=int(cell["seed"]),
+        n_q=int(cell["n_q"]), warmup=Warmup(warmup),
+    )
+    metrics = result.metrics
+    scores = {s.split: s for s in result.learned.scores}
+    accuracy = {}
+    for split, suffix in (("by_scenario", ""), ("by_sample", "_by_sample")):
+        score = scores.get(split)
+        classifier = score is not None and score.metric == "accuracy"
+        accuracy[f"test_accuracy{suffix}"] = score.test_score if classifier else float("nan")
+        accuracy[f"train_accuracy{suffix}"] = score.train_score if classifier else float("nan")
+    confusion = {
+        split: {"train": s.train_confusion.tolist(), "test": s.test_confusion.tolist()}
+        for split, s in scores.items() if s.train_confusion is not None
+    }
+    return {
+        "cell": dict(cell),
+        "context": context or {},
+        "metrics": {
+            "recovered_advantage": metrics.recovered_advantage,
+            "recovered_advantage_low": metrics.recovered_advantage_ci[0],
+            "recovered_advantage_high": metrics.recovered_advantage_ci[1],
+            "recovered_ratio_of_means": metrics.recovered_ratio_of_means,
+            "recovered_ratio_of_means_low": metrics.recovered_ratio_of_means_ci[0],
+            "recovered_ratio_of_means_high": metrics.recovered_ratio_of_means_ci[1],
+            "recovered_median_per_scenario": metrics.recovered_median_per_scenario,
+            "gain_ideal": metrics.gain_ideal,
+            "gain_learned": metrics.gain_learned,
+            "learned_beats_ideal": metrics.learned_beats_ideal,
+            "nominal_beats_ideal": metrics.nominal_beats_ideal,
+            "n_samples": int(result.n_samples),
+            "solves_during_cell": OcpSolver.solves_in_process - solves_before,
+            **accuracy,
+        },
+        "confusion": confusion,
+        "scenario": result.scenario.tolist(),
+        "J_ideal": result.j_ideal.tolist(),
+        "J_nominal": result.j_nominal.tolist(),
+        "J_learned": result.j_learned.tolist(),
+    }

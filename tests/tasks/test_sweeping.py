@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+from sklearn.ensemble import RandomForestClassifier
+
+from control.closed_loop import simulate_closed_loop
+from control.evaluation import closed_loop_metrics
+from control.model import get_model
+from storage.results import assemble, save_cell, load_cell, cell_key
+from storage.store import TrajectoryStore
+from storage.training import derive_training_set
+from tasks.sweeping import run_cell
+
+CELL = {"M": 2, "m": 6, "n_q": 12, "learner": "rf_classifier", "seed": 3}
+
+
+def test_a_cell_equals_a_direct_computation_and_solves_nothing(validation_stores):
+    record = run_cell(validation_stores["train"], validation_stores["ideal"],
+                      validation_stores["nominal"], CELL)
+    assert record["metrics"]["solves_during_cell"] == 0
+
+    # The same cell, written out by hand from the paper's recipe.
+    plant = get_model("van_der_pol")
+    bins = plant.input_bins
+    train = TrajectoryStore(validation_stores["train"]).dataset().load()
+    nominal = TrajectoryStore(validation_stores["nominal"]).dataset().load()
+    ideal = TrajectoryStore(validation_stores["ideal"]).dataset().load()
+
+    def forest(ds, scenarios=None):
+        data = derive_training_set(ds, 2, 6, bins=bins, scenarios=scenarios)
+        model = RandomForestClassifier(max_leaf_nodes=500, random_state=3, n_jobs=1)
+        model.fit(data.features, data.targets)
+        return lambda windows: bins.input_of(model.predict(windows))[:, None]
+
+    learned = forest(train, scenarios=train["scenario"].values[:12])
+    nominal_controller = forest(nominal)
+    x0, w = ideal["x0"].values, ideal["w"].values
+    j_learned = simulate_closed_loop(plant, learned, x0, w, M=2, horizon=20).cost
+    j_nominal = simulate_closed_loop(plant, nominal_controller, x0, w, M=2, horizon=20).cost
+    np.testing.assert_allclose(record["J_learned"], j_learned)
+    np.testing.assert_allclose(record["J_nominal"], j_nominal)
+    np.testing.assert_allclose(record["J_ideal"], ideal["cost"].values)
+    expected = closed_loop_metrics(ideal["cost"].values, j_nominal, j_learned, seed=3)
+    assert record["metrics"]["recovered_advantage"] == pytest.approx(expected.recovered_advantage)
+    assert record["metrics"]["gain_ideal"] == pytest.approx(expected.gain_ideal)
+    assert record["metrics"]["n_samples"] == 12 * 6
+    assert 0.0 <= record["metrics"]["test_accuracy"] <= 1.0
+
+
+def test_records_assemble_into_the_results_dataset(tmp_path, validation_stores):
+    records = []
+    for m in (3, 6):
+        cell = {**CELL, "m": m}
+        record = run_cell(validation_stores["train"], validation_stores["ideal"],
+                          validation_stores["nominal"], cell)
+        key = cell_key({"stores": "x"}, cell)
+        save_cell(tmp_path, key, record)
+        assert load_cell(tmp_path, key) == record
+        records.append(record)
+    ds = assemble(records)
+    assert ds["recovered_advantage"].dims == ("M", "m", "n_q", "learner", "seed")
+    assert list(ds["m"].values) == [3, 6]
+    assert ds["J_learned"].dims[-1] == "validation_scenario"
+    value = ds["recovered_advantage"].sel(M=2, m=6, n_q=12, learner="rf_classifier", seed=3).item()
+    assert value == pytest.approx(records[1]["metrics"]["recovered_advantage"])
