@@ -12,11 +12,17 @@ from __future__ import annotations
 import os
 from typing import Any, Annotated
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import ConfigDict, Field, field_validator, model_validator
 
 from control.campaign import CampaignSpec
 
 EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "storage_options")
+
+
+def _schema_defaults(schema: dict[str, Any]) -> None:
+    # CampaignSpec.ipopt_options has a default_factory, which JSON schema cannot show;
+    # write its value so the Prefect form shows every default.
+    schema["properties"]["ipopt_options"].setdefault("default", {})
 
 
 def available_cores() -> int:
@@ -29,6 +35,8 @@ def available_cores() -> int:
 
 class GenerateConfig(CampaignSpec):
     """A campaign of deterministic OCP solves and where and how to run it."""
+
+    model_config = ConfigDict(json_schema_extra=_schema_defaults)
 
     store: str = Field(
         "runs/campaign.zarr",
