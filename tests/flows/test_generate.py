@@ -303,6 +303,8 @@ def test_cli_generate_on_the_embedded_server(reference_run, tmp_path):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-4000:]
     assert "temporary local server" in output and "4/4" in output
+    # the Dask workers reported to the CLI's server instead of starting their own
+    assert output.count("Starting temporary server") == 1, output[-4000:]
     assert "solved" in output and "xarray.open_zarr" in output
     assert TrajectoryStore(str(path)).chunk_size == 6
     assert_identical(comparable(path), comparable(url))
