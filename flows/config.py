@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from typing import Any, Annotated
 
-from pydantic import ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from control.campaign import CampaignSpec
 
@@ -33,7 +33,52 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-class GenerateConfig(CampaignSpec):
+class ClusterOptions(BaseModel):
+    """Which Dask cluster runs a flow's tasks: a temporary LocalCluster or a scheduler."""
+
+    workers: Annotated[int, Field(ge=1, le=4096)] | None = Field(
+        None,
+        description=(
+            "Worker processes of the temporary Dask LocalCluster (one thread each); "
+            "empty: one per CPU core of the machine running the flow. "
+            "Not used with a Dask address."
+        ),
+    )
+    dask_address: str | None = Field(
+        None,
+        description=(
+            "Address of an existing Dask scheduler, e.g. tcp://scheduler:8786; "
+            "empty: start a temporary LocalCluster for this run."
+        ),
+    )
+
+    @field_validator("dask_address")
+    @classmethod
+    def _address_shape(cls, value: str | None) -> str | None:
+        if value is None or not value.strip():
+            return None
+        value = value.strip()
+        rest = value.split("://", 1)[1] if "://" in value else value
+        if not rest or any(ch.isspace() for ch in value):
+            raise ValueError(f"must look like tcp://host:port, got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _workers_need_local_cluster(self) -> "ClusterOptions":
+        if self.dask_address is not None and self.workers is not None:
+            raise ValueError(
+                "workers: sizes the temporary LocalCluster only; with dask_address "
+                f"{self.dask_address!r} the cluster's own workers run the chunks, leave it empty"
+            )
+        return self
+
+    @property
+    def n_workers(self) -> int:
+        """The LocalCluster size this config asks for."""
+        return self.workers if self.workers is not None else available_cores()
+
+
+class GenerateConfig(CampaignSpec, ClusterOptions):
     """A campaign of deterministic OCP solves and where and how to run it."""
 
     model_config = ConfigDict(json_schema_extra=_schema_defaults)
@@ -53,21 +98,6 @@ class GenerateConfig(CampaignSpec):
             "unit of retry and resume. Must match the store's when resuming."
         ),
     )
-    workers: Annotated[int, Field(ge=1, le=4096)] | None = Field(
-        None,
-        description=(
-            "Worker processes of the temporary Dask LocalCluster (one thread each); "
-            "empty: one per CPU core of the machine running the flow. "
-            "Not used with a Dask address."
-        ),
-    )
-    dask_address: str | None = Field(
-        None,
-        description=(
-            "Address of an existing Dask scheduler, e.g. tcp://scheduler:8786; "
-            "empty: start a temporary LocalCluster for this run."
-        ),
-    )
     storage_options: dict[str, Any] | None = Field(
         None, description="fsspec storage options for the store URL (credentials, endpoint...)."
     )
@@ -79,32 +109,7 @@ class GenerateConfig(CampaignSpec):
             raise ValueError("must be a path or an fsspec URL, got a blank string")
         return value.strip()
 
-    @field_validator("dask_address")
-    @classmethod
-    def _address_shape(cls, value: str | None) -> str | None:
-        if value is None or not value.strip():
-            return None
-        value = value.strip()
-        rest = value.split("://", 1)[1] if "://" in value else value
-        if not rest or any(ch.isspace() for ch in value):
-            raise ValueError(f"must look like tcp://host:port, got {value!r}")
-        return value
-
-    @model_validator(mode="after")
-    def _workers_need_local_cluster(self) -> "GenerateConfig":
-        if self.dask_address is not None and self.workers is not None:
-            raise ValueError(
-                "workers: sizes the temporary LocalCluster only; with dask_address "
-                f"{self.dask_address!r} the cluster's own workers run the chunks, leave it empty"
-            )
-        return self
-
     @property
     def campaign(self) -> CampaignSpec:
         """The content of the campaign alone: what the store records."""
         return CampaignSpec(**self.model_dump(exclude=set(EXECUTION_FIELDS)))
-
-    @property
-    def n_workers(self) -> int:
-        """The LocalCluster size this config asks for."""
-        return self.workers if self.workers is not None else available_cores()

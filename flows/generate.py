@@ -43,7 +43,7 @@ from prefect.futures import as_completed  # noqa: E402
 from prefect.settings import PREFECT_API_URL, temporary_settings  # noqa: E402
 from prefect_dask import DaskTaskRunner  # noqa: E402
 
-from flows.config import GenerateConfig  # noqa: E402
+from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
 from storage import schema  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from tasks.prefect_tasks import solve_chunk_task  # noqa: E402
@@ -80,7 +80,7 @@ def _notify(event: str, payload: dict) -> None:
             pass
 
 
-def task_runner_for(config: GenerateConfig) -> DaskTaskRunner:
+def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
     """The Dask task runner ``config`` asks for: its scheduler, or a temporary LocalCluster."""
     if config.dask_address:
         return DaskTaskRunner(address=config.dask_address)
@@ -96,7 +96,7 @@ def task_runner_for(config: GenerateConfig) -> DaskTaskRunner:
 
 
 @contextmanager
-def _workers_report_here() -> Iterator[None]:
+def workers_report_here() -> Iterator[None]:
     """Make the tasks submitted in this block report to this flow run's API.
 
     Submission ships the settings context to the workers.  Without ``PREFECT_API_URL``
@@ -189,7 +189,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     solved: list[dict] = []
     failed: list[int] = []
     if pending:
-        with task_runner_for(config) as runner, _workers_report_here():
+        with task_runner_for(config) as runner, workers_report_here():
             futures = {}
             for chunk in pending:
                 future = runner.submit(

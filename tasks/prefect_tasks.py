@@ -1,4 +1,5 @@
-"""Prefect tasks: thin wrappers over :mod:`tasks.solving`, one chunk per task.
+"""Prefect tasks: thin wrappers over :mod:`tasks.solving` (one chunk per task) and
+:mod:`tasks.sweeping` (one sweep cell per task).
 
 The task body runs inside a Dask worker process: :func:`tasks.solving.solve_chunk`
 builds (and caches, per process) its CasADi solver there, writes its region of the
@@ -12,6 +13,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from tasks.solving import solve_chunk
+from tasks.sweeping import run_cell
 
 
 @task(
@@ -26,3 +28,17 @@ from tasks.solving import solve_chunk
 def solve_chunk_task(store_url: str, chunk_index: int, storage_options: dict | None = None) -> dict:
     """Solve and write one chunk of scenarios; returns its counts and solve times."""
     return solve_chunk(store_url, chunk_index, storage_options)
+
+
+@task(
+    name="evaluate-cell",
+    task_run_name="cell-M{cell[M]}-m{cell[m]}-nq{cell[n_q]}-{cell[learner]}-s{cell[seed]}",
+    retries=1,
+    retry_delay_seconds=2,
+    cache_policy=NO_CACHE,  # finished cells are recorded by the sweep flow itself
+    persist_result=False,
+)
+def evaluate_cell_task(train_url: str, ideal_url: str, nominal_url: str, cell: dict,
+                       warmup: str = "pad", context: dict | None = None) -> dict:
+    """Derive, fit and evaluate one sweep cell; solves no NLP."""
+    return run_cell(train_url, ideal_url, nominal_url, cell, warmup=warmup, context=context)

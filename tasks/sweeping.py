@@ -12,6 +12,7 @@ import numpy as np
 import xarray as xr
 
 from control.closed_loop import Warmup
+from control.model import get_model
 from control.ocp import OcpSolver
 from storage.store import TrajectoryStore
 from tasks.evaluation import evaluate_cell
@@ -32,13 +33,24 @@ def sweep_context(train_url: str, ideal_url: str, nominal_url: str, warmup: str)
     }
 
 
+def warmup_policy(name: str, model_name: str) -> Warmup:
+    """``pad``, or hold the ``upper`` / ``lower`` input bound until M + 1 measurements exist."""
+    plant = get_model(model_name)
+    if name == "pad":
+        return Warmup("pad")
+    if name in ("upper", "lower"):
+        return Warmup("constant", value=plant.input_upper if name == "upper" else plant.input_lower)
+    raise ValueError(f"warmup: must be one of pad, upper, lower; got {name!r}")
+
+
 def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
              warmup: str = "pad", context: dict | None = None) -> dict:
     solves_before = OcpSolver.solves_in_process
+    ideal = _loaded(ideal_url)
     result = evaluate_cell(
-        _loaded(train_url), _loaded(ideal_url), _loaded(nominal_url),
+        _loaded(train_url), ideal, _loaded(nominal_url),
         M=int(cell["M"]), m=int(cell["m"]), learner=cell["learner"], seed=int(cell["seed"]),
-        n_q=int(cell["n_q"]), warmup=Warmup(warmup),
+        n_q=int(cell["n_q"]), warmup=warmup_policy(warmup, ideal.attrs["model"]),
     )
     metrics = result.metrics
     scores = {s.split: s for s in result.learned.scores}

@@ -1,0 +1,134 @@
+"""The sweep flow: the (M, m, n_q, learner, seed) trade-off grid, one Dask task per cell.
+
+No NLP is solved: every cell derives its training set from the training store, fits
+its learner and simulates the validation cloud in closed loop (tasks.sweeping).
+Cells already recorded under ``results`` are not recomputed; the results Dataset
+(``<results>/sweep.zarr``) is rebuilt from all records at the end, and a table
+artifact shows the grid in Prefect.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from typing import Annotated, Any, Literal
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+from prefect import flow, get_run_logger  # noqa: E402
+from prefect.artifacts import create_table_artifact  # noqa: E402
+from prefect.futures import as_completed  # noqa: E402
+from pydantic import ConfigDict, Field  # noqa: E402
+
+from control.learning import LEARNERS  # noqa: E402
+from flows.config import ClusterOptions  # noqa: E402
+from flows.generate import task_runner_for, workers_report_here  # noqa: E402
+from storage.results import cell_key, load_cell, save_cell, write_results  # noqa: E402
+from storage.store import TrajectoryStore  # noqa: E402
+from storage.training import check_window_lengths  # noqa: E402
+from tasks.prefect_tasks import evaluate_cell_task  # noqa: E402
+from tasks.sweeping import sweep_context  # noqa: E402
+
+LearnerName = Literal[tuple(sorted(LEARNERS))]  # type: ignore[valid-type]
+
+
+class SweepConfig(ClusterOptions):
+    """Which stores to learn from and evaluate on, and the grid to sweep."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    train_store: str = Field(..., min_length=1, description="Training campaign store (sampled w).")
+    ideal_store: str = Field(..., min_length=1, description="Validation campaign solved with the true w (J*).")
+    nominal_store: str = Field(
+        ..., min_length=1, description="The validation x0s solved with w = w0: the nominal controller's data."
+    )
+    results: str = Field("runs/sweep", min_length=1, description="Directory of the cell records and sweep.zarr.")
+    M: list[Annotated[int, Field(ge=0)]] = Field([10], min_length=1, description="Observation windows M.")
+    m: list[Annotated[int, Field(ge=1)]] = Field(
+        [10, 50, 100, 150, 200], min_length=1, description="Receding moves per NLP, m."
+    )
+    n_q: list[Annotated[int, Field(ge=1)]] | None = Field(
+        None, description="Training scenarios used (the first n_q solved); empty: all solved."
+    )
+    learners: list[LearnerName] = Field(["rf_classifier"], min_length=1, description="Learners to fit.")
+    seeds: list[Annotated[int, Field(ge=0)]] = Field([0], min_length=1, description="Learner / split seeds.")
+    warmup: Literal["pad", "upper", "lower"] = Field(
+        "pad", description="Input before M + 1 measurements exist: pad with y_0, or hold a bound."
+    )
+
+
+def _cells(config: SweepConfig, n_solved: int) -> list[dict]:
+    n_q_values = config.n_q or [n_solved]
+    return [
+        {"M": M, "m": m, "n_q": n_q, "learner": learner, "seed": seed}
+        for M, m, n_q, learner, seed in itertools.product(
+            sorted(set(config.M)), sorted(set(config.m)), sorted(set(n_q_values)),
+            sorted(set(config.learners)), sorted(set(config.seeds)))
+    ]
+
+
+def _table_rows(records: list[dict]) -> list[dict[str, Any]]:
+    rows = []
+    for record in records:
+        metrics = record["metrics"]
+        rows.append({
+            **record["cell"],
+            "gain_ideal": round(metrics["gain_ideal"], 4),
+            "gain_learned": round(metrics["gain_learned"], 4),
+            "recovered_advantage": round(metrics["recovered_advantage"], 4),
+            "ci_low": round(metrics["recovered_advantage_low"], 4),
+            "ci_high": round(metrics["recovered_advantage_high"], 4),
+            "ratio_of_means": round(metrics["recovered_ratio_of_means"], 4),
+            "test_accuracy": round(metrics["test_accuracy"], 4),
+        })
+    return rows
+
+
+@flow(name="sweep", description="Sweep the (M, m, n_q, learner, seed) grid from stored solves; solves no NLP.",
+      validate_parameters=True)
+def sweep(config: SweepConfig) -> dict[str, Any]:
+    started = time.perf_counter()
+    logger = get_run_logger()
+    train = TrajectoryStore(config.train_store)
+    horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
+    train_horizon = train.spec.resolved().horizon
+    for M, m in itertools.product(config.M, config.m):
+        check_window_lengths(M, m, min(horizon, train_horizon))
+    n_solved = train.counts()["solved"] + train.counts()["solved_on_fallback"]
+    for n_q in config.n_q or []:
+        if n_q > n_solved:
+            raise ValueError(f"n_q: must be <= {n_solved} (solved scenarios of {train.url}), got {n_q}")
+    context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup)
+    cells = _cells(config, n_solved)
+    keys = [cell_key(context, cell) for cell in cells]
+    todo = [(key, cell) for key, cell in zip(keys, cells) if load_cell(config.results, key) is None]
+    logger.info("%d cells, %d already recorded, %d to compute", len(cells), len(cells) - len(todo), len(todo))
+    solves = 0
+    if todo:
+        with task_runner_for(config) as runner, workers_report_here():
+            futures = {
+                runner.submit(evaluate_cell_task, parameters={
+                    "train_url": train.url, "ideal_url": config.ideal_store,
+                    "nominal_url": config.nominal_store, "cell": cell,
+                    "warmup": config.warmup, "context": context,
+                }): key
+                for key, cell in todo
+            }
+            for future in as_completed(list(futures)):
+                record = future.result()
+                save_cell(config.results, futures[future], record)
+                solves += record["metrics"]["solves_during_cell"]
+    records = [load_cell(config.results, key) for key in keys]
+    url = write_results(config.results, records)
+    create_table_artifact(table=_table_rows(records), key="sweep-results",
+                          description=f"Sweep results, written to {url}")
+    return {
+        "results": url,
+        "cells": len(cells),
+        "computed": len(todo),
+        "reused": len(cells) - len(todo),
+        "solves": solves,
+        "wall_time": time.perf_counter() - started,
+        "records": records,
+    }
