@@ -60,3 +60,16 @@ def test_task_runner_follows_the_config():
     assert local.cluster_kwargs["threads_per_worker"] == 1 and local.cluster_kwargs["processes"]
     remote = task_runner_for(GenerateConfig(dask_address="tcp://10.0.0.1:8786"))
     assert remote.address == "tcp://10.0.0.1:8786"
+
+
+def test_ui_parameters_validate_into_the_config():
+    """A run from the UI or a deployment sends JSON; Prefect validates it before the run."""
+    from prefect.exceptions import ParameterTypeError
+
+    parameters = generate.validate_parameters(
+        {"config": {"model": "van_der_pol", "n_scenarios": 6, "horizon": 20, "chunk_size": 2}}
+    )
+    assert isinstance(parameters["config"], GenerateConfig)
+    assert parameters["config"].campaign.n_scenarios == 6
+    with pytest.raises(ParameterTypeError, match="chunk_size"):
+        generate.validate_parameters({"config": {"chunk_size": 0}})
