@@ -201,6 +201,32 @@ def test_resume_solves_only_what_is_pending(reference_run, tmp_path):
     np.testing.assert_array_equal(_solve_times(path), after)
 
 
+def test_a_failing_chunk_fails_the_run_and_a_rerun_resumes_it(reference_run, tmp_path):
+    """Chunk 1 cannot be written (a file blocks its directory): it is retried, then the
+    run fails naming it, the others are written, and a re-run solves chunk 1 only."""
+    url, _, _ = reference_run
+    path = tmp_path / "failing.zarr"
+    config = GenerateConfig(**SMALL, store=str(path), chunk_size=8, workers=2)
+    TrajectoryStore.create(str(path), config.campaign, chunk_size=8)
+    blocker = path / "x" / "c" / "1"
+    blocker.parent.mkdir(parents=True, exist_ok=True)
+    blocker.write_text("not a directory")
+
+    state = generate(config, return_state=True)
+    assert state.is_failed()
+    with pytest.raises(RuntimeError, match=r"chunks \[1\] .* failed after retries"):
+        state.result()
+    assert TrajectoryStore(str(path)).pending_chunks() == [1]
+    artifacts = {artifact.key: artifact for artifact in _artifacts(state.state_details.flow_run_id)}
+    assert "| pending | 8 |" in artifacts[SUMMARY_KEY].data
+    assert float(artifacts[PROGRESS_KEY].data) == pytest.approx(100.0)
+
+    blocker.unlink()
+    summary = generate(config)
+    assert summary["chunks_pending"] == [1] == summary["chunks_solved"]
+    assert_identical(comparable(path), comparable(url))
+
+
 def test_mismatched_resume_is_refused(reference_run, tmp_path):
     from prefect.exceptions import PrefectException  # noqa: F401  (flow errors re-raise)
     from storage.store import StoreConfigMismatch
