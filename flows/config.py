@@ -78,7 +78,7 @@ class ClusterOptions(BaseModel):
         return self.workers if self.workers is not None else available_cores()
 
 
-class GenerateConfig(CampaignSpec, ClusterOptions):
+class GenerateConfig(ClusterOptions, CampaignSpec):
     """A campaign of deterministic OCP solves and where and how to run it."""
 
     model_config = ConfigDict(json_schema_extra=_schema_defaults)

@@ -48,6 +48,8 @@ def test_prefect_form_has_a_default_and_a_description_for_every_field():
     assert list(schema["properties"]) == ["config"]
     form = schema["definitions"]["GenerateConfig"]["properties"]
     assert set(form) == set(GenerateConfig.model_fields)
+    # the campaign comes first in the form, the execution fields after it
+    assert list(form)[: len(CampaignSpec.model_fields)] == list(CampaignSpec.model_fields)
     for name, field in form.items():
         assert field.get("description"), name
         assert "default" in field, name
