@@ -114,7 +114,7 @@ def dask_cluster(tmp_path):
     try:
         for command, log in zip(commands, logs):
             processes.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
-                                              env=env, cwd=tmp_path))
+                                              env=env, cwd=tmp_path, start_new_session=True))
         from distributed import Client
 
         with Client(address, timeout=30) as client:
@@ -122,14 +122,10 @@ def dask_cluster(tmp_path):
             assert len(client.scheduler_info(n_workers=-1)["workers"]) == 2
         yield address
     finally:
-        for process in reversed(processes):
-            process.terminate()
+        for process in reversed(processes):  # each with its nanny's worker process
+            os.killpg(process.pid, signal.SIGKILL)
         for process in processes:
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+            process.wait()
         for log in logs:
             log.close()
 
