@@ -1,0 +1,183 @@
+"""The main job: reproduce the paper's section IV end to end.
+
+``reproduce(scale, out)`` runs the training campaign (sampled w), the ideal
+validation campaign (a new cloud, true w) and the nominal one (the same x0s, w = w0)
+through the generate flow, sweeps m at M = 10 through the sweep flow (no NLP),
+writes ``out/report.md`` with the paper's figures and comparison, and exports the
+fitted controllers (skops + JSON, see control.export) to ``out/controllers/``.
+
+Scales: ``quick`` (minutes on 2 cores, the README's first command) and ``paper``
+(n_q = 500, n_v = 100 as in the paper).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+from prefect import flow, get_run_logger  # noqa: E402
+from prefect.artifacts import create_markdown_artifact  # noqa: E402
+import xarray as xr  # noqa: E402
+from pydantic import ConfigDict, Field  # noqa: E402
+
+from distributed import LocalCluster  # noqa: E402
+
+from control.export import export_controller  # noqa: E402
+from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
+from flows.generate import generate  # noqa: E402
+from flows.sweep import SweepConfig, sweep  # noqa: E402
+from storage.store import TrajectoryStore  # noqa: E402
+from tasks import report  # noqa: E402
+from tasks.evaluation import fit_on_store  # noqa: E402
+
+SCALES: dict[str, dict[str, Any]] = {
+    "quick": {"n_q": 50, "n_v": 20, "seeds": [0], "chunk_size": 5},
+    "paper": {"n_q": 500, "n_v": 100, "seeds": [0, 1, 2], "chunk_size": 10},
+}
+M_PAPER = 10
+M_VALUES = [10, 50, 100, 150, 200]
+CONFUSION_M = (10, 100, 200)
+TRAIN_SEED, VALIDATION_SEED = 1, 1_000_001
+
+
+class ReproduceConfig(ClusterOptions):
+    """The paper's pipeline at one scale, written under ``out``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scale: Literal["quick", "paper"] = Field("quick", description="quick: minutes on 2 cores; paper: n_q 500, n_v 100.")
+    out: str = Field("runs/reproduce", min_length=1, description="Output directory (stores, results, report).")
+    model: str = Field("parallel_reactor", description="Registered plant model.")
+    horizon: int | None = Field(None, ge=1, description="Horizon N; empty: the model's.")
+    M: int = Field(M_PAPER, ge=0, description="Observation window M (paper: 10).")
+    m_values: list[Annotated[int, Field(ge=1)]] = Field(
+        M_VALUES, min_length=1, description="Receding moves m to sweep (paper: 10, 50, 100, 150, 200).")
+    n_q: int | None = Field(None, ge=2, description="Training scenarios; empty: the scale's.")
+    n_v: int | None = Field(None, ge=2, description="Validation scenarios; empty: the scale's.")
+
+
+def _campaign(config: ReproduceConfig, name: str, n: int, seed: int, nominal_w: bool = False) -> GenerateConfig:
+    return GenerateConfig(
+        model=config.model, n_scenarios=n, seed=seed, nominal_w=nominal_w, horizon=config.horizon,
+        store=str(Path(config.out) / "stores" / f"{name}.zarr"),
+        chunk_size=SCALES[config.scale]["chunk_size"],
+        dask_address=config.dask_address,
+    )
+
+
+def _confusion_ms(ms: list[int]) -> list[int]:
+    """The paper's m = 10, 100, 200 when swept; else the smallest, middle and largest."""
+    chosen = [m for m in CONFUSION_M if m in ms]
+    return chosen if chosen else sorted({ms[0], ms[len(ms) // 2], ms[-1]})
+
+
+def write_report(out: Path, config: ReproduceConfig, train_url: str, results: dict, timings: dict) -> Path:
+    train = TrajectoryStore(train_url).dataset().load()
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    results_ds = xr.open_zarr(results["results"]).load()
+    first_seed = min(record["cell"]["seed"] for record in results["records"])
+    by_m = {r["cell"]["m"]: r for r in results["records"] if r["cell"]["seed"] == first_seed}
+    names = {
+        "dispersion": report.parameter_dispersion(train, figures / "parameter_dispersion.png"),
+        "solve_times": report.solve_time_cdf(train, figures / "solve_time_cdf.png"),
+        "inputs": report.optimal_input_histogram(train, figures / "optimal_inputs.png"),
+        "confusion": report.confusion_matrices({m: by_m[m] for m in _confusion_ms(sorted(by_m))},
+                                               figures / "confusion_matrices.png"),
+        "closed_loop": report.closed_loop_comparison(results_ds, figures / "closed_loop.png"),
+    }
+    rows = report.comparison_rows(results_ds)
+    table = report.comparison_markdown(rows)
+    text = "\n".join([
+        f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
+        "",
+        f"Training campaign: {train.sizes['scenario']} scenarios; validation cloud: "
+        f"{results_ds.sizes['validation_scenario']} scenarios; M = {config.M}; learner "
+        f"RandomForestClassifier(max_leaf_nodes=500); seeds {[int(s) for s in results_ds['seed'].values]}.",
+        "",
+        "Gains are relative to the nominal controller, per scenario, averaged; the recovered advantage",
+        "is the paper's reading mean(gain learned) / mean(gain ideal) with a bootstrap 95 % interval;",
+        "the ratio of means and the median per scenario are the robust readings.",
+        "",
+        table,
+        "",
+        "Timings [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
+        "",
+        f"![parameter dispersion](figures/{names['dispersion']})",
+        f"![solve times](figures/{names['solve_times']})",
+        f"![optimal inputs](figures/{names['inputs']})",
+        f"![confusion matrices](figures/{names['confusion']})",
+        f"![closed loop](figures/{names['closed_loop']})",
+        "",
+        "Controllers: `controllers/m<m>/` (model.skops + controller.json; load with",
+        "`control.export.load_controller`, run with `control.export.OutputFeedback`).",
+    ])
+    path = out / "report.md"
+    path.write_text(text)
+    return path
+
+
+@contextmanager
+def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
+    """The given scheduler, or one LocalCluster shared by every subflow of the run
+    (starting worker processes costs seconds; four subflows should pay it once)."""
+    if config.dask_address:
+        yield config.dask_address
+        return
+    with LocalCluster(n_workers=config.n_workers, threads_per_worker=1, processes=True,
+                      dashboard_address=":0") as cluster:
+        yield cluster.scheduler_address
+
+
+@flow(name="reproduce", description="The paper's pipeline end to end: campaigns, sweep over m, report.",
+      validate_parameters=True)
+def reproduce(config: ReproduceConfig) -> dict[str, Any]:
+    with _cluster_address(config) as address:
+        return _reproduce(config.model_copy(update={"dask_address": address, "workers": None}))
+
+
+def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
+    logger = get_run_logger()
+    scale = SCALES[config.scale]
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    stores = {}
+    n_q, n_v = config.n_q or scale["n_q"], config.n_v or scale["n_v"]
+    for name, n, seed, nominal in (("train", n_q, TRAIN_SEED, False),
+                                   ("ideal", n_v, VALIDATION_SEED, False),
+                                   ("nominal", n_v, VALIDATION_SEED, True)):
+        started = time.perf_counter()
+        campaign = _campaign(config, name, n, seed, nominal)
+        generate(campaign)
+        stores[name] = campaign.store
+        timings[f"generate {name}"] = time.perf_counter() - started
+    started = time.perf_counter()
+    results = sweep(SweepConfig(
+        train_store=stores["train"], ideal_store=stores["ideal"], nominal_store=stores["nominal"],
+        results=str(out / "results"), M=[config.M], m=config.m_values, seeds=scale["seeds"],
+        dask_address=config.dask_address,
+    ))
+    timings["sweep"] = time.perf_counter() - started
+    train_ds = TrajectoryStore(stores["train"]).dataset().load()
+    plant_outputs = [str(v) for v in train_ds["output"].values]
+    dt = float(train_ds["time"].values[1])
+    for m in config.m_values:
+        controller, _ = fit_on_store(train_ds, config.M, m, "rf_classifier", scale["seeds"][0],
+                                     evaluate_splits=False)
+        export_controller(controller, out / "controllers" / f"m{m}", output_names=plant_outputs, dt=dt,
+                          training={"store": stores["train"], "campaign_config": train_ds.attrs["campaign_config"],
+                                    "M": config.M, "m": m})
+    path = write_report(out, config, stores["train"], results, timings)
+    create_markdown_artifact(markdown=path.read_text(), key="reproduce-report",
+                             description=f"Reproduction report in {path}")
+    logger.info("report written to %s", path)
+    rows = report.comparison_rows(xr.open_zarr(results["results"]).load())
+    return {"report": str(path), "results": results["results"], "rows": rows, "timings": timings,
+            "stores": stores}

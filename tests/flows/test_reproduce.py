@@ -1,0 +1,35 @@
+"""The main job end to end on the small plant: campaigns, sweep, report, exported controllers."""
+
+import numpy as np
+import xarray as xr
+
+from control.closed_loop import simulate_closed_loop
+from control.export import OutputFeedback, load_controller
+from control.model import get_model
+from flows.reproduce import ReproduceConfig, reproduce
+
+
+def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp_path):
+    out = tmp_path / "repro"
+    config = ReproduceConfig(scale="quick", out=str(out), model="van_der_pol", horizon=20, M=2,
+                             m_values=[4, 8], n_q=10, n_v=6, workers=2)
+    summary = reproduce(config)
+    report = (out / "report.md").read_text()
+    assert "| 4 |" in report and "| 8 |" in report
+    for name in ("parameter_dispersion", "solve_time_cdf", "optimal_inputs", "confusion_matrices", "closed_loop"):
+        png = out / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert f"figures/{name}.png" in report
+    assert [row["m"] for row in summary["rows"]] == [4, 8]
+    stores = {name: xr.open_zarr(url) for name, url in summary["stores"].items()}
+    assert stores["train"].sizes["scenario"] == 10 and stores["ideal"].sizes["scenario"] == 6
+    np.testing.assert_array_equal(stores["ideal"]["x0"].values, stores["nominal"]["x0"].values)
+    assert np.all(stores["nominal"]["w"].values == 1.0)  # van der Pol's nominal mu
+    # The exported controller runs on "a plant": the runtime equals the batch closed loop.
+    controller = load_controller(out / "controllers" / "m8")
+    plant = get_model("van_der_pol")
+    ideal = stores["ideal"].load()
+    batch = simulate_closed_loop(plant, controller, ideal["x0"].values[:1], ideal["w"].values[:1],
+                                 M=2, horizon=20)
+    runtime = OutputFeedback(controller)
+    np.testing.assert_array_equal([runtime.step(batch.y[0, k]) for k in range(20)], batch.u[0])
