@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -215,6 +216,63 @@ def generate(
     console.print(f"{len(summary['chunks_solved'])} chunks solved in this run "
                   f"({summary['scenarios_solved']} scenarios), wall {summary['wall_time']:.1f} s")
     console.print(f"open it with: xarray.open_zarr({summary['store']!r})")
+
+
+class Scale(str, Enum):
+    quick = "quick"
+    paper = "paper"
+
+
+@app.command()
+def reproduce(
+    scale: Annotated[Scale, typer.Option(
+        help="quick: minutes on 2 cores (n_q 50, n_v 20); paper: n_q 500, n_v 100, 3 forest seeds.")]
+        = Scale.quick,
+    out: Annotated[Path, typer.Option(help="Output directory: stores, results, report.md, controllers.")]
+        = Path("runs/reproduce"),
+    workers: Annotated[Optional[int], typer.Option(min=1, help="LocalCluster workers.",
+                                                   show_default="one per CPU core")] = None,
+    dask_address: Annotated[Optional[str], typer.Option(
+        envvar="MPC_FACTORY_DASK_ADDRESS", help="Existing Dask scheduler.",
+        show_default="none: a temporary LocalCluster")] = None,
+) -> None:
+    """The main job: the paper's pipeline end to end (campaigns, sweep over m, report).
+
+    Without PREFECT_API_URL it runs on Prefect's temporary local server.
+    """
+    import os
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings
+
+    from flows.reproduce import ReproduceConfig, reproduce as reproduce_flow
+
+    config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address)
+    updates = {} if PREFECT_API_URL.value() else {PREFECT_SERVER_EPHEMERAL_ENABLED: True}
+    with temporary_settings(updates=updates):
+        summary = reproduce_flow(config)
+    table = Table("m", "samples", "ideal gain", "learned gain", "recovered (paper reading) [95 % CI]",
+                  "ratio of means", "test acc. (by scenario)",
+                  title=f"Closed loop on the validation cloud, M = {config.M}")
+    for row in summary["rows"]:
+        table.add_row(str(row["m"]), str(row["samples"]), f"{row['gain_ideal']:.1%}",
+                      f"{row['gain_learned']:.1%}",
+                      f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}]",
+                      f"{row['ratio_of_means']:.1%}", f"{row['test_accuracy']:.1%}")
+    console.print(table)
+    console.print(f"report: {summary['report']}")
+
+
+def _register_service_commands() -> None:
+    from dashboards.cli import dashboard
+    from flows.deployments import serve_command
+
+    app.command("serve")(serve_command)
+    app.command("dashboard")(dashboard)
+
+
+_register_service_commands()
 
 
 if __name__ == "__main__":

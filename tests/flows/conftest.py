@@ -1,10 +1,11 @@
 """One temporary Prefect server per test session, shared by every flow test."""
 
 import os
-import socket
 
 import pytest
 import xarray as xr
+
+from tests.prefect_server import free_port  # noqa: F401  (re-exported for the tests)
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
@@ -14,13 +15,18 @@ SMALL = dict(model="van_der_pol", n_scenarios=24, seed=7, horizon=20)
 
 
 @pytest.fixture(scope="session")
-def prefect_server():
-    """A temporary Prefect server (its own SQLite database); yields its API URL."""
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
+def prefect_server(tmp_path_factory):
+    """The session's one Prefect server: a real ``prefect server start`` process on
+    loopback with its own PREFECT_HOME (SQLite); yields its API URL, which this
+    process's flows report to."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    with prefect_test_harness(server_startup_timeout=60):
-        yield PREFECT_API_URL.value()
+    from tests.prefect_server import prefect_server_process
+
+    home = tmp_path_factory.mktemp("prefect-home")
+    with prefect_server_process(home, home / "server.log") as api_url:
+        with temporary_settings(updates={PREFECT_API_URL: api_url}):
+            yield api_url
 
 
 def comparable(url) -> xr.Dataset:
@@ -30,11 +36,6 @@ def comparable(url) -> xr.Dataset:
     ds.attrs.pop("chunk_size")
     return ds
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,107 @@
+"""Deployments of every flow, served by ``mpc-factory serve``.
+
+``build_deployments`` gives the UI one deployment per flow (generate, sweep,
+reproduce) with defaults rooted at the store root, plus ``generate-nightly`` on a cron
+schedule (default 02:00 UTC).  The Dask address, when set (compose sets it to the
+scheduler service), goes into every default so runs fan out to that cluster.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+from prefect import serve
+from prefect.deployments.runner import RunnerDeployment
+from prefect.schedules import Cron
+
+from flows.config import GenerateConfig
+from flows.deploy_settings import DASK_ADDRESS_ENV, STORE_ROOT_ENV
+from flows.generate import generate
+from flows.nightly import generate_nightly
+from flows.reproduce import ReproduceConfig, reproduce
+from flows.sweep import sweep
+
+DEFAULT_NIGHTLY_CRON = "0 2 * * *"
+DEFAULT_STORE_ROOT = "runs"
+
+
+def _join(root: str, name: str) -> str:
+    return f"{root.rstrip('/')}/{name}"
+
+
+def default_parameters(store_root: str, dask_address: str | None,
+                       workers: int | None = None) -> dict[str, dict[str, Any]]:
+    """Each deployment's default parameters (what the UI's form starts from)."""
+    cluster = {"dask_address": dask_address} if dask_address else {"workers": workers}
+    return {
+        "generate": {"config": GenerateConfig(store=_join(store_root, "campaign.zarr"), **cluster)
+                     .model_dump(mode="json")},
+        "generate-nightly": {"config": GenerateConfig(
+            store=_join(store_root, "nightly/{date}.zarr"), n_scenarios=200, **cluster
+        ).model_dump(mode="json")},
+        "sweep": {"config": {
+            "train_store": _join(store_root, "reproduce/stores/train.zarr"),
+            "ideal_store": _join(store_root, "reproduce/stores/ideal.zarr"),
+            "nominal_store": _join(store_root, "reproduce/stores/nominal.zarr"),
+            "results": _join(store_root, "sweep"), **cluster}},
+        "reproduce": {"config": ReproduceConfig(out=_join(store_root, "reproduce"), **cluster)
+                      .model_dump(mode="json")},
+    }
+
+
+def build_deployments(
+    store_root: str | None = None,
+    dask_address: str | None = None,
+    nightly_cron: str = DEFAULT_NIGHTLY_CRON,
+    timezone: str = "UTC",
+    nightly_overrides: dict[str, Any] | None = None,
+    workers: int | None = None,
+) -> list[RunnerDeployment]:
+    store_root = store_root or os.environ.get(STORE_ROOT_ENV) or DEFAULT_STORE_ROOT
+    dask_address = dask_address or os.environ.get(DASK_ADDRESS_ENV) or None
+    defaults = default_parameters(store_root, dask_address, None if dask_address else workers)
+    if nightly_overrides:
+        merged = {**defaults["generate-nightly"]["config"], **nightly_overrides}
+        defaults["generate-nightly"]["config"] = GenerateConfig(**merged).model_dump(mode="json")
+    return [
+        generate.to_deployment(name="generate", parameters=defaults["generate"],
+                               description="Solve a campaign into a store (launch from the form).",
+                               tags=["mpc-data-factory"]),
+        generate_nightly.to_deployment(
+            name="generate-nightly", parameters=defaults["generate-nightly"],
+            schedule=Cron(nightly_cron, timezone=timezone),
+            description=f"Tonight's campaign at '{nightly_cron}' ({timezone}).", tags=["mpc-data-factory"]),
+        sweep.to_deployment(name="sweep", parameters=defaults["sweep"],
+                            description="Sweep (M, m, n_q, learner, seed) from stored solves.",
+                            tags=["mpc-data-factory"]),
+        reproduce.to_deployment(name="reproduce", parameters=defaults["reproduce"],
+                                description="The paper's pipeline end to end.", tags=["mpc-data-factory"]),
+    ]
+
+
+def serve_deployments(**kwargs) -> None:
+    """Register every deployment with the Prefect API and run their flow runs here."""
+    serve(*build_deployments(**kwargs), print_starting_message=True)
+
+
+def serve_command(
+    store_root: Annotated[Optional[str], typer.Option(
+        help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; default: {DEFAULT_STORE_ROOT}).")] = None,
+    dask_address: Annotated[Optional[str], typer.Option(
+        help=f"Dask scheduler for every run (env {DASK_ADDRESS_ENV}; default: a LocalCluster per run).")] = None,
+    nightly_cron: Annotated[str, typer.Option(help="Cron schedule of generate-nightly.")] = DEFAULT_NIGHTLY_CRON,
+    timezone: Annotated[str, typer.Option(help="Timezone of the nightly schedule (IANA name).")] = "UTC",
+    nightly_config: Annotated[Optional[Path], typer.Option(
+        help="JSON file of GenerateConfig fields for the nightly campaign (store may contain {date}).")] = None,
+    workers: Annotated[Optional[int], typer.Option(
+        min=1, help="LocalCluster workers in the deployments' defaults (default: one per core).")] = None,
+) -> None:
+    """Register and serve the deployments of every flow (generate, generate-nightly, sweep,
+    reproduce) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
+    overrides = json.loads(nightly_config.read_text()) if nightly_config else None
+    serve_deployments(store_root=store_root, dask_address=dask_address, nightly_cron=nightly_cron,
+                      timezone=timezone, nightly_overrides=overrides, workers=workers)
