@@ -1,0 +1,82 @@
+"""The store on S3-compatible object storage, against a local S3 server (moto_server)."""
+
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from control.campaign import CampaignSpec
+from storage.store import StoreConfigMismatch, TrajectoryStore
+from storage.training import derive_training_set
+from tasks.solving import solve_chunk
+from tests.prefect_server import free_port
+from tests.storage.conftest import SMALL
+
+CREDENTIALS = {"key": "testing", "secret": "testing"}
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint(tmp_path_factory):
+    port = free_port()
+    log = open(tmp_path_factory.mktemp("s3") / "moto.log", "wb")
+    process = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1",
+                                "-p", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    endpoint = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            urllib.request.urlopen(endpoint, timeout=1)
+            break
+        except OSError:
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError("moto_server did not start")
+            time.sleep(0.2)
+    try:
+        yield endpoint
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def bucket(s3_endpoint):
+    import s3fs
+
+    fs = s3fs.S3FileSystem(client_kwargs={"endpoint_url": s3_endpoint}, **CREDENTIALS)
+    fs.mkdir("campaigns")
+    return {"client_kwargs": {"endpoint_url": s3_endpoint}, **CREDENTIALS}
+
+
+def test_a_campaign_round_trips_through_s3(bucket, tmp_path):
+    spec = CampaignSpec(**{**SMALL, "n_scenarios": 6})
+    url = "s3://campaigns/vdp.zarr"
+    store = TrajectoryStore.open_or_create(url, spec, chunk_size=3, storage_options=bucket)
+    assert store.pending_chunks() == [0, 1]
+    solve_chunk(url, 0, storage_options=bucket)
+    assert store.pending_chunks() == [1]  # resume state lives in the bucket
+    solve_chunk(url, 1, storage_options=bucket)
+    remote = xr.open_zarr(url, storage_options=bucket)
+    # The same campaign on local disk is the same data.
+    local_url = str(tmp_path / "vdp.zarr")
+    TrajectoryStore.create(local_url, spec, chunk_size=3)
+    solve_chunk(local_url, 0)
+    solve_chunk(local_url, 1)
+    local = xr.open_zarr(local_url)
+    for name in ("x", "u", "y", "cost", "status", "w"):
+        np.testing.assert_array_equal(remote[name].values, local[name].values)
+    assert len(derive_training_set(remote, 2, 5)) == 6 * 5
+
+
+def test_mismatched_resume_on_s3_is_refused(bucket):
+    spec = CampaignSpec(**{**SMALL, "n_scenarios": 4})
+    url = "s3://campaigns/refuse.zarr"
+    TrajectoryStore.create(url, spec, chunk_size=2, storage_options=bucket)
+    with pytest.raises(StoreConfigMismatch, match="seed: stored 4, given 5"):
+        TrajectoryStore.open_or_create(url, CampaignSpec(**{**SMALL, "n_scenarios": 4, "seed": 5}), 2,
+                                       storage_options=bucket)
