@@ -1,17 +1,23 @@
 """One temporary Prefect server per test session, shared by every flow test."""
 
 import os
+import signal
+import subprocess
+import time
 
 import pytest
 import xarray as xr
 
-from tests.prefect_server import free_port  # noqa: F401  (re-exported for the tests)
+from tests.prefect_server import BIN, free_port  # noqa: F401  (free_port re-exported for the tests)
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
 
 #: A campaign that solves in milliseconds per scenario: 24 scenarios, 3 chunks of 8.
 SMALL = dict(model="van_der_pol", n_scenarios=24, seed=7, horizon=20)
+
+#: The nightly schedule `served` registers.
+NIGHTLY_CRON, TIMEZONE = "30 1 * * *", "Europe/Paris"
 
 
 @pytest.fixture(scope="session")
@@ -52,3 +58,49 @@ def reference_run(prefect_server, tmp_path_factory):
     state = generate(config, return_state=True)
     assert state.is_completed(), state.message
     return url, state.state_details.flow_run_id, state.result()
+
+
+def _client():
+    from prefect.client.orchestration import get_client
+
+    return get_client(sync_client=True)
+
+
+def _wait_for_deployments(names, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with _client() as client:
+                return {name: client.read_deployment_by_name(name) for name in names}
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(1.0)
+
+
+@pytest.fixture(scope="session")
+def served(prefect_server, tmp_path_factory):
+    """`mpc-factory serve` in the background (one per session), reporting to the session's
+    server; yields ``(store_root, {name: deployment}, process)``."""
+    root = tmp_path_factory.mktemp("served-stores")
+    log_path = root / "serve.log"
+    env = {**os.environ, "PREFECT_API_URL": prefect_server, "MPC_FACTORY_STORE_ROOT": str(root)}
+    env.pop("MPC_FACTORY_DASK_ADDRESS", None)
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(
+            [str(BIN / "mpc-factory"), "serve", "--nightly-cron", NIGHTLY_CRON, "--timezone", TIMEZONE,
+             "--workers", "2"],
+            env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        )
+        try:
+            deployments = _wait_for_deployments(
+                ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce"])
+            yield root, deployments, process
+        finally:
+            os.killpg(process.pid, signal.SIGINT)
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait()
+    assert process.returncode is not None

@@ -3,62 +3,9 @@ through the API with custom parameters (what the UI's run button does), the nigh
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import time
-
-import pytest
 import xarray as xr
 
-from tests.prefect_server import BIN
-
-NIGHTLY_CRON, TIMEZONE = "30 1 * * *", "Europe/Paris"
-
-
-def _client():
-    from prefect.client.orchestration import get_client
-
-    return get_client(sync_client=True)
-
-
-def _wait_for_deployments(names, timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            with _client() as client:
-                return {name: client.read_deployment_by_name(name) for name in names}
-        except Exception:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(1.0)
-
-
-@pytest.fixture(scope="module")
-def served(prefect_server, tmp_path_factory):
-    """`mpc-factory serve` in the background, reporting to the session's server."""
-    root = tmp_path_factory.mktemp("served-stores")
-    log_path = root / "serve.log"
-    env = {**os.environ, "PREFECT_API_URL": prefect_server, "MPC_FACTORY_STORE_ROOT": str(root)}
-    env.pop("MPC_FACTORY_DASK_ADDRESS", None)
-    with open(log_path, "wb") as log:
-        process = subprocess.Popen(
-            [str(BIN / "mpc-factory"), "serve", "--nightly-cron", NIGHTLY_CRON, "--timezone", TIMEZONE,
-             "--workers", "2"],
-            env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-        )
-        try:
-            deployments = _wait_for_deployments(
-                ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce"])
-            yield root, deployments, process
-        finally:
-            os.killpg(process.pid, signal.SIGINT)
-            try:
-                process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
-                process.wait()
-    assert process.returncode is not None
+from tests.flows.conftest import NIGHTLY_CRON, TIMEZONE
 
 
 def test_every_flow_is_deployed_with_a_form(served):
