@@ -85,20 +85,34 @@ def confusion_matrices(records: dict[int, dict], path: Path, split: str = "by_sc
 
 
 def closed_loop_comparison(results: xr.Dataset, path: Path) -> str:
+    """Mean closed-loop costs per m (left) and the recovered advantage (right).
+
+    Costs rather than per-scenario gains on the left: a gain divides by |J_nom|, which
+    explodes when a poor nominal controller ends near J = 0.
+    """
     cells = results.isel(M=0, n_q=0, learner=0)
     ms = cells["m"].values
-    mean_over_seeds = cells.mean("seed")
-    figure, axis = plt.subplots(figsize=(6, 3.4))
-    axis.plot(ms, 100 * mean_over_seeds["gain_learned"], "o-", label="learned over nominal")
-    axis.plot(ms, 100 * mean_over_seeds["gain_ideal"], "k--", label="ideal (w known) over nominal")
-    axis.plot(ms, 100 * mean_over_seeds["recovered_advantage"], "s-", label="recovered advantage")
-    axis.fill_between(ms, 100 * mean_over_seeds["recovered_advantage_low"],
-                      100 * mean_over_seeds["recovered_advantage_high"], alpha=0.2)
-    axis.set_xlabel("m (receding moves per NLP)")
-    axis.set_ylabel("%")
-    axis.set_title("Closed loop on the validation cloud")
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=8)
+    mean = cells.mean("seed")
+    figure, (costs, recovered) = plt.subplots(1, 2, figsize=(9, 3.4))
+    costs.plot(ms, mean["J_nominal"].mean("validation_scenario"), "o-", label="nominal controller")
+    costs.plot(ms, mean["J_learned"].mean("validation_scenario"), "s-", label="learned controller")
+    costs.plot(ms, mean["J_ideal"].mean("validation_scenario"), "k--", label="ideal J* (w known)")
+    costs.set_xlabel("m (receding moves per NLP)")
+    costs.set_ylabel("mean closed-loop cost J")
+    costs.legend(fontsize=8)
+    costs.grid(alpha=0.3)
+    recovered.plot(ms, 100 * mean["recovered_advantage"], "s-", label="paper reading")
+    recovered.fill_between(ms, 100 * mean["recovered_advantage_low"],
+                           100 * mean["recovered_advantage_high"], alpha=0.2)
+    recovered.plot(ms, 100 * mean["recovered_ratio_of_means"], "^-", label="ratio of means")
+    for m, value in PAPER_RECOVERED.items():
+        recovered.plot(m, 100 * value, "rx", ms=8)
+    recovered.plot([], [], "rx", label="paper")
+    recovered.set_xlabel("m (receding moves per NLP)")
+    recovered.set_ylabel("recovered advantage [%]")
+    recovered.legend(fontsize=8)
+    recovered.grid(alpha=0.3)
+    figure.suptitle("Closed loop on the validation cloud")
     return _save(figure, path)
 
 
