@@ -53,9 +53,11 @@ def _shot(page, name):
 
 
 def _wait_for_final_state(page, timeout_s):
-    """The state badge of the flow-run page once it is final (the page polls the API)."""
-    final = re.compile(r"^(Completed|Failed|Crashed|Cancelled)$")
-    badge = page.get_by_text(final).first
+    """The state badge of the flow-run page (next to the run's name) once it is final;
+    the page polls the API, no reload needed."""
+    final = re.compile(r"^\s*(Completed|Failed|Crashed|Cancelled)\s*$")
+    header = page.get_by_role("navigation", name="breadcrumb").locator("xpath=..")
+    badge = header.locator('[data-slot="badge"]').filter(has_text=final).first
     badge.wait_for(state="visible", timeout=timeout_s * 1000)
     return badge.inner_text().strip()
 
