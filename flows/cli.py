@@ -74,6 +74,17 @@ def solve_local(
     console.print(handle.counts())
 
 
+def _prefect_environment() -> None:
+    """Defaults for commands that run flows: no telemetry (there is no network), quiet
+    Dask, and time for the temporary server to start on a loaded 2-core machine
+    (Prefect waits 20 s by default)."""
+    import os
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+
+
 def _field_help(name: str, extra: str = "") -> str:
     from flows.config import GenerateConfig
 
@@ -141,10 +152,7 @@ def generate(
 
     With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
     """
-    import os
-
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    _prefect_environment()
     from pydantic import ValidationError
 
     from flows.config import GenerateConfig
@@ -240,10 +248,7 @@ def reproduce(
 
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
-    import os
-
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    _prefect_environment()
     from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings
 
     from flows.reproduce import ReproduceConfig, reproduce as reproduce_flow
