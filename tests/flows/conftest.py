@@ -8,7 +8,7 @@ import time
 import pytest
 import xarray as xr
 
-from tests.prefect_server import BIN, free_port  # noqa: F401  (free_port re-exported for the tests)
+from tests.prefect_server import BIN, free_port, stop_process_group  # noqa: F401  (free_port re-exported for the tests)
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
@@ -97,10 +97,5 @@ def served(prefect_server, tmp_path_factory):
                 ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce"])
             yield root, deployments, process
         finally:
-            os.killpg(process.pid, signal.SIGINT)
-            try:
-                process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
-                process.wait()
+            stop_process_group(process, signal.SIGINT, timeout=30)
     assert process.returncode is not None

@@ -14,16 +14,8 @@ from urllib.parse import urlsplit
 import pytest
 import xarray as xr
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
+from tests.browser import CHROMIUM, CHROMIUM_ARGS
+
 SCREENSHOTS = Path("/tmp")
 
 #: What the form changes from the deployment's defaults (reactor, 48 scenarios): the
