@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-import numpy as np
 import xarray as xr
 
 from control.closed_loop import Warmup

@@ -8,7 +8,6 @@ import xarray as xr
 
 from dashboards import app
 from flows.deploy_settings import STORE_ROOT_ENV
-from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 
 from .conftest import make_half_solved_store

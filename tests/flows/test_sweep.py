@@ -5,7 +5,7 @@ import pytest
 import xarray as xr
 
 from flows.sweep import SweepConfig, sweep
-from tasks.sweeping import run_cell, sweep_context
+from tasks.sweeping import run_cell
 
 
 @pytest.fixture(scope="module")
