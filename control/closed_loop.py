@@ -24,7 +24,7 @@ import numpy as np
 
 from control.discretization import batch_plant
 from control.model import PlantModel
-from control.windows import latest_window
+from control.windows import latest_window, past_input_windows
 
 Feedback = Callable[[np.ndarray], np.ndarray]
 
@@ -71,7 +71,14 @@ def simulate_closed_loop(
     dt: float | None = None,
     substeps: int | None = None,
     warmup: Warmup = Warmup(),
+    past_inputs: bool = False,
 ) -> ClosedLoopResult:
+    """Simulate ``feedback`` on every (x0, w) of the batch for ``horizon`` steps.
+
+    With ``past_inputs`` the feedback's features are the output window followed by the
+    M inputs applied before k (as ``derive_training_set(..., past_inputs=True)``);
+    inputs from before t = 0 are taken as the middle of U.
+    """
     x0 = np.atleast_2d(np.asarray(x0, dtype=float))
     w = np.atleast_2d(np.asarray(w, dtype=float))
     horizon = model.horizon if horizon is None else int(horizon)
@@ -109,7 +116,15 @@ def simulate_closed_loop(
             else:
                 padding = np.repeat(y[:, :1], M - k, axis=1)
                 history = np.concatenate([padding, y[:, : k + 1]], axis=1)
-            u_k = np.asarray(feedback(latest_window(history, M)), dtype=float).reshape(batch, model.n_u)
+            features = latest_window(history, M)
+            if past_inputs:
+                missing = max(M - k, 0)
+                earlier = np.concatenate(
+                    [np.broadcast_to(0.5 * (lower + upper), (batch, missing, model.n_u)), u[:, k - M + missing : k]],
+                    axis=1,
+                )
+                features = np.concatenate([features, past_input_windows(earlier, M)[:, -1]], axis=1)
+            u_k = np.asarray(feedback(features), dtype=float).reshape(batch, model.n_u)
         u[:, k] = np.clip(u_k, lower, upper)
         x[:, k + 1] = plant.step(x[:, k], u[:, k], w)
         cost += plant.stage_cost(x[:, k + 1], u[:, k], w)

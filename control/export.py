@@ -39,7 +39,9 @@ def export_controller(controller: FittedController, directory, *, output_names, 
         "target_kind": controller.target_kind,
         "M": controller.M,
         "output_names": list(output_names),
-        "feature_order": "newest first: [y_k, y_(k-1), ..., y_(k-M)], outputs inner",
+        "feature_order": "newest first: [y_k, y_(k-1), ..., y_(k-M)], outputs inner"
+                         + (", then [u_(k-1), ..., u_(k-M)], inputs inner" if controller.past_inputs else ""),
+        "past_inputs": controller.past_inputs,
         "dt": dt,
         "input_lower": controller.input_lower.tolist(),
         "input_upper": controller.input_upper.tolist(),
@@ -77,27 +79,36 @@ def load_controller(directory) -> FittedController:
         bins=None if bins is None else InputBins(tuple(bins["thresholds"]), tuple(bins["values"])),
         input_lower=np.asarray(description["input_lower"], dtype=float),
         input_upper=np.asarray(description["input_upper"], dtype=float),
+        past_inputs=bool(description.get("past_inputs", False)),
     )
 
 
 @dataclass
 class OutputFeedback:
-    """Stateful runtime of a controller on a real plant, with the ``pad`` warm-up."""
+    """Stateful runtime of a controller on a real plant, with the ``pad`` warm-up
+    (missing outputs are y_0; missing past inputs, the middle of U)."""
 
     controller: FittedController
 
     def __post_init__(self) -> None:
-        self._history: list[np.ndarray] = []
+        self._outputs: list[np.ndarray] = []
+        self._inputs: list[np.ndarray] = []
 
     def reset(self) -> None:
-        self._history.clear()
+        self._outputs.clear()
+        self._inputs.clear()
 
     def step(self, y) -> np.ndarray:
-        """Take the measurement y_k, return u_k."""
-        y = np.atleast_1d(np.asarray(y, dtype=float))
-        self._history.append(y)
+        """Take the measurement y_k, return u_k (and remember it)."""
+        self._outputs.append(np.atleast_1d(np.asarray(y, dtype=float)))
         M = self.controller.M
-        recent = self._history[-(M + 1):]
-        padded = [recent[0]] * (M + 1 - len(recent)) + recent
-        window = np.concatenate(padded[::-1])[None]
-        return self.controller(window)[0]
+        recent = self._outputs[-(M + 1):]
+        features = [recent[0]] * (M + 1 - len(recent)) + recent
+        features = features[::-1]
+        if self.controller.past_inputs and M:
+            middle = 0.5 * (self.controller.input_lower + self.controller.input_upper)
+            applied = self._inputs[-M:]
+            features += (applied[::-1] + [middle] * (M - len(applied)))
+        u = self.controller(np.concatenate(features)[None])[0]
+        self._inputs.append(u)
+        return u

@@ -11,6 +11,7 @@ refitted on all samples.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from sklearn.ensemble import (
@@ -23,19 +24,37 @@ from sklearn.model_selection import GroupShuffleSplit, train_test_split
 
 from control.labels import InputBins
 
-# name -> (factory(seed), target kind)
+
+def _forest_classifier(seed):
+    return RandomForestClassifier(max_leaf_nodes=500, random_state=seed, n_jobs=1)
+
+
+@dataclass(frozen=True)
+class LearnerSpec:
+    factory: Callable[[int], object]  # seed -> unfitted estimator
+    target_kind: str  # "classes" or "inputs"
+    past_inputs: bool = False  # features: output window, then the M previous inputs
+
+
 LEARNERS = {
-    "rf_classifier": (lambda seed: RandomForestClassifier(max_leaf_nodes=500, random_state=seed, n_jobs=1), "classes"),
-    "rf_regressor": (lambda seed: RandomForestRegressor(max_leaf_nodes=500, random_state=seed, n_jobs=1), "inputs"),
-    "gradient_boosting": (lambda seed: HistGradientBoostingClassifier(random_state=seed), "classes"),
+    "rf_classifier": LearnerSpec(_forest_classifier, "classes"),
+    "rf_regressor": LearnerSpec(
+        lambda seed: RandomForestRegressor(max_leaf_nodes=500, random_state=seed, n_jobs=1), "inputs"),
+    "gradient_boosting": LearnerSpec(lambda seed: HistGradientBoostingClassifier(random_state=seed), "classes"),
+    # Beyond the paper: the same forest also sees the inputs it applied.
+    "rf_classifier_past_inputs": LearnerSpec(_forest_classifier, "classes", past_inputs=True),
 }
 
 
-def learner_target_kind(learner: str) -> str:
+def learner_spec(learner: str) -> LearnerSpec:
     try:
-        return LEARNERS[learner][1]
+        return LEARNERS[learner]
     except KeyError:
         raise ValueError(f"learner: must be one of {sorted(LEARNERS)}, got {learner!r}") from None
+
+
+def learner_target_kind(learner: str) -> str:
+    return learner_spec(learner).target_kind
 
 
 @dataclass
@@ -52,7 +71,7 @@ class SplitScore:
 
 @dataclass
 class FittedController:
-    """A fitted feedback: windows (B, (M+1) n_y) -> inputs (B, n_u)."""
+    """A fitted feedback: features (B, (M+1) n_y [+ M n_u with past_inputs]) -> inputs (B, n_u)."""
 
     estimator: object
     learner: str
@@ -62,6 +81,7 @@ class FittedController:
     input_lower: np.ndarray
     input_upper: np.ndarray
     scores: list[SplitScore] = field(default_factory=list)
+    past_inputs: bool = False
 
     def __call__(self, windows: np.ndarray) -> np.ndarray:
         prediction = self.estimator.predict(np.asarray(windows, dtype=float))
@@ -110,7 +130,7 @@ def fit_controller(
         raise ValueError(f"test_size: must be in (0, 1), got {test_size}")
     if kind == "classes" and bins is None:
         raise ValueError("bins: a classifier needs the InputBins that define its classes")
-    factory = LEARNERS[learner][0]
+    factory = learner_spec(learner).factory
     x = np.asarray(features, dtype=float)
     y = np.asarray(targets)
     if kind == "inputs" and y.ndim == 2 and y.shape[1] == 1:
@@ -133,4 +153,5 @@ def fit_controller(
         input_lower=np.asarray(input_lower, dtype=float),
         input_upper=np.asarray(input_upper, dtype=float),
         scores=scores,
+        past_inputs=learner_spec(learner).past_inputs,
     )

@@ -38,3 +38,22 @@ def output_windows(y: np.ndarray, M: int) -> np.ndarray:
 def latest_window(y_history: np.ndarray, M: int) -> np.ndarray:
     """The window ending at the last time of ``y_history`` (batch, T >= M+1, n_y)."""
     return output_windows(y_history[:, -(M + 1) :], M)[:, 0]
+
+
+def past_input_windows(u: np.ndarray, M: int) -> np.ndarray:
+    """Windows of the M inputs applied before each time, newest first.
+
+    ``u`` is (batch, L, n_u) holding u_0 .. u_{L-1}; the result is
+    (batch, L - M + 1, M n_u) whose entry ``[b, i]`` is ``[u_{k-1}, ..., u_{k-M}]`` for
+    ``k = M + i`` (feature ``j * n_u + c`` is input ``c`` at lag ``j + 1``).
+    """
+    u = np.asarray(u, dtype=float)
+    batch, length, n_u = u.shape
+    if M == 0:
+        return np.zeros((batch, length + 1, 0))
+    view = np.lib.stride_tricks.sliding_window_view(u, M, axis=1)[..., ::-1]  # (b, L-M+1, n_u, M)
+    return np.ascontiguousarray(np.swapaxes(view, 2, 3)).reshape(batch, length - M + 1, M * n_u)
+
+
+def past_input_feature_names(input_names, M: int) -> list[str]:
+    return [f"{name}[k-{lag}]" for lag in range(1, M + 1) for name in input_names]

@@ -16,7 +16,12 @@ import numpy as np
 import xarray as xr
 
 from control.labels import PAPER_BINS, InputBins
-from control.windows import output_windows, window_feature_names
+from control.windows import (
+    output_windows,
+    past_input_feature_names,
+    past_input_windows,
+    window_feature_names,
+)
 from storage import schema
 
 
@@ -59,8 +64,13 @@ def derive_training_set(
     targets: Literal["classes", "inputs"] = "classes",
     bins: InputBins = PAPER_BINS,
     scenarios: np.ndarray | None = None,
+    past_inputs: bool = False,
 ) -> TrainingSet:
-    """Features and targets of the solved scenarios of ``ds`` (a store's Dataset)."""
+    """Features and targets of the solved scenarios of ``ds`` (a store's Dataset).
+
+    With ``past_inputs`` the features go beyond the paper: the output window is
+    followed by the M inputs applied before k, ``[u_{k-1}, ..., u_{k-M}]``.
+    """
     horizon = ds.sizes["time"] - 1
     check_window_lengths(M, m, horizon)
     if targets not in ("classes", "inputs"):
@@ -76,6 +86,11 @@ def derive_training_set(
     y = ds["y"].sel(scenario=ids).isel(time=slice(0, M + m)).values  # (S, M+m, n_y)
     u = ds["u"].sel(scenario=ids).isel(time=slice(M, M + m)).values  # (S, m, n_u)
     windows = output_windows(y, M)  # (S, m, (M+1) n_y)
+    names = window_feature_names([str(name) for name in ds["output"].values], M)
+    if past_inputs:
+        history = ds["u"].sel(scenario=ids).isel(time=slice(0, M + m - 1)).values
+        windows = np.concatenate([windows, past_input_windows(history, M)[:, :m]], axis=2)
+        names += past_input_feature_names([str(name) for name in ds["input"].values], M)
     n_samples = ids.size * m
     features = windows.reshape(n_samples, -1)
     raw = u.reshape(n_samples, -1)
@@ -87,7 +102,7 @@ def derive_training_set(
         k=np.tile(np.arange(M, M + m), ids.size),
         M=int(M),
         m=int(m),
-        feature_names=tuple(window_feature_names([str(name) for name in ds["output"].values], M)),
+        feature_names=tuple(names),
         target_kind=targets,
         bins=bins if targets == "classes" else None,
     )

@@ -16,7 +16,7 @@ import xarray as xr
 from control.closed_loop import Warmup, simulate_closed_loop
 from control.evaluation import ClosedLoopMetrics, closed_loop_metrics
 from control.labels import PAPER_BINS, InputBins
-from control.learning import FittedController, fit_controller, learner_target_kind
+from control.learning import FittedController, fit_controller, learner_spec
 from control.model import get_model
 from storage import schema
 from storage.training import derive_training_set
@@ -43,7 +43,8 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
     """
     plant = get_model(ds.attrs["model"])
     bins = bins or plant.input_bins
-    if learner_target_kind(learner) == "classes" and bins is None:
+    spec = learner_spec(learner)
+    if spec.target_kind == "classes" and bins is None:
         raise ValueError(f"learner: model {plant.name!r} declares no input_bins; use a regressor")
     scenarios = None
     if n_q is not None:
@@ -51,8 +52,8 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
         if n_q > solved.size:
             raise ValueError(f"n_q: must be <= {solved.size} (solved scenarios in the store), got {n_q}")
         scenarios = solved[:n_q]
-    train = derive_training_set(ds, M, m, targets=learner_target_kind(learner),
-                                bins=bins or PAPER_BINS, scenarios=scenarios)
+    train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins or PAPER_BINS,
+                                scenarios=scenarios, past_inputs=spec.past_inputs)
     controller = fit_controller(train.features, train.targets, train.scenario, M=M,
                                 input_lower=plant.input_lower, input_upper=plant.input_upper,
                                 learner=learner, bins=bins, seed=seed,
@@ -75,7 +76,8 @@ def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dat
 
     def run(controller):
         return simulate_closed_loop(plant, controller, x0, w, M=M, horizon=horizon, dt=dt,
-                                    substeps=substeps, warmup=warmup).cost
+                                    substeps=substeps, warmup=warmup,
+                                    past_inputs=controller.past_inputs).cost
 
     j_ideal = ideal["cost"].values
     j_nominal, j_learned = run(nominal), run(learned)

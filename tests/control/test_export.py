@@ -47,3 +47,27 @@ def test_foreign_types_are_refused(tmp_path, controller, function):
     skops.io.dump(FunctionTransformer(func=function), tmp_path / "ctl" / "model.skops")
     with pytest.raises(ValueError, match="refuses to load types outside scikit-learn/numpy"):
         load_controller(tmp_path / "ctl")
+
+
+def test_past_input_controller_sees_its_inputs_in_closed_loop_and_at_runtime(reactor, tmp_path):
+    rng = np.random.default_rng(2)
+    M = 3
+    features = rng.uniform(0, 0.45, size=(600, 2 * M + 1))
+    u = np.where(features[:, M + 1] > 0.25, 0.449, 0.049)  # "repeat the last input"
+    controller = fit_controller(features, PAPER_BINS.classify(u), np.repeat(np.arange(60), 10), M=M,
+                                input_lower=(0.049,), input_upper=(0.449,), bins=PAPER_BINS,
+                                learner="rf_classifier_past_inputs")
+    assert controller.past_inputs
+    seen = []
+
+    def spy(batch_features):
+        seen.append(batch_features.copy())
+        return controller(batch_features)
+
+    draws = draw_scenarios(reactor, 0, range(2))
+    batch = simulate_closed_loop(reactor, spy, draws.x0, draws.w, M=M, horizon=12, past_inputs=True)
+    for k in range(M, 12):  # the previous inputs are the applied ones, newest first
+        np.testing.assert_array_equal(seen[k][:, M + 1:], batch.u[:, k - M:k, 0][:, ::-1])
+    export_controller(controller, tmp_path / "ctl", output_names=["x2"], dt=0.02)
+    runtime = OutputFeedback(load_controller(tmp_path / "ctl"))
+    np.testing.assert_array_equal([runtime.step(batch.y[0, k]) for k in range(12)], batch.u[0])

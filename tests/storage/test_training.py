@@ -78,3 +78,16 @@ def test_bad_window_lengths_are_rejected_and_the_store_is_unchanged(solved_store
 def test_bad_target_kind_is_rejected(solved_store):
     with pytest.raises(ValueError, match="targets: must be 'classes' or 'inputs'"):
         derive_training_set(solved_store.dataset(), 1, 1, targets="labels")
+
+
+@pytest.mark.parametrize("M, m", [(0, 3), (3, 5), (6, 14)])
+def test_past_input_features_equal_a_naive_loop(solved_store, M, m):
+    ds = solved_store.dataset().load()
+    derived = derive_training_set(ds, M, m, targets="inputs", past_inputs=True)
+    features, _, _, _ = naive_training_set(ds, M, m)
+    u = ds["u"].values[np.isin(ds["status"].values, (1, 2))]
+    expected_inputs = [[u[i, k - lag, 0] for lag in range(1, M + 1)]
+                       for i in range(u.shape[0]) for k in range(M, M + m)]
+    np.testing.assert_array_equal(derived.features[:, : M + 1], features)
+    np.testing.assert_array_equal(derived.features[:, M + 1:], np.array(expected_inputs).reshape(len(derived), M))
+    assert derived.feature_names[M + 1:] == tuple(f"force[k-{lag}]" for lag in range(1, M + 1))

@@ -62,3 +62,14 @@ def test_records_assemble_into_the_results_dataset(tmp_path, validation_stores):
     assert ds["J_learned"].dims[-1] == "validation_scenario"
     value = ds["recovered_advantage"].sel(M=2, m=6, n_q=12, learner="rf_classifier", seed=3).item()
     assert value == pytest.approx(records[1]["metrics"]["recovered_advantage"])
+
+
+def test_the_past_inputs_variant_runs_as_a_cell(validation_stores):
+    cell = {**CELL, "learner": "rf_classifier_past_inputs"}
+    record = run_cell(validation_stores["train"], validation_stores["ideal"],
+                      validation_stores["nominal"], cell)
+    plain = run_cell(validation_stores["train"], validation_stores["ideal"],
+                     validation_stores["nominal"], CELL)
+    assert record["metrics"]["solves_during_cell"] == 0
+    assert record["metrics"]["n_samples"] == plain["metrics"]["n_samples"]
+    assert np.all(np.isfinite(record["J_learned"]))
