@@ -89,9 +89,11 @@ def simulate_closed_loop(
             f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}"
         )
     if warmup.policy == "sequence":
-        seq = np.asarray(warmup.sequence)
-        if seq.shape[-2:] != (M, model.n_u) and not (M == 0):
-            raise ValueError(f"warmup.sequence: expected (B, {M}, {model.n_u}), got {seq.shape}")
+        shape = np.shape(warmup.sequence)
+        if shape not in ((M, model.n_u), (x0.shape[0], M, model.n_u)):
+            raise ValueError(
+                f"warmup.sequence: expected ({M}, {model.n_u}) or ({x0.shape[0]}, {M}, {model.n_u}), got {shape}"
+            )
     plant = batch_plant(model, model.dt if dt is None else float(dt),
                         model.substeps if substeps is None else int(substeps))
     batch = x0.shape[0]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import casadi as ca
@@ -56,7 +56,6 @@ class PlantModel:
     substeps: int = 1
     # Classes of the input for classifiers (paper eq. 18); None: regression only.
     input_bins: InputBins | None = None
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         checks = {

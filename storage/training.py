@@ -15,7 +15,8 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
-from control.labels import PAPER_BINS, InputBins
+from control.labels import InputBins
+from control.model import get_model
 from control.windows import (
     output_windows,
     past_input_feature_names,
@@ -62,11 +63,13 @@ def derive_training_set(
     m: int,
     *,
     targets: Literal["classes", "inputs"] = "classes",
-    bins: InputBins = PAPER_BINS,
+    bins: InputBins | None = None,
     scenarios: np.ndarray | None = None,
     past_inputs: bool = False,
 ) -> TrainingSet:
     """Features and targets of the solved scenarios of ``ds`` (a store's Dataset).
+
+    Class targets use ``bins``, by default the input classes the store's model declares.
 
     With ``past_inputs`` the features go beyond the paper: the output window is
     followed by the M inputs applied before k, ``[u_{k-1}, ..., u_{k-M}]``.
@@ -82,6 +85,11 @@ def derive_training_set(
         ids = ids[np.isin(ids, np.asarray(scenarios))]
     if targets == "classes" and ds.sizes["input"] != 1:
         raise ValueError("targets: 'classes' needs a single-input model; use 'inputs'")
+    if targets == "classes" and bins is None:
+        bins = get_model(ds.attrs["model"]).input_bins
+        if bins is None:
+            raise ValueError(f"bins: model {ds.attrs['model']!r} declares no input classes; "
+                             "pass bins or use targets='inputs'")
     # Only the times that feed a window or a target are read from the store.
     y = ds["y"].sel(scenario=ids).isel(time=slice(0, M + m)).values  # (S, M+m, n_y)
     u = ds["u"].sel(scenario=ids).isel(time=slice(M, M + m)).values  # (S, m, n_u)

@@ -15,7 +15,7 @@ import xarray as xr
 
 from control.closed_loop import Warmup, simulate_closed_loop
 from control.evaluation import ClosedLoopMetrics, closed_loop_metrics
-from control.labels import PAPER_BINS, InputBins
+from control.labels import InputBins
 from control.learning import FittedController, fit_controller, learner_spec
 from control.model import get_model
 from storage import schema
@@ -52,7 +52,7 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
         if n_q > solved.size:
             raise ValueError(f"n_q: must be <= {solved.size} (solved scenarios in the store), got {n_q}")
         scenarios = solved[:n_q]
-    train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins or PAPER_BINS,
+    train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins,
                                 scenarios=scenarios, past_inputs=spec.past_inputs)
     controller = fit_controller(train.features, train.targets, train.scenario, M=M,
                                 input_lower=plant.input_lower, input_upper=plant.input_upper,

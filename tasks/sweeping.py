@@ -6,6 +6,7 @@ record carries the number of solves the worker made meanwhile, which must be 0).
 
 from __future__ import annotations
 
+import hashlib
 from functools import lru_cache
 
 import xarray as xr
@@ -17,19 +18,30 @@ from storage.store import TrajectoryStore
 from tasks.evaluation import evaluate_cell
 
 
-@lru_cache(maxsize=8)
 def _loaded(url: str) -> xr.Dataset:
-    """A worker loads each (small) store once and keeps it for the cells it runs."""
+    """A worker loads each (small) store once and keeps it for the cells it runs.
+
+    The cache is keyed by the store's status too: a long-lived worker of an external
+    cluster must not keep serving a store that has been resumed since.
+    """
+    status = TrajectoryStore(url).status()
+    return _loaded_at(url, hashlib.sha256(status.tobytes()).hexdigest())
+
+
+@lru_cache(maxsize=8)
+def _loaded_at(url: str, status_digest: str) -> xr.Dataset:
     return TrajectoryStore(url).dataset().load()
 
 
 def sweep_context(train_url: str, ideal_url: str, nominal_url: str, warmup: str) -> dict:
-    return {
-        "train": TrajectoryStore(train_url).attrs["campaign_config"],
-        "ideal": TrajectoryStore(ideal_url).attrs["campaign_config"],
-        "nominal": TrajectoryStore(nominal_url).attrs["campaign_config"],
-        "warmup": warmup,
-    }
+    """What a cell's result depends on besides the cell: the three campaigns, how many
+    of their scenarios are solved (a resumed store gives new results), the warm-up."""
+    context = {"warmup": warmup}
+    for name, url in (("train", train_url), ("ideal", ideal_url), ("nominal", nominal_url)):
+        store = TrajectoryStore(url)
+        context[name] = store.attrs["campaign_config"]
+        context[f"{name}_counts"] = store.counts()
+    return context
 
 
 def warmup_policy(name: str, model_name: str) -> Warmup:
