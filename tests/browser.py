@@ -12,3 +12,20 @@ CHROMIUM_ARGS = [
     "--no-first-run",
     "--disable-quic",
 ]
+
+
+def requires_chromium():
+    """Skip, saying how to install it, where Debian's Chromium is absent."""
+    import os
+
+    import pytest
+
+    return pytest.mark.skipif(
+        not os.path.exists(CHROMIUM),
+        reason=f"{CHROMIUM} is absent (Debian: apt-get install -y chromium)",
+    )
+
+
+def launch_chromium(playwright):
+    """Headless Debian Chromium driven by Playwright (which must not fetch its own)."""
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

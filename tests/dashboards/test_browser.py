@@ -2,7 +2,6 @@
 
 import os
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -16,7 +15,8 @@ from tasks.solving import solve_chunk
 
 from .conftest import make_half_solved_store
 
-from tests.browser import CHROMIUM, CHROMIUM_ARGS
+from tests.browser import launch_chromium, requires_chromium
+from tests.prefect_server import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 SCREENSHOT = Path("/tmp/mpc_dashboard.png")
@@ -24,17 +24,8 @@ SCREENSHOT = Path("/tmp/mpc_dashboard.png")
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.timeout(180),
-    pytest.mark.skipif(
-        not os.path.exists(CHROMIUM),
-        reason=f"{CHROMIUM} is absent (Debian: apt-get install -y chromium)",
-    ),
+    requires_chromium(),
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture
@@ -90,7 +81,7 @@ def test_dashboard_shows_campaign_and_follows_the_store(served):
 
     url, root, store = served
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = launch_chromium(p)
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             failed = []

@@ -5,7 +5,6 @@ deployment's form, Submit, and the run followed in the UI until it shows Complet
 
 from __future__ import annotations
 
-import os
 import re
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ from urllib.parse import urlsplit
 import pytest
 import xarray as xr
 
-from tests.browser import CHROMIUM, CHROMIUM_ARGS
+from tests.browser import launch_chromium, requires_chromium
 
 SCREENSHOTS = Path("/tmp")
 
@@ -26,10 +25,7 @@ RUN_TIMEOUT_S = 150
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.timeout(300),
-    pytest.mark.skipif(
-        not os.path.exists(CHROMIUM),
-        reason=f"{CHROMIUM} is absent (Debian: apt-get install -y chromium)",
-    ),
+    requires_chromium(),
 ]
 
 
@@ -69,7 +65,7 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
     page_errors, console_errors, failed_requests, server_errors = [], [], [], []
     started = time.monotonic()
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = launch_chromium(p)
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             page.on("pageerror", lambda error: page_errors.append(str(error)))
