@@ -10,9 +10,13 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
-from control.model import PlantModel, get_model
+from control.model import ModelNotAvailable, PlantModel, get_model, trust_model
+
+#: Validation context of a config read from a store: its model name is data, not a
+#: request to import code (see :meth:`CampaignSpec.from_stored_json`).
+STORED = {"stored": True}
 
 IpoptValue = int | float | str
 
@@ -49,8 +53,17 @@ class CampaignSpec(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _check_against_model(self) -> "CampaignSpec":
-        plant = get_model(self.model)
+    def _check_against_model(self, info: ValidationInfo) -> "CampaignSpec":
+        if (info.context or {}).get("stored"):
+            # Opening a store must neither import code it names nor fail on a model this
+            # process lacks: its data stays readable, and what needs the model says so.
+            try:
+                plant = get_model(self.model)
+            except ModelNotAvailable:
+                return self
+        else:
+            trust_model(self.model)  # the user named it (a config, a flag, code)
+            plant = get_model(self.model)
         if self.w_sigma is not None and len(self.w_sigma) != plant.n_w:
             raise ValueError(
                 f"w_sigma: model {plant.name!r} has {plant.n_w} parameters "
@@ -58,12 +71,23 @@ class CampaignSpec(BaseModel):
             )
         return self
 
+    @classmethod
+    def from_stored_json(cls, text: str) -> "CampaignSpec":
+        """A campaign config read from a store (or any data): names no code to import."""
+        return cls.model_validate_json(text, context=STORED)
+
     @property
     def plant(self) -> PlantModel:
         return get_model(self.model)
 
+    @property
+    def is_resolved(self) -> bool:
+        return None not in (self.horizon, self.dt, self.substeps, self.w_sigma)
+
     def resolved(self) -> "CampaignSpec":
         """The same campaign with every model default written out."""
+        if self.is_resolved:
+            return self  # a stored config: no need for the model to read it
         plant = self.plant
         return self.model_copy(
             update={

@@ -8,6 +8,7 @@ writing one module under ``control/models/`` (or any importable module) that cal
 from __future__ import annotations
 
 import importlib
+import os
 import pkgutil
 from dataclasses import dataclass
 from typing import Callable
@@ -149,18 +150,76 @@ def available_models() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_model(name: str) -> PlantModel:
-    """The registered model called ``name``; ``module:attr`` imports a user's model first."""
+#: Environment variable: comma-separated ``module:attr`` model names that may be imported
+#: (the allow-list).  :func:`trust_model` adds to it, so worker processes started
+#: afterwards (a Dask LocalCluster) may import what the user named here.
+TRUSTED_MODELS_ENV = "MPC_FACTORY_TRUSTED_MODELS"
+
+_TRUSTED: set[str] = set()
+_IMPORTED: dict[str, PlantModel] = {}
+
+
+class ModelNotAvailable(ValueError):
+    """The named model is not registered, or is ``module:attr`` code nobody trusted."""
+
+
+def trusted_models() -> set[str]:
+    """``module:attr`` names that may be imported: those trusted here and the allow-list."""
+    allowed = os.environ.get(TRUSTED_MODELS_ENV, "")
+    return _TRUSTED | {name.strip() for name in allowed.split(",") if name.strip()}
+
+
+def trust_model(name: str) -> None:
+    """Allow importing ``name`` (``module:attr``): the user named it in a config or a flag.
+
+    Never call this with a name read from a store: a store is data, and whoever wrote it
+    must not choose code that runs when it is opened.
+    """
+    if ":" not in name or name in trusted_models():
+        return
+    _TRUSTED.add(name)
+    allowed = [item for item in os.environ.get(TRUSTED_MODELS_ENV, "").split(",") if item.strip()]
+    os.environ[TRUSTED_MODELS_ENV] = ",".join([*allowed, name])
+
+
+def is_registered(name: str) -> bool:
+    """Whether ``name`` resolves without importing anything new."""
     _load_builtin_models()
-    if name not in _REGISTRY and ":" in name:
-        module_name, _, attr = name.partition(":")
-        model = getattr(importlib.import_module(module_name), attr)
-        if not isinstance(model, PlantModel):
-            raise ValueError(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
-        return register_model(model)
-    try:
+    return name in _REGISTRY or name in _IMPORTED
+
+
+def get_model(name: str) -> PlantModel:
+    """The registered model called ``name``, or a trusted user model ``module:attr``.
+
+    ``module:attr`` is imported only when it was named by the user (:func:`trust_model`,
+    which a config naming it calls) or is on the ``MPC_FACTORY_TRUSTED_MODELS``
+    allow-list; a store naming it is not enough.
+    """
+    _load_builtin_models()
+    if name in _REGISTRY:
         return _REGISTRY[name]
-    except KeyError:
-        raise ValueError(
-            f"model: unknown model {name!r}; registered models are {available_models()}"
-        ) from None
+    if name in _IMPORTED:
+        return _IMPORTED[name]
+    if ":" in name:
+        if name not in trusted_models():
+            raise ModelNotAvailable(
+                f"model: {name!r} is code to import (module:attr) that was not named by you; "
+                "it is imported only when you name it (--model, a config's model field) or "
+                f"list it in {TRUSTED_MODELS_ENV}. Reading the store's data works without it."
+            )
+        module_name, _, attr = name.partition(":")
+        try:
+            model = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as error:
+            raise ModelNotAvailable(
+                f"model: cannot load {name!r} ({type(error).__name__}: {error})"
+            ) from None
+        if not isinstance(model, PlantModel):
+            raise ModelNotAvailable(
+                f"model: {name!r} is a {type(model).__name__}, not a PlantModel"
+            )
+        _IMPORTED[name] = register_model(model)
+        return model
+    raise ModelNotAvailable(
+        f"model: unknown model {name!r}; registered models are {available_models()}"
+    )

@@ -148,7 +148,7 @@ class TrajectoryStore:
                 "(no campaign_config attribute; its creation was interrupted or it is foreign)"
             )
         self.attrs = attrs
-        self.spec = CampaignSpec.model_validate_json(attrs["campaign_config"])
+        self.spec = CampaignSpec.from_stored_json(attrs["campaign_config"])
         self.chunk_size = int(attrs["chunk_size"])
 
     # -- creation ------------------------------------------------------------------

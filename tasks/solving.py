@@ -21,7 +21,7 @@ from storage.store import ChunkResults, TrajectoryStore
 
 @lru_cache(maxsize=4)
 def _solver_for(spec_json: str) -> OcpSolver:
-    spec = CampaignSpec.model_validate_json(spec_json)
+    spec = CampaignSpec.from_stored_json(spec_json)  # a store's config: imports only trusted models
     return OcpSolver(
         spec.plant,
         horizon=spec.horizon,
