@@ -18,6 +18,7 @@ configurable (:class:`Warmup`):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Callable, Literal
 
 import numpy as np
@@ -79,6 +80,30 @@ def simulate_closed_loop(
     M inputs applied before k (as ``derive_training_set(..., past_inputs=True)``);
     inputs from before t = 0 are taken as the middle of U.
     """
+    return simulate_closed_loops(model, [feedback], x0, w, M=M, horizon=horizon, dt=dt, substeps=substeps,
+                                 warmup=warmup, past_inputs=past_inputs)[0]
+
+
+def simulate_closed_loops(
+    model: PlantModel,
+    feedbacks: Sequence[Feedback],
+    x0: np.ndarray,
+    w: np.ndarray,
+    *,
+    M: int,
+    horizon: int | None = None,
+    dt: float | None = None,
+    substeps: int | None = None,
+    warmup: Warmup = Warmup(),
+    past_inputs: bool = False,
+) -> list[ClosedLoopResult]:
+    """:func:`simulate_closed_loop` of each feedback on the same batch, as one batch.
+
+    The plant advances the copies of the batch, one per feedback, in one call per
+    step (each scenario's arithmetic is that of its own simulation, so every result
+    equals the one-feedback simulation's); each feedback still sees only its own
+    windows.
+    """
     x0 = np.atleast_2d(np.asarray(x0, dtype=float))
     w = np.atleast_2d(np.asarray(w, dtype=float))
     horizon = model.horizon if horizon is None else int(horizon)
@@ -88,14 +113,23 @@ def simulate_closed_loop(
         raise ValueError(
             f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}"
         )
+    if not feedbacks:
+        raise ValueError("feedbacks: need at least one feedback")
+    single = x0.shape[0]
     if warmup.policy == "sequence":
         shape = np.shape(warmup.sequence)
-        if shape not in ((M, model.n_u), (x0.shape[0], M, model.n_u)):
+        if shape not in ((M, model.n_u), (single, M, model.n_u)):
             raise ValueError(
-                f"warmup.sequence: expected ({M}, {model.n_u}) or ({x0.shape[0]}, {M}, {model.n_u}), got {shape}"
+                f"warmup.sequence: expected ({M}, {model.n_u}) or ({single}, {M}, {model.n_u}), got {shape}"
             )
+        if len(shape) == 3:
+            warmup = Warmup("sequence", sequence=np.tile(np.asarray(warmup.sequence, dtype=float),
+                                                         (len(feedbacks), 1, 1)))
     plant = batch_plant(model, model.dt if dt is None else float(dt),
                         model.substeps if substeps is None else int(substeps))
+    parts = [slice(i * single, (i + 1) * single) for i in range(len(feedbacks))]
+    x0 = np.tile(x0, (len(feedbacks), 1))
+    w = np.tile(w, (len(feedbacks), 1))
     batch = x0.shape[0]
     lower = np.asarray(model.input_lower, dtype=float)
     upper = np.asarray(model.input_upper, dtype=float)
@@ -126,7 +160,9 @@ def simulate_closed_loop(
                     axis=1,
                 )
                 features = np.concatenate([features, past_input_windows(earlier, M)[:, -1]], axis=1)
-            u_k = np.asarray(feedback(features), dtype=float).reshape(batch, model.n_u)
+            u_k = np.empty((batch, model.n_u))
+            for feedback, part in zip(feedbacks, parts):
+                u_k[part] = np.asarray(feedback(features[part]), dtype=float).reshape(single, model.n_u)
         u[:, k] = np.clip(u_k, lower, upper)
         x[:, k + 1] = plant.step(x[:, k], u[:, k], w)
         cost += plant.stage_cost(x[:, k + 1], u[:, k], w)
@@ -136,4 +172,5 @@ def simulate_closed_loop(
         (x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x),
         axis=(1, 2),
     )
-    return ClosedLoopResult(x=x, u=u, y=y, cost=cost, left_validity=left)
+    return [ClosedLoopResult(x=x[part], u=u[part], y=y[part], cost=cost[part], left_validity=left[part])
+            for part in parts]

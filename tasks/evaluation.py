@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import xarray as xr
 
-from control.closed_loop import Warmup, simulate_closed_loop
+from control.closed_loop import Warmup, simulate_closed_loops
 from control.evaluation import ClosedLoopMetrics, closed_loop_metrics
 from control.labels import InputBins
 from control.learning import FittedController, fit_controller, learner_spec
@@ -74,13 +74,12 @@ def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dat
     dt = float(ideal["time"].values[1] - ideal["time"].values[0])
     substeps = int(json.loads(ideal.attrs["campaign_config"])["substeps"])
 
-    def run(controller):
-        return simulate_closed_loop(plant, controller, x0, w, M=M, horizon=horizon, dt=dt,
-                                    substeps=substeps, warmup=warmup,
-                                    past_inputs=controller.past_inputs).cost
-
+    # Both controllers share the learner, hence the features; one batch for both.
+    nominal_run, learned_run = simulate_closed_loops(
+        plant, [nominal, learned], x0, w, M=M, horizon=horizon, dt=dt, substeps=substeps, warmup=warmup,
+        past_inputs=learned.past_inputs)
     j_ideal = ideal["cost"].values
-    j_nominal, j_learned = run(nominal), run(learned)
+    j_nominal, j_learned = nominal_run.cost, learned_run.cost
     return CellResult(
         metrics=closed_loop_metrics(j_ideal, j_nominal, j_learned, seed=seed),
         learned=learned, nominal=nominal, scenario=ideal["scenario"].values,
