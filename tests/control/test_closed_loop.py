@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from control.closed_loop import Warmup, simulate_closed_loop
+from control.closed_loop import Warmup, simulate_closed_loop, simulate_closed_loops
 from control.discretization import BatchPlant
 from control.sampling import draw_scenarios
 from control.windows import output_windows
@@ -60,3 +60,20 @@ def test_unknown_warmup_policy_is_rejected(reactor):
     with pytest.raises(ValueError, match="warmup.policy: must be one of"):
         simulate_closed_loop(reactor, lambda w: w[:, :1], draws.x0, draws.w, M=2, horizon=3,
                              warmup=Warmup("magic"))
+
+
+def test_feedbacks_simulated_together_equal_each_one_alone(reactor):
+    draws = draw_scenarios(reactor, 3, range(4))
+
+    def bang(level):
+        return lambda windows: np.where(windows[:, :1] > level, 0.049, 0.449)
+
+    sequence = np.full((4, 3, 1), 0.2)
+    for warmup in (Warmup(), Warmup("sequence", sequence=sequence)):
+        together = simulate_closed_loops(reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3,
+                                         horizon=25, warmup=warmup)
+        for level, result in zip((0.05, 0.1), together):
+            alone = simulate_closed_loop(reactor, bang(level), draws.x0, draws.w, M=3, horizon=25, warmup=warmup)
+            for name in ("x", "u", "y", "cost", "left_validity"):
+                np.testing.assert_array_equal(getattr(result, name), getattr(alone, name))
+    assert not np.array_equal(together[0].u, together[1].u)  # two different closed loops

@@ -2,7 +2,9 @@ import numpy as np
 import pytest
 
 from control.labels import PAPER_BINS
-from control.learning import fit_controller
+from sklearn.ensemble import RandomForestClassifier
+
+from control.learning import ForestPredictor, fit_controller, fit_learner
 
 
 def _synthetic(n_groups=30, per_group=20, seed=0):
@@ -43,3 +45,55 @@ def test_unknown_learner_and_bad_split_are_rejected():
     with pytest.raises(ValueError, match=r"test_size: must be in \(0, 1\)"):
         fit_controller(features, u, groups, M=0, input_lower=(0,), input_upper=(1,),
                        bins=PAPER_BINS, test_size=1.5)
+
+
+def _forest_data(seed=0, n=3000):
+    rng = np.random.default_rng(seed)
+    features = rng.normal(size=(n, 5)).cumsum(axis=1)
+    u = np.select([features[:, 0] > 0.5, features[:, 2] > 0], [0.449, 0.11], 0.049)
+    return features, u
+
+
+@pytest.mark.parametrize("learner", ["rf_classifier", "rf_regressor"])
+def test_forest_predictor_is_bit_identical_to_sklearn(learner):
+    features, u = _forest_data()
+    targets = PAPER_BINS.classify(u) if learner == "rf_classifier" else u
+    forest = fit_learner(learner, 4, features[:2000], targets[:2000])
+    fresh = np.random.default_rng(9).normal(size=(700, 5)).cumsum(axis=1)
+    for x in (features[2000:], fresh, fresh[:1], fresh.astype(np.float32)):
+        np.testing.assert_array_equal(ForestPredictor(forest).predict(x), forest.predict(x))
+    if learner == "rf_classifier":
+        proba_argmax = forest.classes_[np.argmax(forest.predict_proba(fresh), axis=1)]
+        np.testing.assert_array_equal(ForestPredictor(forest).predict(fresh), proba_argmax)
+
+
+def test_forest_predictor_leaves_non_finite_windows_to_sklearn():
+    features, u = _forest_data(1, 500)
+    forest = fit_learner("rf_classifier", 0, features, PAPER_BINS.classify(u))
+    bad = features[:3].copy()
+    bad[1, 2] = np.nan
+    np.testing.assert_array_equal(ForestPredictor(forest).predict(bad), forest.predict(bad))
+
+
+def test_forest_fits_do_not_depend_on_threads_and_predict_in_one_order():
+    features, u = _forest_data(2, 2000)
+    labels = PAPER_BINS.classify(u)
+    one = fit_learner("rf_classifier", 5, features, labels, n_jobs=1)
+    two = fit_learner("rf_classifier", 5, features, labels, n_jobs=2)
+    assert one.n_jobs == two.n_jobs == 1  # predictions sum the trees in one fixed order
+    for a, b in zip(one.estimators_, two.estimators_):
+        for name in ("feature", "threshold", "children_left", "children_right", "value"):
+            np.testing.assert_array_equal(getattr(a.tree_, name), getattr(b.tree_, name))
+    # The same forest as the plain sklearn recipe on float64 rows.
+    plain = RandomForestClassifier(max_leaf_nodes=500, random_state=5, n_jobs=1).fit(features, labels)
+    np.testing.assert_array_equal(plain.predict_proba(features), two.predict_proba(features))
+
+
+def test_fit_controller_scores_do_not_depend_on_threads():
+    features, u, groups = _synthetic()
+    labels = PAPER_BINS.classify(u)
+    runs = [fit_controller(features, labels, groups, M=3, input_lower=(0.049,), input_upper=(0.449,),
+                           bins=PAPER_BINS, seed=2, n_jobs=n_jobs) for n_jobs in (1, 2)]
+    for a, b in zip(runs[0].scores, runs[1].scores):
+        assert (a.split, a.train_score, a.test_score) == (b.split, b.train_score, b.test_score)
+        np.testing.assert_array_equal(a.test_confusion, b.test_confusion)
