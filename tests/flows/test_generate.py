@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from xarray.testing import assert_identical
 
 from flows.config import GenerateConfig
-from flows.generate import PROGRESS_KEY, SUMMARY_KEY, generate
+from flows.generate import PROGRESS_KEY, SUMMARY_KEY, generate, largest_first
 from storage import schema
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk, solve_scenarios
@@ -81,8 +81,11 @@ def test_flow_fills_store_with_artifacts(reference_run):
     markdown = artifacts[SUMMARY_KEY].data
     assert artifacts[SUMMARY_KEY].type == "markdown"
     assert url in markdown and "| solved | 24 |" in markdown and "q50" in markdown
-    names = _task_run_names(flow_run_id, expected=3)
-    assert names == ["solve-chunk-0", "solve-chunk-1", "solve-chunk-2"]
+    # one Prefect task for the run's chunks, each chunk a plain Dask task under it
+    assert _task_run_names(flow_run_id, expected=1) == ["solve-3-chunks"]
+    # both workers built their solver while the flow wrote the template
+    assert len(summary["timings"]["warmup"]) == 2
+    assert summary["timings"]["planned"] <= summary["timings"]["cluster_ready"] <= summary["wall_time"]
 
 
 def test_other_chunking_and_worker_count_give_the_same_store(reference_run, tmp_path):
@@ -92,6 +95,30 @@ def test_other_chunking_and_worker_count_give_the_same_store(reference_run, tmp_
     assert summary["n_chunks"] == 5 and summary["chunks_solved"] == [0, 1, 2, 3, 4]
     assert TrajectoryStore(str(other)).chunk_size == 5
     assert_identical(comparable(other), comparable(url))
+
+
+def test_chunks_go_largest_first(tmp_path):
+    """Only the short last chunk moves, to the end: it fills the gap while the others finish."""
+    store = TrajectoryStore.create(str(tmp_path / "order.zarr"),
+                                   GenerateConfig(**SMALL).campaign, chunk_size=5)
+    assert store.chunk_bounds(4) == (20, 24)
+    assert largest_first(store, [4, 0, 2, 3]) == [0, 2, 3, 4]
+    assert largest_first(store, [3, 1]) == [3, 1]
+
+
+def test_orchestration_benchmark_smoke(prefect_server):
+    """``benchmarks/orchestration.py --smoke`` runs the flow and the former per-chunk-task
+    dispatch on a handful of scenarios and prints its ratio line last."""
+    env = {**os.environ, "PREFECT_API_URL": prefect_server}
+    result = subprocess.run(
+        [sys.executable, "benchmarks/orchestration.py", "--smoke"], env=env, capture_output=True,
+        text=True, timeout=300, cwd=Path(__file__).resolve().parents[2],
+    )
+    assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
+    lines = result.stdout.strip().splitlines()
+    assert lines[-1].startswith("ratio wall / (sum solve_time / workers)"), lines[-5:]
+    assert "baseline" in lines[-1]
+    assert sum(line.startswith(("candidate", "baseline")) for line in lines) == 2
 
 
 # -- (b) a real dask scheduler and two dask worker processes -------------------------
@@ -148,8 +175,7 @@ def test_flow_on_an_existing_scheduler(reference_run, dask_cluster, tmp_path):
     with Client(dask_cluster, timeout=30) as client:
         done = client.run(lambda dask_worker: len(dask_worker.state.log) > 0)
     assert len(done) == 2 and all(done.values())
-    names = _task_run_names(state.state_details.flow_run_id, expected=8)
-    assert names == sorted(f"solve-chunk-{i}" for i in range(8))
+    assert _task_run_names(state.state_details.flow_run_id, expected=1) == ["solve-8-chunks"]
 
 
 # -- (c) resume ----------------------------------------------------------------------
@@ -187,8 +213,7 @@ def test_resume_solves_only_what_is_pending(reference_run, tmp_path):
     after = _solve_times(path)
     np.testing.assert_array_equal(after[8:16], before[8:16])  # chunk 1 was not re-solved
     assert np.isfinite(after).all()
-    names = _task_run_names(state.state_details.flow_run_id, expected=2)
-    assert names == ["solve-chunk-0", "solve-chunk-2"]
+    assert _task_run_names(state.state_details.flow_run_id, expected=1) == ["solve-2-chunks"]
     assert_identical(comparable(path), comparable(url))
 
     again = generate(config)  # nothing left: no task, no cluster
@@ -252,13 +277,12 @@ def test_killed_cli_run_resumes_to_the_same_store(reference_run, prefect_server,
         deadline = time.monotonic() + 120
         solved = 0
         while time.monotonic() < deadline and process.poll() is None:
-            if TrajectoryStore.exists(str(path)):
-                try:
-                    solved = int(np.sum(TrajectoryStore(str(path)).status() != schema.PENDING))
-                except (ValueError, FileNotFoundError, KeyError):
-                    solved = 0  # the template is being written
-                if solved >= 3:
-                    break
+            try:
+                solved = int(np.sum(TrajectoryStore(str(path)).status() != schema.PENDING))
+            except (ValueError, FileNotFoundError, KeyError):
+                solved = 0  # not there yet, or the template is being written
+            if solved >= 3:
+                break
             time.sleep(0.02)
     finally:
         os.killpg(process.pid, signal.SIGKILL)  # the CLI and its LocalCluster's processes
