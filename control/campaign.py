@@ -8,9 +8,11 @@ URL, chunk size, Dask address, workers) is not part of it.
 from __future__ import annotations
 
 import json
+import math
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator,
+                      model_validator)
 
 from control.model import ModelNotAvailable, PlantModel, get_model, trust_model
 
@@ -19,12 +21,15 @@ from control.model import ModelNotAvailable, PlantModel, get_model, trust_model
 STORED = {"stored": True}
 
 IpoptValue = int | float | str
+_NON_FINITE_WORDS = {"nan", "inf", "infinity"}
 
 
 class CampaignSpec(BaseModel):
     """A campaign of deterministic OCP solves, one per sampled (x0, w)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan: a NaN or infinite dt, sigma or IPOPT option is refused as
+    # "not a finite number", before any range check could word it confusingly.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     model: str = Field("parallel_reactor", description="Registered plant model name.")
     n_scenarios: Annotated[int, Field(ge=1, le=10_000_000)] = Field(
@@ -45,12 +50,28 @@ class CampaignSpec(BaseModel):
     w_sigma: list[Annotated[float, Field(ge=0)]] | None = Field(
         None, description="Relative standard deviations of w, one per parameter; the model's if empty."
     )
-    nominal_w: bool = Field(
+    nominal_w: StrictBool = Field(
         False, description="Fix w at its nominal value (training data of the nominal controller)."
     )
     ipopt_options: dict[str, IpoptValue] = Field(
         default_factory=dict, description="Extra IPOPT options, e.g. {\"tol\": 1e-8}."
     )
+
+    @field_validator("ipopt_options", mode="before")
+    @classmethod
+    def _finite_ipopt_values(cls, options):
+        # One clear error per option, before the int | float | str union words it three ways.
+        if not isinstance(options, dict):
+            return options
+        for name, value in options.items():
+            if isinstance(value, bool):
+                raise ValueError(f"ipopt_options.{name}: IPOPT takes 'yes' / 'no', not a boolean "
+                                 f"({value!r})")
+            non_finite = (isinstance(value, float) and not math.isfinite(value)) or (
+                isinstance(value, str) and value.strip().lower().lstrip("+-") in _NON_FINITE_WORDS)
+            if non_finite:
+                raise ValueError(f"ipopt_options.{name}: not a finite number, got {value!r}")
+        return options
 
     @model_validator(mode="after")
     def _check_against_model(self, info: ValidationInfo) -> "CampaignSpec":

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
+import click
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -15,6 +18,75 @@ from rich.table import Table
 app = typer.Typer(help="mpc-data-factory: learn output-feedback controllers from many OCP solves.",
                   no_args_is_help=True, add_completion=False)
 console = Console()
+errors = Console(stderr=True)
+
+#: Environment variable: any non-empty value shows tracebacks, like ``--debug``.
+DEBUG_ENV = "MPC_FACTORY_DEBUG"
+_debug = {"on": False}
+
+
+@app.callback()
+def _options(debug: Annotated[bool, typer.Option(
+        "--debug", help=f"Show the traceback of an error (also: {DEBUG_ENV}=1).")] = False) -> None:
+    _debug["on"] = debug or bool(os.environ.get(DEBUG_ENV))
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+_PLAIN_MESSAGES = {
+    "finite_number": "not a finite number",
+    "bool_type": "must be true or false",
+}
+
+
+def validation_line(what: str, error) -> str:
+    """A pydantic ValidationError as one line: every field named with its problem."""
+    problems = []
+    for item in error.errors():
+        where = ".".join(str(part) for part in item["loc"]) or "config"
+        message = _PLAIN_MESSAGES.get(item["type"], item["msg"].removeprefix("Value error, "))
+        if message.startswith((where + ":", where + ".")):  # our own validators name the field
+            problems.append(message)
+        else:
+            problems.append(f"{where}: {message} (got {item.get('input')!r})")
+    return f"invalid {what}: " + "; ".join(problems)
+
+
+def _user_errors(command):
+    """Errors of a command as one clear line on stderr (exit 2 for refused input, 1 for a
+    failure); the traceback only with --debug."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        from pydantic import ValidationError
+
+        from control.model import ModelNotAvailable
+        from storage.store import StoreConfigMismatch, StoreError
+
+        refused = (ValidationError, StoreError, StoreConfigMismatch, ModelNotAvailable,
+                   FileNotFoundError, FileExistsError, NotADirectoryError)
+        try:
+            return command(*args, **kwargs)
+        # Usage errors and exits are typer's (which vendors its click) or click's to show.
+        except (typer.Exit, typer.Abort, typer.TyperException, click.exceptions.Exit,
+                click.ClickException, click.Abort, KeyboardInterrupt):
+            raise
+        except Exception as error:
+            if _debug["on"]:
+                raise
+            if isinstance(error, ValidationError):
+                line, code = validation_line(f"{command.__name__} config", error), 2
+            elif isinstance(error, refused):
+                line, code = _one_line(error), 2
+            else:
+                line, code = (f"{command.__name__} failed: {type(error).__name__}: {_one_line(error)} "
+                              "(--debug shows the traceback)"), 1
+            errors.print(line, style="red", markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(code) from None
+
+    return wrapper
 
 
 @app.command()
@@ -32,17 +104,24 @@ def models() -> None:
 
 
 @app.command()
+@_user_errors
 def info(store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")]) -> None:
     """Show a store's campaign config and its pending / solved / failed counts."""
+    from control.model import is_registered
     from storage.store import TrajectoryStore
 
     handle = TrajectoryStore(store)
-    console.print_json(handle.spec.to_json())
+    # The config as stored: reading it needs no model, and imports no code it names.
+    console.print_json(handle.attrs["campaign_config"])
+    if not is_registered(handle.spec.model):
+        console.print(f"model {handle.spec.model!r} is not loaded here (a store never imports "
+                      "code); the data reads without it", highlight=False)
     console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios")
     console.print(handle.counts())
 
 
 @app.command("solve-local")
+@_user_errors
 def solve_local(
     store: Annotated[str, typer.Option(help="Store path or fsspec URL (created if missing).")],
     n_scenarios: Annotated[int, typer.Option(help="Number of scenarios.")] = 48,
@@ -110,14 +189,8 @@ def _read_config_file(path: Path) -> dict:
     return fields
 
 
-def _print_validation_error(error) -> None:
-    console.print("[red]invalid generate config:[/red]")
-    for item in error.errors():
-        where = ".".join(str(part) for part in item["loc"]) or "config"
-        console.print(f"  {where}: {item['msg']}")
-
-
 @app.command()
+@_user_errors
 def generate(
     store: Annotated[Optional[str], typer.Option(
         help=_field_help("store", "Required unless the --config file sets it."),
@@ -166,17 +239,17 @@ def generate(
     if missing:
         flags = ", ".join("--" + name.replace("_", "-") for name in missing)
         raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
-    try:
-        cfg = GenerateConfig(**fields)
-    except ValidationError as error:
-        _print_validation_error(error)
-        raise typer.Exit(2)
+    cfg = GenerateConfig(**fields)
+    from storage.store import StoreConfigMismatch, TrajectoryStore
+
+    # Refuse a file, a foreign directory, a damaged or mismatched store here, in one line,
+    # before Prefect starts (a failure inside the flow comes with Prefect's traceback).
+    TrajectoryStore.open_existing(cfg.store, cfg.campaign, cfg.chunk_size, cfg.storage_options)
 
     from prefect.settings import (PREFECT_API_URL, PREFECT_HOME,
                                   PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings)
 
     from flows.generate import generate as generate_flow, listening
-    from storage.store import StoreConfigMismatch
 
     api_url = PREFECT_API_URL.value()
     if api_url:
@@ -203,14 +276,14 @@ def generate(
         try:
             with listening(on_event):
                 summary = generate_flow(cfg)
-        except StoreConfigMismatch as error:
-            console.print(f"[red]{error}[/red]")
-            raise typer.Exit(2)
-        except ValidationError as error:
-            _print_validation_error(error)
-            raise typer.Exit(2)
+        except (StoreConfigMismatch, ValidationError):
+            raise
         except Exception as error:  # failed chunks: the rest is written, a re-run resumes
-            console.print(f"[red]generate failed: {error}[/red]")
+            if _debug["on"]:
+                raise
+            errors.print(f"generate failed: {_one_line(error)}; the chunks written so far are kept "
+                         "and the same command resumes (--debug shows the traceback)",
+                         style="red", markup=False, highlight=False, soft_wrap=True)
             raise typer.Exit(1)
 
     table = Table("status", "scenarios", title=f"{summary['store']}")
@@ -232,6 +305,7 @@ class Scale(str, Enum):
 
 
 @app.command()
+@_user_errors
 def reproduce(
     scale: Annotated[Scale, typer.Option(
         help="quick: minutes on 2 cores (n_q 50, n_v 20); paper: n_q 500, n_v 100, 3 forest seeds.")]
@@ -253,6 +327,8 @@ def reproduce(
 
     from flows.reproduce import ReproduceConfig, reproduce as reproduce_flow
 
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
     config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address)
     updates = {} if PREFECT_API_URL.value() else {PREFECT_SERVER_EPHEMERAL_ENABLED: True}
     with temporary_settings(updates=updates):

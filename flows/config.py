@@ -36,6 +36,9 @@ def available_cores() -> int:
 class ClusterOptions(BaseModel):
     """Which Dask cluster runs a flow's tasks: a temporary LocalCluster or a scheduler."""
 
+    # Every flow config derives from this: NaN and +-inf are refused in all of them.
+    model_config = ConfigDict(allow_inf_nan=False)
+
     workers: Annotated[int, Field(ge=1, le=4096)] | None = Field(
         None,
         description=(

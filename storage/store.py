@@ -15,6 +15,7 @@ import warnings
 from dataclasses import dataclass
 
 import dask.array as da
+import fsspec
 import numpy as np
 import xarray as xr
 import zarr
@@ -30,6 +31,49 @@ warnings.filterwarnings("ignore", message="Consolidated metadata", category=User
 
 class StoreConfigMismatch(ValueError):
     """The store exists and was made for another campaign."""
+
+
+class StoreError(ValueError):
+    """The URL names something that is not a usable campaign store: a plain file, a
+    directory of other things, or a store whose metadata is damaged."""
+
+
+ROOT_METADATA = "zarr.json"
+
+_DAMAGED_ADVICE = "restore it from a copy, or create the campaign again under a new URL"
+
+
+def _root_metadata(url: str, storage_options: dict | None) -> dict | None:
+    """The parsed root ``zarr.json`` of ``url``, or None when nothing is there yet.
+
+    Refuses, naming the path and what is wrong, anything that is neither absent, an
+    empty directory, nor a zarr v3 group whose metadata parses: this is what stands
+    between a mistyped ``--store`` and a raw zarr, JSON or OS error.
+    """
+    fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+    path = path.rstrip("/")
+    metadata_path = f"{path}/{ROOT_METADATA}"
+    if fs.isfile(path):
+        raise StoreError(f"store: {url} is a file, not a store directory; give a new path "
+                         "(it will be created) or an existing campaign store")
+    try:
+        raw = fs.cat_file(metadata_path)
+    except (FileNotFoundError, NotADirectoryError):
+        if fs.isdir(path) and fs.ls(path, detail=False):
+            raise StoreError(f"store: {url} is a directory that is not a campaign store "
+                             f"(it has no {ROOT_METADATA}); give a new path (it will be created) "
+                             "or an existing campaign store") from None
+        return None
+    where = f"{url.rstrip('/')}/{ROOT_METADATA}"
+    try:
+        metadata = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise StoreError(f"store: {url} is damaged: its metadata file {where} is not valid JSON "
+                         f"({error}); {_DAMAGED_ADVICE}") from None
+    if not isinstance(metadata, dict) or metadata.get("zarr_format") != 3 or metadata.get("node_type") != "group":
+        raise StoreError(f"store: {url} is damaged or not a campaign store: {where} is not the "
+                         f"metadata of a zarr v3 group; {_DAMAGED_ADVICE}")
+    return metadata
 
 
 @dataclass(frozen=True)
@@ -137,29 +181,41 @@ class TrajectoryStore:
     def __init__(self, url: str, storage_options: dict | None = None):
         self.url = normalize_url(url)
         self.storage_options = storage_options or None
+        if _root_metadata(self.url, self.storage_options) is None:
+            raise FileNotFoundError(f"store: no campaign store at {self.url}")
         try:
             group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
         except (FileNotFoundError, zarr.errors.GroupNotFoundError) as error:
             raise FileNotFoundError(f"store: no campaign store at {self.url}") from error
         attrs = dict(group.attrs)
         if "campaign_config" not in attrs:
-            raise ValueError(
+            raise StoreError(
                 f"store: {self.url} is not a complete mpc-data-factory store "
                 "(no campaign_config attribute; its creation was interrupted or it is foreign)"
             )
+        where = f"{self.url.rstrip('/')}/{ROOT_METADATA}"
+        try:
+            self.spec = CampaignSpec.from_stored_json(attrs["campaign_config"])
+            self.chunk_size = int(attrs["chunk_size"])
+        except (ValueError, KeyError, TypeError) as error:
+            summary = str(error).splitlines()[0] if str(error) else type(error).__name__
+            raise StoreError(
+                f"store: {self.url} is damaged: the campaign_config or chunk_size attribute in "
+                f"{where} does not parse ({summary}); {_DAMAGED_ADVICE}"
+            ) from None
+        missing = [name for name in ("status", *schema.RESULT_VARIABLES) if name not in group]
+        if missing:
+            raise StoreError(f"store: {self.url} is damaged: {where} lists no {', '.join(missing)} "
+                             f"array; {_DAMAGED_ADVICE}")
         self.attrs = attrs
-        self.spec = CampaignSpec.from_stored_json(attrs["campaign_config"])
-        self.chunk_size = int(attrs["chunk_size"])
 
     # -- creation ------------------------------------------------------------------
 
     @staticmethod
     def exists(url: str, storage_options: dict | None = None) -> bool:
-        try:
-            zarr.open_group(normalize_url(url), mode="r", storage_options=storage_options or None)
-        except (FileNotFoundError, zarr.errors.GroupNotFoundError):
-            return False
-        return True
+        """Whether ``url`` holds a store; False where a new one may be created (nothing
+        there, or an empty directory).  Raises :class:`StoreError` for anything else."""
+        return _root_metadata(normalize_url(url), storage_options or None) is not None
 
     @classmethod
     def create(
@@ -172,6 +228,9 @@ class TrajectoryStore:
         """Write the template of ``spec``; refuses to touch an existing store."""
         if chunk_size < 1:
             raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
+        if cls.exists(url, storage_options):
+            raise FileExistsError(f"store: {normalize_url(url)} already holds a store; "
+                                  "nothing was written")
         ds, encoding = _template(spec, chunk_size)
         ds.to_zarr(
             normalize_url(url),
@@ -184,18 +243,19 @@ class TrajectoryStore:
         return cls(url, storage_options)
 
     @classmethod
-    def open_or_create(
+    def open_existing(
         cls,
         url: str,
         spec: CampaignSpec,
         chunk_size: int,
         storage_options: dict | None = None,
-    ) -> "TrajectoryStore":
-        """Open ``url`` for resuming ``spec``, or create it; a mismatch raises before any write."""
+    ) -> "TrajectoryStore | None":
+        """The store at ``url`` if it holds ``spec`` chunked by ``chunk_size``, None if there
+        is none yet; anything else raises before any write (a mismatch, a file, damage)."""
         if chunk_size < 1:
             raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
         if not cls.exists(url, storage_options):
-            return cls.create(url, spec, chunk_size, storage_options)
+            return None
         store = cls(url, storage_options)
         stored = json.loads(store.attrs["campaign_config"])
         given = json.loads(spec.to_json())
@@ -209,6 +269,18 @@ class TrajectoryStore:
                 f"{store.chunk_size} or use a new store URL."
             )
         return store
+
+    @classmethod
+    def open_or_create(
+        cls,
+        url: str,
+        spec: CampaignSpec,
+        chunk_size: int,
+        storage_options: dict | None = None,
+    ) -> "TrajectoryStore":
+        """Open ``url`` for resuming ``spec``, or create it; a mismatch raises before any write."""
+        store = cls.open_existing(url, spec, chunk_size, storage_options)
+        return store if store is not None else cls.create(url, spec, chunk_size, storage_options)
 
     # -- reading -------------------------------------------------------------------
 
