@@ -1,15 +1,25 @@
-"""The generate flow: fan a campaign's pending chunks out to Dask, one Prefect task each.
+"""The generate flow: a campaign's pending chunks, solved on Dask under one Prefect task.
 
 ``generate(config)`` opens or creates the store (a store made for another campaign is
 refused before anything is written), plans the chunks that still hold a pending
-scenario, and submits one :func:`tasks.prefect_tasks.solve_chunk_task` per pending
-chunk through prefect-dask's :class:`~prefect_dask.DaskTaskRunner`: a temporary
-``LocalCluster`` (``workers`` processes, one thread each: IPOPT/MUMPS is not
-thread-safe) or the scheduler at ``config.dask_address``.
+scenario, and solves them on a Dask cluster built from the flow's own parameter by
+prefect-dask's :class:`~prefect_dask.DaskTaskRunner`: a temporary ``LocalCluster``
+(``workers`` processes, one thread each: IPOPT/MUMPS is not thread-safe) or the
+scheduler at ``config.dask_address``.  The task runner is built inside the flow, so a
+run launched from the Prefect UI or a deployment honours ``dask_address`` and
+``workers`` exactly like a call from Python or the CLI.
 
-The task runner is built from the flow's own parameter, inside the flow, so a run
-launched from the Prefect UI or a deployment honours ``dask_address`` and ``workers``
-exactly like a call from Python or the CLI.
+Where the time goes, and what hides it (``benchmarks/orchestration.py`` measures it):
+
+- the cluster starts in a background thread as soon as the flow knows there is work,
+  and each worker builds the campaign's NLP (:func:`tasks.solving.prepare_solver`)
+  while the flow writes the store's template and plans the chunks;
+- one Prefect task (:func:`tasks.prefect_tasks.solve_chunks_task`) submits every chunk
+  to the cluster as a plain Dask task: milliseconds per chunk instead of Prefect's
+  ~0.5 s per task run; each chunk is retried once on its own;
+- chunks are submitted largest first (the short last chunk goes last) and the local
+  scheduler hands a worker its next chunk only when it is free, so the run ends with
+  the workers finishing together rather than one waiting for the other's queue.
 
 Re-running on the same store resumes: a chunk is done once its ``status`` (written
 last) is, so only the chunks left pending are solved again.  A progress artifact
@@ -22,14 +32,20 @@ Run as a script (it starts a LocalCluster, hence the ``__main__`` guard)::
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
+import uuid
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
+import dask  # noqa: E402
+import distributed  # noqa: E402
+import distributed.utils  # noqa: E402
 import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 from prefect import flow, get_run_logger  # noqa: E402
@@ -39,14 +55,14 @@ from prefect.artifacts import (  # noqa: E402
     update_progress_artifact,
 )
 from prefect.context import FlowRunContext  # noqa: E402
-from prefect.futures import as_completed  # noqa: E402
 from prefect.settings import PREFECT_API_URL, temporary_settings  # noqa: E402
 from prefect_dask import DaskTaskRunner  # noqa: E402
 
 from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
 from storage import schema  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
-from tasks.prefect_tasks import solve_chunk_task  # noqa: E402
+from tasks.prefect_tasks import ChunksFailed, solve_chunks_task  # noqa: E402
+from tasks.solving import prepare_solver  # noqa: E402
 
 PROGRESS_KEY = "generate-progress"
 SUMMARY_KEY = "generate-summary"
@@ -158,70 +174,168 @@ def _summary_markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
+#: Modules a LocalCluster's worker processes are forked with, already imported.
+WORKER_PRELOAD = ("__main__", "distributed", "tasks.solving")
+
+
+def _local_cluster_settings() -> dict:
+    """Dask settings for the temporary LocalCluster, applied while it starts.
+
+    - Worker processes are forked from a forkserver that has imported the main module
+      and the solving code once: with ``spawn`` every worker re-imports the program's
+      main module (the ``mpc-factory`` script imports the whole CLI, Prefect included:
+      seconds per worker on 2 cores, and their exit runs Prefect's exit hooks), then
+      the solving stack.  The forkserver lives as long as this process, so the next
+      cluster of the same process (``reproduce`` runs several) starts in well under a
+      second.  Where there is no forkserver (Windows), Dask's default stays.
+    - The scheduler hands a worker its next chunk only once that worker is free (the
+      default, 1.1, queues one more on each): the last chunks then go to whichever
+      worker frees up first instead of waiting in a busy worker's queue.
+    """
+    settings = {"distributed.scheduler.worker-saturation": 1.0}
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        settings["distributed.worker.multiprocessing-method"] = "forkserver"
+        with dask.config.set(settings):
+            # Dask sets its own preload list on its first use of the forkserver; let it,
+            # then name ours (it takes effect if this process's forkserver is not yet running).
+            distributed.utils.get_mp_context().set_forkserver_preload(list(WORKER_PRELOAD))
+    return settings
+
+
+class ClusterStartup:
+    """The run's Dask cluster, started in a background thread, its workers warmed.
+
+    Starting a LocalCluster takes seconds (worker processes, their imports) and each
+    worker then builds and loads the compiled NLP; none of it needs the store, so it
+    runs while the flow writes the template and plans.  A warm-up is one Dask task per
+    worker known at start (:func:`tasks.solving.prepare_solver`): it runs in the
+    worker's one task thread, so the chunks that worker takes wait for it, and it
+    solves nothing, so no result depends on which worker warmed up or whether it did.
+    """
+
+    def __init__(self, config: ClusterOptions, spec_json: str):
+        self._runner = task_runner_for(config)
+        self._local = not config.dask_address
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="cluster-startup")
+        self._warmups: list = []
+        self._started = self._pool.submit(self._start, spec_json)
+
+    def _start(self, spec_json: str) -> float:
+        started = time.perf_counter()
+        self._runner.__enter__()
+        with dask.config.set(_local_cluster_settings() if self._local else {}):
+            client = self._runner.client  # creates the cluster (or connects) on first use
+        workers = client.scheduler_info(n_workers=-1)["workers"]
+        self._warmups = [
+            client.submit(prepare_solver, spec_json, workers=[address], pure=False,
+                          key=f"prepare-solver-{index}-{uuid.uuid4().hex[:8]}")
+            for index, address in enumerate(workers)
+        ]
+        return time.perf_counter() - started
+
+    def wait(self) -> float:
+        """Block until the cluster is up (not the warm-ups); its start-up seconds."""
+        return self._started.result()
+
+    def as_current(self):
+        """Make the cluster's client the one :func:`prefect_dask.get_dask_client` finds
+        in this thread (the task runner's client is nobody's default)."""
+        self.wait()
+        return distributed.Client.as_current(self._runner.client)
+
+    def warmup_seconds(self) -> list[float]:
+        """Seconds each worker spent building its solver (those that finished)."""
+        return [future.result() for future in self._warmups if future.status == "finished"]
+
+    def close(self) -> None:
+        try:
+            self._started.result()
+        except Exception:  # the start failed: there is nothing more to stop than what started
+            pass
+        finally:
+            self._pool.shutdown()
+            for future in self._warmups:
+                future.release()
+            self._runner.__exit__(None, None, None)
+
+
+def largest_first(store: TrajectoryStore, chunks: list[int]) -> list[int]:
+    """``chunks`` with the fuller chunks first (stable): only the short last chunk moves,
+    to the end, where it fills the gap while the other workers finish."""
+    def size(chunk: int) -> int:
+        start, stop = store.chunk_bounds(chunk)
+        return stop - start
+
+    return sorted(chunks, key=lambda chunk: -size(chunk))
+
+
 @flow(
     name="generate",
-    description="Solve a campaign of OCPs into a chunked zarr store, one Dask task per chunk; resumes.",
+    description="Solve a campaign of OCPs into a chunked zarr store on Dask, one Dask task per chunk; resumes.",
     validate_parameters=True,
 )
 def generate(config: GenerateConfig) -> dict[str, Any]:
     """Solve every pending chunk of ``config``'s campaign into its store; returns a summary."""
     started = time.perf_counter()
     logger = get_run_logger()
-    store = TrajectoryStore.open_or_create(
-        config.store, config.campaign, config.chunk_size, config.storage_options
-    )
-    pending = store.pending_chunks()
-    n_chunks = store.n_chunks
     cluster = config.dask_address or f"LocalCluster({config.n_workers} workers x 1 thread)"
-    logger.info(
-        "store %s: %d chunks of %d scenarios, %d pending; cluster %s",
-        store.url, n_chunks, store.chunk_size, len(pending), cluster,
-    )
-    _notify("planned", {"pending": list(pending), "n_chunks": n_chunks, "store": store.url})
-
-    done = n_chunks - len(pending)
-    progress_id = create_progress_artifact(
-        progress=100.0 * done / n_chunks,
-        key=PROGRESS_KEY,
-        description=f"Chunks of {store.url} written ({done} of {n_chunks} at start).",
-    )
-
+    startup: ClusterStartup | None = None
     solved: list[dict] = []
     failed: list[int] = []
-    if pending:
-        with task_runner_for(config) as runner, workers_report_here():
-            futures = {}
-            for chunk in pending:
-                future = runner.submit(
-                    solve_chunk_task,
-                    parameters={
-                        "store_url": store.url,
-                        "chunk_index": chunk,
-                        "storage_options": config.storage_options,
-                    },
-                )
-                futures[future] = chunk
-            for future in as_completed(list(futures)):
-                chunk = futures[future]
-                future.wait()  # sets the final state from the worker's answer
-                state = future.state
-                if state.is_completed():
-                    result = future.result()
-                    solved.append(result)
-                    _notify("chunk", {**result, "ok": True})
-                else:
-                    failed.append(chunk)
-                    logger.error("chunk %d failed after retries: %s", chunk, state.message)
-                    _notify("chunk", {"chunk": chunk, "ok": False, "message": state.message})
-                done += 1
-                update_progress_artifact(
-                    artifact_id=progress_id,
-                    progress=100.0 * done / n_chunks,
-                    description=(
-                        f"Chunks of {store.url} finished: {done} of {n_chunks} "
-                        f"({len(failed)} failed)."
-                    ),
-                )
+    timings: dict[str, Any] = {}
+    try:
+        if not TrajectoryStore.exists(config.store, config.storage_options):
+            # A new store: every chunk will be pending, start the cluster now.
+            startup = ClusterStartup(config, config.campaign.to_json())
+        store = TrajectoryStore.open_or_create(
+            config.store, config.campaign, config.chunk_size, config.storage_options
+        )
+        pending = largest_first(store, store.pending_chunks())
+        n_chunks = store.n_chunks
+        if pending and startup is None:
+            startup = ClusterStartup(config, store.spec.to_json())
+        timings["planned"] = time.perf_counter() - started
+        logger.info(
+            "store %s: %d chunks of %d scenarios, %d pending; cluster %s",
+            store.url, n_chunks, store.chunk_size, len(pending), cluster,
+        )
+        _notify("planned", {"pending": sorted(pending), "n_chunks": n_chunks, "store": store.url})
+
+        done = n_chunks - len(pending)
+        progress_id = create_progress_artifact(
+            progress=100.0 * done / n_chunks,
+            key=PROGRESS_KEY,
+            description=f"Chunks of {store.url} written ({done} of {n_chunks} at start).",
+        )
+
+        def on_finished(results: list[dict]) -> None:
+            nonlocal done
+            done += len(results)
+            failures = len(failed) + sum(not result["ok"] for result in results)
+            update_progress_artifact(
+                artifact_id=progress_id,
+                progress=100.0 * done / n_chunks,
+                description=(
+                    f"Chunks of {store.url} finished: {done} of {n_chunks} ({failures} failed)."
+                ),
+            )
+            for result in results:
+                _notify("chunk", result)
+
+        if pending:
+            timings["cluster_start"] = startup.wait()
+            timings["cluster_ready"] = time.perf_counter() - started
+            try:
+                with startup.as_current():
+                    solved = solve_chunks_task(store.url, pending, config.storage_options, on_finished)
+            except ChunksFailed as error:
+                solved, failed = error.solved, error.failed
+            timings["chunks_done"] = time.perf_counter() - started
+            timings["warmup"] = startup.warmup_seconds()
+    finally:
+        if startup is not None:
+            startup.close()
+    timings["cluster_closed"] = time.perf_counter() - started
 
     summary = {
         "store": store.url,
@@ -230,13 +344,14 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         "chunk_size": store.chunk_size,
         "n_chunks": n_chunks,
         "cluster": cluster,
-        "chunks_pending": list(pending),
+        "chunks_pending": sorted(pending),
         "chunks_solved": sorted(result["chunk"] for result in solved),
         "chunks_failed": sorted(failed),
         "scenarios_solved": int(sum(result["scenarios"] for result in solved)),
         "counts": store.counts(),
         "solve_time": solve_time_quantiles(store),
         "task_wall_time": float(sum(result["wall_time"] for result in solved)),
+        "timings": timings,
         "wall_time": time.perf_counter() - started,
     }
     create_markdown_artifact(

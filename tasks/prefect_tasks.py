@@ -1,7 +1,19 @@
-"""Prefect tasks: thin wrappers over :mod:`tasks.solving` (one chunk per task) and
-:mod:`tasks.sweeping` (one sweep cell per task).
+"""Prefect tasks: thin wrappers over :mod:`tasks.solving` and :mod:`tasks.sweeping`.
 
-The task body runs inside a Dask worker process: :func:`tasks.solving.solve_chunk`
+:func:`solve_chunks_task` is what the generate flow runs: one Prefect task for all the
+pending chunks of a run, which submits each chunk to the run's Dask cluster as a plain
+Dask task (:func:`tasks.solving.solve_chunk`, found through
+:func:`prefect_dask.get_dask_client`).  Prefect's own task machinery (a task run, its
+states and events, settings shipped to the worker) costs about 0.5 s per task on a
+2-core machine, as long as several solves; a plain Dask task costs milliseconds, so the
+chunk can stay small for balance and resume while Prefect still records the run, its
+failures and a progress artifact that follows every chunk.
+
+:func:`solve_chunk_task` (one Prefect task per chunk, run on a Dask worker) is the
+former dispatch, kept for a single chunk and as the baseline of
+``benchmarks/orchestration.py``.
+
+A chunk's body runs in a Dask worker process: :func:`tasks.solving.solve_chunk`
 builds (and caches, per process) its CasADi solver there, writes its region of the
 store, and returns a small dict summary, never arrays.  Re-running a chunk rewrites
 the same bytes, so the retry is safe.
@@ -9,11 +21,107 @@ the same bytes, so the retry is safe.
 
 from __future__ import annotations
 
-from prefect import task
+import uuid
+from collections.abc import Callable
+
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from tasks.solving import solve_chunk
 from tasks.sweeping import run_cell
+
+#: Times a chunk is submitted in one run before it counts as failed: once, then one
+#: retry (on any worker; a rerun of the flow resumes whatever is still pending).
+CHUNK_ATTEMPTS = 2
+
+
+class ChunksFailed(RuntimeError):
+    """Some chunks failed on every attempt; the others are written."""
+
+    def __init__(self, failed: list[int], solved: list[dict], messages: dict[int, str]):
+        self.failed, self.solved, self.messages = sorted(failed), solved, messages
+        super().__init__(
+            f"chunks {self.failed} failed after {CHUNK_ATTEMPTS} attempts: "
+            + "; ".join(f"{chunk}: {messages[chunk]}" for chunk in self.failed)
+        )
+
+
+def _solve_chunks_run_name() -> str:
+    from prefect.runtime import task_run
+
+    chunks = task_run.parameters["chunks"]
+    return f"solve-{len(chunks)}-chunks"
+
+
+@task(
+    name="solve-chunks",
+    task_run_name=_solve_chunks_run_name,
+    retries=0,  # each chunk is retried on its own, below; a task retry would redo them all
+    cache_policy=NO_CACHE,  # a chunk's work is in the store, not in a cached result
+    persist_result=False,
+    log_prints=False,
+)
+def solve_chunks_task(
+    store_url: str,
+    chunks: list[int],
+    storage_options: dict | None = None,
+    on_finished: Callable[[list[dict]], None] | None = None,
+) -> list[dict]:
+    """Solve and write ``chunks`` on the run's Dask cluster, in the order given.
+
+    Calls ``on_finished(results)`` as chunks finish, with every chunk that finished
+    since the last call (``ok`` False for a chunk that failed on every attempt), so a
+    caller can follow every chunk without one API call per chunk when several finish
+    together.  Returns the summaries of the solved chunks; raises :class:`ChunksFailed`
+    after all chunks finished if any failed.
+    """
+    from distributed import as_completed
+    from prefect_dask import get_dask_client
+
+    logger = get_run_logger()
+    run = uuid.uuid4().hex[:8]  # keys are unique per run: a rerun must not reuse results
+    attempts: dict[int, int] = {}
+    solved: list[dict] = []
+    failed: list[int] = []
+    messages: dict[int, str] = {}
+    with get_dask_client() as client:
+        owners = {}
+
+        def submit(chunk: int):
+            attempts[chunk] = attempts.get(chunk, 0) + 1
+            future = client.submit(
+                solve_chunk, store_url, chunk, storage_options,
+                key=f"solve-chunk-{chunk}-{run}-{attempts[chunk]}", pure=False,
+            )
+            owners[future.key] = chunk
+            return future
+
+        finished = as_completed([submit(chunk) for chunk in chunks], raise_errors=False)
+        for batch in finished.batches():
+            done = []
+            for future in batch:
+                chunk = owners.pop(future.key)
+                if future.status == "finished":
+                    summary = future.result()
+                    solved.append(summary)
+                    done.append({**summary, "ok": True})
+                    continue
+                error = future.exception()
+                message = f"{type(error).__name__}: {error}"
+                if attempts[chunk] < CHUNK_ATTEMPTS:
+                    logger.warning("chunk %d failed (attempt %d of %d), retrying: %s",
+                                   chunk, attempts[chunk], CHUNK_ATTEMPTS, message)
+                    finished.add(submit(chunk))
+                else:
+                    logger.error("chunk %d failed after %d attempts: %s", chunk, CHUNK_ATTEMPTS, message)
+                    failed.append(chunk)
+                    messages[chunk] = message
+                    done.append({"chunk": chunk, "ok": False, "message": message})
+            if done and on_finished is not None:
+                on_finished(done)
+    if failed:
+        raise ChunksFailed(failed, solved, messages)
+    return solved
 
 
 @task(

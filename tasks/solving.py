@@ -2,7 +2,9 @@
 Prefect task of the generate flow and usable without Prefect.
 
 A worker process keeps one :class:`~control.ocp.OcpSolver` per campaign config, so
-the NLP is built (and compiled) once per process, never per scenario.
+the NLP is built (and compiled) once per process, never per scenario;
+:func:`prepare_solver` builds it ahead of the first chunk, so that a worker can do it
+while the flow is still writing the store's template.
 """
 
 from __future__ import annotations
@@ -29,6 +31,20 @@ def _solver_for(spec_json: str) -> OcpSolver:
         substeps=spec.substeps,
         ipopt_options=dict(spec.ipopt_options),
     )
+
+
+def prepare_solver(spec_json: str) -> float:
+    """Build this process's solver for the campaign ``spec_json`` (imports, NLP, compiled
+    library) before its first chunk; returns the seconds it took.  Solves nothing, so
+    no result depends on it."""
+    started = time.perf_counter()
+    solver = _solver_for(CampaignSpec.model_validate_json(spec_json).to_json())
+    # OcpSolver builds its IPOPT function (code generation, compile or cache load) lazily,
+    # on the first solve; building the primary variant here is that same step, early.
+    build = getattr(solver, "_solver", None)
+    if callable(build):
+        build("primary")
+    return time.perf_counter() - started
 
 
 def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray) -> ChunkResults:
