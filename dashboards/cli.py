@@ -12,10 +12,17 @@ import typer
 
 from flows.deploy_settings import DASHBOARD_PORT, STORE_ROOT_ENV
 
-#: Origins whose websocket connections the server accepts. Any: the dashboard is
-#: read-only, and behind docker's published port (or a proxy) the browser's host:port
-#: is not the container's.
-WEBSOCKET_ORIGIN = ["*"]
+#: Environment variable: host:port origins (space-separated) whose websocket connections
+#: the dashboard accepts, as --allow-websocket-origin does.
+WEBSOCKET_ORIGIN_ENV = "MPC_FACTORY_DASHBOARD_ORIGIN"
+
+
+def own_origins(address: str, port: int) -> list[str]:
+    """The origins of the dashboard's own page: where it listens, and for a loopback or
+    all-interfaces bind, localhost and 127.0.0.1 (which a browser on this machine uses)."""
+    if address in ("0.0.0.0", "", "::", "127.0.0.1", "localhost", "::1"):
+        return [f"localhost:{port}", f"127.0.0.1:{port}"]
+    return [f"{address}:{port}"]
 
 
 def dashboard(
@@ -40,6 +47,17 @@ def dashboard(
     show: Annotated[
         bool, typer.Option("--show/--no-show", help="Open the dashboard in a browser.")
     ] = False,
+    allow_websocket_origin: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--allow-websocket-origin",
+            envvar=WEBSOCKET_ORIGIN_ENV,
+            help="host:port a browser may load the dashboard from (repeatable); default: "
+            "the dashboard's own address (localhost and 127.0.0.1 for a loopback or 0.0.0.0 "
+            "bind). A page of any other origin cannot open its websocket.",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Serve the campaign dashboard (status, solve times, inputs, dispersion, trajectories)."""
     import panel as pn
@@ -47,13 +65,18 @@ def dashboard(
     from dashboards.app import create_app, store_root as resolve_root
 
     root = resolve_root(store_root)
-    typer.echo(f"dashboard: stores under {root}, http://{address}:{port}/")
+    origins = list(allow_websocket_origin or own_origins(address, port))
+    if "*" in origins:
+        raise typer.BadParameter("'*' would let any web page drive the dashboard; name the "
+                                 "host:port origins", param_hint="--allow-websocket-origin")
+    typer.echo(f"dashboard: stores under {root}, http://{address}:{port}/ "
+               f"(websocket origins: {', '.join(origins)})")
     pn.serve(
         lambda: create_app(root),
         port=port,
         address=address,
         show=show,
-        websocket_origin=WEBSOCKET_ORIGIN,
+        websocket_origin=origins,
         title="mpc-data-factory",
         threaded=False,
         start=True,

@@ -6,11 +6,18 @@ Dask address at the dask-scheduler service (which listens on that port, and the 
 connect to it), the shared ``stores`` volume is mounted where the store-root variable
 says, and each container command parses with the CLI that the image installs (the
 same pinned versions as this environment: the image installs ``constraints.txt``).
+
+Safe by default (docs/reliability.md): ports on 127.0.0.1 only, the Dask scheduler not
+published, credentials only from the git-ignored ``.env`` (``.env.example`` is the
+committed template), basic auth on the Prefect API, the dashboard's websocket limited
+to its own origin. The file is read as compose reads it: variables interpolated from
+``.env.example`` (never from a developer's ``.env``).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import shutil
@@ -28,6 +35,7 @@ from flows import deploy_settings as ds
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
+ENV_EXAMPLE = ROOT / ".env.example"
 
 OUR_SERVICES = ("prefect-server", "dask-scheduler", "dask-worker", "runner", "dashboard")
 STORE_SERVICES = ("runner", "dask-worker", "dashboard")
@@ -37,11 +45,66 @@ STORES_VOLUME = "stores"
 # --------------------------------------------------------------------------- helpers
 
 
+class MissingVariable(KeyError):
+    """A ``${VAR:?message}`` (or ``${VAR?message}``) whose variable is not set."""
+
+
+_VARIABLE = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)"
+                       r"(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}|(?P<bare>[A-Za-z_][A-Za-z0-9_]*))")
+
+
+def interpolate(value, variables: dict[str, str]):
+    """Compose's variable interpolation (``$$``, ``$VAR``, ``${VAR}``, ``${VAR:-default}``,
+    ``${VAR-default}``, ``${VAR:?error}``, ``${VAR?error}``) over a parsed compose file."""
+    if isinstance(value, dict):
+        return {key: interpolate(item, variables) for key, item in value.items()}
+    if isinstance(value, list):
+        return [interpolate(item, variables) for item in value]
+    if not isinstance(value, str):
+        return value
+
+    def substitute(match: re.Match) -> str:
+        if match["escaped"]:
+            return "$"
+        name = match["braced"] or match["bare"]
+        op, arg = match["op"], match["arg"]
+        present = name in variables and (variables[name] != "" or not (op or "").startswith(":"))
+        if present:
+            return variables[name]
+        if op in (":?", "?"):
+            raise MissingVariable(f"{name}: {arg}")
+        return arg if op in (":-", "-") else ""
+
+    return _VARIABLE.sub(substitute, value)
+
+
+def env_file(path: Path) -> dict[str, str]:
+    """KEY=VALUE lines of an env file (comments and blank lines skipped)."""
+    values = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            key, _, value = line.partition("=")
+            values[key.strip()] = value.strip().strip("\"'")
+    return values
+
+
 @pytest.fixture(scope="module")
-def compose() -> dict:
+def raw_compose() -> dict:
     data = yaml.safe_load(COMPOSE_FILE.read_text())
     assert isinstance(data, dict) and isinstance(data.get("services"), dict)
     return data
+
+
+@pytest.fixture(scope="module")
+def example_env() -> dict[str, str]:
+    return env_file(ENV_EXAMPLE)
+
+
+@pytest.fixture(scope="module")
+def compose(raw_compose, example_env) -> dict:
+    """The file as ``docker compose --env-file .env.example config`` reads it."""
+    return interpolate(raw_compose, example_env)
 
 
 @pytest.fixture(scope="module")
@@ -84,6 +147,19 @@ def mounts(service: dict) -> list[tuple[str, str, bool]]:
             result.append((source, target, "ro" in modes))
         else:
             result.append((entry.get("source"), entry["target"], bool(entry.get("read_only"))))
+    return result
+
+
+def published(service: dict) -> list[tuple[str | None, int]]:
+    """(host address or None for all interfaces, container port) of every published port."""
+    result = []
+    for entry in service.get("ports") or []:
+        if isinstance(entry, dict):
+            result.append((entry.get("host_ip"), int(entry["target"])))
+            continue
+        parts = str(entry).split("/")[0].split(":")
+        host_ip = parts[0] if len(parts) == 3 else None
+        result.append((host_ip, int(parts[-1])))
     return result
 
 
@@ -343,6 +419,93 @@ def test_docker_compose_config_validates():
     client = _compose_client()
     if client is None:
         pytest.skip("no docker compose plugin and no docker-compose binary")
-    result = subprocess.run([*client, "-f", str(COMPOSE_FILE), "config", "-q"],
-                            capture_output=True, text=True, cwd=ROOT, timeout=120)
+    result = subprocess.run([*client, "--env-file", str(ENV_EXAMPLE), "-f", str(COMPOSE_FILE),
+                             "config", "-q"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert result.returncode == 0, result.stderr or result.stdout
+    # Without the credentials compose refuses to start (no .env: run it in an empty env dir).
+    empty = subprocess.run([*client, "--env-file", "/dev/null", "-f", str(COMPOSE_FILE), "config", "-q"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=120,
+                           env={"PATH": os.environ.get("PATH", "")})
+    assert empty.returncode != 0 and "POSTGRES_" in (empty.stderr + empty.stdout)
+
+
+# --------------------------------------------------------------------------- safe by default
+
+
+def test_ports_are_published_on_loopback_only(services):
+    for name, service in services.items():
+        for host_ip, port in published(service):
+            assert host_ip == "127.0.0.1", f"{name}: port {port} published on {host_ip or 'every interface'}"
+
+
+def test_publishing_beyond_loopback_is_one_deliberate_setting(raw_compose, example_env):
+    opened = interpolate(raw_compose, {**example_env, "MPC_FACTORY_PUBLISH_ADDRESS": "0.0.0.0"})
+    addresses = {host_ip for service in opened["services"].values() for host_ip, _ in published(service)}
+    assert addresses == {"0.0.0.0"}
+    assert "MPC_FACTORY_PUBLISH_ADDRESS" in ENV_EXAMPLE.read_text()  # documented where it is set
+    assert "MPC_FACTORY_PUBLISH_ADDRESS" in (ROOT / "docs" / "reliability.md").read_text()
+
+
+def test_the_dask_scheduler_is_not_published(raw_compose, example_env):
+    opened = interpolate(raw_compose, {**example_env, "MPC_FACTORY_PUBLISH_ADDRESS": "0.0.0.0"})
+    for name, service in opened["services"].items():
+        assert ds.DASK_SCHEDULER_PORT not in published_targets(service), \
+            f"{name} publishes the Dask scheduler: whoever reaches it runs code on the workers"
+
+
+CREDENTIALS = {"postgres": ("POSTGRES_USER", "POSTGRES_PASSWORD"),
+               "prefect-server": ("PREFECT_SERVER_API_AUTH_STRING",),
+               "runner": ("PREFECT_API_AUTH_STRING",), "dask-worker": ("PREFECT_API_AUTH_STRING",)}
+
+
+def test_credentials_come_only_from_the_uncommitted_env_file(raw_compose, example_env):
+    for name, keys in CREDENTIALS.items():
+        raw = env(raw_compose["services"][name])
+        for key in keys:
+            assert re.fullmatch(r"\$\{[A-Z_]+:\?[^}]+\}", raw[key] or ""), \
+                f"{name}: {key} must be a required variable of .env, got {raw[key]!r}"
+    required = set(re.findall(r"\$\{([A-Z_]+):\?", COMPOSE_FILE.read_text()))
+    assert required <= set(example_env), f".env.example lacks {required - set(example_env)}"
+    for variable in required:  # compose refuses to start without each of them
+        with pytest.raises(MissingVariable, match=variable):
+            interpolate(raw_compose, {k: v for k, v in example_env.items() if k != variable})
+    # The database URL is built from the same variables, never a literal password.
+    url = env(raw_compose["services"]["prefect-server"])["PREFECT_API_DATABASE_CONNECTION_URL"]
+    assert "${POSTGRES_PASSWORD}" in url and "prefect:prefect@" not in COMPOSE_FILE.read_text()
+    if shutil.which("git") and (ROOT / ".git").exists():
+        ignored = subprocess.run(["git", "check-ignore", "-q", ".env"], cwd=ROOT)
+        assert ignored.returncode == 0, ".env must be git-ignored"
+        tracked = subprocess.run(["git", "ls-files", ".env", ".env.example"], cwd=ROOT,
+                                 capture_output=True, text=True).stdout.split()
+        assert ".env" not in tracked
+    dockerignored = {line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()}
+    assert ".env" in dockerignored, "credentials must not be baked into the image"
+
+
+def test_the_prefect_api_asks_for_basic_auth(services):
+    from prefect.settings import PREFECT_API_AUTH_STRING, PREFECT_SERVER_API_AUTH_STRING
+
+    # The variable names compose sets are the settings of the installed Prefect.
+    assert PREFECT_SERVER_API_AUTH_STRING.name == "PREFECT_SERVER_API_AUTH_STRING"
+    assert PREFECT_API_AUTH_STRING.name == "PREFECT_API_AUTH_STRING"
+    secret = env(services["prefect-server"])["PREFECT_SERVER_API_AUTH_STRING"]
+    user, _, password = secret.partition(":")
+    assert user and password, "the auth string is user:password"
+    for name, service in services.items():
+        if "PREFECT_API_URL" in env(service):
+            assert env(service).get("PREFECT_API_AUTH_STRING") == secret, \
+                f"{name} talks to the API without its basic-auth string"
+    # The healthcheck uses the one path the server leaves open to probes.
+    probe = " ".join(services["prefect-server"]["healthcheck"]["test"])
+    assert "/api/health" in probe
+
+
+def test_the_dashboard_accepts_websockets_from_its_own_origin_only(raw_compose, example_env, services):
+    tokens = command(services["dashboard"])
+    origins = [tokens[i + 1] for i, token in enumerate(tokens) if token == "--allow-websocket-origin"]
+    port = ds.DASHBOARD_PORT
+    assert origins and "*" not in origins
+    assert set(origins) == {f"localhost:{port}", f"127.0.0.1:{port}"}, origins
+    # Opened to a host name, the origin follows the one setting.
+    opened = interpolate(raw_compose, {**example_env, "MPC_FACTORY_DASHBOARD_ORIGIN": f"factory.example:{port}"})
+    assert f"factory.example:{port}" in command(opened["services"]["dashboard"])

@@ -1,7 +1,10 @@
 """``dashboard`` as a typer command: registered the way flows/cli.py registers it."""
 
+import signal
 import subprocess
 import sys
+import time
+import urllib.request
 from pathlib import Path
 
 import typer
@@ -36,27 +39,81 @@ def test_dashboard_registers_as_a_typer_command_with_documented_options():
 def test_compose_command_line_parses():
     sub = get_command(scratch_app()).commands["dashboard"]
     params = sub.make_context("mpc-factory dashboard", ["--port", "5006", "--address", "0.0.0.0"]).params
+    assert not params.pop("allow_websocket_origin")  # unset: the dashboard's own origin
     assert params == {"port": 5006, "address": "0.0.0.0", "store_root": None, "show": False}
     defaults = sub.make_context("mpc-factory dashboard", []).params
     assert defaults["port"] == DASHBOARD_PORT and defaults["address"] == "127.0.0.1"
 
 
-def test_dashboard_serves_the_app_on_the_given_port_for_any_origin(monkeypatch, tmp_path):
+def test_own_origins_follow_the_bind_address():
+    assert cli.own_origins("0.0.0.0", 5006) == ["localhost:5006", "127.0.0.1:5006"]
+    assert cli.own_origins("127.0.0.1", 5006) == ["localhost:5006", "127.0.0.1:5006"]
+    assert cli.own_origins("10.1.2.3", 80) == ["10.1.2.3:80"]
+
+
+def test_any_origin_is_refused():
+    result = CliRunner().invoke(scratch_app(), ["dashboard", "--allow-websocket-origin", "*"])
+    assert result.exit_code == 2 and "--allow-websocket-origin" in result.output
+
+
+async def _websocket_answer(port: int, origin: str):
+    """'upgraded' when the server accepts the websocket handshake from ``origin``, else the
+    HTTP status it refused it with."""
+    from tornado.httpclient import HTTPClientError, HTTPRequest
+    from tornado.websocket import websocket_connect
+
+    request = HTTPRequest(f"ws://127.0.0.1:{port}/ws", headers={"Origin": origin}, request_timeout=30)
+    try:
+        connection = await websocket_connect(request)
+    except HTTPClientError as error:
+        return error.code
+    connection.close()
+    return "upgraded"
+
+
+def test_dashboard_serves_on_its_port_and_refuses_websockets_of_other_origins(tmp_path):
+    """A real ``mpc-factory dashboard`` process: the page loads on the given port, its own
+    origin opens the websocket, a page of another origin is refused (HTTP 403)."""
+    import asyncio
+
+    from tests.prefect_server import BIN, free_port, stop_process_group
+
+    port = free_port()
+    log_path = tmp_path / "dashboard.log"
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(
+            [str(BIN / "mpc-factory"), "dashboard", "--port", str(port), "--store-root", str(tmp_path)],
+            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as response:
+                    assert response.status == 200
+                    break
+            except OSError:
+                assert process.poll() is None, log_path.read_text()
+                assert time.monotonic() < deadline, log_path.read_text()
+                time.sleep(0.5)
+        assert asyncio.run(_websocket_answer(port, f"http://localhost:{port}")) == "upgraded"
+        assert asyncio.run(_websocket_answer(port, f"http://127.0.0.1:{port}")) == "upgraded"
+        assert asyncio.run(_websocket_answer(port, f"http://evil.example:{port}")) == 403
+        assert asyncio.run(_websocket_answer(port, "http://localhost:1")) == 403
+    finally:
+        stop_process_group(process, signal.SIGINT, timeout=20)
+    assert str(tmp_path) in log_path.read_text()
+
+
+def test_the_dashboard_page_is_the_app(monkeypatch, tmp_path):
+    """What one browser session gets is the campaign app over the given store root."""
     import panel as pn
 
     calls = []
     monkeypatch.setattr(pn, "serve", lambda panels, **kwargs: calls.append((panels, kwargs)))
-    result = CliRunner().invoke(
-        scratch_app(), ["dashboard", "--port", "5123", "--store-root", str(tmp_path)]
-    )
+    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(tmp_path)])
     assert result.exit_code == 0, result.output
     (panels, kwargs), = calls
-    assert kwargs["port"] == 5123 and kwargs["address"] == "127.0.0.1"
-    assert kwargs["show"] is False
-    assert kwargs["websocket_origin"] == ["*"]
-    layout = panels()  # what one browser session gets
-    assert isinstance(layout, pn.viewable.Viewable)
-    assert str(tmp_path) in result.output
+    assert isinstance(panels(), pn.viewable.Viewable)
 
 
 def test_importing_the_command_does_not_import_panel():
