@@ -42,8 +42,10 @@ def _artifacts(flow_run_id):
         )
 
 
-def _task_run_names(flow_run_id, expected: int, timeout: float = 15.0) -> list[str]:
-    """Names of the flow run's task runs (recorded from events: poll until they land)."""
+def _task_run_names(flow_run_id, expected: int, timeout: float = 60.0) -> list[str]:
+    """Names of the flow run's task runs (recorded from events: poll until they land);
+    fails, saying so, if fewer than ``expected`` landed in ``timeout`` seconds, rather
+    than handing a short list to an equality assert."""
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
     deadline = time.monotonic() + timeout
@@ -53,8 +55,10 @@ def _task_run_names(flow_run_id, expected: int, timeout: float = 15.0) -> list[s
                 flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id]))
             )
         names = sorted(run.name for run in runs)
-        if len(names) >= expected or time.monotonic() > deadline:
+        if len(names) >= expected:
             return names
+        if time.monotonic() > deadline:
+            pytest.fail(f"{len(names)} of {expected} task runs recorded after {timeout:.0f} s: {names}")
         time.sleep(0.5)
 
 
