@@ -43,7 +43,8 @@ def test_reactor_optimum_beats_every_constant_input(reactor, reactor_solver):
 
 
 def test_solver_is_reused_across_scenarios(reactor_solver):
-    first = reactor_solver._solvers.get("primary")
+    reactor_solver.solve(X0, W)  # builds the primary solver (lazily), whatever ran before
+    first = reactor_solver._solvers["primary"]
     reactor_solver.solve(X0 * 0.5, W)
     assert reactor_solver._solvers["primary"] is first
 
