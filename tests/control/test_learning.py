@@ -3,8 +3,10 @@ import pytest
 
 from control.labels import PAPER_BINS
 from sklearn.ensemble import RandomForestClassifier
+from sklearn.metrics import mean_absolute_error
+from sklearn.model_selection import GroupShuffleSplit
 
-from control.learning import ForestPredictor, fit_controller, fit_learner
+from control.learning import ForestPredictor, fit_controller, fit_learner, learner_spec
 
 
 def _synthetic(n_groups=30, per_group=20, seed=0):
@@ -29,13 +31,31 @@ def test_classifier_learns_a_separable_rule_and_applies_class_values():
     assert np.mean(applied[:, 0] == u[:50]) > 0.9
 
 
-def test_regressor_predicts_raw_inputs_within_bounds():
+def test_regressor_predicts_raw_inputs_learns_the_rule_and_clips_to_the_bounds():
     features, u, groups = _synthetic()
     controller = fit_controller(features, u[:, None], groups, M=3, input_lower=(0.049,),
                                 input_upper=(0.449,), learner="rf_regressor")
-    applied = controller(features[:20])
-    assert np.all((applied >= 0.049) & (applied <= 0.449))
-    assert controller.scores[1].metric == "mean_absolute_error"
+    # The same estimator as the plain sklearn recipe of the learner on float64 rows.
+    plain = learner_spec("rf_regressor").factory(0).fit(features, u)
+    fresh = np.random.default_rng(5).normal(size=(400, 4))
+    np.testing.assert_array_equal(controller(fresh)[:, 0], np.clip(plain.predict(fresh), 0.049, 0.449))
+    # It learned the rule on windows it never saw (predicting the mean would miss by ~0.2).
+    rule = np.where(fresh[:, 0] > 0, 0.449, 0.049)
+    assert np.mean(np.abs(controller(fresh)[:, 0] - rule)) < 0.05
+    # The by-scenario score is the mean absolute error of an independent split and fit.
+    train, test = next(GroupShuffleSplit(n_splits=1, test_size=0.33, random_state=0)
+                       .split(features, u, groups))
+    held_out = learner_spec("rf_regressor").factory(0).fit(features[train], u[train])
+    by_scenario = {s.split: s for s in controller.scores}["by_scenario"]
+    assert by_scenario.metric == "mean_absolute_error"
+    assert by_scenario.test_score == pytest.approx(
+        mean_absolute_error(u[test], held_out.predict(features[test])), rel=1e-12)
+    # Inputs beyond the bounds are clipped to them, exactly.
+    narrow = fit_controller(features, u[:, None], groups, M=3, input_lower=(0.1,), input_upper=(0.3,),
+                            learner="rf_regressor", evaluate_splits=False)
+    raw = plain.predict(fresh)
+    assert np.any(raw > 0.3) and np.any(raw < 0.1)
+    np.testing.assert_array_equal(narrow(fresh)[:, 0], np.clip(raw, 0.1, 0.3))
 
 
 def test_unknown_learner_and_bad_split_are_rejected():
