@@ -64,12 +64,33 @@ def test_records_assemble_into_the_results_dataset(tmp_path, validation_stores):
     assert value == pytest.approx(records[1]["metrics"]["recovered_advantage"])
 
 
-def test_the_past_inputs_variant_runs_as_a_cell(validation_stores):
+def test_the_past_inputs_variant_equals_a_direct_computation(validation_stores):
+    """The past-inputs learner, written out by hand: windows of y followed by the M inputs
+    applied before k, for training (both forests) and in closed loop."""
     cell = {**CELL, "learner": "rf_classifier_past_inputs"}
     record = run_cell(validation_stores["train"], validation_stores["ideal"],
                       validation_stores["nominal"], cell)
-    plain = run_cell(validation_stores["train"], validation_stores["ideal"],
-                     validation_stores["nominal"], CELL)
     assert record["metrics"]["solves_during_cell"] == 0
-    assert record["metrics"]["n_samples"] == plain["metrics"]["n_samples"]
-    assert np.all(np.isfinite(record["J_learned"]))
+
+    plant = get_model("van_der_pol")
+    bins = plant.input_bins
+    train = TrajectoryStore(validation_stores["train"]).dataset().load()
+    nominal = TrajectoryStore(validation_stores["nominal"]).dataset().load()
+    ideal = TrajectoryStore(validation_stores["ideal"]).dataset().load()
+
+    def forest(ds, scenarios=None):
+        data = derive_training_set(ds, 2, 6, bins=bins, scenarios=scenarios, past_inputs=True)
+        assert data.features.shape[1] == (2 + 1) * 1 + 2 * 1  # 3 outputs, then 2 past inputs
+        model = RandomForestClassifier(max_leaf_nodes=500, random_state=3, n_jobs=1)
+        model.fit(data.features, data.targets)
+        return lambda features: bins.input_of(model.predict(features))[:, None]
+
+    x0, w = ideal["x0"].values, ideal["w"].values
+    j_learned = simulate_closed_loop(plant, forest(train, train["scenario"].values[:12]), x0, w, M=2,
+                                     horizon=20, past_inputs=True).cost
+    j_nominal = simulate_closed_loop(plant, forest(nominal), x0, w, M=2, horizon=20, past_inputs=True).cost
+    np.testing.assert_allclose(record["J_learned"], j_learned)
+    np.testing.assert_allclose(record["J_nominal"], j_nominal)
+    expected = closed_loop_metrics(ideal["cost"].values, j_nominal, j_learned, seed=3)
+    assert record["metrics"]["recovered_advantage"] == pytest.approx(expected.recovered_advantage)
+    assert record["metrics"]["n_samples"] == 12 * 6
