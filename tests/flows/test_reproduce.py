@@ -1,9 +1,11 @@
 """The main job end to end on the small plant: campaigns, sweep, report, exported controllers."""
 
 import numpy as np
+import pytest
 import xarray as xr
 
 from control.closed_loop import simulate_closed_loop
+from control.evaluation import closed_loop_metrics
 from control.export import OutputFeedback, load_controller
 from control.model import get_model
 from flows.reproduce import ReproduceConfig, reproduce
@@ -33,3 +35,21 @@ def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp
                                  M=2, horizon=20)
     runtime = OutputFeedback(controller)
     np.testing.assert_array_equal([runtime.step(batch.y[0, k]) for k in range(20)], batch.u[0])
+
+    # The report's numbers are the sweep's records, recomputed here from their costs.
+    results = xr.open_zarr(summary["results"]).load()
+    solved = int(np.isin(stores["train"]["status"].values, (1, 2)).sum())
+    for row in summary["rows"]:
+        cell = results.sel(M=2, m=row["m"], seed=0).isel(n_q=0, learner=0)
+        np.testing.assert_allclose(cell["J_ideal"].values, ideal["cost"].values)  # J* of the ideal store
+        expected = closed_loop_metrics(cell["J_ideal"].values, cell["J_nominal"].values,
+                                       cell["J_learned"].values, seed=0)
+        assert row["recovered_advantage"] == pytest.approx(expected.recovered_advantage)
+        assert row["gain_ideal"] == pytest.approx(expected.gain_ideal)
+        assert row["gain_learned"] == pytest.approx(expected.gain_learned)
+        assert row["samples"] == solved * row["m"]
+        assert (f"| {row['m']} | {row['samples']} | {expected.gain_ideal:.1%} | {expected.gain_learned:.1%} | "
+                f"{expected.recovered_advantage:.1%} [") in report
+    # The exported m = 8 controller is the forest whose closed-loop costs the report shows.
+    whole = simulate_closed_loop(plant, controller, ideal["x0"].values, ideal["w"].values, M=2, horizon=20)
+    np.testing.assert_allclose(whole.cost, results.sel(M=2, m=8, seed=0).isel(n_q=0, learner=0)["J_learned"].values)
