@@ -203,7 +203,9 @@ class TrajectoryStore:
                 f"store: {self.url} is damaged: the campaign_config or chunk_size attribute in "
                 f"{where} does not parse ({summary}); {_DAMAGED_ADVICE}"
             ) from None
-        missing = [name for name in ("status", *schema.RESULT_VARIABLES) if name not in group]
+        # The contract's core (DESIGN.md), not every result variable: a store of an older
+        # schema lacks newer ones, and stays readable.
+        missing = [name for name in ("x", "u", "y", "x0", "w", "cost", "status") if name not in group]
         if missing:
             raise StoreError(f"store: {self.url} is damaged: {where} lists no {', '.join(missing)} "
                              f"array; {_DAMAGED_ADVICE}")
