@@ -120,6 +120,40 @@ def info(store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")]
     console.print(handle.counts())
 
 
+@app.command()
+@_user_errors
+def check(
+    store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")],
+    sample: Annotated[int, typer.Option(min=0, help="Solved scenarios re-simulated with scipy's Radau.")] = 8,
+    tolerance: Annotated[float, typer.Option(
+        min=0.0, help="Largest relative state / cost error of the re-simulation.")] = 1e-3,
+    seed: Annotated[int, typer.Option(help="Seed of the re-simulated sample.")] = 0,
+) -> None:
+    """Integrity report of a store: config and schema, pending or partly written chunks,
+    NaN / inf in solved scenarios, input bounds, and solved scenarios re-simulated from
+    their stored inputs with an independent integrator. Exit code 1 if anything is wrong."""
+    from storage.integrity import check_store
+
+    report = check_store(store, sample=sample, seed=seed, tolerance=tolerance)
+    config = json.loads(report.campaign_config)
+    console.print(f"store {report.url}: schema {report.schema_version}, model {config.get('model')!r}, "
+                  f"{config.get('n_scenarios')} scenarios in {report.n_chunks} chunks", highlight=False)
+    if report.counts:
+        console.print(", ".join(f"{name} {count}" for name, count in report.counts.items()), highlight=False)
+    if report.resimulated:
+        worst_state = max(r.state_error for r in report.resimulated)
+        worst_cost = max(r.cost_error for r in report.resimulated)
+        console.print(f"re-simulated {len(report.resimulated)} solved scenarios with Radau: max relative "
+                      f"state error {worst_state:.2e}, cost error {worst_cost:.2e}", highlight=False)
+    for finding in report.findings:
+        style = "red" if finding.severity == "error" else "yellow"
+        console.print(f"{finding.severity}: {finding.what}: {finding.detail}", style=style, markup=False,
+                      highlight=False, soft_wrap=True)
+    console.print("OK" if report.ok else "DAMAGED: see the errors above", style="green" if report.ok else "red")
+    if not report.ok:
+        raise typer.Exit(1)
+
+
 @app.command("solve-local")
 @_user_errors
 def solve_local(

@@ -1,0 +1,200 @@
+"""Integrity of a campaign store: what ``mpc-factory check URL`` reports.
+
+Everything is read, chunk by chunk, so a damaged chunk file is named; solved scenarios
+must hold finite data that respects the model's bounds and starts at its sampled x0;
+and a sample of solved scenarios is re-simulated from its stored inputs with an
+independent integrator (scipy's Radau, tight tolerances, on the model's own dynamics),
+which must reproduce the stored states and cost.  Pending chunks and chunks written
+in part are reported (a resume solves them) but are not errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import zarr
+from scipy.integrate import solve_ivp
+
+from control.model import ModelNotAvailable, PlantModel
+from storage import schema
+from storage.store import TrajectoryStore
+
+CHUNKED_VARIABLES = ("x", "u", "y", "x0", "w", "cost", "status", "iterations", "solve_time")
+
+
+@dataclass(frozen=True)
+class Finding:
+    severity: str  # "error" (exit code 1) or "note"
+    what: str
+    detail: str
+
+
+@dataclass
+class Resimulation:
+    scenario: int
+    state_error: float  # max |x_radau - x_stored| / (1 + max |x_stored|)
+    cost_error: float  # |J_radau - J_stored| / (1 + |J_stored|)
+
+
+@dataclass
+class IntegrityReport:
+    url: str
+    schema_version: object
+    campaign_config: str
+    counts: dict[str, int]
+    n_chunks: int
+    pending_chunks: list[int] = field(default_factory=list)
+    partial_chunks: list[int] = field(default_factory=list)
+    findings: list[Finding] = field(default_factory=list)
+    resimulated: list[Resimulation] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not any(f.severity == "error" for f in self.findings)
+
+    def error(self, what: str, detail: str) -> None:
+        self.findings.append(Finding("error", what, detail))
+
+    def note(self, what: str, detail: str) -> None:
+        self.findings.append(Finding("note", what, detail))
+
+
+def _ids(values) -> str:
+    values = [int(v) for v in values]
+    shown = ", ".join(map(str, values[:10]))
+    return shown + (f" and {len(values) - 10} more" if len(values) > 10 else "")
+
+
+def _read_chunks(store: TrajectoryStore, report: IntegrityReport) -> dict[str, np.ndarray] | None:
+    """Every chunked variable in full, reading chunk by chunk so a bad file is named."""
+    group = zarr.open_group(store.url, mode="r", storage_options=store.storage_options)
+    data, unreadable = {}, False
+    for name in CHUNKED_VARIABLES:
+        array = group[name]
+        parts = []
+        for chunk in range(store.n_chunks):
+            start, stop = store.chunk_bounds(chunk)
+            try:
+                parts.append(np.asarray(array[start:stop]))
+            except Exception as error:  # a truncated or garbled chunk file: any decode error
+                unreadable = True
+                report.error("unreadable chunk", f"{name}, chunk {chunk} (scenarios {start}..{stop - 1}): "
+                             f"{type(error).__name__}: {error}")
+                parts.append(None)
+        if all(part is not None for part in parts):
+            data[name] = np.concatenate(parts)
+    return None if unreadable else data
+
+
+def _rhs_functions(plant: PlantModel):
+    x, u, w = (ca.SX.sym(n, k) for n, k in (("x", plant.n_x), ("u", plant.n_u), ("w", plant.n_w)))
+    f = plant.dynamics(x, u, w)
+    rhs = ca.Function("f", [x, u, w], [f])
+    jac = ca.Function("df_dx", [x, u, w], [ca.jacobian(f, x)])
+    cost = ca.Function("l", [x, u, w], [plant.stage_cost(x, u, w)])
+    return rhs, jac, cost
+
+
+def resimulate(plant: PlantModel, x0, u, w, dt: float, rtol: float = 1e-10, atol: float = 1e-12):
+    """States and cost of one scenario under its stored inputs, integrated with Radau
+    period by period (piecewise-constant inputs); independent of the campaign's RK4."""
+    rhs, jac, cost = _rhs_functions(plant)
+    x = np.empty((u.shape[0] + 1, plant.n_x))
+    x[0] = x0
+    total = 0.0
+    for k, u_k in enumerate(u):
+        solution = solve_ivp(lambda _t, z: np.asarray(rhs(z, u_k, w)).ravel(), (0.0, dt), x[k],
+                             method="Radau", rtol=rtol, atol=atol,
+                             jac=lambda _t, z: np.asarray(jac(z, u_k, w)))
+        if not solution.success:
+            raise RuntimeError(f"Radau failed at step {k}: {solution.message}")
+        x[k + 1] = solution.y[:, -1]
+        total += float(cost(x[k + 1], u_k, w))
+    return x, total
+
+
+def check_store(url: str, storage_options: dict | None = None, *, sample: int = 8, seed: int = 0,
+                tolerance: float = 1e-3) -> IntegrityReport:
+    """The integrity report of the store at ``url`` (see the module docstring).
+
+    ``tolerance`` bounds the relative state and cost errors of the re-simulation: the
+    campaign's own discretization error (proven per model) must sit well below it.
+    """
+    store = TrajectoryStore(url, storage_options)
+    report = IntegrityReport(url=store.url, schema_version=store.attrs.get("schema_version"),
+                             campaign_config=store.attrs["campaign_config"], counts={},
+                             n_chunks=store.n_chunks)
+    version = report.schema_version
+    if isinstance(version, int) and 1 <= version < schema.SCHEMA_VERSION:
+        report.note("schema version", f"store has schema {version}, this version writes "
+                    f"{schema.SCHEMA_VERSION}: readable, not resumable by this version")
+    elif version != schema.SCHEMA_VERSION:
+        report.error("schema version", f"store has {version!r}, this version knows 1..{schema.SCHEMA_VERSION}")
+    data = _read_chunks(store, report)
+    if data is None:
+        return report
+    status = data["status"]
+    report.counts = {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
+    unknown = ~np.isin(status, np.arange(len(schema.STATUS_MEANINGS)))
+    if unknown.any():
+        report.error("unknown status", f"codes {sorted(set(status[unknown].tolist()))} in scenarios "
+                     f"{_ids(np.flatnonzero(unknown))}")
+    pending = status == schema.PENDING
+    written = np.isfinite(data["x"]).any(axis=(1, 2)) | np.isfinite(data["cost"])
+    for chunk in range(store.n_chunks):
+        part = slice(*store.chunk_bounds(chunk))
+        if pending[part].all() and not written[part].any():
+            report.pending_chunks.append(chunk)
+        elif pending[part].any():
+            report.partial_chunks.append(chunk)
+    if report.pending_chunks:
+        report.note("pending chunks", f"{_ids(report.pending_chunks)}: a resume solves them")
+    if report.partial_chunks:
+        report.note("partially written chunks", f"{_ids(report.partial_chunks)}: data without its "
+                    "status mark (an interrupted write); a resume solves them again")
+
+    solved = np.isin(status, schema.SOLVED_CODES)
+    u_applied = data["u"][:, :-1]
+    finite = (np.isfinite(data["x"]).all(axis=(1, 2)) & np.isfinite(u_applied).all(axis=(1, 2))
+              & np.isfinite(data["y"]).all(axis=(1, 2)) & np.isfinite(data["cost"]))
+    bad = solved & ~finite
+    if bad.any():
+        report.error("non-finite solved data", f"NaN or inf in x, u, y or cost of solved scenarios {_ids(np.flatnonzero(bad))}")
+    if (~np.isnan(data["u"][:, -1])).any():
+        report.error("input after the horizon", "u at the last time must be NaN (held on [t_k, t_k+1))")
+    start_off = solved & finite & ~np.isclose(data["x"][:, 0], data["x0"], rtol=0, atol=1e-12).all(axis=1)
+    if start_off.any():
+        report.error("trajectory start", f"x at t = 0 differs from x0 in scenarios {_ids(np.flatnonzero(start_off))}")
+
+    try:
+        plant = store.spec.plant
+    except ModelNotAvailable as error:
+        report.note("model checks skipped", str(error))
+        return report
+    lower, upper = np.asarray(plant.input_lower), np.asarray(plant.input_upper)
+    slack = 1e-7 * (1.0 + np.maximum(np.abs(lower), np.abs(upper)))
+    outside = solved & finite & ((u_applied < lower - slack) | (u_applied > upper + slack)).any(axis=(1, 2))
+    if outside.any():
+        report.error("input bounds", f"stored inputs outside [{lower.tolist()}, {upper.tolist()}] in "
+                     f"scenarios {_ids(np.flatnonzero(outside))}")
+
+    candidates = np.flatnonzero(solved & finite)
+    chosen = np.sort(np.random.default_rng(seed).choice(candidates, size=min(sample, candidates.size),
+                                                        replace=False)) if candidates.size else []
+    dt = float(store.spec.resolved().dt)
+    for scenario in chosen:
+        x_ref, cost_ref = resimulate(plant, data["x0"][scenario], u_applied[scenario], data["w"][scenario], dt)
+        stored_x, stored_cost = data["x"][scenario], float(data["cost"][scenario])
+        report.resimulated.append(Resimulation(
+            scenario=int(scenario),
+            state_error=float(np.max(np.abs(x_ref - stored_x)) / (1.0 + np.max(np.abs(stored_x)))),
+            cost_error=abs(cost_ref - stored_cost) / (1.0 + abs(stored_cost)),
+        ))
+    off = [r for r in report.resimulated if max(r.state_error, r.cost_error) > tolerance]
+    if off:
+        report.error("re-simulation", "stored states or cost differ from an independent Radau integration "
+                     f"of the stored inputs by more than {tolerance:g} (relative) in scenarios "
+                     f"{_ids(r.scenario for r in off)}")
+    return report
