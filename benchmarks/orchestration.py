@@ -126,6 +126,7 @@ def main() -> None:
     server = contextlib.nullcontext() if PREFECT_API_URL.value() else prefect_test_harness(server_startup_timeout=120)
     variants = list(itertools.product(chunk_sizes, worker_counts, paths))
     results: dict[tuple, list[dict]] = {variant: [] for variant in variants}
+    forkserver_started = False
     with server, tempfile.TemporaryDirectory() as root:
         for repeat in range(args.repeats):
             # Rotate the order so that neither path always runs first (or on a cold disk cache).
@@ -141,6 +142,9 @@ def main() -> None:
                     extra = (f"  [planned {timings['planned']:.2f} s, cluster up {timings['cluster_ready']:.2f} s, "
                              f"chunks done {timings['chunks_done']:.2f} s, cluster closed {timings['cluster_closed']:.2f} s, "
                              f"warm-up {max(timings.get('warmup') or [0]):.2f} s]")
+                if path == "candidate" and not forkserver_started:
+                    forkserver_started = True
+                    extra += "  (this process's first cluster: it started the forkserver)"
                 print(f"{path:9s} chunk {chunk:3d} workers {workers}: wall {result['wall']:7.2f} s "
                       f"(flow body {result['flow_body']:7.2f} s), sum(solve)/workers {result['ideal']:7.2f} s, "
                       f"ratio {result['ratio']:.3f}, median solve {result['median_solve']:.3f} s, "

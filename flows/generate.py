@@ -140,6 +140,19 @@ def solve_time_quantiles(store: TrajectoryStore) -> dict[str, float]:
     return result
 
 
+def _timing_lines(timings: dict) -> list[str]:
+    if "cluster_ready" not in timings:
+        return []
+    warmup = timings.get("warmup") or []
+    return [
+        f"Seconds into the run: store planned {timings['planned']:.2f}, cluster ready "
+        f"{timings['cluster_ready']:.2f} (started during planning), chunks done "
+        f"{timings['chunks_done']:.2f}, cluster closed {timings['cluster_closed']:.2f}; "
+        f"workers built their solver in {', '.join(f'{t:.2f}' for t in warmup) or '-'} s.",
+        "",
+    ]
+
+
 def _summary_markdown(summary: dict) -> str:
     counts = summary["counts"]
     lines = [
@@ -152,6 +165,7 @@ def _summary_markdown(summary: dict) -> str:
         f"{summary['n_chunks'] - len(summary['chunks_pending'])} were already done.  ",
         f"Cluster: {summary['cluster']}; wall time {summary['wall_time']:.2f} s",
         "",
+        *_timing_lines(summary.get("timings", {})),
         "| status | scenarios |",
         "|---|---:|",
         *[f"| {name} | {count} |" for name, count in counts.items()],
@@ -216,6 +230,13 @@ class ClusterStartup:
     def __init__(self, config: ClusterOptions, spec_json: str):
         self._runner = task_runner_for(config)
         self._local = not config.dask_address
+        if self._local:
+            # Forked workers start with the forkserver's environment, as old as the
+            # forkserver; give them this process's, as spawned ones would get (a model
+            # trusted since, credentials, the compile cache directory).  Variables read
+            # when a preloaded module is imported (thread counts of numpy) keep the
+            # forkserver's values.
+            self._runner.cluster_kwargs["env"] = dict(os.environ)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="cluster-startup")
         self._warmups: list = []
         self._started = self._pool.submit(self._start, spec_json)
@@ -237,11 +258,16 @@ class ClusterStartup:
         """Block until the cluster is up (not the warm-ups); its start-up seconds."""
         return self._started.result()
 
+    @property
+    def client(self) -> distributed.Client:
+        """The task runner's client, once the cluster is up."""
+        self.wait()
+        return self._runner.client
+
     def as_current(self):
         """Make the cluster's client the one :func:`prefect_dask.get_dask_client` finds
         in this thread (the task runner's client is nobody's default)."""
-        self.wait()
-        return distributed.Client.as_current(self._runner.client)
+        return distributed.Client.as_current(self.client)
 
     def warmup_seconds(self) -> list[float]:
         """Seconds each worker spent building its solver (those that finished)."""

@@ -110,16 +110,41 @@ def test_chunks_go_largest_first(tmp_path):
     assert largest_first(store, [3, 1]) == [3, 1]
 
 
-def test_orchestration_benchmark_smoke(prefect_server):
-    """``benchmarks/orchestration.py --smoke`` runs the flow and the former per-chunk-task
-    dispatch on a handful of scenarios and prints its ratio line last."""
+def test_workers_get_the_environment_of_the_cluster_start(monkeypatch):
+    """Workers fork from a forkserver that may be older than a variable set since (a
+    model trusted, credentials): each cluster still hands them this process's environment."""
+    from flows.generate import ClusterStartup
+
+    config = GenerateConfig(**SMALL, workers=1)
+    for mark in ("first", "second"):  # the second cluster forks from the same forkserver
+        monkeypatch.setenv("MPC_FACTORY_TEST_MARK", mark)
+        startup = ClusterStartup(config, config.campaign.to_json())
+        try:
+            seen = startup.client.run(lambda: os.environ.get("MPC_FACTORY_TEST_MARK"))
+        finally:
+            startup.close()
+        assert list(seen.values()) == [mark]
+
+
+def _benchmark_smoke(script: str, prefect_server: str) -> list[str]:
     env = {**os.environ, "PREFECT_API_URL": prefect_server}
     result = subprocess.run(
-        [sys.executable, "benchmarks/orchestration.py", "--smoke"], env=env, capture_output=True,
+        [sys.executable, script, "--smoke"], env=env, capture_output=True,
         text=True, timeout=300, cwd=Path(__file__).resolve().parents[2],
     )
     assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
-    lines = result.stdout.strip().splitlines()
+    return result.stdout.strip().splitlines()
+
+
+def test_chunk_overhead_benchmark_smoke(prefect_server):
+    lines = _benchmark_smoke("benchmarks/chunk_overhead.py", prefect_server)
+    assert lines[-1].startswith("ratio ") and "per chunk per worker" in lines[-1], lines[-5:]
+
+
+def test_orchestration_benchmark_smoke(prefect_server):
+    """``benchmarks/orchestration.py --smoke`` runs the flow and the former per-chunk-task
+    dispatch on a handful of scenarios and prints its ratio line last."""
+    lines = _benchmark_smoke("benchmarks/orchestration.py", prefect_server)
     assert lines[-1].startswith("ratio wall / (sum solve_time / workers)"), lines[-5:]
     assert "baseline" in lines[-1]
     assert sum(line.startswith(("candidate", "baseline")) for line in lines) == 2
