@@ -6,13 +6,19 @@
     .venv/bin/python benchmarks/sweep_cell.py --smoke      # tiny van der Pol stores, made here
 
 The baseline is a faithful copy of the cell as it was (``_baseline_*`` below: four
-forest fits on float64 rows with ``n_jobs=1``, each score predicted twice, sklearn's
+forest fits with ``n_jobs=1`` -- 33 % split by sample, 33 % split by scenario, the
+refit on everything, the nominal controller --, each score predicted twice, sklearn's
 ``predict`` once per closed-loop step and controller, the two closed loops one after
-the other); the candidate is ``tasks.evaluation.evaluate_cell`` as the sweep runs it.
-Both run on the same loaded stores, alternated, ``--repeats`` times each.  Every
-metric of the record, the accuracies and confusion matrices of both splits and the
-per-scenario closed-loop costs must agree bit for bit (checked, both printed).  The
-last line is the ratio of the median wall times.
+the other); the candidate is ``tasks.evaluation.evaluate_cell`` as the sweep runs it
+(two forest fits on every core, scores of the controller itself: out of bag by
+sample, on the ideal validation campaign's samples by scenario).  Both run on the same
+loaded stores, alternated, ``--repeats`` times each.  The closed-loop costs of every
+validation scenario and every metric made from them must agree bit for bit (checked);
+the accuracies, whose held-out sets differ by design, are printed side by side.  With
+``--check-splits`` (always in ``--smoke``) the candidate also runs once, untimed, with
+``scores="splits"``, and its whole record (accuracies and confusion matrices of both
+33 % splits included) must equal the baseline's.  The last line is the ratio of the
+median wall times.
 """
 
 from __future__ import annotations
@@ -141,9 +147,9 @@ def baseline_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, w
 
 # --- the candidate: today's cell -----------------------------------------------------
 
-def candidate_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, warmup):
+def candidate_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, warmup, scores="held_out"):
     result = evaluate_cell(train_ds, ideal_ds, nominal_ds, M=M, m=m, learner=learner, seed=seed,
-                           n_q=n_q, warmup=warmup)
+                           n_q=n_q, warmup=warmup, scores=scores)
     scores = {s.split: {"train": s.train_score, "test": s.test_score,
                         "train_confusion": s.train_confusion.tolist(),
                         "test_confusion": s.test_confusion.tolist()} for s in result.learned.scores}
@@ -173,10 +179,17 @@ def _summary(record: dict) -> str:
     keys = ("recovered_advantage", "recovered_advantage_ci", "recovered_ratio_of_means",
             "recovered_median_per_scenario", "gain_ideal", "gain_learned", "learned_beats_ideal")
     text = ", ".join(f"{key} {metrics[key]}" for key in keys)
-    accuracy = ", ".join(f"{split} test {s['test']:.6f} train {s['train']:.6f}"
-                         for split, s in record["scores"].items())
-    return (f"{text}; n_samples {record['n_samples']}; {accuracy}; "
+    return (f"{text}; n_samples {record['n_samples']}; "
             f"mean J_nominal {np.mean(record['J_nominal']):.9f}, mean J_learned {np.mean(record['J_learned']):.9f}")
+
+
+def _accuracies(record: dict) -> str:
+    return ", ".join(f"{split} test {s['test']:.4f} train {s['train']:.4f}" for split, s in sorted(record["scores"].items()))
+
+
+def _closed_loop_part(record: dict) -> str:
+    return json.dumps({key: record[key] for key in ("metrics", "n_samples", "J_nominal", "J_learned")},
+                      sort_keys=True)
 
 
 def main() -> None:
@@ -192,6 +205,8 @@ def main() -> None:
     parser.add_argument("--warmup", choices=("pad", "upper", "lower"), default="pad")
     parser.add_argument("--repeats", type=int, default=2, help="Runs of each path, alternated.")
     parser.add_argument("--smoke", action="store_true", help="Tiny van der Pol stores made here (M 2, m 6).")
+    parser.add_argument("--check-splits", action="store_true",
+                        help="Also run the candidate with the paper's 33 %% splits; its record must equal the baseline's.")
     args = parser.parse_args()
 
     from tasks.sweeping import warmup_policy
@@ -199,7 +214,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as root:
         if args.smoke:
             stores = make_smoke_stores(Path(root))
-            args.M, args.m, args.repeats = 2, 6, 1
+            args.M, args.m, args.repeats, args.check_splits = 2, 6, 1, True
         else:
             if not (args.train and args.ideal and args.nominal):
                 parser.error("--train, --ideal and --nominal are needed unless --smoke")
@@ -214,21 +229,36 @@ def main() -> None:
         print(f"cell M {args.M}, m {args.m}, n_q {args.n_q or 'all'}, {args.learner}, seed {args.seed}; "
               f"stores {stores}; {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}", flush=True)
         times: dict[str, list[float]] = {"baseline": [], "candidate": []}
+        cpu: dict[str, list[float]] = {"baseline": [], "candidate": []}
         records = {}
         for repeat in range(args.repeats):
             for name, run in (("baseline", baseline_cell), ("candidate", candidate_cell)):
-                started = time.perf_counter()
+                started, started_cpu = time.perf_counter(), time.process_time()
                 records[name] = run(data["train"], data["ideal"], data["nominal"], **cell)
                 times[name].append(time.perf_counter() - started)
-                print(f"run {repeat + 1} {name}: {times[name][-1]:.2f} s (load {os.getloadavg()[0]:.2f})",
-                      flush=True)
+                cpu[name].append(time.process_time() - started_cpu)
+                print(f"run {repeat + 1} {name}: {times[name][-1]:.2f} s wall, {cpu[name][-1]:.2f} s CPU "
+                      f"(all threads; load {os.getloadavg()[0]:.2f})", flush=True)
         for name in ("baseline", "candidate"):
             print(f"{name} metrics: {_summary(records[name])}")
-        same = json.dumps(records["baseline"], sort_keys=True) == json.dumps(records["candidate"], sort_keys=True)
-        print(f"records identical (metrics, both splits' scores and confusions, per-scenario costs): {same}")
+        for name, estimate in (("baseline", "33 % splits"), ("candidate", "out of bag / validation campaign")):
+            print(f"{name} accuracies ({estimate}): {_accuracies(records[name])}")
+        same = _closed_loop_part(records["baseline"]) == _closed_loop_part(records["candidate"])
+        print(f"closed-loop costs and all metrics identical: {same}")
         if not same:
-            raise SystemExit("the candidate's record differs from the baseline's")
+            raise SystemExit("the candidate's closed loop differs from the baseline's")
+        if args.check_splits:
+            started = time.perf_counter()
+            splits = candidate_cell(data["train"], data["ideal"], data["nominal"], **cell, scores="splits")
+            identical = json.dumps(splits, sort_keys=True) == json.dumps(records["baseline"], sort_keys=True)
+            print(f"candidate with scores='splits' ({time.perf_counter() - started:.2f} s, untimed): whole record "
+                  f"(33 % split accuracies and confusions included) identical to the baseline's: {identical}")
+            if not identical:
+                raise SystemExit("scores='splits' does not reproduce the baseline's record")
     baseline, candidate = statistics.median(times["baseline"]), statistics.median(times["candidate"])
+    cpu_baseline, cpu_candidate = statistics.median(cpu["baseline"]), statistics.median(cpu["candidate"])
+    print(f"median CPU: baseline {cpu_baseline:.2f} s, candidate {cpu_candidate:.2f} s "
+          f"(ratio {cpu_baseline / cpu_candidate:.2f}x: what is left when no core is free)")
     print(f"median wall: baseline {baseline:.2f} s, candidate {candidate:.2f} s")
     print(f"speed ratio (baseline / candidate): {baseline / candidate:.2f}x")
 

@@ -1,11 +1,13 @@
 """Learners of the output feedback u = ML(window), behind one interface.
 
 The default is exactly the paper's: ``RandomForestClassifier(max_leaf_nodes=500)``
-on the 3-class labels, evaluated on a 33 % test split with confusion matrices.  The
-split is reported both by sample (as the paper: overlapping windows of one
-trajectory land on both sides, which flatters the test score) and by scenario
-(whole trajectories held out, no leakage).  The controller that is returned is
-refitted on all samples.
+on the 3-class labels, with test scores and confusion matrices.  They are reported
+both by sample (as the paper: overlapping windows of one trajectory land on both
+sides, which flatters the test score) and by scenario (whole trajectories held out,
+no leakage).  :func:`fit_controller` makes them either as the paper (33 % test
+splits, each fitting its own estimator; the controller is refitted on all samples)
+or, given held-out scenarios, from the controller itself (out of bag by sample, on
+the held-out scenarios by scenario), which costs no other fit.
 
 Speed without changing a result: a forest's trees are grown on all the cores this
 process may use (each tree's seed is drawn before the trees are dealt out, so the trees
@@ -69,12 +71,18 @@ def learner_target_kind(learner: str) -> str:
 
 @dataclass
 class SplitScore:
-    """Scores of one train/test split; confusion matrices only for classifiers."""
+    """Scores of one train/test split; confusion matrices only for classifiers.
+
+    ``estimate``: how the test side was held out: ``33 % split`` (a separate estimator
+    fitted on the other 67 %), ``out of bag`` or ``validation campaign`` (the
+    controller itself, see :func:`fit_controller`).
+    """
 
     split: str
     train_score: float
     test_score: float
     metric: str
+    estimate: str = "33 % split"
     train_confusion: np.ndarray | None = None
     test_confusion: np.ndarray | None = None
 
@@ -165,10 +173,15 @@ def predictor(estimator) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def _score(predict, kind, labels, x_train, y_train, x_test, y_test, split) -> SplitScore:
-    train_prediction, test_prediction = predict(x_train), predict(x_test)
+    return _score_predictions(kind, labels, y_train, predict(x_train), y_test, predict(x_test), split, "33 % split")
+
+
+def _score_predictions(kind, labels, y_train, train_prediction, y_test, test_prediction, split,
+                       estimate) -> SplitScore:
     if kind == "classes":
         return SplitScore(
             split=split,
+            estimate=estimate,
             train_score=float(accuracy_score(y_train, train_prediction)),
             test_score=float(accuracy_score(y_test, test_prediction)),
             metric="accuracy",
@@ -177,6 +190,7 @@ def _score(predict, kind, labels, x_train, y_train, x_test, y_test, split) -> Sp
         )
     return SplitScore(
         split=split,
+        estimate=estimate,
         train_score=float(mean_absolute_error(y_train, train_prediction)),
         test_score=float(mean_absolute_error(y_test, test_prediction)),
         metric="mean_absolute_error",
@@ -191,20 +205,34 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def fit_learner(learner: str, seed: int, x: np.ndarray, y: np.ndarray, *, n_jobs: int | None = None):
+def fit_learner(learner: str, seed: int, x: np.ndarray, y: np.ndarray, *, n_jobs: int | None = None,
+                out_of_bag: bool = False):
     """``learner_spec(learner).factory(seed).fit(x, y)``, the same estimator, sooner.
 
-    A forest grows its trees on ``n_jobs`` threads (default: every available core)
-    from float32 columns (what sklearn's trees compare in anyway; a column per feature
-    keeps the splitter's reads local), then gets ``n_jobs=1`` back so that its
-    predictions sum the trees in one fixed order.  Neither changes a tree.
+    A forest grows its trees on ``n_jobs`` threads (default: every available core),
+    then gets ``n_jobs=1`` back so that its predictions sum the trees in one fixed
+    order; the trees do not depend on ``n_jobs``.  Returns ``(estimator,
+    out_of_bag_prediction)``: with ``out_of_bag`` a forest also predicts each sample
+    from the trees whose bootstrap left it out (sklearn's ``oob_score``, which reads
+    the fitted trees and changes none; its attributes are dropped again, so the
+    estimator equals a plain fit); otherwise, or for another learner, ``None``.
     """
     estimator = learner_spec(learner).factory(seed)
     if not isinstance(estimator, FORESTS):
-        return estimator.fit(x, y)
-    estimator.set_params(n_jobs=available_cores() if n_jobs is None else int(n_jobs))
-    estimator.fit(np.asfortranarray(x, dtype=np.float32), y)
-    return estimator.set_params(n_jobs=1)
+        return estimator.fit(x, y), None
+    out_of_bag = out_of_bag and estimator.bootstrap
+    estimator.set_params(n_jobs=available_cores() if n_jobs is None else int(n_jobs), oob_score=out_of_bag)
+    estimator.fit(x, y)
+    prediction = None
+    if out_of_bag:
+        if isinstance(estimator, RandomForestClassifier):
+            prediction = estimator.classes_.take(np.argmax(estimator.oob_decision_function_, axis=1), axis=0)
+            del estimator.oob_decision_function_
+        else:
+            prediction = estimator.oob_prediction_
+            del estimator.oob_prediction_
+        del estimator.oob_score_
+    return estimator.set_params(n_jobs=1, oob_score=False), prediction
 
 
 def fit_controller(
@@ -221,11 +249,22 @@ def fit_controller(
     test_size: float = 0.33,
     evaluate_splits: bool = True,
     n_jobs: int | None = None,
+    validation: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FittedController:
-    """Fit ``learner``; score it on a split by sample and one by scenario (``groups``).
+    """Fit ``learner``; score it by scenario and by sample (unless not ``evaluate_splits``).
 
-    ``n_jobs``: threads per forest fit (default: every available core); the result
-    does not depend on it.
+    Without ``validation`` (the paper's procedure): a 33 % split by sample and one by
+    scenario (``groups``), each fitting its own estimator on the other 67 %.  With
+    ``validation = (features, targets)`` of scenarios the training set does not hold
+    (e.g. the validation campaign's own optimal trajectories), the returned controller
+    itself is scored and no other estimator is fitted: ``by_scenario`` on
+    ``validation``, ``by_sample`` out of bag (a forest's samples, each predicted by the
+    trees that did not draw it: held out by sample, leaking neighbouring windows as the
+    paper's split does; a learner without bootstrap falls back to the 33 % sample
+    split); the train scores are the controller's on all its samples.
+
+    ``n_jobs``: threads per forest fit (default: every available core); no result
+    depends on it.
     """
     kind = learner_target_kind(learner)
     if not 0.0 < test_size < 1.0:
@@ -237,16 +276,20 @@ def fit_controller(
     if kind == "inputs" and y.ndim == 2 and y.shape[1] == 1:
         y = y[:, 0]
     labels = bins.classes if kind == "classes" else None
+    if evaluate_splits and validation is not None:
+        return _fit_scored_on_held_out(x, y, validation, M=M, input_lower=input_lower, input_upper=input_upper,
+                                       learner=learner, kind=kind, bins=bins, labels=labels, seed=seed,
+                                       test_size=test_size, n_jobs=n_jobs)
     scores = []
     if evaluate_splits:
         by_sample = train_test_split(np.arange(len(y)), test_size=test_size, random_state=seed)
         splitter = GroupShuffleSplit(n_splits=1, test_size=test_size, random_state=seed)
         by_scenario = next(splitter.split(x, y, groups))
         for name, (train, test) in (("by_sample", by_sample), ("by_scenario", by_scenario)):
-            estimator = fit_learner(learner, seed, x[train], y[train], n_jobs=n_jobs)
+            estimator, _ = fit_learner(learner, seed, x[train], y[train], n_jobs=n_jobs)
             scores.append(_score(predictor(estimator), kind, labels, x[train], y[train], x[test], y[test], name))
     return FittedController(
-        estimator=fit_learner(learner, seed, x, y, n_jobs=n_jobs),
+        estimator=fit_learner(learner, seed, x, y, n_jobs=n_jobs)[0],
         learner=learner,
         target_kind=kind,
         M=int(M),
@@ -254,5 +297,41 @@ def fit_controller(
         input_lower=np.asarray(input_lower, dtype=float),
         input_upper=np.asarray(input_upper, dtype=float),
         scores=scores,
+        past_inputs=learner_spec(learner).past_inputs,
+    )
+
+
+def _fit_scored_on_held_out(x, y, validation, *, M, input_lower, input_upper, learner, kind, bins, labels,
+                            seed, test_size, n_jobs) -> FittedController:
+    """The controller, scored on ``validation`` (by scenario) and out of bag (by sample)."""
+    x_validation = np.asarray(validation[0], dtype=float)
+    y_validation = np.asarray(validation[1])
+    if kind == "inputs" and y_validation.ndim == 2 and y_validation.shape[1] == 1:
+        y_validation = y_validation[:, 0]
+    if x_validation.ndim != 2 or x_validation.shape[1] != x.shape[1] or len(x_validation) != len(y_validation) \
+            or len(x_validation) == 0:
+        raise ValueError(f"validation: need (features, targets) with {x.shape[1]} features per sample and one "
+                         f"target each, got shapes {x_validation.shape}, {y_validation.shape}")
+    estimator, out_of_bag = fit_learner(learner, seed, x, y, n_jobs=n_jobs, out_of_bag=True)
+    predict = predictor(estimator)
+    train_prediction = predict(x)
+    if out_of_bag is None:  # no bootstrap: the paper's sample split, one more fit
+        train, test = train_test_split(np.arange(len(y)), test_size=test_size, random_state=seed)
+        split_estimator, _ = fit_learner(learner, seed, x[train], y[train], n_jobs=n_jobs)
+        by_sample = _score(predictor(split_estimator), kind, labels, x[train], y[train], x[test], y[test],
+                           "by_sample")
+    else:
+        by_sample = _score_predictions(kind, labels, y, train_prediction, y, out_of_bag, "by_sample", "out of bag")
+    by_scenario = _score_predictions(kind, labels, y, train_prediction, y_validation, predict(x_validation),
+                                     "by_scenario", "validation campaign")
+    return FittedController(
+        estimator=estimator,
+        learner=learner,
+        target_kind=kind,
+        M=int(M),
+        bins=bins if kind == "classes" else None,
+        input_lower=np.asarray(input_lower, dtype=float),
+        input_upper=np.asarray(input_upper, dtype=float),
+        scores=[by_sample, by_scenario],
         past_inputs=learner_spec(learner).past_inputs,
     )

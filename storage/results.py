@@ -80,8 +80,11 @@ def assemble(records: list[dict]) -> xr.Dataset:
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
     ds["recovered_advantage"].attrs["long_name"] = "mean(gain_learned) / mean(gain_ideal), the paper's reading"
     ds["recovered_ratio_of_means"].attrs["long_name"] = "(mean J_nom - mean J_ML) / (mean J_nom - mean J*)"
-    ds["test_accuracy"].attrs["long_name"] = "test accuracy, 33 % split by scenario (no leakage)"
-    ds["test_accuracy_by_sample"].attrs["long_name"] = "test accuracy, 33 % split by sample (the paper's)"
+    estimates = records[0].get("score_estimates", {})
+    by_scenario = estimates.get("by_scenario", "33 % split")
+    by_sample = estimates.get("by_sample", "33 % split")
+    ds["test_accuracy"].attrs["long_name"] = f"test accuracy by scenario (no leakage): {by_scenario}"
+    ds["test_accuracy_by_sample"].attrs["long_name"] = f"test accuracy by sample (leaks, as the paper's): {by_sample}"
     return ds
 
 

@@ -3,12 +3,19 @@
 No NLP is solved here: the training set comes from the training store, J* from the
 ideal validation store, and the nominal controller from the nominal validation store
 (the validation x0s solved with w = w0, as in the paper).
+
+Scores (``scores``): ``held_out`` (default) scores the learned controller itself, by
+scenario on the ideal validation campaign's own (M, m) samples (scenarios drawn like
+the training ones and never trained on) and by sample out of bag; it fits two forests
+per cell (learned, nominal).  ``splits`` is the paper's 33 % splits, two more fits.
+The closed-loop costs and every metric made from them are the same either way.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import xarray as xr
@@ -36,10 +43,13 @@ class CellResult:
 
 def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
                  n_q: int | None = None, bins: InputBins | None = None,
-                 evaluate_splits: bool = True) -> tuple[FittedController, int]:
+                 evaluate_splits: bool = True,
+                 validation_ds: xr.Dataset | None = None) -> tuple[FittedController, int]:
     """Fit ``learner`` on the (M, m) training set of the first ``n_q`` solved scenarios.
 
-    Classes are the model's ``input_bins`` unless ``bins`` is given.
+    Classes are the model's ``input_bins`` unless ``bins`` is given.  With
+    ``validation_ds`` (a campaign of other scenarios) the controller is scored on that
+    campaign's (M, m) samples and out of bag instead of on 33 % splits (no extra fit).
     """
     plant = get_model(ds.attrs["model"])
     bins = bins or plant.input_bins
@@ -54,18 +64,27 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
         scenarios = solved[:n_q]
     train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins,
                                 scenarios=scenarios, past_inputs=spec.past_inputs)
+    validation = None
+    if evaluate_splits and validation_ds is not None:
+        held_out = derive_training_set(validation_ds, M, m, targets=spec.target_kind, bins=bins,
+                                       past_inputs=spec.past_inputs)
+        validation = (held_out.features, held_out.targets)
     controller = fit_controller(train.features, train.targets, train.scenario, M=M,
                                 input_lower=plant.input_lower, input_upper=plant.input_upper,
                                 learner=learner, bins=bins, seed=seed,
-                                evaluate_splits=evaluate_splits)
+                                evaluate_splits=evaluate_splits, validation=validation)
     return controller, len(train)
 
 
 def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, *,
                   M: int, m: int, learner: str = "rf_classifier", seed: int = 0,
-                  n_q: int | None = None, warmup: Warmup = Warmup()) -> CellResult:
+                  n_q: int | None = None, warmup: Warmup = Warmup(),
+                  scores: Literal["held_out", "splits"] = "held_out") -> CellResult:
+    if scores not in ("held_out", "splits"):
+        raise ValueError(f"scores: must be 'held_out' or 'splits', got {scores!r}")
     plant = get_model(ideal_ds.attrs["model"])
-    learned, n_samples = fit_on_store(train_ds, M, m, learner, seed, n_q=n_q)
+    learned, n_samples = fit_on_store(train_ds, M, m, learner, seed, n_q=n_q,
+                                      validation_ds=ideal_ds if scores == "held_out" else None)
     nominal, _ = fit_on_store(nominal_ds, M, m, learner, seed, evaluate_splits=False)
     solved = np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)
     ideal = ideal_ds.isel(scenario=np.flatnonzero(solved))

@@ -33,10 +33,14 @@ def _loaded_at(url: str, status_digest: str) -> xr.Dataset:
     return TrajectoryStore(url).dataset().load()
 
 
-def sweep_context(train_url: str, ideal_url: str, nominal_url: str, warmup: str) -> dict:
+SCORES = "held_out"  # how cells score their learner (tasks.evaluation); "splits": the paper's 33 % splits
+
+
+def sweep_context(train_url: str, ideal_url: str, nominal_url: str, warmup: str, scores: str = SCORES) -> dict:
     """What a cell's result depends on besides the cell: the three campaigns, how many
-    of their scenarios are solved (a resumed store gives new results), the warm-up."""
-    context = {"warmup": warmup}
+    of their scenarios are solved (a resumed store gives new results), the warm-up, how
+    the learner is scored."""
+    context = {"warmup": warmup, "scores": scores}
     for name, url in (("train", train_url), ("ideal", ideal_url), ("nominal", nominal_url)):
         store = TrajectoryStore(url)
         context[name] = store.attrs["campaign_config"]
@@ -55,25 +59,27 @@ def warmup_policy(name: str, model_name: str) -> Warmup:
 
 
 def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
-             warmup: str = "pad", context: dict | None = None) -> dict:
+             warmup: str = "pad", context: dict | None = None, scores: str | None = None) -> dict:
+    """One cell's record; ``scores`` defaults to the context's (else ``SCORES``)."""
     solves_before = OcpSolver.solves_in_process
+    scores = scores or (context or {}).get("scores", SCORES)
     ideal = _loaded(ideal_url)
     result = evaluate_cell(
         _loaded(train_url), ideal, _loaded(nominal_url),
         M=int(cell["M"]), m=int(cell["m"]), learner=cell["learner"], seed=int(cell["seed"]),
-        n_q=int(cell["n_q"]), warmup=warmup_policy(warmup, ideal.attrs["model"]),
+        n_q=int(cell["n_q"]), warmup=warmup_policy(warmup, ideal.attrs["model"]), scores=scores,
     )
     metrics = result.metrics
-    scores = {s.split: s for s in result.learned.scores}
+    scores_by_split = {s.split: s for s in result.learned.scores}
     accuracy = {}
     for split, suffix in (("by_scenario", ""), ("by_sample", "_by_sample")):
-        score = scores.get(split)
+        score = scores_by_split.get(split)
         classifier = score is not None and score.metric == "accuracy"
         accuracy[f"test_accuracy{suffix}"] = score.test_score if classifier else float("nan")
         accuracy[f"train_accuracy{suffix}"] = score.train_score if classifier else float("nan")
     confusion = {
         split: {"train": s.train_confusion.tolist(), "test": s.test_confusion.tolist()}
-        for split, s in scores.items() if s.train_confusion is not None
+        for split, s in scores_by_split.items() if s.train_confusion is not None
     }
     return {
         "cell": dict(cell),
@@ -95,6 +101,7 @@ def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
             **accuracy,
         },
         "confusion": confusion,
+        "score_estimates": {split: s.estimate for split, s in scores_by_split.items()},
         "scenario": result.scenario.tolist(),
         "J_ideal": result.j_ideal.tolist(),
         "J_nominal": result.j_nominal.tolist(),

@@ -78,7 +78,7 @@ def _forest_data(seed=0, n=3000):
 def test_forest_predictor_is_bit_identical_to_sklearn(learner):
     features, u = _forest_data()
     targets = PAPER_BINS.classify(u) if learner == "rf_classifier" else u
-    forest = fit_learner(learner, 4, features[:2000], targets[:2000])
+    forest, _ = fit_learner(learner, 4, features[:2000], targets[:2000])
     fresh = np.random.default_rng(9).normal(size=(700, 5)).cumsum(axis=1)
     for x in (features[2000:], fresh, fresh[:1], fresh.astype(np.float32)):
         np.testing.assert_array_equal(ForestPredictor(forest).predict(x), forest.predict(x))
@@ -89,7 +89,7 @@ def test_forest_predictor_is_bit_identical_to_sklearn(learner):
 
 def test_forest_predictor_leaves_non_finite_windows_to_sklearn():
     features, u = _forest_data(1, 500)
-    forest = fit_learner("rf_classifier", 0, features, PAPER_BINS.classify(u))
+    forest, _ = fit_learner("rf_classifier", 0, features, PAPER_BINS.classify(u))
     bad = features[:3].copy()
     bad[1, 2] = np.nan
     np.testing.assert_array_equal(ForestPredictor(forest).predict(bad), forest.predict(bad))
@@ -98,8 +98,8 @@ def test_forest_predictor_leaves_non_finite_windows_to_sklearn():
 def test_forest_fits_do_not_depend_on_threads_and_predict_in_one_order():
     features, u = _forest_data(2, 2000)
     labels = PAPER_BINS.classify(u)
-    one = fit_learner("rf_classifier", 5, features, labels, n_jobs=1)
-    two = fit_learner("rf_classifier", 5, features, labels, n_jobs=2)
+    one, _ = fit_learner("rf_classifier", 5, features, labels, n_jobs=1)
+    two, oob = fit_learner("rf_classifier", 5, features, labels, n_jobs=2, out_of_bag=True)
     assert one.n_jobs == two.n_jobs == 1  # predictions sum the trees in one fixed order
     for a, b in zip(one.estimators_, two.estimators_):
         for name in ("feature", "threshold", "children_left", "children_right", "value"):
@@ -107,6 +107,10 @@ def test_forest_fits_do_not_depend_on_threads_and_predict_in_one_order():
     # The same forest as the plain sklearn recipe on float64 rows.
     plain = RandomForestClassifier(max_leaf_nodes=500, random_state=5, n_jobs=1).fit(features, labels)
     np.testing.assert_array_equal(plain.predict_proba(features), two.predict_proba(features))
+    # The out-of-bag predictions are sklearn's, and leave the estimator a plain fit.
+    reference = RandomForestClassifier(max_leaf_nodes=500, random_state=5, oob_score=True).fit(features, labels)
+    np.testing.assert_array_equal(oob, reference.classes_[np.argmax(reference.oob_decision_function_, axis=1)])
+    assert sorted(vars(two)) == sorted(vars(plain)) and two.get_params() == plain.get_params()
 
 
 def test_fit_controller_scores_do_not_depend_on_threads():
@@ -117,3 +121,25 @@ def test_fit_controller_scores_do_not_depend_on_threads():
     for a, b in zip(runs[0].scores, runs[1].scores):
         assert (a.split, a.train_score, a.test_score) == (b.split, b.train_score, b.test_score)
         np.testing.assert_array_equal(a.test_confusion, b.test_confusion)
+
+
+def test_held_out_scores_score_the_controller_itself_without_other_fits():
+    features, u, groups = _synthetic(seed=3)
+    labels = PAPER_BINS.classify(u)
+    held_x, held_u, _ = _synthetic(n_groups=10, seed=4)
+    kwargs = dict(M=3, input_lower=(0.049,), input_upper=(0.449,), bins=PAPER_BINS, seed=1)
+    held_out = fit_controller(features, labels, groups, validation=(held_x, PAPER_BINS.classify(held_u)), **kwargs)
+    splits = fit_controller(features, labels, groups, **kwargs)
+    # The controller is the same; only its scores are made differently.
+    np.testing.assert_array_equal(held_out.estimator.predict_proba(held_x), splits.estimator.predict_proba(held_x))
+    scores = {s.split: s for s in held_out.scores}
+    assert {s.estimate for s in splits.scores} == {"33 % split"}
+    assert scores["by_scenario"].estimate == "validation campaign"
+    assert scores["by_sample"].estimate == "out of bag"
+    expected = np.mean(held_out(held_x)[:, 0] == held_u)
+    assert scores["by_scenario"].test_score == pytest.approx(expected)
+    assert scores["by_scenario"].test_confusion.sum() == len(held_x)
+    assert scores["by_sample"].test_confusion.sum() == len(features)
+    assert scores["by_scenario"].test_score > 0.9 and scores["by_sample"].test_score > 0.9
+    with pytest.raises(ValueError, match="validation: need"):
+        fit_controller(features, labels, groups, validation=(held_x[:, :2], held_u), **kwargs)

@@ -1,3 +1,7 @@
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
@@ -94,3 +98,33 @@ def test_the_past_inputs_variant_equals_a_direct_computation(validation_stores):
     expected = closed_loop_metrics(ideal["cost"].values, j_nominal, j_learned, seed=3)
     assert record["metrics"]["recovered_advantage"] == pytest.approx(expected.recovered_advantage)
     assert record["metrics"]["n_samples"] == 12 * 6
+
+
+def test_held_out_and_split_scores_change_only_the_accuracies(validation_stores):
+    stores = (validation_stores["train"], validation_stores["ideal"], validation_stores["nominal"])
+    held_out = run_cell(*stores, CELL)
+    splits = run_cell(*stores, CELL, scores="splits")
+    assert held_out["score_estimates"] == {"by_sample": "out of bag", "by_scenario": "validation campaign"}
+    assert splits["score_estimates"] == {"by_sample": "33 % split", "by_scenario": "33 % split"}
+    for key in ("J_ideal", "J_nominal", "J_learned"):
+        assert held_out[key] == splits[key]
+    accuracies = {"test_accuracy", "train_accuracy", "test_accuracy_by_sample", "train_accuracy_by_sample"}
+    for name, value in held_out["metrics"].items():
+        if name not in accuracies:
+            assert value == splits["metrics"][name], name
+    # By scenario: the controller on the ideal campaign's own (M, m) samples.
+    ideal = TrajectoryStore(validation_stores["ideal"]).dataset().load()
+    samples = derive_training_set(ideal, CELL["M"], CELL["m"])
+    confusion = np.asarray(held_out["confusion"]["by_scenario"]["test"])
+    assert confusion.sum() == len(samples)
+    assert held_out["metrics"]["test_accuracy"] == pytest.approx(np.trace(confusion) / confusion.sum())
+
+
+def test_the_sweep_cell_benchmark_runs_in_smoke_mode():
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "sweep_cell.py"
+    done = subprocess.run([sys.executable, str(script), "--smoke"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    lines = done.stdout.strip().splitlines()
+    assert "closed-loop costs and all metrics identical: True" in lines
+    assert any("identical to the baseline's: True" in line for line in lines)
+    assert lines[-1].startswith("speed ratio (baseline / candidate): ")
