@@ -168,6 +168,7 @@ def solve_local(
 ) -> None:
     """Solve a campaign in this process, chunk by chunk (no Prefect, no Dask); resumes."""
     from control.campaign import CampaignSpec
+    from storage.lease import StoreLease
     from storage.store import TrajectoryStore
     from tasks.solving import solve_chunk
 
@@ -176,14 +177,15 @@ def solve_local(
     if horizon is not None:
         fields["horizon"] = horizon
     spec = CampaignSpec(**fields)
-    handle = TrajectoryStore.open_or_create(store, spec, chunk_size)
-    pending = handle.pending_chunks()
-    columns = (TextColumn("solving"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console) as progress:
-        bar = progress.add_task("chunks", total=len(pending))
-        for chunk in pending:
-            solve_chunk(handle.url, chunk)
-            progress.advance(bar)
+    with StoreLease(store):  # one writer per store: a second run refuses, naming this one
+        handle = TrajectoryStore.open_or_create(store, spec, chunk_size)
+        pending = handle.pending_chunks()
+        columns = (TextColumn("solving"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, console=console) as progress:
+            bar = progress.add_task("chunks", total=len(pending))
+            for chunk in pending:
+                solve_chunk(handle.url, chunk)
+                progress.advance(bar)
     console.print(handle.counts())
 
 
@@ -274,11 +276,13 @@ def generate(
         flags = ", ".join("--" + name.replace("_", "-") for name in missing)
         raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
     cfg = GenerateConfig(**fields)
-    from storage.store import StoreConfigMismatch, TrajectoryStore
+    from storage.lease import refuse_if_held
+    from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
 
     # Refuse a file, a foreign directory, a damaged or mismatched store here, in one line,
     # before Prefect starts (a failure inside the flow comes with Prefect's traceback).
     TrajectoryStore.open_existing(cfg.store, cfg.campaign, cfg.chunk_size, cfg.storage_options)
+    refuse_if_held(cfg.store, cfg.storage_options)
 
     from prefect.settings import (PREFECT_API_URL, PREFECT_HOME,
                                   PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings)
@@ -310,7 +314,7 @@ def generate(
         try:
             with listening(on_event):
                 summary = generate_flow(cfg)
-        except (StoreConfigMismatch, ValidationError):
+        except (StoreConfigMismatch, StoreError, ValidationError):
             raise
         except Exception as error:  # failed chunks: the rest is written, a re-run resumes
             if _debug["on"]:

@@ -60,6 +60,7 @@ from prefect_dask import DaskTaskRunner  # noqa: E402
 
 from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
 from storage import schema  # noqa: E402
+from storage.lease import StoreLease  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from tasks.prefect_tasks import ChunksFailed, solve_chunks_task  # noqa: E402
 from tasks.solving import prepare_solver  # noqa: E402
@@ -309,6 +310,8 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     solved: list[dict] = []
     failed: list[int] = []
     timings: dict[str, Any] = {}
+    # One writer per store: a second run refuses here, naming this one (storage.lease).
+    lease = StoreLease(config.store, config.storage_options).acquire()
     try:
         if not TrajectoryStore.exists(config.store, config.storage_options):
             # A new store: every chunk will be pending, start the cluster now.
@@ -361,6 +364,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     finally:
         if startup is not None:
             startup.close()
+        lease.release()
     timings["cluster_closed"] = time.perf_counter() - started
 
     summary = {

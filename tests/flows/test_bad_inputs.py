@@ -312,6 +312,32 @@ def test_reproduce_out_naming_a_file(tmp_path):
     assert _digest(out) == before
 
 
+def test_generate_cli_on_a_store_in_use(existing_store):
+    """One writer per store: another run's live lease refuses this one, naming its owner."""
+    import os
+
+    from storage.lease import StoreLease
+
+    before = _digest(existing_store)
+    with StoreLease(str(existing_store), ttl=60):
+        code, stderr, _ = _cli("generate", "--store", existing_store, "--model", "van_der_pol",
+                               "--n-scenarios", 8, "--seed", 3, "--horizon", 20)
+    assert_one_line_naming(code, stderr, f"store: {existing_store} is in use by", f"pid {os.getpid()}",
+                           "nothing was written")
+    assert _digest(existing_store) == before
+
+
+def test_generate_flow_on_a_store_in_use(prefect_server, existing_store):
+    """A UI run takes the lease in the flow, before it plans, creates or writes anything."""
+    from storage.lease import StoreBusy, StoreLease
+
+    before = _digest(existing_store)
+    with StoreLease(str(existing_store), ttl=60):
+        with pytest.raises(StoreBusy, match="is in use by"):
+            generate(GenerateConfig(**BASE_GENERATE, store=str(existing_store), workers=1))
+    assert _digest(existing_store) == before
+
+
 # -- M, m and n_q out of range in the sweep ---------------------------------------------
 
 SWEEP_CONFIG_RANGES = {
@@ -365,7 +391,7 @@ def test_generate_flow_refuses_a_plain_file_as_store(prefect_server, tmp_path):
 
 def test_the_docs_table_counts_and_names_every_row():
     rows = (2 * 3 * len(GENERATE_NUMERIC) + 1 + 3 * len(SWEEP_NUMERIC) + 3 * len(REPRODUCE_NUMERIC) + 1
-            + 2 * len(STRICT_BOOLEANS) + 2 * len(STORE_TARGETS) + 4
+            + 2 * len(STRICT_BOOLEANS) + 2 * len(STORE_TARGETS) + 6
             + len(SWEEP_CONFIG_RANGES) + len(SWEEP_GRID_RANGES))
     text = (Path(__file__).resolve().parents[2] / "docs" / "reliability.md").read_text()
     assert f"**{rows} rows**" in text
@@ -373,5 +399,6 @@ def test_the_docs_table_counts_and_names_every_row():
         assert f"`{field}`" in text, field
     for message in ("is a file, not a store directory", "is a directory that is not a campaign store",
                     "is not valid JSON", "zarr v3 group", "campaign_config", "lists no status array",
-                    "no campaign store at", "--out: PATH is a file", "made for another campaign"):
+                    "no campaign store at", "--out: PATH is a file", "made for another campaign",
+                    "is in use by"):
         assert message in text, message
