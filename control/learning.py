@@ -9,9 +9,9 @@ splits, each fitting its own estimator; the controller is refitted on all sample
 or, given held-out scenarios, from the controller itself (out of bag by sample, on
 the held-out scenarios by scenario), which costs no other fit.
 
-Speed without changing a result: a forest's trees are grown on all the cores this
-process may use (each tree's seed is drawn before the trees are dealt out, so the trees
-do not depend on ``n_jobs``), and predictions go through :class:`ForestPredictor`,
+Speed without changing a result: a forest's trees are grown on the cores this process
+may use (each tree's seed is drawn before the trees are dealt out, so the trees do not
+depend on ``n_jobs``), and predictions go through :class:`ForestPredictor`,
 sklearn's own tree traversal without its per-tree Python overhead, summed over the
 trees in sklearn's order, so the predictions are bit-identical to ``predict``.
 """
@@ -197,8 +197,13 @@ def _score_predictions(kind, labels, y_train, train_prediction, y_test, test_pre
     )
 
 
-def available_cores() -> int:
-    """Cores this process may run on (not the host's count, which a container hides)."""
+def forest_threads() -> int:
+    """Threads a forest fit uses by default: ``OMP_NUM_THREADS`` where it is set (Dask
+    sets 1 in its worker processes, whose siblings already fill the cores), else every
+    core this process may run on (not the host's count, which a container hides)."""
+    configured = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if configured.isdigit() and int(configured) > 0:
+        return int(configured)
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -209,7 +214,7 @@ def fit_learner(learner: str, seed: int, x: np.ndarray, y: np.ndarray, *, n_jobs
                 out_of_bag: bool = False):
     """``learner_spec(learner).factory(seed).fit(x, y)``, the same estimator, sooner.
 
-    A forest grows its trees on ``n_jobs`` threads (default: every available core),
+    A forest grows its trees on ``n_jobs`` threads (default: :func:`forest_threads`),
     then gets ``n_jobs=1`` back so that its predictions sum the trees in one fixed
     order; the trees do not depend on ``n_jobs``.  Returns ``(estimator,
     out_of_bag_prediction)``: with ``out_of_bag`` a forest also predicts each sample
@@ -221,7 +226,7 @@ def fit_learner(learner: str, seed: int, x: np.ndarray, y: np.ndarray, *, n_jobs
     if not isinstance(estimator, FORESTS):
         return estimator.fit(x, y), None
     out_of_bag = out_of_bag and estimator.bootstrap
-    estimator.set_params(n_jobs=available_cores() if n_jobs is None else int(n_jobs), oob_score=out_of_bag)
+    estimator.set_params(n_jobs=forest_threads() if n_jobs is None else int(n_jobs), oob_score=out_of_bag)
     estimator.fit(x, y)
     prediction = None
     if out_of_bag:
@@ -263,7 +268,7 @@ def fit_controller(
     paper's split does; a learner without bootstrap falls back to the 33 % sample
     split); the train scores are the controller's on all its samples.
 
-    ``n_jobs``: threads per forest fit (default: every available core); no result
+    ``n_jobs``: threads per forest fit (default: :func:`forest_threads`); no result
     depends on it.
     """
     kind = learner_target_kind(learner)

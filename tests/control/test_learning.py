@@ -143,3 +143,12 @@ def test_held_out_scores_score_the_controller_itself_without_other_fits():
     assert scores["by_scenario"].test_score > 0.9 and scores["by_sample"].test_score > 0.9
     with pytest.raises(ValueError, match="validation: need"):
         fit_controller(features, labels, groups, validation=(held_x[:, :2], held_u), **kwargs)
+
+
+def test_forest_threads_follow_omp_num_threads(monkeypatch):
+    from control.learning import forest_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # as in a Dask worker process
+    assert forest_threads() == 1
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert forest_threads() >= 1
