@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import (BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator,
                       model_validator)
@@ -56,21 +56,40 @@ class CampaignSpec(BaseModel):
     ipopt_options: dict[str, IpoptValue] = Field(
         default_factory=dict, description="Extra IPOPT options, e.g. {\"tol\": 1e-8}."
     )
+    nlp_solver: Literal["fatrop", "ipopt"] = Field(
+        "fatrop", description="Primary NLP solver (IPOPT rescues a failed fatrop solve)."
+    )
+    fatrop_options: dict[str, IpoptValue] = Field(
+        default_factory=dict, description="Extra fatrop options, e.g. {\"mu_init\": 0.01}."
+    )
+    initial_guesses: list[Literal["mid", "upper", "lower", "lower_then_upper"]] = Field(
+        default_factory=lambda: ["mid"], min_length=1, max_length=4,
+        description="Multi-start: the primary solver runs from each input profile (mid, upper, "
+                    "lower: a constant input; lower_then_upper: one switch a quarter in) and "
+                    "the lowest cost wins.",
+    )
 
-    @field_validator("ipopt_options", mode="before")
+    @field_validator("initial_guesses")
     @classmethod
-    def _finite_ipopt_values(cls, options):
+    def _distinct_guesses(cls, guesses):
+        if len(set(guesses)) != len(guesses):
+            raise ValueError(f"initial_guesses: each start at most once, got {guesses}")
+        return guesses
+
+    @field_validator("ipopt_options", "fatrop_options", mode="before")
+    @classmethod
+    def _finite_ipopt_values(cls, options, info: ValidationInfo):
         # One clear error per option, before the int | float | str union words it three ways.
         if not isinstance(options, dict):
             return options
         for name, value in options.items():
             if isinstance(value, bool):
-                raise ValueError(f"ipopt_options.{name}: IPOPT takes 'yes' / 'no', not a boolean "
+                raise ValueError(f"{info.field_name}.{name}: the solver takes 'yes' / 'no', not a boolean "
                                  f"({value!r})")
             non_finite = (isinstance(value, float) and not math.isfinite(value)) or (
                 isinstance(value, str) and value.strip().lower().lstrip("+-") in _NON_FINITE_WORDS)
             if non_finite:
-                raise ValueError(f"ipopt_options.{name}: not a finite number, got {value!r}")
+                raise ValueError(f"{info.field_name}.{name}: not a finite number, got {value!r}")
         return options
 
     @model_validator(mode="after")

@@ -85,6 +85,22 @@ class BatchPlant:
         _, _, cost = self._functions(x_next.shape[0])
         return np.asarray(cost(x_next.T, u.T, w.T)).reshape(x_next.shape[0])
 
+    def _rollout(self, batch: int, horizon: int) -> ca.Function:
+        """One call for a whole open-loop trajectory of a batch (``mapaccum`` over time):
+        the same step, output and cost functions as :meth:`step` and friends, without a
+        Python round trip per time step."""
+        key = (batch, -horizon)
+        if key not in self._mapped:
+            m = self.model
+            x = ca.SX.sym("x", m.n_x)
+            u = ca.SX.sym("u", m.n_u)
+            w = ca.SX.sym("w", m.n_w)
+            x_next = self._step(x, u, w)
+            one = ca.Function("advance", [x, u, w],
+                              [x_next, self._output(x, u, w), self._cost(x_next, u, w)])
+            self._mapped[key] = one.map(batch).mapaccum("rollout", horizon, [0], [0])
+        return self._mapped[key]
+
     def simulate(self, x0: np.ndarray, u: np.ndarray, w: np.ndarray):
         """Open-loop trajectories of a batch: x0 (B, n_x), u (B, N, n_u), w (B, n_w).
 
@@ -94,15 +110,18 @@ class BatchPlant:
         horizon cost (B,).
         """
         batch, horizon = u.shape[0], u.shape[1]
-        x = np.empty((batch, horizon + 1, self.model.n_x))
-        y = np.empty((batch, horizon + 1, self.model.n_y))
-        cost = np.zeros(batch)
+        n_x, n_y = self.model.n_x, self.model.n_y
+        # Columns of the rollout's inputs and outputs: time-major, then scenario.
+        u_cols = np.transpose(u, (2, 1, 0)).reshape(u.shape[2], horizon * batch)
+        x_next, y_cols, cost_cols = self._rollout(batch, horizon)(
+            np.asarray(x0, dtype=float).T, u_cols, np.tile(np.asarray(w, dtype=float).T, horizon))
+        x = np.empty((batch, horizon + 1, n_x))
+        y = np.empty((batch, horizon + 1, n_y))
         x[:, 0] = x0
-        for k in range(horizon):
-            y[:, k] = self.measure(x[:, k], u[:, k], w)
-            x[:, k + 1] = self.step(x[:, k], u[:, k], w)
-            cost += self.stage_cost(x[:, k + 1], u[:, k], w)
+        x[:, 1:] = np.asarray(x_next).reshape(n_x, horizon, batch).transpose(2, 1, 0)
+        y[:, :horizon] = np.asarray(y_cols).reshape(n_y, horizon, batch).transpose(2, 1, 0)
         y[:, horizon] = self.measure(x[:, horizon], u[:, horizon - 1], w)
+        cost = np.asarray(cost_cols).reshape(horizon, batch).sum(axis=0)
         return x, y, cost
 
 

@@ -4,23 +4,32 @@
     s.t.        x_0 = x0,  x_{k+1} = F(x_k, u_k, w)  (multiple shooting, F from
                 control.discretization),  u_k in U,  x_k within the model's validity bounds.
 
-One :class:`OcpSolver` builds its IPOPT ``nlpsol`` once; every scenario only changes
-the parameter vector p = (x0, w), the bounds stay, so a worker process solves
-thousands of scenarios with one symbolic build.
+One :class:`OcpSolver` builds its NLP once; every scenario only changes the parameter
+vector p = (x0, w), so a worker process solves thousands of scenarios with one
+symbolic build and one compiled library per NLP solver.
 
-Initial guess (documented contract): the input held at the middle of U for the whole
-horizon, and the states of the plant simulated under that input from x0 with the
-scenario's w, so the shooting gaps start at zero.  Fallback, used once when IPOPT
-does not report success: the input held at the upper bound of U (the plant's
-economic optimum is mostly there) with its simulated states, and IPOPT's adaptive
-barrier update with twice the iteration budget.  A scenario whose fallback fails
-too is recorded as failed; nothing raises.
+The decision vector is ordered by stage, (x_0, u_0, x_1, u_1, ..., x_N), and the
+constraints too (the gap of stage k, then for k = 0 the initial condition), which is
+the structure fatrop's Riccati recursion exploits; IPOPT solves the same NLP.  The
+stage cost is written on the next-state *decision variable* rather than on
+F(x_k, u_k): equal wherever the gaps are closed, and its derivatives are then free.
+
+Primary solver (``nlp_solver``): fatrop by default, IPOPT on request.  Initial guesses
+(``initial_guesses``, each a pure function of the scenario): an input profile and the
+states of the plant simulated under it from x0 with the scenario's w, so the shooting
+gaps start at zero.  With several guesses the primary solver runs from each and the
+lowest re-simulated cost wins (a deterministic multi-start; ties go to the earlier
+guess).  Rescue, used only when no primary attempt succeeds: IPOPT from the first
+guess (when the primary solver was not IPOPT), then IPOPT's adaptive barrier update
+with twice the iteration budget from the input held at the upper bound of U.  A
+scenario whose rescue fails too is recorded as failed; nothing raises.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -33,7 +42,10 @@ SOLVED = "solved"
 SOLVED_ON_FALLBACK = "solved_on_fallback"
 FAILED = "failed"
 
+NLP_SOLVERS = ("fatrop", "ipopt")
+
 _IPOPT_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+FATROP_SUCCEEDED, FATROP_FAILED = "Fatrop_Succeeded", "Fatrop_Failed"
 
 DEFAULT_IPOPT_OPTIONS: dict = {
     "max_iter": 1000,
@@ -45,6 +57,41 @@ DEFAULT_IPOPT_OPTIONS: dict = {
 
 FALLBACK_IPOPT_OPTIONS: dict = {"mu_strategy": "adaptive", "max_iter": 2000}
 
+# mu_init 1e-2 (fatrop's default is 1e2): the guesses are feasible simulated
+# trajectories, so a large initial barrier only spends iterations leaving them
+# (benchmarks/solve_speed.py measured it on the training distribution).
+DEFAULT_FATROP_OPTIONS: dict = {
+    "max_iter": 1000,
+    "tol": 1e-8,
+    "mu_init": 1e-2,
+    "print_level": 0,
+}
+
+
+def _constant(fraction: float) -> Callable[[PlantModel, int], np.ndarray]:
+    def profile(model: PlantModel, horizon: int) -> np.ndarray:
+        lower = np.asarray(model.input_lower, dtype=float)
+        upper = np.asarray(model.input_upper, dtype=float)
+        return np.broadcast_to(lower + fraction * (upper - lower), (horizon, model.n_u)).copy()
+    return profile
+
+
+def _lower_then_upper(model: PlantModel, horizon: int) -> np.ndarray:
+    """One bang-bang switch a quarter into the horizon (wait, then drive)."""
+    u = _constant(1.0)(model, horizon)
+    u[: horizon // 4] = np.asarray(model.input_lower, dtype=float)
+    return u
+
+
+#: Initial input profiles by name; each depends on the model and horizon only, so a
+#: scenario's result never depends on which other scenarios a worker solved.
+INITIAL_GUESSES: dict[str, Callable[[PlantModel, int], np.ndarray]] = {
+    "mid": _constant(0.5),
+    "upper": _constant(1.0),
+    "lower": _constant(0.0),
+    "lower_then_upper": _lower_then_upper,
+}
+
 
 @dataclass
 class OcpSolution:
@@ -55,15 +102,24 @@ class OcpSolution:
     y: np.ndarray  # (N+1, n_y)
     cost: float
     outcome: str  # SOLVED, SOLVED_ON_FALLBACK or FAILED
-    return_status: str  # IPOPT's word for the last attempt
+    return_status: str  # the NLP solver's word for the attempt kept (or the last one)
     iterations: int  # over all attempts
     solve_time: float  # wall seconds over all attempts
     attempts: int = 1
     messages: list[str] = field(default_factory=list)
+    start: int = -1  # index of the initial guess that won; -1 when rescued or failed
+    start_cost_spread: float = float("nan")  # max - min cost over the starts that succeeded
 
     @property
     def succeeded(self) -> bool:
         return self.outcome in (SOLVED, SOLVED_ON_FALLBACK)
+
+
+@dataclass(frozen=True)
+class _Attempt:
+    variant: str  # "primary", "ipopt" (rescue) or "fallback"
+    plugin: str
+    guess: str
 
 
 class OcpSolver:
@@ -80,6 +136,9 @@ class OcpSolver:
         substeps: int | None = None,
         ipopt_options: dict | None = None,
         compile: bool = True,
+        nlp_solver: str = "fatrop",
+        fatrop_options: dict | None = None,
+        initial_guesses: tuple[str, ...] | list[str] = ("mid",),
     ):
         self.model = model
         self.horizon = model.horizon if horizon is None else int(horizon)
@@ -89,146 +148,173 @@ class OcpSolver:
             raise ValueError(f"horizon: must be >= 1, got {self.horizon}")
         if self.dt <= 0:
             raise ValueError(f"dt: must be > 0, got {self.dt}")
+        if nlp_solver not in NLP_SOLVERS:
+            raise ValueError(f"nlp_solver: must be one of {', '.join(NLP_SOLVERS)}; got {nlp_solver!r}")
+        guesses = tuple(initial_guesses)
+        unknown = [g for g in guesses if g not in INITIAL_GUESSES]
+        if not guesses or unknown or len(set(guesses)) != len(guesses):
+            raise ValueError(f"initial_guesses: a non-empty list of distinct names among "
+                             f"{', '.join(INITIAL_GUESSES)}; got {list(guesses)}")
+        self.nlp_solver = nlp_solver
+        self.initial_guesses = guesses
         self.ipopt_options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
+        self.fatrop_options = {**DEFAULT_FATROP_OPTIONS, **(fatrop_options or {})}
         self.plant = BatchPlant(model, self.dt, self.substeps)
         self._solvers: dict[str, ca.Function] = {}
         self.compile = compile
-        self._library: str | None = None
+        self._libraries: dict[str, str | None] = {}
         self._build()
 
     def _build(self) -> None:
         m, n = self.model, self.horizon
         step = rk4_step_function(m, self.dt, self.substeps)
-        X = ca.MX.sym("X", m.n_x, n + 1)
-        U = ca.MX.sym("U", m.n_u, n)
-        x0 = ca.MX.sym("x0", m.n_x)
-        w = ca.MX.sym("w", m.n_w)
-
         x_sym = ca.SX.sym("x", m.n_x)
         u_sym = ca.SX.sym("u", m.n_u)
         w_sym = ca.SX.sym("w", m.n_w)
-        interval = ca.Function(
-            "interval",
-            [x_sym, u_sym, w_sym],
-            [step(x_sym, u_sym, w_sym), m.stage_cost(step(x_sym, u_sym, w_sym), u_sym, w_sym)],
-        )
-        x_next, costs = interval.map(n)(X[:, :n], U, ca.repmat(w, 1, n))
-        gaps = x_next - X[:, 1:]
+        cost = ca.Function("cost", [x_sym, u_sym, w_sym], [m.stage_cost(x_sym, u_sym, w_sym)])
+
+        stages = ca.MX.sym("stages", m.n_x + m.n_u, n)  # column k: (x_k, u_k)
+        x_final = ca.MX.sym("x_N", m.n_x)
+        x0 = ca.MX.sym("x0", m.n_x)
+        w = ca.MX.sym("w", m.n_w)
+        states, inputs = stages[: m.n_x, :], stages[m.n_x :, :]
+        next_states = ca.horzcat(states[:, 1:], x_final)
+        w_each = ca.repmat(w, 1, n)
+        gaps = next_states - step.map(n)(states, inputs, w_each)
+        constraints = ca.vertcat(gaps[:, 0], states[:, 0] - x0, ca.vec(gaps[:, 1:]))
         self._nlp = {
-            "x": ca.vertcat(ca.vec(X), ca.vec(U)),
+            "x": ca.vertcat(ca.vec(stages), x_final),
             "p": ca.vertcat(x0, w),
-            "f": ca.sum2(costs),
-            "g": ca.vertcat(X[:, 0] - x0, ca.vec(gaps)),
+            "f": ca.sum2(cost.map(n)(next_states, inputs, w_each)),
+            "g": constraints,
         }
-        n_dec_x = m.n_x * (n + 1)
-        self._n_dec_x = n_dec_x
-        state_lo = np.tile(m.lower_state_bounds, n + 1)
-        state_hi = np.tile(m.upper_state_bounds, n + 1)
-        input_lo = np.tile(np.asarray(m.input_lower, dtype=float), n)
-        input_hi = np.tile(np.asarray(m.input_upper, dtype=float), n)
-        self._lbx = np.concatenate([state_lo, input_lo])
-        self._ubx = np.concatenate([state_hi, input_hi])
-        n_g = m.n_x * (n + 1)
-        self._lbg = np.zeros(n_g)
-        self._ubg = np.zeros(n_g)
+        self._structure = {"structure_detection": "auto",
+                           "equality": [True] * int(constraints.shape[0])}
+        stage_lo = np.concatenate([m.lower_state_bounds, np.asarray(m.input_lower, dtype=float)])
+        stage_hi = np.concatenate([m.upper_state_bounds, np.asarray(m.input_upper, dtype=float)])
+        self._lbx = np.concatenate([np.tile(stage_lo, n), m.lower_state_bounds])
+        self._ubx = np.concatenate([np.tile(stage_hi, n), m.upper_state_bounds])
+        self._lbg = np.zeros(constraints.shape[0])
+        self._ubg = np.zeros(constraints.shape[0])
+
+    def _library(self, plugin: str):
+        if plugin not in self._libraries:
+            options = self._structure if plugin == "fatrop" else {}
+            self._libraries[plugin] = (compiled_nlp(self._nlp, f"ocp_{plugin}", plugin, options)
+                                       if self.compile else None)
+        return self._libraries[plugin] or self._nlp
 
     def _solver(self, variant: str) -> ca.Function:
+        """The NLP solver of an attempt variant, built (and compiled) once per process."""
         if variant not in self._solvers:
-            options = dict(self.ipopt_options)
-            if variant == "fallback":
-                options.update(FALLBACK_IPOPT_OPTIONS)
-                options["max_iter"] = 2 * int(self.ipopt_options["max_iter"])
-            if self.compile and self._library is None:
-                self._library = compiled_nlp(self._nlp, "ocp")
-            self._solvers[variant] = ca.nlpsol(
-                f"ocp_{variant}",
-                "ipopt",
-                self._library or self._nlp,
-                {"ipopt": options, "print_time": False, "error_on_fail": False},
-            )
+            plugin = self.nlp_solver if variant == "primary" else "ipopt"
+            common = {"print_time": False, "error_on_fail": False}
+            if plugin == "fatrop":
+                options = {**common, **self._structure, "fatrop": dict(self.fatrop_options)}
+            else:
+                ipopt = dict(self.ipopt_options)
+                if variant == "fallback":
+                    ipopt.update(FALLBACK_IPOPT_OPTIONS)
+                    ipopt["max_iter"] = 2 * int(self.ipopt_options["max_iter"])
+                options = {**common, "ipopt": ipopt}
+            self._solvers[variant] = ca.nlpsol(f"ocp_{variant}", plugin, self._library(plugin),
+                                               options)
         return self._solvers[variant]
 
-    def initial_guess(self, x0: np.ndarray, w: np.ndarray, u_level: np.ndarray) -> np.ndarray:
-        """Decision vector: constant input ``u_level`` and its simulated states."""
-        u = np.broadcast_to(u_level, (self.horizon, self.model.n_u))[None].copy()
-        x, _, _ = self.plant.simulate(x0[None], u, w[None])
+    def prepare(self) -> None:
+        """Build the primary solver now (code generation, compile or cache load)."""
+        self._solver("primary")
+
+    def initial_guess(self, x0: np.ndarray, w: np.ndarray, guess: str) -> np.ndarray:
+        """Decision vector: the named input profile and its simulated states."""
+        u = INITIAL_GUESSES[guess](self.model, self.horizon)
+        x, _, _ = self.plant.simulate(x0[None], u[None], w[None])
         x = np.clip(x[0], self.model.lower_state_bounds, self.model.upper_state_bounds)
-        return np.concatenate([x.reshape(-1), u[0].reshape(-1)])
+        decision = np.concatenate([np.hstack([x[:-1], u]).reshape(-1), x[-1]])
+        return np.nan_to_num(decision, nan=0.0, posinf=0.0, neginf=0.0)
+
+    def _attempts(self) -> tuple[list[_Attempt], list[_Attempt]]:
+        primary = [_Attempt("primary", self.nlp_solver, g) for g in self.initial_guesses]
+        rescue = [_Attempt("fallback", "ipopt", "upper")]
+        if self.nlp_solver != "ipopt":
+            rescue.insert(0, _Attempt("ipopt", "ipopt", self.initial_guesses[0]))
+        return primary, rescue
+
+    def _run(self, attempt: _Attempt, x0, w) -> tuple[np.ndarray | None, str, int]:
+        solver = self._solver(attempt.variant)
+        try:
+            result = solver(x0=self.initial_guess(x0, w, attempt.guess), p=np.concatenate([x0, w]),
+                            lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+            stats = solver.stats()
+        except Exception as error:  # CasADi raises RuntimeError on NaN evaluations
+            return None, f"exception: {error}", 0
+        iterations = int(stats.get("iter_count", 0))
+        if attempt.plugin == "fatrop":
+            succeeded = bool(stats.get("success", False))
+            status = FATROP_SUCCEEDED if succeeded else FATROP_FAILED
+        else:
+            status = str(stats.get("return_status", "unknown"))
+            succeeded = status in _IPOPT_SUCCESS
+        decision = np.asarray(result["x"]).reshape(-1)
+        if not succeeded or not np.all(np.isfinite(decision)):
+            return None, status, iterations
+        return decision, status, iterations
 
     def solve(self, x0, w) -> OcpSolution:
         """Solve one scenario; never raises on a numerical failure."""
         OcpSolver.solves_in_process += 1
         x0 = np.asarray(x0, dtype=float).reshape(self.model.n_x)
         w = np.asarray(w, dtype=float).reshape(self.model.n_w)
-        lower = np.asarray(self.model.input_lower, dtype=float)
-        upper = np.asarray(self.model.input_upper, dtype=float)
-        attempts = [("primary", 0.5 * (lower + upper)), ("fallback", upper)]
-        total_iterations, total_time, messages = 0, 0.0, []
-        for attempt, (variant, u_level) in enumerate(attempts, start=1):
-            solver = self._solver(variant)  # built (and compiled) once, outside the timing
-            started = time.perf_counter()
-            try:
-                guess = self.initial_guess(x0, w, u_level)
-                if not np.all(np.isfinite(guess)):
-                    guess = np.nan_to_num(guess, nan=0.0, posinf=0.0, neginf=0.0)
-                result = solver(
-                    x0=guess,
-                    p=np.concatenate([x0, w]),
-                    lbx=self._lbx,
-                    ubx=self._ubx,
-                    lbg=self._lbg,
-                    ubg=self._ubg,
-                )
-                stats = solver.stats()
-                return_status = str(stats.get("return_status", "unknown"))
-                iterations = int(stats.get("iter_count", 0))
-            except Exception as error:  # CasADi raises RuntimeError on NaN evaluations
-                result, return_status, iterations = None, f"exception: {error}", 0
-            total_time += time.perf_counter() - started
-            total_iterations += iterations
-            messages.append(f"{variant}: {return_status}")
-            if result is not None and return_status in _IPOPT_SUCCESS:
-                decision = np.asarray(result["x"]).reshape(-1)
-                if np.all(np.isfinite(decision)):
-                    return self._solution(
-                        decision,
-                        w,
-                        SOLVED if attempt == 1 else SOLVED_ON_FALLBACK,
-                        return_status,
-                        total_iterations,
-                        total_time,
-                        attempt,
-                        messages,
-                    )
-        return self._failed(return_status, total_iterations, total_time, len(attempts), messages)
+        primary, rescue = self._attempts()
+        for attempt in primary + rescue:
+            self._solver(attempt.variant)  # built (and compiled) once, outside the timing
+        started = time.perf_counter()
+        iterations, messages, count = 0, [], 0
+        successes: list[tuple[float, int, OcpSolution]] = []
+        status = "not_run"
+        for index, attempt in enumerate(primary):
+            decision, status, used = self._run(attempt, x0, w)
+            iterations, count = iterations + used, count + 1
+            messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
+            if decision is not None:
+                solution = self._solution(decision, w, SOLVED, status)
+                successes.append((solution.cost, index, solution))
+        if successes:
+            costs = [cost for cost, _, _ in successes]
+            _, index, best = min(successes, key=lambda item: (item[0], item[1]))
+            best.start, best.start_cost_spread = index, float(max(costs) - min(costs))
+            return self._finish(best, iterations, started, count, messages)
+        for attempt in rescue:
+            decision, status, used = self._run(attempt, x0, w)
+            iterations, count = iterations + used, count + 1
+            messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
+            if decision is not None:
+                solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status)
+                return self._finish(solution, iterations, started, count, messages)
+        return self._finish(self._failed(status), iterations, started, count, messages)
 
-    def _solution(self, decision, w, outcome, status, iterations, seconds, attempts, messages):
+    @staticmethod
+    def _finish(solution: OcpSolution, iterations, started, attempts, messages) -> OcpSolution:
+        solution.iterations = iterations
+        solution.solve_time = time.perf_counter() - started
+        solution.attempts = attempts
+        solution.messages = messages
+        return solution
+
+    def _solution(self, decision, w, outcome, status) -> OcpSolution:
         m, n = self.model, self.horizon
-        x = decision[: self._n_dec_x].reshape(n + 1, m.n_x)
-        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor); store admissible inputs.
-        u = np.clip(
-            decision[self._n_dec_x :].reshape(n, m.n_u),
-            np.asarray(m.input_lower, dtype=float),
-            np.asarray(m.input_upper, dtype=float),
-        )
+        stages = decision[: (m.n_x + m.n_u) * n].reshape(n, m.n_x + m.n_u)
+        # IPOPT and fatrop relax bounds by ~1e-8; store admissible inputs.
+        u = np.clip(stages[:, m.n_x :], np.asarray(m.input_lower, dtype=float),
+                    np.asarray(m.input_upper, dtype=float))
         # Report the cost and outputs of the inputs re-simulated from x0, so what is
         # stored is exactly what these inputs do to the discrete plant (the NLP's
-        # shooting gaps are closed only to IPOPT's tolerance).
-        x_sim, y_sim, cost = self.plant.simulate(x[:1], u[None], w[None])
-        return OcpSolution(
-            x=x_sim[0],
-            u=u,
-            y=y_sim[0],
-            cost=float(cost[0]),
-            outcome=outcome,
-            return_status=status,
-            iterations=iterations,
-            solve_time=seconds,
-            attempts=attempts,
-            messages=messages,
-        )
+        # shooting gaps are closed only to the solver's tolerance).
+        x_sim, y_sim, cost = self.plant.simulate(stages[:1, : m.n_x], u[None], w[None])
+        return OcpSolution(x=x_sim[0], u=u, y=y_sim[0], cost=float(cost[0]), outcome=outcome,
+                           return_status=status, iterations=0, solve_time=0.0)
 
-    def _failed(self, status, iterations, seconds, attempts, messages) -> OcpSolution:
+    def _failed(self, status) -> OcpSolution:
         m, n = self.model, self.horizon
         return OcpSolution(
             x=np.full((n + 1, m.n_x), np.nan),
@@ -237,8 +323,6 @@ class OcpSolver:
             cost=float("nan"),
             outcome=FAILED,
             return_status=status,
-            iterations=iterations,
-            solve_time=seconds,
-            attempts=attempts,
-            messages=messages,
+            iterations=0,
+            solve_time=0.0,
         )

@@ -6,7 +6,9 @@ from importlib import metadata
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+# 2: fatrop as the primary NLP solver (other local optima than schema 1's IPOPT), the
+#    stage-ordered NLP, multi-start records (start, start_cost_spread).
+SCHEMA_VERSION = 2
 
 PENDING, SOLVED, SOLVED_ON_FALLBACK, FAILED = 0, 1, 2, 3
 STATUS_MEANINGS = ("pending", "solved", "solved_on_fallback", "failed")
@@ -36,6 +38,9 @@ IPOPT_STATUSES = (
     "Insufficient_Memory",
     "Internal_Error",
     "other",
+    # fatrop reports success or not; appended so that schema 1's codes keep their meaning.
+    "Fatrop_Succeeded",
+    "Fatrop_Failed",
 )
 
 
@@ -47,7 +52,8 @@ def ipopt_status_code(return_status: str) -> int:
 
 
 # Variables written by a solve task, per chunk of scenarios; ``status`` goes last.
-RESULT_VARIABLES = ("x", "u", "y", "cost", "iterations", "solve_time", "attempts", "ipopt_status")
+RESULT_VARIABLES = ("x", "u", "y", "cost", "iterations", "solve_time", "attempts", "ipopt_status",
+                    "start", "start_cost_spread")
 
 PACKAGES_RECORDED = ("mpc-data-factory", "casadi", "numpy", "xarray", "zarr")
 
@@ -72,7 +78,7 @@ def status_attrs() -> dict:
 
 def ipopt_status_attrs() -> dict:
     return {
-        "long_name": "IPOPT return status of the last attempt",
+        "long_name": "NLP solver (IPOPT or fatrop) return status of the attempt kept",
         "flag_values": list(range(len(IPOPT_STATUSES))),
         "flag_meanings": " ".join(IPOPT_STATUSES),
     }

@@ -89,6 +89,8 @@ class ChunkResults:
     solve_time: np.ndarray
     attempts: np.ndarray
     ipopt_status: np.ndarray
+    start: np.ndarray  # index of the winning initial guess, -1 when rescued or failed
+    start_cost_spread: np.ndarray  # max - min cost over the starts that succeeded
 
 
 def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
@@ -117,6 +119,10 @@ def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
             "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
             "attempts": ("scenario", lazy((n,), "i1", 0)),
             "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
+            # Written (1 byte a scenario, like status): a lazy -1 would read back as the
+            # array's fill value 0, a real start index.
+            "start": ("scenario", np.full(n, -1, dtype=np.int8)),
+            "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
         },
         coords={
             "scenario": np.arange(n, dtype=np.int64),
@@ -146,10 +152,15 @@ def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
     )
     ds["cost"].attrs.update(long_name="optimal cost J* of the re-simulated optimal inputs")
     ds["status"].attrs.update(schema.status_attrs())
-    ds["iterations"].attrs.update(long_name="IPOPT iterations over all attempts")
+    ds["iterations"].attrs.update(long_name="NLP solver iterations over all attempts")
     ds["solve_time"].attrs.update(long_name="wall seconds over all attempts", units="s")
-    ds["attempts"].attrs.update(long_name="solver attempts (2 means the fallback ran)")
+    ds["attempts"].attrs.update(long_name="NLP solves over all starts and rescue attempts")
     ds["ipopt_status"].attrs.update(schema.ipopt_status_attrs())
+    ds["start"].attrs.update(
+        long_name="index in campaign_config.initial_guesses of the start whose optimum was "
+                  "kept (lowest cost); -1 when a rescue attempt solved it or it failed")
+    ds["start_cost_spread"].attrs.update(
+        long_name="max - min optimal cost over the starts that succeeded (0 with one start)")
 
     encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
     return ds, encoding
@@ -259,6 +270,13 @@ class TrajectoryStore:
         if not cls.exists(url, storage_options):
             return None
         store = cls(url, storage_options)
+        version = store.attrs.get("schema_version")
+        if version != schema.SCHEMA_VERSION:
+            raise StoreConfigMismatch(
+                f"schema_version: store {store.url} was written with schema {version}, this "
+                f"version writes schema {schema.SCHEMA_VERSION} (another solver, other optima); "
+                "nothing was written. It stays readable with xarray; resume it with the version "
+                "that wrote it or start a new store URL.")
         stored = json.loads(store.attrs["campaign_config"])
         given = json.loads(spec.to_json())
         if stored != given:
@@ -349,6 +367,8 @@ class TrajectoryStore:
                 "solve_time": ("scenario", np.asarray(results.solve_time, dtype="f8")),
                 "attempts": ("scenario", np.asarray(results.attempts, dtype="i1")),
                 "ipopt_status": ("scenario", np.asarray(results.ipopt_status, dtype="i1")),
+                "start": ("scenario", np.asarray(results.start, dtype="i1")),
+                "start_cost_spread": ("scenario", np.asarray(results.start_cost_spread, dtype="f8")),
             }
         )
         data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)

@@ -30,6 +30,9 @@ def _solver_for(spec_json: str) -> OcpSolver:
         dt=spec.dt,
         substeps=spec.substeps,
         ipopt_options=dict(spec.ipopt_options),
+        nlp_solver=spec.nlp_solver,
+        fatrop_options=dict(spec.fatrop_options),
+        initial_guesses=tuple(spec.initial_guesses),
     )
 
 
@@ -39,11 +42,7 @@ def prepare_solver(spec_json: str) -> float:
     no result depends on it."""
     started = time.perf_counter()
     solver = _solver_for(CampaignSpec.model_validate_json(spec_json).to_json())
-    # OcpSolver builds its IPOPT function (code generation, compile or cache load) lazily,
-    # on the first solve; building the primary variant here is that same step, early.
-    build = getattr(solver, "_solver", None)
-    if callable(build):
-        build("primary")
+    solver.prepare()  # code generation, compile or cache load: what the first solve would do
     return time.perf_counter() - started
 
 
@@ -66,6 +65,8 @@ def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray) -> ChunkResult
         ipopt_status=np.array(
             [schema.ipopt_status_code(s.return_status) for s in solutions], dtype=np.int8
         ),
+        start=np.array([s.start for s in solutions], dtype=np.int8),
+        start_cost_spread=np.array([s.start_cost_spread for s in solutions]),
     )
 
 

@@ -43,25 +43,64 @@ def test_reactor_optimum_beats_every_constant_input(reactor, reactor_solver):
 
 
 def test_solver_is_reused_across_scenarios(reactor_solver):
-    reactor_solver.solve(X0, W)  # builds the primary solver (lazily), whatever ran before
+    reactor_solver.prepare()  # builds the primary solver, whatever ran before
     first = reactor_solver._solvers["primary"]
     reactor_solver.solve(X0 * 0.5, W)
     assert reactor_solver._solvers["primary"] is first
 
 
 def test_numerical_failure_is_recorded_not_raised(van_der_pol):
-    solver = OcpSolver(van_der_pol, ipopt_options={"max_iter": 1})
+    solver = OcpSolver(van_der_pol, ipopt_options={"max_iter": 1}, nlp_solver="ipopt")
     solution = solver.solve(np.array([1.0, -0.5]), np.array([1.0]))
     assert solution.outcome == FAILED
     assert solution.attempts == 2
-    assert [m.split(":")[0] for m in solution.messages] == ["primary", "fallback"]
+    assert [m.split(":")[0] for m in solution.messages] == ["primary[mid]", "fallback[upper]"]
     assert "Maximum_Iterations_Exceeded" in solution.return_status
     assert np.all(np.isnan(solution.u)) and np.isnan(solution.cost)
 
 
+def test_failed_fatrop_is_rescued_by_ipopt_then_recorded(van_der_pol):
+    solver = OcpSolver(van_der_pol, horizon=20, fatrop_options={"max_iter": 1},
+                       ipopt_options={"max_iter": 1})
+    solution = solver.solve(np.array([1.0, -0.5]), np.array([1.0]))
+    assert [m.split(":")[0] for m in solution.messages] == [
+        "primary[mid]", "ipopt[mid]", "fallback[upper]"]
+    assert solution.messages[0].endswith("Fatrop_Failed")
+    assert solution.outcome == FAILED and solution.start == -1
+
+    rescued = OcpSolver(van_der_pol, horizon=20, fatrop_options={"max_iter": 1})
+    solution = rescued.solve(np.array([1.0, -0.5]), np.array([1.0]))
+    assert solution.outcome == "solved_on_fallback" and solution.attempts == 2
+    assert solution.return_status == "Solve_Succeeded"
+
+
+def test_fatrop_and_ipopt_solve_the_same_nlp(reactor, reactor_solver):
+    """Both converge; their local optima differ here by 0.3 %, as J* does with the guess."""
+    by_fatrop = reactor_solver.solve(X0, W)
+    by_ipopt = OcpSolver(reactor, nlp_solver="ipopt").solve(X0, W)
+    assert by_fatrop.return_status == "Fatrop_Succeeded" and by_ipopt.outcome == SOLVED
+    assert by_fatrop.cost == pytest.approx(by_ipopt.cost, rel=1e-2)
+
+
+def test_multistart_keeps_the_lowest_cost_and_records_the_spread(reactor):
+    guesses = ("mid", "upper", "lower")
+    singles = [OcpSolver(reactor, initial_guesses=(g,)).solve(X0, W) for g in guesses]
+    best = OcpSolver(reactor, initial_guesses=guesses).solve(X0, W)
+    costs = [s.cost for s in singles]
+    assert best.cost == min(costs)
+    assert best.start == int(np.argmin(costs))
+    assert best.start_cost_spread == pytest.approx(max(costs) - min(costs))
+    assert best.attempts == 3 and singles[0].start_cost_spread == 0.0
+
+
+def test_unknown_initial_guess_is_rejected(van_der_pol):
+    with pytest.raises(ValueError, match="initial_guesses"):
+        OcpSolver(van_der_pol, initial_guesses=("mid", "zigzag"))
+
+
 def test_fallback_rescues_a_failed_primary(van_der_pol):
     """max_iter 5 stops the primary; the fallback doubles the budget and restarts."""
-    solver = OcpSolver(van_der_pol, horizon=10, ipopt_options={"max_iter": 6})
+    solver = OcpSolver(van_der_pol, horizon=10, ipopt_options={"max_iter": 6}, nlp_solver="ipopt")
     outcomes = {solver.solve(np.array([a, 0.0]), np.array([1.0])).outcome for a in (0.2, 0.6, 1.0)}
     assert outcomes & {"solved_on_fallback"}, outcomes
 

@@ -184,7 +184,7 @@ STRICT_BOOLEANS = {
     "nominal_w 'false'": ({"nominal_w": "false"}, "nominal_w: must be true or false"),
     "nominal_w 1": ({"nominal_w": 1}, "nominal_w: must be true or false"),
     "ipopt option true": ({"ipopt_options": {"print_timing_statistics": True}},
-                          "ipopt_options.print_timing_statistics: IPOPT takes 'yes' / 'no'"),
+                          "ipopt_options.print_timing_statistics: the solver takes 'yes' / 'no'"),
     "ipopt option 'nan'": ({"ipopt_options": {"tol": "nan"}}, "ipopt_options.tol: not a finite number"),
 }
 

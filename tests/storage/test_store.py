@@ -31,7 +31,8 @@ def test_written_chunks_round_trip_identically(tmp_path, small_spec):
     results = solve_scenarios(small_spec, np.arange(4, 8))
     store.write_chunk(1, results)
     expected["u"].values[4:8, :-1] = results.u
-    for name in ("x", "y", "cost", "status", "iterations", "solve_time", "attempts", "ipopt_status"):
+    for name in ("x", "y", "cost", "status", "iterations", "solve_time", "attempts", "ipopt_status",
+                 "start", "start_cost_spread"):
         expected[name].values[4:8] = getattr(results, name)
     assert_identical(store.dataset().load(), expected)
     assert store.pending_chunks() == [0, 2]
@@ -134,14 +135,17 @@ def test_opening_a_missing_store_names_it(tmp_path):
 
 
 def test_failed_scenarios_are_marked_and_stay_nan(tmp_path):
-    spec = CampaignSpec(**{**SMALL, "n_scenarios": 3, "ipopt_options": {"max_iter": 1}})
+    spec = CampaignSpec(**{**SMALL, "n_scenarios": 3, "ipopt_options": {"max_iter": 1},
+                           "fatrop_options": {"max_iter": 1}})
     url = str(tmp_path / "failing.zarr")
     store = TrajectoryStore.create(url, spec, chunk_size=3)
     summary = solve_chunk(url, 0)
     assert summary["failed"] == 3
     ds = store.dataset()
     assert np.all(ds["status"].values == schema.FAILED)
-    assert np.all(np.isnan(ds["x"].values)) and np.all(ds["attempts"].values == 2)
+    # fatrop, then the IPOPT rescue from the same guess, then IPOPT's fallback
+    assert np.all(np.isnan(ds["x"].values)) and np.all(ds["attempts"].values == 3)
+    assert np.all(ds["start"].values == -1)
     assert store.pending_chunks() == []
     assert ds["ipopt_status"].values[0] == schema.ipopt_status_code("Maximum_Iterations_Exceeded")
 
@@ -152,3 +156,16 @@ def test_fsspec_url(tmp_path, small_spec):
     solve_chunk(url, 0)
     assert store.counts()["pending"] == 0
     assert xr.open_zarr(url).sizes["scenario"] == 2
+
+
+def test_resuming_a_store_of_another_schema_is_refused_and_writes_nothing(tmp_path, small_spec):
+    import zarr
+
+    url = str(tmp_path / "old.zarr")
+    TrajectoryStore.create(url, small_spec, chunk_size=4)
+    zarr.open_group(url, mode="r+").attrs["schema_version"] = schema.SCHEMA_VERSION - 1
+    before = tree_digest(tmp_path / "old.zarr")
+    with pytest.raises(StoreConfigMismatch, match="schema_version: .* written with schema 1"):
+        TrajectoryStore.open_or_create(url, small_spec, chunk_size=4)
+    assert tree_digest(tmp_path / "old.zarr") == before
+    assert TrajectoryStore(url).dataset().sizes["scenario"] == 10  # still readable
