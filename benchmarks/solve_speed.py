@@ -14,7 +14,9 @@ plant, not on either discretization.  The last line is the median speed ratio.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -71,6 +73,7 @@ class PlainIpopt:
 
 def continuous_costs(model, x0, w, inputs):
     """The paper's cost of each input sequence on the continuous plant (scipy Radau)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the independent reference
     from tests.reference import radau_trajectories, reactor_jacobian, reactor_rhs
 
     if model.name != "parallel_reactor":
