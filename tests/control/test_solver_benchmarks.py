@@ -12,6 +12,7 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.mark.parametrize("script, last_words", [
     ("solve_speed.py", "median solve-time ratio (baseline / candidate):"),
     ("multistart.py", "best cost per second:"),
+    ("dompc_compare.py", "total-time ratio (do-mpc / factory):"),
 ])
 def test_benchmark_smoke(script, last_words):
     run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--smoke"],
