@@ -266,37 +266,47 @@ class OcpSolver:
         x0 = np.asarray(x0, dtype=float).reshape(self.model.n_x)
         w = np.asarray(w, dtype=float).reshape(self.model.n_w)
         primary, rescue = self._attempts()
-        for attempt in primary + rescue:
-            self._solver(attempt.variant)  # built (and compiled) once, outside the timing
-        started = time.perf_counter()
-        iterations, messages, count = 0, [], 0
-        successes: list[tuple[float, int, OcpSolution]] = []
+        seconds, iterations, messages = 0.0, 0, []
         status = "not_run"
-        for index, attempt in enumerate(primary):
+
+        def run(attempt: _Attempt):
+            nonlocal seconds, iterations, status
+            # Built (and compiled) once per process, lazily (a rescue solver only when a
+            # scenario needs it), and never inside the timing.
+            self._solver(attempt.variant)
+            started = time.perf_counter()
             decision, status, used = self._run(attempt, x0, w)
-            iterations, count = iterations + used, count + 1
+            seconds += time.perf_counter() - started
+            iterations += used
             messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
+            return decision
+
+        successes: list[tuple[float, int, OcpSolution]] = []
+        for index, attempt in enumerate(primary):
+            decision = run(attempt)
             if decision is not None:
+                resimulated = time.perf_counter()
                 solution = self._solution(decision, w, SOLVED, status)
+                seconds += time.perf_counter() - resimulated
                 successes.append((solution.cost, index, solution))
         if successes:
             costs = [cost for cost, _, _ in successes]
             _, index, best = min(successes, key=lambda item: (item[0], item[1]))
             best.start, best.start_cost_spread = index, float(max(costs) - min(costs))
-            return self._finish(best, iterations, started, count, messages)
+            return self._finish(best, iterations, seconds, len(messages), messages)
         for attempt in rescue:
-            decision, status, used = self._run(attempt, x0, w)
-            iterations, count = iterations + used, count + 1
-            messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
+            decision = run(attempt)
             if decision is not None:
+                resimulated = time.perf_counter()
                 solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status)
-                return self._finish(solution, iterations, started, count, messages)
-        return self._finish(self._failed(status), iterations, started, count, messages)
+                seconds += time.perf_counter() - resimulated
+                return self._finish(solution, iterations, seconds, len(messages), messages)
+        return self._finish(self._failed(status), iterations, seconds, len(messages), messages)
 
     @staticmethod
-    def _finish(solution: OcpSolution, iterations, started, attempts, messages) -> OcpSolution:
+    def _finish(solution: OcpSolution, iterations, seconds, attempts, messages) -> OcpSolution:
         solution.iterations = iterations
-        solution.solve_time = time.perf_counter() - started
+        solution.solve_time = seconds
         solution.attempts = attempts
         solution.messages = messages
         return solution
