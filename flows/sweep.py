@@ -56,6 +56,10 @@ class SweepConfig(ClusterOptions):
     warmup: Literal["pad", "upper", "lower"] = Field(
         "pad", description="Input before M + 1 measurements exist: pad with y_0, or hold a bound."
     )
+    scores: Literal["held_out", "splits"] = Field(
+        "held_out", description="Accuracies of the learned controller itself (by scenario on the ideal campaign, "
+                                "by sample out of bag), or the paper's 33 % splits (two more forest fits per cell)."
+    )
 
 
 def _cells(config: SweepConfig, n_solved: int) -> list[dict]:
@@ -99,7 +103,8 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
     for n_q in config.n_q or []:
         if n_q > n_solved:
             raise ValueError(f"n_q: must be <= {n_solved} (solved scenarios of {train.url}), got {n_q}")
-    context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup)
+    context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup,
+                            config.scores)
     cells = _cells(config, n_solved)
     keys = [cell_key(context, cell) for cell in cells]
     todo = [(key, cell) for key, cell in zip(keys, cells) if load_cell(config.results, key) is None]
