@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -200,6 +201,105 @@ def _prefect_environment() -> None:
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 
+@contextlib.contextmanager
+def _prefect_api():
+    """Report to PREFECT_API_URL, or to a temporary local server for this command.
+
+    The temporary server is ``prefect server start`` in its own session: a terminal's
+    Ctrl-C goes to the whole foreground process group, and a server that died with it
+    could not record how the run ended (the run then stayed ``Running`` while the
+    client retried a dead server for minutes).
+    """
+    import shutil
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    from prefect.settings import (PREFECT_API_URL, PREFECT_HOME,
+                                  PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, temporary_settings)
+
+    api_url = PREFECT_API_URL.value()
+    if api_url:
+        console.print(f"Prefect: reporting to {api_url}", highlight=False)
+        yield
+        return
+    console.print("Prefect: no PREFECT_API_URL, running on a temporary local server "
+                  f"(runs recorded under {PREFECT_HOME.value()})", highlight=False)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    program = Path(sys.executable).with_name("prefect")
+    program = str(program) if program.exists() else (shutil.which("prefect") or "prefect")
+    console.print(f"Starting temporary server on http://127.0.0.1:{port}", highlight=False)
+    import tempfile
+
+    server_log = tempfile.TemporaryFile()  # a file, not a pipe: a full pipe would block the server
+    server = subprocess.Popen([program, "server", "start", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-services", "--no-ui"], stdin=subprocess.DEVNULL,
+                              stdout=server_log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + float(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+        health = f"http://127.0.0.1:{port}/api/health"
+        while True:
+            try:
+                with urllib.request.urlopen(health, timeout=2):
+                    break
+            except OSError:
+                if server.poll() is not None:
+                    server_log.seek(0)
+                    raise RuntimeError("the temporary Prefect server exited: "
+                                       + _one_line(server_log.read().decode(errors="replace")[-500:]))
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the temporary Prefect server did not answer {health} in time")
+                time.sleep(0.25)
+        with temporary_settings(updates={PREFECT_API_URL: f"http://127.0.0.1:{port}/api"}):
+            yield
+    finally:
+        if server.poll() is None:
+            # The run's last logs and events go to the server before it stops: Prefect's
+            # senders would otherwise retry a dead server for a minute at exit.
+            try:
+                from prefect.events.worker import EventsWorker
+                from prefect.logging.handlers import APILogWorker
+
+                APILogWorker.drain_all(timeout=10)
+                EventsWorker.drain_all(timeout=10)
+            except Exception:  # noqa: BLE001 - logs are best effort, the stop is not
+                pass
+            server.terminate()
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+                server.wait()
+        server_log.close()
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """SIGTERM as Ctrl-C: the run unwinds (the flow run is marked Crashed, the cluster
+    and the lease are closed) instead of vanishing with its run left Running."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupted(what: str, resume: str) -> None:
+    errors.print(f"{what} interrupted: what was written is kept (in-flight chunks stay pending), "
+                 f"the Prefect run is marked Crashed; {resume}", style="yellow", markup=False,
+                 highlight=False, soft_wrap=True)
+    raise typer.Exit(130)
+
+
 def _field_help(name: str, extra: str = "") -> str:
     from flows.config import GenerateConfig
 
@@ -284,45 +384,44 @@ def generate(
     TrajectoryStore.open_existing(cfg.store, cfg.campaign, cfg.chunk_size, cfg.storage_options)
     refuse_if_held(cfg.store, cfg.storage_options)
 
-    from prefect.settings import (PREFECT_API_URL, PREFECT_HOME,
-                                  PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings)
-
     from flows.generate import generate as generate_flow, listening
-
-    api_url = PREFECT_API_URL.value()
-    if api_url:
-        console.print(f"Prefect: reporting to {api_url}")
-        settings = temporary_settings()
-    else:
-        console.print("Prefect: no PREFECT_API_URL, running on a temporary local server "
-                      f"(runs recorded under {PREFECT_HOME.value()})")
-        settings = temporary_settings(updates={PREFECT_SERVER_EPHEMERAL_ENABLED: True})
-    console.print(f"cluster: {cfg.dask_address or f'LocalCluster of {cfg.n_workers} workers'}")
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn())
-    with settings, Progress(*columns, console=console, transient=False) as progress:
-        bar = progress.add_task("planning", total=None)
+    try:
+        with _stop_on_signals(), _prefect_api():
+            console.print(f"cluster: {cfg.dask_address or f'LocalCluster of {cfg.n_workers} workers'}")
+            with Progress(*columns, console=console, transient=False) as progress:
+                bar = progress.add_task("planning", total=None)
 
-        def on_event(event: str, payload: dict) -> None:
-            if event == "planned":
-                progress.update(bar, total=len(payload["pending"]), completed=0,
-                                description=f"chunks of {payload['store']}")
-            elif event == "chunk":
-                progress.advance(bar)
+                def on_event(event: str, payload: dict) -> None:
+                    if event == "planned":
+                        progress.update(bar, total=len(payload["pending"]), completed=0,
+                                        description=f"chunks of {payload['store']}")
+                    elif event == "chunk":
+                        progress.advance(bar)
 
-        try:
-            with listening(on_event):
-                summary = generate_flow(cfg)
-        except (StoreConfigMismatch, StoreError, ValidationError):
+                try:
+                    with listening(on_event):
+                        summary = generate_flow(cfg)
+                except (StoreConfigMismatch, StoreError, ValidationError):
+                    raise
+                except Exception as error:  # failed chunks: the rest is written, a re-run resumes
+                    if _debug["on"]:
+                        raise
+                    errors.print(f"generate failed: {_one_line(error)}; the chunks written so far are "
+                                 "kept and the same command resumes (--debug shows the traceback)",
+                                 style="red", markup=False, highlight=False, soft_wrap=True)
+                    raise typer.Exit(1)
+    except KeyboardInterrupt:
+        if _debug["on"]:
             raise
-        except Exception as error:  # failed chunks: the rest is written, a re-run resumes
-            if _debug["on"]:
-                raise
-            errors.print(f"generate failed: {_one_line(error)}; the chunks written so far are kept "
-                         "and the same command resumes (--debug shows the traceback)",
-                         style="red", markup=False, highlight=False, soft_wrap=True)
-            raise typer.Exit(1)
+        try:
+            counts = TrajectoryStore(cfg.store, cfg.storage_options).counts()
+            written = f" ({counts['pending']} scenarios pending)"
+        except Exception:  # noqa: BLE001 - the store may not exist yet
+            written = ""
+        _interrupted("generate", f"run the same command to resume{written}")
 
     table = Table("status", "scenarios", title=f"{summary['store']}")
     for name, count in summary["counts"].items():
@@ -361,16 +460,18 @@ def reproduce(
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
     _prefect_environment()
-    from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_ENABLED, temporary_settings
-
     from flows.reproduce import ReproduceConfig, reproduce as reproduce_flow
 
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
     config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address)
-    updates = {} if PREFECT_API_URL.value() else {PREFECT_SERVER_EPHEMERAL_ENABLED: True}
-    with temporary_settings(updates=updates):
-        summary = reproduce_flow(config)
+    try:
+        with _stop_on_signals(), _prefect_api():
+            summary = reproduce_flow(config)
+    except KeyboardInterrupt:
+        if _debug["on"]:
+            raise
+        _interrupted("reproduce", f"run the same command to resume (stores under {out}/stores)")
     table = Table("m", "samples", "ideal gain", "learned gain", "recovered (paper reading) [95 % CI]",
                   "ratio of means", "test acc. (by scenario)",
                   title=f"Closed loop on the validation cloud, M = {config.M}")

@@ -5,7 +5,8 @@ A run that writes a store (``generate``, ``solve-local``) first takes the lease
 token), when it was taken, its last heartbeat and when it expires.  While the run
 lives, a thread renews it (every ``ttl / 4``); at the end the run deletes it.  A second
 run refuses with :class:`StoreBusy`, naming the owner; a lease whose owner died stops
-being renewed and is taken over once it expires.
+being renewed and is taken over once it expires, or at once when the owner was a
+process of this host that no longer exists.
 
 The lease sits beside the store rather than inside it: it must exist before the store's
 template does (two runs creating one store at once), and zarr creates a store only in
@@ -70,6 +71,20 @@ def describe(record: dict) -> str:
     return (f"{record.get('user', '?')}@{record.get('host', '?')} pid {record.get('pid', '?')} "
             f"(`{record.get('command', '?')}`, since {record.get('acquired_at', '?')}, last heartbeat "
             f"{record.get('heartbeat_at', '?')}, expires in {max(expires_in, 0):.0f} s)")
+
+
+def _owner_died(record: dict) -> bool:
+    """The lease was taken on this host by a process that no longer exists (a SIGKILLed
+    run): no need to wait for its expiry.  Elsewhere only the expiry can tell."""
+    if record.get("host") != socket.gethostname() or not isinstance(record.get("pid"), int):
+        return False
+    try:
+        os.kill(record["pid"], 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
 
 
 class StoreLease:
@@ -176,7 +191,7 @@ class StoreLease:
         self._acquired = now
         if not self._create(self._record(now)):
             current = self.read()
-            if current is not None and current.get("expires", 0) > time.time():
+            if current is not None and current.get("expires", 0) > time.time() and not _owner_died(current):
                 raise StoreBusy(f"store: {self.url} is in use by {describe(current)}; nothing was "
                                 f"written. Wait for that run, or stop it; a lease whose owner died is "
                                 f"taken over after it expires ({self.path_url}).")
@@ -242,7 +257,7 @@ def refuse_if_held(url: str, storage_options: dict | None = None) -> None:
     run; the run itself takes the lease, which is what guarantees one writer)."""
     probe = StoreLease(url, storage_options, ttl=DEFAULT_TTL)
     current = probe.read()
-    if current is not None and current.get("expires", 0) > time.time():
+    if current is not None and current.get("expires", 0) > time.time() and not _owner_died(current):
         raise StoreBusy(f"store: {probe.url} is in use by {describe(current)}; nothing was written. "
                         "Wait for that run, or stop it; a lease whose owner died is taken over "
                         f"after it expires ({probe.path_url}).")

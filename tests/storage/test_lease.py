@@ -56,13 +56,28 @@ def _dead_owner_lease(url, expires_in):
 
 def test_a_dead_owners_lease_is_taken_over_after_it_expires(tmp_path):
     url = str(tmp_path / "c.zarr")
-    _dead_owner_lease(url, expires_in=30)
+    _dead_owner_lease(url, expires_in=30)  # another host: only the expiry tells it died
     with pytest.raises(StoreBusy, match="in use by someone@elsewhere"):
         StoreLease(url).acquire()
     _dead_owner_lease(url, expires_in=-1)
     with StoreLease(url, ttl=30) as lease:
         assert json.loads(open(lease_url(url)).read())["owner"] == lease.token
     assert os.listdir(tmp_path) == [], "no temporary or set-aside lease files left"
+
+
+def test_a_dead_process_of_this_host_is_taken_over_at_once(tmp_path):
+    import socket
+
+    url = str(tmp_path / "c.zarr")
+    record = _dead_owner_lease(url, expires_in=30)
+    record["host"] = socket.gethostname()  # a SIGKILLed run of this machine
+    open(lease_url(url), "w").write(json.dumps(record))
+    with StoreLease(url, ttl=30) as lease:
+        assert json.loads(open(lease_url(url)).read())["owner"] == lease.token
+    record["pid"] = os.getpid()  # alive: refused
+    open(lease_url(url), "w").write(json.dumps(record))
+    with pytest.raises(StoreBusy):
+        StoreLease(url, ttl=30).acquire()
 
 
 def test_a_taken_over_lease_is_not_renewed_by_its_late_owner(tmp_path):

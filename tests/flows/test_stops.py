@@ -1,0 +1,92 @@
+"""Clean stops: a real `mpc-factory generate` process, stopped by a real signal, exits
+within seconds, records its Prefect run as Crashed (not Running), leaves no process
+behind, says how to resume, and the same command then finishes the campaign."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import zarr
+
+from tests.prefect_server import BIN
+
+STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI
+
+
+def _command(store):
+    return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", "van_der_pol",
+            "--n-scenarios", "200", "--seed", "1", "--horizon", "60", "--chunk-size", "2", "--workers", "2"]
+
+
+def _environment(home):
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}  # the temporary server
+    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false", COLUMNS="300")
+    return env
+
+
+def _written(store) -> int:
+    try:
+        return int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] != 0))
+    except Exception:  # not created yet, or its template is being written
+        return 0
+
+
+def _flow_run_states(home) -> list[str]:
+    with sqlite3.connect(home / "prefect.db") as db:
+        return [row[0] for row in db.execute("select state_type from flow_run")]
+
+
+@pytest.mark.parametrize("how", ["SIGINT to the process group (Ctrl-C)", "SIGTERM to the process"])
+def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_path):
+    store, home = tmp_path / "c.zarr", tmp_path / "prefect-home"
+    env = _environment(home)
+    log_path = tmp_path / "cli.log"
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(_command(store), env=env, stdout=log, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while _written(store) < 4:
+            assert process.poll() is None, log_path.read_text()[-3000:]
+            assert time.monotonic() < deadline, log_path.read_text()[-3000:]
+            time.sleep(0.1)
+        signalled = time.monotonic()
+        if how.startswith("SIGINT"):
+            os.killpg(process.pid, signal.SIGINT)
+        else:
+            os.kill(process.pid, signal.SIGTERM)
+        process.wait(timeout=STOP_WITHIN_S)
+        stop_seconds = time.monotonic() - signalled
+        # Nothing of the run is left: its LocalCluster's processes went with it, and the
+        # temporary server (in its own session) was stopped.
+        for _ in range(40):
+            try:
+                os.killpg(process.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.25)
+        else:
+            pytest.fail("processes of the stopped run are still alive")
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    output = log_path.read_text()
+    assert process.returncode == 130, output[-3000:]
+    assert stop_seconds < STOP_WITHIN_S
+    assert "generate interrupted" in output and "run the same command to resume" in output
+    assert "Traceback" not in output.split("generate interrupted")[-1]
+    assert _flow_run_states(home) == ["CRASHED"]
+    pending_after_stop = int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0))
+    assert 0 < pending_after_stop < 200
+
+    resumed = subprocess.run(_command(store), env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    assert int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0)) == 0
+    assert sorted(_flow_run_states(home)) == ["COMPLETED", "CRASHED"]
+    print(json.dumps({"how": how, "stop_seconds": round(stop_seconds, 1)}))
