@@ -13,7 +13,7 @@ Two layers, so the numbers can be tested without a browser:
   re-reads the selected one on its refresh button and on a periodic callback that
   re-renders only when the store's status or the store listing changed.
 
-The store root is ``$MPC_FACTORY_STORE_ROOT`` (``flows.deploy_settings.STORE_ROOT_ENV``),
+The store root is ``$MPC_FACTORY_STORE_ROOT`` (``storage.settings.STORE_ROOT_ENV``),
 ``runs/`` when unset; any fsspec URL works.
 """
 
@@ -32,7 +32,7 @@ import panel as pn  # noqa: E402
 import xarray as xr  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from flows.deploy_settings import STORE_ROOT_ENV  # noqa: E402
+from storage.settings import STORE_ROOT_ENV  # noqa: E402
 from storage import schema  # noqa: E402
 
 DEFAULT_STORE_ROOT = "runs/"

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from flows.deploy_settings import DASHBOARD_PORT, STORE_ROOT_ENV
+from storage.settings import DASHBOARD_PORT, STORE_ROOT_ENV
 
 #: Environment variable: host:port origins (space-separated) whose websocket connections
 #: the dashboard accepts, as --allow-websocket-origin does.

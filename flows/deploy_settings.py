@@ -8,12 +8,12 @@ against them; change a value here and in the compose file together.
 
 from __future__ import annotations
 
+# The dashboard reads these two without importing flows/: they live in storage/.
+from storage.settings import DASHBOARD_PORT, STORE_ROOT_ENV  # noqa: F401
+
 #: Environment variable holding the Dask scheduler address (``tcp://host:port``) that
 #: flows submit their chunk tasks to; unset means a temporary LocalCluster.
 DASK_ADDRESS_ENV = "MPC_FACTORY_DASK_ADDRESS"
-
-#: Environment variable holding the directory (or fsspec URL) under which stores live.
-STORE_ROOT_ENV = "MPC_FACTORY_STORE_ROOT"
 
 #: Where the shared ``stores`` volume is mounted in the containers.
 DEFAULT_CONTAINER_STORE_ROOT = "/data/stores"
@@ -24,5 +24,3 @@ PREFECT_PORT = 4200
 #: Dask scheduler port.
 DASK_SCHEDULER_PORT = 8786
 
-#: Dashboard (Panel) port.
-DASHBOARD_PORT = 5006
