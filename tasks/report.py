@@ -1,119 +1,45 @@
 """The reproduce report: the paper's figures and comparison table from stores and results.
 
-Pure functions from Datasets / records to PNG files and markdown; matplotlib with the
-Agg backend, so they run in a worker or on a headless machine.
+The figures are drawn by ``figures.static`` (the dashboard draws the same ones); this
+module saves them as PNG files and writes the markdown table.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import xarray as xr
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
-
-from control.model import get_model  # noqa: E402
-from storage import schema  # noqa: E402
+from figures import static
+from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
 
 def _save(figure, path: Path) -> str:
     figure.tight_layout()
     figure.savefig(path, dpi=110)
-    plt.close(figure)
     return path.name
 
 
 def parameter_dispersion(train: xr.Dataset, path: Path) -> str:
-    plant = get_model(train.attrs["model"])
-    ratios = train["w"].values / np.asarray(plant.w_nominal)
-    figure, axis = plt.subplots(figsize=(6, 3.2))
-    axis.boxplot(ratios, tick_labels=list(plant.param_names))
-    for j in range(ratios.shape[1]):
-        axis.scatter(np.full(len(ratios), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(ratios)),
-                     ratios[:, j], s=4, alpha=0.4)
-    axis.axhline(1.0, color="gray", lw=0.8)
-    axis.set_ylabel("w / w0")
-    axis.set_title(f"Parameter dispersion of the training campaign ({len(ratios)} scenarios)")
-    return _save(figure, path)
+    return _save(static.parameter_dispersion(train), path)
 
 
 def solve_time_cdf(train: xr.Dataset, path: Path) -> str:
-    times = np.sort(train["solve_time"].values[train["status"].values != schema.PENDING])
-    figure, axis = plt.subplots(figsize=(6, 3.2))
-    axis.step(times, np.arange(1, len(times) + 1) / len(times), where="post")
-    axis.set_xlabel("IPOPT wall time per OCP [s]")
-    axis.set_ylabel("fraction of solves")
-    axis.set_title(f"Cumulative histogram of solve times (median {np.median(times):.2f} s)")
-    axis.grid(alpha=0.3)
-    return _save(figure, path)
+    return _save(static.solve_time_cdf(train), path)
 
 
 def optimal_input_histogram(train: xr.Dataset, path: Path) -> str:
-    solved = np.isin(train["status"].values, schema.SOLVED_CODES)
-    u = train["u"].values[solved, :-1].ravel()
-    figure, axis = plt.subplots(figsize=(6, 3.2))
-    axis.hist(u, bins=60)
-    axis.set_yscale("log")
-    axis.set_xlabel("optimal input u*")
-    axis.set_ylabel("count (log)")
-    axis.set_title(f"Optimal inputs of {solved.sum()} trajectories ({u.size} values)")
-    return _save(figure, path)
+    return _save(static.optimal_input_histogram(train), path)
 
 
 def confusion_matrices(records: dict[int, dict], path: Path, split: str = "by_scenario") -> str:
     """``records``: m -> sweep record with ``confusion``; one row of train/test per m."""
-    ms = sorted(records)
-    figure, axes = plt.subplots(len(ms), 2, figsize=(6, 2.6 * len(ms)), squeeze=False)
-    for row, m in enumerate(ms):
-        for col, side in enumerate(("train", "test")):
-            matrix = np.asarray(records[m]["confusion"][split][side], dtype=float)
-            axis = axes[row, col]
-            axis.imshow(matrix, cmap="Blues")
-            for (i, j), value in np.ndenumerate(matrix):
-                axis.text(j, i, f"{int(value)}", ha="center", va="center", fontsize=8)
-            labels = [str(c) for c in range(1, matrix.shape[0] + 1)]
-            axis.set_xticks(range(len(labels)), labels)
-            axis.set_yticks(range(len(labels)), labels)
-            accuracy = np.trace(matrix) / max(matrix.sum(), 1)
-            axis.set_title(f"m = {m}, {side} ({split}): {accuracy:.1%}", fontsize=9)
-            axis.set_xlabel("predicted class")
-            axis.set_ylabel("true class")
-    return _save(figure, path)
+    return _save(static.confusion_matrices(records, split), path)
 
 
 def closed_loop_comparison(results: xr.Dataset, path: Path) -> str:
-    """Mean closed-loop costs per m (left) and the recovered advantage (right).
-
-    Costs rather than per-scenario gains on the left: a gain divides by |J_nom|, which
-    explodes when a poor nominal controller ends near J = 0.
-    """
-    cells = results.isel(M=0, n_q=0, learner=0)
-    ms = cells["m"].values
-    mean = cells.mean("seed")
-    figure, (costs, recovered) = plt.subplots(1, 2, figsize=(9, 3.4))
-    costs.plot(ms, mean["J_nominal"].mean("validation_scenario"), "o-", label="nominal controller")
-    costs.plot(ms, mean["J_learned"].mean("validation_scenario"), "s-", label="learned controller")
-    costs.plot(ms, mean["J_ideal"].mean("validation_scenario"), "k--", label="ideal J* (w known)")
-    costs.set_xlabel("m (receding moves per NLP)")
-    costs.set_ylabel("mean closed-loop cost J")
-    costs.legend(fontsize=8)
-    costs.grid(alpha=0.3)
-    recovered.plot(ms, 100 * mean["recovered_advantage"], "s-", label="paper reading")
-    recovered.fill_between(ms, 100 * mean["recovered_advantage_low"],
-                           100 * mean["recovered_advantage_high"], alpha=0.2)
-    recovered.plot(ms, 100 * mean["recovered_ratio_of_means"], "^-", label="ratio of means")
-    for m, value in PAPER_RECOVERED.items():
-        recovered.plot(m, 100 * value, "rx", ms=8)
-    recovered.plot([], [], "rx", label="paper")
-    recovered.set_xlabel("m (receding moves per NLP)")
-    recovered.set_ylabel("recovered advantage [%]")
-    recovered.legend(fontsize=8)
-    recovered.grid(alpha=0.3)
-    figure.suptitle("Closed loop on the validation cloud")
-    return _save(figure, path)
+    """Mean closed-loop costs per m (left) and the recovered advantage (right)."""
+    return _save(static.closed_loop_comparison(results), path)
 
 
 def comparison_rows(results: xr.Dataset) -> list[dict]:
@@ -137,8 +63,6 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
         })
     return rows
 
-
-PAPER_RECOVERED = {10: 0.12, 50: 0.66, 200: 0.78}
 
 
 def comparison_markdown(rows: list[dict]) -> str:

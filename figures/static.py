@@ -1,0 +1,234 @@
+"""Matplotlib figures shared by the reproduce report (PNG files) and the dashboard.
+
+Every function returns a :class:`matplotlib.figure.Figure` on the Agg canvas (no
+pyplot, so nothing global is kept and it runs in a worker or a server thread); the
+report saves it, the dashboard shows it in a ``pn.pane.Matplotlib``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+from matplotlib.figure import Figure
+
+from figures import data
+
+#: The paper's recovered advantage (section IV) at the m it reports.
+PAPER_RECOVERED = {10: 0.12, 50: 0.66, 200: 0.78}
+#: Above this many scenarios the dispersion figure jitters only the first ones.
+MAX_JITTER_POINTS = 5_000
+
+
+def _empty(axis, text: str) -> None:
+    axis.text(0.5, 0.5, text, ha="center", va="center", transform=axis.transAxes, color="0.4")
+    axis.set_xticks([])
+    axis.set_yticks([])
+
+
+# --------------------------------------------------------------------------- campaign
+
+
+def parameter_dispersion(ds: xr.Dataset, title: str = "Parameter dispersion of the training campaign") -> Figure:
+    ratios = data.parameter_ratios(ds).transpose("scenario", "param").values
+    names = [str(n) for n in ds["param"].values]
+    figure = Figure(figsize=(6, 3.2))
+    axis = figure.subplots()
+    axis.boxplot(ratios, tick_labels=names)
+    shown = ratios[:MAX_JITTER_POINTS]
+    for j in range(ratios.shape[1]):
+        axis.scatter(np.full(len(shown), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(shown)),
+                     shown[:, j], s=4, alpha=0.4)
+    axis.axhline(1.0, color="gray", lw=0.8)
+    axis.set_ylabel("w / w0")
+    axis.set_title(f"{title} ({len(ratios)} scenarios)")
+    return figure
+
+
+def solve_time_cdf(ds: xr.Dataset) -> Figure:
+    times = data.solve_times(ds)
+    figure = Figure(figsize=(6, 3.2))
+    axis = figure.subplots()
+    if times.size == 0:
+        _empty(axis, "no scenario solved yet")
+        axis.set_title("Cumulative histogram of solve times")
+        return figure
+    axis.step(times, np.arange(1, len(times) + 1) / len(times), where="post")
+    axis.set_xlabel("IPOPT wall time per OCP [s]")
+    axis.set_ylabel("fraction of solves")
+    axis.set_title(f"Cumulative histogram of solve times (median {np.median(times):.2f} s)")
+    axis.grid(alpha=0.3)
+    return figure
+
+
+def optimal_input_histogram(ds: xr.Dataset, max_scenarios: int | None = None) -> Figure:
+    """Histogram of the optimal inputs of the solved scenarios (the first
+    ``max_scenarios`` of them; all when None)."""
+    samples = data.input_samples(ds, max_scenarios)
+    n_solved = min(data.solved_scenarios(ds).size, max_scenarios or np.inf)
+    figure = Figure(figsize=(6, 3.2 if len(samples) == 1 else 2.6 * len(samples)))
+    axes = np.atleast_1d(figure.subplots(len(samples), 1))
+    for axis, (name, u) in zip(axes, samples.items()):
+        if u.size == 0:
+            _empty(axis, "no scenario solved yet")
+            continue
+        axis.hist(u, bins=60)
+        axis.set_yscale("log")
+        axis.set_xlabel("optimal input u*" if len(samples) == 1 else f"optimal input {name}")
+        axis.set_ylabel("count (log)")
+    total = sum(u.size for u in samples.values())
+    axes[0].set_title(f"Optimal inputs of {int(n_solved)} trajectories ({total} values)")
+    return figure
+
+
+def iteration_histogram(ds: xr.Dataset) -> Figure:
+    counts = data.iterations(ds)
+    figure = Figure(figsize=(6, 3.0))
+    axis = figure.subplots()
+    if counts.size == 0:
+        _empty(axis, "no scenario attempted yet")
+    else:
+        axis.hist(counts, bins=min(40, max(5, int(np.ptp(counts)) + 1)), color="tab:green")
+        axis.set_xlabel("solver iterations per scenario (all attempts)")
+        axis.set_ylabel("scenarios")
+        axis.grid(alpha=0.3)
+    axis.set_title(f"Iterations ({counts.size} attempted scenarios, median "
+                   f"{np.median(counts) if counts.size else float('nan'):.0f})")
+    return figure
+
+
+def trajectories(ds: xr.Dataset, n: int = data.N_TRAJECTORIES) -> Figure:
+    """Outputs and inputs of the first ``n`` solved scenarios (only those are read)."""
+    ids = data.trajectory_scenarios(ds, n)
+    outputs = [str(v) for v in ds["output"].values]
+    inputs = [str(v) for v in ds["input"].values]
+    figure = Figure(figsize=(6.0, 2.3 * (len(outputs) + len(inputs))), layout="constrained")
+    axes = np.atleast_1d(figure.subplots(len(outputs) + len(inputs), 1))
+    time = np.asarray(ds["time"].values)
+    if ids.size:
+        y = ds["y"].sel(scenario=ids).transpose("scenario", "time", "output").values
+        u = ds["u"].sel(scenario=ids).transpose("scenario", "time", "input").values
+    for row, name in enumerate(outputs + inputs):
+        axis = axes[row]
+        if ids.size == 0:
+            _empty(axis, "no scenario solved yet")
+        elif row < len(outputs):
+            for i, sid in enumerate(ids):
+                axis.plot(time, y[i, :, row], label=f"scenario {sid}")
+        else:
+            for i, sid in enumerate(ids):
+                axis.step(time, u[i, :, row - len(outputs)], where="post", label=f"scenario {sid}")
+        kind = "y" if row < len(outputs) else "u"
+        axis.set_ylabel(f"{kind}: {name}")
+        axis.grid(alpha=0.3)
+    axes[-1].set_xlabel("time")
+    if ids.size:
+        axes[0].legend(fontsize="small", loc="best")
+    axes[0].set_title(f"optimal trajectories of {ids.size} solved scenarios")
+    return figure
+
+
+# --------------------------------------------------------------------------- learning
+
+
+def _draw_confusion(axis, matrix: np.ndarray, title: str, fontsize=9) -> None:
+    axis.imshow(matrix, cmap="Blues")
+    for (i, j), value in np.ndenumerate(matrix):
+        axis.text(j, i, f"{int(value)}", ha="center", va="center", fontsize=8)
+    labels = [str(c) for c in range(1, matrix.shape[0] + 1)]
+    axis.set_xticks(range(len(labels)), labels)
+    axis.set_yticks(range(len(labels)), labels)
+    axis.set_title(title, fontsize=fontsize)
+    axis.set_xlabel("predicted class")
+    axis.set_ylabel("true class")
+
+
+def confusion_matrices(records: dict[int, dict], split: str = "by_scenario") -> Figure:
+    """``records``: m -> sweep record with ``confusion``; one row of train/test per m."""
+    ms = sorted(records)
+    figure = Figure(figsize=(6, 2.6 * len(ms)))
+    axes = figure.subplots(len(ms), 2, squeeze=False)
+    for row, m in enumerate(ms):
+        for col, side in enumerate(("train", "test")):
+            matrix = np.asarray(records[m]["confusion"][split][side], dtype=float)
+            _draw_confusion(axes[row, col], matrix,
+                            f"m = {m}, {side} ({split}): {data.accuracy_of(matrix):.1%}")
+    return figure
+
+
+def cell_confusion(record: dict) -> Figure:
+    """One cell's confusion matrices: train and test (columns), by scenario and by sample
+    (rows, where the record has them)."""
+    splits = [s for s in ("by_scenario", "by_sample") if s in record.get("confusion", {})]
+    figure = Figure(figsize=(6, 2.8 * max(len(splits), 1)), layout="constrained")
+    axes = figure.subplots(max(len(splits), 1), 2, squeeze=False)
+    if not splits:
+        for axis in axes.ravel():
+            _empty(axis, "no confusion matrix (a regressor, or no record)")
+        return figure
+    estimates = record.get("score_estimates", {})
+    for row, split in enumerate(splits):
+        for col, side in enumerate(("train", "test")):
+            matrix = data.confusion(record, split, side)
+            label = split.replace("_", " ")
+            how = f"\n{estimates[split]}" if side == "test" and split in estimates else ""
+            _draw_confusion(axes[row, col], matrix, f"{side}, {label}: {data.accuracy_of(matrix):.1%}{how}",
+                            fontsize=8)
+    cell = record["cell"]
+    figure.suptitle(f"M = {cell['M']}, m = {cell['m']}, n_q = {cell['n_q']}, {cell['learner']}, "
+                    f"seed {cell['seed']}", fontsize=9)
+    return figure
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+def closed_loop_comparison(results: xr.Dataset) -> Figure:
+    """Mean closed-loop costs per m (left) and the recovered advantage (right).
+
+    Costs rather than per-scenario gains on the left: a gain divides by |J_nom|, which
+    explodes when a poor nominal controller ends near J = 0.
+    """
+    cells = results.isel(M=0, n_q=0, learner=0)
+    ms = cells["m"].values
+    mean = cells.mean("seed")
+    figure = Figure(figsize=(9, 3.4))
+    costs, recovered = figure.subplots(1, 2)
+    costs.plot(ms, mean["J_nominal"].mean("validation_scenario"), "o-", label="nominal controller")
+    costs.plot(ms, mean["J_learned"].mean("validation_scenario"), "s-", label="learned controller")
+    costs.plot(ms, mean["J_ideal"].mean("validation_scenario"), "k--", label="ideal J* (w known)")
+    costs.set_xlabel("m (receding moves per NLP)")
+    costs.set_ylabel("mean closed-loop cost J")
+    costs.legend(fontsize=8)
+    costs.grid(alpha=0.3)
+    recovered.plot(ms, 100 * mean["recovered_advantage"], "s-", label="paper reading")
+    recovered.fill_between(ms, 100 * mean["recovered_advantage_low"],
+                           100 * mean["recovered_advantage_high"], alpha=0.2)
+    recovered.plot(ms, 100 * mean["recovered_ratio_of_means"], "^-", label="ratio of means")
+    for m, value in PAPER_RECOVERED.items():
+        recovered.plot(m, 100 * value, "rx", ms=8)
+    recovered.plot([], [], "rx", label="paper")
+    recovered.set_xlabel("m (receding moves per NLP)")
+    recovered.set_ylabel("recovered advantage [%]")
+    recovered.legend(fontsize=8)
+    recovered.grid(alpha=0.3)
+    figure.suptitle("Closed loop on the validation cloud")
+    return figure
+
+
+def gap_distributions(costs: dict[str, np.ndarray]) -> Figure:
+    """Box plots (with every scenario as a point) of (J - J*)/|J*| per controller."""
+    gaps = data.gaps_to_ideal(costs)
+    figure = Figure(figsize=(6, 3.2), layout="constrained")
+    axis = figure.subplots()
+    names = list(gaps)
+    values = [100 * gaps[n][np.isfinite(gaps[n])] for n in names]
+    axis.boxplot(values, tick_labels=[data.controller_label(n) for n in names],
+                 orientation="horizontal")
+    for j, v in enumerate(values):
+        axis.scatter(v, np.full(v.size, j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, v.size),
+                     s=6, alpha=0.5)
+    axis.axvline(0.0, color="gray", lw=0.8)
+    axis.set_xlabel("gap to J*: (J - J*) / |J*| [%] per validation scenario")
+    axis.set_title(f"Gap to the ideal cost ({len(costs['J_ideal'])} scenarios)")
+    axis.tick_params(axis="y", labelsize=8)
+    return figure
