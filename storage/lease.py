@@ -33,7 +33,7 @@ import uuid
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from storage.store import StoreError, normalize_url
+from storage.store import StoreError, normalize_url, with_timeouts
 
 #: Environment variable: seconds a lease stays valid without a heartbeat (default 60).
 LEASE_TTL_ENV = "MPC_FACTORY_LEASE_TTL"
@@ -94,7 +94,8 @@ class StoreLease:
         self.url = normalize_url(url)
         self.path_url = lease_url(url)
         self.ttl = _default_ttl() if ttl is None else float(ttl)
-        self.fs, self.path = fsspec.core.url_to_fs(self.path_url, **(storage_options or {}))
+        options = with_timeouts(self.url, storage_options) or {}
+        self.fs, self.path = fsspec.core.url_to_fs(self.path_url, **options)
         self.local = isinstance(self.fs, LocalFileSystem)
         self.token = uuid.uuid4().hex
         self.held = False

@@ -11,6 +11,10 @@ only once all of its data is in.  Any fsspec URL works (``s3://bucket/key`` with
 from __future__ import annotations
 
 import json
+import math
+import os
+import queue
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -43,7 +47,83 @@ ROOT_METADATA = "zarr.json"
 _DAMAGED_ADVICE = "restore it from a copy, or create the campaign again under a new URL"
 
 
+#: Environment variables: seconds an object store (s3://) gets to accept a connection and
+#: to answer one request; a store that takes longer is refused with a clear message.
+S3_CONNECT_TIMEOUT_ENV, S3_READ_TIMEOUT_ENV = "MPC_FACTORY_S3_CONNECT_TIMEOUT", "MPC_FACTORY_S3_READ_TIMEOUT"
+DEFAULT_S3_TIMEOUTS = (10.0, 30.0)
+
+
+def _timeout_setting(name: str, default: float) -> float:
+    raw = os.environ.get(name)
+    if not raw:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"{name}: must be a number of seconds, got {raw!r}") from None
+    if not (math.isfinite(value) and 0 < value <= 3600):
+        raise ValueError(f"{name}: must be in (0, 3600] seconds, got {raw!r}")
+    return value
+
+
+def with_timeouts(url: str, storage_options: dict | None) -> dict | None:
+    """``storage_options`` with bounded connect and read timeouts for an s3:// URL (botocore
+    waits a minute per attempt by default, and retries); given options win."""
+    if not str(url).startswith(("s3://", "s3a://")):
+        return storage_options or None
+    options = dict(storage_options or {})
+    config = dict(options.get("config_kwargs") or {})
+    config.setdefault("connect_timeout", _timeout_setting(S3_CONNECT_TIMEOUT_ENV, DEFAULT_S3_TIMEOUTS[0]))
+    config.setdefault("read_timeout", _timeout_setting(S3_READ_TIMEOUT_ENV, DEFAULT_S3_TIMEOUTS[1]))
+    config.setdefault("retries", {"max_attempts": 2})
+    options["config_kwargs"] = config
+    return options
+
+
+def _unreachable(error: BaseException) -> bool:
+    try:
+        from botocore.exceptions import (ConnectionClosedError, ConnectTimeoutError, EndpointConnectionError,
+                                         ReadTimeoutError)
+    except ImportError:  # no S3 support installed
+        return isinstance(error, (TimeoutError, ConnectionError))
+    return isinstance(error, (TimeoutError, ConnectionError, ConnectTimeoutError, ReadTimeoutError,
+                              EndpointConnectionError, ConnectionClosedError))
+
+
 def _root_metadata(url: str, storage_options: dict | None) -> dict | None:
+    """:func:`_inspect_root` within a deadline for object stores: one that accepts
+    connections and never answers is refused in seconds, not after minutes of retries."""
+    if not str(url).startswith(("s3://", "s3a://")):
+        return _inspect_root(url, storage_options)
+    config = (storage_options or {}).get("config_kwargs") or {}
+    connect = float(config.get("connect_timeout", DEFAULT_S3_TIMEOUTS[0]))
+    read = float(config.get("read_timeout", DEFAULT_S3_TIMEOUTS[1]))
+    deadline = connect + 2 * read + 5.0
+    outcome: queue.Queue = queue.Queue()
+
+    def probe() -> None:
+        try:
+            outcome.put((True, _inspect_root(url, storage_options)))
+        except BaseException as error:  # noqa: BLE001 - handed to the caller
+            outcome.put((False, error))
+
+    # A daemon thread: if the store never answers, the process may still exit.
+    threading.Thread(target=probe, name=f"probe {url}", daemon=True).start()
+    advice = (f"connect timeout {connect:g} s, read timeout {read:g} s ({S3_CONNECT_TIMEOUT_ENV}, "
+              f"{S3_READ_TIMEOUT_ENV} or storage_options config_kwargs change them); nothing was written")
+    try:
+        ok, value = outcome.get(timeout=deadline)
+    except queue.Empty:
+        raise StoreError(f"store: {url}: the object store did not answer within {deadline:g} s; {advice}") from None
+    if ok:
+        return value
+    if _unreachable(value):
+        raise StoreError(f"store: {url}: the object store is unreachable or silent "
+                         f"({type(value).__name__}: {' '.join(str(value).split())}); {advice}") from None
+    raise value
+
+
+def _inspect_root(url: str, storage_options: dict | None) -> dict | None:
     """The parsed root ``zarr.json`` of ``url``, or None when nothing is there yet.
 
     Refuses, naming the path and what is wrong, anything that is neither absent, an
@@ -191,7 +271,7 @@ class TrajectoryStore:
 
     def __init__(self, url: str, storage_options: dict | None = None):
         self.url = normalize_url(url)
-        self.storage_options = storage_options or None
+        self.storage_options = with_timeouts(self.url, storage_options)
         if _root_metadata(self.url, self.storage_options) is None:
             raise FileNotFoundError(f"store: no campaign store at {self.url}")
         try:
@@ -228,7 +308,8 @@ class TrajectoryStore:
     def exists(url: str, storage_options: dict | None = None) -> bool:
         """Whether ``url`` holds a store; False where a new one may be created (nothing
         there, or an empty directory).  Raises :class:`StoreError` for anything else."""
-        return _root_metadata(normalize_url(url), storage_options or None) is not None
+        url = normalize_url(url)
+        return _root_metadata(url, with_timeouts(url, storage_options)) is not None
 
     @classmethod
     def create(
@@ -251,7 +332,7 @@ class TrajectoryStore:
             compute=False,
             zarr_format=3,
             encoding=encoding,
-            storage_options=storage_options or None,
+            storage_options=with_timeouts(normalize_url(url), storage_options),
         )
         return cls(url, storage_options)
 
