@@ -1,0 +1,94 @@
+"""What the dashboard finds under its root: campaign stores and sweep results.
+
+A campaign store is a directory ending in ``.zarr``; a sweep's results directory is
+one holding ``sweep.zarr`` (and its ``cells/`` records). Both are found up to
+``MAX_DEPTH`` levels below the root (``runs/reproduce/stores/train.zarr``,
+``runs/reproduce/results``) without ever listing the inside of a ``.zarr`` directory,
+whose chunk files may number millions. The root is ``$MPC_FACTORY_STORE_ROOT``
+(``storage.settings.STORE_ROOT_ENV``), ``runs/`` when unset; any fsspec URL works.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import numpy as np
+import xarray as xr
+
+from storage.settings import STORE_ROOT_ENV
+
+DEFAULT_STORE_ROOT = "runs/"
+MAX_DEPTH = 3
+RESULTS_STORE = "sweep.zarr"
+
+
+def store_root(root: str | None = None) -> str:
+    """The given root, else ``$MPC_FACTORY_STORE_ROOT``, else ``runs/``."""
+    if root:
+        return str(root)
+    return os.environ.get(STORE_ROOT_ENV) or DEFAULT_STORE_ROOT
+
+
+def _walk(root: str) -> tuple[list[str], list[str]]:
+    from fsspec.core import url_to_fs
+
+    fs, base = url_to_fs(str(root))
+    base = base.rstrip("/")
+    stores, results = [], []
+
+    def visit(path: str, prefix: str, depth: int) -> None:
+        try:
+            entries = fs.ls(path, detail=True)
+        except (FileNotFoundError, NotADirectoryError, PermissionError):
+            return
+        for entry in sorted(entries, key=lambda e: e["name"]):
+            if entry.get("type") != "directory":
+                continue
+            name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
+            relative = f"{prefix}{name}"
+            if name == RESULTS_STORE:
+                results.append(prefix.rstrip("/") or ".")
+            elif name.endswith(".zarr"):
+                stores.append(relative)
+            elif depth < MAX_DEPTH and not name.startswith("."):
+                visit(entry["name"], relative + "/", depth + 1)
+
+    visit(base, "", 1)
+    return sorted(stores), sorted(results)
+
+
+def list_stores(root: str) -> list[str]:
+    """Campaign stores under ``root``, as paths relative to it, sorted. A missing root
+    lists nothing."""
+    return _walk(root)[0]
+
+
+def list_results(root: str) -> list[str]:
+    """Sweep results directories under ``root`` (``.`` for the root itself), sorted."""
+    return _walk(root)[1]
+
+
+def join(root: str, name: str) -> str:
+    return str(root).rstrip("/") if name in ("", ".") else str(root).rstrip("/") + "/" + name
+
+
+def campaign_name(store_name: str) -> str:
+    """``runs/demo.zarr`` -> ``demo``."""
+    base = str(store_name).rstrip("/").rsplit("/", 1)[-1]
+    return base[: -len(".zarr")] if base.endswith(".zarr") else base
+
+
+def open_campaign(url: str) -> xr.Dataset:
+    """The store's Dataset, lazy: nothing but metadata and coordinates is read."""
+    from storage.store import TrajectoryStore
+
+    return TrajectoryStore(url).dataset()
+
+
+def fingerprint(names: list[str], ds: xr.Dataset | None) -> str:
+    """Changes when the listing or the selected store's status changes."""
+    digest = hashlib.sha1("\n".join(names).encode())
+    if ds is not None:
+        digest.update(np.ascontiguousarray(np.asarray(ds["status"].values)).tobytes())
+    return digest.hexdigest()

@@ -1,0 +1,379 @@
+"""The dashboard's four views, each a Panel layout over a lazily opened Dataset.
+
+* :class:`CampaignView` — one store: status and live progress, config, solve times,
+  iterations, failures, inputs, parameter dispersion, the first trajectories;
+* :class:`ExplorerView` — one scenario of a store (by id, or a tap on the parameter
+  scatter): x, u, y with the observation window M and the m harvested samples;
+* :class:`LearningView` — one sweep cell: confusion matrices, accuracy against m;
+* :class:`TradeoffView` — the sweep grid: curves and heat map with intervals,
+  per-scenario costs of every controller, gaps to J*.
+
+Numbers and figures come from :mod:`figures`; a view only holds widgets and panes.
+With ``static=True`` (the HTML export) the widgets are hidden and a line says what
+was chosen, since nothing runs Python behind an exported page.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import panel as pn
+import xarray as xr
+from bokeh.layouts import column
+
+from figures import data, interactive, static
+
+MPL = dict(dpi=90, tight=False, format="png", sizing_mode="fixed")
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _pct(value: float) -> str:
+    return "–" if not np.isfinite(value) else f"{100 * value:.1f} %"
+
+
+class _View:
+    def __init__(self, static_export: bool):
+        self.static = static_export
+        self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.snapshot = pn.pane.Markdown("", visible=static_export, sizing_mode="stretch_width")
+
+    def _controls(self, *widgets) -> pn.Row:
+        return pn.Row(*widgets, visible=not self.static)
+
+    def say(self, text: str) -> None:
+        self.message.object = text
+        self.body.visible = not text
+
+
+# --------------------------------------------------------------------------- campaign
+
+
+class CampaignView(_View):
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.title = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.progress = pn.indicators.Progress(value=0, max=100, width=320, bar_color="success")
+        self.progress_label = pn.pane.Markdown("")
+        self.counts = pn.pane.Markdown("", width=320)
+        self.failures = pn.pane.Markdown("", width=420)
+        self.config = pn.pane.Markdown("", width=420)
+        self.quantiles = pn.pane.Markdown("")
+        self.ratios = pn.pane.Markdown("")
+        self.solve_time_plot = pn.pane.Matplotlib(None, **MPL)
+        self.iteration_plot = pn.pane.Matplotlib(None, **MPL)
+        self.input_plot = pn.pane.Matplotlib(None, **MPL)
+        self.dispersion_plot = pn.pane.Matplotlib(None, **MPL)
+        self.trajectory_plot = pn.pane.Matplotlib(None, **MPL)
+        self.body = pn.Column(
+            pn.Row(pn.Column("### Status", self.progress_label, self.progress, self.counts),
+                   pn.Column("### Failures", self.failures),
+                   pn.Column("### Campaign config", self.config)),
+            pn.Row(pn.Column(self.solve_time_plot, self.quantiles), self.iteration_plot),
+            pn.Row(self.input_plot, pn.Column(self.dispersion_plot, self.ratios)),
+            self.trajectory_plot,
+        )
+        self.layout = pn.Column(self.title, self.message, self.body, sizing_mode="stretch_width",
+                                name="Campaign")
+
+    def show(self, ds: xr.Dataset, name: str) -> None:
+        from dashboards.catalog import campaign_name
+
+        counts = data.status_counts(ds)
+        done, n_chunks = data.chunk_progress(ds)
+        self.title.object = (
+            f"## Campaign {campaign_name(name)}\n"
+            f"`{name}`: model `{ds.attrs.get('model')}`, {ds.sizes['scenario']} scenarios, "
+            f"horizon {ds.sizes['time'] - 1}, chunks of {ds.attrs.get('chunk_size')}"
+        )
+        self.say("")
+        solved = sum(counts.get(n, 0) for n in ("solved", "solved_on_fallback"))
+        self.progress.value = int(round(100 * data.solved_fraction(counts)))
+        self.progress_label.object = (
+            f"**{solved} / {sum(counts.values())} solved ({100 * data.solved_fraction(counts):.0f} %)**, "
+            f"{done} / {n_chunks} chunks done")
+        total = sum(counts.values())
+        self.counts.object = _table(["status", "scenarios"], [[k, v] for k, v in counts.items()]
+                                    + [["**total**", f"**{total}**"]])
+        failed = data.failures(ds)
+        self.failures.object = (
+            _table(["scenario", "solver status", "attempts", "iterations"],
+                   [[f["scenario"], f["solver_status"], f["attempts"], f["iterations"]] for f in failed])
+            + (f"\n\n(first {len(failed)} of {counts.get('failed', 0)})" if counts.get("failed", 0) > len(failed) else "")
+            if failed else "no failed scenario")
+        self.config.object = "```json\n" + json.dumps(data.campaign_config(ds), indent=2, sort_keys=True) + "\n```"
+        q = data.solve_time_quantiles(ds)
+        self.quantiles.object = _table(["max" if p == 1.0 else f"p{100 * p:g}" for p in q],
+                                       [[f"{v:.3g} s" for v in q.values()]])
+        summary = data.ratio_summary(data.parameter_ratios(ds))
+        stats = ("mean", "std", "min", "p5", "median", "p95", "max")
+        self.ratios.object = _table(["param", *stats], [[n, *(f"{s[k]:.3g}" for k in stats)]
+                                                         for n, s in summary.items()])
+        self.solve_time_plot.object = static.solve_time_cdf(ds)
+        self.iteration_plot.object = static.iteration_histogram(ds)
+        self.input_plot.object = static.optimal_input_histogram(ds, data.MAX_INPUT_SCENARIOS)
+        self.dispersion_plot.object = static.parameter_dispersion(ds, "Parameter dispersion")
+        self.trajectory_plot.object = static.trajectories(ds)
+
+
+# --------------------------------------------------------------------------- explorer
+
+
+class ExplorerView(_View):
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.ds: xr.Dataset | None = None
+        self.table: dict | None = None
+        self.scenario = pn.widgets.IntInput(name="Scenario id", value=0, start=0, width=140)
+        self.M = pn.widgets.IntInput(name="Observation window M", value=4, start=0, width=170)
+        self.m = pn.widgets.IntInput(name="Harvested samples m", value=4, start=1, width=170)
+        self.x_axis = pn.widgets.Select(name="Scatter x", width=150)
+        self.y_axis = pn.widgets.Select(name="Scatter y", width=150)
+        self.scatter = pn.pane.Bokeh(None)
+        self.plots = pn.pane.Bokeh(None)
+        self.caption = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.problem = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.body = pn.Column(
+            self._controls(self.scenario, self.M, self.m, self.x_axis, self.y_axis),
+            self.snapshot, self.caption, self.problem,
+            pn.Row(self.scatter, self.plots),
+        )
+        self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Trajectory explorer")
+        self._busy = False
+        for widget in (self.scenario, self.M, self.m):
+            widget.param.watch(lambda _e: self._draw_trajectory(), "value")
+        for widget in (self.x_axis, self.y_axis):
+            widget.param.watch(lambda _e: self._draw_scatter(), "value")
+
+    def show(self, ds: xr.Dataset, name: str) -> None:
+        self.ds, self.name = ds, name
+        self.table = data.scenario_table(ds)
+        horizon = ds.sizes["time"] - 1
+        solved = data.solved_scenarios(ds)
+        ids = ds["scenario"].values
+        columns = interactive.scatter_columns(ds)
+        x, y = interactive.default_scatter_axes(ds)
+        M = min(10, horizon // 4)
+        self._busy = True
+        try:
+            self.scenario.start, self.scenario.end = int(ids[0]), int(ids[-1])
+            self.scenario.value = int(solved[0]) if solved.size else int(ids[0])
+            self.M.end = horizon - 1
+            self.M.value = M
+            self.m.end = horizon
+            self.m.value = max(1, min(horizon - M, horizon // 2))
+            self.x_axis.options, self.y_axis.options = columns, columns
+            self.x_axis.value, self.y_axis.value = x, y
+        finally:
+            self._busy = False
+        self.say("")
+        self._draw_scatter()
+        self._draw_trajectory()
+
+    def _row_of(self, scenario: int) -> int | None:
+        rows = np.flatnonzero(self.table["scenario"] == scenario)
+        return int(rows[0]) if rows.size else None
+
+    def _draw_scatter(self) -> None:
+        if self._busy or self.ds is None:
+            return
+        meanings = data.status_meanings(self.ds)
+        plot, source = interactive.parameter_scatter(self.table, meanings, self.x_axis.value, self.y_axis.value,
+                                                     self._row_of(self.scenario.value))
+        if not self.static:  # an exported page runs no Python
+            source.selected.on_change("indices", self._on_tap)
+        self.scatter_source = source
+        self.scatter.object = plot
+
+    def _on_tap(self, _attr, _old, new) -> None:
+        if new:
+            self.scenario.value = int(self.scatter_source.data["scenario"][new[0]])
+
+    def _draw_trajectory(self) -> None:
+        if self._busy or self.ds is None:
+            return
+        sid, M, m = int(self.scenario.value), int(self.M.value), int(self.m.value)
+        try:
+            scenario = data.scenario_trajectory(self.ds, sid)
+            ks = data.harvested_samples(self.ds.sizes["time"] - 1, M, m)
+        except ValueError as error:
+            self.problem.object = f"**Cannot draw:** {error}"
+            self.plots.visible = False
+            return
+        meanings = data.status_meanings(self.ds)
+        status = meanings.get(int(scenario["status"].values), "unknown")
+        ratios = data.parameter_ratios(self.ds.isel(scenario=[self._row_of(sid)])).values[0]
+        w = ", ".join(f"{p} {r:.3f}" for p, r in zip(self.ds["param"].values, ratios))
+        self.caption.object = (
+            f"**Scenario {sid}** ({status}), J* = {float(scenario['cost']):.4g}, w / w0: {w}. "
+            f"Window M = {M}: each sample sees y_k ... y_(k-M) (first window shaded green); "
+            f"m = {m} samples at k = {ks[0]} ... {ks[-1]} (shaded violet, marked)."
+        )
+        self.snapshot.object = (f"Static export: scenario {sid}, M = {M}, m = {m} "
+                                f"(the served dashboard chooses them).")
+        if status not in ("solved", "solved_on_fallback"):
+            self.problem.object = f"Scenario {sid} is {status}: it has no trajectory to draw."
+            self.plots.visible = False
+        else:
+            self.problem.object = ""
+            self.plots.object = column(*interactive.trajectory_plots(scenario, M, m, float(self.ds["time"].values[1])))
+            self.plots.visible = True
+        row = self._row_of(sid)
+        source = getattr(self, "scatter_source", None)
+        if source is not None and row is not None and row < len(source.data["scenario"]) \
+                and list(source.selected.indices) != [row]:
+            source.selected.indices = [row]
+
+
+# --------------------------------------------------------------------------- sweep views
+
+
+def _cell_widgets(names=("M", "m", "n_q", "learner", "seed"), width=110) -> dict[str, pn.widgets.Select]:
+    return {dim: pn.widgets.Select(name=dim, width=width if dim != "learner" else 200) for dim in names}
+
+
+def _set_options(widgets: dict, grid: dict, defaults: dict) -> None:
+    for dim, widget in widgets.items():
+        widget.options = list(grid[dim])
+        widget.value = defaults.get(dim, grid[dim][0])
+
+
+class LearningView(_View):
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.results: xr.Dataset | None = None
+        self.records: list[dict] = []
+        self.cell = _cell_widgets()
+        self.confusion = pn.pane.Matplotlib(None, **MPL)
+        self.accuracy = pn.pane.Bokeh(None)
+        self.scores = pn.pane.Markdown("", width=520)
+        self.body = pn.Column(self._controls(*self.cell.values()), self.snapshot,
+                              pn.Row(self.confusion, pn.Column(self.scores, self.accuracy)))
+        self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Learning")
+        self._busy = False
+        for widget in self.cell.values():
+            widget.param.watch(lambda _e: self._draw(), "value")
+
+    def show(self, results: xr.Dataset, records: list[dict], name: str) -> None:
+        self.results, self.records, self.name = results, records, name
+        grid = data.grid(results)
+        self._busy = True
+        try:
+            _set_options(self.cell, grid, {"m": grid["m"][-1]})
+        finally:
+            self._busy = False
+        self.say("")
+        self._draw()
+
+    def current_cell(self) -> dict:
+        return {dim: widget.value for dim, widget in self.cell.items()}
+
+    def _draw(self) -> None:
+        if self._busy or self.results is None:
+            return
+        cell = self.current_cell()
+        record = data.record_of(self.records, cell)
+        label = ", ".join(f"{k} = {v}" for k, v in cell.items())
+        self.snapshot.object = f"Static export: cell {label}."
+        rows = []
+        if record is None:
+            self.scores.object = f"No cell record for {label} under `{self.name}/cells`."
+        else:
+            for split in ("by_scenario", "by_sample"):
+                for side in ("train", "test"):
+                    matrix = data.confusion(record, split, side)
+                    if matrix is not None:
+                        rows.append([split.replace("_", " "), side, _pct(data.accuracy_of(matrix)), int(matrix.sum())])
+            estimates = record.get("score_estimates", {})
+            self.scores.object = (f"**Cell {label}**\n\n"
+                                  + _table(["split", "set", "accuracy", "samples"], rows)
+                                  + "".join(f"\n\n{k.replace('_', ' ')}: {v}" for k, v in estimates.items()))
+        self.confusion.object = static.cell_confusion(record or {"cell": cell})
+        self.accuracy.object = interactive.accuracy_plot(
+            data.accuracies(self.results, cell["M"], cell["n_q"], cell["learner"]), cell["m"])
+
+
+class TradeoffView(_View):
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.results: xr.Dataset | None = None
+        self.variable = pn.widgets.Select(name="Metric", width=260)
+        self.grid_widgets = _cell_widgets(("n_q", "learner"))
+        self.cell = _cell_widgets(("M", "m", "seed"))
+        self.curves = pn.pane.Bokeh(None)
+        self.heat = pn.pane.Bokeh(None)
+        self.costs = pn.pane.Bokeh(None)
+        self.gaps = pn.pane.Matplotlib(None, **MPL)
+        self.summary = pn.pane.Markdown("", width=640)
+        self.body = pn.Column(
+            self._controls(self.variable, *self.grid_widgets.values()), self.snapshot,
+            pn.Row(self.curves, self.heat),
+            "### Per validation scenario, one cell",
+            self._controls(*self.cell.values()),
+            self.summary,
+            pn.Row(self.costs, self.gaps),
+        )
+        self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Trade-off")
+        self._busy = False
+        for widget in (self.variable, *self.grid_widgets.values()):
+            widget.param.watch(lambda _e: self._draw_grid(), "value")
+        for widget in (*self.cell.values(), *self.grid_widgets.values()):
+            widget.param.watch(lambda _e: self._draw_cell(), "value")
+
+    def show(self, results: xr.Dataset, name: str) -> None:
+        self.results, self.name = results, name
+        grid = data.grid(results)
+        variables = data.scalar_variables(results)
+        self._busy = True
+        try:
+            self.variable.options = variables
+            self.variable.value = next((v for v in ("recovered_ratio_of_means", "recovered_advantage")
+                                        if v in variables), variables[0])
+            _set_options(self.grid_widgets, grid, {})
+            _set_options(self.cell, grid, {"m": grid["m"][-1]})
+        finally:
+            self._busy = False
+        self.say("")
+        self._draw_grid()
+        self._draw_cell()
+
+    def _draw_grid(self) -> None:
+        if self._busy or self.results is None:
+            return
+        n_q, learner = self.grid_widgets["n_q"].value, self.grid_widgets["learner"].value
+        curve = data.curves(self.results, self.variable.value, n_q, learner)
+        self.curves.object = interactive.tradeoff_curves(curve, self.variable.value)
+        self.heat.object = interactive.heat_map(curve, self.variable.value)
+
+    def current_cell(self) -> dict:
+        cell = {dim: w.value for dim, w in self.cell.items()}
+        cell.update({dim: w.value for dim, w in self.grid_widgets.items()})
+        return {dim: cell[dim] for dim in data.GRID_DIMS}
+
+    def _draw_cell(self) -> None:
+        if self._busy or self.results is None:
+            return
+        cell = self.current_cell()
+        costs = data.controller_costs(self.results, cell)
+        gaps = data.gaps_to_ideal(costs)
+        steps = data.step_times(self.results, cell)
+        rows = []
+        for name, values in costs.items():
+            gap = gaps.get(name)
+            rows.append([data.controller_label(name), f"{np.nanmean(values):.4g}",
+                         "–" if gap is None else _pct(float(np.nanmean(gap))),
+                         "–" if gap is None else _pct(float(np.nanmedian(gap))),
+                         f"{steps[name[2:]] * 1e3:.3g} ms" if name[2:] in steps else "not recorded"])
+        label = ", ".join(f"{k} = {v}" for k, v in cell.items())
+        self.snapshot.object = f"Static export: grid n_q = {cell['n_q']}, {cell['learner']}; cell {label}."
+        self.summary.object = (f"**Cell {label}** ({len(costs['J_ideal'])} validation scenarios)\n\n"
+                               + _table(["controller", "mean J", "mean gap to J*", "median gap", "on-line time per step"],
+                                        rows))
+        scenarios = np.asarray(self.results["validation_scenario"].values)
+        self.costs.object = interactive.controller_costs(costs, scenarios)
+        self.gaps.object = static.gap_distributions(costs)
