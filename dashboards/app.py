@@ -32,10 +32,10 @@ REFRESH_PERIOD_MS = 5_000
 TAB_NAMES = ("Campaign", "Trajectory explorer", "Learning", "Trade-off")
 
 
-def _default(names: list[str], preferred: str | None) -> str | None:
+def _default(names: list[str], preferred: str | None, field: str) -> str | None:
     if preferred is not None:
         if preferred not in names:
-            raise ValueError(f"store: {preferred!r} is not among the stores and results found: {names}")
+            raise ValueError(f"{field}: {preferred!r} is not among those found under the root: {names}")
         return preferred
     return names[0] if names else None
 
@@ -50,9 +50,9 @@ class FactoryDashboard:
         self.static = static_export
         self._fingerprint: str | None = None
         stores, found = catalog.list_stores(self.root), catalog.list_results(self.root)
-        self.selector = pn.widgets.Select(name="Campaign", options=stores, value=_default(stores, store), width=320)
+        self.selector = pn.widgets.Select(name="Campaign", options=stores, value=_default(stores, store, "store"), width=320)
         self.results_selector = pn.widgets.Select(name="Sweep results", options=found,
-                                                  value=_default(found, results), width=320)
+                                                  value=_default(found, results, "results"), width=320)
         self.refresh_button = pn.widgets.Button(name="Refresh", button_type="primary", width=100, align="end")
         self.campaign = CampaignView(static_export)
         self.explorer = ExplorerView(static_export)

@@ -1,4 +1,5 @@
-"""``mpc-factory dashboard``: serve the Panel dashboard over the stores.
+"""``mpc-factory dashboard``: serve the Panel dashboard over the stores and sweep results,
+or (``--export report.html``) write its views to one self-contained HTML file.
 
 Registered by ``flows/cli.py`` as ``app.command("dashboard")(dashboard)``. Panel is
 imported only when the command runs, so the other commands start as fast as before.
@@ -6,6 +7,7 @@ imported only when the command runs, so the other commands start as fast as befo
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -40,7 +42,8 @@ def dashboard(
         str | None,
         typer.Option(
             "--store-root",
-            help=f"Directory (or fsspec URL) whose *.zarr stores are listed; "
+            help=f"Directory (or fsspec URL) under which *.zarr stores and sweep results "
+            f"(directories holding sweep.zarr) are found, 3 levels deep; "
             f"default ${STORE_ROOT_ENV}, else runs/.",
         ),
     ] = None,
@@ -58,13 +61,44 @@ def dashboard(
             show_default=False,
         ),
     ] = None,
+    export: Annotated[
+        Path | None,
+        typer.Option(
+            "--export",
+            help="Write every view to this self-contained HTML file (no server; opens in any "
+            "browser without network) and exit.",
+            dir_okay=False,
+        ),
+    ] = None,
+    store: Annotated[
+        str | None,
+        typer.Option("--store", help="With --export: the campaign shown, as listed under the root "
+                     "(e.g. stores/train.zarr); default the first."),
+    ] = None,
+    results: Annotated[
+        str | None,
+        typer.Option("--results", help="With --export: the sweep results shown (e.g. results); "
+                     "default the first."),
+    ] = None,
 ) -> None:
-    """Serve the campaign dashboard (status, solve times, inputs, dispersion, trajectories)."""
-    import panel as pn
-
-    from dashboards.app import create_app, store_root as resolve_root
+    """Serve the dashboard: campaign, trajectory explorer, learning and trade-off views."""
+    from dashboards.catalog import store_root as resolve_root
 
     root = resolve_root(store_root)
+    if export is not None:
+        from dashboards.app import export_html
+
+        try:
+            path = export_html(export, root, store=store, results=results)
+        except ValueError as error:
+            raise typer.BadParameter(str(error), param_hint="--store / --results") from None
+        typer.echo(f"dashboard: views of {root} written to {path}")
+        return
+
+    import panel as pn
+
+    from dashboards.app import create_app
+
     origins = list(allow_websocket_origin or own_origins(address, port))
     if "*" in origins:
         raise typer.BadParameter("'*' would let any web page drive the dashboard; name the "

@@ -3,7 +3,8 @@
 ``reproduce(scale, out)`` runs the training campaign (sampled w), the ideal
 validation campaign (a new cloud, true w) and the nominal one (the same x0s, w = w0)
 through the generate flow, sweeps m at M = 10 through the sweep flow (no NLP),
-writes ``out/report.md`` with the paper's figures and comparison, and exports the
+writes ``out/report.md`` with the paper's figures and comparison (and the dashboard's
+views beside it, ``out/report.html``, one self-contained page), and exports the
 fitted controllers (skops + JSON, see control.export) to ``out/controllers/``.
 
 Scales: ``quick`` (minutes on 2 cores, the README's first command) and ``paper``
@@ -175,6 +176,9 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
                           training={"store": stores["train"], "campaign_config": train_ds.attrs["campaign_config"],
                                     "M": config.M, "m": m})
     path = write_report(out, config, stores["train"], results, timings)
+    from dashboards.app import export_html  # Panel loads only here
+
+    export_html(out / "report.html", str(out), store="stores/train.zarr", results="results")
     create_markdown_artifact(markdown=path.read_text(), key="reproduce-report",
                              description=f"Reproduction report in {path}")
     logger.info("report written to %s", path)
