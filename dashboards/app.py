@@ -50,10 +50,10 @@ class FactoryDashboard:
         self.static = static_export
         self._fingerprint: str | None = None
         stores, found = catalog.list_stores(self.root), catalog.list_results(self.root)
-        self.selector = pn.widgets.Select(name="Campaign", options=stores, value=_default(stores, store, "store"), width=320)
-        self.results_selector = pn.widgets.Select(name="Sweep results", options=found,
+        self.selector = pn.widgets.Select(label="Campaign", options=stores, value=_default(stores, store, "store"), width=320)
+        self.results_selector = pn.widgets.Select(label="Sweep results", options=found,
                                                   value=_default(found, results, "results"), width=320)
-        self.refresh_button = pn.widgets.Button(name="Refresh", button_type="primary", width=100, align="end")
+        self.refresh_button = pn.widgets.Button(label="Refresh", button_type="primary", width=100, align="end")
         self.campaign = CampaignView(static_export)
         self.explorer = ExplorerView(static_export)
         self.learning = LearningView(static_export)
@@ -113,6 +113,8 @@ class FactoryDashboard:
             force = True
         try:
             ds = self._open_selected()
+            if ds is not None:
+                ds = data.with_small_loaded(ds)
         except (FileNotFoundError, ValueError, KeyError) as error:
             self._fingerprint = None
             self._say(f"**Cannot read {self.selector.value}:** {error}")

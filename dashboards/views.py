@@ -129,11 +129,11 @@ class ExplorerView(_View):
         super().__init__(static_export)
         self.ds: xr.Dataset | None = None
         self.table: dict | None = None
-        self.scenario = pn.widgets.IntInput(name="Scenario id", value=0, start=0, width=140)
-        self.M = pn.widgets.IntInput(name="Observation window M", value=4, start=0, width=170)
-        self.m = pn.widgets.IntInput(name="Harvested samples m", value=4, start=1, width=170)
-        self.x_axis = pn.widgets.Select(name="Scatter x", width=150)
-        self.y_axis = pn.widgets.Select(name="Scatter y", width=150)
+        self.scenario = pn.widgets.IntInput(label="Scenario id", value=0, start=0, width=140)
+        self.M = pn.widgets.IntInput(label="Observation window M", value=4, start=0, width=170)
+        self.m = pn.widgets.IntInput(label="Harvested samples m", value=4, start=1, width=170)
+        self.x_axis = pn.widgets.Select(label="Scatter x", width=150)
+        self.y_axis = pn.widgets.Select(label="Scatter y", width=150)
         self.scatter = pn.pane.Bokeh(None)
         self.plots = pn.pane.Bokeh(None)
         self.caption = pn.pane.Markdown("", sizing_mode="stretch_width")
@@ -234,7 +234,7 @@ class ExplorerView(_View):
 
 
 def _cell_widgets(names=("M", "m", "n_q", "learner", "seed"), width=110) -> dict[str, pn.widgets.Select]:
-    return {dim: pn.widgets.Select(name=dim, width=width if dim != "learner" else 200) for dim in names}
+    return {dim: pn.widgets.Select(label=dim, width=width if dim != "learner" else 200) for dim in names}
 
 
 def _set_options(widgets: dict, grid: dict, defaults: dict) -> None:
@@ -302,7 +302,7 @@ class TradeoffView(_View):
     def __init__(self, static_export: bool = False):
         super().__init__(static_export)
         self.results: xr.Dataset | None = None
-        self.variable = pn.widgets.Select(name="Metric", width=260)
+        self.variable = pn.widgets.Select(label="Metric", width=260)
         self.grid_widgets = _cell_widgets(("n_q", "learner"))
         self.cell = _cell_widgets(("M", "m", "seed"))
         self.curves = pn.pane.Bokeh(None)

@@ -25,6 +25,14 @@ SOLVE_TIME_QUANTILES = (0.1, 0.5, 0.9, 1.0)
 # --------------------------------------------------------------------------- campaign
 
 
+def with_small_loaded(ds: xr.Dataset) -> xr.Dataset:
+    """``ds`` with every variable that has no ``time`` dimension read into memory, once
+    (status, cost, solve_time, w, x0, ...: a few bytes a scenario); the trajectories
+    ``x``, ``u``, ``y`` stay lazy and are read only where a figure selects scenarios."""
+    small = [name for name, v in ds.data_vars.items() if "time" not in v.dims]
+    return ds.assign(ds[small].load().data_vars)
+
+
 def campaign_config(ds: xr.Dataset) -> dict:
     """The campaign config stored as JSON in the attribute ``campaign_config``."""
     return json.loads(ds.attrs["campaign_config"])
@@ -239,7 +247,8 @@ INTERVAL_VARIABLES = ("recovered_advantage", "recovered_ratio_of_means")
 
 def open_results(results_dir) -> xr.Dataset:
     """The sweep's results Dataset ``<results_dir>/sweep.zarr``, opened lazily."""
-    return xr.open_zarr(str(Path(results_dir) / "sweep.zarr"), zarr_format=3)
+    return xr.open_dataset(str(Path(results_dir) / "sweep.zarr"), engine="zarr", zarr_format=3,
+                           chunks=None, cache=False)
 
 
 def grid(results: xr.Dataset) -> dict[str, list]:

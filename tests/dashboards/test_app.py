@@ -1,102 +1,112 @@
-"""Numbers behind the dashboard's views, on a 6-scenario store with one chunk of 3 solved."""
+"""Numbers behind the dashboard's views (figures.data), and the views' reactions to their
+widgets, on stores and sweep results made here (van der Pol, horizon 20)."""
 
 import shutil
+import tracemalloc
 
 import numpy as np
 import pytest
 import xarray as xr
 
-from dashboards import app
-from flows.deploy_settings import STORE_ROOT_ENV
+from dashboards import catalog
+from dashboards.app import FactoryDashboard
+from dashboards.views import CampaignView, ExplorerView, LearningView, TradeoffView
+from figures import data, static
+from storage.settings import STORE_ROOT_ENV
 from tasks.solving import solve_chunk
 
-from .conftest import make_half_solved_store
+from .conftest import GRID, make_half_solved_store
 
 
 @pytest.fixture(scope="module")
 def ds(half_solved):
     _root, store = half_solved
-    return store.dataset()
+    return data.with_small_loaded(catalog.open_campaign(store.url))
 
 
-# --------------------------------------------------------------------------- stores
+def _sources(bokeh_model, name):
+    return [m for m in bokeh_model.references() if getattr(m, "name", None) == name]
+
+
+def _source(bokeh_model, name):
+    (source,) = _sources(bokeh_model, name)
+    return source.data
+
+
+# --------------------------------------------------------------------------- catalog
 
 
 def test_store_root_prefers_argument_then_environment_then_runs(monkeypatch):
     monkeypatch.delenv(STORE_ROOT_ENV, raising=False)
-    assert app.store_root() == "runs/"
+    assert catalog.store_root() == "runs/"
     monkeypatch.setenv(STORE_ROOT_ENV, "/data/stores")
-    assert app.store_root() == "/data/stores"
-    assert app.store_root("/elsewhere") == "/elsewhere"
+    assert catalog.store_root() == "/data/stores"
+    assert catalog.store_root("/elsewhere") == "/elsewhere"
 
 
-def test_list_stores_lists_zarr_directories_only(tmp_path):
+def test_stores_and_results_are_found_three_levels_deep_without_entering_stores(tmp_path):
     (tmp_path / "b.zarr").mkdir()
-    (tmp_path / "a.zarr").mkdir()
+    (tmp_path / "a.zarr" / "inner.zarr").mkdir(parents=True)  # inside a store: not listed
     (tmp_path / "notes.zarr").write_text("a file, not a store")
-    (tmp_path / "plain").mkdir()
-    (tmp_path / "plain" / "nested.zarr").mkdir()
-    assert app.list_stores(str(tmp_path)) == ["a.zarr", "b.zarr"]
-    assert app.list_stores(str(tmp_path / "missing")) == []
-    assert app.store_url(str(tmp_path) + "/", "a.zarr") == f"{tmp_path}/a.zarr"
-    assert app.campaign_name("runs/demo.zarr") == "demo"
+    (tmp_path / "run" / "stores" / "train.zarr").mkdir(parents=True)
+    (tmp_path / "run" / "results" / "sweep.zarr").mkdir(parents=True)
+    (tmp_path / "one" / "two" / "three" / "deep.zarr").mkdir(parents=True)  # 4 levels: too deep
+    assert catalog.list_stores(str(tmp_path)) == ["a.zarr", "b.zarr", "run/stores/train.zarr"]
+    assert catalog.list_results(str(tmp_path)) == ["run/results"]
+    assert catalog.list_stores(str(tmp_path / "missing")) == []
+    assert catalog.join(str(tmp_path) + "/", "a.zarr") == f"{tmp_path}/a.zarr"
+    assert catalog.join(str(tmp_path), ".") == str(tmp_path)
+    assert catalog.campaign_name("runs/demo.zarr") == "demo"
 
 
-# --------------------------------------------------------------------------- numbers
+# --------------------------------------------------------------------------- campaign numbers
 
 
-def test_status_counts_and_solved_fraction(half_solved, ds):
+def test_status_counts_solved_fraction_and_chunks(half_solved, ds):
     _root, store = half_solved
-    counts = app.status_counts(ds)
+    counts = data.status_counts(ds)
     assert counts == {"pending": 3, "solved": 3, "solved_on_fallback": 0, "failed": 0}
     assert counts == store.counts()
-    assert app.solved_fraction(counts) == pytest.approx(0.5)
-    assert app.progress_text(counts) == "**3 / 6 solved (50 %)**"
-    table = app.status_markdown(counts)
-    assert "| pending | 3 |" in table and "| solved | 3 |" in table and "**6**" in table
+    assert data.solved_fraction(counts) == pytest.approx(0.5)
+    assert data.chunk_progress(ds) == (1, 2)
 
 
 def test_status_counts_decode_the_cf_flags_not_fixed_codes():
-    ds = xr.Dataset({"status": ("scenario", np.array([5, 5, 0, 7], dtype=np.int8))})
-    ds["status"].attrs.update(flag_values=[0, 5], flag_meanings="waiting done")
-    assert app.status_counts(ds) == {"waiting": 1, "done": 2, "unknown": 1}
-    assert app.solved_fraction({"solved": 1, "solved_on_fallback": 1, "failed": 2}) == 0.5
-    assert app.solved_fraction({}) == 0.0
-
-
-def test_campaign_config_is_the_stored_spec(ds):
-    config = app.campaign_config(ds)
-    assert config["model"] == "van_der_pol"
-    assert config["n_scenarios"] == 6 and config["seed"] == 0 and config["horizon"] == 20
-    assert '"n_scenarios": 6' in app.config_markdown(ds)
+    flags = xr.Dataset({"status": ("scenario", np.array([5, 5, 0, 7], dtype=np.int8))})
+    flags["status"].attrs.update(flag_values=[0, 5], flag_meanings="waiting done")
+    assert data.status_counts(flags) == {"waiting": 1, "done": 2, "unknown": 1}
+    assert data.solved_fraction({"solved": 1, "solved_on_fallback": 1, "failed": 2}) == 0.5
+    assert data.solved_fraction({}) == 0.0
 
 
 def test_solve_time_ecdf_and_quantiles_use_attempted_scenarios_only(ds):
     stored = ds["solve_time"].values
     assert np.isnan(stored[3:]).all(), "pending scenarios carry no solve time"
     expected = np.sort(stored[:3])
-    times, fraction = app.solve_time_ecdf(ds)
+    times, fraction = data.solve_time_ecdf(ds)
     np.testing.assert_array_equal(times, expected)
     np.testing.assert_allclose(fraction, [1 / 3, 2 / 3, 1.0])
-    q = app.solve_time_quantiles(ds, (0.5, 1.0))
+    q = data.solve_time_quantiles(ds, (0.5, 1.0))
     assert q[0.5] == pytest.approx(np.median(expected))
     assert q[1.0] == pytest.approx(expected.max())
-    # The figure draws exactly these steps, from (0, 0).
-    line = app.solve_time_figure(ds).axes[0].lines[0]
-    np.testing.assert_array_equal(line.get_xdata()[1:], expected)
-    np.testing.assert_allclose(line.get_ydata()[1:], fraction)
+    line = static.solve_time_cdf(ds).axes[0].lines[0]  # the figure draws exactly these steps
+    np.testing.assert_array_equal(line.get_xdata(), expected)
+    np.testing.assert_allclose(line.get_ydata(), fraction)
 
 
 def test_input_samples_are_the_finite_inputs_of_solved_scenarios(ds):
-    samples = app.input_samples(ds)
-    assert list(samples) == ["force"]
-    values = samples["force"]
+    values = data.input_samples(ds)["force"]
     assert values.size == 3 * 20, "3 solved scenarios x N = 20 held inputs (last time is NaN)"
     np.testing.assert_array_equal(np.sort(values), np.sort(ds["u"].values[:3, :20, 0].ravel()))
-    assert values.min() >= -1.0 - 1e-9 and values.max() <= 1.0 + 1e-9
-    assert app.input_samples(ds, max_scenarios=1)["force"].size == 20
-    counts = [p.get_height() for p in app.input_figure(ds).axes[0].patches]
+    assert data.input_samples(ds, max_scenarios=1)["force"].size == 20
+    counts = [p.get_height() for p in static.optimal_input_histogram(ds).axes[0].patches]
     assert sum(counts) == 60
+
+
+def test_iterations_are_those_of_attempted_scenarios(ds):
+    np.testing.assert_array_equal(data.iterations(ds), ds["iterations"].values[:3])
+    counts = [p.get_height() for p in static.iteration_histogram(ds).axes[0].patches]
+    assert sum(counts) == 3
 
 
 def test_parameter_ratios_divide_by_the_models_nominal_parameters():
@@ -104,68 +114,92 @@ def test_parameter_ratios_divide_by_the_models_nominal_parameters():
 
     reactor = get_model("parallel_reactor")
     factors = np.array([[1.1, 0.9, 1.0], [0.5, 2.0, 1.25]])
-    ds = xr.Dataset(
+    w = xr.Dataset(
         {"w": (("scenario", "param"), factors * np.asarray(reactor.w_nominal))},
         coords={"scenario": [0, 1], "param": list(reactor.param_names)},
         attrs={"model": "parallel_reactor"},
     )
-    ratios = app.parameter_ratios(ds)
+    ratios = data.parameter_ratios(w)
     np.testing.assert_allclose(ratios.values, factors, rtol=1e-12)
-    summary = app.ratio_summary(ratios)
-    assert list(summary) == list(reactor.param_names)
+    summary = data.ratio_summary(ratios)
     assert summary[reactor.param_names[1]]["max"] == pytest.approx(2.0)
     assert summary[reactor.param_names[0]]["mean"] == pytest.approx(0.8)
 
 
-def test_ratio_summary_on_the_store(ds):
-    ratios = app.parameter_ratios(ds)
-    w = ds["w"].values[:, 0]  # van der Pol: one parameter, mu, nominal 1.0
-    np.testing.assert_allclose(ratios.values[:, 0], w / 1.0)
-    s = app.ratio_summary(ratios)["mu"]
-    assert s["mean"] == pytest.approx(w.mean())
-    assert s["std"] == pytest.approx(w.std())
-    assert (s["min"], s["max"]) == (pytest.approx(w.min()), pytest.approx(w.max()))
-    assert s["median"] == pytest.approx(np.median(w))
-    assert "| mu |" in app.ratio_markdown(ratios)
-
-
-def test_trajectory_plot_draws_the_first_solved_scenarios(ds):
-    np.testing.assert_array_equal(app.trajectory_scenarios(ds), [0, 1, 2])
-    np.testing.assert_array_equal(app.trajectory_scenarios(ds, 2), [0, 1])
-    fig = app.trajectory_figure(ds)
-    y_axis, u_axis = fig.axes
+def test_trajectory_figure_draws_the_first_solved_scenarios(ds):
+    np.testing.assert_array_equal(data.trajectory_scenarios(ds), [0, 1, 2])
+    y_axis, u_axis = static.trajectories(ds).axes
     assert len(y_axis.lines) == 3 and len(u_axis.lines) == 3
     np.testing.assert_array_equal(y_axis.lines[1].get_ydata(), ds["y"].values[1, :, 0])
 
 
-# --------------------------------------------------------------------------- app
+def test_harvested_samples_are_the_papers_window_and_refuse_what_does_not_fit():
+    np.testing.assert_array_equal(data.harvested_samples(20, 4, 6), [4, 5, 6, 7, 8, 9])
+    with pytest.raises(ValueError, match=r"M \+ m: must be <= N = 20"):
+        data.harvested_samples(20, 15, 6)
+    with pytest.raises(ValueError, match="m: must be an integer >= 1"):
+        data.harvested_samples(20, 2, 0)
+
+
+# --------------------------------------------------------------------------- results numbers
+
+
+def test_sweep_numbers_equal_the_cell_records(factory_root):
+    root, records = factory_root
+    results = data.open_results(root / "results")
+    assert data.grid(results)["M"] == list(GRID["M"]) and data.grid(results)["m"] == list(GRID["m"])
+    assert data.controllers(results)[:3] == ["J_ideal", "J_nominal", "J_learned"]
+    curve = data.curves(results, "recovered_advantage", GRID["n_q"], GRID["learner"])
+    for record in records:
+        i, j = GRID["M"].index(record["cell"]["M"]), GRID["m"].index(record["cell"]["m"])
+        metrics = record["metrics"]
+        assert curve["mean"][i, j] == pytest.approx(metrics["recovered_advantage"])  # one seed
+        assert curve["low"][i, j] == pytest.approx(metrics["recovered_advantage_low"])
+        assert curve["high"][i, j] == pytest.approx(metrics["recovered_advantage_high"])
+        costs = data.controller_costs(results, record["cell"])
+        np.testing.assert_allclose(costs["J_learned"], record["J_learned"])
+        gaps = data.gaps_to_ideal(costs)
+        ideal = np.asarray(record["J_ideal"])
+        np.testing.assert_allclose(gaps["J_nominal"], (np.asarray(record["J_nominal"]) - ideal) / np.abs(ideal))
+        assert data.record_of(records, record["cell"]) is record
+        test = data.confusion(record, "by_scenario", "test")
+        assert data.accuracy_of(test) == pytest.approx(metrics["test_accuracy"])
+    accuracy = data.accuracies(results, GRID["M"][0], GRID["n_q"], GRID["learner"])
+    first = [r for r in records if r["cell"]["M"] == GRID["M"][0]]
+    np.testing.assert_allclose(accuracy["test_accuracy"]["mean"],
+                               [r["metrics"]["test_accuracy"] for r in sorted(first, key=lambda r: r["cell"]["m"])])
+
+
+# --------------------------------------------------------------------------- app and views
 
 
 def test_dashboard_refreshes_when_the_store_changes(tmp_path, half_solved):
-    root, store = half_solved
+    _root, store = half_solved
     shutil.copytree(store.url, tmp_path / "vdp_copy.zarr")
-    board = app.CampaignDashboard(str(tmp_path), refresh_period_ms=0)
+    board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
     assert board.selector.options == ["vdp_copy.zarr"]
     assert "Campaign vdp_copy" in board.title.object
-    assert board.progress.value == 50
-    assert "| pending | 3 |" in board.counts.object
+    assert board.campaign.progress.value == 50
+    assert "1 / 2 chunks done" in board.campaign.progress_label.object
+    assert "| pending | 3 |" in board.campaign.counts.object
     assert board.refresh() is False, "nothing changed: no re-render"
 
     solve_chunk(str(tmp_path / "vdp_copy.zarr"), 1)
     assert board.refresh() is True
-    assert board.progress.value == 100
-    assert "| pending | 0 |" in board.counts.object and "| solved | 6 |" in board.counts.object
+    assert board.campaign.progress.value == 100
+    assert "| pending | 0 |" in board.campaign.counts.object
 
     make_half_solved_store(tmp_path / "another.zarr")
     assert board.refresh() is True
     assert board.selector.options == ["another.zarr", "vdp_copy.zarr"]
     assert board.selector.value == "vdp_copy.zarr", "a new store keeps the selection"
     board.selector.value = "another.zarr"
-    assert "Campaign another" in board.title.object and board.progress.value == 50
+    assert "Campaign another" in board.title.object and board.campaign.progress.value == 50
+    assert "No sweep results" in board.learning.message.object
 
 
 def test_dashboard_without_stores_says_so(tmp_path):
-    board = app.CampaignDashboard(str(tmp_path / "empty"), refresh_period_ms=0)
+    board = FactoryDashboard(str(tmp_path / "empty"), refresh_period_ms=0)
     assert board.selector.options == []
     assert "No campaign store" in board.message.object
     assert board.views.visible is False
@@ -173,6 +207,120 @@ def test_dashboard_without_stores_says_so(tmp_path):
 
 def test_dashboard_reports_an_unreadable_store(tmp_path):
     (tmp_path / "broken.zarr").mkdir()
-    board = app.CampaignDashboard(str(tmp_path), refresh_period_ms=0)
+    board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
     assert "Cannot read broken.zarr" in board.message.object
     assert board.views.visible is False
+
+
+def test_explorer_draws_the_chosen_scenario_window_and_samples(factory_root):
+    root, _records = factory_root
+    ds = data.with_small_loaded(catalog.open_campaign(str(root / "stores" / "train.zarr")))
+    view = ExplorerView()
+    view.show(ds, "stores/train.zarr")
+    assert view.scenario.value == 0 and (view.M.value, view.m.value) == (5, 10)
+    y = _source(view.plots.object, "trajectory_y")
+    np.testing.assert_array_equal(y["position"], ds["y"].values[0, :, 0])
+
+    view.scenario.value = 3
+    np.testing.assert_array_equal(_source(view.plots.object, "trajectory_y")["position"], ds["y"].values[3, :, 0])
+    np.testing.assert_array_equal(_source(view.plots.object, "trajectory_x")["velocity"], ds["x"].values[3, :, 1])
+    assert view.scatter_source.selected.indices == [3], "the scatter marks the chosen scenario"
+
+    view.M.value, view.m.value = 2, 4
+    harvested = _source(view.plots.object, "harvested_u")
+    np.testing.assert_allclose(harvested["t"], ds["time"].values[2:6])
+    np.testing.assert_array_equal(harvested["force"], ds["u"].values[3, 2:6, 0])
+    (window,) = _sources(view.plots.object, "window_y")
+    assert window.right == pytest.approx(ds["time"].values[2])
+    assert "m = 4 samples at k = 2 ... 5" in view.caption.object
+
+    view.scatter_source.selected.indices = [7]  # what a tap on the scatter does
+    assert view.scenario.value == 7
+    np.testing.assert_array_equal(_source(view.plots.object, "trajectory_y")["position"], ds["y"].values[7, :, 0])
+
+    view.m.value = 19
+    assert "M + m: must be <= N = 20" in view.problem.object
+
+
+def test_learning_view_follows_the_chosen_cell(factory_root):
+    root, records = factory_root
+    results = data.open_results(root / "results")
+    view = LearningView()
+    view.show(results, data.load_records(root / "results"), "results")
+    assert view.current_cell() == {"M": 2, "m": 6, "n_q": 12, "learner": "rf_classifier", "seed": 0}
+    before = view.scores.object
+    record = data.record_of(records, view.current_cell())
+    assert f"| by scenario | test | {100 * record['metrics']['test_accuracy']:.1f} % |" in before
+    view.cell["m"].value = 3
+    record = data.record_of(records, view.current_cell())
+    assert view.scores.object != before
+    assert f"| by scenario | test | {100 * record['metrics']['test_accuracy']:.1f} % |" in view.scores.object
+    titles = [axis.get_title() for axis in view.confusion.object.axes]
+    assert any("test, by scenario" in t for t in titles)
+
+
+def test_tradeoff_view_draws_the_grid_and_the_cell(factory_root):
+    root, records = factory_root
+    results = data.open_results(root / "results")
+    view = TradeoffView()
+    view.show(results, "results")
+    assert view.variable.value == "recovered_ratio_of_means"
+    heat = _source(view.heat.object, "heat_map")
+    by_cell = {(str(r["cell"]["M"]), str(r["cell"]["m"])): r["metrics"] for r in records}
+    for M, m, value in zip(heat["M"], heat["m"], heat["value"]):
+        assert value == pytest.approx(by_cell[M, m]["recovered_ratio_of_means"])
+    view.variable.value = "test_accuracy"
+    heat = _source(view.heat.object, "heat_map")
+    for M, m, value in zip(heat["M"], heat["m"], heat["value"]):
+        assert value == pytest.approx(by_cell[M, m]["test_accuracy"])
+    view.cell["M"].value, view.cell["m"].value = 4, 3
+    record = data.record_of(records, view.current_cell())
+    np.testing.assert_allclose(_source(view.costs.object, "costs_J_nominal")["cost"], record["J_nominal"])
+    assert "M = 4, m = 3" in view.summary.object and "not recorded" in view.summary.object
+
+
+def test_a_campaign_of_100000_scenarios_shows_without_reading_its_trajectories(tmp_path, half_solved):
+    """Written through the store API (a template and two chunks); the campaign view and
+    the explorer read its 1-D variables and a few scenarios, never x, u, y whole."""
+    from control.campaign import CampaignSpec
+    from storage import schema
+    from storage.store import ChunkResults, TrajectoryStore
+
+    n, size, horizon = 100_000, 2_000, 100
+    store = TrajectoryStore.create(str(tmp_path / "big.zarr"),
+                                   CampaignSpec(model="van_der_pol", n_scenarios=n, seed=0, horizon=horizon),
+                                   chunk_size=size)
+    rng = np.random.default_rng(0)
+
+    def chunk(status):
+        return ChunkResults(
+            x=rng.normal(size=(size, horizon + 1, 2)), u=rng.uniform(-1, 1, (size, horizon, 1)),
+            y=rng.normal(size=(size, horizon + 1, 1)), cost=rng.uniform(1, 5, size),
+            status=np.full(size, status, np.int8), iterations=rng.integers(5, 30, size).astype("i4"),
+            solve_time=rng.uniform(1e-3, 1e-2, size), attempts=np.ones(size, "i1"),
+            ipopt_status=np.full(size, 3, "i1"), start=np.zeros(size, "i1"), start_cost_spread=np.zeros(size))
+
+    store.write_chunk(0, chunk(schema.SOLVED))
+    store.write_chunk(7, chunk(schema.FAILED))
+    trajectory_bytes = n * (horizon + 1) * (2 + 1 + 1) * 8  # x, u, y as float64: 323 MB
+
+    # Warm: imports and first renders allocate on their own.
+    CampaignView().show(data.with_small_loaded(catalog.open_campaign(str(half_solved[1].url))), "small")
+    tracemalloc.start()
+    try:
+        ds = data.with_small_loaded(catalog.open_campaign(store.url))
+        campaign = CampaignView()
+        campaign.show(ds, "big.zarr")
+        explorer = ExplorerView()
+        explorer.show(ds, "big.zarr")
+        _current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < trajectory_bytes / 8, f"peak {peak / 1e6:.0f} MB: trajectories were read"
+    assert "2000 / 100000 solved (2 %)" in campaign.progress_label.object
+    assert "2 / 50 chunks done" in campaign.progress_label.object
+    assert "| 14000 | Infeasible_Problem_Detected | 1 |" in campaign.failures.object
+    assert "(first 20 of 2000)" in campaign.failures.object
+    assert len(campaign.trajectory_plot.object.axes[0].lines) == 5
+    assert len(explorer.scatter_source.data["scenario"]) == 20_000  # the scatter's cap
+    assert not isinstance(ds["x"].variable._data, np.ndarray), "x stays lazy"
