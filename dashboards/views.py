@@ -41,10 +41,11 @@ class _View:
     def __init__(self, static_export: bool):
         self.static = static_export
         self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
-        self.snapshot = pn.pane.Markdown("", visible=static_export, sizing_mode="stretch_width")
+        self.snapshot = pn.pane.Markdown("", sizing_mode="stretch_width")
 
     def _controls(self, *widgets) -> pn.Row:
-        return pn.Row(*widgets, visible=not self.static)
+        """The widgets, or in an export the line that says what they were set to."""
+        return self.snapshot if self.static else pn.Row(*widgets)
 
     def say(self, text: str) -> None:
         self.message.object = text
@@ -129,6 +130,7 @@ class ExplorerView(_View):
         super().__init__(static_export)
         self.ds: xr.Dataset | None = None
         self.table: dict | None = None
+        self.figures: interactive.TrajectoryFigures | None = None
         self.scenario = pn.widgets.IntInput(label="Scenario id", value=0, start=0, width=140)
         self.M = pn.widgets.IntInput(label="Observation window M", value=4, start=0, width=170)
         self.m = pn.widgets.IntInput(label="Harvested samples m", value=4, start=1, width=170)
@@ -140,7 +142,7 @@ class ExplorerView(_View):
         self.problem = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.body = pn.Column(
             self._controls(self.scenario, self.M, self.m, self.x_axis, self.y_axis),
-            self.snapshot, self.caption, self.problem,
+            self.caption, self.problem,
             pn.Row(self.scatter, self.plots),
         )
         self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Trajectory explorer")
@@ -219,10 +221,17 @@ class ExplorerView(_View):
         if status not in ("solved", "solved_on_fallback"):
             self.problem.object = f"Scenario {sid} is {status}: it has no trajectory to draw."
             self.plots.visible = False
+            return
+        self.problem.object = ""
+        # One set of figures per store, their data replaced in place: a served session's
+        # document then holds one figure per view, however often the scenario changes.
+        if self.figures is None or self.figures.store is not self.ds:
+            self.figures = interactive.TrajectoryFigures(scenario, M, m)
+            self.figures.store = self.ds
+            self.plots.object = column(*self.figures.plots)
         else:
-            self.problem.object = ""
-            self.plots.object = column(*interactive.trajectory_plots(scenario, M, m, float(self.ds["time"].values[1])))
-            self.plots.visible = True
+            self.figures.update(scenario, M, m)
+        self.plots.visible = True
         row = self._row_of(sid)
         source = getattr(self, "scatter_source", None)
         if source is not None and row is not None and row < len(source.data["scenario"]) \
@@ -252,7 +261,7 @@ class LearningView(_View):
         self.confusion = pn.pane.Matplotlib(None, **MPL)
         self.accuracy = pn.pane.Bokeh(None)
         self.scores = pn.pane.Markdown("", width=520)
-        self.body = pn.Column(self._controls(*self.cell.values()), self.snapshot,
+        self.body = pn.Column(self._controls(*self.cell.values()),
                               pn.Row(self.confusion, pn.Column(self.scores, self.accuracy)))
         self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Learning")
         self._busy = False
@@ -311,10 +320,10 @@ class TradeoffView(_View):
         self.gaps = pn.pane.Matplotlib(None, **MPL)
         self.summary = pn.pane.Markdown("", width=640)
         self.body = pn.Column(
-            self._controls(self.variable, *self.grid_widgets.values()), self.snapshot,
+            self._controls(self.variable, *self.grid_widgets.values()),
             pn.Row(self.curves, self.heat),
             "### Per validation scenario, one cell",
-            self._controls(*self.cell.values()),
+            pn.Row(*self.cell.values()) if not static_export else pn.Spacer(height=0),
             self.summary,
             pn.Row(self.costs, self.gaps),
         )

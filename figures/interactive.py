@@ -91,49 +91,63 @@ def parameter_scatter(table: dict[str, np.ndarray], meanings: dict[int, str], x:
     return plot, source
 
 
-def trajectory_plots(scenario: xr.Dataset, M: int, m: int, dt: float):
+class TrajectoryFigures:
     """x, u and y of one scenario over time with the receding window of the paper:
     the first window ``y_0 ... y_M`` shaded, the m harvested sample times
     ``k = M ... M+m-1`` shaded lighter, and the samples' outputs and targets u*_k marked.
 
-    Returns the three figures (outputs, inputs, states), linked in time."""
-    time = np.asarray(scenario["time"].values)
-    horizon = time.size - 1
-    ks = data.harvested_samples(horizon, M, m)
-    plots = []
-    x_range = None
-    sid = int(scenario["scenario"].values)
-    for variable, dim, kind in (("y", "output", "outputs y"), ("u", "input", "inputs u"), ("x", "state", "states x")):
-        names = [str(n) for n in scenario[dim].values]
-        values = scenario[variable].transpose("time", dim).values
-        columns = {"t": _finite(time)}
-        columns.update({name: _finite(values[:, j]) for j, name in enumerate(names)})
-        source = ColumnDataSource(columns, name=f"trajectory_{variable}")
-        plot = figure(width=640, height=210, tools=TOOLS, title=f"scenario {sid}: {kind}",
-                      x_axis_label="time", name=f"trajectory_{variable}_figure",
-                      **({"x_range": x_range} if x_range is not None else {}))
-        x_range = plot.x_range
-        for j, name in enumerate(names):
-            if variable == "u":
-                plot.step("t", name, source=source, mode="after", color=_color(j), legend_label=name)
-            else:
-                plot.line("t", name, source=source, color=_color(j), legend_label=name, line_width=1.5)
-        plot.add_layout(BoxAnnotation(left=float(time[0]), right=float(time[M]), fill_alpha=0.18,
-                                      fill_color="#2ca02c", name=f"window_{variable}"))
-        plot.add_layout(BoxAnnotation(left=float(time[ks[0]]), right=float(time[ks[-1]]), fill_alpha=0.08,
-                                      fill_color="#9467bd", name=f"harvest_{variable}"))
-        if variable in ("y", "u"):
-            marks = {"t": _finite(time[ks])}
-            marks.update({name: _finite(values[ks, j]) for j, name in enumerate(names)})
-            marked = ColumnDataSource(marks, name=f"harvested_{variable}")
+    ``plots`` are the three figures (outputs, inputs, states), linked in time;
+    :meth:`update` redraws them for another scenario, M or m by replacing their data."""
+
+    VARIABLES = (("y", "output", "outputs y"), ("u", "input", "inputs u"), ("x", "state", "states x"))
+
+    def __init__(self, scenario: xr.Dataset, M: int, m: int):
+        self.sources, self.marks, self.windows, self.harvests, self.plots = {}, {}, {}, {}, []
+        x_range = None
+        for variable, dim, kind in self.VARIABLES:
+            names = [str(n) for n in scenario[dim].values]
+            self.sources[variable] = ColumnDataSource({"t": [], **{n: [] for n in names}},
+                                                      name=f"trajectory_{variable}")
+            plot = figure(width=640, height=210, tools=TOOLS, x_axis_label="time",
+                          name=f"trajectory_{variable}_figure",
+                          **({"x_range": x_range} if x_range is not None else {}))
+            x_range = plot.x_range
             for j, name in enumerate(names):
-                plot.scatter("t", name, source=marked, size=5, color="#9467bd",
-                             legend_label="targets u*_k" if variable == "u" else "y_k of the samples")
-        plot.legend.label_text_font_size = "8pt"
-        plot.legend.location = "top_right"
-        plot.add_tools(HoverTool(tooltips=[("t", "@t{0.000}")] + [(n, f"@{{{n}}}{{0.0000}}") for n in names]))
-        plots.append(plot)
-    return plots
+                if variable == "u":
+                    plot.step("t", name, source=self.sources[variable], mode="after", color=_color(j), legend_label=name)
+                else:
+                    plot.line("t", name, source=self.sources[variable], color=_color(j), legend_label=name,
+                              line_width=1.5)
+            self.windows[variable] = BoxAnnotation(fill_alpha=0.18, fill_color="#2ca02c", name=f"window_{variable}")
+            self.harvests[variable] = BoxAnnotation(fill_alpha=0.08, fill_color="#9467bd", name=f"harvest_{variable}")
+            plot.add_layout(self.windows[variable])
+            plot.add_layout(self.harvests[variable])
+            if variable in ("y", "u"):
+                self.marks[variable] = ColumnDataSource({"t": [], **{n: [] for n in names}},
+                                                        name=f"harvested_{variable}")
+                for name in names:
+                    plot.scatter("t", name, source=self.marks[variable], size=5, color="#9467bd",
+                                 legend_label="targets u*_k" if variable == "u" else "y_k of the samples")
+            plot.legend.label_text_font_size = "8pt"
+            plot.legend.location = "top_right"
+            plot.add_tools(HoverTool(tooltips=[("t", "@t{0.000}")] + [(n, f"@{{{n}}}{{0.0000}}") for n in names]))
+            self.plots.append(plot)
+        self.update(scenario, M, m)
+
+    def update(self, scenario: xr.Dataset, M: int, m: int) -> None:
+        time = np.asarray(scenario["time"].values)
+        ks = data.harvested_samples(time.size - 1, M, m)
+        sid = int(scenario["scenario"].values)
+        for plot, (variable, dim, kind) in zip(self.plots, self.VARIABLES):
+            names = [str(n) for n in scenario[dim].values]
+            values = scenario[variable].transpose("time", dim).values
+            self.sources[variable].data = {"t": _finite(time), **{n: _finite(values[:, j]) for j, n in enumerate(names)}}
+            if variable in self.marks:
+                self.marks[variable].data = {"t": _finite(time[ks]),
+                                             **{n: _finite(values[ks, j]) for j, n in enumerate(names)}}
+            self.windows[variable].update(left=float(time[0]), right=float(time[M]))
+            self.harvests[variable].update(left=float(time[ks[0]]), right=float(time[ks[-1]]))
+            plot.title.text = f"scenario {sid}: {kind}"
 
 
 # --------------------------------------------------------------------------- sweep

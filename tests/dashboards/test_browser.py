@@ -1,7 +1,13 @@
-"""The dashboard served as a real process, read by a real headless Chromium."""
+"""The dashboard served as a real process and its static export, read by a real headless
+Chromium: every view renders from stores and results made here, widget changes change
+what is drawn (read back from the page's Bokeh document), the console stays clean.
+
+Screenshots are kept under pytest's temporary directory (``dashboard-screenshots``;
+pytest keeps the last three runs), one per view and per widget change."""
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -10,7 +16,6 @@ from pathlib import Path
 
 import pytest
 
-from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 
 from .conftest import make_half_solved_store
@@ -19,33 +24,72 @@ from tests.browser import launch_chromium, requires_chromium
 from tests.prefect_server import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
-SCREENSHOT = Path("/tmp/mpc_dashboard.png")
 
 pytestmark = [
     pytest.mark.browser,
-    pytest.mark.timeout(180),
+    pytest.mark.timeout(240),
     requires_chromium(),
 ]
 
+# The newest model of a name in the page's Bokeh documents (a redrawn figure may
+# linger in the document for a moment beside its replacement; model ids grow).
+NEWEST = """(name) => {
+  let best = null, bestId = -1;
+  for (const doc of Bokeh.documents) {
+    for (const model of doc._all_models.values()) {
+      if (model.name !== name) continue;
+      const id = parseInt(String(model.id).replace(/[^0-9]/g, ""), 10);
+      if (id > bestId) { best = model; bestId = id; }
+    }
+  }
+  return best;
+}"""
+# A source's columns by its name: the data drawn.
+READ_SOURCE = """(name) => {
+  const model = (%s)(name);
+  if (model == null) return null;
+  const data = model.data;
+  const keys = data instanceof Map ? [...data.keys()] : Object.keys(data);
+  const column = (k) => Array.from(data instanceof Map ? data.get(k) : data[k]);
+  return Object.fromEntries(keys.map((k) => [k, column(k)]));
+}""" % NEWEST
+READ_MODEL = """([name, attribute]) => {
+  const model = (%s)(name);
+  return model == null ? null : model[attribute];
+}""" % NEWEST
+COUNT = """(name) => {
+  let n = 0;
+  for (const doc of Bokeh.documents) for (const m of doc._all_models.values()) if (m.name === name) n++;
+  return n;
+}"""
+SELECT_ROW = """([name, row]) => {
+  const model = (%s)(name);
+  if (model == null) return false;
+  model.selected.indices = [row];
+  return true;
+}""" % NEWEST
+
+
+@pytest.fixture(scope="module")
+def screenshots(tmp_path_factory):
+    path = tmp_path_factory.getbasetemp() / "dashboard-screenshots"
+    path.mkdir(exist_ok=True)
+    return path
+
 
 @pytest.fixture
-def served(tmp_path):
-    """A store root with one half-solved campaign and the dashboard serving it."""
-    root = tmp_path / "stores"
-    root.mkdir()
-    store = make_half_solved_store(root / "vdp_browser.zarr")
+def served(tmp_path, factory_root):
+    """The factory root (stores, results) plus a half-solved campaign, served."""
+    source, _records = factory_root
+    root = tmp_path / "root"
+    shutil.copytree(source, root)
+    store = make_half_solved_store(root / "vdp_live.zarr")
     port = free_port()
     log = open(tmp_path / "dashboard.log", "w+")
     process = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            "import typer; from dashboards.cli import dashboard; typer.run(dashboard)",
-            "--port", str(port), "--store-root", str(root),
-        ],
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
+        [sys.executable, "-c", "import typer; from dashboards.cli import dashboard; typer.run(dashboard)",
+         "--port", str(port), "--store-root", str(root)],
+        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
         env={**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"},
     )
     url = f"http://127.0.0.1:{port}/"
@@ -76,40 +120,145 @@ def status_row(page, meaning):
     return page.locator("tr").filter(has=page.get_by_role("cell", name=meaning, exact=True))
 
 
-def test_dashboard_shows_campaign_and_follows_the_store(served):
+def watch(page):
+    """Console errors, page errors and requests that leave the machine."""
+    problems = {"errors": [], "outside": [], "failed": []}
+    page.on("console", lambda m: problems["errors"].append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda error: problems["errors"].append(str(error)))
+    page.on("requestfailed", lambda request: problems["failed"].append(request.url))
+    local = ("file:", "data:", "blob:", "http://127.0.0.1", "ws://127.0.0.1", "about:")
+    page.on("request", lambda r: None if r.url.startswith(local) else problems["outside"].append(r.url))
+    return problems
+
+
+def wait_for_source(page, name, predicate, timeout=15.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        value = page.evaluate(READ_SOURCE, name)
+        if value is not None and predicate(value):
+            return value
+        assert time.monotonic() < deadline, f"{name}: not as expected in {timeout} s, last {value}"
+        page.wait_for_timeout(200)
+
+
+def open_tab(page, name):
+    page.get_by_role("tab", name=name).click() if page.get_by_role("tab", name=name).count() \
+        else page.get_by_text(name, exact=True).first.click()
+
+
+def test_every_view_renders_and_follows_its_widgets(served, screenshots):
     from playwright.sync_api import expect, sync_playwright
 
     url, root, store = served
     with sync_playwright() as p:
         browser = launch_chromium(p)
         try:
-            page = browser.new_page(viewport={"width": 1400, "height": 900})
-            failed = []
-            page.on("requestfailed", lambda request: failed.append(request.url))
-            errors = []
-            page.on("pageerror", lambda error: errors.append(str(error)))
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            problems = watch(page)
             page.goto(url)
 
-            expect(page.get_by_text("Campaign vdp_browser")).to_be_visible(timeout=30_000)
-            expect(page.get_by_text("3 / 6 solved (50 %)")).to_be_visible()
-            expect(status_row(page, "solved")).to_have_text(re.compile(r"^\s*solved\s+3\s*$"))
+            # Campaign: the live store, then its second chunk solved (Refresh).
+            expect(page.get_by_text("Campaign ideal")).to_be_visible(timeout=30_000)
+            page.get_by_label("Campaign").select_option("vdp_live.zarr")
+            expect(page.get_by_text("3 / 6 solved (50 %), 1 / 2 chunks done")).to_be_visible(timeout=15_000)
             expect(status_row(page, "pending")).to_have_text(re.compile(r"^\s*pending\s+3\s*$"))
-            expect(page.locator("img")).to_have_count(4)  # the four matplotlib views
-            page.screenshot(path=str(SCREENSHOT), full_page=True)
-
-            # The second chunk is solved; the Refresh button re-reads the store.
+            expect(page.locator("img")).to_have_count(5)  # CDF, iterations, inputs, dispersion, trajectories
+            page.screenshot(path=str(screenshots / "campaign.png"), full_page=True)
             solve_chunk(store.url, 1)
             page.get_by_role("button", name="Refresh").click()
-            expect(page.get_by_text("6 / 6 solved (100 %)")).to_be_visible(timeout=15_000)
-            expect(status_row(page, "solved")).to_have_text(re.compile(r"^\s*solved\s+6\s*$"))
-            expect(status_row(page, "pending")).to_have_text(re.compile(r"^\s*pending\s+0\s*$"))
+            expect(page.get_by_text("6 / 6 solved (100 %), 2 / 2 chunks done")).to_be_visible(timeout=15_000)
 
-            # A new store appears in the selector by itself (the periodic refresh).
-            TrajectoryStore.create(str(root / "vdp_new.zarr"), store.spec, chunk_size=3)
-            expect(page.locator("select option", has_text="vdp_new.zarr")).to_have_count(
-                1, timeout=20_000
-            )
-            assert not errors, errors
-            assert not failed, f"requests failed (external resources?): {failed}"
+            # Trajectory explorer on the training campaign.
+            page.get_by_label("Campaign").select_option("stores/train.zarr")
+            expect(page.get_by_text("Campaign train")).to_be_visible(timeout=15_000)
+            open_tab(page, "Trajectory explorer")
+            expect(page.get_by_text("Scenario 0 (solved)")).to_be_visible(timeout=15_000)
+            first = wait_for_source(page, "trajectory_y", lambda d: len(d["t"]) == 21)
+            page.screenshot(path=str(screenshots / "explorer.png"), full_page=True)
+            scenario = page.get_by_label("Scenario id")
+            scenario.fill("3")
+            scenario.press("Enter")
+            expect(page.get_by_text("Scenario 3 (solved)")).to_be_visible(timeout=15_000)
+            third = wait_for_source(page, "trajectory_y", lambda d: d["position"] != first["position"])
+            assert third["position"][0] != first["position"][0], "another scenario's initial output"
+            for label, value in (("Observation window M", "2"), ("Harvested samples m", "4")):
+                field = page.get_by_label(label)
+                field.fill(value)
+                field.press("Enter")
+            harvested = wait_for_source(page, "harvested_u", lambda d: len(d["t"]) == 4)
+            assert harvested["t"] == pytest.approx([0.2, 0.3, 0.4, 0.5])
+            assert page.evaluate(READ_MODEL, ["window_y", "right"]) == pytest.approx(0.2)
+            page.screenshot(path=str(screenshots / "explorer_M2_m4.png"), full_page=True)
+            assert page.evaluate(COUNT, "trajectory_y") == 1, "figures redrawn in place, not stacked up"
+            # A selection on the parameter scatter (what a tap makes) chooses the scenario.
+            assert page.evaluate(SELECT_ROW, ["parameter_scatter", 7])
+            expect(page.get_by_text("Scenario 7 (solved)")).to_be_visible(timeout=15_000)
+            expect(scenario).to_have_value("7")
+
+            # Learning: a cell change redraws the confusion matrices and the scores.
+            open_tab(page, "Learning")
+            expect(page.get_by_text("Cell M = 2, m = 6, n_q = 12")).to_be_visible(timeout=15_000)
+            image = page.locator("img").first
+            before = image.get_attribute("src")
+            wait_for_source(page, "accuracy_test_accuracy", lambda d: d["m"] == [3, 6])
+            page.screenshot(path=str(screenshots / "learning.png"), full_page=True)
+            page.get_by_label("m", exact=True).select_option("3")
+            expect(page.get_by_text("Cell M = 2, m = 3, n_q = 12")).to_be_visible(timeout=15_000)
+            expect(image).not_to_have_attribute("src", before)
+
+            # Trade-off: the metric changes the heat map, the cell the per-scenario costs.
+            open_tab(page, "Trade-off")
+            expect(page.get_by_text("Cell M = 2, m = 6, n_q = 12")).to_be_visible(timeout=15_000)
+            ratio = wait_for_source(page, "heat_map", lambda d: len(d["value"]) == 4)
+            costs = wait_for_source(page, "costs_J_learned", lambda d: len(d["cost"]) == 8)
+            page.screenshot(path=str(screenshots / "tradeoff.png"), full_page=True)
+            page.get_by_label("Metric").select_option("test_accuracy")
+            accuracy = wait_for_source(page, "heat_map", lambda d: d["value"] != ratio["value"])
+            assert all(0.0 <= v <= 1.0 for v in accuracy["value"])
+            page.get_by_label("M", exact=True).select_option("4")
+            expect(page.get_by_text("Cell M = 4, m = 6, n_q = 12")).to_be_visible(timeout=15_000)
+            wait_for_source(page, "costs_J_learned", lambda d: d["cost"] != costs["cost"])
+
+            assert not problems["errors"], problems["errors"]
+            assert not problems["failed"] and not problems["outside"], problems
+        finally:
+            browser.close()
+
+
+def test_the_export_opens_without_a_server_and_shows_every_view(factory_root, tmp_path, screenshots):
+    """``mpc-factory dashboard --export``: one HTML file, opened from disk with every
+    request off the machine refused; each tab shows its view."""
+    from playwright.sync_api import expect, sync_playwright
+    from typer.testing import CliRunner
+
+    from tests.dashboards.test_cli import scratch_app
+
+    root, _records = factory_root
+    path = tmp_path / "report.html"
+    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(root), "--export", str(path),
+                                                "--store", "stores/train.zarr"])
+    assert result.exit_code == 0, result.output
+    assert path.is_file() and f"written to {path}" in result.output
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            problems = watch(page)
+            page.goto(path.as_uri())
+            expect(page.get_by_text("Campaign train")).to_be_visible(timeout=30_000)
+            expect(page.get_by_text("16 / 16 solved (100 %), 2 / 2 chunks done")).to_be_visible()
+            expect(page.locator("img")).to_have_count(5 + 1 + 1)  # every tab is in the page
+            page.screenshot(path=str(screenshots / "export_campaign.png"), full_page=True)
+            for tab, text, source in (
+                ("Trajectory explorer", "Scenario 0 (solved)", "trajectory_y"),
+                ("Learning", "Cell M = 2, m = 6, n_q = 12", "accuracy_test_accuracy"),
+                ("Trade-off", "Cell M = 2, m = 6, n_q = 12", "heat_map"),
+            ):
+                open_tab(page, tab)
+                expect(page.get_by_text(text).first).to_be_visible(timeout=10_000)
+                assert page.evaluate(READ_SOURCE, source), f"{tab}: {source} not drawn"
+                page.screenshot(path=str(screenshots / f"export_{tab.split()[0].lower()}.png"), full_page=True)
+            assert not problems["errors"], problems["errors"]
+            assert not problems["failed"] and not problems["outside"], problems
         finally:
             browser.close()
