@@ -20,9 +20,11 @@ EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "storage_o
 
 
 def _schema_defaults(schema: dict[str, Any]) -> None:
-    # CampaignSpec.ipopt_options has a default_factory, which JSON schema cannot show;
-    # write its value so the Prefect form shows every default.
-    schema["properties"]["ipopt_options"].setdefault("default", {})
+    # Fields with a default_factory show no default in JSON schema; write their values so
+    # the Prefect form shows every default.
+    for name, field in CampaignSpec.model_fields.items():
+        if field.default_factory is not None and name in schema["properties"]:
+            schema["properties"][name].setdefault("default", field.default_factory())
 
 
 def available_cores() -> int:
