@@ -31,7 +31,7 @@ def scratch_app() -> typer.Typer:
 def test_dashboard_registers_as_a_typer_command_with_documented_options():
     result = CliRunner().invoke(scratch_app(), ["dashboard", "--help"])
     assert result.exit_code == 0, result.output
-    for flag in ("--port", "--address", "--store-root", "--show"):
+    for flag in ("--port", "--address", "--store-root", "--show", "--export", "--store", "--results"):
         assert flag in result.output
     assert "TCP port" in result.output
 
@@ -40,9 +40,18 @@ def test_compose_command_line_parses():
     sub = get_command(scratch_app()).commands["dashboard"]
     params = sub.make_context("mpc-factory dashboard", ["--port", "5006", "--address", "0.0.0.0"]).params
     assert not params.pop("allow_websocket_origin")  # unset: the dashboard's own origin
+    assert [params.pop(name) for name in ("export", "store", "results")] == [None, None, None]  # serve
     assert params == {"port": 5006, "address": "0.0.0.0", "store_root": None, "show": False}
     defaults = sub.make_context("mpc-factory dashboard", []).params
     assert defaults["port"] == DASHBOARD_PORT and defaults["address"] == "127.0.0.1"
+
+
+def test_an_export_of_a_store_that_is_not_there_is_refused_naming_it(tmp_path):
+    (tmp_path / "a.zarr").mkdir()
+    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(tmp_path),
+                                                "--export", str(tmp_path / "r.html"), "--store", "b.zarr"])
+    assert result.exit_code == 2, result.output
+    assert "'b.zarr' is not among" in result.output and not (tmp_path / "r.html").exists()
 
 
 def test_own_origins_follow_the_bind_address():
