@@ -99,6 +99,10 @@ class FactoryDashboard:
         return catalog.open_campaign(catalog.join(self.root, self.selector.value))
 
     def refresh(self, force: bool = False) -> bool:
+        with pn.io.hold():
+            return self._refresh(force)
+
+    def _refresh(self, force: bool) -> bool:
         """Re-list the stores and re-read the selected one; re-render when something
         changed (or ``force``). Returns whether the views were re-rendered."""
         names = catalog.list_stores(self.root)
@@ -141,6 +145,10 @@ class FactoryDashboard:
     # -- results ------------------------------------------------------------------
 
     def show_results(self) -> None:
+        with pn.io.hold():
+            self._show_results()
+
+    def _show_results(self) -> None:
         name = self.results_selector.value
         if not name:
             text = (f"No sweep results (a directory holding `sweep.zarr`) under `{self.root}` yet: "

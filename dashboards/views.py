@@ -27,6 +27,23 @@ from figures import data, interactive, static
 MPL = dict(dpi=90, tight=False, format="png", sizing_mode="fixed")
 
 
+def _laid_out(figure):
+    """The report's figures are laid out when saved; shown here, lay them out first."""
+    if figure.get_layout_engine() is None:
+        figure.tight_layout()
+    return figure
+
+
+def _held(method):
+    """Send a redraw's changes to the browser in one message: every pane of a view
+    changes at once, never a new table beside an old figure."""
+    def held(self, *args, **kwargs):
+        with pn.io.hold():
+            return method(self, *args, **kwargs)
+    held.__name__, held.__doc__ = method.__name__, method.__doc__
+    return held
+
+
 def _table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in rows]
@@ -82,6 +99,7 @@ class CampaignView(_View):
         self.layout = pn.Column(self.title, self.message, self.body, sizing_mode="stretch_width",
                                 name="Campaign")
 
+    @_held
     def show(self, ds: xr.Dataset, name: str) -> None:
         from dashboards.catalog import campaign_name
 
@@ -115,11 +133,11 @@ class CampaignView(_View):
         stats = ("mean", "std", "min", "p5", "median", "p95", "max")
         self.ratios.object = _table(["param", *stats], [[n, *(f"{s[k]:.3g}" for k in stats)]
                                                          for n, s in summary.items()])
-        self.solve_time_plot.object = static.solve_time_cdf(ds)
-        self.iteration_plot.object = static.iteration_histogram(ds)
-        self.input_plot.object = static.optimal_input_histogram(ds, data.MAX_INPUT_SCENARIOS)
-        self.dispersion_plot.object = static.parameter_dispersion(ds, "Parameter dispersion")
-        self.trajectory_plot.object = static.trajectories(ds)
+        self.solve_time_plot.object = _laid_out(static.solve_time_cdf(ds))
+        self.iteration_plot.object = _laid_out(static.iteration_histogram(ds))
+        self.input_plot.object = _laid_out(static.optimal_input_histogram(ds, data.MAX_INPUT_SCENARIOS))
+        self.dispersion_plot.object = _laid_out(static.parameter_dispersion(ds, "Parameter dispersion"))
+        self.trajectory_plot.object = _laid_out(static.trajectories(ds))
 
 
 # --------------------------------------------------------------------------- explorer
@@ -152,6 +170,7 @@ class ExplorerView(_View):
         for widget in (self.x_axis, self.y_axis):
             widget.param.watch(lambda _e: self._draw_scatter(), "value")
 
+    @_held
     def show(self, ds: xr.Dataset, name: str) -> None:
         self.ds, self.name = ds, name
         self.table = data.scenario_table(ds)
@@ -181,6 +200,7 @@ class ExplorerView(_View):
         rows = np.flatnonzero(self.table["scenario"] == scenario)
         return int(rows[0]) if rows.size else None
 
+    @_held
     def _draw_scatter(self) -> None:
         if self._busy or self.ds is None:
             return
@@ -196,6 +216,7 @@ class ExplorerView(_View):
         if new:
             self.scenario.value = int(self.scatter_source.data["scenario"][new[0]])
 
+    @_held
     def _draw_trajectory(self) -> None:
         if self._busy or self.ds is None:
             return
@@ -268,6 +289,7 @@ class LearningView(_View):
         for widget in self.cell.values():
             widget.param.watch(lambda _e: self._draw(), "value")
 
+    @_held
     def show(self, results: xr.Dataset, records: list[dict], name: str) -> None:
         self.results, self.records, self.name = results, records, name
         grid = data.grid(results)
@@ -282,6 +304,7 @@ class LearningView(_View):
     def current_cell(self) -> dict:
         return {dim: widget.value for dim, widget in self.cell.items()}
 
+    @_held
     def _draw(self) -> None:
         if self._busy or self.results is None:
             return
@@ -302,7 +325,7 @@ class LearningView(_View):
             self.scores.object = (f"**Cell {label}**\n\n"
                                   + _table(["split", "set", "accuracy", "samples"], rows)
                                   + "".join(f"\n\n{k.replace('_', ' ')}: {v}" for k, v in estimates.items()))
-        self.confusion.object = static.cell_confusion(record or {"cell": cell})
+        self.confusion.object = _laid_out(static.cell_confusion(record or {"cell": cell}))
         self.accuracy.object = interactive.accuracy_plot(
             data.accuracies(self.results, cell["M"], cell["n_q"], cell["learner"]), cell["m"])
 
@@ -334,6 +357,7 @@ class TradeoffView(_View):
         for widget in (*self.cell.values(), *self.grid_widgets.values()):
             widget.param.watch(lambda _e: self._draw_cell(), "value")
 
+    @_held
     def show(self, results: xr.Dataset, name: str) -> None:
         self.results, self.name = results, name
         grid = data.grid(results)
@@ -351,6 +375,7 @@ class TradeoffView(_View):
         self._draw_grid()
         self._draw_cell()
 
+    @_held
     def _draw_grid(self) -> None:
         if self._busy or self.results is None:
             return
@@ -364,6 +389,7 @@ class TradeoffView(_View):
         cell.update({dim: w.value for dim, w in self.grid_widgets.items()})
         return {dim: cell[dim] for dim in data.GRID_DIMS}
 
+    @_held
     def _draw_cell(self) -> None:
         if self._busy or self.results is None:
             return
@@ -385,4 +411,4 @@ class TradeoffView(_View):
                                         rows))
         scenarios = np.asarray(self.results["validation_scenario"].values)
         self.costs.object = interactive.controller_costs(costs, scenarios)
-        self.gaps.object = static.gap_distributions(costs)
+        self.gaps.object = _laid_out(static.gap_distributions(costs))
