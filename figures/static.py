@@ -228,6 +228,9 @@ def gap_distributions(costs: dict[str, np.ndarray]) -> Figure:
         axis.scatter(v, np.full(v.size, j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, v.size),
                      s=6, alpha=0.5)
     axis.axvline(0.0, color="gray", lw=0.8)
+    finite = np.concatenate(values) if values else np.empty(0)
+    if finite.size and np.max(np.abs(finite)) > 200:  # a J* near 0 makes gaps explode
+        axis.set_xscale("symlog", linthresh=10)
     axis.set_xlabel("gap to J*: (J - J*) / |J*| [%] per validation scenario")
     axis.set_title(f"Gap to the ideal cost ({len(costs['J_ideal'])} scenarios)")
     axis.tick_params(axis="y", labelsize=8)
