@@ -61,6 +61,29 @@ def _warmup_input(warmup: Warmup, k: int, batch: int, n_u: int) -> np.ndarray | 
     raise ValueError(f"warmup.policy: must be one of pad, constant, sequence; got {warmup.policy!r}")
 
 
+def window_features(y: np.ndarray, u: np.ndarray, k: int, M: int, past_inputs: bool,
+                    lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The feedback's features at step k from the outputs y[:, :k+1] and inputs u[:, :k]
+    (the arrays may be longer; later entries are not read): the latest output window,
+    padded with y_0 before k = M, then with ``past_inputs`` the M inputs before k
+    (inputs from before t = 0 taken as the middle of U)."""
+    batch = y.shape[0]
+    if k >= M:
+        history = y[:, k - M : k + 1]
+    else:
+        padding = np.repeat(y[:, :1], M - k, axis=1)
+        history = np.concatenate([padding, y[:, : k + 1]], axis=1)
+    features = latest_window(history, M)
+    if past_inputs:
+        missing = max(M - k, 0)
+        earlier = np.concatenate(
+            [np.broadcast_to(0.5 * (lower + upper), (batch, missing, u.shape[2])), u[:, k - M + missing : k]],
+            axis=1,
+        )
+        features = np.concatenate([features, past_input_windows(earlier, M)[:, -1]], axis=1)
+    return features
+
+
 def simulate_closed_loop(
     model: PlantModel,
     feedback: Feedback,
@@ -147,19 +170,7 @@ def simulate_closed_loops(
         if fixed is not None:
             u_k = fixed
         else:
-            if k >= M:
-                history = y[:, k - M : k + 1]
-            else:
-                padding = np.repeat(y[:, :1], M - k, axis=1)
-                history = np.concatenate([padding, y[:, : k + 1]], axis=1)
-            features = latest_window(history, M)
-            if past_inputs:
-                missing = max(M - k, 0)
-                earlier = np.concatenate(
-                    [np.broadcast_to(0.5 * (lower + upper), (batch, missing, model.n_u)), u[:, k - M + missing : k]],
-                    axis=1,
-                )
-                features = np.concatenate([features, past_input_windows(earlier, M)[:, -1]], axis=1)
+            features = window_features(y, u, k, M, past_inputs, lower, upper)
             u_k = np.empty((batch, model.n_u))
             for feedback, part in zip(feedbacks, parts):
                 u_k[part] = np.asarray(feedback(features[part]), dtype=float).reshape(single, model.n_u)

@@ -115,6 +115,9 @@ class OcpSolution:
         return self.outcome in (SOLVED, SOLVED_ON_FALLBACK)
 
 
+_WARM = "warm start"  # the guess name of a caller's initial_inputs
+
+
 @dataclass(frozen=True)
 class _Attempt:
     variant: str  # "primary", "ipopt" (rescue) or "fallback"
@@ -139,7 +142,12 @@ class OcpSolver:
         nlp_solver: str = "fatrop",
         fatrop_options: dict | None = None,
         initial_guesses: tuple[str, ...] | list[str] = ("mid",),
+        stage_weighted: bool = False,
     ):
+        """``stage_weighted``: the stage costs are weighted by a parameter (p = (x0, w,
+        weights)), so one compiled NLP solves every shorter horizon ``solve(...,
+        remaining=R)`` (weight 1 on the first R stages, 0 after) for shrinking-horizon
+        NMPC.  Off by default: the default NLP is exactly the unweighted one."""
         self.model = model
         self.horizon = model.horizon if horizon is None else int(horizon)
         self.dt = model.dt if dt is None else float(dt)
@@ -156,6 +164,7 @@ class OcpSolver:
             raise ValueError(f"initial_guesses: a non-empty list of distinct names among "
                              f"{', '.join(INITIAL_GUESSES)}; got {list(guesses)}")
         self.nlp_solver = nlp_solver
+        self.stage_weighted = bool(stage_weighted)
         self.initial_guesses = guesses
         self.ipopt_options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
         self.fatrop_options = {**DEFAULT_FATROP_OPTIONS, **(fatrop_options or {})}
@@ -182,10 +191,16 @@ class OcpSolver:
         w_each = ca.repmat(w, 1, n)
         gaps = next_states - step.map(n)(states, inputs, w_each)
         constraints = ca.vertcat(gaps[:, 0], states[:, 0] - x0, ca.vec(gaps[:, 1:]))
+        stage_costs = cost.map(n)(next_states, inputs, w_each)
+        if self.stage_weighted:
+            weights = ca.MX.sym("stage_weights", 1, n)
+            parameters, objective = ca.vertcat(x0, w, weights.T), ca.sum2(weights * stage_costs)
+        else:
+            parameters, objective = ca.vertcat(x0, w), ca.sum2(stage_costs)
         self._nlp = {
             "x": ca.vertcat(ca.vec(stages), x_final),
-            "p": ca.vertcat(x0, w),
-            "f": ca.sum2(cost.map(n)(next_states, inputs, w_each)),
+            "p": parameters,
+            "f": objective,
             "g": constraints,
         }
         self._structure = {"structure_detection": "auto",
@@ -225,9 +240,20 @@ class OcpSolver:
         """Build the primary solver now (code generation, compile or cache load)."""
         self._solver("primary")
 
-    def initial_guess(self, x0: np.ndarray, w: np.ndarray, guess: str) -> np.ndarray:
-        """Decision vector: the named input profile and its simulated states."""
-        u = INITIAL_GUESSES[guess](self.model, self.horizon)
+    def initial_guess(self, x0: np.ndarray, w: np.ndarray, guess: str, remaining: int | None = None,
+                      initial_inputs: np.ndarray | None = None) -> np.ndarray:
+        """Decision vector: the named input profile and its simulated states.
+
+        With ``remaining`` R < N (stage-weighted NLP) the profile is that of a horizon-R
+        problem, held at its last input on the unweighted stages; ``initial_inputs``
+        (R, n_u), when given, replaces the profile (a warm start)."""
+        if remaining is None or remaining == self.horizon:
+            u = (INITIAL_GUESSES[guess](self.model, self.horizon) if initial_inputs is None
+                 else np.asarray(initial_inputs, dtype=float).reshape(self.horizon, self.model.n_u))
+        else:
+            head = (INITIAL_GUESSES[guess](self.model, remaining) if initial_inputs is None
+                    else np.asarray(initial_inputs, dtype=float).reshape(remaining, self.model.n_u))
+            u = np.concatenate([head, np.repeat(head[-1:], self.horizon - remaining, axis=0)])
         x, _, _ = self.plant.simulate(x0[None], u[None], w[None])
         x = np.clip(x[0], self.model.lower_state_bounds, self.model.upper_state_bounds)
         decision = np.concatenate([np.hstack([x[:-1], u]).reshape(-1), x[-1]])
@@ -240,10 +266,16 @@ class OcpSolver:
             rescue.insert(0, _Attempt("ipopt", "ipopt", self.initial_guesses[0]))
         return primary, rescue
 
-    def _run(self, attempt: _Attempt, x0, w) -> tuple[np.ndarray | None, str, int]:
+    def _run(self, attempt: _Attempt, x0, w, remaining=None, initial_inputs=None
+             ) -> tuple[np.ndarray | None, str, int]:
         solver = self._solver(attempt.variant)
+        parameters = [x0, w]
+        if self.stage_weighted:
+            parameters.append((np.arange(self.horizon) < remaining).astype(float))
         try:
-            result = solver(x0=self.initial_guess(x0, w, attempt.guess), p=np.concatenate([x0, w]),
+            guess = self.initial_guess(x0, w, attempt.guess, remaining,
+                                       initial_inputs if attempt.guess == _WARM else None)
+            result = solver(x0=guess, p=np.concatenate(parameters),
                             lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
             stats = solver.stats()
         except Exception as error:  # CasADi raises RuntimeError on NaN evaluations
@@ -260,12 +292,24 @@ class OcpSolver:
             return None, status, iterations
         return decision, status, iterations
 
-    def solve(self, x0, w) -> OcpSolution:
-        """Solve one scenario; never raises on a numerical failure."""
+    def solve(self, x0, w, *, remaining: int | None = None,
+              initial_inputs: np.ndarray | None = None) -> OcpSolution:
+        """Solve one scenario; never raises on a numerical failure.
+
+        ``remaining`` (stage-weighted solvers only): solve the horizon-R problem from
+        x0, R in [1, N]; the solution holds R inputs.  ``initial_inputs`` (R, n_u): an
+        extra first start (a warm start, e.g. the previous plan shifted)."""
+        if remaining is not None and not self.stage_weighted:
+            raise ValueError("remaining: needs an OcpSolver built with stage_weighted=True")
+        if remaining is not None and not 1 <= int(remaining) <= self.horizon:
+            raise ValueError(f"remaining: must be in [1, {self.horizon}], got {remaining}")
+        remaining = self.horizon if self.stage_weighted and remaining is None else remaining
         OcpSolver.solves_in_process += 1
         x0 = np.asarray(x0, dtype=float).reshape(self.model.n_x)
         w = np.asarray(w, dtype=float).reshape(self.model.n_w)
         primary, rescue = self._attempts()
+        if initial_inputs is not None:
+            primary.insert(0, _Attempt("primary", self.nlp_solver, _WARM))
         seconds, iterations, messages = 0.0, 0, []
         status = "not_run"
 
@@ -275,7 +319,7 @@ class OcpSolver:
             # scenario needs it), and never inside the timing.
             self._solver(attempt.variant)
             started = time.perf_counter()
-            decision, status, used = self._run(attempt, x0, w)
+            decision, status, used = self._run(attempt, x0, w, remaining, initial_inputs)
             seconds += time.perf_counter() - started
             iterations += used
             messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
@@ -286,7 +330,7 @@ class OcpSolver:
             decision = run(attempt)
             if decision is not None:
                 resimulated = time.perf_counter()
-                solution = self._solution(decision, w, SOLVED, status)
+                solution = self._solution(decision, w, SOLVED, status, remaining)
                 seconds += time.perf_counter() - resimulated
                 successes.append((solution.cost, index, solution))
         if successes:
@@ -298,10 +342,10 @@ class OcpSolver:
             decision = run(attempt)
             if decision is not None:
                 resimulated = time.perf_counter()
-                solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status)
+                solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status, remaining)
                 seconds += time.perf_counter() - resimulated
                 return self._finish(solution, iterations, seconds, len(messages), messages)
-        return self._finish(self._failed(status), iterations, seconds, len(messages), messages)
+        return self._finish(self._failed(status, remaining), iterations, seconds, len(messages), messages)
 
     @staticmethod
     def _finish(solution: OcpSolution, iterations, seconds, attempts, messages) -> OcpSolution:
@@ -311,9 +355,11 @@ class OcpSolver:
         solution.messages = messages
         return solution
 
-    def _solution(self, decision, w, outcome, status) -> OcpSolution:
+    def _solution(self, decision, w, outcome, status, remaining=None) -> OcpSolution:
         m, n = self.model, self.horizon
         stages = decision[: (m.n_x + m.n_u) * n].reshape(n, m.n_x + m.n_u)
+        if remaining is not None:  # the unweighted stages past the horizon are free
+            n, stages = remaining, stages[:remaining]
         # IPOPT and fatrop relax bounds by ~1e-8; store admissible inputs.
         u = np.clip(stages[:, m.n_x :], np.asarray(m.input_lower, dtype=float),
                     np.asarray(m.input_upper, dtype=float))
@@ -324,8 +370,8 @@ class OcpSolver:
         return OcpSolution(x=x_sim[0], u=u, y=y_sim[0], cost=float(cost[0]), outcome=outcome,
                            return_status=status, iterations=0, solve_time=0.0)
 
-    def _failed(self, status) -> OcpSolution:
-        m, n = self.model, self.horizon
+    def _failed(self, status, remaining=None) -> OcpSolution:
+        m, n = self.model, self.horizon if remaining is None else remaining
         return OcpSolution(
             x=np.full((n + 1, m.n_x), np.nan),
             u=np.full((n, m.n_u), np.nan),
