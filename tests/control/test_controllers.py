@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+
+from control.closed_loop import Warmup, simulate_closed_loops
+from control.controllers import (
+    CertaintyEquivalenceNmpc, Controller, HorizonSolvers, Knowledge, OpenLoopReplay,
+    ShrinkingHorizonNmpc, WindowFeedback, simulate_controllers, solve_open_loop,
+)
+from control.estimation import FullInformationEstimator
+from control.sampling import draw_scenarios
+
+HORIZON = 30
+
+
+def bang(level):
+    return lambda windows: np.where(windows[:, :1] > level, 0.049, 0.449)
+
+
+def test_window_feedback_equals_the_paper_closed_loop(reactor):
+    draws = draw_scenarios(reactor, 3, range(4))
+    sequence = np.full((4, 3, 1), 0.2)
+    for warmup, past in ((Warmup(), False), (Warmup("sequence", sequence=sequence), True)):
+        expected = simulate_closed_loops(reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3,
+                                         horizon=25, warmup=warmup, past_inputs=past)
+        controllers = [WindowFeedback(f"bang {level}", bang(level), 3, warmup=warmup, past_inputs=past)
+                       for level in (0.05, 0.1)]
+        got = simulate_controllers(reactor, controllers, draws.x0, draws.w, horizon=25)
+        for result, controller in zip(expected, controllers):
+            mine = got[controller.name]
+            for name in ("x", "u", "y", "cost", "left_validity"):
+                np.testing.assert_array_equal(getattr(mine, name), getattr(result, name))
+            assert mine.step_seconds.shape == (25, 4) and np.all(mine.step_seconds >= 0)
+
+
+class Spy(Controller):
+    def __init__(self, name, knows):
+        self.name, self.knows, self.seen = name, knows, []
+
+    def act(self, observation):
+        self.seen.append(observation)
+        return np.full((observation.y.shape[0], 1), 0.3)
+
+
+def test_a_controller_sees_only_what_it_knows(reactor):
+    draws = draw_scenarios(reactor, 4, range(3))
+    blind, full = Spy("outputs", Knowledge()), Spy("everything", Knowledge(x0=True, state=True, w=True))
+    results = simulate_controllers(reactor, [blind, full], draws.x0, draws.w, horizon=6)
+    for seen in blind.seen:
+        assert seen.x is None and seen.x0 is None and seen.w is None
+        assert seen.y.shape == (3, seen.k + 1, 1) and seen.u.shape == (3, seen.k, 1)
+    np.testing.assert_array_equal(full.seen[4].x, results["everything"].x[:, 4])
+    np.testing.assert_array_equal(full.seen[0].w, draws.w)
+    assert Knowledge().label() == "outputs only" and Knowledge(x0=True).label() == "outputs + x0"
+
+
+@pytest.fixture(scope="module")
+def nominal_case(reactor):
+    """Scenarios whose true w is w0: the nominal optimum is the ideal one."""
+    draws = draw_scenarios(reactor, 5, range(3), nominal_w=True)
+    inputs, j_star = solve_open_loop(reactor, draws.x0, draws.w, horizon=HORIZON, compile=False)
+    return draws, inputs, j_star
+
+
+@pytest.mark.parametrize("mode", ["per_horizon", "weighted"])
+def test_with_w0_the_replay_and_the_nmpc_equal_the_ideal(reactor, nominal_case, mode):
+    draws, inputs, j_star = nominal_case
+    solvers = HorizonSolvers(reactor, HORIZON, mode=mode, compile=False)
+    nmpc = ShrinkingHorizonNmpc(solvers, every=10)
+    replay = OpenLoopReplay("nominal replay", inputs)
+    results = simulate_controllers(reactor, [replay, nmpc], draws.x0, draws.w, horizon=HORIZON)
+    np.testing.assert_allclose(results["nominal replay"].cost, j_star, rtol=1e-12)
+    # Bellman: re-solving from a state on the optimal trajectory continues it.
+    np.testing.assert_allclose(results[nmpc.name].cost, j_star, rtol=1e-6)
+    assert nmpc.failed_solves == 0
+    # Steps that re-solve cost more than steps that read the plan.
+    times = results[nmpc.name].step_seconds
+    assert times[::10].mean() > times[1::10].mean()
+
+
+def test_certainty_equivalence_nmpc_learns_w_from_the_outputs(reactor):
+    draws = draw_scenarios(reactor, 7, range(2))
+    estimator = FullInformationEstimator(reactor, HORIZON, sigma_y=1e-4)
+    ce = CertaintyEquivalenceNmpc(HorizonSolvers(reactor, HORIZON, compile=False), estimator, every=10)
+    _, j_star = solve_open_loop(reactor, draws.x0, draws.w, horizon=HORIZON, compile=False)
+    results = simulate_controllers(reactor, [ce], draws.x0, draws.w, horizon=HORIZON)
+    assert ce.failed_solves == 0 and ce.failed_estimates == 0
+    assert np.all(results[ce.name].knows == Knowledge())
+    gap = (results[ce.name].cost - j_star) / np.abs(j_star)
+    # Measured 1e-8 on these two (a 30-step optimum sits mostly on the input bounds, so a
+    # rough w suffices); a regression bound, not a theorem.
+    assert np.all(gap > -1e-6) and np.all(gap < 1e-4), gap
+    assert np.all(np.isfinite(ce.estimates_w)) and not np.allclose(ce.estimates_w, reactor.w_nominal)
+
+
+def test_bad_controllers_are_rejected(reactor):
+    draws = draw_scenarios(reactor, 8, range(2))
+    with pytest.raises(ValueError, match="inputs must have shape"):
+        simulate_controllers(reactor, [OpenLoopReplay("r", np.zeros((2, 5, 1)))], draws.x0, draws.w, horizon=6)
+    with pytest.raises(ValueError, match="distinct names"):
+        simulate_controllers(reactor, [Spy("a", Knowledge()), Spy("a", Knowledge())], draws.x0, draws.w, horizon=2)
+    with pytest.raises(ValueError, match="every \\(K\\)"):
+        ShrinkingHorizonNmpc(HorizonSolvers(reactor, 6, compile=False), every=0)
+    with pytest.raises(ValueError, match="mode: must be one of"):
+        HorizonSolvers(reactor, 6, mode="magic")
