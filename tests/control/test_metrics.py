@@ -1,0 +1,85 @@
+import math
+
+import numpy as np
+import pytest
+
+from control.metrics import (
+    compare_controllers, comparison_table, gap_to_ideal, paper_reading, recovered_advantage,
+)
+
+
+def test_gap_to_ideal_counts_ties_and_scenarios_that_beat_the_ideal():
+    j_star = np.array([-10.0, -20.0, -40.0])
+    j = np.array([-9.0, -20.0 * (1 - 1e-9), -40.4])  # 10 % worse, a tie, 1 % better
+    gap = gap_to_ideal(j, j_star)
+    assert gap.mean == pytest.approx((0.1 + 1e-9 - 0.01) / 3)
+    assert gap.median == pytest.approx(1e-9)
+    assert (gap.ties, gap.beats_ideal, gap.n_scenarios) == (1, 1, 3)
+    assert gap.ci[0] <= gap.mean <= gap.ci[1]
+
+
+def test_the_interval_collapses_when_every_scenario_has_the_same_gap():
+    gap = gap_to_ideal([-9.0, -18.0, -27.0], [-10.0, -20.0, -30.0])
+    assert gap.ci == pytest.approx((0.1, 0.1))
+
+
+def test_recovered_advantage_with_a_scenario_of_zero_ideal_gain():
+    j_star = np.array([-10.0, -20.0])
+    baseline = np.array([-8.0, -20.0])  # ties with J* in scenario 2: nothing to recover there
+    j = np.array([-9.0, -20.0])
+    a = recovered_advantage(j, baseline, j_star, baseline="replay")
+    assert a.ratio_of_means == pytest.approx(0.5)  # (-14 + 14.5) / (-14 + 15)
+    assert a.difference == pytest.approx(0.5)
+    assert a.median_per_scenario == pytest.approx(0.5)  # scenario 1 only
+    assert a.zero_ideal_gain == 1 and a.better_than_baseline == 1
+
+
+def test_no_advantage_to_recover_gives_nan_not_a_huge_number():
+    j_star = np.array([-10.0, -20.0])
+    a = recovered_advantage([-9.0, -19.0], j_star.copy(), j_star)
+    assert math.isnan(a.ratio_of_means) and math.isnan(a.median_per_scenario)
+    assert a.zero_ideal_gain == 2 and a.difference == pytest.approx(-1.0)
+
+
+def test_a_near_zero_nominal_cost_is_never_reported_without_saying_so():
+    j_star = np.array([-10.0, -10.0, -10.0])
+    nominal = np.array([-0.05, -8.0, -8.0])  # within 1 % of zero in scenario 1
+    learned = np.array([-5.0, -9.0, -9.0])
+    reading = paper_reading(learned, nominal, j_star, baseline="nominal")
+    assert reading.near_zero_baseline == 1
+    assert reading.gain_ideal > 60  # the 'ideal gain' of thousands of percent the issue saw
+    assert "CAUTION" in reading.text() and "within 1 % of zero" in reading.text()
+    # The ratio of means reads the same data soberly: (−7.35 + 7.667) / (−7.35 + 10).
+    a = recovered_advantage(learned, nominal, j_star)
+    assert a.ratio_of_means == pytest.approx((learned.mean() - nominal.mean()) / (j_star.mean() - nominal.mean()))
+    clean = paper_reading(learned[1:], nominal[1:], j_star[1:], baseline="nominal")
+    assert clean.near_zero_baseline == 0 and "CAUTION" not in clean.text()
+    assert clean.value == pytest.approx(0.5)
+
+
+def test_compare_controllers_builds_one_table_with_every_baseline():
+    rng = np.random.default_rng(0)
+    j_star = -40 + rng.normal(0, 2, 30)
+    costs = {"replay": j_star + 4 + rng.normal(0, 1, 30), "learned": j_star + 5 + rng.normal(0, 1, 30),
+             "nominal": j_star * 0 + 0.1}
+    result = compare_controllers(costs, j_star, baselines=["replay", "nominal"], n_bootstrap=300)
+    assert set(result["learned"].advantages) == {"replay", "nominal"}
+    assert set(result["replay"].advantages) == {"nominal"}
+    learned = result["learned"].advantages["replay"]
+    assert learned.ci[0] <= learned.ratio_of_means <= learned.ci[1]
+    assert learned.ratio_of_means < 0  # worse than the replay on average, by construction
+    table = comparison_table(result, j_star, headline="replay",
+                             knows={"replay": "outputs + x0", "learned": "outputs only"},
+                             step_times={"learned": {"median_s": 2e-5, "p99_s": 1e-4}})
+    assert "| learned | outputs only |" in table and "20 µs / 100 µs" in table
+    assert "(baseline)" in table.splitlines()[3]  # the replay row
+    assert "CAUTION" in table  # the 'nominal' costs are all near zero
+
+
+def test_bad_costs_are_rejected_naming_the_field():
+    with pytest.raises(ValueError, match="J of replay: 2 costs, expected 3"):
+        recovered_advantage([1.0, 2.0, 3.0], [1.0, 2.0], [1.0, 2.0, 3.0], baseline="replay")
+    with pytest.raises(ValueError, match="baselines: \\['x'\\]"):
+        compare_controllers({"a": [1.0]}, [1.0], baselines=["x"])
+    with pytest.raises(ValueError, match="must be finite"):
+        gap_to_ideal([np.nan], [1.0])
