@@ -29,13 +29,11 @@ from pydantic import ConfigDict, Field  # noqa: E402
 
 from distributed import LocalCluster  # noqa: E402
 
-from control.export import export_controller  # noqa: E402
 from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
 from flows.generate import generate  # noqa: E402
 from flows.sweep import SweepConfig, sweep  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from tasks import report  # noqa: E402
-from tasks.evaluation import fit_on_store  # noqa: E402
 
 SCALES: dict[str, dict[str, Any]] = {
     "quick": {"n_q": 50, "n_v": 20, "seeds": [0], "chunk_size": 5},
@@ -164,17 +162,10 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
         train_store=stores["train"], ideal_store=stores["ideal"], nominal_store=stores["nominal"],
         results=str(out / "results"), M=[config.M], m=config.m_values, seeds=scale["seeds"],
         dask_address=config.dask_address,
+        # the first seed's cells export the controllers their closed loops ran
+        export_controllers=str(out / "controllers"),
     ))
     timings["sweep"] = time.perf_counter() - started
-    train_ds = TrajectoryStore(stores["train"]).dataset().load()
-    plant_outputs = [str(v) for v in train_ds["output"].values]
-    dt = float(train_ds["time"].values[1])
-    for m in config.m_values:
-        controller, _ = fit_on_store(train_ds, config.M, m, "rf_classifier", scale["seeds"][0],
-                                     evaluate_splits=False)
-        export_controller(controller, out / "controllers" / f"m{m}", output_names=plant_outputs, dt=dt,
-                          training={"store": stores["train"], "campaign_config": train_ds.attrs["campaign_config"],
-                                    "M": config.M, "m": m})
     path = write_report(out, config, stores["train"], results, timings)
     from dashboards.app import export_html  # Panel loads only here
 

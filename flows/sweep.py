@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import os
 import time
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -60,6 +61,9 @@ class SweepConfig(ClusterOptions):
         "held_out", description="Accuracies of the learned controller itself (by scenario on the ideal campaign, "
                                 "by sample out of bag), or the paper's 33 % splits (two more forest fits per cell)."
     )
+    export_controllers: str | None = Field(
+        None, description="Directory to export the learned controllers of the first seed's cells to "
+                          "(skops + JSON); empty: no export.")
 
 
 def _cells(config: SweepConfig, n_solved: int) -> list[dict]:
@@ -70,6 +74,23 @@ def _cells(config: SweepConfig, n_solved: int) -> list[dict]:
             sorted(set(config.M)), sorted(set(config.m)), sorted(set(n_q_values)),
             sorted(set(config.learners)), sorted(set(config.seeds)))
     ]
+
+
+def controller_directory(config: SweepConfig, cell: dict) -> Path | None:
+    """Where a cell's controller is exported: ``m{m}`` when M, n_q and the learner are
+    fixed, else a name with all of them; None for cells that export nothing."""
+    if not config.export_controllers or cell["seed"] != min(config.seeds):
+        return None
+    single = len(set(config.M)) == 1 and len(set(config.learners)) == 1 and len(set(config.n_q or [0])) == 1
+    name = (f"m{cell['m']}" if single
+            else f"M{cell['M']}-m{cell['m']}-nq{cell['n_q']}-{cell['learner']}")
+    return Path(config.export_controllers) / name
+
+
+def _largest_first(todo: list[tuple[str, dict]]) -> list[tuple[str, dict]]:
+    """Cells with the most training samples (m, n_q) first: the long cells start while
+    every worker is free, the short ones fill in at the end; records are the same."""
+    return sorted(todo, key=lambda item: -item[1]["m"] * item[1]["n_q"])
 
 
 def _table_rows(records: list[dict]) -> list[dict[str, Any]]:
@@ -107,7 +128,11 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
                             config.scores)
     cells = _cells(config, n_solved)
     keys = [cell_key(context, cell) for cell in cells]
-    todo = [(key, cell) for key, cell in zip(keys, cells) if load_cell(config.results, key) is None]
+    exports = {key: controller_directory(config, cell) for key, cell in zip(keys, cells)}
+    # A recorded cell whose export is missing (a new export directory) is computed again.
+    todo = _largest_first([(key, cell) for key, cell in zip(keys, cells)
+                           if load_cell(config.results, key) is None
+                           or (exports[key] is not None and not (exports[key] / "controller.json").exists())])
     logger.info("%d cells, %d already recorded, %d to compute", len(cells), len(cells) - len(todo), len(todo))
     solves = 0
     if todo:
@@ -117,6 +142,7 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
                     "train_url": train.url, "ideal_url": config.ideal_store,
                     "nominal_url": config.nominal_store, "cell": cell,
                     "warmup": config.warmup, "context": context,
+                    "export_to": None if exports[key] is None else str(exports[key]),
                 }): key
                 for key, cell in todo
             }

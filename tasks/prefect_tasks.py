@@ -147,6 +147,9 @@ def solve_chunk_task(store_url: str, chunk_index: int, storage_options: dict | N
     persist_result=False,
 )
 def evaluate_cell_task(train_url: str, ideal_url: str, nominal_url: str, cell: dict,
-                       warmup: str = "pad", context: dict | None = None) -> dict:
-    """Derive, fit and evaluate one sweep cell; solves no NLP."""
-    return run_cell(train_url, ideal_url, nominal_url, cell, warmup=warmup, context=context)
+                       warmup: str = "pad", context: dict | None = None,
+                       export_to: str | None = None) -> dict:
+    """Derive, fit and evaluate one sweep cell (exporting its controller when asked);
+    solves no NLP."""
+    return run_cell(train_url, ideal_url, nominal_url, cell, warmup=warmup, context=context,
+                    export_to=export_to)

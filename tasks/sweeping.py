@@ -12,6 +12,7 @@ from functools import lru_cache
 import xarray as xr
 
 from control.closed_loop import Warmup
+from control.export import export_controller
 from control.model import get_model
 from control.ocp import OcpSolver
 from storage.store import TrajectoryStore
@@ -59,8 +60,13 @@ def warmup_policy(name: str, model_name: str) -> Warmup:
 
 
 def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
-             warmup: str = "pad", context: dict | None = None, scores: str | None = None) -> dict:
-    """One cell's record; ``scores`` defaults to the context's (else ``SCORES``)."""
+             warmup: str = "pad", context: dict | None = None, scores: str | None = None,
+             export_to: str | None = None) -> dict:
+    """One cell's record; ``scores`` defaults to the context's (else ``SCORES``).
+
+    With ``export_to``, the cell's learned controller (the one its closed loop ran) is
+    exported there (control.export), so nobody has to fit it again to ship it.
+    """
     solves_before = OcpSolver.solves_in_process
     scores = scores or (context or {}).get("scores", SCORES)
     ideal = _loaded(ideal_url)
@@ -69,6 +75,13 @@ def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
         M=int(cell["M"]), m=int(cell["m"]), learner=cell["learner"], seed=int(cell["seed"]),
         n_q=int(cell["n_q"]), warmup=warmup_policy(warmup, ideal.attrs["model"]), scores=scores,
     )
+    if export_to:
+        train = _loaded(train_url)
+        export_controller(
+            result.learned, export_to, output_names=[str(v) for v in train["output"].values],
+            dt=float(train["time"].values[1]), warmup=warmup,
+            training={"store": train_url, "campaign_config": train.attrs["campaign_config"],
+                      "M": int(cell["M"]), "m": int(cell["m"])})
     metrics = result.metrics
     scores_by_split = {s.split: s for s in result.learned.scores}
     accuracy = {}

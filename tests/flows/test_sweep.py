@@ -60,3 +60,21 @@ def test_bad_grids_are_rejected_before_any_cell(sweep_run, change, message):
 def test_bad_learner_is_rejected_by_the_config(validation_stores):
     with pytest.raises(ValueError, match="learners"):
         SweepConfig(train_store="a", ideal_store="b", nominal_store="c", learners=["svm"])
+
+
+def test_controller_export_names_and_largest_cells_first():
+    from flows.sweep import SweepConfig, _largest_first, controller_directory
+
+    base = dict(train_store="t", ideal_store="i", nominal_store="n", seeds=[3, 1])
+    single = SweepConfig(**base, export_controllers="/x")
+    assert str(controller_directory(single, {"M": 10, "m": 50, "n_q": 9, "learner": "rf_classifier",
+                                              "seed": 1})) == "/x/m50"
+    assert controller_directory(single, {"M": 10, "m": 50, "n_q": 9, "learner": "rf_classifier",
+                                         "seed": 3}) is None  # only the first seed exports
+    grid = SweepConfig(**base, M=[2, 4], export_controllers="/x")
+    assert str(controller_directory(grid, {"M": 4, "m": 8, "n_q": 9, "learner": "rf_classifier",
+                                            "seed": 1})) == "/x/M4-m8-nq9-rf_classifier"
+    assert controller_directory(SweepConfig(**base), {"M": 4, "m": 8, "n_q": 9,
+                                                      "learner": "rf_classifier", "seed": 1}) is None
+    todo = [("a", {"m": 10, "n_q": 50}), ("b", {"m": 200, "n_q": 50}), ("c", {"m": 50, "n_q": 500})]
+    assert [key for key, _ in _largest_first(todo)] == ["c", "b", "a"]
