@@ -34,14 +34,15 @@ def main() -> None:
     draws = draw_scenarios(model, 11, range(n))
     w0 = np.asarray(model.w_nominal, dtype=float)
     started = time.perf_counter()
-    weighted = OcpSolver(model, horizon=horizon, stage_weighted=True)
+    compile = not args.smoke  # the smoke run checks the code, not gcc
+    weighted = OcpSolver(model, horizon=horizon, stage_weighted=True, compile=compile)
     weighted.prepare()
     weighted_build = time.perf_counter() - started
     print(f"weighted NLP (N={horizon}) build+compile {weighted_build:.1f} s")
     ratios, builds, weighted_total, per_total = [], [], 0.0, 0.0
     for R in remainings:
         started = time.perf_counter()
-        single = OcpSolver(model, horizon=R)
+        single = OcpSolver(model, horizon=R, compile=compile)
         single.prepare()
         build = time.perf_counter() - started
         builds.append(build)

@@ -188,8 +188,9 @@ class _RecedingPlan(Controller):
 
     def act(self, observation):
         k = observation.k
-        seconds = np.zeros(self.batch)
+        self.last_scenario_seconds = None  # a step that reads the plan: the loop times it
         if k % self.every == 0:
+            seconds = np.zeros(self.batch)
             remaining = self.horizon - k
             for j in range(self.batch):
                 started = time.perf_counter()
@@ -201,7 +202,7 @@ class _RecedingPlan(Controller):
                 else:
                     self.failed_solves += 1
                 seconds[j] = time.perf_counter() - started
-        self.last_scenario_seconds = seconds
+            self.last_scenario_seconds = seconds
         return self.plan[:, k]
 
 

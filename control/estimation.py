@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from control.compiled import compiled_nlp
 from control.discretization import output_function, rk4_step_function
 from control.model import PlantModel
 
@@ -66,7 +67,7 @@ class FullInformationEstimator:
 
     def __init__(self, model: PlantModel, horizon: int | None = None, *, dt: float | None = None,
                  substeps: int | None = None, sigma_y: float = 1e-3, x0_regularization: float = 1e-6,
-                 ipopt_options: dict | None = None):
+                 ipopt_options: dict | None = None, compile: bool = True):
         if sigma_y <= 0:
             raise ValueError(f"sigma_y: must be > 0, got {sigma_y}")
         if x0_regularization < 0:
@@ -102,7 +103,10 @@ class FullInformationEstimator:
         nlp = {"x": z, "p": ca.vertcat(ca.vec(us), ca.vec(ys), mask.T), "f": objective}
         options = {"print_time": False, "error_on_fail": False,
                    "ipopt": {**DEFAULT_ESTIMATOR_IPOPT, **(ipopt_options or {})}}
-        self._solver = ca.nlpsol("full_information", "ipopt", nlp, options)
+        # Compiled like the OCP (control.compiled: cached on disk by the code's hash);
+        # the virtual machine without a C compiler or with compile=False.
+        library = compiled_nlp(nlp, "full_information", "ipopt") if compile else None
+        self._solver = ca.nlpsol("full_information", "ipopt", library or nlp, options)
         # theta > -1 keeps w > 0 (the sampling law's support); a margin keeps the rates finite.
         self._lbz = np.concatenate([self.box_lower, np.full(m.n_w, -0.95)])
         self._ubz = np.concatenate([self.box_upper, np.full(m.n_w, 10.0)])

@@ -79,7 +79,7 @@ def test_with_w0_the_replay_and_the_nmpc_equal_the_ideal(reactor, nominal_case, 
 
 def test_certainty_equivalence_nmpc_learns_w_from_the_outputs(reactor):
     draws = draw_scenarios(reactor, 7, range(2))
-    estimator = FullInformationEstimator(reactor, HORIZON, sigma_y=1e-4)
+    estimator = FullInformationEstimator(reactor, HORIZON, sigma_y=1e-4, compile=False)
     ce = CertaintyEquivalenceNmpc(HorizonSolvers(reactor, HORIZON, compile=False), estimator, every=10)
     _, j_star = solve_open_loop(reactor, draws.x0, draws.w, horizon=HORIZON, compile=False)
     results = simulate_controllers(reactor, [ce], draws.x0, draws.w, horizon=HORIZON)

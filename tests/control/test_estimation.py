@@ -21,7 +21,7 @@ def excited(reactor):
 
 @pytest.fixture(scope="module")
 def estimator(reactor):
-    return FullInformationEstimator(reactor, HORIZON, sigma_y=1e-4)
+    return FullInformationEstimator(reactor, HORIZON, sigma_y=1e-4, compile=False)
 
 
 def test_every_unknown_is_locally_identifiable_on_an_excited_trajectory(reactor, excited):
@@ -63,6 +63,6 @@ def test_with_one_output_the_estimate_is_the_prior(reactor, excited, estimator):
 
 def test_bad_estimator_inputs_are_rejected(reactor, estimator):
     with pytest.raises(ValueError, match="sigma_y"):
-        FullInformationEstimator(reactor, 5, sigma_y=0)
+        FullInformationEstimator(reactor, 5, sigma_y=0, compile=False)
     with pytest.raises(ValueError, match="k\\+1 outputs and k inputs"):
         estimator.estimate(np.zeros((3, 1)), np.zeros((3, 1)))

@@ -1,0 +1,24 @@
+"""The issue-8 benchmarks run (tiny sizes) so they cannot rot; timings are never asserted."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("script, last_words", [
+    ("shrinking_horizon.py", "median solve-time ratio (per-horizon / weighted):"),
+    ("baselines.py", "on-line cost ratio (CE output NMPC / threshold rule)"),
+])
+def test_benchmark_smoke(script, last_words):
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--smoke"],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = run.stdout.strip().splitlines()
+    assert lines[-1].startswith(last_words), lines[-3:]
+    if script == "baselines.py":
+        assert "ideal replay reproduces J* to 0.0e+00" in run.stdout
+        assert "failed_solves = 0" in run.stdout
