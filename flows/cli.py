@@ -454,6 +454,10 @@ def reproduce(
     dask_address: Annotated[Optional[str], typer.Option(
         envvar="MPC_FACTORY_DASK_ADDRESS", help="Existing Dask scheduler.",
         show_default="none: a temporary LocalCluster")] = None,
+    n_q: Annotated[Optional[int], typer.Option(min=2, help="Training scenarios.",
+                                               show_default="the scale's")] = None,
+    n_v: Annotated[Optional[int], typer.Option(min=2, help="Validation scenarios.",
+                                               show_default="the scale's")] = None,
 ) -> None:
     """The main job: the paper's pipeline end to end (campaigns, sweep over m, report).
 
@@ -464,7 +468,8 @@ def reproduce(
 
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
-    config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address)
+    config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address,
+                             n_q=n_q, n_v=n_v)
     try:
         with _stop_on_signals(), _prefect_api():
             summary = reproduce_flow(config)
@@ -473,13 +478,14 @@ def reproduce(
             raise
         _interrupted("reproduce", f"run the same command to resume (stores under {out}/stores)")
     table = Table("m", "samples", "ideal gain", "learned gain", "recovered (paper reading) [95 % CI]",
-                  "ratio of means", "test acc. (by scenario)",
+                  "ratio of means [95 % CI]", "test acc. (by scenario)",
                   title=f"Closed loop on the validation cloud, M = {config.M}")
     for row in summary["rows"]:
         table.add_row(str(row["m"]), str(row["samples"]), f"{row['gain_ideal']:.1%}",
                       f"{row['gain_learned']:.1%}",
                       f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}]",
-                      f"{row['ratio_of_means']:.1%}", f"{row['test_accuracy']:.1%}")
+                      f"{row['ratio_of_means']:.1%} [{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}]",
+                      f"{row['test_accuracy']:.1%}")
     console.print(table)
     console.print(f"report: {summary['report']}")
 

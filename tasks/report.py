@@ -56,6 +56,8 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
             "recovered_advantage": float(cell["recovered_advantage"].mean()),
             "ci": (float(cell["recovered_advantage_low"].mean()), float(cell["recovered_advantage_high"].mean())),
             "ratio_of_means": float(cell["recovered_ratio_of_means"].mean()),
+            "ratio_ci": (float(cell["recovered_ratio_of_means_low"].mean()),
+                         float(cell["recovered_ratio_of_means_high"].mean())),
             "median_per_scenario": float(cell["recovered_median_per_scenario"].mean()),
             "test_accuracy": float(cell["test_accuracy"].mean()),
             "test_accuracy_by_sample": float(cell["test_accuracy_by_sample"].mean()),
@@ -67,7 +69,7 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
 
 def comparison_markdown(rows: list[dict]) -> str:
     lines = [
-        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | ratio of means | median per scenario | test acc. by scenario / by sample | beats J* |",
+        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
         "|---:|---:|---:|---:|---|---:|---:|---:|---|---:|",
     ]
     for row in rows:
@@ -75,7 +77,8 @@ def comparison_markdown(rows: list[dict]) -> str:
         lines.append(
             f"| {row['m']} | {row['samples']} | {row['gain_ideal']:.1%} | {row['gain_learned']:.1%} | "
             f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}] | "
-            f"{'' if paper is None else f'{paper:.0%}'} | {row['ratio_of_means']:.1%} | "
+            f"{'' if paper is None else f'{paper:.0%}'} | {row['ratio_of_means']:.1%} "
+            f"[{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}] | "
             f"{row['median_per_scenario']:.1%} | {row['test_accuracy']:.1%} / {row['test_accuracy_by_sample']:.1%} | "
             f"{row['beats']} |"
         )
