@@ -36,6 +36,21 @@ from control.model import get_model  # noqa: E402
 REPLAY = "nominal replay"
 
 
+def fit_with_clock(train, plant, M: int, m: int, learner: str, seed: int):
+    """The same learner on the same samples with the time index k as one more feature
+    (what :class:`WindowFeedback` with ``clock=True`` feeds it)."""
+    from control.learning import fit_controller, learner_spec
+    from storage.training import derive_training_set
+
+    spec = learner_spec(learner)
+    data = derive_training_set(train, M, m, targets=spec.target_kind, bins=plant.input_bins,
+                               past_inputs=spec.past_inputs)
+    features = np.concatenate([data.features, data.k[:, None].astype(float)], axis=1)
+    return fit_controller(features, data.targets, data.scenario, M=M, input_lower=plant.input_lower,
+                          input_upper=plant.input_upper, learner=learner, bins=plant.input_bins, seed=seed,
+                          evaluate_splits=False)
+
+
 def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int):
     import xarray as xr
 
@@ -53,10 +68,11 @@ def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int
     started = time.perf_counter()
     learned, _ = fit_on_store(train, M, m, learner, seed, evaluate_splits=False)
     paper_nominal, _ = fit_on_store(nominal, M, m, learner, seed, evaluate_splits=False)
+    clocked = fit_with_clock(train, plant, M, m, learner, seed)
     print(f"fitted two {learner} (M={M}, m={m}) in {time.perf_counter() - started:.1f} s")
     sel = lambda ds, var: ds[var].values[keep]  # noqa: E731
     return (plant, horizon, sel(ideal, "x0"), sel(ideal, "w"), sel(ideal, "cost"),
-            sel(ideal, "u")[:, :horizon], sel(nominal, "u")[:, :horizon], learned, paper_nominal,
+            sel(ideal, "u")[:, :horizon], sel(nominal, "u")[:, :horizon], learned, paper_nominal, clocked,
             json.loads(ideal.attrs["campaign_config"]))
 
 
@@ -86,12 +102,14 @@ def main() -> None:
     else:
         if args.stores is None:
             parser.error("--stores DIR is needed (or --smoke)")
-        (plant, horizon, x0, w, j_star, ideal_u, nominal_u, learned, paper_nominal,
+        (plant, horizon, x0, w, j_star, ideal_u, nominal_u, learned, paper_nominal, clocked,
          config) = from_stores(args.stores, args.scenarios, args.M, args.m, args.learner, 0)
         if config.get("substeps", plant.substeps) != plant.substeps or config.get("dt", plant.dt) != plant.dt:
             raise ValueError("stores: dt / substeps differ from the model's; not supported here")
         feedbacks.append(WindowFeedback(f"learned (M={args.M}, m={args.m})", learned, args.M,
                                         past_inputs=learned.past_inputs))
+        feedbacks.append(WindowFeedback(f"learned + clock k (M={args.M}, m={args.m})", clocked, args.M,
+                                        past_inputs=clocked.past_inputs, clock=True))
         feedbacks.append(WindowFeedback("paper's nominal learner", paper_nominal, args.M,
                                         past_inputs=paper_nominal.past_inputs))
         compile_nlps = True
