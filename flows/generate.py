@@ -193,7 +193,7 @@ def _summary_markdown(summary: dict) -> str:
 WORKER_PRELOAD = ("__main__", "distributed", "tasks.solving")
 
 
-def _local_cluster_settings() -> dict:
+def local_cluster_settings() -> dict:
     """Dask settings for the temporary LocalCluster, applied while it starts.
 
     - Worker processes are forked from a forkserver that has imported the main module
@@ -245,7 +245,7 @@ class ClusterStartup:
     def _start(self, spec_json: str) -> float:
         started = time.perf_counter()
         self._runner.__enter__()
-        with dask.config.set(_local_cluster_settings() if self._local else {}):
+        with dask.config.set(local_cluster_settings() if self._local else {}):
             client = self._runner.client  # creates the cluster (or connects) on first use
         workers = client.scheduler_info(n_workers=-1)["workers"]
         self._warmups = [

@@ -27,10 +27,11 @@ from prefect.artifacts import create_markdown_artifact  # noqa: E402
 import xarray as xr  # noqa: E402
 from pydantic import ConfigDict, Field  # noqa: E402
 
+import dask  # noqa: E402
 from distributed import LocalCluster  # noqa: E402
 
 from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
-from flows.generate import generate  # noqa: E402
+from flows.generate import local_cluster_settings, generate  # noqa: E402
 from flows.sweep import SweepConfig, sweep  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from tasks import report  # noqa: E402
@@ -129,8 +130,11 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
     if config.dask_address:
         yield config.dask_address
         return
-    with LocalCluster(n_workers=config.n_workers, threads_per_worker=1, processes=True,
-                      dashboard_address=":0") as cluster:
+    # generate's settings: forkserver workers that have imported the solving code once,
+    # a next chunk handed out only to a free worker; forked workers get today's environment.
+    with dask.config.set(local_cluster_settings()), LocalCluster(
+            n_workers=config.n_workers, threads_per_worker=1, processes=True,
+            dashboard_address=":0", env=dict(os.environ)) as cluster:
         yield cluster.scheduler_address
 
 
