@@ -445,7 +445,7 @@ class Scale(str, Enum):
 @_user_errors
 def reproduce(
     scale: Annotated[Scale, typer.Option(
-        help="quick: minutes on 2 cores (n_q 50, n_v 20); paper: n_q 500, n_v 100, 3 forest seeds.")]
+        help="quick: minutes on 2 cores (n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds.")]
         = Scale.quick,
     out: Annotated[Path, typer.Option(help="Output directory: stores, results, report.md, controllers.")]
         = Path("runs/reproduce"),

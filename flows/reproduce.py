@@ -37,7 +37,10 @@ from storage.store import TrajectoryStore  # noqa: E402
 from tasks import report  # noqa: E402
 
 SCALES: dict[str, dict[str, Any]] = {
-    "quick": {"n_q": 50, "n_v": 20, "seeds": [0], "chunk_size": 5},
+    # quick: sized so the ratio-of-means recovered advantage at m = 200 has a 95 %
+    # interval within +-10 points (n_q 200, n_v 60 gave 65.0 % [56.7, 71.7]); 50 / 20 gave
+    # -33 % ... 55 %.
+    "quick": {"n_q": 200, "n_v": 60, "seeds": [0], "chunk_size": 5},
     "paper": {"n_q": 500, "n_v": 100, "seeds": [0, 1, 2], "chunk_size": 10},
 }
 M_PAPER = 10
