@@ -69,7 +69,7 @@ def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int
     learned, _ = fit_on_store(train, M, m, learner, seed, evaluate_splits=False)
     paper_nominal, _ = fit_on_store(nominal, M, m, learner, seed, evaluate_splits=False)
     clocked = fit_with_clock(train, plant, M, m, learner, seed)
-    print(f"fitted two {learner} (M={M}, m={m}) in {time.perf_counter() - started:.1f} s")
+    print(f"fitted three {learner} (M={M}, m={m}) in {time.perf_counter() - started:.1f} s")
     sel = lambda ds, var: ds[var].values[keep]  # noqa: E731
     return (plant, horizon, sel(ideal, "x0"), sel(ideal, "w"), sel(ideal, "cost"),
             sel(ideal, "u")[:, :horizon], sel(nominal, "u")[:, :horizon], learned, paper_nominal, clocked,

@@ -30,6 +30,11 @@ from control.compiled import compiled_nlp
 from control.discretization import output_function, rk4_step_function
 from control.model import PlantModel
 
+# IPOPT's "search direction becomes too small" means no step can lower the objective at
+# the working precision: with tol 1e-10 on noise-free outputs it is where a converged
+# estimate ends up (measured: 22 of 100 warm-started estimates on the reactor).
+_CONVERGED = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small"}
+
 DEFAULT_ESTIMATOR_IPOPT: dict = {"max_iter": 200, "tol": 1e-10, "print_level": 0, "sb": "yes"}
 
 
@@ -143,7 +148,7 @@ class FullInformationEstimator:
         x0_hat, w_hat = z[: m.n_x], self.w0 * (1 + z[m.n_x :])
         states, _ = self.trajectory(x0_hat, w_hat, u_full.T, self.u_before)
         states = np.asarray(states).T[: k + 1]
-        succeeded = str(stats.get("return_status")) in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        succeeded = str(stats.get("return_status")) in _CONVERGED
         return Estimate(x0=x0_hat, w=w_hat, x=states, succeeded=succeeded and bool(np.all(np.isfinite(z))),
                         iterations=int(stats.get("iter_count", 0)))
 

@@ -211,13 +211,13 @@ def comparison_table(comparisons: Mapping[str, ControllerComparison], j_star, *,
                      step_times: Mapping[str, Mapping[str, float]] | None = None) -> str:
     """One Markdown table: what each controller knows, mean cost, gap to J* [95 % CI],
     ties, recovered advantage over ``headline`` [95 % CI] and its per-scenario median,
-    time per control step (median / p99); then the paper's readings, flagged."""
+    time per control step (median / p99 / mean); then the paper's readings, flagged."""
     knows, step_times = knows or {}, step_times or {}
     j_star = _costs("J*", j_star)
     tolerance = next(iter(comparisons.values())).gap.tolerance
     lines = [
         f"| controller | knows | mean J | gap to J* [95 % CI] | ties / beats J* | "
-        f"advantage recovered over {headline} [95 % CI] | median per scenario | step time median / p99 |",
+        f"advantage recovered over {headline} [95 % CI] | median per scenario | step time median / p99 / mean |",
         "|---|---|---|---|---|---|---|---|",
         f"| ideal (J*) | x0, w | {j_star.mean():.3f} | 0 | - | 1 | - | - |",
     ]
@@ -226,7 +226,8 @@ def comparison_table(comparisons: Mapping[str, ControllerComparison], j_star, *,
         advantage = (f"{a.ratio_of_means:.1%} [{a.ci[0]:.1%}, {a.ci[1]:.1%}]" if a else "(baseline)")
         median = f"{a.median_per_scenario:.1%}" if a else "-"
         t = step_times.get(name)
-        timing = f"{_seconds(t['median_s'])} / {_seconds(t['p99_s'])}" if t else "-"
+        timing = (f"{_seconds(t['median_s'])} / {_seconds(t['p99_s'])} / {_seconds(t.get('mean_s', np.nan))}"
+                  if t else "-")
         lines.append(
             f"| {name} | {knows.get(name, '?')} | {c.mean_cost:.3f} | {c.gap.mean:.2%} "
             f"[{c.gap.ci[0]:.2%}, {c.gap.ci[1]:.2%}] | {c.gap.ties} / {c.gap.beats_ideal} | {advantage} | "

@@ -70,8 +70,8 @@ def test_compare_controllers_builds_one_table_with_every_baseline():
     assert learned.ratio_of_means < 0  # worse than the replay on average, by construction
     table = comparison_table(result, j_star, headline="replay",
                              knows={"replay": "outputs + x0", "learned": "outputs only"},
-                             step_times={"learned": {"median_s": 2e-5, "p99_s": 1e-4}})
-    assert "| learned | outputs only |" in table and "20 µs / 100 µs" in table
+                             step_times={"learned": {"median_s": 2e-5, "p99_s": 1e-4, "mean_s": 3e-5}})
+    assert "| learned | outputs only |" in table and "20 µs / 100 µs / 30 µs" in table
     assert "(baseline)" in table.splitlines()[3]  # the replay row
     assert "CAUTION" in table  # the 'nominal' costs are all near zero
 
