@@ -102,3 +102,31 @@ def test_bad_controllers_are_rejected(reactor):
         ShrinkingHorizonNmpc(HorizonSolvers(reactor, 6, compile=False), every=0)
     with pytest.raises(ValueError, match="mode: must be one of"):
         HorizonSolvers(reactor, 6, mode="magic")
+
+
+def test_the_stage_weighted_nlp_solves_each_shorter_horizon_like_its_own_nlp(reactor):
+    from control.ocp import OcpSolver
+
+    draws = draw_scenarios(reactor, 9, range(2), nominal_w=True)
+    weighted = OcpSolver(reactor, horizon=20, stage_weighted=True, compile=False)
+    for remaining in (20, 12, 3):
+        own = OcpSolver(reactor, horizon=remaining, compile=False)
+        for x0, w in zip(draws.x0, draws.w):
+            a, b = weighted.solve(x0, w, remaining=remaining), own.solve(x0, w)
+            assert a.succeeded and a.u.shape == (remaining, 1) and a.x.shape == (remaining + 1, 3)
+            assert a.cost == pytest.approx(b.cost, rel=1e-7)
+    with pytest.raises(ValueError, match="remaining: must be in \\[1, 20\\]"):
+        weighted.solve(draws.x0[0], draws.w[0], remaining=21)
+    with pytest.raises(ValueError, match="stage_weighted=True"):
+        OcpSolver(reactor, horizon=5, compile=False).solve(draws.x0[0], draws.w[0], remaining=3)
+
+
+def test_a_warm_start_is_one_more_start_of_the_same_problem(reactor):
+    from control.ocp import OcpSolver
+
+    draws = draw_scenarios(reactor, 10, range(1), nominal_w=True)
+    solver = OcpSolver(reactor, horizon=15, compile=False)
+    cold = solver.solve(draws.x0[0], draws.w[0])
+    warm = solver.solve(draws.x0[0], draws.w[0], initial_inputs=cold.u)
+    assert warm.attempts == 2 and warm.messages[0].startswith("primary[warm start]")
+    assert warm.cost <= cold.cost + 1e-12
