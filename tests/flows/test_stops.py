@@ -19,8 +19,10 @@ STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI
 
 
 def _command(store):
+    # Long enough (~20 s of solving since fatrop made the solves fast) that a signal sent
+    # once 4 chunks are written lands mid-run even on a loaded machine.
     return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", "van_der_pol",
-            "--n-scenarios", "200", "--seed", "1", "--horizon", "60", "--chunk-size", "2", "--workers", "2"]
+            "--n-scenarios", "200", "--seed", "1", "--horizon", "120", "--chunk-size", "2", "--workers", "2"]
 
 
 def _environment(home):
