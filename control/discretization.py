@@ -63,6 +63,7 @@ class BatchPlant:
         self._output = output_function(model)
         self._cost = stage_cost_function(model)
         self._mapped: dict[int, tuple[ca.Function, ca.Function, ca.Function]] = {}
+        self._rollouts: dict[tuple[int, int], ca.Function] = {}
 
     def _functions(self, batch: int):
         if batch not in self._mapped:
@@ -89,8 +90,8 @@ class BatchPlant:
         """One call for a whole open-loop trajectory of a batch (``mapaccum`` over time):
         the same step, output and cost functions as :meth:`step` and friends, without a
         Python round trip per time step."""
-        key = (batch, -horizon)
-        if key not in self._mapped:
+        key = (batch, horizon)
+        if key not in self._rollouts:
             m = self.model
             x = ca.SX.sym("x", m.n_x)
             u = ca.SX.sym("u", m.n_u)
@@ -98,8 +99,8 @@ class BatchPlant:
             x_next = self._step(x, u, w)
             one = ca.Function("advance", [x, u, w],
                               [x_next, self._output(x, u, w), self._cost(x_next, u, w)])
-            self._mapped[key] = one.map(batch).mapaccum("rollout", horizon, [0], [0])
-        return self._mapped[key]
+            self._rollouts[key] = one.map(batch).mapaccum("rollout", horizon, [0], [0])
+        return self._rollouts[key]
 
     def simulate(self, x0: np.ndarray, u: np.ndarray, w: np.ndarray):
         """Open-loop trajectories of a batch: x0 (B, n_x), u (B, N, n_u), w (B, n_w).

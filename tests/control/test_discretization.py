@@ -52,3 +52,22 @@ def test_van_der_pol_discretization_matches_radau(van_der_pol):
     reference = radau_trajectories(van_der_pol_rhs, draws.x0, u, draws.w, van_der_pol.dt)
     x, _, _ = BatchPlant(van_der_pol).simulate(draws.x0, u[..., None], draws.w)
     assert np.abs(x - reference).max() < TOLERANCE
+
+
+def test_one_call_rollout_equals_the_step_by_step_plant(reactor):
+    """simulate's mapaccum rollout is the same arithmetic as step / measure / stage_cost."""
+    plant = BatchPlant(reactor)
+    draws = draw_scenarios(reactor, seed=3, scenario_ids=range(5))
+    u = np.random.default_rng(0).uniform(0.049, 0.449, (5, 40, 1))
+    x, y, cost = plant.simulate(draws.x0, u, draws.w)
+    x_ref = np.empty_like(x)
+    y_ref = np.empty_like(y)
+    x_ref[:, 0], cost_ref = draws.x0, np.zeros(5)
+    for k in range(40):
+        y_ref[:, k] = plant.measure(x_ref[:, k], u[:, k], draws.w)
+        x_ref[:, k + 1] = plant.step(x_ref[:, k], u[:, k], draws.w)
+        cost_ref += plant.stage_cost(x_ref[:, k + 1], u[:, k], draws.w)
+    y_ref[:, 40] = plant.measure(x_ref[:, 40], u[:, 39], draws.w)
+    np.testing.assert_array_equal(x, x_ref)
+    np.testing.assert_array_equal(y, y_ref)
+    np.testing.assert_allclose(cost, cost_ref, rtol=1e-14)
