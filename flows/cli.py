@@ -201,6 +201,22 @@ def _prefect_environment() -> None:
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 
+def _dies_with_this_process(argv: list[str]) -> list[str]:
+    """``argv`` run so that it gets SIGTERM when this process dies, even by SIGKILL (no
+    handler of ours runs then): a temporary server in its own session would otherwise
+    outlive a killed CLI. Linux's parent-death signal, set by a small Python launcher
+    that then execs ``argv`` (a preexec_fn is unsafe once threads run); elsewhere, as is."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return argv
+    launcher = ("import ctypes, os, signal, sys; "
+                "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM); "  # PR_SET_PDEATHSIG
+                "os.getppid() == int(sys.argv[1]) or sys.exit(1); "  # the parent died before prctl
+                "os.execvp(sys.argv[2], sys.argv[2:])")
+    return [sys.executable, "-c", launcher, str(os.getpid()), *argv]
+
+
 @contextlib.contextmanager
 def _prefect_api():
     """Report to PREFECT_API_URL, or to a temporary local server for this command.
@@ -236,8 +252,8 @@ def _prefect_api():
     import tempfile
 
     server_log = tempfile.TemporaryFile()  # a file, not a pipe: a full pipe would block the server
-    server = subprocess.Popen([program, "server", "start", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-services", "--no-ui"], stdin=subprocess.DEVNULL,
+    argv = [program, "server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-services", "--no-ui"]
+    server = subprocess.Popen(_dies_with_this_process(argv), stdin=subprocess.DEVNULL,
                               stdout=server_log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + float(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -88,6 +89,22 @@ def serve_deployments(**kwargs) -> None:
     serve(*build_deployments(**kwargs), print_starting_message=True)
 
 
+def _sigterm_as_ctrl_c(signum, frame) -> None:
+    """SIGTERM (``kill``, ``docker stop``) stops ``serve`` the way Ctrl-C does.
+
+    Prefect's runner forwards a SIGTERM to the flow-run processes, where it is raised as
+    an exception wherever the main thread happens to be; measured, it landed in a Dask
+    future's ``__del__`` (where exceptions are ignored) and the run went on solving to
+    its end, then was labelled Cancelled. Ctrl-C reaches every process of the group (the
+    flow runs and their Dask workers): they stop in seconds and the run ends Crashed,
+    its unfinished chunks pending. So: the same SIGINT to the group when ``serve`` leads
+    it (a container, a terminal job), else a KeyboardInterrupt here."""
+    if os.getpgrp() == os.getpid():
+        os.killpg(os.getpgrp(), signal.SIGINT)
+    else:
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+
 def serve_command(
     store_root: Annotated[Optional[str], typer.Option(
         help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; default: {DEFAULT_STORE_ROOT}).")] = None,
@@ -103,5 +120,6 @@ def serve_command(
     """Register and serve the deployments of every flow (generate, generate-nightly, sweep,
     reproduce) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
     overrides = json.loads(nightly_config.read_text()) if nightly_config else None
+    signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
     serve_deployments(store_root=store_root, dask_address=dask_address, nightly_cron=nightly_cron,
                       timezone=timezone, nightly_overrides=overrides, workers=workers)

@@ -1,0 +1,356 @@
+"""Measure the fault table of docs/reliability.md with real processes and real signals.
+
+    .venv/bin/python scripts/fault_probe.py [ROW ...]      # rows: sigint sigterm sigkill lease serve
+
+Each row runs ``mpc-factory generate`` (van der Pol, 200 scenarios, horizon 60, chunks of
+2, 2 workers, its own temporary Prefect server) or ``mpc-factory serve``, injects the
+fault once some chunks are written, and prints one line: how long the process took to
+stop, what it left running, then, after the same command ran again to resume, how many
+scenarios were lost (still pending, or different from a clean run) or solved twice
+(committed before the fault and re-solved by the resume). The clean run is the same
+campaign solved chunk by chunk in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+import zarr
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+BIN = Path(sys.executable).parent
+CAMPAIGN = dict(model="van_der_pol", n_scenarios=200, seed=1, horizon=60)
+CHUNK, FAULT_AFTER = 2, 10  # scenarios written before the fault
+
+
+def command(store, n_scenarios=CAMPAIGN["n_scenarios"]) -> list[str]:
+    return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", CAMPAIGN["model"],
+            "--n-scenarios", str(n_scenarios), "--seed", str(CAMPAIGN["seed"]),
+            "--horizon", str(CAMPAIGN["horizon"]), "--chunk-size", str(CHUNK), "--workers", "2"]
+
+
+def environment(home) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false", COLUMNS="300")
+    return env
+
+
+def status(store) -> np.ndarray | None:
+    try:
+        return np.asarray(zarr.open_group(str(store), mode="r")["status"][:])
+    except Exception:  # not created yet, or its template is being written
+        return None
+
+
+def written(store) -> int:
+    s = status(store)
+    return 0 if s is None else int(np.sum(s != 0))
+
+
+def solve_times(store) -> np.ndarray:
+    return np.asarray(zarr.open_group(str(store), mode="r")["solve_time"][:])
+
+
+def comparable(store) -> xr.Dataset:
+    ds = xr.open_zarr(str(store), zarr_format=3).drop_vars("solve_time").load()
+    ds.attrs.pop("chunk_size", None)
+    return ds
+
+
+def clean_store(path, n_scenarios=CAMPAIGN["n_scenarios"]) -> Path:
+    from flows.config import GenerateConfig
+    from storage.store import TrajectoryStore
+    from tasks.solving import solve_chunk
+
+    store = TrajectoryStore.create(str(path), GenerateConfig(**{**CAMPAIGN, "n_scenarios": n_scenarios},
+                                                                store=str(path)).campaign,
+                                   chunk_size=CHUNK)
+    for chunk in range(store.n_chunks):
+        solve_chunk(str(path), chunk)
+    return path
+
+
+def alive_in_group(pgid: int) -> list[int]:
+    """Live (not zombie) processes of a process group."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z" and int(fields[2]) == pgid:
+            pids.append(int(entry.name))
+    return pids
+
+
+def servers_on(port: str) -> list[int]:
+    """Processes running ``prefect server start ... --port PORT`` (the temporary server)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"server" in argv and b"--port" in argv and port.encode() in argv:
+                found.append(int(entry.name))
+    return found
+
+
+def wait_written(store, process, at_least, log, timeout=300.0) -> None:
+    deadline = time.monotonic() + timeout
+    while written(store) < at_least:
+        if process.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"no fault injected: {Path(log).read_text()[-2000:]}")
+        time.sleep(0.05)
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (children, their children, ...)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                parents.setdefault(int(fields[1]), []).append(int(entry.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def alive(pids) -> list[int]:
+    left = []
+    for pid in pids:
+        try:
+            state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            left.append(pid)
+    return left
+
+
+def leftovers(process, log_text, tree=()) -> list[int]:
+    """What the stopped run left alive: its process group, the processes it had started
+    (``tree``, taken before the fault) and its temporary server."""
+    time.sleep(2.0)  # processes on their way out get two seconds
+    left = alive_in_group(process.pid) + alive(tree)
+    port = re.search(r"temporary server on http://127.0.0.1:(\d+)", log_text)
+    if port:
+        left += servers_on(port.group(1))
+    return sorted(set(left))
+
+
+def resume_and_count(store, clean, env) -> dict:
+    """Run the same command again; scenarios lost and solved twice."""
+    before_status, before_times = status(store), solve_times(store)
+    committed = np.flatnonzero(before_status != 0)
+    started = time.monotonic()
+    resumed = subprocess.run(command(store), env=env, capture_output=True, text=True, timeout=900)
+    after_status, after_times = status(store), solve_times(store)
+    identical = True
+    try:
+        xr.testing.assert_identical(comparable(store), comparable(clean))
+    except AssertionError:
+        identical = False
+    return {
+        "resume_exit": resumed.returncode,
+        "resume_s": round(time.monotonic() - started, 1),
+        "pending_at_fault": int(np.sum(before_status == 0)),
+        "lost": int(np.sum(after_status == 0)),
+        "solved_twice": int(np.sum(after_times[committed] != before_times[committed])),
+        "identical_to_clean": identical,
+    }
+
+
+def signal_row(name: str, fault, clean, work: Path) -> dict:
+    store, home, log = work / f"{name}.zarr", work / f"{name}-home", work / f"{name}.log"
+    env = environment(home)
+    with open(log, "w") as out:
+        process = subprocess.Popen(command(store), env=env, stdout=out, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+    wait_written(store, process, FAULT_AFTER, log)
+    at_fault = written(store)
+    tree = descendants(process.pid)
+    signalled = time.monotonic()
+    fault(process)
+    process.wait(timeout=300)
+    stop_s = time.monotonic() - signalled
+    text = log.read_text()
+    left = leftovers(process, text, tree)
+    for pid in left:  # what this probe started, by pid
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    states = flow_run_states(home)
+    row = {"fault": name, "written_at_fault": at_fault, "exit": process.returncode, "stop_s": round(stop_s, 1),
+           "left_running": len(left), "flow_run_states": states,
+           "last_line": text.strip().splitlines()[-1][:160] if text.strip() else ""}
+    row.update(resume_and_count(store, clean, env))
+    row["flow_run_states_after_resume"] = flow_run_states(home)
+    return row
+
+
+def flow_run_states(home) -> list[str]:
+    import sqlite3
+
+    try:
+        with sqlite3.connect(Path(home) / "prefect.db") as db:
+            return sorted(row[0] for row in db.execute("select state_type from flow_run"))
+    except sqlite3.Error:
+        return []
+
+
+#: The lease row's first run must outlive the second's start-up (its own temporary server).
+LEASE_SCENARIOS = 1000
+
+
+def lease_row(work: Path) -> dict:
+    clean = clean_store(work / "lease-clean.zarr", LEASE_SCENARIOS)
+    store, home = work / "lease.zarr", work / "lease-home"
+    env = environment(home)
+    first_log, second_log = work / "lease-first.log", work / "lease-second.log"
+    with open(first_log, "w") as out:
+        first = subprocess.Popen(command(store, LEASE_SCENARIOS), env=env, stdout=out, stderr=subprocess.STDOUT,
+                                 start_new_session=True)
+    wait_written(store, first, FAULT_AFTER, first_log)
+    before = solve_times(store).copy()
+    started = time.monotonic()
+    second = subprocess.run(command(store, LEASE_SCENARIOS), env=environment(work / "lease-home-2"), capture_output=True,
+                            text=True, timeout=300)
+    second_s = time.monotonic() - started
+    first_running = first.poll() is None
+    first.wait(timeout=900)
+    identical = True
+    try:
+        xr.testing.assert_identical(comparable(store), comparable(clean))
+    except AssertionError:
+        identical = False
+    return {"fault": "second concurrent generate on the store", "second_exit": second.returncode,
+            "second_s": round(second_s, 1), "second_message": second.stderr.strip()[-300:],
+            "first_exit": first.returncode, "first_running_when_second_ended": first_running, "lost": int(np.sum(status(store) == 0)),
+            "identical_to_clean": identical,
+            "solved_before_second": int(np.sum(np.isfinite(before)))}
+
+
+def serve_row(how: str, with_run: bool, work: Path) -> dict:
+    """``mpc-factory serve`` on a real Prefect server, stopped by ``how``; with_run: while a
+    generate deployment run is solving."""
+    from tests.prefect_server import prefect_server_process
+
+    tag = f"serve-{how}-{'run' if with_run else 'idle'}"
+    home = work / f"{tag}-home"
+    home.mkdir()
+    with prefect_server_process(home, work / f"{tag}-server.log") as api_url:
+        env = {**environment(home), "PREFECT_API_URL": api_url, "MPC_FACTORY_STORE_ROOT": str(work / tag)}
+        log = work / f"{tag}.log"
+        with open(log, "w") as out:
+            process = subprocess.Popen([str(BIN / "mpc-factory"), "serve", "--workers", "2"], env=env,
+                                       stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        from prefect.client.orchestration import get_client
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        settings = temporary_settings(updates={PREFECT_API_URL: api_url})
+        settings.__enter__()
+
+        deadline = time.monotonic() + 180
+        while True:
+            try:
+                with get_client(sync_client=True) as client:
+                    deployment = client.read_deployment_by_name("generate/generate")
+                break
+            except Exception:
+                if time.monotonic() > deadline or process.poll() is not None:
+                    raise RuntimeError(log.read_text()[-2000:])
+                time.sleep(0.5)
+        row = {"fault": f"serve, {how}" + (", a generate run in flight" if with_run else ", idle")}
+        store = work / tag / "served.zarr"
+        flow_run_id = None
+        if with_run:
+            from prefect.deployments import run_deployment
+
+            config = dict(deployment.parameters["config"])
+            config.update(**CAMPAIGN, store=str(store), chunk_size=CHUNK, workers=2)
+            flow_run_id = run_deployment("generate/generate", parameters={"config": config}, timeout=0).id
+            wait_written(store, process, FAULT_AFTER, log)
+            row["written_at_fault"] = written(store)
+        tree = descendants(process.pid)
+        signalled = time.monotonic()
+        if how == "SIGINT":
+            os.killpg(process.pid, signal.SIGINT)
+        else:
+            os.kill(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            row["note"] = "still running 120 s after the signal"
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+        row.update(exit=process.returncode, stop_s=round(time.monotonic() - signalled, 1))
+        left = leftovers(process, "", tree)
+        row["left_running"] = len(left)
+        row["left_commands"] = [" ".join((Path("/proc") / str(p) / "cmdline").read_bytes()
+                                         .decode(errors="replace").split("\0"))[:120] for p in left
+                                if (Path("/proc") / str(p)).exists()]
+        for pid in left:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        if flow_run_id is not None:
+            time.sleep(3)
+            with get_client(sync_client=True) as client:
+                row["flow_run_state"] = client.read_flow_run(flow_run_id).state.type.value
+            row["pending_after"] = int(np.sum(status(store) == 0))
+        row["last_line"] = (log.read_text().strip().splitlines() or [""])[-1][:160]
+        settings.__exit__(None, None, None)
+        return row
+
+
+def main(rows: list[str]) -> None:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    work = Path(tempfile.mkdtemp(prefix="fault-probe-"))
+    clean = clean_store(work / "clean.zarr") if set(rows) & {"sigint", "sigterm", "sigkill", "sigkill-group"} else None
+    faults = {
+        "sigint": ("SIGINT to the process group (Ctrl-C)", lambda p: os.killpg(p.pid, signal.SIGINT)),
+        "sigterm": ("SIGTERM to the CLI process", lambda p: os.kill(p.pid, signal.SIGTERM)),
+        "sigkill": ("SIGKILL of the CLI process only", lambda p: os.kill(p.pid, signal.SIGKILL)),
+        "sigkill-group": ("SIGKILL of the process group", lambda p: os.killpg(p.pid, signal.SIGKILL)),
+    }
+    for row in rows:
+        if row in faults:
+            result = signal_row(faults[row][0], faults[row][1], clean, work)
+        elif row == "lease":
+            result = lease_row(work)
+        elif row.startswith("serve"):  # serve-SIGINT-idle, serve-SIGTERM-run, ...
+            _, how, mode = row.split("-")
+            result = serve_row(how, mode == "run", work)
+        else:
+            raise SystemExit(f"unknown row {row!r}")
+        print(json.dumps(result), flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:] or ["sigint", "sigterm", "sigkill", "sigkill-group", "lease",
+                          "serve-SIGINT-idle", "serve-SIGTERM-idle", "serve-SIGINT-run", "serve-SIGTERM-run"])
