@@ -35,6 +35,7 @@ from flows.generate import local_cluster_settings, generate  # noqa: E402
 from flows.sweep import SweepConfig, sweep  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from tasks import report  # noqa: E402
+from tasks.evaluation import nominal_replay_costs  # noqa: E402
 
 SCALES: dict[str, dict[str, Any]] = {
     # quick: sized so the ratio-of-means recovered advantage at m = 200 has a 95 %
@@ -80,7 +81,8 @@ def _confusion_ms(ms: list[int]) -> list[int]:
     return chosen if chosen else sorted({ms[0], ms[len(ms) // 2], ms[-1]})
 
 
-def write_report(out: Path, config: ReproduceConfig, train_url: str, results: dict, timings: dict) -> Path:
+def write_report(out: Path, config: ReproduceConfig, train_url: str, results: dict, timings: dict,
+                 stores: dict | None = None) -> Path:
     train = TrajectoryStore(train_url).dataset().load()
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
@@ -97,6 +99,23 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
     }
     rows = report.comparison_rows(results_ds)
     table = report.comparison_markdown(rows)
+    baselines = []
+    if stores:  # the nominal open-loop replay needs the validation stores (no NLP solved)
+        j_replay = nominal_replay_costs(TrajectoryStore(stores["ideal"]).dataset().load(),
+                                        TrajectoryStore(stores["nominal"]).dataset().load(),
+                                        results_ds["validation_scenario"].values)
+        baselines = [
+            "",
+            "## Beside the paper: the nominal open-loop replay (issue 8)",
+            "",
+            "The nominal replay applies each validation x0's open-loop optimum under w0 (the nominal",
+            "store) blindly to the true plant: it knows x0, which an output feedback does not.  Gaps",
+            "are (J - J*) / |J*| per scenario; the recovered advantage is the ratio of means against the",
+            "replay (100 %: all of what knowing w adds to it, < 0: worse than it).  The NMPC baselines",
+            "and the time per control step: `benchmarks/baselines.py --stores <out>/stores`.",
+            "",
+            report.baselines_markdown(results_ds, j_replay),
+        ]
     text = "\n".join([
         f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
         "",
@@ -109,6 +128,7 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
         "the ratio of means and the median per scenario are the robust readings.",
         "",
         table,
+        *baselines,
         "",
         "Timings [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
         "",
@@ -173,7 +193,7 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
         export_controllers=str(out / "controllers"),
     ))
     timings["sweep"] = time.perf_counter() - started
-    path = write_report(out, config, stores["train"], results, timings)
+    path = write_report(out, config, stores["train"], results, timings, stores=stores)
     from dashboards.app import export_html  # Panel loads only here
 
     export_html(out / "report.html", str(out), store="stores/train.zarr", results="results")

@@ -104,3 +104,29 @@ def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dat
         learned=learned, nominal=nominal, scenario=ideal["scenario"].values,
         j_ideal=j_ideal, j_nominal=j_nominal, j_learned=j_learned, n_samples=n_samples,
     )
+
+
+def nominal_replay_costs(ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, scenarios=None) -> np.ndarray:
+    """Closed-loop cost of the *nominal open-loop replay* on each validation scenario:
+    the optimum of its x0 under w0 (the nominal store's inputs) applied blindly to the
+    plant with the true w (the ideal store's).  It knows x0; no NLP is solved.  NaN
+    where either campaign did not solve the scenario."""
+    from control.controllers import Knowledge, OpenLoopReplay, simulate_controllers
+
+    ids = ideal_ds["scenario"].values if scenarios is None else np.asarray(scenarios)
+    ideal, nominal = ideal_ds.sel(scenario=ids), nominal_ds.sel(scenario=ids)
+    if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
+        raise ValueError("nominal store: its x0s are not the ideal validation campaign's")
+    usable = (np.isin(ideal["status"].values, schema.SOLVED_CODES)
+              & np.isin(nominal["status"].values, schema.SOLVED_CODES))
+    costs = np.full(ids.size, np.nan)
+    if not usable.any():
+        return costs
+    plant = get_model(ideal_ds.attrs["model"])
+    horizon = ideal.sizes["time"] - 1
+    config = json.loads(ideal_ds.attrs["campaign_config"])
+    replay = OpenLoopReplay("nominal replay", nominal["u"].values[usable, :horizon], Knowledge(x0=True))
+    run = simulate_controllers(plant, [replay], ideal["x0"].values[usable], ideal["w"].values[usable],
+                               horizon=horizon, dt=float(config["dt"]), substeps=int(config["substeps"]))
+    costs[usable] = run[replay.name].cost
+    return costs

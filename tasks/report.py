@@ -8,8 +8,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import xarray as xr
 
+from control.metrics import compare_controllers, comparison_table
 from figures import static
 from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
@@ -83,3 +85,29 @@ def comparison_markdown(rows: list[dict]) -> str:
             f"{row['beats']} |"
         )
     return "\n".join(lines)
+
+
+REPLAY = "nominal replay"
+
+
+def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:
+    """Issue 8's table: every controller of the sweep beside the nominal open-loop
+    replay, on the metrics of :mod:`control.metrics` (gap to J* with its interval,
+    advantage over the replay, ties).  A learned or the paper's nominal controller's
+    per-scenario cost is its mean over the forest seeds.  Scenarios where the replay
+    has no cost (a failed nominal solve) are left out, and counted."""
+    cells = results.isel(M=0, n_q=0, learner=0)
+    j_star = cells["J_ideal"].isel(m=0, seed=0).values
+    j_replay = np.asarray(j_replay, dtype=float)
+    usable = np.isfinite(j_star) & np.isfinite(j_replay)
+    costs, knows = {REPLAY: j_replay[usable]}, {REPLAY: "outputs + x0"}
+    for kind, variable in (("learned", "J_learned"), ("paper's nominal", "J_nominal")):
+        for m in cells["m"].values:
+            name = f"{kind}, m = {int(m)}"
+            costs[name] = cells[variable].sel(m=m).mean("seed").values[usable]
+            knows[name] = "outputs only"
+    comparisons = compare_controllers(costs, j_star[usable], baselines=[REPLAY])
+    table = comparison_table(comparisons, j_star[usable], headline=REPLAY, knows=knows)
+    left_out = int((~usable).sum())
+    note = f" {left_out} scenario(s) without a replay cost are left out." if left_out else ""
+    return table + ("\n" + note.strip() if note else "")
