@@ -222,36 +222,40 @@ def flow_run_states(home) -> list[str]:
         return []
 
 
-#: The lease row's first run must outlive the second's start-up (its own temporary server).
-LEASE_SCENARIOS = 1000
-
-
-def lease_row(work: Path) -> dict:
-    clean = clean_store(work / "lease-clean.zarr", LEASE_SCENARIOS)
-    store, home = work / "lease.zarr", work / "lease-home"
-    env = environment(home)
-    first_log, second_log = work / "lease-first.log", work / "lease-second.log"
-    with open(first_log, "w") as out:
-        first = subprocess.Popen(command(store, LEASE_SCENARIOS), env=env, stdout=out, stderr=subprocess.STDOUT,
-                                 start_new_session=True)
-    wait_written(store, first, FAULT_AFTER, first_log)
-    before = solve_times(store).copy()
+def lease_row(clean, work: Path) -> dict:
+    """Two ``generate`` of one store started 3 s apart (each with its own temporary
+    server, so both reach the lease at about the same time)."""
+    store = work / "lease.zarr"
+    runs = []
+    for index in (1, 2):
+        log = open(work / f"lease-{index}.log", "w")
+        runs.append((subprocess.Popen(command(store), env=environment(work / f"lease-home-{index}"),
+                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True), log))
+        time.sleep(3.0)
     started = time.monotonic()
-    second = subprocess.run(command(store, LEASE_SCENARIOS), env=environment(work / "lease-home-2"), capture_output=True,
-                            text=True, timeout=300)
-    second_s = time.monotonic() - started
-    first_running = first.poll() is None
-    first.wait(timeout=900)
+    ends = []
+    while any(p.poll() is None for p, _ in runs):
+        for i, (p, _) in enumerate(runs):
+            if p.poll() is not None and i not in [e[0] for e in ends]:
+                ends.append((i, p.returncode, round(time.monotonic() - started, 1)))
+        time.sleep(0.1)
+    for i, (p, log) in enumerate(runs):
+        log.close()
+        if i not in [e[0] for e in ends]:
+            ends.append((i, p.returncode, round(time.monotonic() - started, 1)))
+    loser = [i for i, (p, _) in enumerate(runs) if p.returncode != 0]
+    message = ""
+    if loser:
+        lines = (work / f"lease-{loser[0] + 1}.log").read_text().strip().splitlines()
+        message = next((line for line in lines if "in use by" in line), lines[-1] if lines else "")
     identical = True
     try:
         xr.testing.assert_identical(comparable(store), comparable(clean))
     except AssertionError:
         identical = False
-    return {"fault": "second concurrent generate on the store", "second_exit": second.returncode,
-            "second_s": round(second_s, 1), "second_message": second.stderr.strip()[-300:],
-            "first_exit": first.returncode, "first_running_when_second_ended": first_running, "lost": int(np.sum(status(store) == 0)),
-            "identical_to_clean": identical,
-            "solved_before_second": int(np.sum(np.isfinite(before)))}
+    return {"fault": "two concurrent generate on one store", "exits": [p.returncode for p, _ in runs],
+            "ended_at_s": ends, "refusal": message[:300], "lost": int(np.sum(status(store) == 0)),
+            "identical_to_clean": identical}
 
 
 def serve_row(how: str, with_run: bool, work: Path) -> dict:
@@ -331,7 +335,7 @@ def serve_row(how: str, with_run: bool, work: Path) -> dict:
 def main(rows: list[str]) -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     work = Path(tempfile.mkdtemp(prefix="fault-probe-"))
-    clean = clean_store(work / "clean.zarr") if set(rows) & {"sigint", "sigterm", "sigkill", "sigkill-group"} else None
+    clean = clean_store(work / "clean.zarr") if set(rows) & {"sigint", "sigterm", "sigkill", "sigkill-group", "lease"} else None
     faults = {
         "sigint": ("SIGINT to the process group (Ctrl-C)", lambda p: os.killpg(p.pid, signal.SIGINT)),
         "sigterm": ("SIGTERM to the CLI process", lambda p: os.kill(p.pid, signal.SIGTERM)),
@@ -342,7 +346,7 @@ def main(rows: list[str]) -> None:
         if row in faults:
             result = signal_row(faults[row][0], faults[row][1], clean, work)
         elif row == "lease":
-            result = lease_row(work)
+            result = lease_row(clean, work)
         elif row.startswith("serve"):  # serve-SIGINT-idle, serve-SIGTERM-run, ...
             _, how, mode = row.split("-")
             result = serve_row(how, mode == "run", work)
