@@ -96,7 +96,12 @@ def test_sigterm_stops_serve_and_its_run_within_seconds(prefect_server, tmp_path
     time.sleep(2.0)  # nothing may write after the stop
     pending = _pending(store)
     assert pending > 0, "the run solved to its end after serve was told to stop"
+    # The runner reports the run's end over the API as it stops; give that report time to land.
+    deadline = time.monotonic() + 20
     with get_client(sync_client=True) as client:
         state = client.read_flow_run(flow_run.id).state
+        while state.type.value not in {"CANCELLED", "CRASHED"} and time.monotonic() < deadline:
+            time.sleep(0.5)
+            state = client.read_flow_run(flow_run.id).state
     assert state.type.value in {"CANCELLED", "CRASHED"}, state
     print(f"serve stopped in {stop_seconds:.1f} s; run {state.type.value}, {pending} of 400 pending")

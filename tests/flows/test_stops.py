@@ -19,10 +19,10 @@ STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI
 
 
 def _command(store):
-    # Long enough (~20 s of solving since fatrop made the solves fast) that a signal sent
+    # Long enough (~25 s even with a warm compile cache, fatrop's solves being fast) that a signal sent
     # once 4 chunks are written lands mid-run even on a loaded machine.
     return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", "van_der_pol",
-            "--n-scenarios", "200", "--seed", "1", "--horizon", "120", "--chunk-size", "2", "--workers", "2"]
+            "--n-scenarios", "600", "--seed", "1", "--horizon", "120", "--chunk-size", "2", "--workers", "2"]
 
 
 def _environment(home):
@@ -85,7 +85,7 @@ def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_pat
     assert "Traceback" not in output.split("generate interrupted")[-1]
     assert _flow_run_states(home) == ["CRASHED"]
     pending_after_stop = int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0))
-    assert 0 < pending_after_stop < 200
+    assert 0 < pending_after_stop < 600
 
     resumed = subprocess.run(_command(store), env=env, capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
