@@ -49,8 +49,11 @@ def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_pat
     env = _environment(home)
     log_path = tmp_path / "cli.log"
     with open(log_path, "w") as log:
+        # As from a terminal: SIGINT at its default. A child inherits an ignored SIGINT
+        # (whatever in this test session ignored it), and Python then leaves it ignored.
         process = subprocess.Popen(_command(store), env=env, stdout=log, stderr=subprocess.STDOUT,
-                                   start_new_session=True)
+                                   start_new_session=True,
+                                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 240
         while _written(store) < 4:
