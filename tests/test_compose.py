@@ -413,7 +413,7 @@ def _compose_client() -> list[str] | None:
     return None
 
 
-def test_docker_compose_config_validates():
+def test_docker_compose_config_validates(tmp_path):
     """``docker compose config`` validates the file against the Compose schema; it needs
     no daemon. Skipped only where no compose client is installed."""
     client = _compose_client()
@@ -423,7 +423,10 @@ def test_docker_compose_config_validates():
                              "config", "-q"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert result.returncode == 0, result.stderr or result.stdout
     # Without the credentials compose refuses to start (no .env: run it in an empty env dir).
-    empty = subprocess.run([*client, "--env-file", "/dev/null", "-f", str(COMPOSE_FILE), "config", "-q"],
+    no_credentials = tmp_path / "empty.env"  # an empty file: some clients refuse /dev/null
+    no_credentials.write_text("")
+    empty = subprocess.run([*client, "--env-file", str(no_credentials), "-f", str(COMPOSE_FILE),
+                            "config", "-q"],
                            capture_output=True, text=True, cwd=ROOT, timeout=120,
                            env={"PATH": os.environ.get("PATH", "")})
     assert empty.returncode != 0 and "POSTGRES_" in (empty.stderr + empty.stdout)
