@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from control.campaign import CampaignSpec
-from control.discretization import rk4_step_function
+from control.discretization import BatchPlant, rk4_step_function
 from control.sampling import draw_scenarios
 from tasks.solving import _solver_for
 
@@ -51,7 +51,6 @@ class PlainIpopt:
         self.ubx = np.concatenate([np.tile(model.upper_state_bounds, horizon + 1),
                                    np.tile(model.input_upper, horizon)])
         self.model, self.horizon = model, horizon
-        from control.discretization import BatchPlant
         self.plant = BatchPlant(model, model.dt, substeps)
 
     def solve(self, x0, w):
