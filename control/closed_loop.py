@@ -84,6 +84,16 @@ def window_features(y: np.ndarray, u: np.ndarray, k: int, M: int, past_inputs: b
     return features
 
 
+def batch_of_scenarios(model: PlantModel, x0, w) -> tuple[np.ndarray, np.ndarray]:
+    """x0 (B, n_x) and w (B, n_w) as float arrays, a single scenario promoted to B = 1."""
+    x0 = np.atleast_2d(np.asarray(x0, dtype=float))
+    w = np.atleast_2d(np.asarray(w, dtype=float))
+    if x0.shape != (x0.shape[0], model.n_x) or w.shape != (x0.shape[0], model.n_w):
+        raise ValueError(
+            f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}")
+    return x0, w
+
+
 def simulate_closed_loop(
     model: PlantModel,
     feedback: Feedback,
@@ -127,15 +137,10 @@ def simulate_closed_loops(
     equals the one-feedback simulation's); each feedback still sees only its own
     windows.
     """
-    x0 = np.atleast_2d(np.asarray(x0, dtype=float))
-    w = np.atleast_2d(np.asarray(w, dtype=float))
+    x0, w = batch_of_scenarios(model, x0, w)
     horizon = model.horizon if horizon is None else int(horizon)
     if M < 0:
         raise ValueError(f"M: must be >= 0, got {M}")
-    if x0.shape != (x0.shape[0], model.n_x) or w.shape != (x0.shape[0], model.n_w):
-        raise ValueError(
-            f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}"
-        )
     if not feedbacks:
         raise ValueError("feedbacks: need at least one feedback")
     single = x0.shape[0]

@@ -37,7 +37,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from control.closed_loop import Feedback, Warmup, _warmup_input, window_features
+from control.closed_loop import Feedback, Warmup, _warmup_input, batch_of_scenarios, window_features
 from control.discretization import batch_plant
 from control.estimation import FullInformationEstimator
 from control.model import PlantModel
@@ -271,14 +271,10 @@ def simulate_controllers(
     substeps: int | None = None,
 ) -> dict[str, ControllerResult]:
     """Every controller on the same batch (x0, w), one plant call per step for all."""
-    x0 = np.atleast_2d(np.asarray(x0, dtype=float))
-    w = np.atleast_2d(np.asarray(w, dtype=float))
+    x0, w = batch_of_scenarios(model, x0, w)
     horizon = model.horizon if horizon is None else int(horizon)
     if horizon < 1:
         raise ValueError(f"horizon: must be >= 1, got {horizon}")
-    if x0.shape != (x0.shape[0], model.n_x) or w.shape != (x0.shape[0], model.n_w):
-        raise ValueError(
-            f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}")
     names = [c.name for c in controllers]
     if not controllers or len(set(names)) != len(names):
         raise ValueError(f"controllers: need at least one, with distinct names; got {names}")
