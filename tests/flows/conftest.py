@@ -78,6 +78,25 @@ def _wait_for_deployments(names, timeout=120.0):
             time.sleep(1.0)
 
 
+#: The session's long-lived ``mpc-factory serve`` processes (the `served` fixture's).
+_SERVING: list[subprocess.Popen] = []
+
+
+@pytest.fixture
+def no_other_serve():
+    """Pauses the session's other ``serve`` processes for one test: every serve polls the
+    one server for the same deployments (same names, same ids), and whichever polls first
+    executes a run, so a test about *its* serve's run must be the only one polling."""
+    paused = [process for process in _SERVING if process.poll() is None]
+    for process in paused:
+        os.killpg(process.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for process in paused:
+            os.killpg(process.pid, signal.SIGCONT)
+
+
 @pytest.fixture(scope="session")
 def served(prefect_server, tmp_path_factory):
     """`mpc-factory serve` in the background (one per session), reporting to the session's
@@ -95,7 +114,10 @@ def served(prefect_server, tmp_path_factory):
         try:
             deployments = _wait_for_deployments(
                 ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce"])
+            _SERVING.append(process)
             yield root, deployments, process
         finally:
+            if process in _SERVING:
+                _SERVING.remove(process)
             stop_process_group(process, signal.SIGINT, timeout=30)
     assert process.returncode is not None

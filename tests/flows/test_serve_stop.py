@@ -54,7 +54,7 @@ def _alive(pids) -> list[int]:
     return left
 
 
-def test_sigterm_stops_serve_and_its_run_within_seconds(prefect_server, tmp_path):
+def test_sigterm_stops_serve_and_its_run_within_seconds(prefect_server, no_other_serve, tmp_path):
     from prefect.client.orchestration import get_client
     from prefect.deployments import run_deployment
 

@@ -82,7 +82,11 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
 
             page.goto(ui_url + "/")
             page.get_by_role("link", name="Deployments", exact=True).click()
-            page.get_by_role("link", name="generate", exact=True).first.click()
+            # By its address: the page also links the flow "generate" by the same name, and
+            # the dashboard left behind lists the session's earlier generate runs.
+            deployment_link = page.locator(f'a[href$="/deployments/deployment/{deployment.id}"]').first
+            expect(deployment_link).to_be_visible(timeout=30_000)
+            deployment_link.click()
             page.wait_for_url(re.compile(rf"/deployments/deployment/{deployment.id}"))
 
             page.get_by_role("button", name="Run", exact=True).click()
