@@ -39,7 +39,7 @@ REPLAY = "nominal replay"
 def fit_with_clock(train, plant, M: int, m: int, learner: str, seed: int):
     """The same learner on the same samples with the time index k as one more feature
     (what :class:`WindowFeedback` with ``clock=True`` feeds it)."""
-    from control.learning import fit_controller, learner_spec
+    from learning.learners import fit_controller, learner_spec
     from storage.training import derive_training_set
 
     spec = learner_spec(learner)

@@ -42,7 +42,7 @@ from sklearn.model_selection import GroupShuffleSplit, train_test_split  # noqa:
 from control.closed_loop import Warmup  # noqa: E402
 from control.discretization import batch_plant  # noqa: E402
 from control.evaluation import closed_loop_metrics  # noqa: E402
-from control.learning import learner_spec  # noqa: E402
+from learning.learners import learner_spec  # noqa: E402
 from control.model import get_model  # noqa: E402
 from control.windows import latest_window  # noqa: E402
 from storage import schema  # noqa: E402

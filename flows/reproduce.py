@@ -5,7 +5,7 @@ validation campaign (a new cloud, true w) and the nominal one (the same x0s, w =
 through the generate flow, sweeps m at M = 10 through the sweep flow (no NLP),
 writes ``out/report.md`` with the paper's figures and comparison (and the dashboard's
 views beside it, ``out/report.html``, one self-contained page), and exports the
-fitted controllers (skops + JSON, see control.export) to ``out/controllers/``.
+fitted controllers (skops + JSON, see learning.export) to ``out/controllers/``.
 
 Scales: ``quick`` (minutes on 2 cores, the README's first command) and ``paper``
 (n_q = 500, n_v = 100 as in the paper).
@@ -139,7 +139,7 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
         f"![closed loop](figures/{names['closed_loop']})",
         "",
         "Controllers: `controllers/m<m>/` (model.skops + controller.json; load with",
-        "`control.export.load_controller`, run with `control.export.OutputFeedback`).",
+        "`learning.export.load_controller`, run with `learning.export.OutputFeedback`).",
     ])
     path = out / "report.md"
     path.write_text(text)

@@ -22,7 +22,7 @@ from prefect.artifacts import create_table_artifact  # noqa: E402
 from prefect.futures import as_completed  # noqa: E402
 from pydantic import ConfigDict, Field  # noqa: E402
 
-from control.learning import LEARNERS  # noqa: E402
+from learning.learners import LEARNERS  # noqa: E402
 from flows.config import ClusterOptions  # noqa: E402
 from flows.generate import task_runner_for, workers_report_here  # noqa: E402
 from storage.results import cell_key, load_cell, save_cell, write_results  # noqa: E402

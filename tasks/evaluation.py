@@ -23,7 +23,7 @@ import xarray as xr
 from control.closed_loop import Warmup, simulate_closed_loops
 from control.evaluation import ClosedLoopMetrics, closed_loop_metrics
 from control.labels import InputBins
-from control.learning import FittedController, fit_controller, learner_spec
+from learning.learners import FittedController, fit_controller, learner_spec
 from control.model import get_model
 from storage import schema
 from storage.training import derive_training_set

@@ -12,7 +12,7 @@ from functools import lru_cache
 import xarray as xr
 
 from control.closed_loop import Warmup
-from control.export import export_controller
+from learning.export import export_controller
 from control.model import get_model
 from control.ocp import OcpSolver
 from storage.store import TrajectoryStore
@@ -65,7 +65,7 @@ def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
     """One cell's record; ``scores`` defaults to the context's (else ``SCORES``).
 
     With ``export_to``, the cell's learned controller (the one its closed loop ran) is
-    exported there (control.export), so nobody has to fit it again to ship it.
+    exported there (learning.export), so nobody has to fit it again to ship it.
     """
     solves_before = OcpSolver.solves_in_process
     scores = scores or (context or {}).get("scores", SCORES)

@@ -6,7 +6,7 @@ import xarray as xr
 
 from control.closed_loop import simulate_closed_loop
 from control.evaluation import closed_loop_metrics
-from control.export import OutputFeedback, load_controller
+from learning.export import OutputFeedback, load_controller
 from control.model import get_model
 from flows.reproduce import ReproduceConfig, reproduce
 

@@ -6,9 +6,9 @@ import skops.io
 from sklearn.preprocessing import FunctionTransformer
 
 from control.closed_loop import simulate_closed_loop
-from control.export import OutputFeedback, export_controller, load_controller
+from learning.export import OutputFeedback, export_controller, load_controller
 from control.labels import PAPER_BINS
-from control.learning import fit_controller
+from learning.learners import fit_controller
 from control.sampling import draw_scenarios
 
 

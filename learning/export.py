@@ -22,7 +22,7 @@ import numpy as np
 import skops.io
 
 from control.labels import InputBins
-from control.learning import FittedController
+from learning.learners import FittedController
 
 FORMAT_VERSION = 1
 _TRUSTED_PREFIXES = ("sklearn.", "numpy.")

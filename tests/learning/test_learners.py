@@ -6,7 +6,7 @@ from sklearn.ensemble import RandomForestClassifier
 from sklearn.metrics import mean_absolute_error
 from sklearn.model_selection import GroupShuffleSplit
 
-from control.learning import ForestPredictor, fit_controller, fit_learner, learner_spec
+from learning.learners import ForestPredictor, fit_controller, fit_learner, learner_spec
 
 
 def _synthetic(n_groups=30, per_group=20, seed=0):
@@ -146,7 +146,7 @@ def test_held_out_scores_score_the_controller_itself_without_other_fits():
 
 
 def test_forest_threads_follow_omp_num_threads(monkeypatch):
-    from control.learning import forest_threads
+    from learning.learners import forest_threads
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # as in a Dask worker process
     assert forest_threads() == 1
