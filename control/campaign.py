@@ -11,6 +11,7 @@ import json
 import math
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator,
                       model_validator)
 
@@ -22,6 +23,36 @@ STORED = {"stored": True}
 
 IpoptValue = int | float | str
 _NON_FINITE_WORDS = {"nan", "inf", "infinity"}
+
+
+class RelabelSpec(BaseModel):
+    """What makes a campaign a *relabel* of states a controller visited (on-policy data).
+
+    The campaign's seed and model draw a cloud of ``cloud_size`` (x0, w); a controller
+    ran in closed loop on each, and every (cloud scenario j, switch time k) is one
+    scenario of the campaign, row ``j * len(switch_times) + i``: the OCP from x0 with its
+    first k inputs fixed to the ones the controller applied.  Those inputs are data, in
+    the store's ``applied_u``; ``applied_digest`` (their SHA-256) makes a resume with
+    other inputs a config mismatch."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    round: Annotated[int, Field(ge=1, le=1000)] = Field(description="Aggregation round (1 = the first relabel).")
+    controller: Annotated[str, Field(min_length=1, max_length=500)] = Field(
+        description="What produced the applied inputs (learner, M, m, seed, training rounds).")
+    cloud_size: Annotated[int, Field(ge=1, le=1_000_000)] = Field(
+        description="Scenarios (x0, w) the controller ran on.")
+    switch_times: list[Annotated[int, Field(ge=1)]] = Field(
+        min_length=1, description="Steps k after which the OCP takes over, increasing.")
+    applied_digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] = Field(
+        description="SHA-256 of the applied inputs (the store's applied_u, float64).")
+
+    @field_validator("switch_times")
+    @classmethod
+    def _increasing(cls, times):
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError(f"switch_times: must be strictly increasing, got {times}")
+        return times
 
 
 class CampaignSpec(BaseModel):
@@ -113,8 +144,16 @@ class CampaignSpec(BaseModel):
 
     @classmethod
     def from_stored_json(cls, text: str) -> "CampaignSpec":
-        """A campaign config read from a store (or any data): names no code to import."""
+        """A campaign config read from a store (or any data): names no code to import.
+        A relabel campaign's config comes back as a :class:`RelabelCampaignSpec`."""
+        if cls is CampaignSpec and "relabel" in json.loads(text):
+            return RelabelCampaignSpec.model_validate_json(text, context=STORED)
         return cls.model_validate_json(text, context=STORED)
+
+    @property
+    def relabelling(self) -> "RelabelSpec | None":
+        """The relabel this campaign is, or None for a plain campaign."""
+        return None
 
     @property
     def plant(self) -> PlantModel:
@@ -138,5 +177,42 @@ class CampaignSpec(BaseModel):
             }
         )
 
+    def draw_ids(self, scenario_ids) -> np.ndarray:
+        """The sampling stream of each scenario: its id, or for a relabel its cloud scenario."""
+        ids = np.asarray(scenario_ids, dtype=np.int64)
+        relabel = self.relabelling
+        return ids if relabel is None else ids // len(relabel.switch_times)
+
+    def switch_time(self, scenario_ids) -> np.ndarray:
+        """A relabel's switch time k per scenario (0 for an ordinary campaign: nothing fixed)."""
+        ids = np.asarray(scenario_ids, dtype=np.int64)
+        if self.relabelling is None:
+            return np.zeros_like(ids)
+        times = np.asarray(self.relabelling.switch_times, dtype=np.int64)
+        return times[ids % len(times)]
+
     def to_json(self) -> str:
         return json.dumps(self.resolved().model_dump(mode="json"), sort_keys=True)
+
+
+class RelabelCampaignSpec(CampaignSpec):
+    """A campaign of relabels (:class:`RelabelSpec`): the aggregate flow's on-policy data."""
+
+    relabel: RelabelSpec = Field(description="The closed loop whose visited states are relabelled.")
+
+    @property
+    def relabelling(self) -> RelabelSpec:
+        return self.relabel
+
+    @model_validator(mode="after")
+    def _check_relabel_rows(self) -> "RelabelCampaignSpec":
+        relabel = self.relabel
+        if self.n_scenarios != relabel.cloud_size * len(relabel.switch_times):
+            raise ValueError(
+                f"n_scenarios: a relabel campaign has cloud_size x len(switch_times) = "
+                f"{relabel.cloud_size * len(relabel.switch_times)} scenarios, got {self.n_scenarios}")
+        horizon = self.horizon if self.horizon is not None else self.plant.horizon
+        if relabel.switch_times[-1] >= horizon:
+            raise ValueError(f"relabel.switch_times: each must be in [1, N - 1 = {horizon - 1}], "
+                             f"got {relabel.switch_times[-1]}")
+        return self

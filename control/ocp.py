@@ -19,7 +19,10 @@ Primary solver (``nlp_solver``): fatrop by default, IPOPT on request.  Initial g
 states of the plant simulated under it from x0 with the scenario's w, so the shooting
 gaps start at zero.  With several guesses the primary solver runs from each and the
 lowest re-simulated cost wins (a deterministic multi-start; ties go to the earlier
-guess).  Rescue, used only when no primary attempt succeeds: IPOPT from the first
+guess).  ``fixed_inputs``: the first k inputs are given (equal lower and upper bounds
+in the same compiled NLP), so the plant passes exactly through the state they lead to
+and the rest of the horizon is optimal from there (a relabel of a visited state).
+Rescue, used only when no primary attempt succeeds: IPOPT from the first
 guess (when the primary solver was not IPOPT), then IPOPT's adaptive barrier update
 with twice the iteration budget from the input held at the upper bound of U.  A
 scenario whose rescue fails too is recorded as failed; nothing raises.
@@ -222,31 +225,36 @@ class OcpSolver:
     def _solver(self, variant: str) -> ca.Function:
         """The NLP solver of an attempt variant, built (and compiled) once per process."""
         if variant not in self._solvers:
-            plugin = self.nlp_solver if variant == "primary" else "ipopt"
-            common = {"print_time": False, "error_on_fail": False}
-            if plugin == "fatrop":
-                options = {**common, **self._structure, "fatrop": dict(self.fatrop_options)}
-            else:
-                ipopt = dict(self.ipopt_options)
-                if variant == "fallback":
-                    ipopt.update(FALLBACK_IPOPT_OPTIONS)
-                    ipopt["max_iter"] = 2 * int(self.ipopt_options["max_iter"])
-                options = {**common, "ipopt": ipopt}
-            self._solvers[variant] = ca.nlpsol(f"ocp_{variant}", plugin, self._library(plugin),
-                                               options)
+            self._solvers[variant] = self._new_solver(variant)
         return self._solvers[variant]
+
+    def _new_solver(self, variant: str) -> ca.Function:
+        """A new solver instance over the variant's compiled library (~20 ms, no compile)."""
+        plugin = self.nlp_solver if variant == "primary" else "ipopt"
+        common = {"print_time": False, "error_on_fail": False}
+        if plugin == "fatrop":
+            options = {**common, **self._structure, "fatrop": dict(self.fatrop_options)}
+        else:
+            ipopt = dict(self.ipopt_options)
+            if variant == "fallback":
+                ipopt.update(FALLBACK_IPOPT_OPTIONS)
+                ipopt["max_iter"] = 2 * int(self.ipopt_options["max_iter"])
+            options = {**common, "ipopt": ipopt}
+        return ca.nlpsol(f"ocp_{variant}", plugin, self._library(plugin), options)
 
     def prepare(self) -> None:
         """Build the primary solver now (code generation, compile or cache load)."""
         self._solver("primary")
 
     def initial_guess(self, x0: np.ndarray, w: np.ndarray, guess: str, remaining: int | None = None,
-                      initial_inputs: np.ndarray | None = None) -> np.ndarray:
+                      initial_inputs: np.ndarray | None = None,
+                      fixed_inputs: np.ndarray | None = None) -> np.ndarray:
         """Decision vector: the named input profile and its simulated states.
 
         With ``remaining`` R < N (stage-weighted NLP) the profile is that of a horizon-R
         problem, held at its last input on the unweighted stages; ``initial_inputs``
-        (R, n_u), when given, replaces the profile (a warm start)."""
+        (R, n_u), when given, replaces the profile (a warm start); ``fixed_inputs``
+        (k, n_u) replace its first k inputs."""
         if remaining is None or remaining == self.horizon:
             u = (INITIAL_GUESSES[guess](self.model, self.horizon) if initial_inputs is None
                  else np.asarray(initial_inputs, dtype=float).reshape(self.horizon, self.model.n_u))
@@ -254,6 +262,8 @@ class OcpSolver:
             head = (INITIAL_GUESSES[guess](self.model, remaining) if initial_inputs is None
                     else np.asarray(initial_inputs, dtype=float).reshape(remaining, self.model.n_u))
             u = np.concatenate([head, np.repeat(head[-1:], self.horizon - remaining, axis=0)])
+        if fixed_inputs is not None and len(fixed_inputs):
+            u = np.concatenate([fixed_inputs, u[len(fixed_inputs):]])
         x, _, _ = self.plant.simulate(x0[None], u[None], w[None])
         x = np.clip(x[0], self.model.lower_state_bounds, self.model.upper_state_bounds)
         decision = np.concatenate([np.hstack([x[:-1], u]).reshape(-1), x[-1]])
@@ -266,17 +276,48 @@ class OcpSolver:
             rescue.insert(0, _Attempt("ipopt", "ipopt", self.initial_guesses[0]))
         return primary, rescue
 
-    def _run(self, attempt: _Attempt, x0, w, remaining=None, initial_inputs=None
+    def _input_bounds(self, fixed_inputs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        if fixed_inputs is None or not len(fixed_inputs):
+            return self._lbx, self._ubx
+        m, stride = self.model, self.model.n_x + self.model.n_u
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        for k, u_k in enumerate(fixed_inputs):
+            lbx[k * stride + m.n_x : (k + 1) * stride] = u_k
+            ubx[k * stride + m.n_x : (k + 1) * stride] = u_k
+        return lbx, ubx
+
+    def _fixed(self, fixed_inputs) -> np.ndarray | None:
+        """``fixed_inputs`` as an admissible (k, n_u) array, k in [0, N), or None."""
+        if fixed_inputs is None:
+            return None
+        m = self.model
+        fixed = np.asarray(fixed_inputs, dtype=float).reshape(-1, m.n_u)
+        if not len(fixed) < self.horizon:
+            raise ValueError(f"fixed_inputs: at most N - 1 = {self.horizon - 1} inputs, got {len(fixed)}")
+        if not np.all(np.isfinite(fixed)):
+            raise ValueError("fixed_inputs: every input must be a finite number")
+        lower, upper = np.asarray(m.input_lower, dtype=float), np.asarray(m.input_upper, dtype=float)
+        if np.any(fixed < lower - 1e-9) or np.any(fixed > upper + 1e-9):
+            raise ValueError(f"fixed_inputs: must lie in U = [{list(lower)}, {list(upper)}]")
+        return np.clip(fixed, lower, upper)
+
+    def _run(self, attempt: _Attempt, x0, w, remaining=None, initial_inputs=None, fixed_inputs=None
              ) -> tuple[np.ndarray | None, str, int]:
-        solver = self._solver(attempt.variant)
+        # Measured: after a solve with some inputs fixed (equal bounds), fatrop's instance
+        # answers later solves differently, its first solve differently from the next.
+        # So a relabel gets an instance of its own, and its result does not depend on
+        # what the process solved before; the shared instances never see fixed inputs.
+        fixed = fixed_inputs is not None and len(fixed_inputs) > 0
+        solver = self._new_solver(attempt.variant) if fixed else self._solver(attempt.variant)
         parameters = [x0, w]
         if self.stage_weighted:
             parameters.append((np.arange(self.horizon) < remaining).astype(float))
+        lbx, ubx = self._input_bounds(fixed_inputs)
         try:
             guess = self.initial_guess(x0, w, attempt.guess, remaining,
-                                       initial_inputs if attempt.guess == _WARM else None)
+                                       initial_inputs if attempt.guess == _WARM else None, fixed_inputs)
             result = solver(x0=guess, p=np.concatenate(parameters),
-                            lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+                            lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
             stats = solver.stats()
         except Exception as error:  # CasADi raises RuntimeError on NaN evaluations
             return None, f"exception: {error}", 0
@@ -293,12 +334,19 @@ class OcpSolver:
         return decision, status, iterations
 
     def solve(self, x0, w, *, remaining: int | None = None,
-              initial_inputs: np.ndarray | None = None) -> OcpSolution:
+              initial_inputs: np.ndarray | None = None,
+              fixed_inputs: np.ndarray | None = None) -> OcpSolution:
         """Solve one scenario; never raises on a numerical failure.
 
         ``remaining`` (stage-weighted solvers only): solve the horizon-R problem from
         x0, R in [1, N]; the solution holds R inputs.  ``initial_inputs`` (R, n_u): an
-        extra first start (a warm start, e.g. the previous plan shifted)."""
+        extra first start (a warm start, e.g. the previous plan shifted).
+        ``fixed_inputs`` (k, n_u), k < N, inputs in U: u_0 ... u_(k-1) are these (a
+        relabel); the solution holds all N inputs, the cost is that of the whole horizon.
+        With both, ``initial_inputs`` (N, n_u) is the first start (its first k replaced)."""
+        fixed_inputs = self._fixed(fixed_inputs)
+        if fixed_inputs is not None and remaining is not None:
+            raise ValueError("fixed_inputs: not with remaining (a relabel spans the whole horizon)")
         if remaining is not None and not self.stage_weighted:
             raise ValueError("remaining: needs an OcpSolver built with stage_weighted=True")
         if remaining is not None and not 1 <= int(remaining) <= self.horizon:
@@ -319,7 +367,7 @@ class OcpSolver:
             # scenario needs it), and never inside the timing.
             self._solver(attempt.variant)
             started = time.perf_counter()
-            decision, status, used = self._run(attempt, x0, w, remaining, initial_inputs)
+            decision, status, used = self._run(attempt, x0, w, remaining, initial_inputs, fixed_inputs)
             seconds += time.perf_counter() - started
             iterations += used
             messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
@@ -330,7 +378,7 @@ class OcpSolver:
             decision = run(attempt)
             if decision is not None:
                 resimulated = time.perf_counter()
-                solution = self._solution(decision, w, SOLVED, status, remaining)
+                solution = self._solution(decision, w, SOLVED, status, remaining, fixed_inputs)
                 seconds += time.perf_counter() - resimulated
                 successes.append((solution.cost, index, solution))
         if successes:
@@ -342,7 +390,7 @@ class OcpSolver:
             decision = run(attempt)
             if decision is not None:
                 resimulated = time.perf_counter()
-                solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status, remaining)
+                solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status, remaining, fixed_inputs)
                 seconds += time.perf_counter() - resimulated
                 return self._finish(solution, iterations, seconds, len(messages), messages)
         return self._finish(self._failed(status, remaining), iterations, seconds, len(messages), messages)
@@ -355,7 +403,7 @@ class OcpSolver:
         solution.messages = messages
         return solution
 
-    def _solution(self, decision, w, outcome, status, remaining=None) -> OcpSolution:
+    def _solution(self, decision, w, outcome, status, remaining=None, fixed_inputs=None) -> OcpSolution:
         m, n = self.model, self.horizon
         stages = decision[: (m.n_x + m.n_u) * n].reshape(n, m.n_x + m.n_u)
         if remaining is not None:  # the unweighted stages past the horizon are free
@@ -363,6 +411,8 @@ class OcpSolver:
         # IPOPT and fatrop relax bounds by ~1e-8; store admissible inputs.
         u = np.clip(stages[:, m.n_x :], np.asarray(m.input_lower, dtype=float),
                     np.asarray(m.input_upper, dtype=float))
+        if fixed_inputs is not None and len(fixed_inputs):
+            u[: len(fixed_inputs)] = fixed_inputs
         # Report the cost and outputs of the inputs re-simulated from x0, so what is
         # stored is exactly what these inputs do to the discrete plant (the NLP's
         # shooting gaps are closed only to the solver's tolerance).

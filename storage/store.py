@@ -25,6 +25,7 @@ import xarray as xr
 import zarr
 
 from control.campaign import CampaignSpec
+from control.relabel import applied_digest, relabel_rows
 from control.sampling import draw_scenarios
 from storage import schema
 
@@ -173,12 +174,37 @@ class ChunkResults:
     start_cost_spread: np.ndarray  # max - min cost over the starts that succeeded
 
 
-def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
+def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
+    """A relabel store's own variables, from the cloud's applied inputs (checked against
+    the config's digest: the store must hold the inputs its config names)."""
+    relabel = spec.relabelling
+    if relabel is None:
+        if applied is not None:
+            raise ValueError("applied: only a relabel campaign stores applied inputs")
+        return {}
+    expected = (relabel.cloud_size, spec.horizon, spec.plant.n_u)
+    if applied is None or np.shape(applied) != expected:
+        raise ValueError(f"applied: a relabel campaign needs the cloud's applied inputs of shape "
+                         f"{expected}, got {None if applied is None else np.shape(applied)}")
+    if applied_digest(applied) != relabel.applied_digest:
+        raise ValueError("applied: these inputs do not match relabel.applied_digest of the config")
+    rows = relabel_rows(applied, relabel.switch_times)
+    fixed = np.concatenate([rows.applied, np.full((spec.n_scenarios, 1, spec.plant.n_u), np.nan)], axis=1)
+    return {
+        "source_scenario": ("scenario", rows.source),
+        "switch_time": ("scenario", rows.switch_time.astype(np.int32)),
+        "applied_u": (("scenario", "time", "input"), fixed),
+    }
+
+
+def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None
+              ) -> tuple[xr.Dataset, dict]:
     spec = spec.resolved()
     plant = spec.plant
     n, horizon = spec.n_scenarios, spec.horizon
+    relabel_variables = _relabel_variables(spec, applied)
     draws = draw_scenarios(
-        plant, spec.seed, np.arange(n), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+        plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
     )
     chunks = min(chunk_size, n)
 
@@ -203,6 +229,7 @@ def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
             # array's fill value 0, a real start index.
             "start": ("scenario", np.full(n, -1, dtype=np.int8)),
             "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
+            **relabel_variables,
         },
         coords={
             "scenario": np.arange(n, dtype=np.int64),
@@ -242,6 +269,21 @@ def _template(spec: CampaignSpec, chunk_size: int) -> tuple[xr.Dataset, dict]:
     ds["start_cost_spread"].attrs.update(
         long_name="max - min optimal cost over the starts that succeeded (0 with one start)")
 
+    if relabel_variables:
+        ds.attrs["title"] = f"mpc-data-factory relabel campaign of {plant.name}"
+        ds["source_scenario"].attrs.update(
+            long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels")
+        ds["switch_time"].attrs.update(
+            long_name="step k from which the inputs are optimal; before it, the controller's")
+        ds["applied_u"].attrs.update(
+            long_name="inputs the controller applied in closed loop: fixed in the OCP before "
+                      "switch_time, its first start after; NaN at the last time")
+        ds["start"].attrs.update(
+            long_name="start whose optimum was kept: 0 the controller's continuation (applied_u), "
+                      "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed")
+        ds["x"].attrs.update(long_name="state trajectory: the controller's before switch_time, optimal after")
+        ds["u"].attrs.update(long_name="input: the controller's before switch_time, optimal after; "
+                                       "NaN at the last time")
     encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
     return ds, encoding
 
@@ -318,14 +360,16 @@ class TrajectoryStore:
         spec: CampaignSpec,
         chunk_size: int,
         storage_options: dict | None = None,
+        applied: np.ndarray | None = None,
     ) -> "TrajectoryStore":
-        """Write the template of ``spec``; refuses to touch an existing store."""
+        """Write the template of ``spec``; refuses to touch an existing store.  A relabel
+        campaign also needs ``applied``, the cloud's applied inputs (C, N, n_u)."""
         if chunk_size < 1:
             raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
         if cls.exists(url, storage_options):
             raise FileExistsError(f"store: {normalize_url(url)} already holds a store; "
                                   "nothing was written")
-        ds, encoding = _template(spec, chunk_size)
+        ds, encoding = _template(spec, chunk_size, applied)
         ds.to_zarr(
             normalize_url(url),
             mode="w-",
@@ -378,10 +422,11 @@ class TrajectoryStore:
         spec: CampaignSpec,
         chunk_size: int,
         storage_options: dict | None = None,
+        applied: np.ndarray | None = None,
     ) -> "TrajectoryStore":
         """Open ``url`` for resuming ``spec``, or create it; a mismatch raises before any write."""
         store = cls.open_existing(url, spec, chunk_size, storage_options)
-        return store if store is not None else cls.create(url, spec, chunk_size, storage_options)
+        return store if store is not None else cls.create(url, spec, chunk_size, storage_options, applied)
 
     # -- reading -------------------------------------------------------------------
 
@@ -406,6 +451,16 @@ class TrajectoryStore:
     @property
     def n_chunks(self) -> int:
         return -(-self.n_scenarios // self.chunk_size)
+
+    def relabel_inputs(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """A relabel store's (applied inputs (n, N, n_u), switch times (n,)) of the
+        scenarios [start, stop); None for a plain campaign."""
+        if self.spec.relabelling is None:
+            return None
+        group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
+        horizon = self.spec.resolved().horizon
+        return (np.asarray(group["applied_u"][start:stop])[:, :horizon],
+                np.asarray(group["switch_time"][start:stop]).astype(np.int64))
 
     def pending_chunks(self) -> list[int]:
         """Chunks with at least one pending scenario: the work left to resume."""

@@ -5,6 +5,12 @@ features are the window ``[y_k, y_{k-1}, ..., y_{k-M}]`` (control.windows, the s
 function the closed-loop controller uses) and the target is u*_k.  Nothing derived
 is stored; the scenario id and k of every sample are kept so splits can be made by
 scenario.
+
+A relabel store (control.relabel: the OCP from the states a controller visited) gives
+the samples the paper would take from its trajectory after the switch: for k = k_j ...
+k_j + m - 1 (and k >= M, k < N), the window of outputs along it (the closed loop's up
+to k_j, the relabel's optimum after) and the optimal input u*_k.
+:func:`derive_training_sets` joins a campaign and any number of relabel rounds.
 """
 
 from __future__ import annotations
@@ -37,9 +43,17 @@ class TrainingSet:
     feature_names: tuple[str, ...]
     target_kind: str
     bins: InputBins | None
+    store: np.ndarray | None = None  # (n_samples,) index of the sample's store in a union
 
     def __len__(self) -> int:
         return self.features.shape[0]
+
+    @property
+    def groups(self) -> np.ndarray:
+        """One id per (store, scenario): what a split by scenario keeps together."""
+        if self.store is None:
+            return self.scenario
+        return self.store.astype(np.int64) * (int(self.scenario.max(initial=0)) + 1) + self.scenario
 
 
 def check_window_lengths(M: int, m: int, horizon: int) -> None:
@@ -76,6 +90,7 @@ def derive_training_set(
     """
     horizon = ds.sizes["time"] - 1
     check_window_lengths(M, m, horizon)
+    relabelled = "switch_time" in ds
     if targets not in ("classes", "inputs"):
         raise ValueError(f"targets: must be 'classes' or 'inputs', got {targets!r}")
     status = ds["status"].values
@@ -90,27 +105,61 @@ def derive_training_set(
         if bins is None:
             raise ValueError(f"bins: model {ds.attrs['model']!r} declares no input classes; "
                              "pass bins or use targets='inputs'")
-    # Only the times that feed a window or a target are read from the store.
-    y = ds["y"].sel(scenario=ids).isel(time=slice(0, M + m)).values  # (S, M+m, n_y)
-    u = ds["u"].sel(scenario=ids).isel(time=slice(M, M + m)).values  # (S, m, n_u)
-    windows = output_windows(y, M)  # (S, m, (M+1) n_y)
+    # Only the times that feed a window or a target are read from the store: k in
+    # [M, M + m) for a campaign, up to the horizon for a relabel.
+    last = horizon if relabelled else M + m
+    y = ds["y"].sel(scenario=ids).isel(time=slice(0, last)).values  # (S, last, n_y)
+    u = ds["u"].sel(scenario=ids).isel(time=slice(M, last)).values  # (S, last - M, n_u)
+    windows = output_windows(y, M)  # (S, last - M, (M+1) n_y): k = M ... last - 1
     names = window_feature_names([str(name) for name in ds["output"].values], M)
     if past_inputs:
-        history = ds["u"].sel(scenario=ids).isel(time=slice(0, M + m - 1)).values
-        windows = np.concatenate([windows, past_input_windows(history, M)[:, :m]], axis=2)
+        history = ds["u"].sel(scenario=ids).isel(time=slice(0, last - 1)).values
+        windows = np.concatenate([windows, past_input_windows(history, M)[:, : last - M]], axis=2)
         names += past_input_feature_names([str(name) for name in ds["input"].values], M)
-    n_samples = ids.size * m
-    features = windows.reshape(n_samples, -1)
-    raw = u.reshape(n_samples, -1)
+    k = np.broadcast_to(np.arange(M, last), windows.shape[:2])
+    if relabelled:
+        switch = ds["switch_time"].sel(scenario=ids).values[:, None]
+        taken = (k >= switch) & (k < switch + m)
+    else:
+        taken = np.ones(k.shape, dtype=bool)
+    features = windows[taken]
+    raw = u[taken]
     target_values = bins.classify(raw[:, 0]) if targets == "classes" else raw
     return TrainingSet(
         features=features,
         targets=target_values,
-        scenario=np.repeat(ids, m),
-        k=np.tile(np.arange(M, M + m), ids.size),
+        scenario=np.broadcast_to(ids[:, None], k.shape)[taken],
+        k=k[taken],
         M=int(M),
         m=int(m),
         feature_names=tuple(names),
         target_kind=targets,
         bins=bins if targets == "classes" else None,
+    )
+
+
+def derive_training_sets(datasets, M: int, m: int, **options) -> TrainingSet:
+    """One training set from several stores (a campaign and its relabel rounds): the
+    concatenation, in order, of :func:`derive_training_set` of each, with ``store``
+    telling which store each sample came from.  Every store must share the model and
+    the horizon; ``options`` are :func:`derive_training_set`'s."""
+    datasets = list(datasets)
+    if not datasets:
+        raise ValueError("datasets: need at least one store")
+    shapes = {(ds.attrs.get("model"), ds.sizes["time"]) for ds in datasets}
+    if len(shapes) != 1:
+        raise ValueError(f"datasets: the stores must share model and horizon, got {sorted(shapes)}")
+    parts = [derive_training_set(ds, M, m, **options) for ds in datasets]
+    first = parts[0]
+    return TrainingSet(
+        features=np.concatenate([part.features for part in parts]),
+        targets=np.concatenate([part.targets for part in parts]),
+        scenario=np.concatenate([part.scenario for part in parts]),
+        k=np.concatenate([part.k for part in parts]),
+        M=first.M,
+        m=first.m,
+        feature_names=first.feature_names,
+        target_kind=first.target_kind,
+        bins=first.bins,
+        store=np.concatenate([np.full(len(part), index, dtype=np.int32) for index, part in enumerate(parts)]),
     )

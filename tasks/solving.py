@@ -9,12 +9,13 @@ while the flow is still writing the store's template.
 
 from __future__ import annotations
 
+import json
 import time
 from functools import lru_cache
 
 import numpy as np
 
-from control.campaign import CampaignSpec
+from control.campaign import STORED, CampaignSpec
 from control.ocp import OcpSolver
 from control.sampling import draw_scenarios
 from storage import schema
@@ -36,23 +37,43 @@ def _solver_for(spec_json: str) -> OcpSolver:
     )
 
 
+def _solver_key(spec: CampaignSpec) -> str:
+    """What the solver depends on: the campaign without its size, seed or relabel (every
+    relabel round of a campaign shares the plain campaign's compiled solver)."""
+    solver_fields = {"model", "horizon", "dt", "substeps", "w_sigma", "nominal_w", "ipopt_options",
+                     "nlp_solver", "fatrop_options", "initial_guesses"}
+    # STORED: what a store names is data, never a reason to trust (and import) its model.
+    return CampaignSpec.model_validate(spec.resolved().model_dump(include=solver_fields),
+                                       context=STORED).to_json()
+
+
 def prepare_solver(spec_json: str) -> float:
     """Build this process's solver for the campaign ``spec_json`` (imports, NLP, compiled
     library) before its first chunk; returns the seconds it took.  Solves nothing, so
     no result depends on it."""
     started = time.perf_counter()
-    solver = _solver_for(CampaignSpec.model_validate_json(spec_json).to_json())
+    campaign = {name: value for name, value in json.loads(spec_json).items() if name != "relabel"}
+    solver = _solver_for(_solver_key(CampaignSpec.model_validate(campaign)))
     solver.prepare()  # code generation, compile or cache load: what the first solve would do
     return time.perf_counter() - started
 
 
-def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray) -> ChunkResults:
+def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray,
+                    relabel_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> ChunkResults:
+    """Solve the scenarios ``scenario_ids`` of ``spec``.  A relabel campaign's
+    ``relabel_inputs`` (the store's applied inputs and switch times of those scenarios):
+    each keeps its first switch_time inputs fixed and starts from the applied ones."""
     spec = spec.resolved()
-    solver = _solver_for(spec.to_json())
+    solver = _solver_for(_solver_key(spec))
     draws = draw_scenarios(
-        spec.plant, spec.seed, scenario_ids, nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+        spec.plant, spec.seed, spec.draw_ids(scenario_ids), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
     )
-    solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
+    if relabel_inputs is None:
+        solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
+    else:
+        applied, switch = relabel_inputs
+        solutions = [solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u)
+                     for x0, w, u, k in zip(draws.x0, draws.w, applied, switch)]
     return ChunkResults(
         x=np.stack([s.x for s in solutions]),
         u=np.stack([s.u for s in solutions]),
@@ -75,7 +96,7 @@ def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None =
     started = time.perf_counter()
     store = TrajectoryStore(store_url, storage_options)
     start, stop = store.chunk_bounds(chunk_index)
-    results = solve_scenarios(store.spec, np.arange(start, stop))
+    results = solve_scenarios(store.spec, np.arange(start, stop), store.relabel_inputs(start, stop))
     store.write_chunk(chunk_index, results)
     return {
         "chunk": chunk_index,
