@@ -40,8 +40,10 @@ import numpy as np
 from control.closed_loop import Feedback, Warmup, _warmup_input, batch_of_scenarios, window_features
 from control.discretization import batch_plant
 from control.estimation import FullInformationEstimator
+from control.metrics import step_time_summary
 from control.model import PlantModel
 from control.ocp import OcpSolver
+from control.windows import append_clock
 
 
 @dataclass(frozen=True)
@@ -121,7 +123,7 @@ class WindowFeedback(Controller):
         features = window_features(observation.y, observation.u, k, self.M, self.past_inputs,
                                    self.lower, self.upper)
         if self.clock:
-            features = np.concatenate([features, np.full((features.shape[0], 1), float(k))], axis=1)
+            features = append_clock(features, k)
         return np.asarray(self.feedback(features), dtype=float).reshape(self.batch, self.model.n_u)
 
 
@@ -164,7 +166,8 @@ class HorizonSolvers:
 class _RecedingPlan(Controller):
     """Shared NMPC machinery: every K steps a new plan per scenario from (x_k, w) of a
     source; the plan's inputs in between.  A failed solve keeps the previous plan (or
-    the middle of U when there is none)."""
+    the middle of U when there is none); ``failed_solves`` counts them, and
+    ``failed_solves_by_scenario`` per scenario of the batch."""
 
     def __init__(self, name: str, solvers: HorizonSolvers, every: int, knows: Knowledge,
                  warm_start: bool = True):
@@ -181,6 +184,7 @@ class _RecedingPlan(Controller):
         middle = 0.5 * (np.asarray(model.input_lower, dtype=float) + np.asarray(model.input_upper, dtype=float))
         self.plan = np.broadcast_to(middle, (batch, horizon, model.n_u)).copy()  # indexed by absolute k
         self.failed_solves = 0
+        self.failed_solves_by_scenario = np.zeros(batch, dtype=int)
 
     @abstractmethod
     def _state_and_w(self, observation: Observation, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -201,6 +205,7 @@ class _RecedingPlan(Controller):
                     self.plan[j, k:] = solution.u
                 else:
                     self.failed_solves += 1
+                    self.failed_solves_by_scenario[j] += 1
                 seconds[j] = time.perf_counter() - started
             self.last_scenario_seconds = seconds
         return self.plan[:, k]
@@ -231,12 +236,14 @@ class CertaintyEquivalenceNmpc(_RecedingPlan):
             raise ValueError(f"{self.name}: estimator horizon {self.estimator.horizon} differs from {horizon}")
         self.guesses = [None] * batch
         self.failed_estimates = 0
+        self.failed_estimates_by_scenario = np.zeros(batch, dtype=int)
         self.estimates_w = np.full((batch, model.n_w), np.nan)
 
     def _state_and_w(self, observation, j):
         estimate = self.estimator.estimate(observation.y[j], observation.u[j], guess=self.guesses[j])
         if not estimate.succeeded:
             self.failed_estimates += 1
+            self.failed_estimates_by_scenario[j] += 1
         self.guesses[j] = (estimate.x0, estimate.w)
         self.estimates_w[j] = estimate.w
         return estimate.x[-1], estimate.w
@@ -255,9 +262,7 @@ class ControllerResult:
 
     def step_time(self) -> dict:
         """Median and 99th percentile of the wall time per control step and scenario."""
-        flat = self.step_seconds.reshape(-1)
-        return {"median_s": float(np.median(flat)), "p99_s": float(np.percentile(flat, 99)),
-                "mean_s": float(flat.mean())}
+        return step_time_summary(self.step_seconds)
 
 
 def simulate_controllers(

@@ -197,6 +197,15 @@ def compare_controllers(costs: Mapping[str, np.ndarray], j_star, baselines: Sequ
     return result
 
 
+def step_time_summary(seconds) -> dict:
+    """Median, 99th percentile and mean of wall times per control step (any shape)."""
+    flat = np.asarray(seconds, dtype=float).reshape(-1)
+    if flat.size == 0:
+        raise ValueError("seconds: no control step timed")
+    return {"median_s": float(np.median(flat)), "p99_s": float(np.percentile(flat, 99)),
+            "mean_s": float(flat.mean())}
+
+
 def _seconds(value: float) -> str:
     if not np.isfinite(value):
         return "-"

@@ -57,3 +57,12 @@ def past_input_windows(u: np.ndarray, M: int) -> np.ndarray:
 
 def past_input_feature_names(input_names, M: int) -> list[str]:
     return [f"{name}[k-{lag}]" for lag in range(1, M + 1) for name in input_names]
+
+
+def append_clock(features: np.ndarray, k) -> np.ndarray:
+    """Features followed by the time index k as one more column (``k`` a scalar, the
+    closed loop's step, or one per sample, the training set's): the learned feedback
+    that knows its clock sees the same column in training and on line."""
+    features = np.asarray(features, dtype=float)
+    clock = np.broadcast_to(np.asarray(k, dtype=float).reshape(-1, 1), (features.shape[0], 1))
+    return np.concatenate([features, clock], axis=1)

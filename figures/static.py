@@ -235,3 +235,51 @@ def gap_distributions(costs: dict[str, np.ndarray]) -> Figure:
     axis.set_title(f"Gap to the ideal cost ({len(costs['J_ideal'])} scenarios)")
     axis.tick_params(axis="y", labelsize=8)
     return figure
+
+
+def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -> Figure:
+    """Every controller of one comparison (control.metrics.compare_controllers): mean gap
+    to J* (left), recovered advantage over ``headline`` (middle), each with its 95 %
+    interval, and wall time per control step (right: median bar, p99 tick, mean diamond, log scale)."""
+    names = list(comparisons)
+    rows = np.arange(len(names))[::-1]  # the first controller on top, as in the table
+    figure = Figure(figsize=(11, 0.45 * len(names) + 1.6), layout="constrained")
+    gap_axis, advantage_axis, time_axis = figure.subplots(1, 3, sharey=True)
+
+    def interval_bars(axis, values, lows, highs, colour):
+        values, lows, highs = (100 * np.asarray(v, dtype=float) for v in (values, lows, highs))
+        axis.barh(rows, values, color=colour, alpha=0.7)
+        axis.errorbar(values, rows, xerr=[values - lows, highs - values], fmt="none", ecolor="k", capsize=3)
+        axis.axvline(0.0, color="gray", lw=0.8)
+        axis.grid(axis="x", alpha=0.3)
+
+    gaps = [comparisons[n].gap for n in names]
+    interval_bars(gap_axis, [g.mean for g in gaps], [g.ci[0] for g in gaps], [g.ci[1] for g in gaps], "C0")
+    if max(abs(v) for g in gaps for v in g.ci) > 10:  # gaps beyond 1000 % of |J*| would flatten the others
+        gap_axis.set_xscale("symlog", linthresh=100)
+    gap_axis.set_xlabel("mean gap to J*: (J - J*) / |J*| [%]")
+    gap_axis.set_yticks(rows, names, fontsize=8)
+    advantages = [comparisons[n].advantages.get(headline) for n in names]
+    shown = [a.ratio_of_means if a else np.nan for a in advantages]
+    interval_bars(advantage_axis, shown, [a.ci[0] if a else np.nan for a in advantages],
+                  [a.ci[1] if a else np.nan for a in advantages], "C2")
+    for row, advantage in zip(rows, advantages):
+        if advantage is None:
+            advantage_axis.text(0.0, row, " (baseline)", va="center", fontsize=8, color="0.3")
+    advantage_axis.axvline(100.0, color="gray", lw=0.8, ls="--")
+    extent = np.nanmax(np.abs([100 * v for a in advantages if a for v in (a.ratio_of_means, *a.ci)] or [0.0]))
+    if extent > 1000:  # a controller far worse than the replay would flatten every other bar
+        advantage_axis.set_xscale("symlog", linthresh=100)
+    advantage_axis.set_xlabel(f"advantage recovered over {headline} [%]")
+    timed = [n for n in names if n in step_times]
+    time_rows = [rows[names.index(n)] for n in timed]
+    time_axis.barh(time_rows, [step_times[n]["median_s"] for n in timed], color="C1", alpha=0.7, label="median")
+    time_axis.plot([step_times[n]["p99_s"] for n in timed], time_rows, "k|", ms=12, label="p99")
+    time_axis.plot([step_times[n]["mean_s"] for n in timed], time_rows, "kD", ms=4, label="mean")
+    time_axis.set_xscale("log")
+    time_axis.set_xlabel("wall time per control step [s]")
+    time_axis.legend(fontsize=8, loc="lower right")
+    time_axis.grid(axis="x", alpha=0.3)
+    n = next(iter(comparisons.values())).gap.n_scenarios if comparisons else 0
+    figure.suptitle(f"Every controller on the validation cloud ({n} scenarios; intervals: paired bootstrap 95 %)")
+    return figure

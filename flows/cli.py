@@ -474,6 +474,13 @@ def reproduce(
                                                show_default="the scale's")] = None,
     n_v: Annotated[Optional[int], typer.Option(min=2, help="Validation scenarios.",
                                                show_default="the scale's")] = None,
+    baselines: Annotated[bool, typer.Option(
+        "--baselines/--no-baselines",
+        help="Also run every controller (replays, nominal and CE output NMPC, learned with and without the "
+             "clock, the paper's nominal learner) on the validation cloud: one more table and figure in the "
+             "report. The NMPCs solve on line (paper scale: tens of minutes per worker).")] = False,
+    baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")]
+        = 10,
 ) -> None:
     """The main job: the paper's pipeline end to end (campaigns, sweep over m, report).
 
@@ -485,7 +492,7 @@ def reproduce(
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
     config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address,
-                             n_q=n_q, n_v=n_v)
+                             n_q=n_q, n_v=n_v, baselines=baselines, baselines_every=baselines_every)
     try:
         with _stop_on_signals(), _prefect_api():
             summary = reproduce_flow(config)

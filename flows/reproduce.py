@@ -9,6 +9,11 @@ fitted controllers (skops + JSON, see learning.export) to ``out/controllers/``.
 
 Scales: ``quick`` (minutes on 2 cores, the README's first command) and ``paper``
 (n_q = 500, n_v = 100 as in the paper).
+
+With ``baselines`` (CLI ``--baselines``, off by default: its NMPCs solve on line) the
+baselines flow then runs every controller of control.controllers on the validation
+cloud, chunks of scenarios over the run's cluster, and the report gains one table and
+one figure of all of them (issue 8).
 """
 
 from __future__ import annotations
@@ -30,9 +35,11 @@ from pydantic import ConfigDict, Field  # noqa: E402
 import dask  # noqa: E402
 from distributed import LocalCluster  # noqa: E402
 
+from flows.baselines import BaselinesConfig, baselines as baselines_flow  # noqa: E402
 from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
 from flows.generate import local_cluster_settings, generate  # noqa: E402
 from flows.sweep import SweepConfig, sweep  # noqa: E402
+from storage.baselines import open_baselines  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from tasks import report  # noqa: E402
 from tasks.evaluation import nominal_replay_costs  # noqa: E402
@@ -64,6 +71,12 @@ class ReproduceConfig(ClusterOptions):
         M_VALUES, min_length=1, description="Receding moves m to sweep (paper: 10, 50, 100, 150, 200).")
     n_q: int | None = Field(None, ge=2, description="Training scenarios; empty: the scale's.")
     n_v: int | None = Field(None, ge=2, description="Validation scenarios; empty: the scale's.")
+    baselines: bool = Field(
+        False, description="Also run every controller (nominal replay, nominal and certainty-equivalence output "
+                           "NMPC, learned feedback with and without the clock k, the paper's nominal learner) on "
+                           "the validation cloud and report them; the NMPCs solve on line (paper scale: tens of "
+                           "minutes per worker).")
+    baselines_every: int = Field(10, ge=1, description="K: steps between the baselines' NMPC re-solves.")
 
 
 def _campaign(config: ReproduceConfig, name: str, n: int, seed: int, nominal_w: bool = False) -> GenerateConfig:
@@ -82,7 +95,7 @@ def _confusion_ms(ms: list[int]) -> list[int]:
 
 
 def write_report(out: Path, config: ReproduceConfig, train_url: str, results: dict, timings: dict,
-                 stores: dict | None = None) -> Path:
+                 stores: dict | None = None, baselines_url: str | None = None) -> Path:
     train = TrajectoryStore(train_url).dataset().load()
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
@@ -112,9 +125,29 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
             "store) blindly to the true plant: it knows x0, which an output feedback does not.  Gaps",
             "are (J - J*) / |J*| per scenario; the recovered advantage is the ratio of means against the",
             "replay (100 %: all of what knowing w adds to it, < 0: worse than it).  The NMPC baselines",
-            "and the time per control step: `benchmarks/baselines.py --stores <out>/stores`.",
+            "and the time per control step: `mpc-factory reproduce --baselines` (the next section).",
             "",
             report.baselines_markdown(results_ds, j_replay),
+        ]
+    controllers = []
+    if baselines_url:
+        every = open_baselines(baselines_url)
+        names["controllers"] = report.controllers_figure(every, figures / "controllers.png")
+        controllers = [
+            "",
+            "## Every controller on the validation cloud (issue 8)",
+            "",
+            f"All controllers in one closed loop on {every.sizes['validation_scenario']} validation scenarios "
+            "(those solved in both the ideal and the nominal",
+            "campaign), run in chunks over the cluster (`flows/baselines.py`); J* and the replayed inputs are the",
+            "stores'; the NMPCs solve on line.  Gaps are (J - J*) / |J*| per scenario; the recovered advantage",
+            "is the ratio of means against the nominal replay.  Time per step: for batched controllers (replays,",
+            "forests) one call for a chunk's scenarios divided by their number; for the NMPCs each scenario's own",
+            "solve (and estimate).  Nothing was tuned on the validation cloud.",
+            "",
+            report.controllers_markdown(every),
+            "",
+            f"![every controller](figures/{names['controllers']})",
         ]
     text = "\n".join([
         f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
@@ -129,6 +162,7 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
         "",
         table,
         *baselines,
+        *controllers,
         "",
         "Timings [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
         "",
@@ -193,7 +227,17 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
         export_controllers=str(out / "controllers"),
     ))
     timings["sweep"] = time.perf_counter() - started
-    path = write_report(out, config, stores["train"], results, timings, stores=stores)
+    baselines_url = None
+    if config.baselines:
+        started = time.perf_counter()
+        baselines_url = baselines_flow(BaselinesConfig(
+            train_store=stores["train"], ideal_store=stores["ideal"], nominal_store=stores["nominal"],
+            out=str(out / "baselines"), M=config.M, m=max(config.m_values), seed=min(scale["seeds"]),
+            every=config.baselines_every, chunk_size=scale["chunk_size"], dask_address=config.dask_address,
+        ))["results"]
+        timings["baselines"] = time.perf_counter() - started
+    path = write_report(out, config, stores["train"], results, timings, stores=stores,
+                        baselines_url=baselines_url)
     from dashboards.app import export_html  # Panel loads only here
 
     export_html(out / "report.html", str(out), store="stores/train.zarr", results="results")
@@ -202,4 +246,4 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     logger.info("report written to %s", path)
     rows = report.comparison_rows(xr.open_zarr(results["results"]).load())
     return {"report": str(path), "results": results["results"], "rows": rows, "timings": timings,
-            "stores": stores}
+            "stores": stores, "baselines": baselines_url}

@@ -41,16 +41,24 @@ def cells_directory(results_dir) -> Path:
     return path
 
 
-def save_cell(results_dir, key: str, record: dict) -> None:
-    directory = cells_directory(results_dir)
+def save_record(directory: Path, key: str, record: dict) -> None:
+    """``<directory>/<key>.json``, written whole or not at all (atomic rename)."""
     partial = directory / f".{key}.partial"
     partial.write_text(json.dumps(record, sort_keys=True))
     os.replace(partial, directory / f"{key}.json")
 
 
-def load_cell(results_dir, key: str) -> dict | None:
-    path = cells_directory(results_dir) / f"{key}.json"
+def load_record(directory: Path, key: str) -> dict | None:
+    path = directory / f"{key}.json"
     return json.loads(path.read_text()) if path.exists() else None
+
+
+def save_cell(results_dir, key: str, record: dict) -> None:
+    save_record(cells_directory(results_dir), key, record)
+
+
+def load_cell(results_dir, key: str) -> dict | None:
+    return load_record(cells_directory(results_dir), key)
 
 
 def assemble(records: list[dict]) -> xr.Dataset:

@@ -25,6 +25,7 @@ from control.evaluation import ClosedLoopMetrics, closed_loop_metrics
 from control.labels import InputBins
 from learning.learners import FittedController, fit_controller, learner_spec
 from control.model import get_model
+from control.windows import append_clock
 from storage import schema
 from storage.training import derive_training_set
 
@@ -44,12 +45,15 @@ class CellResult:
 def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
                  n_q: int | None = None, bins: InputBins | None = None,
                  evaluate_splits: bool = True,
-                 validation_ds: xr.Dataset | None = None) -> tuple[FittedController, int]:
+                 validation_ds: xr.Dataset | None = None,
+                 clock: bool = False) -> tuple[FittedController, int]:
     """Fit ``learner`` on the (M, m) training set of the first ``n_q`` solved scenarios.
 
     Classes are the model's ``input_bins`` unless ``bins`` is given.  With
     ``validation_ds`` (a campaign of other scenarios) the controller is scored on that
     campaign's (M, m) samples and out of bag instead of on 33 % splits (no extra fit).
+    With ``clock`` the time index k of each sample is one more feature
+    (:func:`control.windows.append_clock`, what ``WindowFeedback(clock=True)`` feeds).
     """
     plant = get_model(ds.attrs["model"])
     bins = bins or plant.input_bins
@@ -68,8 +72,10 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
     if evaluate_splits and validation_ds is not None:
         held_out = derive_training_set(validation_ds, M, m, targets=spec.target_kind, bins=bins,
                                        past_inputs=spec.past_inputs)
-        validation = (held_out.features, held_out.targets)
-    controller = fit_controller(train.features, train.targets, train.scenario, M=M,
+        validation = (append_clock(held_out.features, held_out.k) if clock else held_out.features,
+                      held_out.targets)
+    features = append_clock(train.features, train.k) if clock else train.features
+    controller = fit_controller(features, train.targets, train.scenario, M=M,
                                 input_lower=plant.input_lower, input_upper=plant.input_upper,
                                 learner=learner, bins=bins, seed=seed,
                                 evaluate_splits=evaluate_splits, validation=validation)

@@ -27,6 +27,7 @@ from collections.abc import Callable
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from tasks import baselines
 from tasks.solving import solve_chunk
 from tasks.sweeping import run_cell
 
@@ -153,3 +154,37 @@ def evaluate_cell_task(train_url: str, ideal_url: str, nominal_url: str, cell: d
     solves no NLP."""
     return run_cell(train_url, ideal_url, nominal_url, cell, warmup=warmup, context=context,
                     export_to=export_to)
+
+
+@task(
+    name="fit-baseline-feedbacks",
+    retries=1,
+    retry_delay_seconds=2,
+    cache_policy=NO_CACHE,  # the manifest on disk is the cache
+    persist_result=False,
+)
+def fit_feedbacks_task(train_url: str, nominal_url: str, directory: str, M: int, m: int, learner: str,
+                       seed: int) -> dict:
+    """Fit and export the window feedbacks the baselines stage compares; their manifest."""
+    return baselines.fit_feedbacks(train_url, nominal_url, directory, M=M, m=m, learner=learner, seed=seed)
+
+
+def _baseline_chunk_run_name() -> str:
+    from prefect.runtime import task_run
+
+    scenarios = task_run.parameters["scenarios"]
+    return f"baselines-{scenarios[0]}-{scenarios[-1]}"
+
+
+@task(
+    name="baseline-chunk",
+    task_run_name=_baseline_chunk_run_name,
+    retries=1,
+    retry_delay_seconds=2,
+    cache_policy=NO_CACHE,  # finished chunks are recorded on disk
+    persist_result=False,
+)
+def baseline_chunk_task(ideal_url: str, nominal_url: str, scenarios: list[int], manifest: dict, settings: dict,
+                        directory: str, key: str, context: dict) -> dict:
+    """Every controller on one chunk of validation scenarios; writes its record."""
+    return baselines.run_chunk(ideal_url, nominal_url, scenarios, manifest, settings, directory, key, context)

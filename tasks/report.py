@@ -6,18 +6,21 @@ module saves them as PNG files and writes the markdown table.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
-from control.metrics import compare_controllers, comparison_table
+from control.baselines import REPLAY, NmpcSettings
+from control.metrics import compare_controllers, comparison_table, step_time_summary
 from figures import static
 from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
 
 def _save(figure, path: Path) -> str:
-    figure.tight_layout()
+    if figure.get_layout_engine() is None:  # a figure that lays itself out keeps its engine
+        figure.tight_layout()
     figure.savefig(path, dpi=110)
     return path.name
 
@@ -87,9 +90,6 @@ def comparison_markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-REPLAY = "nominal replay"
-
-
 def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:
     """Issue 8's table: every controller of the sweep beside the nominal open-loop
     replay, on the metrics of :mod:`control.metrics` (gap to J* with its interval,
@@ -111,3 +111,41 @@ def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:
     left_out = int((~usable).sum())
     note = f" {left_out} scenario(s) without a replay cost are left out." if left_out else ""
     return table + ("\n" + note.strip() if note else "")
+
+
+def controller_comparisons(baselines: xr.Dataset) -> tuple[dict, np.ndarray, dict, dict]:
+    """The baselines stage's Dataset (storage.baselines) on the metrics of
+    control.metrics: ``(comparisons, J*, knows, step_times)``, every controller against
+    the nominal replay and the paper's nominal learner."""
+    j_star = baselines["J_ideal"].values
+    names = [str(n) for n in baselines["controller"].values]
+    costs = {name: baselines["cost"].sel(controller=name).values for name in names}
+    paper_nominal = [n for n in names if n.startswith("paper's nominal")]
+    comparisons = compare_controllers(costs, j_star, baselines=[REPLAY, *paper_nominal])
+    knows = {name: str(baselines["knows"].sel(controller=name).item()) for name in names}
+    step_times = {name: step_time_summary(baselines["step_seconds"].sel(controller=name).values) for name in names}
+    return comparisons, j_star, knows, step_times
+
+
+def controllers_markdown(baselines: xr.Dataset) -> str:
+    """One table of every controller: what it knows, mean gap to J* [95 % CI], advantage
+    recovered over the nominal replay [95 % CI], time per control step; then the NMPCs'
+    failed solves and estimates."""
+    comparisons, j_star, knows, step_times = controller_comparisons(baselines)
+    settings = NmpcSettings(**json.loads(baselines.attrs["context"])["settings"])
+    state, output = settings.nmpc_names()
+    total = baselines[["failed_solves", "failed_estimates"]].sum("validation_scenario")
+    solves = ", ".join(f"{name} {int(total['failed_solves'].sel(controller=name))}" for name in (state, output))
+    estimates = int(total["failed_estimates"].sel(controller=output))
+    attempts = j_star.size * -(-baselines.sizes["step"] // settings.every)  # one estimate per re-solve
+    return "\n".join([
+        comparison_table(comparisons, j_star, headline=REPLAY, knows=knows, step_times=step_times),
+        "",
+        f"Failed NMPC solves (the previous plan kept): {solves}; estimates IPOPT did not call converged "
+        f"(used anyway): {estimates} of {attempts}.",
+    ])
+
+
+def controllers_figure(baselines: xr.Dataset, path: Path) -> str:
+    comparisons, _, _, step_times = controller_comparisons(baselines)
+    return _save(static.controllers_comparison(comparisons, step_times, REPLAY), path)

@@ -19,7 +19,7 @@ from storage.store import TrajectoryStore
 from tasks.evaluation import evaluate_cell
 
 
-def _loaded(url: str) -> xr.Dataset:
+def loaded_store(url: str) -> xr.Dataset:
     """A worker loads each (small) store once and keeps it for the cells it runs.
 
     The cache is keyed by the store's status too: a long-lived worker of an external
@@ -69,14 +69,14 @@ def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
     """
     solves_before = OcpSolver.solves_in_process
     scores = scores or (context or {}).get("scores", SCORES)
-    ideal = _loaded(ideal_url)
+    ideal = loaded_store(ideal_url)
     result = evaluate_cell(
-        _loaded(train_url), ideal, _loaded(nominal_url),
+        loaded_store(train_url), ideal, loaded_store(nominal_url),
         M=int(cell["M"]), m=int(cell["m"]), learner=cell["learner"], seed=int(cell["seed"]),
         n_q=int(cell["n_q"]), warmup=warmup_policy(warmup, ideal.attrs["model"]), scores=scores,
     )
     if export_to:
-        train = _loaded(train_url)
+        train = loaded_store(train_url)
         export_controller(
             result.learned, export_to, output_names=[str(v) for v in train["output"].values],
             dt=float(train["time"].values[1]), warmup=warmup,

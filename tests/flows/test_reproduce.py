@@ -9,20 +9,30 @@ from control.evaluation import closed_loop_metrics
 from learning.export import OutputFeedback, load_controller
 from control.model import get_model
 from flows.reproduce import ReproduceConfig, reproduce
+from storage.baselines import open_baselines
+from tasks import report as report_module
 
 
 def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp_path):
     out = tmp_path / "repro"
     config = ReproduceConfig(scale="quick", out=str(out), model="van_der_pol", horizon=20, M=2,
-                             m_values=[4, 8], n_q=10, n_v=6, workers=2)
+                             m_values=[4, 8], n_q=10, n_v=6, workers=2, baselines=True, baselines_every=5)
     summary = reproduce(config)
     report = (out / "report.md").read_text()
     assert "| 4 |" in report and "| 8 |" in report
-    for name in ("parameter_dispersion", "solve_time_cdf", "optimal_inputs", "confusion_matrices", "closed_loop"):
+    for name in ("parameter_dispersion", "solve_time_cdf", "optimal_inputs", "confusion_matrices", "closed_loop",
+                 "controllers"):
         png = out / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert f"figures/{name}.png" in report
     assert [row["m"] for row in summary["rows"]] == [4, 8]
+    # The optional stage: every controller, the learned ones at the largest m, in one table.
+    every = open_baselines(summary["baselines"])
+    assert "## Every controller on the validation cloud" in report
+    assert report_module.controllers_markdown(every) in report
+    for name in every["controller"].values:
+        assert f"| {name} | {every['knows'].sel(controller=name).item()} |" in report
+    assert "learned + clock k (M=2, m=8)" in every["controller"].values
     stores = {name: xr.open_zarr(url) for name, url in summary["stores"].items()}
     assert stores["train"].sizes["scenario"] == 10 and stores["ideal"].sizes["scenario"] == 6
     np.testing.assert_array_equal(stores["ideal"]["x0"].values, stores["nominal"]["x0"].values)

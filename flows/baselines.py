@@ -1,0 +1,104 @@
+"""The baselines flow: every controller of control.controllers on the validation cloud.
+
+One task fits the window feedbacks (learned, learned + clock k, the paper's nominal
+learner; exported under ``<out>/controllers/``), then one task per chunk of validation
+scenarios runs all controllers on them in one closed loop (tasks.baselines); the NMPCs
+solve their NLPs on line.  Each chunk's record lands under ``<out>/chunks/``, recorded
+chunks are reused, and ``<out>/baselines.zarr`` is rebuilt from all of them.  A chunk's
+costs are a function of its scenarios only, so the Dataset's costs do not depend on the
+chunk size or the workers; the time per step of a batched controller does.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+from prefect import flow, get_run_logger  # noqa: E402
+from prefect.futures import as_completed  # noqa: E402
+from pydantic import ConfigDict, Field  # noqa: E402
+
+from flows.config import ClusterOptions  # noqa: E402
+from flows.generate import task_runner_for, workers_report_here  # noqa: E402
+from flows.sweep import LearnerName  # noqa: E402
+from storage.baselines import chunk_key, load_chunk, write_baselines  # noqa: E402
+from storage.store import TrajectoryStore  # noqa: E402
+from storage.training import check_window_lengths  # noqa: E402
+from tasks.baselines import usable_scenarios  # noqa: E402
+from tasks.prefect_tasks import baseline_chunk_task, fit_feedbacks_task  # noqa: E402
+
+
+class BaselinesConfig(ClusterOptions):
+    """Which stores to compare on, the learned feedback's cell and the NMPCs' settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    train_store: str = Field(..., min_length=1, description="Training campaign store (sampled w).")
+    ideal_store: str = Field(..., min_length=1, description="Validation campaign solved with the true w (J*).")
+    nominal_store: str = Field(..., min_length=1, description="The validation x0s solved with w = w0.")
+    out: str = Field("runs/baselines", min_length=1,
+                     description="Directory of the fitted feedbacks, the chunk records and baselines.zarr.")
+    M: int = Field(10, ge=0, description="Observation window of the learned feedbacks.")
+    m: int = Field(200, ge=1, description="Receding moves per NLP of the learned feedbacks' training set.")
+    learner: LearnerName = Field("rf_classifier", description="Learner of the window feedbacks.")
+    seed: int = Field(0, ge=0, description="Learner seed.")
+    every: int = Field(10, ge=1, description="K: steps between the NMPCs' re-solves (and estimates).")
+    sigma_y: float = Field(1e-3, gt=0, description="Output noise (std) the CE NMPC's estimator assumes.")
+    mode: Literal["per_horizon", "weighted"] = Field(
+        "per_horizon", description="NMPC NLPs: one per remaining horizon, or one stage-weighted NLP of length N.")
+    chunk_size: int = Field(10, ge=1, le=100_000, description="Validation scenarios per task.")
+    n_scenarios: int | None = Field(
+        None, ge=1, description="Only the first n usable validation scenarios (store order); empty: all.")
+
+
+def _store_context(url: str) -> dict:
+    store = TrajectoryStore(url)
+    return {"campaign_config": store.attrs["campaign_config"], "counts": store.counts()}
+
+
+@flow(name="baselines", description="Every controller on the validation cloud: replays, NMPCs, learned feedbacks.",
+      validate_parameters=True)
+def baselines(config: BaselinesConfig) -> dict[str, Any]:
+    started = time.perf_counter()
+    logger = get_run_logger()
+    horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
+    train_horizon = TrajectoryStore(config.train_store).spec.resolved().horizon
+    check_window_lengths(config.M, config.m, min(horizon, train_horizon))
+    scenarios = usable_scenarios(config.ideal_store, config.nominal_store)[: config.n_scenarios]
+    if not scenarios:
+        raise ValueError(f"ideal_store, nominal_store: no validation scenario is solved in both "
+                         f"({config.ideal_store}, {config.nominal_store})")
+    out = Path(config.out)
+    settings = {"every": config.every, "sigma_y": config.sigma_y, "mode": config.mode}
+    chunks = [scenarios[i: i + config.chunk_size] for i in range(0, len(scenarios), config.chunk_size)]
+    timings: dict[str, float] = {}
+    with task_runner_for(config) as runner, workers_report_here():
+        fit_started = time.perf_counter()
+        manifest = runner.submit(fit_feedbacks_task, parameters={
+            "train_url": config.train_store, "nominal_url": config.nominal_store,
+            "directory": str(out / "controllers"), "M": config.M, "m": config.m,
+            "learner": config.learner, "seed": config.seed,
+        }).result()
+        timings["fit"] = time.perf_counter() - fit_started
+        context = {"fit": manifest["fit"], "settings": settings,
+                   "ideal": _store_context(config.ideal_store), "nominal": _store_context(config.nominal_store)}
+        keys = [chunk_key(context, chunk) for chunk in chunks]
+        todo = [(key, chunk) for key, chunk in zip(keys, chunks) if load_chunk(out, key) is None]
+        logger.info("%d scenarios in %d chunks, %d already recorded", len(scenarios), len(chunks),
+                    len(chunks) - len(todo))
+        closed_loop_started = time.perf_counter()
+        futures = [runner.submit(baseline_chunk_task, parameters={
+            "ideal_url": config.ideal_store, "nominal_url": config.nominal_store, "scenarios": chunk,
+            "manifest": manifest, "settings": settings, "directory": str(out), "key": key, "context": context,
+        }) for key, chunk in todo]
+        summaries = [future.result() for future in as_completed(futures)]
+        timings["closed loops"] = time.perf_counter() - closed_loop_started
+    url = write_baselines(out, [load_chunk(out, key) for key in keys])
+    timings["total"] = time.perf_counter() - started
+    return {"results": url, "scenarios": len(scenarios), "chunks": len(chunks), "computed": len(todo),
+            "reused": len(chunks) - len(todo), "timings": timings, "summaries": summaries,
+            "controllers": str(out / "controllers")}

@@ -1,0 +1,94 @@
+"""Results of the baselines stage (every controller on the validation cloud).
+
+One JSON record per chunk of validation scenarios under ``<directory>/chunks/``
+(atomic rename, as the sweep's cells: a rerun recomputes nothing it has), assembled
+into ``<directory>/baselines.zarr``, one xarray Dataset:
+
+| variable | dims | meaning |
+|---|---|---|
+| ``cost`` | (controller, validation_scenario) | closed-loop cost J |
+| ``J_ideal`` | (validation_scenario) | J* of the ideal store |
+| ``step_seconds`` | (controller, validation_scenario, step) | wall seconds of the control step |
+| ``left_validity`` | (controller, validation_scenario) | the state left the model's validity box |
+| ``failed_solves``, ``failed_estimates`` | (controller, validation_scenario) | NMPC solves / estimates that failed (0 for the others) |
+| ``knows`` | (controller) | what the controller knows beyond its outputs |
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from storage.results import load_record, save_record
+
+PER_SCENARIO = ("cost", "left_validity", "failed_solves", "failed_estimates")
+
+
+def chunk_key(context: dict, scenarios) -> str:
+    """Stable name of one chunk's record: what its result depends on, and its scenarios."""
+    text = json.dumps({"context": context, "scenarios": [int(s) for s in scenarios]}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def chunks_directory(directory) -> Path:
+    path = Path(directory) / "chunks"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def save_chunk(directory, key: str, record: dict) -> None:
+    save_record(chunks_directory(directory), key, record)
+
+
+def load_chunk(directory, key: str) -> dict | None:
+    return load_record(chunks_directory(directory), key)
+
+
+def assemble(records: list[dict]) -> xr.Dataset:
+    """The Dataset of chunk ``records``, by scenario id (whatever the chunking was)."""
+    if not records:
+        raise ValueError("records: nothing to assemble")
+    names = list(records[0]["controllers"])
+    if any(list(r["controllers"]) != names for r in records):
+        raise ValueError("records: chunks ran different controllers")
+    scenario = np.concatenate([np.asarray(r["scenario"], dtype=np.int64) for r in records])
+    if np.unique(scenario).size != scenario.size:
+        raise ValueError("records: a validation scenario is in more than one chunk")
+    order = np.argsort(scenario)
+
+    def stacked(variable: str, dtype) -> np.ndarray:
+        per_chunk = [np.stack([np.asarray(r[variable][name], dtype=dtype) for name in names]) for r in records]
+        return np.concatenate(per_chunk, axis=1)[:, order]
+
+    data = {variable: (("controller", "validation_scenario"),
+                       stacked(variable, bool if variable == "left_validity" else
+                               (np.int64 if variable.startswith("failed") else float)))
+            for variable in PER_SCENARIO}
+    # Records hold step seconds as (step, scenario) lists, the closed loop's layout.
+    seconds = np.concatenate([np.stack([np.asarray(r["step_seconds"][name], dtype=float).T for name in names])
+                              for r in records], axis=1)[:, order]
+    data["step_seconds"] = (("controller", "validation_scenario", "step"), seconds)
+    data["J_ideal"] = (("validation_scenario",),
+                       np.concatenate([np.asarray(r["J_ideal"], dtype=float) for r in records])[order])
+    data["knows"] = (("controller",), np.asarray([records[0]["knows"][n] for n in names], dtype=object))
+    ds = xr.Dataset(data, coords={"controller": np.asarray(names, dtype=object),
+                                  "validation_scenario": scenario[order],
+                                  "step": np.arange(seconds.shape[2])})
+    ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
+    ds["step_seconds"].attrs["long_name"] = ("wall seconds of the control step; a batched controller's call "
+                                             "divided by its chunk's scenarios")
+    return ds
+
+
+def write_baselines(directory, records: list[dict]) -> str:
+    url = str(Path(directory) / "baselines.zarr")
+    assemble(records).to_zarr(url, mode="w", zarr_format=3)
+    return url
+
+
+def open_baselines(url) -> xr.Dataset:
+    return xr.open_zarr(str(url), zarr_format=3).load()

@@ -1,0 +1,133 @@
+"""The baselines stage as plain Python: fit the window feedbacks once, then run every
+controller (control.baselines) on one chunk of validation scenarios and record it.
+
+Called by the baselines flow's Prefect tasks inside Dask workers.  The fitted
+feedbacks travel as exported controllers on disk (learning.export, skops + JSON), not
+as pickles in every task; a worker loads each once, and builds the NMPCs' NLPs once.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from control.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
+from control.model import get_model
+from learning.export import export_controller, load_controller
+from storage import schema
+from storage.baselines import save_chunk
+from storage.results import load_record, save_record
+from storage.store import TrajectoryStore
+from tasks.evaluation import fit_on_store
+from tasks.sweeping import loaded_store
+
+MANIFEST = "manifest"
+
+
+def feedback_names(M: int, m: int) -> dict[str, str]:
+    """The window feedbacks of the comparison, by role."""
+    return {"learned": f"learned (M={M}, m={m})", "clocked": f"learned + clock k (M={M}, m={m})",
+            "paper_nominal": f"paper's nominal learner (M={M}, m={m})"}
+
+
+def usable_scenarios(ideal_url: str, nominal_url: str) -> list[int]:
+    """Validation scenario ids solved in both the ideal and the nominal campaign."""
+    ideal, nominal = TrajectoryStore(ideal_url), TrajectoryStore(nominal_url)
+    ids = ideal.dataset()["scenario"].values
+    both = np.isin(ideal.status(), schema.SOLVED_CODES) & np.isin(nominal.status(), schema.SOLVED_CODES)
+    return [int(s) for s in ids[both]]
+
+
+def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m: int, learner: str,
+                  seed: int) -> dict:
+    """Fit the learned feedback (training store), its clocked variant and the paper's
+    nominal learner (nominal store, same (M, m)), export them under ``directory`` and
+    return the manifest (``directory/manifest.json``).  A manifest of the same fit is
+    reused: nothing is fitted again."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    train, nominal = loaded_store(train_url), loaded_store(nominal_url)
+    fit = {"M": M, "m": m, "learner": learner, "seed": seed,
+           "train": train.attrs["campaign_config"], "train_counts": TrajectoryStore(train_url).counts(),
+           "nominal": nominal.attrs["campaign_config"], "nominal_counts": TrajectoryStore(nominal_url).counts()}
+    previous = load_record(directory, MANIFEST)
+    if previous is not None and previous["fit"] == fit:
+        return previous
+    names = feedback_names(M, m)
+    feedbacks = []
+    for role, store_url, clock in (("learned", train_url, False), ("clocked", train_url, True),
+                                   ("paper_nominal", nominal_url, False)):
+        started = time.perf_counter()
+        controller, n_samples = fit_on_store(loaded_store(store_url), M, m, learner, seed, evaluate_splits=False,
+                                             clock=clock)
+        path = directory / role
+        export_controller(controller, path, output_names=[str(v) for v in train["output"].values],
+                          dt=float(train["time"].values[1]), warmup="pad",
+                          training={"store": store_url, "M": M, "m": m, "clock": clock, "samples": n_samples})
+        feedbacks.append({"name": names[role], "role": role, "path": str(path), "clock": clock,
+                          "fit_seconds": time.perf_counter() - started})
+    manifest = {"fit": fit, "feedbacks": feedbacks}
+    save_record(directory, MANIFEST, manifest)
+    return manifest
+
+
+@lru_cache(maxsize=8)
+def _feedback(path: str, digest: str):
+    return load_controller(path)
+
+
+@lru_cache(maxsize=2)
+def _machinery(model_name: str, horizon: int, settings: NmpcSettings, dt: float, substeps: int):
+    return nmpc_machinery(get_model(model_name), horizon, settings, dt=dt, substeps=substeps)
+
+
+def run_chunk(ideal_url: str, nominal_url: str, scenarios: list[int], manifest: dict, settings: dict,
+              directory: str, key: str, context: dict) -> dict:
+    """Every controller on the validation ``scenarios``; writes the chunk's record under
+    ``directory`` (storage.baselines) and returns a summary, no arrays."""
+    started = time.perf_counter()
+    ideal = loaded_store(ideal_url).sel(scenario=list(scenarios))
+    nominal = loaded_store(nominal_url).sel(scenario=list(scenarios))
+    if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
+        raise ValueError("nominal store: its x0s are not the ideal validation campaign's")
+    plant = get_model(ideal.attrs["model"])
+    config = json.loads(ideal.attrs["campaign_config"])
+    horizon, dt, substeps = ideal.sizes["time"] - 1, float(config["dt"]), int(config["substeps"])
+    nmpc = NmpcSettings(**settings)
+    build_started = time.perf_counter()
+    machinery = _machinery(plant.name, horizon, nmpc, dt, substeps)
+    build_seconds = time.perf_counter() - build_started
+    digest = json.dumps(manifest["fit"], sort_keys=True)
+    feedbacks = []
+    for entry in manifest["feedbacks"]:
+        controller = _feedback(entry["path"], digest)
+        feedbacks.append(LearnedFeedback(entry["name"], controller, controller.M,
+                                         past_inputs=controller.past_inputs, clock=entry["clock"]))
+    run = run_baselines(plant, ideal["x0"].values, ideal["w"].values, ideal["u"].values[:, :horizon],
+                        nominal["u"].values[:, :horizon], feedbacks, nmpc, horizon=horizon, dt=dt,
+                        substeps=substeps, machinery=machinery)
+    names = list(run.results)
+    zeros = [0] * len(scenarios)
+    record = {
+        "context": context,
+        "scenario": [int(s) for s in scenarios],
+        "J_ideal": ideal["cost"].values.tolist(),
+        "controllers": names,
+        "knows": run.knows(),
+        "cost": {n: r.cost.tolist() for n, r in run.results.items()},
+        "left_validity": {n: r.left_validity.tolist() for n, r in run.results.items()},
+        "failed_solves": {n: run.failed_solves[n].tolist() if n in run.failed_solves else zeros for n in names},
+        "failed_estimates": {n: run.failed_estimates[n].tolist() if n in run.failed_estimates else zeros
+                             for n in names},
+        "step_seconds": {n: r.step_seconds.tolist() for n, r in run.results.items()},
+        "build_seconds": build_seconds,
+        "seconds": time.perf_counter() - started,
+    }
+    save_chunk(directory, key, record)
+    return {"key": key, "scenarios": len(scenarios), "seconds": record["seconds"], "build_seconds": build_seconds,
+            "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
+            "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values()))}

@@ -1,0 +1,62 @@
+"""The baselines flow on a real Dask LocalCluster: every controller on the validation
+cloud, whose results do not depend on how the scenarios were chunked or on the workers."""
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from control.baselines import IDEAL_REPLAY, REPLAY
+from flows.baselines import BaselinesConfig, baselines
+from storage.baselines import open_baselines
+from tasks.baselines import feedback_names
+
+CELL = dict(M=2, m=8, every=5)
+
+
+@pytest.fixture(scope="module")
+def two_chunkings(prefect_server, validation_stores, tmp_path_factory):
+    stores = {f"{name}_store": url for name, url in validation_stores.items()}
+    runs = {}
+    for chunk_size, workers in ((3, 2), (8, 1)):
+        out = tmp_path_factory.mktemp(f"baselines-{chunk_size}")
+        config = BaselinesConfig(**stores, **CELL, out=str(out), chunk_size=chunk_size, workers=workers)
+        runs[chunk_size] = (config, baselines(config))
+    return runs
+
+
+def test_every_controller_is_recorded_per_scenario(two_chunkings, validation_stores):
+    config, summary = two_chunkings[3]
+    assert summary["chunks"] == 3 and summary["computed"] == 3 and summary["scenarios"] == 8
+    ds = open_baselines(summary["results"])
+    names = feedback_names(2, 8)
+    assert list(ds["controller"].values) == [IDEAL_REPLAY, REPLAY, "nominal NMPC (state, K=5)",
+                                             "CE output NMPC (K=5)", names["learned"], names["clocked"],
+                                             names["paper_nominal"]]
+    ideal = xr.open_zarr(validation_stores["ideal"]).load()
+    np.testing.assert_array_equal(ds["validation_scenario"].values, ideal["scenario"].values)
+    np.testing.assert_array_equal(ds["J_ideal"].values, ideal["cost"].values)
+    np.testing.assert_allclose(ds["cost"].sel(controller=IDEAL_REPLAY).values, ideal["cost"].values, rtol=1e-12)
+    assert ds.sizes["step"] == 20 and np.all(ds["step_seconds"].values >= 0)
+    assert str(ds["knows"].sel(controller=REPLAY).item()) == "outputs + x0"
+
+
+def test_chunking_and_workers_change_no_result(two_chunkings):
+    (_, three), (_, whole) = two_chunkings[3], two_chunkings[8]
+    assert whole["chunks"] == 1
+    chunked, single = open_baselines(three["results"]), open_baselines(whole["results"])
+    xr.testing.assert_identical(chunked.drop_vars("step_seconds"), single.drop_vars("step_seconds"))
+
+
+def test_a_rerun_reuses_every_recorded_chunk(two_chunkings):
+    config, first = two_chunkings[3]
+    again = baselines(config)
+    assert again["computed"] == 0 and again["reused"] == 3
+    xr.testing.assert_identical(open_baselines(again["results"]), open_baselines(first["results"]))
+
+
+def test_bad_cell_is_refused_before_any_work(prefect_server, validation_stores, tmp_path):
+    stores = {f"{name}_store": url for name, url in validation_stores.items()}
+    with pytest.raises(ValueError, match="every"):  # pydantic names the field
+        BaselinesConfig(**stores, out=str(tmp_path), every=0)
+    with pytest.raises(ValueError, match=r"M \+ m: must be <= N = 20"):
+        baselines(BaselinesConfig(**stores, out=str(tmp_path), M=2, m=40))
