@@ -46,6 +46,10 @@ class RelabelSpec(BaseModel):
         min_length=1, description="Steps k after which the OCP takes over, increasing.")
     applied_digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] = Field(
         description="SHA-256 of the applied inputs (the store's applied_u, float64).")
+    starts: Literal["continuation", "continuation_and_guesses"] = Field(
+        "continuation_and_guesses",
+        description="Starts of each relabel: the controller's continuation only, or it and then the "
+                    "campaign's initial_guesses (lowest cost wins; about twice the solve time).")
 
     @field_validator("switch_times")
     @classmethod

@@ -335,7 +335,8 @@ class OcpSolver:
 
     def solve(self, x0, w, *, remaining: int | None = None,
               initial_inputs: np.ndarray | None = None,
-              fixed_inputs: np.ndarray | None = None) -> OcpSolution:
+              fixed_inputs: np.ndarray | None = None,
+              guesses: bool = True) -> OcpSolution:
         """Solve one scenario; never raises on a numerical failure.
 
         ``remaining`` (stage-weighted solvers only): solve the horizon-R problem from
@@ -343,10 +344,13 @@ class OcpSolver:
         extra first start (a warm start, e.g. the previous plan shifted).
         ``fixed_inputs`` (k, n_u), k < N, inputs in U: u_0 ... u_(k-1) are these (a
         relabel); the solution holds all N inputs, the cost is that of the whole horizon.
-        With both, ``initial_inputs`` (N, n_u) is the first start (its first k replaced)."""
+        With both, ``initial_inputs`` (N, n_u) is the first start (its first k replaced).
+        ``guesses`` False (only with ``initial_inputs``): the warm start is the only one."""
         fixed_inputs = self._fixed(fixed_inputs)
         if fixed_inputs is not None and remaining is not None:
             raise ValueError("fixed_inputs: not with remaining (a relabel spans the whole horizon)")
+        if not guesses and initial_inputs is None:
+            raise ValueError("guesses: False needs initial_inputs (a solve needs a start)")
         if remaining is not None and not self.stage_weighted:
             raise ValueError("remaining: needs an OcpSolver built with stage_weighted=True")
         if remaining is not None and not 1 <= int(remaining) <= self.horizon:
@@ -356,6 +360,8 @@ class OcpSolver:
         x0 = np.asarray(x0, dtype=float).reshape(self.model.n_x)
         w = np.asarray(w, dtype=float).reshape(self.model.n_w)
         primary, rescue = self._attempts()
+        if not guesses:
+            primary = []
         if initial_inputs is not None:
             primary.insert(0, _Attempt("primary", self.nlp_solver, _WARM))
         seconds, iterations, messages = 0.0, 0, []

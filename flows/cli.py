@@ -513,6 +513,65 @@ def reproduce(
     console.print(f"report: {summary['report']}")
 
 
+@app.command()
+@_user_errors
+def aggregate(
+    stores: Annotated[Path, typer.Option(
+        help="Directory holding train.zarr, ideal.zarr and nominal.zarr (the stores reproduce writes).")]
+        = Path("runs/reproduce/stores"),
+    out: Annotated[Path, typer.Option(help="Output directory: relabel stores, aggregate.zarr, aggregate.md.")]
+        = Path("runs/aggregate"),
+    rounds: Annotated[int, typer.Option(min=0, max=50, help="Relabel rounds after round 0.")] = 3,
+    seeds: Annotated[list[int], typer.Option("--seed", min=0, help="Learner seed (repeat for several).")]
+        = [0],
+    cloud_size: Annotated[int, typer.Option(min=1, help="Scenarios the controller runs on per round.")] = 50,
+    switch_stride: Annotated[int, typer.Option(min=1, help="Steps between relabel switch times.")] = 25,
+    window: Annotated[int, typer.Option("--M", min=0, help="Observation window M.")] = 10,
+    samples: Annotated[int, typer.Option("--m", min=1, help="Samples per trajectory and per relabel, m.")] = 200,
+    n_q: Annotated[Optional[int], typer.Option(min=1, help="Round 0's training scenarios.",
+                                               show_default="all solved")] = None,
+    learner: Annotated[str, typer.Option(help="Learner fitted every round.")] = "rf_classifier",
+    workers: Annotated[Optional[int], typer.Option(min=1, help="LocalCluster workers.",
+                                                   show_default="one per CPU core")] = None,
+    dask_address: Annotated[Optional[str], typer.Option(
+        envvar="MPC_FACTORY_DASK_ADDRESS", help="Existing Dask scheduler.",
+        show_default="none: a temporary LocalCluster")] = None,
+) -> None:
+    """On-policy data (DAgger): relabel the states the learned feedback visits, refit, evaluate.
+
+    Resumes: the same command finds each round's relabel store and solves only what is pending.
+    """
+    _prefect_environment()
+    from flows.aggregate import AggregateConfig, aggregate as aggregate_flow
+    from storage.store import TrajectoryStore
+
+    config = AggregateConfig(
+        train_store=str(stores / "train.zarr"), ideal_store=str(stores / "ideal.zarr"),
+        nominal_store=str(stores / "nominal.zarr"), out=str(out), rounds=rounds, seeds=seeds,
+        cloud_size=cloud_size, switch_stride=switch_stride, M=window, m=samples, n_q=n_q, learner=learner,
+        workers=workers, dask_address=dask_address)
+    for name in ("train_store", "ideal_store", "nominal_store"):
+        TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
+    try:
+        with _stop_on_signals(), _prefect_api():
+            summary = aggregate_flow(config)
+    except KeyboardInterrupt:
+        if _debug["on"]:
+            raise
+        _interrupted("aggregate", f"run the same command to resume (relabel stores under {out}/stores)")
+    table = Table("round", "relabel solves", "mean J", "gap to J* [95 % CI]", "vs round 0",
+                  "advantage over the nominal replay [95 % CI]",
+                  title=f"Learned output feedback on the validation cloud, M = {window}, m = {samples}")
+    for row in summary["rounds"]:
+        table.add_row(str(row["round"]), str(row["relabel_solves"]), f"{row['mean_cost']:.4f}",
+                      f"{row['gap']:.1%} [{row['gap_ci'][0]:.1%}, {row['gap_ci'][1]:.1%}]",
+                      f"{row['gap_vs_round0']:.2f}",
+                      f"{row['advantage_over_replay']:.1%} [{row['advantage_ci'][0]:.1%}, "
+                      f"{row['advantage_ci'][1]:.1%}]")
+    console.print(table)
+    console.print(f"report: {summary['report']}")
+
+
 def _register_service_commands() -> None:
     from dashboards.cli import dashboard
     from flows.deployments import serve_command

@@ -1,7 +1,7 @@
 """Deployments of every flow, served by ``mpc-factory serve``.
 
 ``build_deployments`` gives the UI one deployment per flow (generate, sweep,
-reproduce) with defaults rooted at the store root, plus ``generate-nightly`` on a cron
+reproduce, aggregate) with defaults rooted at the store root, plus ``generate-nightly`` on a cron
 schedule (default 02:00 UTC).  The Dask address, when set (compose sets it to the
 scheduler service), goes into every default so runs fan out to that cluster.
 """
@@ -19,6 +19,7 @@ from prefect import serve
 from prefect.deployments.runner import RunnerDeployment
 from prefect.schedules import Cron
 
+from flows.aggregate import AggregateConfig, aggregate
 from flows.config import GenerateConfig
 from flows.deploy_settings import DASK_ADDRESS_ENV, STORE_ROOT_ENV
 from flows.generate import generate
@@ -51,6 +52,11 @@ def default_parameters(store_root: str, dask_address: str | None,
             "results": _join(store_root, "sweep"), **cluster}},
         "reproduce": {"config": ReproduceConfig(out=_join(store_root, "reproduce"), **cluster)
                       .model_dump(mode="json")},
+        "aggregate": {"config": AggregateConfig(
+            train_store=_join(store_root, "reproduce/stores/train.zarr"),
+            ideal_store=_join(store_root, "reproduce/stores/ideal.zarr"),
+            nominal_store=_join(store_root, "reproduce/stores/nominal.zarr"),
+            out=_join(store_root, "aggregate"), **cluster).model_dump(mode="json")},
     }
 
 
@@ -81,6 +87,9 @@ def build_deployments(
                             tags=["mpc-data-factory"]),
         reproduce.to_deployment(name="reproduce", parameters=defaults["reproduce"],
                                 description="The paper's pipeline end to end.", tags=["mpc-data-factory"]),
+        aggregate.to_deployment(name="aggregate", parameters=defaults["aggregate"],
+                                description="On-policy relabel rounds (DAgger) from reproduce's stores.",
+                                tags=["mpc-data-factory"]),
     ]
 
 
@@ -118,7 +127,7 @@ def serve_command(
         min=1, help="LocalCluster workers in the deployments' defaults (default: one per core).")] = None,
 ) -> None:
     """Register and serve the deployments of every flow (generate, generate-nightly, sweep,
-    reproduce) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
+    reproduce, aggregate) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
     overrides = json.loads(nightly_config.read_text()) if nightly_config else None
     signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
     serve_deployments(store_root=store_root, dask_address=dask_address, nightly_cron=nightly_cron,

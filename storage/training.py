@@ -138,18 +138,20 @@ def derive_training_set(
     )
 
 
-def derive_training_sets(datasets, M: int, m: int, **options) -> TrainingSet:
+def derive_training_sets(datasets, M: int, m: int, *, relabel_m: int | None = None, **options) -> TrainingSet:
     """One training set from several stores (a campaign and its relabel rounds): the
     concatenation, in order, of :func:`derive_training_set` of each, with ``store``
-    telling which store each sample came from.  Every store must share the model and
-    the horizon; ``options`` are :func:`derive_training_set`'s."""
+    telling which store each sample came from.  ``relabel_m``: samples per relabel
+    (default m).  Every store must share the model and the horizon; ``options`` are
+    :func:`derive_training_set`'s."""
     datasets = list(datasets)
     if not datasets:
         raise ValueError("datasets: need at least one store")
     shapes = {(ds.attrs.get("model"), ds.sizes["time"]) for ds in datasets}
     if len(shapes) != 1:
         raise ValueError(f"datasets: the stores must share model and horizon, got {sorted(shapes)}")
-    parts = [derive_training_set(ds, M, m, **options) for ds in datasets]
+    parts = [derive_training_set(ds, M, relabel_m if relabel_m and "switch_time" in ds else m, **options)
+             for ds in datasets]
     first = parts[0]
     return TrainingSet(
         features=np.concatenate([part.features for part in parts]),

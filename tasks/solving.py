@@ -72,7 +72,8 @@ def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray,
         solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
     else:
         applied, switch = relabel_inputs
-        solutions = [solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u)
+        guesses = spec.relabelling.starts == "continuation_and_guesses"
+        solutions = [solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u, guesses=guesses)
                      for x0, w, u, k in zip(draws.x0, draws.w, applied, switch)]
     return ChunkResults(
         x=np.stack([s.x for s in solutions]),

@@ -113,7 +113,8 @@ def served(prefect_server, tmp_path_factory):
         )
         try:
             deployments = _wait_for_deployments(
-                ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce"])
+                ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce",
+                 "aggregate/aggregate"])
             _SERVING.append(process)
             yield root, deployments, process
         finally:
