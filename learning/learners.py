@@ -30,6 +30,9 @@ from sklearn.ensemble import (
 )
 from sklearn.metrics import accuracy_score, confusion_matrix, mean_absolute_error
 from sklearn.model_selection import GroupShuffleSplit, train_test_split
+from sklearn.neural_network import MLPClassifier
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from control.labels import InputBins
 
@@ -53,6 +56,10 @@ LEARNERS = {
     "rf_regressor": LearnerSpec(
         lambda seed: RandomForestRegressor(max_leaf_nodes=500, random_state=seed, n_jobs=1), "inputs"),
     "gradient_boosting": LearnerSpec(lambda seed: HistGradientBoostingClassifier(random_state=seed), "classes"),
+    # A small neural network on standardized windows (the outputs' scales differ).
+    "mlp_classifier": LearnerSpec(
+        lambda seed: make_pipeline(StandardScaler(), MLPClassifier(
+            hidden_layer_sizes=(64, 64), early_stopping=True, max_iter=200, random_state=seed)), "classes"),
     # Beyond the paper: the same forest also sees the inputs it applied.
     "rf_classifier_past_inputs": LearnerSpec(_forest_classifier, "classes", past_inputs=True),
 }

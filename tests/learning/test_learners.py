@@ -152,3 +152,17 @@ def test_forest_threads_follow_omp_num_threads(monkeypatch):
     assert forest_threads() == 1
     monkeypatch.delenv("OMP_NUM_THREADS")
     assert forest_threads() >= 1
+
+
+@pytest.mark.parametrize("learner", ["gradient_boosting", "mlp_classifier"])
+def test_the_other_classifiers_learn_a_separable_law_and_round_trip_through_export(learner, tmp_path):
+    from learning.export import export_controller, load_controller
+
+    features, u = _forest_data(3, 3000)
+    labels = PAPER_BINS.classify(u)
+    controller = fit_controller(features[:2000], labels[:2000], np.arange(2000) // 20, M=4, input_lower=(0.049,),
+                                input_upper=(0.449,), learner=learner, bins=PAPER_BINS, seed=1)
+    accuracy = np.mean(controller.predict(features[2000:]) == labels[2000:])
+    assert accuracy > 0.9, accuracy  # the law is two thresholds on the features
+    export_controller(controller, tmp_path / learner, output_names=["y"], dt=0.1)
+    np.testing.assert_array_equal(load_controller(tmp_path / learner)(features[2000:]), controller(features[2000:]))
