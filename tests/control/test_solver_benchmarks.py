@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
     ("multistart.py", "best cost per second:", []),
     ("dompc_compare.py", "total-time ratio (do-mpc / factory):", []),
     ("shrinking_horizon.py", "median solve-time ratio (per-horizon / weighted):", []),
+    ("relabel.py", "median solve-time ratio (relabel / direct):", ["agree"]),
     ("baselines.py", "on-line cost ratio (CE output NMPC / threshold rule)",
      ["ideal replay reproduces J* to 0.0e+00", "failed_solves = 0"]),
 ])
