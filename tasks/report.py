@@ -13,7 +13,7 @@ import numpy as np
 import xarray as xr
 
 from control.baselines import REPLAY, NmpcSettings
-from control.metrics import compare_controllers, comparison_table, step_time_summary
+from control.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
 from figures import static
 from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
@@ -143,7 +143,31 @@ def controllers_markdown(baselines: xr.Dataset) -> str:
         "",
         f"Failed NMPC solves (the previous plan kept): {solves}; estimates IPOPT did not call converged "
         f"(used anyway): {estimates} of {attempts}.",
+        "",
+        *learned_verdict(baselines, output, step_times),
     ])
+
+
+def learned_verdict(baselines: xr.Dataset, output_nmpc: str, step_times: dict) -> list[str]:
+    """Whether the learned feedback beats the nominal replay and the CE output NMPC on
+    mean cost (paired bootstrap 95 % interval of the difference of means), and its
+    on-line cost ratio to the CE output NMPC."""
+    names = [str(n) for n in baselines["controller"].values]
+    learned = next(n for n in names if n.startswith("learned ("))
+    j_star = baselines["J_ideal"].values
+    cost = {name: baselines["cost"].sel(controller=name).values for name in (learned, REPLAY, output_nmpc)}
+    lines = []
+    for other in (REPLAY, output_nmpc):
+        a = recovered_advantage(cost[learned], cost[other], j_star, baseline=other)
+        low, high = a.difference_ci
+        verdict = "beats" if low > 0 else "does not beat" if high < 0 else "is not distinguishable from"
+        lines.append(f"- {learned} **{verdict}** the {other}: mean J of the {other} minus the learned one's "
+                     f"{a.difference:.3f} [{low:.3f}, {high:.3f}] (> 0: the learned is better); better in "
+                     f"{a.better_than_baseline} of {j_star.size} scenarios.")
+    ce, fb = step_times[output_nmpc], step_times[learned]
+    lines.append(f"- On-line cost, {output_nmpc} / {learned}: mean time per step {ce['mean_s'] / fb['mean_s']:.3g}x, "
+                 f"p99 {ce['p99_s'] / fb['p99_s']:.3g}x.")
+    return lines
 
 
 def controllers_figure(baselines: xr.Dataset, path: Path) -> str:
