@@ -526,6 +526,11 @@ def aggregate(
         = [0],
     cloud_size: Annotated[int, typer.Option(min=1, help="Scenarios the controller runs on per round.")] = 50,
     switch_stride: Annotated[int, typer.Option(min=1, help="Steps between relabel switch times.")] = 25,
+    relabel_samples: Annotated[Optional[int], typer.Option(
+        min=1, help="Samples per relabel from its switch on.", show_default="m, the paper's harvest")] = None,
+    relabel_starts: Annotated[str, typer.Option(
+        help="continuation (the controller's own inputs) or continuation_and_guesses (then the campaign's "
+             "initial guesses; about twice the solve time).")] = "continuation_and_guesses",
     window: Annotated[int, typer.Option("--M", min=0, help="Observation window M.")] = 10,
     samples: Annotated[int, typer.Option("--m", min=1, help="Samples per trajectory and per relabel, m.")] = 200,
     n_q: Annotated[Optional[int], typer.Option(min=1, help="Round 0's training scenarios.",
@@ -548,7 +553,8 @@ def aggregate(
     config = AggregateConfig(
         train_store=str(stores / "train.zarr"), ideal_store=str(stores / "ideal.zarr"),
         nominal_store=str(stores / "nominal.zarr"), out=str(out), rounds=rounds, seeds=seeds,
-        cloud_size=cloud_size, switch_stride=switch_stride, M=window, m=samples, n_q=n_q, learner=learner,
+        cloud_size=cloud_size, switch_stride=switch_stride, relabel_samples=relabel_samples,
+        relabel_starts=relabel_starts, M=window, m=samples, n_q=n_q, learner=learner,
         workers=workers, dask_address=dask_address)
     for name in ("train_store", "ideal_store", "nominal_store"):
         TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
