@@ -31,4 +31,4 @@ def test_nightly_deployment_defaults_and_overrides(tmp_path):
     config = nightly.parameters["config"]
     assert config["store"] == f"{tmp_path}/nightly/{{date}}.zarr"
     assert config["n_scenarios"] == 64 and config["model"] == "van_der_pol"
-    assert set(deployments) == {"generate", "generate-nightly", "sweep", "reproduce"}
+    assert set(deployments) == {"generate", "generate-nightly", "sweep", "reproduce", "aggregate"}
