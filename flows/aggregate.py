@@ -87,22 +87,21 @@ def _loaded(url: str) -> xr.Dataset:
     return TrajectoryStore(url).dataset().load()
 
 
-def _solve_relabels(store: TrajectoryStore, config: AggregateConfig, startup_box: dict) -> dict:
+def _solve_relabels(store: TrajectoryStore, config: AggregateConfig, startup_box: dict) -> None:
     """Solve the store's pending chunks on the run's cluster (started on first need)."""
     pending = largest_first(store, store.pending_chunks())
     if not pending:
-        return {"chunks": 0}
+        return
     if "startup" not in startup_box:
         startup_box["startup"] = ClusterStartup(config, store.spec.to_json())
     startup = startup_box["startup"]
     startup.wait()
     with startup.as_current():
         try:
-            solved = solve_chunks_task(store.url, pending)
+            solve_chunks_task(store.url, pending)
         except ChunksFailed as error:
             raise RuntimeError(f"relabel chunks {sorted(error.failed)} of {store.url} failed after retries; "
                                "the others are written, re-run the same config to resume") from None
-    return {"chunks": len(solved)}
 
 
 def _round_record(j: np.ndarray, j_star: np.ndarray, j_replay: np.ndarray, j_round0: np.ndarray
@@ -133,9 +132,10 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
     taken = {int(json.loads(ds.attrs["campaign_config"])["seed"]): name
              for name, ds in (("training", train), ("validation", ideal))}
     for r in range(1, config.rounds + 1):
-        if cloud_seed(config.cloud_seed, r) in taken:
-            raise ValueError(f"cloud_seed: round {r}'s relabel cloud would be the {taken[cloud_seed(config.cloud_seed, r)]} "
-                             "campaign's stream; pick another cloud_seed")
+        clash = taken.get(cloud_seed(config.cloud_seed, r))
+        if clash:
+            raise ValueError(f"cloud_seed: round {r}'s relabel cloud would be the {clash} campaign's stream; "
+                             "pick another cloud_seed")
     solved = np.isin(ideal["status"].values, schema.SOLVED_CODES)
     scenarios = ideal["scenario"].values[solved]
     j_star = ideal["cost"].values[solved]
