@@ -23,7 +23,6 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from control.discretization import batch_plant
 from control.model import PlantModel
 from control.windows import latest_window, past_input_windows
 
@@ -135,7 +134,8 @@ def simulate_closed_loops(
     The plant advances the copies of the batch, one per feedback, in one call per
     step (each scenario's arithmetic is that of its own simulation, so every result
     equals the one-feedback simulation's); each feedback still sees only its own
-    windows.
+    windows.  It is :func:`control.controllers.simulate_controllers` of one
+    :class:`~control.controllers.WindowFeedback` per feedback.
     """
     x0, w = batch_of_scenarios(model, x0, w)
     horizon = model.horizon if horizon is None else int(horizon)
@@ -150,43 +150,12 @@ def simulate_closed_loops(
             raise ValueError(
                 f"warmup.sequence: expected ({M}, {model.n_u}) or ({single}, {M}, {model.n_u}), got {shape}"
             )
-        if len(shape) == 3:
-            warmup = Warmup("sequence", sequence=np.tile(np.asarray(warmup.sequence, dtype=float),
-                                                         (len(feedbacks), 1, 1)))
-    plant = batch_plant(model, model.dt if dt is None else float(dt),
-                        model.substeps if substeps is None else int(substeps))
-    parts = [slice(i * single, (i + 1) * single) for i in range(len(feedbacks))]
-    x0 = np.tile(x0, (len(feedbacks), 1))
-    w = np.tile(w, (len(feedbacks), 1))
-    batch = x0.shape[0]
-    lower = np.asarray(model.input_lower, dtype=float)
-    upper = np.asarray(model.input_upper, dtype=float)
-    x = np.empty((batch, horizon + 1, model.n_x))
-    u = np.empty((batch, horizon, model.n_u))
-    y = np.empty((batch, horizon + 1, model.n_y))
-    cost = np.zeros(batch)
-    x[:, 0] = x0
-    # The measurement is taken before the input is chosen, so it cannot depend on it;
-    # models whose output depends on u are measured under the previous input.
-    previous_u = np.broadcast_to(0.5 * (lower + upper), (batch, model.n_u))
-    for k in range(horizon):
-        y[:, k] = plant.measure(x[:, k], previous_u, w)
-        fixed = _warmup_input(warmup, k, batch, model.n_u) if k < M else None
-        if fixed is not None:
-            u_k = fixed
-        else:
-            features = window_features(y, u, k, M, past_inputs, lower, upper)
-            u_k = np.empty((batch, model.n_u))
-            for feedback, part in zip(feedbacks, parts):
-                u_k[part] = np.asarray(feedback(features[part]), dtype=float).reshape(single, model.n_u)
-        u[:, k] = np.clip(u_k, lower, upper)
-        x[:, k + 1] = plant.step(x[:, k], u[:, k], w)
-        cost += plant.stage_cost(x[:, k + 1], u[:, k], w)
-        previous_u = u[:, k]
-    y[:, horizon] = plant.measure(x[:, horizon], previous_u, w)
-    left = np.any(
-        (x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x),
-        axis=(1, 2),
-    )
-    return [ClosedLoopResult(x=x[part], u=u[part], y=y[part], cost=cost[part], left_validity=left[part])
-            for part in parts]
+    # One closed loop in the project: each feedback is the paper's window controller of
+    # control.controllers (imported here: that module builds on this one's windows).
+    from control.controllers import WindowFeedback, simulate_controllers
+
+    controllers = [WindowFeedback(f"feedback {index}", feedback, M, past_inputs=past_inputs, warmup=warmup)
+                   for index, feedback in enumerate(feedbacks)]
+    runs = simulate_controllers(model, controllers, x0, w, horizon=horizon, dt=dt, substeps=substeps)
+    return [ClosedLoopResult(x=run.x, u=run.u, y=run.y, cost=run.cost, left_validity=run.left_validity)
+            for run in runs.values()]
