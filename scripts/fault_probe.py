@@ -29,6 +29,8 @@ import zarr
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from tests.processes import (alive, alive_in_group, descendants, servers_on,  # noqa: E402
+                             store_status as status, temporary_server_environment as environment, written)
 BIN = Path(sys.executable).parent
 CAMPAIGN = dict(model="van_der_pol", n_scenarios=200, seed=1, horizon=60)
 CHUNK, FAULT_AFTER = 2, 10  # scenarios written before the fault
@@ -38,24 +40,6 @@ def command(store, n_scenarios=CAMPAIGN["n_scenarios"]) -> list[str]:
     return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", CAMPAIGN["model"],
             "--n-scenarios", str(n_scenarios), "--seed", str(CAMPAIGN["seed"]),
             "--horizon", str(CAMPAIGN["horizon"]), "--chunk-size", str(CHUNK), "--workers", "2"]
-
-
-def environment(home) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false", COLUMNS="300")
-    return env
-
-
-def status(store) -> np.ndarray | None:
-    try:
-        return np.asarray(zarr.open_group(str(store), mode="r")["status"][:])
-    except Exception:  # not created yet, or its template is being written
-        return None
-
-
-def written(store) -> int:
-    s = status(store)
-    return 0 if s is None else int(np.sum(s != 0))
 
 
 def solve_times(store) -> np.ndarray:
@@ -81,73 +65,12 @@ def clean_store(path, n_scenarios=CAMPAIGN["n_scenarios"]) -> Path:
     return path
 
 
-def alive_in_group(pgid: int) -> list[int]:
-    """Live (not zombie) processes of a process group."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if fields[0] != "Z" and int(fields[2]) == pgid:
-            pids.append(int(entry.name))
-    return pids
-
-
-def servers_on(port: str) -> list[int]:
-    """Processes running ``prefect server start ... --port PORT`` (the temporary server)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"server" in argv and b"--port" in argv and port.encode() in argv:
-                found.append(int(entry.name))
-    return found
-
-
 def wait_written(store, process, at_least, log, timeout=300.0) -> None:
     deadline = time.monotonic() + timeout
     while written(store) < at_least:
         if process.poll() is not None or time.monotonic() > deadline:
             raise RuntimeError(f"no fault injected: {Path(log).read_text()[-2000:]}")
         time.sleep(0.05)
-
-
-def descendants(pid: int) -> set[int]:
-    """Every live process below ``pid`` (children, their children, ...)."""
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if fields[0] != "Z":
-                parents.setdefault(int(fields[1]), []).append(int(entry.name))
-    found, todo = set(), [pid]
-    while todo:
-        for child in parents.get(todo.pop(), []):
-            if child not in found:
-                found.add(child)
-                todo.append(child)
-    return found
-
-
-def alive(pids) -> list[int]:
-    left = []
-    for pid in pids:
-        try:
-            state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if state != "Z":
-            left.append(pid)
-    return left
 
 
 def leftovers(process, log_text, tree=()) -> list[int]:

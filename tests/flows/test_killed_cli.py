@@ -7,12 +7,12 @@ import re
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import zarr
 
 from tests.prefect_server import BIN
+from tests.processes import servers_on, temporary_server_environment, written
 
 
 def _command(store):
@@ -20,50 +20,26 @@ def _command(store):
             "--n-scenarios", "200", "--seed", "1", "--horizon", "60", "--chunk-size", "2", "--workers", "2"]
 
 
-def _written(store) -> int:
-    try:
-        return int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] != 0))
-    except Exception:  # not created yet, or its template is being written
-        return 0
-
-
-def _servers_on(port: str) -> list[int]:
-    """Live processes whose command line is ``prefect server start ... --port PORT``."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-            state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if state != "Z" and b"server" in argv and b"start" in argv and port.encode() in argv:
-            found.append(int(entry.name))
-    return found
-
-
 def test_sigkilled_generate_leaves_no_server_behind_and_resumes(tmp_path):
     store, home, log_path = tmp_path / "k.zarr", tmp_path / "prefect-home", tmp_path / "cli.log"
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}  # the temporary server
-    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false", COLUMNS="300")
+    env = temporary_server_environment(home)
     with open(log_path, "w") as log:
         process = subprocess.Popen(_command(store), env=env, stdout=log, stderr=subprocess.STDOUT,
                                    start_new_session=True)
     try:
         deadline = time.monotonic() + 240
-        while _written(store) < 4:
+        while written(store) < 4:
             assert process.poll() is None, log_path.read_text()[-3000:]
             assert time.monotonic() < deadline, log_path.read_text()[-3000:]
             time.sleep(0.1)
         port = re.search(r"temporary server on http://127.0.0.1:(\d+)", log_path.read_text()).group(1)
-        assert _servers_on(port), "the temporary server is not running: the probe below would prove nothing"
+        assert servers_on(port), "the temporary server is not running: the probe below would prove nothing"
         os.kill(process.pid, signal.SIGKILL)  # the CLI alone: no handler of it runs
         process.wait()
         deadline = time.monotonic() + 20
-        while _servers_on(port) and time.monotonic() < deadline:
+        while servers_on(port) and time.monotonic() < deadline:
             time.sleep(0.25)
-        left = _servers_on(port)
+        left = servers_on(port)
     finally:
         try:
             os.killpg(process.pid, signal.SIGKILL)  # its LocalCluster's processes, if any stayed

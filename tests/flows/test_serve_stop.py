@@ -6,52 +6,19 @@ import os
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
-import zarr
 
 from tests.flows.conftest import _wait_for_deployments
 from tests.prefect_server import BIN
+from tests.processes import alive, descendants, store_status
 
 STOP_WITHIN_S = 30.0  # measured 4.6 s on a loaded 2-core machine
 
 
 def _pending(store) -> int:
-    try:
-        return int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0))
-    except Exception:  # not created yet, or its template is being written
-        return -1
-
-
-def _descendants(pid: int) -> set[int]:
-    parents: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if fields[0] != "Z":
-                parents.setdefault(int(fields[1]), []).append(int(entry.name))
-    found, todo = set(), [pid]
-    while todo:
-        for child in parents.get(todo.pop(), []):
-            if child not in found:
-                found.add(child)
-                todo.append(child)
-    return found
-
-
-def _alive(pids) -> list[int]:
-    left = []
-    for pid in pids:
-        try:
-            if (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
-                left.append(pid)
-        except OSError:
-            pass
-    return left
+    status = store_status(store)
+    return -1 if status is None else int(np.sum(status == 0))
 
 
 def test_sigterm_stops_serve_and_its_run_within_seconds(prefect_server, no_other_serve, tmp_path):
@@ -76,15 +43,15 @@ def test_sigterm_stops_serve_and_its_run_within_seconds(prefect_server, no_other
             assert process.poll() is None, log_path.read_text()[-3000:]
             assert time.monotonic() < deadline, log_path.read_text()[-3000:]
             time.sleep(0.1)
-        started = _descendants(process.pid)  # the flow run's process, its cluster's
+        started = descendants(process.pid)  # the flow run's process, its cluster's
         signalled = time.monotonic()
         os.kill(process.pid, signal.SIGTERM)
         process.wait(timeout=STOP_WITHIN_S)
         stop_seconds = time.monotonic() - signalled
         deadline = time.monotonic() + 10
-        while _alive(started) and time.monotonic() < deadline:
+        while alive(started) and time.monotonic() < deadline:
             time.sleep(0.25)
-        left = _alive(started)
+        left = alive(started)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)

@@ -14,6 +14,7 @@ import pytest
 import zarr
 
 from tests.prefect_server import BIN
+from tests.processes import temporary_server_environment, written
 
 STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI
 
@@ -25,19 +26,6 @@ def _command(store):
             "--n-scenarios", "600", "--seed", "1", "--horizon", "120", "--chunk-size", "2", "--workers", "2"]
 
 
-def _environment(home):
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}  # the temporary server
-    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false", COLUMNS="300")
-    return env
-
-
-def _written(store) -> int:
-    try:
-        return int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] != 0))
-    except Exception:  # not created yet, or its template is being written
-        return 0
-
-
 def _flow_run_states(home) -> list[str]:
     with sqlite3.connect(home / "prefect.db") as db:
         return [row[0] for row in db.execute("select state_type from flow_run")]
@@ -46,7 +34,7 @@ def _flow_run_states(home) -> list[str]:
 @pytest.mark.parametrize("how", ["SIGINT to the process group (Ctrl-C)", "SIGTERM to the process"])
 def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_path):
     store, home = tmp_path / "c.zarr", tmp_path / "prefect-home"
-    env = _environment(home)
+    env = temporary_server_environment(home)
     log_path = tmp_path / "cli.log"
     with open(log_path, "w") as log:
         # As from a terminal: SIGINT at its default. A child inherits an ignored SIGINT
@@ -56,7 +44,7 @@ def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_pat
                                    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 240
-        while _written(store) < 4:
+        while written(store) < 4:
             assert process.poll() is None, log_path.read_text()[-3000:]
             assert time.monotonic() < deadline, log_path.read_text()[-3000:]
             time.sleep(0.1)
