@@ -22,6 +22,7 @@ from control.relabel import applied_digest
 from control.sampling import draw_scenarios
 from learning.learners import FittedController, fit_controller, learner_spec
 from storage import schema
+from tasks.evaluation import solved_ids
 from storage.training import derive_training_set, derive_training_sets
 
 
@@ -31,15 +32,6 @@ def cloud_seed(base_seed: int, round_index: int) -> int:
     neither the training nor the validation campaign's)."""
     state = np.random.SeedSequence([int(base_seed), int(round_index), 0x5E1ABE1]).generate_state(1, np.uint64)
     return int(state[0] >> np.uint64(2))
-
-
-def solved_ids(ds: xr.Dataset, limit: int | None = None) -> np.ndarray:
-    ids = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
-    if limit is not None:
-        if limit > ids.size:
-            raise ValueError(f"n_q: must be <= {ids.size} (solved scenarios in the store), got {limit}")
-        ids = ids[:limit]
-    return ids
 
 
 def fit_on_union(train_ds: xr.Dataset, relabel_datasets: list[xr.Dataset], *, M: int, m: int, learner: str,

@@ -42,6 +42,16 @@ class CellResult:
     n_samples: int
 
 
+def solved_ids(ds: xr.Dataset, limit: int | None = None) -> np.ndarray:
+    """Ids of the solved scenarios of a store, the first ``limit`` (n_q) of them when given."""
+    ids = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
+    if limit is not None:
+        if limit > ids.size:
+            raise ValueError(f"n_q: must be <= {ids.size} (solved scenarios in the store), got {limit}")
+        ids = ids[:limit]
+    return ids
+
+
 def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
                  n_q: int | None = None, bins: InputBins | None = None,
                  evaluate_splits: bool = True,
@@ -60,12 +70,7 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
     spec = learner_spec(learner)
     if spec.target_kind == "classes" and bins is None:
         raise ValueError(f"learner: model {plant.name!r} declares no input_bins; use a regressor")
-    scenarios = None
-    if n_q is not None:
-        solved = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
-        if n_q > solved.size:
-            raise ValueError(f"n_q: must be <= {solved.size} (solved scenarios in the store), got {n_q}")
-        scenarios = solved[:n_q]
+    scenarios = None if n_q is None else solved_ids(ds, n_q)
     train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins,
                                 scenarios=scenarios, past_inputs=spec.past_inputs)
     validation = None
