@@ -63,10 +63,17 @@ FALLBACK_IPOPT_OPTIONS: dict = {"mu_strategy": "adaptive", "max_iter": 2000}
 # mu_init 1e-2 (fatrop's default is 1e2): the guesses are feasible simulated
 # trajectories, so a large initial barrier only spends iterations leaving them
 # (benchmarks/solve_speed.py measured it on the training distribution).
+# kappa_wplus 2 and delta_w0 1e-6 (fatrop's 8 and 1e-4): the reactor's Lagrangian
+# Hessian is indefinite on most iterations, and fatrop's default inertia correction
+# overshoots to a regularization of order 1 that turns its steps into short gradient
+# steps; growing it by 2 from 1e-6 keeps it near the smallest that works (median
+# iterations 72 -> 53 on 40 draws, and more often a better local optimum).
 DEFAULT_FATROP_OPTIONS: dict = {
     "max_iter": 1000,
     "tol": 1e-8,
     "mu_init": 1e-2,
+    "kappa_wplus": 2.0,
+    "delta_w0": 1e-6,
     "print_level": 0,
 }
 

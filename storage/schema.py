@@ -8,7 +8,9 @@ import numpy as np
 
 # 2: fatrop as the primary NLP solver (other local optima than schema 1's IPOPT), the
 #    stage-ordered NLP, multi-start records (start, start_cost_spread).
-SCHEMA_VERSION = 2
+# 3: fatrop's inertia correction (kappa_wplus 2, delta_w0 1e-6): other local optima than
+#    schema 2's for the same config.
+SCHEMA_VERSION = 3
 
 PENDING, SOLVED, SOLVED_ON_FALLBACK, FAILED = 0, 1, 2, 3
 STATUS_MEANINGS = ("pending", "solved", "solved_on_fallback", "failed")

@@ -165,7 +165,7 @@ def test_resuming_a_store_of_another_schema_is_refused_and_writes_nothing(tmp_pa
     TrajectoryStore.create(url, small_spec, chunk_size=4)
     zarr.open_group(url, mode="r+").attrs["schema_version"] = schema.SCHEMA_VERSION - 1
     before = tree_digest(tmp_path / "old.zarr")
-    with pytest.raises(StoreConfigMismatch, match="schema_version: .* written with schema 1"):
+    with pytest.raises(StoreConfigMismatch, match=f"schema_version: .* written with schema {schema.SCHEMA_VERSION - 1}"):
         TrajectoryStore.open_or_create(url, small_spec, chunk_size=4)
     assert tree_digest(tmp_path / "old.zarr") == before
     assert TrajectoryStore(url).dataset().sizes["scenario"] == 10  # still readable
