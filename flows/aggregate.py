@@ -84,7 +84,7 @@ class AggregateConfig(ClusterOptions):
 
 
 def _loaded(url: str) -> xr.Dataset:
-    return TrajectoryStore(url).dataset().load()
+    return TrajectoryStore(url).load()
 
 
 def _solve_relabels(store: TrajectoryStore, config: AggregateConfig, startup_box: dict) -> None:

@@ -107,7 +107,7 @@ def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
             "n_workers": config.n_workers,
             "threads_per_worker": 1,  # IPOPT/MUMPS is not thread-safe
             "processes": True,
-            "dashboard_address": ":0",  # never collide with another run's dashboard
+            "dashboard_address": "127.0.0.1:0",  # this machine only, and never another run's port
         },
     )
 

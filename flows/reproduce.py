@@ -40,7 +40,7 @@ from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
 from flows.generate import local_cluster_settings, generate  # noqa: E402
 from flows.sweep import SweepConfig, sweep  # noqa: E402
 from storage.baselines import open_baselines  # noqa: E402
-from storage.store import TrajectoryStore  # noqa: E402
+from storage.store import TrajectoryStore, load_here  # noqa: E402
 from tasks import report  # noqa: E402
 from tasks.evaluation import nominal_replay_costs  # noqa: E402
 
@@ -96,10 +96,10 @@ def _confusion_ms(ms: list[int]) -> list[int]:
 
 def write_report(out: Path, config: ReproduceConfig, train_url: str, results: dict, timings: dict,
                  stores: dict | None = None, baselines_url: str | None = None) -> Path:
-    train = TrajectoryStore(train_url).dataset().load()
+    train = TrajectoryStore(train_url).load()
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    results_ds = xr.open_zarr(results["results"]).load()
+    results_ds = load_here(xr.open_zarr(results["results"]))
     first_seed = min(record["cell"]["seed"] for record in results["records"])
     by_m = {r["cell"]["m"]: r for r in results["records"] if r["cell"]["seed"] == first_seed}
     names = {
@@ -114,8 +114,8 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
     table = report.comparison_markdown(rows)
     baselines = []
     if stores:  # the nominal open-loop replay needs the validation stores (no NLP solved)
-        j_replay = nominal_replay_costs(TrajectoryStore(stores["ideal"]).dataset().load(),
-                                        TrajectoryStore(stores["nominal"]).dataset().load(),
+        j_replay = nominal_replay_costs(TrajectoryStore(stores["ideal"]).load(),
+                                        TrajectoryStore(stores["nominal"]).load(),
                                         results_ds["validation_scenario"].values)
         baselines = [
             "",
@@ -191,7 +191,7 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
     # a next chunk handed out only to a free worker; forked workers get today's environment.
     with dask.config.set(local_cluster_settings()), LocalCluster(
             n_workers=config.n_workers, threads_per_worker=1, processes=True,
-            dashboard_address=":0", env=dict(os.environ)) as cluster:
+            dashboard_address="127.0.0.1:0", env=dict(os.environ)) as cluster:
         yield cluster.scheduler_address
 
 
@@ -244,6 +244,6 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     create_markdown_artifact(markdown=path.read_text(), key="reproduce-report",
                              description=f"Reproduction report in {path}")
     logger.info("report written to %s", path)
-    rows = report.comparison_rows(xr.open_zarr(results["results"]).load())
+    rows = report.comparison_rows(load_here(xr.open_zarr(results["results"])))
     return {"report": str(path), "results": results["results"], "rows": rows, "timings": timings,
             "stores": stores, "baselines": baselines_url}

@@ -24,6 +24,7 @@ import numpy as np
 import xarray as xr
 
 from storage.results import load_record, save_record
+from storage.store import load_here
 
 PER_SCENARIO = ("cost", "left_validity", "failed_solves", "failed_estimates")
 
@@ -91,4 +92,4 @@ def write_baselines(directory, records: list[dict]) -> str:
 
 
 def open_baselines(url) -> xr.Dataset:
-    return xr.open_zarr(str(url), zarr_format=3).load()
+    return load_here(xr.open_zarr(str(url), zarr_format=3))

@@ -308,6 +308,13 @@ def normalize_url(url) -> str:
     return url[len("file://") :] if url.startswith("file://") else url
 
 
+def load_here(dataset: xr.Dataset) -> xr.Dataset:
+    """``dataset.load()`` read in this thread.  Inside a Dask worker task (or a flow whose
+    cluster client is current) dask would hand the read to the cluster, where it queues
+    behind the other workers' long tasks: a baselines run sat on one worker of two that way."""
+    return dataset.load(scheduler="synchronous")
+
+
 class TrajectoryStore:
     """Handle on one campaign store; cheap to create, holds no open arrays."""
 
@@ -432,6 +439,10 @@ class TrajectoryStore:
 
     def dataset(self) -> xr.Dataset:
         return xr.open_zarr(self.url, storage_options=self.storage_options, zarr_format=3)
+
+    def load(self) -> xr.Dataset:
+        """The whole store in memory."""
+        return load_here(self.dataset())
 
     def status(self) -> np.ndarray:
         group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)

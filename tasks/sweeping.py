@@ -31,7 +31,7 @@ def loaded_store(url: str) -> xr.Dataset:
 
 @lru_cache(maxsize=8)
 def _loaded_at(url: str, status_digest: str) -> xr.Dataset:
-    return TrajectoryStore(url).dataset().load()
+    return TrajectoryStore(url).load()
 
 
 SCORES = "held_out"  # how cells score their learner (tasks.evaluation); "splits": the paper's 33 % splits
