@@ -17,7 +17,7 @@ def main():
     from tasks.aggregating import fit_on_union
     from control.model import get_model
     out, stores, seed, last = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-    load = lambda u: TrajectoryStore(u).dataset().load()
+    load = lambda u: TrajectoryStore(u).load()
     train, ideal = load(f"{stores}/train.zarr"), load(f"{stores}/ideal.zarr")
     rounds = [load(f"{out}/stores/seed{seed}/round{r}.zarr") for r in range(1, last + 1)]
     bins = get_model("parallel_reactor").input_bins

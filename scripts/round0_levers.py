@@ -18,9 +18,9 @@ def main():
     from control.metrics import gap_to_ideal, recovered_advantage
     from storage import schema
     root = sys.argv[1]
-    train = TrajectoryStore(f"{root}/train.zarr").dataset().load()
-    ideal = TrajectoryStore(f"{root}/ideal.zarr").dataset().load()
-    nominal = TrajectoryStore(f"{root}/nominal.zarr").dataset().load()
+    train = TrajectoryStore(f"{root}/train.zarr").load()
+    ideal = TrajectoryStore(f"{root}/ideal.zarr").load()
+    nominal = TrajectoryStore(f"{root}/nominal.zarr").load()
     solved = np.isin(ideal["status"].values, schema.SOLVED_CODES)
     ids = ideal["scenario"].values[solved]; j_star = ideal["cost"].values[solved]
     j_rep = nominal_replay_costs(ideal, nominal, ids)

@@ -144,21 +144,22 @@ def controllers_markdown(baselines: xr.Dataset) -> str:
         f"Failed NMPC solves (the previous plan kept): {solves}; estimates IPOPT did not call converged "
         f"(used anyway): {estimates} of {attempts}.",
         "",
-        *learned_verdict(baselines, output, step_times),
+        *learned_verdict(baselines, comparisons, output, step_times),
     ])
 
 
-def learned_verdict(baselines: xr.Dataset, output_nmpc: str, step_times: dict) -> list[str]:
-    """Whether the learned feedback beats the nominal replay and the CE output NMPC on
-    mean cost (paired bootstrap 95 % interval of the difference of means), and its
-    on-line cost ratio to the CE output NMPC."""
+def learned_verdict(baselines: xr.Dataset, comparisons: dict, output_nmpc: str, step_times: dict) -> list[str]:
+    """Whether the learned feedback beats the nominal replay (its advantage in
+    ``comparisons``) and the CE output NMPC on mean cost (paired bootstrap 95 % interval
+    of the difference of means), and its on-line cost ratio to the CE output NMPC."""
     names = [str(n) for n in baselines["controller"].values]
     learned = next(n for n in names if n.startswith("learned ("))
     j_star = baselines["J_ideal"].values
-    cost = {name: baselines["cost"].sel(controller=name).values for name in (learned, REPLAY, output_nmpc)}
+    cost = {name: baselines["cost"].sel(controller=name).values for name in (learned, output_nmpc)}
+    advantages = {REPLAY: comparisons[learned].advantages[REPLAY],
+                  output_nmpc: recovered_advantage(cost[learned], cost[output_nmpc], j_star, baseline=output_nmpc)}
     lines = []
-    for other in (REPLAY, output_nmpc):
-        a = recovered_advantage(cost[learned], cost[other], j_star, baseline=other)
+    for other, a in advantages.items():
         low, high = a.difference_ci
         verdict = "beats" if low > 0 else "does not beat" if high < 0 else "is not distinguishable from"
         lines.append(f"- {learned} **{verdict}** the {other}: mean J of the {other} minus the learned one's "
