@@ -6,7 +6,7 @@ wall time per control step (median / p99, measured in this run).
                                              [--M 4 --m 200 --learner rf_classifier]
     .venv/bin/python benchmarks/baselines.py --smoke   # a 30-step reactor, no stores
 
-The controllers and their closed loop are the library's (control.baselines.run_baselines,
+The controllers and their closed loop are the library's (closed_loop.baselines.run_baselines,
 the same the reproduce flow's ``--baselines`` stage runs in chunks); this script runs
 them in one process on one batch.
 
@@ -29,10 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from control.baselines import REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines  # noqa: E402
-from control.controllers import HorizonSolvers, solve_open_loop  # noqa: E402
-from control.metrics import compare_controllers, comparison_table  # noqa: E402
-from control.model import get_model  # noqa: E402
+from closed_loop.baselines import REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines  # noqa: E402
+from closed_loop.controllers import HorizonSolvers, solve_open_loop  # noqa: E402
+from closed_loop.metrics import compare_controllers, comparison_table  # noqa: E402
+from plants.model import get_model  # noqa: E402
 
 
 def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int):
@@ -76,7 +76,7 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
     if args.smoke:
-        from control.sampling import draw_scenarios
+        from plants.sampling import draw_scenarios
         plant, horizon = get_model("parallel_reactor"), 30
         draws = draw_scenarios(plant, 101, range(3))
         x0, w = draws.x0, draws.w

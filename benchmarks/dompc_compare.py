@@ -24,8 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from solve_speed import continuous_costs  # noqa: E402
 
-from control.campaign import CampaignSpec  # noqa: E402
-from control.sampling import draw_scenarios  # noqa: E402
+from optimal_control.campaign import CampaignSpec  # noqa: E402
+from plants.sampling import draw_scenarios  # noqa: E402
 from tasks.solving import _solver_for  # noqa: E402
 
 

@@ -2,7 +2,7 @@
 
     python benchmarks/multistart.py --n-scenarios 200 --seed 0
 
-Solves every scenario from each initial guess of ``control.ocp.INITIAL_GUESSES`` once
+Solves every scenario from each initial guess of ``optimal_control.ocp.INITIAL_GUESSES`` once
 (the factory's primary solver, fatrop), then reads off every subset of guesses as the
 multi-start the campaign config would run (best cost wins, ties to the earlier
 guess): how often and by how much it lowers J* against the single default start, and
@@ -17,9 +17,9 @@ import itertools
 
 import numpy as np
 
-from control.model import get_model
-from control.ocp import INITIAL_GUESSES, OcpSolver
-from control.sampling import draw_scenarios
+from plants.model import get_model
+from optimal_control.ocp import INITIAL_GUESSES, OcpSolver
+from plants.sampling import draw_scenarios
 
 
 def main() -> None:

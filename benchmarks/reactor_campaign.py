@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from control.model import get_model
-from control.ocp import FAILED, SOLVED_ON_FALLBACK, OcpSolver
-from control.sampling import draw_scenarios
+from plants.model import get_model
+from optimal_control.ocp import FAILED, SOLVED_ON_FALLBACK, OcpSolver
+from plants.sampling import draw_scenarios
 
 
 def main() -> None:

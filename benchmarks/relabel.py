@@ -15,9 +15,9 @@ import argparse
 
 import numpy as np
 
-from control.model import get_model
-from control.ocp import OcpSolver
-from control.sampling import draw_scenarios
+from plants.model import get_model
+from optimal_control.ocp import OcpSolver
+from plants.sampling import draw_scenarios
 
 
 def main() -> None:

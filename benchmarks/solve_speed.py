@@ -21,9 +21,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from control.campaign import CampaignSpec
-from control.discretization import BatchPlant, rk4_step_function
-from control.sampling import draw_scenarios
+from optimal_control.campaign import CampaignSpec
+from plants.discretization import BatchPlant, rk4_step_function
+from plants.sampling import draw_scenarios
 from tasks.solving import _solver_for
 
 

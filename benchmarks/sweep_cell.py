@@ -39,12 +39,12 @@ import numpy as np  # noqa: E402
 from sklearn.metrics import accuracy_score, confusion_matrix  # noqa: E402
 from sklearn.model_selection import GroupShuffleSplit, train_test_split  # noqa: E402
 
-from control.closed_loop import Warmup  # noqa: E402
-from control.discretization import batch_plant  # noqa: E402
-from control.evaluation import closed_loop_metrics  # noqa: E402
+from closed_loop.feedback import Warmup  # noqa: E402
+from plants.discretization import batch_plant  # noqa: E402
+from closed_loop.evaluation import closed_loop_metrics  # noqa: E402
 from learning.learners import learner_spec  # noqa: E402
-from control.model import get_model  # noqa: E402
-from control.windows import latest_window  # noqa: E402
+from plants.model import get_model  # noqa: E402
+from closed_loop.windows import latest_window  # noqa: E402
 from storage import schema  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from storage.training import derive_training_set  # noqa: E402
@@ -161,7 +161,7 @@ def candidate_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, 
 
 def make_smoke_stores(root: Path) -> dict[str, str]:
     """Tiny van der Pol campaigns (horizon 20) solved in this process."""
-    from control.campaign import CampaignSpec
+    from optimal_control.campaign import CampaignSpec
     from tasks.solving import solve_chunk
 
     urls = {}

@@ -161,7 +161,7 @@ def input_samples(ds: xr.Dataset, max_scenarios: int | None = MAX_INPUT_SCENARIO
 
 
 def w_nominal(ds: xr.Dataset) -> np.ndarray:
-    from control.model import get_model
+    from plants.model import get_model
 
     return np.asarray(get_model(ds.attrs["model"]).w_nominal, dtype=float)
 

@@ -238,7 +238,7 @@ def gap_distributions(costs: dict[str, np.ndarray]) -> Figure:
 
 
 def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -> Figure:
-    """Every controller of one comparison (control.metrics.compare_controllers): mean gap
+    """Every controller of one comparison (closed_loop.metrics.compare_controllers): mean gap
     to J* (left), recovered advantage over ``headline`` (middle), each with its 95 %
     interval, and wall time per control step (right: median bar, p99 tick, mean diamond, log scale)."""
     names = list(comparisons)

@@ -26,8 +26,8 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 from pydantic import ConfigDict, Field
 
-from control.metrics import gap_to_ideal, recovered_advantage
-from control.relabel import switch_schedule
+from closed_loop.metrics import gap_to_ideal, recovered_advantage
+from optimal_control.relabel import switch_schedule
 from flows.config import ClusterOptions
 from flows.generate import ClusterStartup, largest_first
 from flows.sweep import LearnerName

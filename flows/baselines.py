@@ -1,4 +1,4 @@
-"""The baselines flow: every controller of control.controllers on the validation cloud.
+"""The baselines flow: every controller of closed_loop.controllers on the validation cloud.
 
 One task fits the window feedbacks (learned, learned + clock k, the paper's nominal
 learner; exported under ``<out>/controllers/``), then one task per chunk of validation

@@ -63,7 +63,7 @@ def _user_errors(command):
     def wrapper(*args, **kwargs):
         from pydantic import ValidationError
 
-        from control.model import ModelNotAvailable
+        from plants.model import ModelNotAvailable
         from storage.store import StoreConfigMismatch, StoreError
 
         refused = (ValidationError, StoreError, StoreConfigMismatch, ModelNotAvailable,
@@ -93,7 +93,7 @@ def _user_errors(command):
 @app.command()
 def models() -> None:
     """List the registered plant models."""
-    from control.model import available_models, get_model
+    from plants.model import available_models, get_model
 
     table = Table("name", "states", "inputs", "outputs", "parameters", "N", "dt")
     for name in available_models():
@@ -108,7 +108,7 @@ def models() -> None:
 @_user_errors
 def info(store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")]) -> None:
     """Show a store's campaign config and its pending / solved / failed counts."""
-    from control.model import is_registered
+    from plants.model import is_registered
     from storage.store import TrajectoryStore
 
     handle = TrajectoryStore(store)
@@ -168,7 +168,7 @@ def solve_local(
     config: Annotated[Optional[Path], typer.Option(help="JSON file with CampaignSpec fields.")] = None,
 ) -> None:
     """Solve a campaign in this process, chunk by chunk (no Prefect, no Dask); resumes."""
-    from control.campaign import CampaignSpec
+    from optimal_control.campaign import CampaignSpec
     from storage.lease import StoreLease
     from storage.store import TrajectoryStore
     from tasks.solving import solve_chunk

@@ -1,6 +1,6 @@
 """The generate flow's single parameter: a campaign plus how to execute it.
 
-:class:`GenerateConfig` *is* a :class:`~control.campaign.CampaignSpec` (it inherits
+:class:`GenerateConfig` *is* a :class:`~optimal_control.campaign.CampaignSpec` (it inherits
 every content field, its defaults, descriptions and model checks) with the execution
 fields added: where the store lives, how it is chunked, and which Dask cluster solves
 it.  One flat pydantic model gives the Prefect UI one flat form; :attr:`campaign`
@@ -14,7 +14,7 @@ from typing import Any, Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 
 EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "storage_options")
 

@@ -11,7 +11,7 @@ Scales: ``quick`` (minutes on 2 cores, the README's first command) and ``paper``
 (n_q = 500, n_v = 100 as in the paper).
 
 With ``baselines`` (CLI ``--baselines``, off by default: its NMPCs solve on line) the
-baselines flow then runs every controller of control.controllers on the validation
+baselines flow then runs every controller of closed_loop.controllers on the validation
 cloud, chunks of scenarios over the run's cluster, and the report gains one table and
 one figure of all of them (issue 8).
 """

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import skops.io
 
-from control.labels import InputBins
+from plants.labels import InputBins
 from learning.learners import FittedController
 
 FORMAT_VERSION = 1

@@ -34,7 +34,7 @@ from sklearn.neural_network import MLPClassifier
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from control.labels import InputBins
+from plants.labels import InputBins
 
 
 FORESTS = (RandomForestClassifier, RandomForestRegressor)

@@ -15,7 +15,7 @@ def main():
     from storage.store import TrajectoryStore
     from storage.training import derive_training_set
     from tasks.aggregating import fit_on_union
-    from control.model import get_model
+    from plants.model import get_model
     out, stores, seed, last = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     load = lambda u: TrajectoryStore(u).load()
     train, ideal = load(f"{stores}/train.zarr"), load(f"{stores}/ideal.zarr")

@@ -15,7 +15,7 @@ def main():
     from storage.store import TrajectoryStore
     from tasks.aggregating import fit_on_union, validation_costs
     from tasks.evaluation import nominal_replay_costs
-    from control.metrics import gap_to_ideal, recovered_advantage
+    from closed_loop.metrics import gap_to_ideal, recovered_advantage
     from storage import schema
     root = sys.argv[1]
     train = TrajectoryStore(f"{root}/train.zarr").load()

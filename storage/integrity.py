@@ -17,7 +17,7 @@ import numpy as np
 import zarr
 from scipy.integrate import solve_ivp
 
-from control.model import ModelNotAvailable, PlantModel
+from plants.model import ModelNotAvailable, PlantModel
 from storage import schema
 from storage.store import TrajectoryStore
 

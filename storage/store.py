@@ -24,9 +24,9 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from control.campaign import CampaignSpec
-from control.relabel import applied_digest, relabel_rows
-from control.sampling import draw_scenarios
+from optimal_control.campaign import CampaignSpec
+from optimal_control.relabel import applied_digest, relabel_rows
+from plants.sampling import draw_scenarios
 from storage import schema
 
 # zarr warns that consolidated metadata is not in the v3 spec yet; xarray users

@@ -1,12 +1,12 @@
 """Training sets for any (M, m), derived on demand from a campaign store.
 
 Samples (paper eq. 14-15): for every solved scenario and k = M ... M+m-1, the
-features are the window ``[y_k, y_{k-1}, ..., y_{k-M}]`` (control.windows, the same
+features are the window ``[y_k, y_{k-1}, ..., y_{k-M}]`` (closed_loop.windows, the same
 function the closed-loop controller uses) and the target is u*_k.  Nothing derived
 is stored; the scenario id and k of every sample are kept so splits can be made by
 scenario.
 
-A relabel store (control.relabel: the OCP from the states a controller visited) gives
+A relabel store (optimal_control.relabel: the OCP from the states a controller visited) gives
 the samples the paper would take from its trajectory after the switch: for k = k_j ...
 k_j + m - 1 (and k >= M, k < N), the window of outputs along it (the closed loop's up
 to k_j, the relabel's optimum after) and the optimal input u*_k.
@@ -21,9 +21,9 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
-from control.labels import InputBins
-from control.model import get_model
-from control.windows import (
+from plants.labels import InputBins
+from plants.model import get_model
+from closed_loop.windows import (
     output_windows,
     past_input_feature_names,
     past_input_windows,

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
 
-from control.metrics import gap_to_ideal, recovered_advantage  # noqa: E402
+from closed_loop.metrics import gap_to_ideal, recovered_advantage  # noqa: E402
 
 
 def _percent(value: float, ci=None) -> str:

@@ -2,7 +2,7 @@
 
 Data aggregation (DAgger) with a data factory: the learned output feedback runs in
 closed loop on a fresh cloud of (x0, w) drawn like the training campaign; the OCP is
-solved from the states it visited (relabels, control.relabel) into a relabel store;
+solved from the states it visited (relabels, optimal_control.relabel) into a relabel store;
 the learner is refitted on the union of the campaign and every round's relabels
 (storage.training.derive_training_sets) and evaluated on the validation cloud, which
 is never trained on.
@@ -15,11 +15,12 @@ import json
 import numpy as np
 import xarray as xr
 
-from control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
-from control.closed_loop import Warmup, simulate_closed_loop
-from control.model import get_model
-from control.relabel import applied_digest
-from control.sampling import draw_scenarios
+from optimal_control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
+from closed_loop.feedback import Warmup
+from closed_loop.simulation import simulate_closed_loop
+from plants.model import get_model
+from optimal_control.relabel import applied_digest
+from plants.sampling import draw_scenarios
 from learning.learners import FittedController, fit_controller, learner_spec
 from storage import schema
 from tasks.evaluation import solved_ids

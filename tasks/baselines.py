@@ -1,5 +1,5 @@
 """The baselines stage as plain Python: fit the window feedbacks once, then run every
-controller (control.baselines) on one chunk of validation scenarios and record it.
+controller (closed_loop.baselines) on one chunk of validation scenarios and record it.
 
 Called by the baselines flow's Prefect tasks inside Dask workers.  The fitted
 feedbacks travel as exported controllers on disk (learning.export, skops + JSON), not
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from control.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
-from control.model import get_model
+from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
+from plants.model import get_model
 from learning.export import export_controller, load_controller
 from storage import schema
 from storage.baselines import save_chunk

@@ -20,12 +20,13 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
-from control.closed_loop import Warmup, simulate_closed_loops
-from control.evaluation import ClosedLoopMetrics, closed_loop_metrics
-from control.labels import InputBins
+from closed_loop.feedback import Warmup
+from closed_loop.simulation import simulate_closed_loops
+from closed_loop.evaluation import ClosedLoopMetrics, closed_loop_metrics
+from plants.labels import InputBins
 from learning.learners import FittedController, fit_controller, learner_spec
-from control.model import get_model
-from control.windows import append_clock
+from plants.model import get_model
+from closed_loop.windows import append_clock
 from storage import schema
 from storage.training import derive_training_set
 
@@ -63,7 +64,7 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
     ``validation_ds`` (a campaign of other scenarios) the controller is scored on that
     campaign's (M, m) samples and out of bag instead of on 33 % splits (no extra fit).
     With ``clock`` the time index k of each sample is one more feature
-    (:func:`control.windows.append_clock`, what ``WindowFeedback(clock=True)`` feeds).
+    (:func:`closed_loop.windows.append_clock`, what ``WindowFeedback(clock=True)`` feeds).
     """
     plant = get_model(ds.attrs["model"])
     bins = bins or plant.input_bins
@@ -122,7 +123,7 @@ def nominal_replay_costs(ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, scenarios
     the optimum of its x0 under w0 (the nominal store's inputs) applied blindly to the
     plant with the true w (the ideal store's).  It knows x0; no NLP is solved.  NaN
     where either campaign did not solve the scenario."""
-    from control.controllers import Knowledge, OpenLoopReplay, simulate_controllers
+    from closed_loop.controllers import Knowledge, OpenLoopReplay, simulate_controllers
 
     ids = ideal_ds["scenario"].values if scenarios is None else np.asarray(scenarios)
     ideal, nominal = ideal_ds.sel(scenario=ids), nominal_ds.sel(scenario=ids)

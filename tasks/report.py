@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from control.baselines import REPLAY, NmpcSettings
-from control.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
+from closed_loop.baselines import REPLAY, NmpcSettings
+from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
 from figures import static
 from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
@@ -92,7 +92,7 @@ def comparison_markdown(rows: list[dict]) -> str:
 
 def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:
     """Issue 8's table: every controller of the sweep beside the nominal open-loop
-    replay, on the metrics of :mod:`control.metrics` (gap to J* with its interval,
+    replay, on the metrics of :mod:`closed_loop.metrics` (gap to J* with its interval,
     advantage over the replay, ties).  A learned or the paper's nominal controller's
     per-scenario cost is its mean over the forest seeds.  Scenarios where the replay
     has no cost (a failed nominal solve) are left out, and counted."""
@@ -115,7 +115,7 @@ def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:
 
 def controller_comparisons(baselines: xr.Dataset) -> tuple[dict, np.ndarray, dict, dict]:
     """The baselines stage's Dataset (storage.baselines) on the metrics of
-    control.metrics: ``(comparisons, J*, knows, step_times)``, every controller against
+    closed_loop.metrics: ``(comparisons, J*, knows, step_times)``, every controller against
     the nominal replay and the paper's nominal learner."""
     j_star = baselines["J_ideal"].values
     names = [str(n) for n in baselines["controller"].values]

@@ -1,7 +1,7 @@
 """Solve one chunk of a campaign: draw, solve, write.  Plain Python, called by the
 Prefect task of the generate flow and usable without Prefect.
 
-A worker process keeps one :class:`~control.ocp.OcpSolver` per campaign config, so
+A worker process keeps one :class:`~optimal_control.ocp.OcpSolver` per campaign config, so
 the NLP is built (and compiled) once per process, never per scenario;
 :func:`prepare_solver` builds it ahead of the first chunk, so that a worker can do it
 while the flow is still writing the store's template.
@@ -15,9 +15,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from control.campaign import STORED, CampaignSpec
-from control.ocp import OcpSolver
-from control.sampling import draw_scenarios
+from optimal_control.campaign import STORED, CampaignSpec
+from optimal_control.ocp import OcpSolver
+from plants.sampling import draw_scenarios
 from storage import schema
 from storage.store import ChunkResults, TrajectoryStore
 

@@ -11,10 +11,10 @@ from functools import lru_cache
 
 import xarray as xr
 
-from control.closed_loop import Warmup
+from closed_loop.feedback import Warmup
 from learning.export import export_controller
-from control.model import get_model
-from control.ocp import OcpSolver
+from plants.model import get_model
+from optimal_control.ocp import OcpSolver
 from storage.store import TrajectoryStore
 from tasks.evaluation import evaluate_cell
 

@@ -7,21 +7,21 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 @pytest.fixture(scope="session")
 def reactor():
-    from control.model import get_model
+    from plants.model import get_model
 
     return get_model("parallel_reactor")
 
 
 @pytest.fixture(scope="session")
 def van_der_pol():
-    from control.model import get_model
+    from plants.model import get_model
 
     return get_model("van_der_pol")
 
 
 def make_store(root, name, **fields):
     """A solved van der Pol campaign (horizon 20), solved in this process."""
-    from control.campaign import CampaignSpec
+    from optimal_control.campaign import CampaignSpec
     from storage.store import TrajectoryStore
     from tasks.solving import solve_chunk
 

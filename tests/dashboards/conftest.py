@@ -2,7 +2,7 @@ import shutil
 
 import pytest
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 
 SPEC = dict(model="van_der_pol", n_scenarios=6, seed=0, horizon=20)
 CHUNK = 3

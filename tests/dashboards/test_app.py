@@ -110,7 +110,7 @@ def test_iterations_are_those_of_attempted_scenarios(ds):
 
 
 def test_parameter_ratios_divide_by_the_models_nominal_parameters():
-    from control.model import get_model
+    from plants.model import get_model
 
     reactor = get_model("parallel_reactor")
     factors = np.array([[1.1, 0.9, 1.0], [0.5, 2.0, 1.25]])
@@ -282,7 +282,7 @@ def test_tradeoff_view_draws_the_grid_and_the_cell(factory_root):
 def test_a_campaign_of_100000_scenarios_shows_without_reading_its_trajectories(tmp_path, half_solved):
     """Written through the store API (a template and two chunks); the campaign view and
     the explorer read its 1-D variables and a few scenarios, never x, u, y whole."""
-    from control.campaign import CampaignSpec
+    from optimal_control.campaign import CampaignSpec
     from storage import schema
     from storage.store import ChunkResults, TrajectoryStore
 

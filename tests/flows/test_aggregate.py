@@ -9,7 +9,7 @@ import pytest
 import xarray as xr
 import zarr
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 from tests.flows.conftest import comparable

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from control.baselines import IDEAL_REPLAY, REPLAY
+from closed_loop.baselines import IDEAL_REPLAY, REPLAY
 from flows.baselines import BaselinesConfig, baselines
 from storage.baselines import open_baselines
 from tasks.baselines import feedback_names

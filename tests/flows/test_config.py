@@ -3,7 +3,7 @@
 import pytest
 from pydantic import ValidationError
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 from flows.config import EXECUTION_FIELDS, GenerateConfig, available_cores
 from flows.generate import generate, task_runner_for
 

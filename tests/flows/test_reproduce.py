@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from control.closed_loop import simulate_closed_loop
-from control.evaluation import closed_loop_metrics
+from closed_loop.simulation import simulate_closed_loop
+from closed_loop.evaluation import closed_loop_metrics
 from learning.export import OutputFeedback, load_controller
-from control.model import get_model
+from plants.model import get_model
 from flows.reproduce import ReproduceConfig, reproduce
 from storage.baselines import open_baselines
 from tasks import report as report_module

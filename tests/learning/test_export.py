@@ -5,11 +5,11 @@ import pytest
 import skops.io
 from sklearn.preprocessing import FunctionTransformer
 
-from control.closed_loop import simulate_closed_loop
+from closed_loop.simulation import simulate_closed_loop
 from learning.export import OutputFeedback, export_controller, load_controller
-from control.labels import PAPER_BINS
+from plants.labels import PAPER_BINS
 from learning.learners import fit_controller
-from control.sampling import draw_scenarios
+from plants.sampling import draw_scenarios
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from control.labels import PAPER_BINS
+from plants.labels import PAPER_BINS
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.metrics import mean_absolute_error
 from sklearn.model_selection import GroupShuffleSplit

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 

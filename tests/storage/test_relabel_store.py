@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
-from control.closed_loop import simulate_closed_loop
-from control.relabel import applied_digest
-from control.sampling import draw_scenarios
+from optimal_control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
+from closed_loop.simulation import simulate_closed_loop
+from optimal_control.relabel import applied_digest
+from plants.sampling import draw_scenarios
 from storage.store import StoreConfigMismatch, TrajectoryStore
 from storage.training import derive_training_set, derive_training_sets
 from tasks.solving import solve_chunk

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 from storage.store import StoreConfigMismatch, TrajectoryStore
 from storage.training import derive_training_set
 from tasks.solving import solve_chunk

@@ -7,7 +7,7 @@ import pytest
 import xarray as xr
 from xarray.testing import assert_identical
 
-from control.campaign import CampaignSpec
+from optimal_control.campaign import CampaignSpec
 from storage import schema
 from storage.store import StoreConfigMismatch, TrajectoryStore, _template
 from tasks.solving import solve_chunk, solve_scenarios

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from control.labels import PAPER_BINS, InputBins
+from plants.labels import PAPER_BINS, InputBins
 from storage.training import derive_training_set
 from tests.storage.conftest import tree_digest
 

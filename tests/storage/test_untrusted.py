@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import control.model as model_registry
-from control.campaign import CampaignSpec
-from control.model import TRUSTED_MODELS_ENV, ModelNotAvailable
+import plants.model as model_registry
+from optimal_control.campaign import CampaignSpec
+from plants.model import TRUSTED_MODELS_ENV, ModelNotAvailable
 from flows.cli import app
 from flows.config import GenerateConfig
 from storage.store import TrajectoryStore
@@ -28,7 +28,7 @@ from tests.storage.conftest import tree_digest
 MARKER_MODULE = '''
 import pathlib
 pathlib.Path({marker!r}).write_text("imported")
-from control.model import get_model
+from plants.model import get_model
 PLANT = get_model("van_der_pol")  # a valid model, so a trusted import can solve
 '''
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from control.discretization import BatchPlant
-from control.metrics import compare_controllers
-from control.model import get_model
+from plants.discretization import BatchPlant
+from closed_loop.metrics import compare_controllers
+from plants.model import get_model
 from storage.store import TrajectoryStore
 from tasks.evaluation import nominal_replay_costs
 from tasks.report import REPLAY, baselines_markdown

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
 
-from control.closed_loop import simulate_closed_loop
-from control.evaluation import closed_loop_metrics
-from control.model import get_model
+from closed_loop.simulation import simulate_closed_loop
+from closed_loop.evaluation import closed_loop_metrics
+from plants.model import get_model
 from storage.results import assemble, save_cell, load_cell, cell_key
 from storage.store import TrajectoryStore
 from storage.training import derive_training_set

@@ -2,7 +2,7 @@
 
     min_{x, u}  sum_{k=0..N-1} l(x_{k+1}, u_k, w)
     s.t.        x_0 = x0,  x_{k+1} = F(x_k, u_k, w)  (multiple shooting, F from
-                control.discretization),  u_k in U,  x_k within the model's validity bounds.
+                plants.discretization),  u_k in U,  x_k within the model's validity bounds.
 
 One :class:`OcpSolver` builds its NLP once; every scenario only changes the parameter
 vector p = (x0, w), so a worker process solves thousands of scenarios with one
@@ -37,9 +37,9 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from control.compiled import compiled_nlp
-from control.discretization import BatchPlant, rk4_step_function
-from control.model import PlantModel
+from optimal_control.compiled import compiled_nlp
+from plants.discretization import BatchPlant, rk4_step_function
+from plants.model import PlantModel
 
 SOLVED = "solved"
 SOLVED_ON_FALLBACK = "solved_on_fallback"

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from control.sampling import draw_scenario, draw_scenarios
+from plants.sampling import draw_scenario, draw_scenarios
 
 
 def test_draws_do_not_depend_on_chunking_or_order(reactor):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from control.ocp import FAILED, SOLVED, OcpSolver
+from optimal_control.ocp import FAILED, SOLVED, OcpSolver
 from tests.reference import radau_trajectories, reactor_jacobian, reactor_rhs
 
 X0 = np.array([0.256, 0.190, 0.036])

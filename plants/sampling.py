@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.model import PlantModel
+from plants.model import PlantModel
 
 MAX_REDRAWS = 1000
 

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from control.metrics import (
+from closed_loop.metrics import (
     compare_controllers, comparison_table, gap_to_ideal, paper_reading, recovered_advantage,
 )
 

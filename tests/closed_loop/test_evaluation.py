@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from control.evaluation import closed_loop_metrics, recovered_advantage
+from closed_loop.evaluation import closed_loop_metrics, recovered_advantage
 
 
 def test_metrics_on_a_hand_made_case():

@@ -7,14 +7,14 @@
 
 The plant is stiff near x3 = u_max (fastest eigenvalue * dt about -2.7 at nominal w,
 past RK4's stability edge for large w2 or small w3), so each 0.02 s period is
-integrated with 12 RK4 substeps; ``tests/control/test_discretization.py`` proves the
+integrated with 12 RK4 substeps; ``tests/plants/test_discretization.py`` proves the
 scheme against scipy's Radau on the whole sampled parameter distribution.
 """
 
 import casadi as ca
 
-from control.labels import PAPER_BINS
-from control.model import PlantModel, register_model
+from plants.labels import PAPER_BINS
+from plants.model import PlantModel, register_model
 
 
 def _dynamics(x, u, w):

@@ -1,13 +1,14 @@
 import numpy as np
 import pytest
 
-from control.closed_loop import Warmup, simulate_closed_loops
-from control.controllers import (
+from closed_loop.feedback import Warmup
+from closed_loop.simulation import simulate_closed_loops
+from closed_loop.controllers import (
     CertaintyEquivalenceNmpc, Controller, HorizonSolvers, Knowledge, OpenLoopReplay,
     ShrinkingHorizonNmpc, WindowFeedback, simulate_controllers, solve_open_loop,
 )
-from control.estimation import FullInformationEstimator
-from control.sampling import draw_scenarios
+from closed_loop.estimation import FullInformationEstimator
+from plants.sampling import draw_scenarios
 
 HORIZON = 30
 
@@ -105,7 +106,7 @@ def test_bad_controllers_are_rejected(reactor):
 
 
 def test_the_stage_weighted_nlp_solves_each_shorter_horizon_like_its_own_nlp(reactor):
-    from control.ocp import OcpSolver
+    from optimal_control.ocp import OcpSolver
 
     draws = draw_scenarios(reactor, 9, range(2), nominal_w=True)
     weighted = OcpSolver(reactor, horizon=20, stage_weighted=True, compile=False)
@@ -122,7 +123,7 @@ def test_the_stage_weighted_nlp_solves_each_shorter_horizon_like_its_own_nlp(rea
 
 
 def test_a_warm_start_is_one_more_start_of_the_same_problem(reactor):
-    from control.ocp import OcpSolver
+    from optimal_control.ocp import OcpSolver
 
     draws = draw_scenarios(reactor, 10, range(1), nominal_w=True)
     solver = OcpSolver(reactor, horizon=15, compile=False)

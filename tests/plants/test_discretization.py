@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from control.discretization import BatchPlant
-from control.sampling import draw_scenarios
+from plants.discretization import BatchPlant
+from plants.sampling import draw_scenarios
 from tests.reference import radau_trajectories, reactor_jacobian, reactor_rhs, van_der_pol_rhs
 
 TOLERANCE = 1e-4

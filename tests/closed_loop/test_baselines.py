@@ -1,13 +1,13 @@
-"""Every controller on one batch (control.baselines): known answers, and chunking that
+"""Every controller on one batch (closed_loop.baselines): known answers, and chunking that
 changes no cost."""
 
 import numpy as np
 import pytest
 
-from control.baselines import IDEAL_REPLAY, REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
-from control.controllers import solve_open_loop
-from control.sampling import draw_scenarios
-from control.windows import append_clock
+from closed_loop.baselines import IDEAL_REPLAY, REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
+from closed_loop.controllers import solve_open_loop
+from plants.sampling import draw_scenarios
+from closed_loop.windows import append_clock
 
 HORIZON = 16
 SETTINGS = NmpcSettings(every=4, compile=False)

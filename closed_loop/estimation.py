@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from control.compiled import compiled_nlp
-from control.discretization import output_function, rk4_step_function
-from control.model import PlantModel
+from optimal_control.compiled import compiled_nlp
+from plants.discretization import output_function, rk4_step_function
+from plants.model import PlantModel
 
 # IPOPT's "search direction becomes too small" means no step can lower the objective at
 # the working precision: with tol 1e-10 on noise-free outputs it is where a converged
@@ -108,7 +108,7 @@ class FullInformationEstimator:
         nlp = {"x": z, "p": ca.vertcat(ca.vec(us), ca.vec(ys), mask.T), "f": objective}
         options = {"print_time": False, "error_on_fail": False,
                    "ipopt": {**DEFAULT_ESTIMATOR_IPOPT, **(ipopt_options or {})}}
-        # Compiled like the OCP (control.compiled: cached on disk by the code's hash);
+        # Compiled like the OCP (optimal_control.compiled: cached on disk by the code's hash);
         # the virtual machine without a C compiler or with compile=False.
         library = compiled_nlp(nlp, "full_information", "ipopt") if compile else None
         self._solver = ca.nlpsol("full_information", "ipopt", library or nlp, options)

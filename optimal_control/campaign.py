@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator,
                       model_validator)
 
-from control.model import ModelNotAvailable, PlantModel, get_model, trust_model
+from plants.model import ModelNotAvailable, PlantModel, get_model, trust_model
 
 #: Validation context of a config read from a store: its model name is data, not a
 #: request to import code (see :meth:`CampaignSpec.from_stored_json`).

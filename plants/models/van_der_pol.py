@@ -13,8 +13,8 @@ milliseconds per solve.  It is the template for adding a plant: one file, one
 
 import casadi as ca
 
-from control.labels import InputBins
-from control.model import PlantModel, register_model
+from plants.labels import InputBins
+from plants.model import PlantModel, register_model
 
 _DT = 0.1
 

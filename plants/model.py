@@ -1,7 +1,7 @@
 """Plant models as data: names, CasADi dynamics, cost, bounds and the scenario distribution.
 
 A model is a frozen description; nothing here builds a solver.  Adding a plant means
-writing one module under ``control/models/`` (or any importable module) that calls
+writing one module under ``plants/models/`` (or any importable module) that calls
 :func:`register_model` on a :class:`PlantModel`; the registry finds it by name.
 """
 
@@ -16,7 +16,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from control.labels import InputBins
+from plants.labels import InputBins
 
 # f(x, u, w) -> dx/dt ;  h(x, u, w) -> y ;  l(x_next, u, w) -> stage cost of one interval
 Expression = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
@@ -138,7 +138,7 @@ def _load_builtin_models() -> None:
     global _BUILTINS_LOADED
     if _BUILTINS_LOADED:
         return
-    from control import models as package
+    from plants import models as package
 
     for module in pkgutil.iter_modules(package.__path__):
         importlib.import_module(f"{package.__name__}.{module.name}")

@@ -13,16 +13,16 @@ Controllers here:
   *nominal replay* (the optimum of x0 under w0, which ``nominal.zarr`` holds; knows x0).
 * :class:`WindowFeedback`: the paper's output feedback on windows of M + 1 outputs (the
   learned one, or the paper's nominal learner), exactly as
-  :func:`control.closed_loop.simulate_closed_loops` runs it; ``clock=True`` appends
+  :func:`closed_loop.simulation.simulate_closed_loops` runs it; ``clock=True`` appends
   the time index k to its features (a real controller knows its clock).
 * :class:`ShrinkingHorizonNmpc`: re-solves the OCP with the model's w0 from the
   measured state over the remaining N - k steps every K steps and applies the plan in
   between (knows the state).
 * :class:`CertaintyEquivalenceNmpc`: the same NMPC from the estimate of a
-  :class:`control.estimation.FullInformationEstimator` (state and w from the outputs so
+  :class:`closed_loop.estimation.FullInformationEstimator` (state and w from the outputs so
   far), with the estimated w (knows outputs only).
 
-The plant loop is :func:`control.closed_loop.simulate_closed_loops`' arithmetic:
+The plant loop is :func:`closed_loop.simulation.simulate_closed_loops`' arithmetic:
 measure y_k (under the previous input), choose u_k, clip to U, step, add the stage
 cost; all controllers' copies of the batch advance in one plant call per step, so a
 controller's result does not depend on which others ran with it.
@@ -37,13 +37,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from control.closed_loop import Feedback, Warmup, _warmup_input, batch_of_scenarios, window_features
-from control.discretization import batch_plant
-from control.estimation import FullInformationEstimator
-from control.metrics import step_time_summary
-from control.model import PlantModel
-from control.ocp import OcpSolver
-from control.windows import append_clock
+from closed_loop.feedback import Feedback, Warmup, warmup_input, batch_of_scenarios, window_features
+from plants.discretization import batch_plant
+from closed_loop.estimation import FullInformationEstimator
+from closed_loop.metrics import step_time_summary
+from plants.model import PlantModel
+from optimal_control.ocp import OcpSolver
+from closed_loop.windows import append_clock
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ class WindowFeedback(Controller):
 
     def act(self, observation):
         k = observation.k
-        fixed = _warmup_input(self.warmup, k, self.batch, self.model.n_u) if k < self.M else None
+        fixed = warmup_input(self.warmup, k, self.batch, self.model.n_u) if k < self.M else None
         if fixed is not None:
             return fixed
         features = window_features(observation.y, observation.u, k, self.M, self.past_inputs,

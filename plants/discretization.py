@@ -14,7 +14,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from control.model import PlantModel
+from plants.model import PlantModel
 
 
 def rk4_step_function(model: PlantModel, dt: float, substeps: int) -> ca.Function:

@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 
-from control.closed_loop import Warmup, simulate_closed_loop, simulate_closed_loops
-from control.discretization import BatchPlant
-from control.sampling import draw_scenarios
-from control.windows import output_windows
+from closed_loop.feedback import Warmup
+from closed_loop.simulation import simulate_closed_loop, simulate_closed_loops
+from plants.discretization import BatchPlant
+from plants.sampling import draw_scenarios
+from closed_loop.windows import output_windows
 
 
 def test_constant_feedback_reproduces_the_open_loop(reactor):

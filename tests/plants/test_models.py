@@ -3,8 +3,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from control.campaign import CampaignSpec
-from control.model import PlantModel, available_models, get_model
+from optimal_control.campaign import CampaignSpec
+from plants.model import PlantModel, available_models, get_model
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 
@@ -35,7 +35,7 @@ def test_inconsistent_model_is_rejected():
 
 USER_PLANT = '''
 import casadi as ca
-from control.model import PlantModel
+from plants.model import PlantModel
 
 TANK = PlantModel(
     name="user_tank",

@@ -1,13 +1,13 @@
-"""Relabels (control.relabel, ``OcpSolver.solve(..., fixed_inputs=...)``) on the paper's
+"""Relabels (optimal_control.relabel, ``OcpSolver.solve(..., fixed_inputs=...)``) on the paper's
 reactor: the OCP from a visited state, with the inputs that led there fixed."""
 
 import numpy as np
 import pytest
 
-from control.model import get_model
-from control.ocp import OcpSolver
-from control.relabel import applied_digest, relabel_rows, switch_schedule
-from control.sampling import draw_scenarios
+from plants.model import get_model
+from optimal_control.ocp import OcpSolver
+from optimal_control.relabel import applied_digest, relabel_rows, switch_schedule
+from plants.sampling import draw_scenarios
 
 REACTOR = get_model("parallel_reactor")
 

@@ -1,7 +1,7 @@
-"""Every controller of :mod:`control.controllers` on one batch of validation scenarios:
+"""Every controller of :mod:`closed_loop.controllers` on one batch of validation scenarios:
 the comparison of issue 8, as a pure function of numbers.
 
-:func:`run_baselines` runs, in one closed loop (:func:`control.controllers.simulate_controllers`):
+:func:`run_baselines` runs, in one closed loop (:func:`closed_loop.controllers.simulate_controllers`):
 
 * the *ideal replay* (the open-loop optimum of x0 under the true w; reproduces J*),
 * the *nominal replay* (the optimum of x0 under w0; knows x0),
@@ -26,13 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.closed_loop import Feedback
-from control.controllers import (
+from closed_loop.feedback import Feedback
+from closed_loop.controllers import (
     CertaintyEquivalenceNmpc, ControllerResult, HorizonSolvers, Knowledge, OpenLoopReplay,
     ShrinkingHorizonNmpc, WindowFeedback, simulate_controllers,
 )
-from control.estimation import FullInformationEstimator
-from control.model import PlantModel
+from closed_loop.estimation import FullInformationEstimator
+from plants.model import PlantModel
 
 IDEAL_REPLAY = "ideal replay"
 REPLAY = "nominal replay"
