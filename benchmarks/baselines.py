@@ -58,9 +58,17 @@ def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int
         feedbacks.append(LearnedFeedback(names[role], controller, M, past_inputs=controller.past_inputs, clock=clock))
     print(f"fitted three {learner} (M={M}, m={m}) in {time.perf_counter() - started:.1f} s")
     sel = lambda ds, var: ds[var].values[keep]  # noqa: E731
-    return (plant, horizon, sel(ideal, "x0"), sel(ideal, "w"), sel(ideal, "cost"),
-            sel(ideal, "u")[:, :horizon], sel(nominal, "u")[:, :horizon], feedbacks,
-            json.loads(ideal.attrs["campaign_config"]))
+    return (
+        plant,
+        horizon,
+        sel(ideal, "x0"),
+        sel(ideal, "w"),
+        sel(ideal, "cost"),
+        sel(ideal, "u")[:, :horizon],
+        sel(nominal, "u")[:, :horizon],
+        feedbacks,
+        json.loads(ideal.attrs["campaign_config"]),
+    )
 
 
 def main() -> None:
@@ -77,6 +85,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.smoke:
         from plants.sampling import draw_scenarios
+
         plant, horizon = get_model("parallel_reactor"), 30
         draws = draw_scenarios(plant, 101, range(3))
         x0, w = draws.x0, draws.w
@@ -88,18 +97,21 @@ def main() -> None:
     else:
         if args.stores is None:
             parser.error("--stores DIR is needed (or --smoke)")
-        (plant, horizon, x0, w, j_star, ideal_u, nominal_u, feedbacks,
-         config) = from_stores(args.stores, args.scenarios, args.M, args.m, args.learner, 0)
+        (plant, horizon, x0, w, j_star, ideal_u, nominal_u, feedbacks, config) = from_stores(
+            args.stores, args.scenarios, args.M, args.m, args.learner, 0
+        )
         compile_nlps, timing = True, {"dt": float(config["dt"]), "substeps": int(config["substeps"])}
     settings = NmpcSettings(every=args.every, sigma_y=args.sigma_y, mode=args.mode, compile=compile_nlps)
     machinery = nmpc_machinery(plant, horizon, settings, **timing)
     print(f"built the NMPC NLP(s) ({args.mode}) and the estimator in {machinery.build_seconds:.1f} s")
     started = time.perf_counter()
-    run = run_baselines(plant, x0, w, ideal_u, nominal_u, feedbacks, settings, horizon=horizon, machinery=machinery,
-                        **timing)
+    run = run_baselines(
+        plant, x0, w, ideal_u, nominal_u, feedbacks, settings, horizon=horizon, machinery=machinery, **timing
+    )
     results = run.results
-    print(f"closed loop of {len(results)} controllers on {x0.shape[0]} scenarios: "
-          f"{time.perf_counter() - started:.1f} s")
+    print(
+        f"closed loop of {len(results)} controllers on {x0.shape[0]} scenarios: {time.perf_counter() - started:.1f} s"
+    )
     drift = np.max(np.abs(results["ideal replay"].cost - j_star) / np.abs(j_star))
     print(f"ideal replay reproduces J* to {drift:.1e} (relative)")
     costs = {name: r.cost for name, r in results.items()}
@@ -110,8 +122,10 @@ def main() -> None:
         for name, per_scenario in counts.items():
             print(f"{name}: {kind} = {int(per_scenario.sum())}")
     ce, fb = run.step_times()[settings.nmpc_names()[1]], run.step_times()[feedbacks[0].name]
-    print(f"on-line cost ratio (CE output NMPC / {feedbacks[0].name}), mean time per step: "
-          f"{ce['mean_s'] / fb['mean_s']:.3g}")
+    print(
+        f"on-line cost ratio (CE output NMPC / {feedbacks[0].name}), mean time per step: "
+        f"{ce['mean_s'] / fb['mean_s']:.3g}"
+    )
 
 
 if __name__ == "__main__":

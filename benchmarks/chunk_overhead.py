@@ -46,12 +46,26 @@ def main() -> None:
     with server, tempfile.TemporaryDirectory() as root:
         # Untimed: the process's first LocalCluster also starts the forkserver its workers
         # fork from; both timed runs then start their cluster the same way.
-        generate(GenerateConfig(model="van_der_pol", n_scenarios=2, seed=0, store=f"{root}/warm.zarr",
-                                chunk_size=2, workers=args.workers))
+        generate(
+            GenerateConfig(
+                model="van_der_pol",
+                n_scenarios=2,
+                seed=0,
+                store=f"{root}/warm.zarr",
+                chunk_size=2,
+                workers=args.workers,
+            )
+        )
         walls, sums = {}, {}
         for chunk in (1, args.chunk_size):
-            config = GenerateConfig(model="van_der_pol", n_scenarios=args.n_scenarios, seed=0,
-                                    store=f"{root}/c{chunk}.zarr", chunk_size=chunk, workers=args.workers)
+            config = GenerateConfig(
+                model="van_der_pol",
+                n_scenarios=args.n_scenarios,
+                seed=0,
+                store=f"{root}/c{chunk}.zarr",
+                chunk_size=chunk,
+                workers=args.workers,
+            )
             started = time.perf_counter()
             summary = generate(config)
             walls[chunk] = time.perf_counter() - started
@@ -60,8 +74,10 @@ def main() -> None:
         assert np.array_equal(a["u"].values, b["u"].values, equal_nan=True)
     tasks_1, tasks_c = args.n_scenarios, -(-args.n_scenarios // args.chunk_size)
     per_task = (walls[1] - walls[args.chunk_size]) / (tasks_1 - tasks_c) * args.workers
-    print(f"{args.n_scenarios} scenarios on {args.workers} workers (sum of solve times "
-          f"{sums[1]:.2f} s / {sums[args.chunk_size]:.2f} s)")
+    print(
+        f"{args.n_scenarios} scenarios on {args.workers} workers (sum of solve times "
+        f"{sums[1]:.2f} s / {sums[args.chunk_size]:.2f} s)"
+    )
     print(f"one scenario per chunk: {walls[1]:.2f} s wall ({tasks_1} chunks)")
     print(f"chunks of {args.chunk_size}:         {walls[args.chunk_size]:.2f} s wall ({tasks_c} chunks)")
     print(f"ratio {walls[1] / walls[args.chunk_size]:.2f}x; overhead about {per_task:.3f} s per chunk per worker")

@@ -38,6 +38,7 @@ class DoMpcOcp:
         u = plant.set_variable("_u", "u")
         w = [plant.set_variable("_tvp", name) for name in model.param_names]
         import casadi as ca
+
         rhs = model.dynamics(ca.vertcat(*x), ca.vertcat(u), ca.vertcat(*w))
         for k, name in enumerate(model.state_names):
             plant.set_rhs(name, rhs[k])
@@ -81,8 +82,7 @@ class DoMpcOcp:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n-scenarios", type=int, default=24)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--smoke", action="store_true", help="2 scenarios, horizon 30")
@@ -90,8 +90,7 @@ def main() -> None:
     horizon = 30 if args.smoke else None
     n = 2 if args.smoke else args.n_scenarios
 
-    spec = CampaignSpec(model="parallel_reactor", n_scenarios=n, seed=args.seed,
-                        horizon=horizon).resolved()
+    spec = CampaignSpec(model="parallel_reactor", n_scenarios=n, seed=args.seed, horizon=horizon).resolved()
     model = spec.plant
     factory = _solver_for(spec.to_json())
     factory.prepare()
@@ -104,19 +103,21 @@ def main() -> None:
         u_d = np.clip(u_d, model.input_lower, model.input_upper)
         j_d, j_f = continuous_costs(model, x0, w, [u_d, s.u])
         rows.append((t_d, ok_d, it_d, s.solve_time, s.succeeded, s.iterations, j_d, j_f))
-        print(f"scenario {i:3d}  do-mpc {t_d:7.3f} s {it_d:4d} it {'ok ' if ok_d else 'FAIL'}  "
-              f"factory {s.solve_time:6.3f} s {s.iterations:4d} it  J {j_d:10.5f} / {j_f:10.5f}",
-              flush=True)
+        print(
+            f"scenario {i:3d}  do-mpc {t_d:7.3f} s {it_d:4d} it {'ok ' if ok_d else 'FAIL'}  "
+            f"factory {s.solve_time:6.3f} s {s.iterations:4d} it  J {j_d:10.5f} / {j_f:10.5f}",
+            flush=True,
+        )
     t_d, ok_d, _, t_f, ok_f, _, j_d, j_f = (np.array(c) for c in zip(*rows))
     both = ok_d.astype(bool) & ok_f.astype(bool)
     rel = (j_f[both] - j_d[both]) / np.abs(j_d[both])
-    print(f"do-mpc : median {np.median(t_d):.3f} s, total {t_d.sum():.1f} s, converged "
-          f"{int(ok_d.sum())}/{n}")
-    print(f"factory: median {np.median(t_f):.3f} s, total {t_f.sum():.1f} s, converged "
-          f"{int(ok_f.sum())}/{n}")
-    print(f"where both converged ({both.sum()}): factory better by > 1e-4 rel in "
-          f"{np.sum(rel < -1e-4)}, worse in {np.sum(rel > 1e-4)}, mean J {j_d[both].mean():.4f} "
-          f"(do-mpc) vs {j_f[both].mean():.4f}")
+    print(f"do-mpc : median {np.median(t_d):.3f} s, total {t_d.sum():.1f} s, converged {int(ok_d.sum())}/{n}")
+    print(f"factory: median {np.median(t_f):.3f} s, total {t_f.sum():.1f} s, converged {int(ok_f.sum())}/{n}")
+    print(
+        f"where both converged ({both.sum()}): factory better by > 1e-4 rel in "
+        f"{np.sum(rel < -1e-4)}, worse in {np.sum(rel > 1e-4)}, mean J {j_d[both].mean():.4f} "
+        f"(do-mpc) vs {j_f[both].mean():.4f}"
+    )
     print(f"total-time ratio (do-mpc / factory): {t_d.sum() / t_f.sum():.2f}x")
 
 

@@ -17,14 +17,13 @@ import itertools
 
 import numpy as np
 
-from plants.model import get_model
 from optimal_control.ocp import INITIAL_GUESSES, OcpSolver
+from plants.model import get_model
 from plants.sampling import draw_scenarios
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n-scenarios", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--horizon", type=int, default=None)
@@ -45,12 +44,14 @@ def main() -> None:
             seconds[i, j] = s.solve_time
             if s.outcome == "solved":
                 cost[i, j] = s.cost
-        print(f"scenario {i:3d}  " + "  ".join(f"{g} {cost[i, j]:9.4f} ({seconds[i, j]:.2f} s)"
-                                               for j, g in enumerate(names)), flush=True)
+        print(
+            f"scenario {i:3d}  "
+            + "  ".join(f"{g} {cost[i, j]:9.4f} ({seconds[i, j]:.2f} s)" for j, g in enumerate(names)),
+            flush=True,
+        )
 
     single = cost[:, 0]
-    print(f"\nsingle start {names[0]!r}: failed {np.isnan(single).sum()}, "
-          f"total solve time {seconds[:, 0].sum():.1f} s")
+    print(f"\nsingle start {names[0]!r}: failed {np.isnan(single).sum()}, total solve time {seconds[:, 0].sum():.1f} s")
     best_gain_per_second, chosen = -np.inf, names[:1]
     for size in range(1, len(names) + 1):
         for subset in itertools.combinations(range(len(names)), size):
@@ -62,14 +63,18 @@ def main() -> None:
             extra_time = (seconds[:, subset].sum() - seconds[:, 0].sum()) / len(best)
             mean_gain = float(np.nanmean(single - best))
             label = "+".join(names[k] for k in subset)
-            print(f"{label:40s} improves {improved.sum():3d}/{len(best)} scenarios, by "
-                  f"{np.nanmean(relative[improved]) if improved.any() else 0:.2%} on average "
-                  f"(max {np.nanmax(relative):.2%}); mean J* {np.nanmean(best):.4f}; "
-                  f"time x{seconds[:, subset].sum() / seconds[:, 0].sum():.2f}")
+            print(
+                f"{label:40s} improves {improved.sum():3d}/{len(best)} scenarios, by "
+                f"{np.nanmean(relative[improved]) if improved.any() else 0:.2%} on average "
+                f"(max {np.nanmax(relative):.2%}); mean J* {np.nanmean(best):.4f}; "
+                f"time x{seconds[:, subset].sum() / seconds[:, 0].sum():.2f}"
+            )
             if size > 1 and extra_time > 0 and mean_gain / extra_time > best_gain_per_second:
                 best_gain_per_second, chosen = mean_gain / extra_time, label
-    print(f"best cost per second: {chosen} lowers mean J* by {best_gain_per_second:.4f} per extra "
-          f"second of solve time per scenario")
+    print(
+        f"best cost per second: {chosen} lowers mean J* by {best_gain_per_second:.4f} per extra "
+        f"second of solve time per scenario"
+    )
 
 
 if __name__ == "__main__":

@@ -52,16 +52,23 @@ def _baseline_flow():
     @flow(name="generate-per-chunk-tasks", validate_parameters=False)
     def generate_per_chunk_tasks(config) -> dict:
         started = time.perf_counter()
-        store = TrajectoryStore.open_or_create(config.store, config.campaign, config.chunk_size,
-                                               config.storage_options)
+        store = TrajectoryStore.open_or_create(config.store, config.campaign, config.chunk_size, config.storage_options)
         pending, n_chunks = store.pending_chunks(), store.n_chunks
         done = n_chunks - len(pending)
         progress_id = create_progress_artifact(progress=100.0 * done / n_chunks, key=PROGRESS_KEY)
         if pending:
             with task_runner_for(config) as runner, workers_report_here():
-                futures = [runner.submit(solve_chunk_task, parameters={
-                    "store_url": store.url, "chunk_index": chunk,
-                    "storage_options": config.storage_options}) for chunk in pending]
+                futures = [
+                    runner.submit(
+                        solve_chunk_task,
+                        parameters={
+                            "store_url": store.url,
+                            "chunk_index": chunk,
+                            "storage_options": config.storage_options,
+                        },
+                    )
+                    for chunk in pending
+                ]
                 for future in as_completed(futures):
                     future.wait()
                     future.result()
@@ -84,8 +91,14 @@ def _run(flow_fn, config) -> dict:
     assert np.isfinite(solve_times).all(), "a scenario was left unsolved"
     workers = config.n_workers
     ideal = float(solve_times.sum()) / workers
-    return {"wall": wall, "flow_body": summary["wall_time"], "ideal": ideal, "ratio": wall / ideal,
-            "median_solve": float(np.median(solve_times)), "timings": summary.get("timings", {})}
+    return {
+        "wall": wall,
+        "flow_body": summary["wall_time"],
+        "ideal": ideal,
+        "ratio": wall / ideal,
+        "median_solve": float(np.median(solve_times)),
+        "timings": summary.get("timings", {}),
+    }
 
 
 def main() -> None:
@@ -117,8 +130,10 @@ def main() -> None:
     if args.horizon is not None:
         campaign["horizon"] = args.horizon
     built = prepare_solver(GenerateConfig(**campaign).campaign.to_json())  # compile once, untimed
-    print(f"NLP built (compiled or loaded from the cache) in {built:.1f} s, before any run; "
-          f"load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"NLP built (compiled or loaded from the cache) in {built:.1f} s, before any run; "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
 
     paths = {"candidate": generate}
     if args.baseline:
@@ -132,46 +147,60 @@ def main() -> None:
             # Rotate the order so that neither path always runs first (or on a cold disk cache).
             shift = repeat % len(variants)
             for index, (chunk, workers, path) in enumerate(variants[shift:] + variants[:shift]):
-                config = GenerateConfig(**campaign, store=f"{root}/r{repeat}-{index}.zarr",
-                                        chunk_size=chunk, workers=workers)
+                config = GenerateConfig(
+                    **campaign, store=f"{root}/r{repeat}-{index}.zarr", chunk_size=chunk, workers=workers
+                )
                 result = _run(paths[path], config)
                 results[(chunk, workers, path)].append(result)
                 timings = result["timings"]
                 extra = ""
                 if timings:
-                    extra = (f"  [planned {timings['planned']:.2f} s, cluster up {timings['cluster_ready']:.2f} s, "
-                             f"chunks done {timings['chunks_done']:.2f} s, cluster closed {timings['cluster_closed']:.2f} s, "
-                             f"warm-up {max(timings.get('warmup') or [0]):.2f} s]")
+                    extra = (
+                        f"  [planned {timings['planned']:.2f} s, cluster up {timings['cluster_ready']:.2f} s, "
+                        f"chunks done {timings['chunks_done']:.2f} s, cluster closed {timings['cluster_closed']:.2f} s, "
+                        f"warm-up {max(timings.get('warmup') or [0]):.2f} s]"
+                    )
                 if path == "candidate" and not forkserver_started:
                     forkserver_started = True
                     extra += "  (this process's first cluster: it started the forkserver)"
-                print(f"{path:9s} chunk {chunk:3d} workers {workers}: wall {result['wall']:7.2f} s "
-                      f"(flow body {result['flow_body']:7.2f} s), sum(solve)/workers {result['ideal']:7.2f} s, "
-                      f"ratio {result['ratio']:.3f}, median solve {result['median_solve']:.3f} s, "
-                      f"load {os.getloadavg()[0]:.2f}{extra}", flush=True)
+                print(
+                    f"{path:9s} chunk {chunk:3d} workers {workers}: wall {result['wall']:7.2f} s "
+                    f"(flow body {result['flow_body']:7.2f} s), sum(solve)/workers {result['ideal']:7.2f} s, "
+                    f"ratio {result['ratio']:.3f}, median solve {result['median_solve']:.3f} s, "
+                    f"load {os.getloadavg()[0]:.2f}{extra}",
+                    flush=True,
+                )
 
     def median(variant, key="ratio"):
         return statistics.median(result[key] for result in results[variant])
 
     print("medians over repeats:")
     for variant in variants:
-        print(f"  {variant[2]:9s} chunk {variant[0]:3d} workers {variant[1]}: ratio {median(variant):.3f}, "
-              f"wall {median(variant, 'wall'):.2f} s")
+        print(
+            f"  {variant[2]:9s} chunk {variant[0]:3d} workers {variant[1]}: ratio {median(variant):.3f}, "
+            f"wall {median(variant, 'wall'):.2f} s"
+        )
     if len(worker_counts) > 1:
         one = min(worker_counts)
         for chunk, path in itertools.product(chunk_sizes, paths):
             for workers in worker_counts:
                 if workers != one:
                     speedup = median((chunk, one, path), "wall") / median((chunk, workers, path), "wall")
-                    print(f"  {path:9s} chunk {chunk:3d}: {one} -> {workers} workers speed-up {speedup:.2f}x, "
-                          f"efficiency per worker {speedup * one / workers:.2f}")
+                    print(
+                        f"  {path:9s} chunk {chunk:3d}: {one} -> {workers} workers speed-up {speedup:.2f}x, "
+                        f"efficiency per worker {speedup * one / workers:.2f}"
+                    )
     first = (chunk_sizes[0], worker_counts[0], "candidate")
-    line = (f"ratio wall / (sum solve_time / workers), chunk {first[0]}, {first[1]} workers, "
-            f"{args.n_scenarios} scenarios: {median(first):.3f}")
+    line = (
+        f"ratio wall / (sum solve_time / workers), chunk {first[0]}, {first[1]} workers, "
+        f"{args.n_scenarios} scenarios: {median(first):.3f}"
+    )
     if args.baseline:
         base = first[:2] + ("baseline",)
-        line += (f"; baseline {median(base):.3f}; baseline wall / candidate wall "
-                 f"{median(base, 'wall') / median(first, 'wall'):.2f}x")
+        line += (
+            f"; baseline {median(base):.3f}; baseline wall / candidate wall "
+            f"{median(base, 'wall') / median(first, 'wall'):.2f}x"
+        )
     print(line)
 
 

@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from plants.model import get_model
 from optimal_control.ocp import FAILED, SOLVED_ON_FALLBACK, OcpSolver
+from plants.model import get_model
 from plants.sampling import draw_scenarios
 
 
@@ -35,19 +35,27 @@ def main() -> None:
     solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
     times = np.array([s.solve_time for s in solutions])
     outcomes = [s.outcome for s in solutions]
-    print(f"scenarios: {len(solutions)}  success: {np.mean([o != FAILED for o in outcomes]):.1%}  "
-          f"fallback used: {outcomes.count(SOLVED_ON_FALLBACK)}  failed: {outcomes.count(FAILED)}")
-    print(f"solve time [s]: median {np.median(times):.3f}  p10 {np.quantile(times, 0.1):.3f}  "
-          f"p90 {np.quantile(times, 0.9):.3f}  max {times.max():.3f}  total {times.sum():.1f}")
+    print(
+        f"scenarios: {len(solutions)}  success: {np.mean([o != FAILED for o in outcomes]):.1%}  "
+        f"fallback used: {outcomes.count(SOLVED_ON_FALLBACK)}  failed: {outcomes.count(FAILED)}"
+    )
+    print(
+        f"solve time [s]: median {np.median(times):.3f}  p10 {np.quantile(times, 0.1):.3f}  "
+        f"p90 {np.quantile(times, 0.9):.3f}  max {times.max():.3f}  total {times.sum():.1f}"
+    )
     print(f"iterations: median {np.median([s.iterations for s in solutions]):.0f}")
 
     if args.compare:
         virtual = OcpSolver(reactor, compile=False)
-        pairs = [(solver.solve(x0, w).solve_time, virtual.solve(x0, w).solve_time)
-                 for x0, w in zip(draws.x0[: args.compare], draws.w[: args.compare])]
+        pairs = [
+            (solver.solve(x0, w).solve_time, virtual.solve(x0, w).solve_time)
+            for x0, w in zip(draws.x0[: args.compare], draws.w[: args.compare])
+        ]
         compiled_total, vm_total = map(sum, zip(*pairs))
-        print(f"compiled vs CasADi VM on {args.compare} scenarios: {compiled_total:.2f} s vs "
-              f"{vm_total:.2f} s, ratio {vm_total / compiled_total:.2f}x")
+        print(
+            f"compiled vs CasADi VM on {args.compare} scenarios: {compiled_total:.2f} s vs "
+            f"{vm_total:.2f} s, ratio {vm_total / compiled_total:.2f}x"
+        )
 
 
 if __name__ == "__main__":

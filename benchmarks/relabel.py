@@ -15,8 +15,8 @@ import argparse
 
 import numpy as np
 
-from plants.model import get_model
 from optimal_control.ocp import OcpSolver
+from plants.model import get_model
 from plants.sampling import draw_scenarios
 
 
@@ -55,10 +55,12 @@ def main() -> None:
             times.append(fixed.solve_time / shrunk.solve_time)
         ratios.extend(times)
         relative = np.array(relative)
-        print(f"k = {k:3d}: {len(relative)} pairs, agree {agree}, relabel better {better} "
-              f"(by up to {100 * max(0.0, -relative.min(initial=0.0)):.3g} %), worse {worse} "
-              f"(by up to {100 * max(0.0, relative.max(initial=0.0)):.3g} %); "
-              f"median time ratio {np.median(times):.2f}")
+        print(
+            f"k = {k:3d}: {len(relative)} pairs, agree {agree}, relabel better {better} "
+            f"(by up to {100 * max(0.0, -relative.min(initial=0.0)):.3g} %), worse {worse} "
+            f"(by up to {100 * max(0.0, relative.max(initial=0.0)):.3g} %); "
+            f"median time ratio {np.median(times):.2f}"
+        )
     print(f"median solve-time ratio (relabel / direct): {np.median(ratios):.2f} over {len(ratios)} pairs")
 
 

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from plants.model import get_model
 from optimal_control.ocp import OcpSolver
+from plants.model import get_model
 from plants.sampling import draw_scenarios
 
 
@@ -28,8 +28,7 @@ def main() -> None:
     args = parser.parse_args()
     model = get_model("parallel_reactor")
     horizon = 30 if args.smoke else model.horizon
-    remainings = [horizon, horizon // 2, max(horizon // 10, 2)] if args.smoke else \
-        [250, 200, 150, 100, 50, 25, 10]
+    remainings = [horizon, horizon // 2, max(horizon // 10, 2)] if args.smoke else [250, 200, 150, 100, 50, 25, 10]
     n = 2 if args.smoke else args.scenarios
     draws = draw_scenarios(model, 11, range(n))
     w0 = np.asarray(model.w_nominal, dtype=float)
@@ -57,12 +56,15 @@ def main() -> None:
         weighted_total += sum(t_w)
         per_total += sum(t_s)
         ratios.append(np.median(t_s) / np.median(t_w))
-        print(f"R={R:4d}: weighted {np.median(t_w)*1e3:8.1f} ms  per-horizon {np.median(t_s)*1e3:8.1f} ms "
-              f"(build {build:5.1f} s)  (J_weighted - J_per)/|J_per| min {min(gaps):+.1e} max {max(gaps):+.1e}")
-    print(f"per-horizon builds: median {np.median(builds):.1f} s each "
-          f"(a K-step shrinking campaign needs N/K of them)")
-    print(f"median solve-time ratio (per-horizon / weighted): {np.median(ratios):.2f}; "
-          f"total with builds {(per_total + sum(builds)) / (weighted_total + weighted_build):.2f}")
+        print(
+            f"R={R:4d}: weighted {np.median(t_w) * 1e3:8.1f} ms  per-horizon {np.median(t_s) * 1e3:8.1f} ms "
+            f"(build {build:5.1f} s)  (J_weighted - J_per)/|J_per| min {min(gaps):+.1e} max {max(gaps):+.1e}"
+        )
+    print(f"per-horizon builds: median {np.median(builds):.1f} s each (a K-step shrinking campaign needs N/K of them)")
+    print(
+        f"median solve-time ratio (per-horizon / weighted): {np.median(ratios):.2f}; "
+        f"total with builds {(per_total + sum(builds)) / (weighted_total + weighted_build):.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -39,19 +39,18 @@ import numpy as np  # noqa: E402
 from sklearn.metrics import accuracy_score, confusion_matrix  # noqa: E402
 from sklearn.model_selection import GroupShuffleSplit, train_test_split  # noqa: E402
 
-from closed_loop.feedback import Warmup  # noqa: E402
-from plants.discretization import batch_plant  # noqa: E402
 from closed_loop.evaluation import closed_loop_metrics  # noqa: E402
-from learning.learners import learner_spec  # noqa: E402
-from plants.model import get_model  # noqa: E402
 from closed_loop.windows import latest_window  # noqa: E402
+from learning.learners import learner_spec  # noqa: E402
+from plants.discretization import batch_plant  # noqa: E402
+from plants.model import get_model  # noqa: E402
 from storage import schema  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from storage.training import derive_training_set  # noqa: E402
 from tasks.evaluation import evaluate_cell  # noqa: E402
 
-
 # --- the cell as it was (commit 3c40100), kept verbatim in what it computes ----------
+
 
 def _baseline_fit(features, targets, groups, *, learner, bins, seed, evaluate_splits, test_size=0.33):
     factory = learner_spec(learner).factory
@@ -68,10 +67,8 @@ def _baseline_fit(features, targets, groups, *, learner, bins, seed, evaluate_sp
             scores[name] = {
                 "train": float(accuracy_score(y_train, estimator.predict(x_train))),
                 "test": float(accuracy_score(y_test, estimator.predict(x_test))),
-                "train_confusion": confusion_matrix(y_train, estimator.predict(x_train),
-                                                    labels=bins.classes).tolist(),
-                "test_confusion": confusion_matrix(y_test, estimator.predict(x_test),
-                                                   labels=bins.classes).tolist(),
+                "train_confusion": confusion_matrix(y_train, estimator.predict(x_train), labels=bins.classes).tolist(),
+                "test_confusion": confusion_matrix(y_test, estimator.predict(x_test), labels=bins.classes).tolist(),
             }
     return factory(seed).fit(x, y), scores
 
@@ -85,8 +82,15 @@ def _baseline_fit_on_store(ds, M, m, learner, seed, *, n_q=None, evaluate_splits
         solved = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
         scenarios = solved[:n_q]
     train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins, scenarios=scenarios)
-    estimator, scores = _baseline_fit(train.features, train.targets, train.scenario, learner=learner,
-                                      bins=bins, seed=seed, evaluate_splits=evaluate_splits)
+    estimator, scores = _baseline_fit(
+        train.features,
+        train.targets,
+        train.scenario,
+        learner=learner,
+        bins=bins,
+        seed=seed,
+        evaluate_splits=evaluate_splits,
+    )
 
     def controller(windows):
         u = bins.input_of(estimator.predict(np.asarray(windows, dtype=float)))[:, None]
@@ -112,7 +116,7 @@ def _baseline_closed_loop(model, feedback, x0, w, *, M, horizon, dt, substeps, w
             u_k = np.broadcast_to(np.asarray(warmup.value, dtype=float), (batch, model.n_u))
         else:
             if k >= M:
-                history = y[:, k - M: k + 1]
+                history = y[:, k - M : k + 1]
             else:
                 history = np.concatenate([np.repeat(y[:, :1], M - k, axis=1), y[:, : k + 1]], axis=1)
             u_k = np.asarray(feedback(latest_window(history, M)), dtype=float).reshape(batch, model.n_u)
@@ -135,29 +139,49 @@ def baseline_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, w
     substeps = int(json.loads(ideal.attrs["campaign_config"])["substeps"])
 
     def run(controller):
-        return _baseline_closed_loop(plant, controller, x0, w, M=M, horizon=horizon, dt=dt,
-                                     substeps=substeps, warmup=warmup)
+        return _baseline_closed_loop(
+            plant, controller, x0, w, M=M, horizon=horizon, dt=dt, substeps=substeps, warmup=warmup
+        )
 
     j_ideal = ideal["cost"].values
     j_nominal, j_learned = run(nominal), run(learned)
     metrics = closed_loop_metrics(j_ideal, j_nominal, j_learned, seed=seed).as_dict()
-    return {"metrics": metrics, "scores": scores, "n_samples": n_samples,
-            "J_nominal": j_nominal.tolist(), "J_learned": j_learned.tolist()}
+    return {
+        "metrics": metrics,
+        "scores": scores,
+        "n_samples": n_samples,
+        "J_nominal": j_nominal.tolist(),
+        "J_learned": j_learned.tolist(),
+    }
 
 
 # --- the candidate: today's cell -----------------------------------------------------
 
+
 def candidate_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, warmup, scores="held_out"):
-    result = evaluate_cell(train_ds, ideal_ds, nominal_ds, M=M, m=m, learner=learner, seed=seed,
-                           n_q=n_q, warmup=warmup, scores=scores)
-    scores = {s.split: {"train": s.train_score, "test": s.test_score,
-                        "train_confusion": s.train_confusion.tolist(),
-                        "test_confusion": s.test_confusion.tolist()} for s in result.learned.scores}
-    return {"metrics": result.metrics.as_dict(), "scores": scores, "n_samples": result.n_samples,
-            "J_nominal": result.j_nominal.tolist(), "J_learned": result.j_learned.tolist()}
+    result = evaluate_cell(
+        train_ds, ideal_ds, nominal_ds, M=M, m=m, learner=learner, seed=seed, n_q=n_q, warmup=warmup, scores=scores
+    )
+    scores = {
+        s.split: {
+            "train": s.train_score,
+            "test": s.test_score,
+            "train_confusion": s.train_confusion.tolist(),
+            "test_confusion": s.test_confusion.tolist(),
+        }
+        for s in result.learned.scores
+    }
+    return {
+        "metrics": result.metrics.as_dict(),
+        "scores": scores,
+        "n_samples": result.n_samples,
+        "J_nominal": result.j_nominal.tolist(),
+        "J_learned": result.j_learned.tolist(),
+    }
 
 
 # --- stores and driver ---------------------------------------------------------------
+
 
 def make_smoke_stores(root: Path) -> dict[str, str]:
     """Tiny van der Pol campaigns (horizon 20) solved in this process."""
@@ -176,20 +200,30 @@ def make_smoke_stores(root: Path) -> dict[str, str]:
 
 def _summary(record: dict) -> str:
     metrics = record["metrics"]
-    keys = ("recovered_advantage", "recovered_advantage_ci", "recovered_ratio_of_means",
-            "recovered_median_per_scenario", "gain_ideal", "gain_learned", "learned_beats_ideal")
+    keys = (
+        "recovered_advantage",
+        "recovered_advantage_ci",
+        "recovered_ratio_of_means",
+        "recovered_median_per_scenario",
+        "gain_ideal",
+        "gain_learned",
+        "learned_beats_ideal",
+    )
     text = ", ".join(f"{key} {metrics[key]}" for key in keys)
-    return (f"{text}; n_samples {record['n_samples']}; "
-            f"mean J_nominal {np.mean(record['J_nominal']):.9f}, mean J_learned {np.mean(record['J_learned']):.9f}")
+    return (
+        f"{text}; n_samples {record['n_samples']}; "
+        f"mean J_nominal {np.mean(record['J_nominal']):.9f}, mean J_learned {np.mean(record['J_learned']):.9f}"
+    )
 
 
 def _accuracies(record: dict) -> str:
-    return ", ".join(f"{split} test {s['test']:.4f} train {s['train']:.4f}" for split, s in sorted(record["scores"].items()))
+    return ", ".join(
+        f"{split} test {s['test']:.4f} train {s['train']:.4f}" for split, s in sorted(record["scores"].items())
+    )
 
 
 def _closed_loop_part(record: dict) -> str:
-    return json.dumps({key: record[key] for key in ("metrics", "n_samples", "J_nominal", "J_learned")},
-                      sort_keys=True)
+    return json.dumps({key: record[key] for key in ("metrics", "n_samples", "J_nominal", "J_learned")}, sort_keys=True)
 
 
 def main() -> None:
@@ -205,8 +239,11 @@ def main() -> None:
     parser.add_argument("--warmup", choices=("pad", "upper", "lower"), default="pad")
     parser.add_argument("--repeats", type=int, default=2, help="Runs of each path, alternated.")
     parser.add_argument("--smoke", action="store_true", help="Tiny van der Pol stores made here (M 2, m 6).")
-    parser.add_argument("--check-splits", action="store_true",
-                        help="Also run the candidate with the paper's 33 %% splits; its record must equal the baseline's.")
+    parser.add_argument(
+        "--check-splits",
+        action="store_true",
+        help="Also run the candidate with the paper's 33 %% splits; its record must equal the baseline's.",
+    )
     args = parser.parse_args()
 
     from tasks.sweeping import warmup_policy
@@ -222,12 +259,21 @@ def main() -> None:
         data = {name: TrajectoryStore(url).dataset().load() for name, url in stores.items()}
         if args.warmup != "pad" and args.learner.endswith("past_inputs"):
             parser.error("--warmup: the baseline copy covers pad / upper / lower for the plain learners")
-        cell = dict(M=args.M, m=args.m, learner=args.learner, seed=args.seed, n_q=args.n_q,
-                    warmup=warmup_policy(args.warmup, data["ideal"].attrs["model"]))
+        cell = dict(
+            M=args.M,
+            m=args.m,
+            learner=args.learner,
+            seed=args.seed,
+            n_q=args.n_q,
+            warmup=warmup_policy(args.warmup, data["ideal"].attrs["model"]),
+        )
         if cell["warmup"].policy not in ("pad", "constant"):
             raise SystemExit("warmup: the baseline copy covers pad and constant")
-        print(f"cell M {args.M}, m {args.m}, n_q {args.n_q or 'all'}, {args.learner}, seed {args.seed}; "
-              f"stores {stores}; {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}", flush=True)
+        print(
+            f"cell M {args.M}, m {args.m}, n_q {args.n_q or 'all'}, {args.learner}, seed {args.seed}; "
+            f"stores {stores}; {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}",
+            flush=True,
+        )
         times: dict[str, list[float]] = {"baseline": [], "candidate": []}
         cpu: dict[str, list[float]] = {"baseline": [], "candidate": []}
         records = {}
@@ -237,8 +283,11 @@ def main() -> None:
                 records[name] = run(data["train"], data["ideal"], data["nominal"], **cell)
                 times[name].append(time.perf_counter() - started)
                 cpu[name].append(time.process_time() - started_cpu)
-                print(f"run {repeat + 1} {name}: {times[name][-1]:.2f} s wall, {cpu[name][-1]:.2f} s CPU "
-                      f"(all threads; load {os.getloadavg()[0]:.2f})", flush=True)
+                print(
+                    f"run {repeat + 1} {name}: {times[name][-1]:.2f} s wall, {cpu[name][-1]:.2f} s CPU "
+                    f"(all threads; load {os.getloadavg()[0]:.2f})",
+                    flush=True,
+                )
         for name in ("baseline", "candidate"):
             print(f"{name} metrics: {_summary(records[name])}")
         for name, estimate in (("baseline", "33 % splits"), ("candidate", "out of bag / validation campaign")):
@@ -251,14 +300,18 @@ def main() -> None:
             started = time.perf_counter()
             splits = candidate_cell(data["train"], data["ideal"], data["nominal"], **cell, scores="splits")
             identical = json.dumps(splits, sort_keys=True) == json.dumps(records["baseline"], sort_keys=True)
-            print(f"candidate with scores='splits' ({time.perf_counter() - started:.2f} s, untimed): whole record "
-                  f"(33 % split accuracies and confusions included) identical to the baseline's: {identical}")
+            print(
+                f"candidate with scores='splits' ({time.perf_counter() - started:.2f} s, untimed): whole record "
+                f"(33 % split accuracies and confusions included) identical to the baseline's: {identical}"
+            )
             if not identical:
                 raise SystemExit("scores='splits' does not reproduce the baseline's record")
     baseline, candidate = statistics.median(times["baseline"]), statistics.median(times["candidate"])
     cpu_baseline, cpu_candidate = statistics.median(cpu["baseline"]), statistics.median(cpu["candidate"])
-    print(f"median CPU: baseline {cpu_baseline:.2f} s, candidate {cpu_candidate:.2f} s "
-          f"(ratio {cpu_baseline / cpu_candidate:.2f}x: what is left when no core is free)")
+    print(
+        f"median CPU: baseline {cpu_baseline:.2f} s, candidate {cpu_candidate:.2f} s "
+        f"(ratio {cpu_baseline / cpu_candidate:.2f}x: what is left when no core is free)"
+    )
     print(f"median wall: baseline {baseline:.2f} s, candidate {candidate:.2f} s")
     print(f"speed ratio (baseline / candidate): {baseline / candidate:.2f}x")
 

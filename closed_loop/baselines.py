@@ -26,12 +26,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from closed_loop.feedback import Feedback
 from closed_loop.controllers import (
-    CertaintyEquivalenceNmpc, ControllerResult, HorizonSolvers, Knowledge, OpenLoopReplay,
-    ShrinkingHorizonNmpc, WindowFeedback, simulate_controllers,
+    CertaintyEquivalenceNmpc,
+    ControllerResult,
+    HorizonSolvers,
+    Knowledge,
+    OpenLoopReplay,
+    ShrinkingHorizonNmpc,
+    WindowFeedback,
+    simulate_controllers,
 )
 from closed_loop.estimation import FullInformationEstimator
+from closed_loop.feedback import Feedback
 from plants.model import PlantModel
 
 IDEAL_REPLAY = "ideal replay"
@@ -80,8 +86,9 @@ class NmpcMachinery:
     build_seconds: float
 
 
-def nmpc_machinery(model: PlantModel, horizon: int, settings: NmpcSettings, *, dt: float | None = None,
-                   substeps: int | None = None) -> NmpcMachinery:
+def nmpc_machinery(
+    model: PlantModel, horizon: int, settings: NmpcSettings, *, dt: float | None = None, substeps: int | None = None
+) -> NmpcMachinery:
     """Build every NLP the NMPCs will solve (remaining horizons N, N - K, ...) before any
     closed loop runs, so that builds stay out of the on-line timing."""
     started = time.perf_counter()
@@ -89,8 +96,7 @@ def nmpc_machinery(model: PlantModel, horizon: int, settings: NmpcSettings, *, d
     solvers = HorizonSolvers(model, horizon, mode=settings.mode, compile=settings.compile, **timing)
     for remaining in range(horizon, 0, -settings.every):
         solvers.solver(remaining)
-    estimator = FullInformationEstimator(model, horizon, sigma_y=settings.sigma_y, compile=settings.compile,
-                                         **timing)
+    estimator = FullInformationEstimator(model, horizon, sigma_y=settings.sigma_y, compile=settings.compile, **timing)
     return NmpcMachinery(solvers, estimator, time.perf_counter() - started)
 
 
@@ -133,8 +139,9 @@ def run_baselines(
         raise ValueError(f"machinery: built for horizon {machinery.solvers.horizon}, not {horizon}")
     state_name, output_name = settings.nmpc_names()
     state_nmpc = ShrinkingHorizonNmpc(machinery.solvers, every=settings.every, name=state_name)
-    output_nmpc = CertaintyEquivalenceNmpc(machinery.solvers, machinery.estimator, every=settings.every,
-                                           name=output_name)
+    output_nmpc = CertaintyEquivalenceNmpc(
+        machinery.solvers, machinery.estimator, every=settings.every, name=output_name
+    )
     controllers = [
         OpenLoopReplay(IDEAL_REPLAY, ideal_inputs, Knowledge(x0=True, w=True)),
         OpenLoopReplay(REPLAY, nominal_inputs, Knowledge(x0=True)),

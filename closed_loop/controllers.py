@@ -32,18 +32,18 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from closed_loop.feedback import Feedback, Warmup, warmup_input, batch_of_scenarios, window_features
-from plants.discretization import batch_plant
 from closed_loop.estimation import FullInformationEstimator
+from closed_loop.feedback import Feedback, Warmup, batch_of_scenarios, warmup_input, window_features
 from closed_loop.metrics import step_time_summary
-from plants.model import PlantModel
-from optimal_control.ocp import OcpSolver
 from closed_loop.windows import append_clock
+from optimal_control.ocp import OcpSolver
+from plants.discretization import batch_plant
+from plants.model import PlantModel
 
 
 @dataclass(frozen=True)
@@ -93,8 +93,9 @@ class OpenLoopReplay(Controller):
 
     def start(self, model, horizon, batch):
         if self.inputs.shape != (batch, horizon, model.n_u):
-            raise ValueError(f"{self.name}: inputs must have shape ({batch}, {horizon}, {model.n_u}), "
-                             f"got {self.inputs.shape}")
+            raise ValueError(
+                f"{self.name}: inputs must have shape ({batch}, {horizon}, {model.n_u}), got {self.inputs.shape}"
+            )
 
     def act(self, observation):
         return self.inputs[:, observation.k]
@@ -103,8 +104,16 @@ class OpenLoopReplay(Controller):
 class WindowFeedback(Controller):
     """The paper's output feedback; features as in the training set (and the closed loop)."""
 
-    def __init__(self, name: str, feedback: Feedback, M: int, *, past_inputs: bool = False,
-                 warmup: Warmup = Warmup(), clock: bool = False):
+    def __init__(
+        self,
+        name: str,
+        feedback: Feedback,
+        M: int,
+        *,
+        past_inputs: bool = False,
+        warmup: Warmup = Warmup(),
+        clock: bool = False,
+    ):
         if M < 0:
             raise ValueError(f"M: must be >= 0, got {M}")
         self.name, self.knows = name, Knowledge()
@@ -120,8 +129,7 @@ class WindowFeedback(Controller):
         fixed = warmup_input(self.warmup, k, self.batch, self.model.n_u) if k < self.M else None
         if fixed is not None:
             return fixed
-        features = window_features(observation.y, observation.u, k, self.M, self.past_inputs,
-                                   self.lower, self.upper)
+        features = window_features(observation.y, observation.u, k, self.M, self.past_inputs, self.lower, self.upper)
         if self.clock:
             features = append_clock(features, k)
         return np.asarray(self.feedback(features), dtype=float).reshape(self.batch, self.model.n_u)
@@ -149,8 +157,7 @@ class HorizonSolvers:
         key = self.horizon if self.mode == "weighted" else remaining
         if key not in self._solvers:
             if self.mode == "weighted":
-                self._solvers[key] = OcpSolver(self.model, horizon=self.horizon, stage_weighted=True,
-                                               **self.options)
+                self._solvers[key] = OcpSolver(self.model, horizon=self.horizon, stage_weighted=True, **self.options)
             else:
                 self._solvers[key] = OcpSolver(self.model, horizon=remaining, **self.options)
             self._solvers[key].prepare()  # builds stay out of the on-line timing
@@ -169,8 +176,7 @@ class _RecedingPlan(Controller):
     the middle of U when there is none); ``failed_solves`` counts them, and
     ``failed_solves_by_scenario`` per scenario of the batch."""
 
-    def __init__(self, name: str, solvers: HorizonSolvers, every: int, knows: Knowledge,
-                 warm_start: bool = True):
+    def __init__(self, name: str, solvers: HorizonSolvers, every: int, knows: Knowledge, warm_start: bool = True):
         if every < 1:
             raise ValueError(f"every (K): must be >= 1, got {every}")
         self.name, self.solvers, self.every, self.knows, self.warm_start = name, solvers, int(every), knows, warm_start
@@ -178,8 +184,9 @@ class _RecedingPlan(Controller):
 
     def start(self, model, horizon, batch):
         if horizon != self.solvers.horizon:
-            raise ValueError(f"{self.name}: closed-loop horizon {horizon} differs from the NMPC's "
-                             f"{self.solvers.horizon}")
+            raise ValueError(
+                f"{self.name}: closed-loop horizon {horizon} differs from the NMPC's {self.solvers.horizon}"
+            )
         self.model, self.horizon, self.batch = model, horizon, batch
         middle = 0.5 * (np.asarray(model.input_lower, dtype=float) + np.asarray(model.input_upper, dtype=float))
         self.plan = np.broadcast_to(middle, (batch, horizon, model.n_u)).copy()  # indexed by absolute k
@@ -225,8 +232,14 @@ class ShrinkingHorizonNmpc(_RecedingPlan):
 class CertaintyEquivalenceNmpc(_RecedingPlan):
     """Output feedback: full-information estimate of (x_k, w), then the NMPC with both."""
 
-    def __init__(self, solvers: HorizonSolvers, estimator: FullInformationEstimator, every: int = 1,
-                 name: str | None = None, **kwargs):
+    def __init__(
+        self,
+        solvers: HorizonSolvers,
+        estimator: FullInformationEstimator,
+        every: int = 1,
+        name: str | None = None,
+        **kwargs,
+    ):
         super().__init__(name or f"CE output NMPC (K={every})", solvers, every, Knowledge(), **kwargs)
         self.estimator = estimator
 
@@ -284,8 +297,9 @@ def simulate_controllers(
     if not controllers or len(set(names)) != len(names):
         raise ValueError(f"controllers: need at least one, with distinct names; got {names}")
     single, count = x0.shape[0], len(controllers)
-    plant = batch_plant(model, model.dt if dt is None else float(dt),
-                        model.substeps if substeps is None else int(substeps))
+    plant = batch_plant(
+        model, model.dt if dt is None else float(dt), model.substeps if substeps is None else int(substeps)
+    )
     parts = [slice(i * single, (i + 1) * single) for i in range(count)]
     for controller in controllers:
         controller.start(model, horizon, single)
@@ -306,7 +320,9 @@ def simulate_controllers(
         for index, (controller, part) in enumerate(zip(controllers, parts)):
             knows = controller.knows
             observation = Observation(
-                k=k, y=y[part, : k + 1], u=u[part, :k],
+                k=k,
+                y=y[part, : k + 1],
+                u=u[part, :k],
                 x0=x0 if (knows.x0 or knows.state) else None,
                 x=x[part, k].copy() if knows.state else None,
                 w=w if knows.w else None,
@@ -323,13 +339,24 @@ def simulate_controllers(
         previous_u = u[:, k]
     y[:, horizon] = plant.measure(x[:, horizon], previous_u, w_all)
     left = np.any((x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x), axis=(1, 2))
-    return {c.name: ControllerResult(name=c.name, knows=c.knows, x=x[p], u=u[p], y=y[p], cost=cost[p],
-                                     left_validity=left[p], step_seconds=seconds[i])
-            for i, (c, p) in enumerate(zip(controllers, parts))}
+    return {
+        c.name: ControllerResult(
+            name=c.name,
+            knows=c.knows,
+            x=x[p],
+            u=u[p],
+            y=y[p],
+            cost=cost[p],
+            left_validity=left[p],
+            step_seconds=seconds[i],
+        )
+        for i, (c, p) in enumerate(zip(controllers, parts))
+    }
 
 
-def solve_open_loop(model: PlantModel, x0: np.ndarray, w: np.ndarray, *, horizon: int | None = None,
-                    **solver_options) -> tuple[np.ndarray, np.ndarray]:
+def solve_open_loop(
+    model: PlantModel, x0: np.ndarray, w: np.ndarray, *, horizon: int | None = None, **solver_options
+) -> tuple[np.ndarray, np.ndarray]:
     """Open-loop optima (inputs (B, N, n_u), costs (B,)) of each (x0, w): what the
     ideal and nominal stores hold, for callers without a store (tests, small runs)."""
     solver = OcpSolver(model, horizon=horizon, **solver_options)

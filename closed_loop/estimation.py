@@ -70,9 +70,18 @@ def _trajectory_function(model: PlantModel, dt: float, substeps: int, horizon: i
 class FullInformationEstimator:
     """One NLP for every k of a horizon-N run (masked residuals), solved by IPOPT."""
 
-    def __init__(self, model: PlantModel, horizon: int | None = None, *, dt: float | None = None,
-                 substeps: int | None = None, sigma_y: float = 1e-3, x0_regularization: float = 1e-6,
-                 ipopt_options: dict | None = None, compile: bool = True):
+    def __init__(
+        self,
+        model: PlantModel,
+        horizon: int | None = None,
+        *,
+        dt: float | None = None,
+        substeps: int | None = None,
+        sigma_y: float = 1e-3,
+        x0_regularization: float = 1e-6,
+        ipopt_options: dict | None = None,
+        compile: bool = True,
+    ):
         if sigma_y <= 0:
             raise ValueError(f"sigma_y: must be > 0, got {sigma_y}")
         if x0_regularization < 0:
@@ -102,12 +111,17 @@ class FullInformationEstimator:
         residual = (ys - predicted) / self.sigma_y
         centre = 0.5 * (self.box_lower + self.box_upper)
         width = np.maximum(self.box_upper - self.box_lower, 1e-12)
-        objective = (ca.sum2(mask * ca.sum1(residual**2))
-                     + ca.sumsqr(theta / ca.DM(self.w_sigma))
-                     + x0_regularization * ca.sumsqr((x0 - ca.DM(centre)) / ca.DM(width)))
+        objective = (
+            ca.sum2(mask * ca.sum1(residual**2))
+            + ca.sumsqr(theta / ca.DM(self.w_sigma))
+            + x0_regularization * ca.sumsqr((x0 - ca.DM(centre)) / ca.DM(width))
+        )
         nlp = {"x": z, "p": ca.vertcat(ca.vec(us), ca.vec(ys), mask.T), "f": objective}
-        options = {"print_time": False, "error_on_fail": False,
-                   "ipopt": {**DEFAULT_ESTIMATOR_IPOPT, **(ipopt_options or {})}}
+        options = {
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt": {**DEFAULT_ESTIMATOR_IPOPT, **(ipopt_options or {})},
+        }
         # Compiled like the OCP (optimal_control.compiled: cached on disk by the code's hash);
         # the virtual machine without a C compiler or with compile=False.
         library = compiled_nlp(nlp, "full_information", "ipopt") if compile else None
@@ -119,8 +133,7 @@ class FullInformationEstimator:
     def prior_guess(self) -> tuple[np.ndarray, np.ndarray]:
         return 0.5 * (self.box_lower + self.box_upper), self.w0.copy()
 
-    def estimate(self, y: np.ndarray, u: np.ndarray, guess: tuple[np.ndarray, np.ndarray] | None = None
-                 ) -> Estimate:
+    def estimate(self, y: np.ndarray, u: np.ndarray, guess: tuple[np.ndarray, np.ndarray] | None = None) -> Estimate:
         """Estimate from y_0..y_k (k+1, n_y) and u_0..u_{k-1} (k, n_u), k <= N.
 
         ``guess`` (x0, w): where IPOPT starts (e.g. the previous estimate); the prior
@@ -130,8 +143,10 @@ class FullInformationEstimator:
         u = np.asarray(u, dtype=float).reshape(-1, m.n_u)
         k = y.shape[0] - 1
         if not 0 <= k <= n or u.shape[0] != k:
-            raise ValueError(f"y, u: need k+1 outputs and k inputs with k in [0, {n}], "
-                             f"got {y.shape[0]} outputs and {u.shape[0]} inputs")
+            raise ValueError(
+                f"y, u: need k+1 outputs and k inputs with k in [0, {n}], "
+                f"got {y.shape[0]} outputs and {u.shape[0]} inputs"
+            )
         # Past step k the inputs are unknown and the residuals masked; hold the last
         # input there so the masked tail stays an ordinary trajectory (finite).
         tail = u[-1:] if k > 0 else self.u_before[None]
@@ -149,20 +164,33 @@ class FullInformationEstimator:
         states, _ = self.trajectory(x0_hat, w_hat, u_full.T, self.u_before)
         states = np.asarray(states).T[: k + 1]
         succeeded = str(stats.get("return_status")) in _CONVERGED
-        return Estimate(x0=x0_hat, w=w_hat, x=states, succeeded=succeeded and bool(np.all(np.isfinite(z))),
-                        iterations=int(stats.get("iter_count", 0)))
+        return Estimate(
+            x0=x0_hat,
+            w=w_hat,
+            x=states,
+            succeeded=succeeded and bool(np.all(np.isfinite(z))),
+            iterations=int(stats.get("iter_count", 0)),
+        )
 
 
-def output_sensitivity(model: PlantModel, x0: np.ndarray, w: np.ndarray, u: np.ndarray, *,
-                       dt: float | None = None, substeps: int | None = None) -> np.ndarray:
+def output_sensitivity(
+    model: PlantModel,
+    x0: np.ndarray,
+    w: np.ndarray,
+    u: np.ndarray,
+    *,
+    dt: float | None = None,
+    substeps: int | None = None,
+) -> np.ndarray:
     """d(y_0..y_N)/d(x0, w / w0), ((N+1) n_y, n_x + n_w), along the inputs u (N, n_u).
 
     Parameters are relative (w = (1 + theta) w0, derivative in theta) so the columns
     compare on the sampling law's scale."""
     u = np.asarray(u, dtype=float).reshape(-1, model.n_u)
     n = u.shape[0]
-    trajectory = _trajectory_function(model, model.dt if dt is None else dt,
-                                      model.substeps if substeps is None else substeps, n)
+    trajectory = _trajectory_function(
+        model, model.dt if dt is None else dt, model.substeps if substeps is None else substeps, n
+    )
     w0 = np.asarray(model.w_nominal, dtype=float)
     z = ca.MX.sym("z", model.n_x + model.n_w)
     before = 0.5 * (np.asarray(model.input_lower, dtype=float) + np.asarray(model.input_upper, dtype=float))
@@ -187,5 +215,9 @@ def identifiability(model: PlantModel, x0, w, u, *, sigma_y: float = 1e-3) -> di
     except np.linalg.LinAlgError:
         std = np.full(jac.shape[1], np.inf)
     names = [*model.state_names, *(f"{p}/{p}0" for p in model.param_names)]
-    return {"names": names, "singular_values": singular, "std": dict(zip(names, std)),
-            "condition": float(singular[0] / max(singular[-1], 1e-300))}
+    return {
+        "names": names,
+        "singular_values": singular,
+        "std": dict(zip(names, std)),
+        "condition": float(singular[0] / max(singular[-1], 1e-300)),
+    }

@@ -6,13 +6,14 @@ The controllers (:mod:`closed_loop.controllers`) and the closed-loop simulation
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 
-from plants.model import PlantModel
 from closed_loop.windows import latest_window, past_input_windows
+from plants.model import PlantModel
 
 Feedback = Callable[[np.ndarray], np.ndarray]
 
@@ -39,8 +40,9 @@ def warmup_input(warmup: Warmup, k: int, batch: int, n_u: int) -> np.ndarray | N
     raise ValueError(f"warmup.policy: must be one of pad, constant, sequence; got {warmup.policy!r}")
 
 
-def window_features(y: np.ndarray, u: np.ndarray, k: int, M: int, past_inputs: bool,
-                    lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def window_features(
+    y: np.ndarray, u: np.ndarray, k: int, M: int, past_inputs: bool, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
     """The feedback's features at step k from the outputs y[:, :k+1] and inputs u[:, :k]
     (the arrays may be longer; later entries are not read): the latest output window,
     padded with y_0 before k = M, then with ``past_inputs`` the M inputs before k
@@ -67,8 +69,5 @@ def batch_of_scenarios(model: PlantModel, x0, w) -> tuple[np.ndarray, np.ndarray
     x0 = np.atleast_2d(np.asarray(x0, dtype=float))
     w = np.atleast_2d(np.asarray(w, dtype=float))
     if x0.shape != (x0.shape[0], model.n_x) or w.shape != (x0.shape[0], model.n_w):
-        raise ValueError(
-            f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}")
+        raise ValueError(f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}")
     return x0, w
-
-

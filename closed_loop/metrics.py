@@ -79,10 +79,15 @@ def gap_to_ideal(j, j_star, *, indices: np.ndarray | None = None, tolerance: flo
     scale = np.abs(j_star)
     gap = (j - j_star) / scale
     indices = bootstrap_indices(j.size) if indices is None else indices
-    return GapToIdeal(mean=float(gap.mean()), ci=_interval(gap[indices].mean(axis=1)), median=float(np.median(gap)),
-                      ties=int(np.sum(np.abs(j - j_star) <= tolerance * scale)),
-                      beats_ideal=int(np.sum(j < j_star - tolerance * scale)),
-                      n_scenarios=int(j.size), tolerance=tolerance)
+    return GapToIdeal(
+        mean=float(gap.mean()),
+        ci=_interval(gap[indices].mean(axis=1)),
+        median=float(np.median(gap)),
+        ties=int(np.sum(np.abs(j - j_star) <= tolerance * scale)),
+        beats_ideal=int(np.sum(j < j_star - tolerance * scale)),
+        n_scenarios=int(j.size),
+        tolerance=tolerance,
+    )
 
 
 def _ratio_of_means(j, j_base, j_star, tolerance):
@@ -105,8 +110,15 @@ class RecoveredAdvantage:
     better_than_baseline: int  # scenarios with J < J_b - tolerance |J*|
 
 
-def recovered_advantage(j, j_base, j_star, *, baseline: str = "baseline", indices: np.ndarray | None = None,
-                        tolerance: float = TIE_TOLERANCE) -> RecoveredAdvantage:
+def recovered_advantage(
+    j,
+    j_base,
+    j_star,
+    *,
+    baseline: str = "baseline",
+    indices: np.ndarray | None = None,
+    tolerance: float = TIE_TOLERANCE,
+) -> RecoveredAdvantage:
     j_star = _costs("J*", j_star)
     j = _costs("J", j, j_star.size)
     j_base = _costs(f"J of {baseline}", j_base, j_star.size)
@@ -138,12 +150,16 @@ class PaperReading:
     near_zero_baseline: int  # scenarios with |J_b| below 1 % of the median |J*|
 
     def text(self) -> str:
-        reading = (f"paper reading vs {self.baseline}: {self.value:.1%} "
-                   f"(gain {self.gain:.1%} of ideal gain {self.gain_ideal:.1%})")
+        reading = (
+            f"paper reading vs {self.baseline}: {self.value:.1%} "
+            f"(gain {self.gain:.1%} of ideal gain {self.gain_ideal:.1%})"
+        )
         if self.near_zero_baseline:
-            reading += (f" - CAUTION: {self.near_zero_baseline} scenario(s) have a {self.baseline} cost within "
-                        f"1 % of zero (|J| < {NEAR_ZERO_FRACTION:.0%} of the median |J*|); this reading divides "
-                        "by it and is not a measure of the controller")
+            reading += (
+                f" - CAUTION: {self.near_zero_baseline} scenario(s) have a {self.baseline} cost within "
+                f"1 % of zero (|J| < {NEAR_ZERO_FRACTION:.0%} of the median |J*|); this reading divides "
+                "by it and is not a measure of the controller"
+            )
         return reading
 
 
@@ -157,8 +173,9 @@ def paper_reading(j, j_base, j_star, *, baseline: str = "baseline") -> PaperRead
         gain_ideal = float(np.mean((j_base - j_star) / scale))
         gain = float(np.mean((j_base - j) / scale))
         value = gain / gain_ideal if gain_ideal != 0 else float("nan")
-    return PaperReading(baseline=baseline, value=float(value), gain_ideal=gain_ideal, gain=gain,
-                        near_zero_baseline=int(near_zero.sum()))
+    return PaperReading(
+        baseline=baseline, value=float(value), gain_ideal=gain_ideal, gain=gain, near_zero_baseline=int(near_zero.sum())
+    )
 
 
 @dataclass(frozen=True)
@@ -173,9 +190,15 @@ class ControllerComparison:
         return asdict(self)
 
 
-def compare_controllers(costs: Mapping[str, np.ndarray], j_star, baselines: Sequence[str], *,
-                        n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0,
-                        tolerance: float = TIE_TOLERANCE) -> dict[str, ControllerComparison]:
+def compare_controllers(
+    costs: Mapping[str, np.ndarray],
+    j_star,
+    baselines: Sequence[str],
+    *,
+    n_bootstrap: int = DEFAULT_BOOTSTRAP,
+    seed: int = 0,
+    tolerance: float = TIE_TOLERANCE,
+) -> dict[str, ControllerComparison]:
     """Every controller against J* and against each baseline (each a key of ``costs``),
     all on one set of paired bootstrap resamples."""
     j_star = _costs("J*", j_star)
@@ -188,10 +211,13 @@ def compare_controllers(costs: Mapping[str, np.ndarray], j_star, baselines: Sequ
     for name, j in checked.items():
         others = [b for b in baselines if b != name]
         result[name] = ControllerComparison(
-            name=name, mean_cost=float(j.mean()),
+            name=name,
+            mean_cost=float(j.mean()),
             gap=gap_to_ideal(j, j_star, indices=indices, tolerance=tolerance),
-            advantages={b: recovered_advantage(j, checked[b], j_star, baseline=b, indices=indices,
-                                               tolerance=tolerance) for b in others},
+            advantages={
+                b: recovered_advantage(j, checked[b], j_star, baseline=b, indices=indices, tolerance=tolerance)
+                for b in others
+            },
             paper={b: paper_reading(j, checked[b], j_star, baseline=b) for b in others},
         )
     return result
@@ -202,8 +228,7 @@ def step_time_summary(seconds) -> dict:
     flat = np.asarray(seconds, dtype=float).reshape(-1)
     if flat.size == 0:
         raise ValueError("seconds: no control step timed")
-    return {"median_s": float(np.median(flat)), "p99_s": float(np.percentile(flat, 99)),
-            "mean_s": float(flat.mean())}
+    return {"median_s": float(np.median(flat)), "p99_s": float(np.percentile(flat, 99)), "mean_s": float(flat.mean())}
 
 
 def _seconds(value: float) -> str:
@@ -215,9 +240,14 @@ def _seconds(value: float) -> str:
     return f"{value * 1e9:.3g} ns"
 
 
-def comparison_table(comparisons: Mapping[str, ControllerComparison], j_star, *, headline: str,
-                     knows: Mapping[str, str] | None = None,
-                     step_times: Mapping[str, Mapping[str, float]] | None = None) -> str:
+def comparison_table(
+    comparisons: Mapping[str, ControllerComparison],
+    j_star,
+    *,
+    headline: str,
+    knows: Mapping[str, str] | None = None,
+    step_times: Mapping[str, Mapping[str, float]] | None = None,
+) -> str:
     """One Markdown table: what each controller knows, mean cost, gap to J* [95 % CI],
     ties, recovered advantage over ``headline`` [95 % CI] and its per-scenario median,
     time per control step (median / p99 / mean); then the paper's readings, flagged."""
@@ -232,18 +262,22 @@ def comparison_table(comparisons: Mapping[str, ControllerComparison], j_star, *,
     ]
     for name, c in comparisons.items():
         a = c.advantages.get(headline)
-        advantage = (f"{a.ratio_of_means:.1%} [{a.ci[0]:.1%}, {a.ci[1]:.1%}]" if a else "(baseline)")
+        advantage = f"{a.ratio_of_means:.1%} [{a.ci[0]:.1%}, {a.ci[1]:.1%}]" if a else "(baseline)"
         median = f"{a.median_per_scenario:.1%}" if a else "-"
         t = step_times.get(name)
-        timing = (f"{_seconds(t['median_s'])} / {_seconds(t['p99_s'])} / {_seconds(t.get('mean_s', np.nan))}"
-                  if t else "-")
+        timing = (
+            f"{_seconds(t['median_s'])} / {_seconds(t['p99_s'])} / {_seconds(t.get('mean_s', np.nan))}" if t else "-"
+        )
         lines.append(
             f"| {name} | {knows.get(name, '?')} | {c.mean_cost:.3f} | {c.gap.mean:.2%} "
             f"[{c.gap.ci[0]:.2%}, {c.gap.ci[1]:.2%}] | {c.gap.ties} / {c.gap.beats_ideal} | {advantage} | "
-            f"{median} | {timing} |")
+            f"{median} | {timing} |"
+        )
     lines.append("")
-    lines.append(f"Ties with J*: |J - J*| <= {tolerance:g} |J*|; n = {j_star.size} scenarios; intervals: "
-                 "paired percentile bootstrap over scenarios.")
+    lines.append(
+        f"Ties with J*: |J - J*| <= {tolerance:g} |J*|; n = {j_star.size} scenarios; intervals: "
+        "paired percentile bootstrap over scenarios."
+    )
     for name, c in comparisons.items():
         for reading in c.paper.values():
             lines.append(f"- {name}: {reading.text()}")

@@ -17,14 +17,14 @@ configurable (:class:`Warmup`):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from plants.model import PlantModel
-from closed_loop.feedback import Feedback, Warmup, batch_of_scenarios
 from closed_loop.controllers import WindowFeedback, simulate_controllers
+from closed_loop.feedback import Feedback, Warmup, batch_of_scenarios
+from plants.model import PlantModel
 
 
 @dataclass
@@ -55,8 +55,9 @@ def simulate_closed_loop(
     M inputs applied before k (as ``derive_training_set(..., past_inputs=True)``);
     inputs from before t = 0 are taken as the middle of U.
     """
-    return simulate_closed_loops(model, [feedback], x0, w, M=M, horizon=horizon, dt=dt, substeps=substeps,
-                                 warmup=warmup, past_inputs=past_inputs)[0]
+    return simulate_closed_loops(
+        model, [feedback], x0, w, M=M, horizon=horizon, dt=dt, substeps=substeps, warmup=warmup, past_inputs=past_inputs
+    )[0]
 
 
 def simulate_closed_loops(
@@ -93,8 +94,12 @@ def simulate_closed_loops(
             raise ValueError(
                 f"warmup.sequence: expected ({M}, {model.n_u}) or ({single}, {M}, {model.n_u}), got {shape}"
             )
-    controllers = [WindowFeedback(f"feedback {index}", feedback, M, past_inputs=past_inputs, warmup=warmup)
-                   for index, feedback in enumerate(feedbacks)]
+    controllers = [
+        WindowFeedback(f"feedback {index}", feedback, M, past_inputs=past_inputs, warmup=warmup)
+        for index, feedback in enumerate(feedbacks)
+    ]
     runs = simulate_controllers(model, controllers, x0, w, horizon=horizon, dt=dt, substeps=substeps)
-    return [ClosedLoopResult(x=run.x, u=run.u, y=run.y, cost=run.cost, left_validity=run.left_validity)
-            for run in runs.values()]
+    return [
+        ClosedLoopResult(x=run.x, u=run.u, y=run.y, cost=run.cost, left_validity=run.left_validity)
+        for run in runs.values()
+    ]

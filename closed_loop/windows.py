@@ -30,9 +30,7 @@ def output_windows(y: np.ndarray, M: int) -> np.ndarray:
         raise ValueError(f"y: need at least M + 1 = {M + 1} times, got {length}")
     view = np.lib.stride_tricks.sliding_window_view(y, M + 1, axis=1)  # (b, T-M, n_y, M+1)
     newest_first = view[..., ::-1]
-    return np.ascontiguousarray(np.swapaxes(newest_first, 2, 3)).reshape(
-        batch, length - M, (M + 1) * n_y
-    )
+    return np.ascontiguousarray(np.swapaxes(newest_first, 2, 3)).reshape(batch, length - M, (M + 1) * n_y)
 
 
 def latest_window(y_history: np.ndarray, M: int) -> np.ndarray:

@@ -43,16 +43,26 @@ def _default(names: list[str], preferred: str | None, field: str) -> str | None:
 class FactoryDashboard:
     """One session's dashboard (or, ``static_export=True``, one export's)."""
 
-    def __init__(self, root: str | None = None, refresh_period_ms: int = REFRESH_PERIOD_MS, *,
-                 static_export: bool = False, store: str | None = None, results: str | None = None):
+    def __init__(
+        self,
+        root: str | None = None,
+        refresh_period_ms: int = REFRESH_PERIOD_MS,
+        *,
+        static_export: bool = False,
+        store: str | None = None,
+        results: str | None = None,
+    ):
         self.root = catalog.store_root(root)
         self.refresh_period_ms = refresh_period_ms
         self.static = static_export
         self._fingerprint: str | None = None
         stores, found = catalog.list_stores(self.root), catalog.list_results(self.root)
-        self.selector = pn.widgets.Select(label="Campaign", options=stores, value=_default(stores, store, "store"), width=320)
-        self.results_selector = pn.widgets.Select(label="Sweep results", options=found,
-                                                  value=_default(found, results, "results"), width=320)
+        self.selector = pn.widgets.Select(
+            label="Campaign", options=stores, value=_default(stores, store, "store"), width=320
+        )
+        self.results_selector = pn.widgets.Select(
+            label="Sweep results", options=found, value=_default(found, results, "results"), width=320
+        )
         self.refresh_button = pn.widgets.Button(label="Refresh", button_type="primary", width=100, align="end")
         self.campaign = CampaignView(static_export)
         self.explorer = ExplorerView(static_export)
@@ -74,9 +84,14 @@ class FactoryDashboard:
         self.selector.param.watch(self._on_select, "value")
         self.results_selector.param.watch(lambda _e: self.show_results(), "value")
         self.refresh_button.on_click(lambda _event: self.refresh(force=True))
-        header = (pn.pane.Markdown(f"Static export of `{self.root}`: campaign `{self.selector.value}`, "
-                                   f"sweep results `{self.results_selector.value}`.")
-                  if static_export else pn.Row(self.selector, self.results_selector, self.refresh_button))
+        header = (
+            pn.pane.Markdown(
+                f"Static export of `{self.root}`: campaign `{self.selector.value}`, "
+                f"sweep results `{self.results_selector.value}`."
+            )
+            if static_export
+            else pn.Row(self.selector, self.results_selector, self.refresh_button)
+        )
         self.layout = pn.Column(
             "# mpc-data-factory",
             header,
@@ -151,8 +166,10 @@ class FactoryDashboard:
     def _show_results(self) -> None:
         name = self.results_selector.value
         if not name:
-            text = (f"No sweep results (a directory holding `sweep.zarr`) under `{self.root}` yet: "
-                    "run `mpc-factory reproduce` or the sweep flow.")
+            text = (
+                f"No sweep results (a directory holding `sweep.zarr`) under `{self.root}` yet: "
+                "run `mpc-factory reproduce` or the sweep flow."
+            )
             self.learning.say(text)
             self.tradeoff.say(text)
             return
@@ -193,10 +210,9 @@ def _inline_stylesheets(doc) -> None:
         replaced = []
         for sheet in sheets:
             if isinstance(sheet, ImportedStyleSheet) and sheet.url.startswith(CDN_DIST):
-                local = Path(DIST_DIR) / sheet.url[len(CDN_DIST):].split("?", 1)[0]
+                local = Path(DIST_DIR) / sheet.url[len(CDN_DIST) :].split("?", 1)[0]
                 if not local.is_file():
-                    raise FileNotFoundError(f"export: Panel's stylesheet {local} is missing; "
-                                            "reinstall panel")
+                    raise FileNotFoundError(f"export: Panel's stylesheet {local} is missing; reinstall panel")
                 if sheet.url not in inlined:
                     inlined[sheet.url] = InlineStyleSheet(css=local.read_text(encoding="utf-8"))
                 sheet = inlined[sheet.url]
@@ -204,8 +220,7 @@ def _inline_stylesheets(doc) -> None:
         model.stylesheets = replaced
 
 
-def export_html(path, store_root: str | None = None, *, store: str | None = None,
-                results: str | None = None) -> Path:
+def export_html(path, store_root: str | None = None, *, store: str | None = None, results: str | None = None) -> Path:
     """Write every view of the dashboard over ``store_root`` to one self-contained HTML
     file: the campaign ``store`` and the sweep ``results`` (relative names, default the
     first found), widgets at their defaults. No request leaves the page: scripts and
@@ -222,6 +237,11 @@ def export_html(path, store_root: str | None = None, *, store: str | None = None
     add_to_doc(dashboard.layout.get_root(doc, Comm()), doc, True)
     _inline_stylesheets(doc)
     # Icons given as data URIs: the page template would link Panel's from its CDN.
-    pn.io.save.save(doc, str(path), resources=INLINE, title="mpc-data-factory",
-                    template_variables={"app_favicon": "data:,", "apple_icon": "data:,"})
+    pn.io.save.save(
+        doc,
+        str(path),
+        resources=INLINE,
+        title="mpc-data-factory",
+        template_variables={"app_favicon": "data:,", "apple_icon": "data:,"},
+    )
     return path

@@ -90,8 +90,9 @@ def open_campaign(url: str) -> xr.Dataset:
     from storage.store import TrajectoryStore
 
     store = TrajectoryStore(url)  # refuses what is not a complete campaign store
-    return xr.open_dataset(store.url, engine="zarr", zarr_format=3, chunks=None, cache=False,
-                           storage_options=store.storage_options)
+    return xr.open_dataset(
+        store.url, engine="zarr", zarr_format=3, chunks=None, cache=False, storage_options=store.storage_options
+    )
 
 
 def fingerprint(names: list[str], ds: xr.Dataset | None) -> str:

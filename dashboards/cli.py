@@ -28,9 +28,7 @@ def own_origins(address: str, port: int) -> list[str]:
 
 
 def dashboard(
-    port: Annotated[
-        int, typer.Option("--port", help="TCP port the dashboard listens on.")
-    ] = DASHBOARD_PORT,
+    port: Annotated[int, typer.Option("--port", help="TCP port the dashboard listens on.")] = DASHBOARD_PORT,
     address: Annotated[
         str,
         typer.Option(
@@ -47,9 +45,7 @@ def dashboard(
             f"default ${STORE_ROOT_ENV}, else runs/.",
         ),
     ] = None,
-    show: Annotated[
-        bool, typer.Option("--show/--no-show", help="Open the dashboard in a browser.")
-    ] = False,
+    show: Annotated[bool, typer.Option("--show/--no-show", help="Open the dashboard in a browser.")] = False,
     allow_websocket_origin: Annotated[
         list[str] | None,
         typer.Option(
@@ -72,13 +68,15 @@ def dashboard(
     ] = None,
     store: Annotated[
         str | None,
-        typer.Option("--store", help="With --export: the campaign shown, as listed under the root "
-                     "(e.g. stores/train.zarr); default the first."),
+        typer.Option(
+            "--store",
+            help="With --export: the campaign shown, as listed under the root "
+            "(e.g. stores/train.zarr); default the first.",
+        ),
     ] = None,
     results: Annotated[
         str | None,
-        typer.Option("--results", help="With --export: the sweep results shown (e.g. results); "
-                     "default the first."),
+        typer.Option("--results", help="With --export: the sweep results shown (e.g. results); default the first."),
     ] = None,
 ) -> None:
     """Serve the dashboard: campaign, trajectory explorer, learning and trade-off views."""
@@ -101,10 +99,11 @@ def dashboard(
 
     origins = list(allow_websocket_origin or own_origins(address, port))
     if "*" in origins:
-        raise typer.BadParameter("'*' would let any web page drive the dashboard; name the "
-                                 "host:port origins", param_hint="--allow-websocket-origin")
-    typer.echo(f"dashboard: stores under {root}, http://{address}:{port}/ "
-               f"(websocket origins: {', '.join(origins)})")
+        raise typer.BadParameter(
+            "'*' would let any web page drive the dashboard; name the host:port origins",
+            param_hint="--allow-websocket-origin",
+        )
+    typer.echo(f"dashboard: stores under {root}, http://{address}:{port}/ (websocket origins: {', '.join(origins)})")
     pn.serve(
         lambda: create_app(root),
         port=port,

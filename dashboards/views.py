@@ -37,9 +37,11 @@ def _laid_out(figure):
 def _held(method):
     """Send a redraw's changes to the browser in one message: every pane of a view
     changes at once, never a new table beside an old figure."""
+
     def held(self, *args, **kwargs):
         with pn.io.hold():
             return method(self, *args, **kwargs)
+
     held.__name__, held.__doc__ = method.__name__, method.__doc__
     return held
 
@@ -89,15 +91,16 @@ class CampaignView(_View):
         self.dispersion_plot = pn.pane.Matplotlib(None, **MPL)
         self.trajectory_plot = pn.pane.Matplotlib(None, **MPL)
         self.body = pn.Column(
-            pn.Row(pn.Column("### Status", self.progress_label, self.progress, self.counts),
-                   pn.Column("### Failures", self.failures),
-                   pn.Column("### Campaign config", self.config)),
+            pn.Row(
+                pn.Column("### Status", self.progress_label, self.progress, self.counts),
+                pn.Column("### Failures", self.failures),
+                pn.Column("### Campaign config", self.config),
+            ),
             pn.Row(pn.Column(self.solve_time_plot, self.quantiles), self.iteration_plot),
             pn.Row(self.input_plot, pn.Column(self.dispersion_plot, self.ratios)),
             self.trajectory_plot,
         )
-        self.layout = pn.Column(self.title, self.message, self.body, sizing_mode="stretch_width",
-                                name="Campaign")
+        self.layout = pn.Column(self.title, self.message, self.body, sizing_mode="stretch_width", name="Campaign")
 
     @_held
     def show(self, ds: xr.Dataset, name: str) -> None:
@@ -115,24 +118,36 @@ class CampaignView(_View):
         self.progress.value = int(round(100 * data.solved_fraction(counts)))
         self.progress_label.object = (
             f"**{solved} / {sum(counts.values())} solved ({100 * data.solved_fraction(counts):.0f} %)**, "
-            f"{done} / {n_chunks} chunks done")
+            f"{done} / {n_chunks} chunks done"
+        )
         total = sum(counts.values())
-        self.counts.object = _table(["status", "scenarios"], [[k, v] for k, v in counts.items()]
-                                    + [["**total**", f"**{total}**"]])
+        self.counts.object = _table(
+            ["status", "scenarios"], [[k, v] for k, v in counts.items()] + [["**total**", f"**{total}**"]]
+        )
         failed = data.failures(ds)
         self.failures.object = (
-            _table(["scenario", "solver status", "attempts", "iterations"],
-                   [[f["scenario"], f["solver_status"], f["attempts"], f["iterations"]] for f in failed])
-            + (f"\n\n(first {len(failed)} of {counts.get('failed', 0)})" if counts.get("failed", 0) > len(failed) else "")
-            if failed else "no failed scenario")
+            _table(
+                ["scenario", "solver status", "attempts", "iterations"],
+                [[f["scenario"], f["solver_status"], f["attempts"], f["iterations"]] for f in failed],
+            )
+            + (
+                f"\n\n(first {len(failed)} of {counts.get('failed', 0)})"
+                if counts.get("failed", 0) > len(failed)
+                else ""
+            )
+            if failed
+            else "no failed scenario"
+        )
         self.config.object = "```json\n" + json.dumps(data.campaign_config(ds), indent=2, sort_keys=True) + "\n```"
         q = data.solve_time_quantiles(ds)
-        self.quantiles.object = _table(["max" if p == 1.0 else f"p{100 * p:g}" for p in q],
-                                       [[f"{v:.3g} s" for v in q.values()]])
+        self.quantiles.object = _table(
+            ["max" if p == 1.0 else f"p{100 * p:g}" for p in q], [[f"{v:.3g} s" for v in q.values()]]
+        )
         summary = data.ratio_summary(data.parameter_ratios(ds))
         stats = ("mean", "std", "min", "p5", "median", "p95", "max")
-        self.ratios.object = _table(["param", *stats], [[n, *(f"{s[k]:.3g}" for k in stats)]
-                                                         for n, s in summary.items()])
+        self.ratios.object = _table(
+            ["param", *stats], [[n, *(f"{s[k]:.3g}" for k in stats)] for n, s in summary.items()]
+        )
         self.solve_time_plot.object = _laid_out(static.solve_time_cdf(ds))
         self.iteration_plot.object = _laid_out(static.iteration_histogram(ds))
         self.input_plot.object = _laid_out(static.optimal_input_histogram(ds, data.MAX_INPUT_SCENARIOS))
@@ -160,7 +175,8 @@ class ExplorerView(_View):
         self.problem = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.body = pn.Column(
             self._controls(self.scenario, self.M, self.m, self.x_axis, self.y_axis),
-            self.caption, self.problem,
+            self.caption,
+            self.problem,
             pn.Row(self.scatter, self.plots),
         )
         self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Trajectory explorer")
@@ -205,8 +221,9 @@ class ExplorerView(_View):
         if self._busy or self.ds is None:
             return
         meanings = data.status_meanings(self.ds)
-        plot, source = interactive.parameter_scatter(self.table, meanings, self.x_axis.value, self.y_axis.value,
-                                                     self._row_of(self.scenario.value))
+        plot, source = interactive.parameter_scatter(
+            self.table, meanings, self.x_axis.value, self.y_axis.value, self._row_of(self.scenario.value)
+        )
         if not self.static:  # an exported page runs no Python
             source.selected.on_change("indices", self._on_tap)
         self.scatter_source = source
@@ -237,8 +254,7 @@ class ExplorerView(_View):
             f"Window M = {M}: each sample sees y_k ... y_(k-M) (first window shaded green); "
             f"m = {m} samples at k = {ks[0]} ... {ks[-1]} (shaded violet, marked)."
         )
-        self.snapshot.object = (f"Static export: scenario {sid}, M = {M}, m = {m} "
-                                f"(the served dashboard chooses them).")
+        self.snapshot.object = f"Static export: scenario {sid}, M = {M}, m = {m} (the served dashboard chooses them)."
         if status not in ("solved", "solved_on_fallback"):
             self.problem.object = f"Scenario {sid} is {status}: it has no trajectory to draw."
             self.plots.visible = False
@@ -255,8 +271,12 @@ class ExplorerView(_View):
         self.plots.visible = True
         row = self._row_of(sid)
         source = getattr(self, "scatter_source", None)
-        if source is not None and row is not None and row < len(source.data["scenario"]) \
-                and list(source.selected.indices) != [row]:
+        if (
+            source is not None
+            and row is not None
+            and row < len(source.data["scenario"])
+            and list(source.selected.indices) != [row]
+        ):
             source.selected.indices = [row]
 
 
@@ -282,8 +302,9 @@ class LearningView(_View):
         self.confusion = pn.pane.Matplotlib(None, **MPL)
         self.accuracy = pn.pane.Bokeh(None)
         self.scores = pn.pane.Markdown("", width=520)
-        self.body = pn.Column(self._controls(*self.cell.values()),
-                              pn.Row(self.confusion, pn.Column(self.scores, self.accuracy)))
+        self.body = pn.Column(
+            self._controls(*self.cell.values()), pn.Row(self.confusion, pn.Column(self.scores, self.accuracy))
+        )
         self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Learning")
         self._busy = False
         for widget in self.cell.values():
@@ -322,12 +343,15 @@ class LearningView(_View):
                     if matrix is not None:
                         rows.append([split.replace("_", " "), side, _pct(data.accuracy_of(matrix)), int(matrix.sum())])
             estimates = record.get("score_estimates", {})
-            self.scores.object = (f"**Cell {label}**\n\n"
-                                  + _table(["split", "set", "accuracy", "samples"], rows)
-                                  + "".join(f"\n\n{k.replace('_', ' ')}: {v}" for k, v in estimates.items()))
+            self.scores.object = (
+                f"**Cell {label}**\n\n"
+                + _table(["split", "set", "accuracy", "samples"], rows)
+                + "".join(f"\n\n{k.replace('_', ' ')}: {v}" for k, v in estimates.items())
+            )
         self.confusion.object = _laid_out(static.cell_confusion(record or {"cell": cell}))
         self.accuracy.object = interactive.accuracy_plot(
-            data.accuracies(self.results, cell["M"], cell["n_q"], cell["learner"]), cell["m"])
+            data.accuracies(self.results, cell["M"], cell["n_q"], cell["learner"]), cell["m"]
+        )
 
 
 class TradeoffView(_View):
@@ -365,8 +389,9 @@ class TradeoffView(_View):
         self._busy = True
         try:
             self.variable.options = variables
-            self.variable.value = next((v for v in ("recovered_ratio_of_means", "recovered_advantage")
-                                        if v in variables), variables[0])
+            self.variable.value = next(
+                (v for v in ("recovered_ratio_of_means", "recovered_advantage") if v in variables), variables[0]
+            )
             _set_options(self.grid_widgets, grid, {})
             _set_options(self.cell, grid, {"m": grid["m"][-1]})
         finally:
@@ -400,15 +425,20 @@ class TradeoffView(_View):
         rows = []
         for name, values in costs.items():
             gap = gaps.get(name)
-            rows.append([data.controller_label(name), f"{np.nanmean(values):.4g}",
-                         "–" if gap is None else _pct(float(np.nanmean(gap))),
-                         "–" if gap is None else _pct(float(np.nanmedian(gap))),
-                         f"{steps[name[2:]] * 1e3:.3g} ms" if name[2:] in steps else "not recorded"])
+            rows.append(
+                [
+                    data.controller_label(name),
+                    f"{np.nanmean(values):.4g}",
+                    "–" if gap is None else _pct(float(np.nanmean(gap))),
+                    "–" if gap is None else _pct(float(np.nanmedian(gap))),
+                    f"{steps[name[2:]] * 1e3:.3g} ms" if name[2:] in steps else "not recorded",
+                ]
+            )
         label = ", ".join(f"{k} = {v}" for k, v in cell.items())
         self.snapshot.object = f"Static export: grid n_q = {cell['n_q']}, {cell['learner']}; cell {label}."
-        self.summary.object = (f"**Cell {label}** ({len(costs['J_ideal'])} validation scenarios)\n\n"
-                               + _table(["controller", "mean J", "mean gap to J*", "median gap", "on-line time per step"],
-                                        rows))
+        self.summary.object = f"**Cell {label}** ({len(costs['J_ideal'])} validation scenarios)\n\n" + _table(
+            ["controller", "mean J", "mean gap to J*", "median gap", "on-line time per step"], rows
+        )
         scenarios = np.asarray(self.results["validation_scenario"].values)
         self.costs.object = interactive.controller_costs(costs, scenarios)
         self.gaps.object = _laid_out(static.gap_distributions(costs))

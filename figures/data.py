@@ -44,9 +44,7 @@ def flag_meanings(variable: xr.DataArray) -> dict[int, str]:
     values = np.atleast_1d(np.asarray(attrs["flag_values"])).tolist()
     meanings = str(attrs["flag_meanings"]).split()
     if len(values) != len(meanings):
-        raise ValueError(
-            f"{variable.name}: {len(values)} flag_values but {len(meanings)} flag_meanings"
-        )
+        raise ValueError(f"{variable.name}: {len(values)} flag_values but {len(meanings)} flag_meanings")
     return {int(v): m for v, m in zip(values, meanings)}
 
 
@@ -79,9 +77,7 @@ def chunk_progress(ds: xr.Dataset) -> tuple[int, int]:
     status = np.asarray(ds["status"].values)
     size = int(ds.attrs.get("chunk_size") or max(status.size, 1))
     n_chunks = -(-status.size // size)
-    done = sum(
-        not np.any(status[i * size:(i + 1) * size] == schema.PENDING) for i in range(n_chunks)
-    )
+    done = sum(not np.any(status[i * size : (i + 1) * size] == schema.PENDING) for i in range(n_chunks))
     return int(done), int(n_chunks)
 
 
@@ -110,9 +106,7 @@ def solve_time_ecdf(ds: xr.Dataset) -> tuple[np.ndarray, np.ndarray]:
     return times, np.arange(1, times.size + 1) / max(times.size, 1)
 
 
-def solve_time_quantiles(
-    ds: xr.Dataset, q: tuple[float, ...] = SOLVE_TIME_QUANTILES
-) -> dict[float, float]:
+def solve_time_quantiles(ds: xr.Dataset, q: tuple[float, ...] = SOLVE_TIME_QUANTILES) -> dict[float, float]:
     """Quantiles of the solve times (NaN when nothing was attempted)."""
     times = solve_times(ds)
     if times.size == 0:
@@ -136,12 +130,14 @@ def failures(ds: xr.Dataset, limit: int = 20) -> list[dict]:
     result = []
     for i, sid in enumerate(np.asarray(ds["scenario"].values)[failed]):
         code = int(rows["ipopt_status"].values[i]) if "ipopt_status" in rows else None
-        result.append({
-            "scenario": int(sid),
-            "solver_status": meanings.get(code, str(code)),
-            "attempts": int(rows["attempts"].values[i]) if "attempts" in rows else None,
-            "iterations": int(rows["iterations"].values[i]) if "iterations" in rows else None,
-        })
+        result.append(
+            {
+                "scenario": int(sid),
+                "solver_status": meanings.get(code, str(code)),
+                "attempts": int(rows["attempts"].values[i]) if "attempts" in rows else None,
+                "iterations": int(rows["iterations"].values[i]) if "iterations" in rows else None,
+            }
+        )
     return result
 
 
@@ -185,9 +181,13 @@ def ratio_summary(ratios: xr.DataArray) -> dict[str, dict[str, float]]:
             continue
         p5, p50, p95 = np.quantile(values, (0.05, 0.5, 0.95))
         summary[str(name)] = {
-            "mean": float(values.mean()), "std": float(values.std()),
-            "min": float(values.min()), "p5": float(p5), "median": float(p50),
-            "p95": float(p95), "max": float(values.max()),
+            "mean": float(values.mean()),
+            "std": float(values.std()),
+            "min": float(values.min()),
+            "p5": float(p5),
+            "median": float(p50),
+            "p95": float(p95),
+            "max": float(values.max()),
         }
     return summary
 
@@ -218,8 +218,7 @@ def scenario_trajectory(ds: xr.Dataset, scenario: int) -> xr.Dataset:
     """x, u, y, x0, w, cost and status of one scenario, loaded (one chunk read)."""
     if scenario not in ds.indexes["scenario"]:
         ids = ds["scenario"].values
-        raise ValueError(f"scenario: must be one of the store's ids {int(ids[0])}..{int(ids[-1])}, "
-                         f"got {scenario}")
+        raise ValueError(f"scenario: must be one of the store's ids {int(ids[0])}..{int(ids[-1])}, got {scenario}")
     names = [n for n in ("x", "u", "y", "x0", "w", "cost", "status") if n in ds]
     return ds[names].sel(scenario=scenario).load()
 
@@ -247,8 +246,9 @@ INTERVAL_VARIABLES = ("recovered_advantage", "recovered_ratio_of_means")
 
 def open_results(results_dir) -> xr.Dataset:
     """The sweep's results Dataset ``<results_dir>/sweep.zarr``, opened lazily."""
-    return xr.open_dataset(str(Path(results_dir) / "sweep.zarr"), engine="zarr", zarr_format=3,
-                           chunks=None, cache=False)
+    return xr.open_dataset(
+        str(Path(results_dir) / "sweep.zarr"), engine="zarr", zarr_format=3, chunks=None, cache=False
+    )
 
 
 def grid(results: xr.Dataset) -> dict[str, list]:
@@ -258,8 +258,9 @@ def grid(results: xr.Dataset) -> dict[str, list]:
 
 def scalar_variables(results: xr.Dataset) -> list[str]:
     """Per-cell numbers (no per-scenario dim), intervals' bounds excluded."""
-    names = [name for name, v in results.data_vars.items()
-             if v.dims == GRID_DIMS and not name.endswith(("_low", "_high"))]
+    names = [
+        name for name, v in results.data_vars.items() if v.dims == GRID_DIMS and not name.endswith(("_low", "_high"))
+    ]
     return sorted(names)
 
 
@@ -326,20 +327,25 @@ def step_times(results: xr.Dataset, cell: dict) -> dict[str, float]:
     if not names:
         return {}
     selection = cell_selection(results[names], cell).load()
-    return {n[len("step_time_"):]: float(np.nanmedian(selection[n].values)) for n in names}
+    return {n[len("step_time_") :]: float(np.nanmedian(selection[n].values)) for n in names}
 
 
 def accuracies(results: xr.Dataset, M, n_q, learner) -> dict[str, dict[str, np.ndarray]]:
     """Train and test accuracy, by scenario and by sample, against m: mean, min and max
     over seeds (NaN for a regressor, whose scores are not accuracies)."""
-    names = [n for n in ("train_accuracy", "test_accuracy", "train_accuracy_by_sample",
-                         "test_accuracy_by_sample") if n in results]
+    names = [
+        n
+        for n in ("train_accuracy", "test_accuracy", "train_accuracy_by_sample", "test_accuracy_by_sample")
+        if n in results
+    ]
     selection = results[names].sel(M=M, n_q=n_q, learner=learner).load()
     return {
-        name: {"m": np.asarray(results["m"].values),
-               "mean": selection[name].mean("seed").values,
-               "low": selection[name].min("seed").values,
-               "high": selection[name].max("seed").values}
+        name: {
+            "m": np.asarray(results["m"].values),
+            "mean": selection[name].mean("seed").values,
+            "low": selection[name].min("seed").values,
+            "high": selection[name].max("seed").values,
+        }
         for name in names
     }
 

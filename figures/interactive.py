@@ -25,8 +25,13 @@ from figures import data
 #: The scatter draws at most this many scenarios (the first ones): a browser draws
 #: 20 000 points comfortably, not 100 000.
 MAX_SCATTER_POINTS = 20_000
-STATUS_COLORS = {"pending": "#bbbbbb", "solved": "#1f77b4", "solved_on_fallback": "#ff7f0e",
-                 "failed": "#d62728", "unknown": "#000000"}
+STATUS_COLORS = {
+    "pending": "#bbbbbb",
+    "solved": "#1f77b4",
+    "solved_on_fallback": "#ff7f0e",
+    "failed": "#d62728",
+    "unknown": "#000000",
+}
 TOOLS = "pan,wheel_zoom,box_zoom,reset,save"
 
 
@@ -61,29 +66,60 @@ def _axis_label(column: str) -> str:
     return "J* (optimal cost)"
 
 
-def parameter_scatter(table: dict[str, np.ndarray], meanings: dict[int, str], x: str, y: str,
-                      selected: int | None = None):
+def parameter_scatter(
+    table: dict[str, np.ndarray], meanings: dict[int, str], x: str, y: str, selected: int | None = None
+):
     """Scenarios as points over two of ``scatter_columns``; a tap selects one.
 
     Returns the figure and its source (``parameter_scatter``); the source's
     ``selected.indices`` are row numbers, its ``scenario`` column the ids."""
     n = min(table["scenario"].size, MAX_SCATTER_POINTS)
     status = [meanings.get(int(code), "unknown") for code in table["status"][:n]]
-    source = ColumnDataSource(dict(
-        x=_finite(table[x][:n]), y=_finite(table[y][:n]),
-        scenario=[int(s) for s in table["scenario"][:n]], status=status,
-        color=[STATUS_COLORS.get(s, "#000000") for s in status],
-        cost=_finite(table["cost"][:n]),
-    ), name="parameter_scatter")
+    source = ColumnDataSource(
+        dict(
+            x=_finite(table[x][:n]),
+            y=_finite(table[y][:n]),
+            scenario=[int(s) for s in table["scenario"][:n]],
+            status=status,
+            color=[STATUS_COLORS.get(s, "#000000") for s in status],
+            cost=_finite(table["cost"][:n]),
+        ),
+        name="parameter_scatter",
+    )
     shown = f" (first {n} of {table['scenario'].size})" if n < table["scenario"].size else ""
-    plot = figure(width=420, height=360, tools=TOOLS, title=f"Scenarios{shown}: tap one to explore it",
-                  x_axis_label=_axis_label(x), y_axis_label=_axis_label(y), name="scatter_figure")
-    plot.scatter("x", "y", source=source, size=7, color="color", alpha=0.7,
-                 selection_color="black", selection_alpha=1.0, nonselection_alpha=0.3,
-                 legend_field="status")
-    plot.add_tools(TapTool(), HoverTool(tooltips=[("scenario", "@scenario"), ("status", "@status"),
-                                                 ("J*", "@cost{0.000}"), ("x", "@x{0.000}"),
-                                                 ("y", "@y{0.000}")]))
+    plot = figure(
+        width=420,
+        height=360,
+        tools=TOOLS,
+        title=f"Scenarios{shown}: tap one to explore it",
+        x_axis_label=_axis_label(x),
+        y_axis_label=_axis_label(y),
+        name="scatter_figure",
+    )
+    plot.scatter(
+        "x",
+        "y",
+        source=source,
+        size=7,
+        color="color",
+        alpha=0.7,
+        selection_color="black",
+        selection_alpha=1.0,
+        nonselection_alpha=0.3,
+        legend_field="status",
+    )
+    plot.add_tools(
+        TapTool(),
+        HoverTool(
+            tooltips=[
+                ("scenario", "@scenario"),
+                ("status", "@status"),
+                ("J*", "@cost{0.000}"),
+                ("x", "@x{0.000}"),
+                ("y", "@y{0.000}"),
+            ]
+        ),
+    )
     plot.legend.location = "top_right"
     plot.legend.label_text_font_size = "8pt"
     if selected is not None and 0 <= selected < n:
@@ -106,28 +142,44 @@ class TrajectoryFigures:
         x_range = None
         for variable, dim, kind in self.VARIABLES:
             names = [str(n) for n in scenario[dim].values]
-            self.sources[variable] = ColumnDataSource({"t": [], **{n: [] for n in names}},
-                                                      name=f"trajectory_{variable}")
-            plot = figure(width=640, height=210, tools=TOOLS, x_axis_label="time",
-                          name=f"trajectory_{variable}_figure",
-                          **({"x_range": x_range} if x_range is not None else {}))
+            self.sources[variable] = ColumnDataSource(
+                {"t": [], **{n: [] for n in names}}, name=f"trajectory_{variable}"
+            )
+            plot = figure(
+                width=640,
+                height=210,
+                tools=TOOLS,
+                x_axis_label="time",
+                name=f"trajectory_{variable}_figure",
+                **({"x_range": x_range} if x_range is not None else {}),
+            )
             x_range = plot.x_range
             for j, name in enumerate(names):
                 if variable == "u":
-                    plot.step("t", name, source=self.sources[variable], mode="after", color=_color(j), legend_label=name)
+                    plot.step(
+                        "t", name, source=self.sources[variable], mode="after", color=_color(j), legend_label=name
+                    )
                 else:
-                    plot.line("t", name, source=self.sources[variable], color=_color(j), legend_label=name,
-                              line_width=1.5)
+                    plot.line(
+                        "t", name, source=self.sources[variable], color=_color(j), legend_label=name, line_width=1.5
+                    )
             self.windows[variable] = BoxAnnotation(fill_alpha=0.18, fill_color="#2ca02c", name=f"window_{variable}")
             self.harvests[variable] = BoxAnnotation(fill_alpha=0.08, fill_color="#9467bd", name=f"harvest_{variable}")
             plot.add_layout(self.windows[variable])
             plot.add_layout(self.harvests[variable])
             if variable in ("y", "u"):
-                self.marks[variable] = ColumnDataSource({"t": [], **{n: [] for n in names}},
-                                                        name=f"harvested_{variable}")
+                self.marks[variable] = ColumnDataSource(
+                    {"t": [], **{n: [] for n in names}}, name=f"harvested_{variable}"
+                )
                 for name in names:
-                    plot.scatter("t", name, source=self.marks[variable], size=5, color="#9467bd",
-                                 legend_label="targets u*_k" if variable == "u" else "y_k of the samples")
+                    plot.scatter(
+                        "t",
+                        name,
+                        source=self.marks[variable],
+                        size=5,
+                        color="#9467bd",
+                        legend_label="targets u*_k" if variable == "u" else "y_k of the samples",
+                    )
             plot.legend.label_text_font_size = "8pt"
             plot.legend.location = "top_right"
             plot.add_tools(HoverTool(tooltips=[("t", "@t{0.000}")] + [(n, f"@{{{n}}}{{0.0000}}") for n in names]))
@@ -141,10 +193,15 @@ class TrajectoryFigures:
         for plot, (variable, dim, kind) in zip(self.plots, self.VARIABLES):
             names = [str(n) for n in scenario[dim].values]
             values = scenario[variable].transpose("time", dim).values
-            self.sources[variable].data = {"t": _finite(time), **{n: _finite(values[:, j]) for j, n in enumerate(names)}}
+            self.sources[variable].data = {
+                "t": _finite(time),
+                **{n: _finite(values[:, j]) for j, n in enumerate(names)},
+            }
             if variable in self.marks:
-                self.marks[variable].data = {"t": _finite(time[ks]),
-                                             **{n: _finite(values[ks, j]) for j, n in enumerate(names)}}
+                self.marks[variable].data = {
+                    "t": _finite(time[ks]),
+                    **{n: _finite(values[ks, j]) for j, n in enumerate(names)},
+                }
             self.windows[variable].update(left=float(time[0]), right=float(time[M]))
             self.harvests[variable].update(left=float(time[ks[0]]), right=float(time[ks[-1]]))
             plot.title.text = f"scenario {sid}: {kind}"
@@ -155,38 +212,69 @@ class TrajectoryFigures:
 
 def accuracy_plot(accuracy: dict[str, dict[str, np.ndarray]], chosen_m=None):
     """Accuracies against m (mean over seeds, band min..max)."""
-    plot = figure(width=520, height=300, tools=TOOLS, title="Accuracy against m (band: min..max over seeds)",
-                  x_axis_label="m (samples per trajectory)", y_axis_label="accuracy", name="accuracy_figure")
+    plot = figure(
+        width=520,
+        height=300,
+        tools=TOOLS,
+        title="Accuracy against m (band: min..max over seeds)",
+        x_axis_label="m (samples per trajectory)",
+        y_axis_label="accuracy",
+        name="accuracy_figure",
+    )
     for i, (name, curve) in enumerate(accuracy.items()):
-        source = ColumnDataSource(dict(m=[int(v) for v in curve["m"]], mean=_finite(curve["mean"]),
-                                       low=_finite(curve["low"]), high=_finite(curve["high"])),
-                                  name=f"accuracy_{name}")
+        source = ColumnDataSource(
+            dict(
+                m=[int(v) for v in curve["m"]],
+                mean=_finite(curve["mean"]),
+                low=_finite(curve["low"]),
+                high=_finite(curve["high"]),
+            ),
+            name=f"accuracy_{name}",
+        )
         label = name.replace("_", " ")
         dash = "dashed" if name.startswith("train") else "solid"
         plot.varea("m", "low", "high", source=source, fill_alpha=0.12, color=_color(i))
         plot.line("m", "mean", source=source, color=_color(i), line_dash=dash, legend_label=label, line_width=2)
         plot.scatter("m", "mean", source=source, color=_color(i), size=6, legend_label=label)
     if chosen_m is not None:
-        plot.add_layout(BoxAnnotation(left=float(chosen_m) - 0.5, right=float(chosen_m) + 0.5,
-                                      fill_alpha=0.2, fill_color="gray"))
+        plot.add_layout(
+            BoxAnnotation(left=float(chosen_m) - 0.5, right=float(chosen_m) + 0.5, fill_alpha=0.2, fill_color="gray")
+        )
     plot.legend.location = "bottom_right"
     plot.legend.label_text_font_size = "8pt"
-    plot.add_tools(HoverTool(tooltips=[("m", "@m"), ("mean", "@mean{0.0%}"), ("min..max", "@low{0.0%} .. @high{0.0%}")]))
+    plot.add_tools(
+        HoverTool(tooltips=[("m", "@m"), ("mean", "@mean{0.0%}"), ("min..max", "@low{0.0%} .. @high{0.0%}")])
+    )
     return plot
 
 
 def tradeoff_curves(curve: dict, variable: str):
     """``variable`` against m, one line per M, the interval as a band."""
-    plot = figure(width=560, height=320, tools=TOOLS, title=f"{variable} against m (band: interval)",
-                  x_axis_label="m (samples per trajectory)", y_axis_label=variable, name="tradeoff_figure")
+    plot = figure(
+        width=560,
+        height=320,
+        tools=TOOLS,
+        title=f"{variable} against m (band: interval)",
+        x_axis_label="m (samples per trajectory)",
+        y_axis_label=variable,
+        name="tradeoff_figure",
+    )
     for i, M in enumerate(curve["M"]):
-        source = ColumnDataSource(dict(m=[int(v) for v in curve["m"]], mean=_finite(curve["mean"][i]),
-                                       low=_finite(curve["low"][i]), high=_finite(curve["high"][i])),
-                                  name=f"tradeoff_M{int(M)}")
+        source = ColumnDataSource(
+            dict(
+                m=[int(v) for v in curve["m"]],
+                mean=_finite(curve["mean"][i]),
+                low=_finite(curve["low"][i]),
+                high=_finite(curve["high"][i]),
+            ),
+            name=f"tradeoff_M{int(M)}",
+        )
         plot.varea("m", "low", "high", source=source, fill_alpha=0.15, color=_color(i))
         plot.line("m", "mean", source=source, color=_color(i), legend_label=f"M = {int(M)}", line_width=2)
         plot.scatter("m", "mean", source=source, color=_color(i), size=6, legend_label=f"M = {int(M)}")
-    plot.add_tools(HoverTool(tooltips=[("m", "@m"), ("value", "@mean{0.000}"), ("interval", "[@low{0.000}, @high{0.000}]")]))
+    plot.add_tools(
+        HoverTool(tooltips=[("m", "@m"), ("value", "@mean{0.000}"), ("interval", "[@low{0.000}, @high{0.000}]")])
+    )
     plot.legend.label_text_font_size = "8pt"
     return plot
 
@@ -195,43 +283,89 @@ def heat_map(curve: dict, variable: str):
     """The (M, m) grid of ``variable``, each cell's value and interval on hover and as text."""
     ms = [str(int(v)) for v in curve["m"]]
     Ms = [str(int(v)) for v in curve["M"]]
-    rows = [(M, m, curve["mean"][i, j], curve["low"][i, j], curve["high"][i, j])
-            for i, M in enumerate(Ms) for j, m in enumerate(ms)]
+    rows = [
+        (M, m, curve["mean"][i, j], curve["low"][i, j], curve["high"][i, j])
+        for i, M in enumerate(Ms)
+        for j, m in enumerate(ms)
+    ]
     values = np.asarray([r[2] for r in rows], dtype=float)
     finite = values[np.isfinite(values)]
     low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-    mapper = LinearColorMapper(palette=Viridis256, low=low, high=high if high > low else low + 1e-9,
-                               nan_color="#eeeeee")
-    source = ColumnDataSource(dict(
-        M=[r[0] for r in rows], m=[r[1] for r in rows], value=_finite(values),
-        low=_finite([r[3] for r in rows]), high=_finite([r[4] for r in rows]),
-        text=[f"{r[2]:.3g}" if np.isfinite(r[2]) else "" for r in rows],
-    ), name="heat_map")
-    plot = figure(width=560, height=max(180, 70 * len(Ms) + 90), x_range=ms, y_range=Ms, tools="hover,save",
-                  title=f"{variable} over the (M, m) grid (mean over seeds)",
-                  x_axis_label="m", y_axis_label="M", name="heat_map_figure",
-                  tooltips=[("M", "@M"), ("m", "@m"), ("value", "@value{0.000}"),
-                            ("interval", "[@low{0.000}, @high{0.000}]")])
+    mapper = LinearColorMapper(
+        palette=Viridis256, low=low, high=high if high > low else low + 1e-9, nan_color="#eeeeee"
+    )
+    source = ColumnDataSource(
+        dict(
+            M=[r[0] for r in rows],
+            m=[r[1] for r in rows],
+            value=_finite(values),
+            low=_finite([r[3] for r in rows]),
+            high=_finite([r[4] for r in rows]),
+            text=[f"{r[2]:.3g}" if np.isfinite(r[2]) else "" for r in rows],
+        ),
+        name="heat_map",
+    )
+    plot = figure(
+        width=560,
+        height=max(180, 70 * len(Ms) + 90),
+        x_range=ms,
+        y_range=Ms,
+        tools="hover,save",
+        title=f"{variable} over the (M, m) grid (mean over seeds)",
+        x_axis_label="m",
+        y_axis_label="M",
+        name="heat_map_figure",
+        tooltips=[("M", "@M"), ("m", "@m"), ("value", "@value{0.000}"), ("interval", "[@low{0.000}, @high{0.000}]")],
+    )
     plot.rect("m", "M", 1, 1, source=source, fill_color={"field": "value", "transform": mapper}, line_color="white")
-    plot.text("m", "M", text="text", source=source, text_align="center", text_baseline="middle",
-              text_font_size="9pt", text_color="white")
+    plot.text(
+        "m",
+        "M",
+        text="text",
+        source=source,
+        text_align="center",
+        text_baseline="middle",
+        text_font_size="9pt",
+        text_color="white",
+    )
     plot.add_layout(ColorBar(color_mapper=mapper, width=8), "right")
     return plot
 
 
 def controller_costs(costs: dict[str, np.ndarray], scenarios: np.ndarray):
     """Per validation scenario, the closed-loop cost of every controller."""
-    plot = figure(width=640, height=320, tools=TOOLS, title="Closed-loop cost per validation scenario",
-                  x_axis_label="validation scenario", y_axis_label="cost J", name="costs_figure")
+    plot = figure(
+        width=640,
+        height=320,
+        tools=TOOLS,
+        title="Closed-loop cost per validation scenario",
+        x_axis_label="validation scenario",
+        y_axis_label="cost J",
+        name="costs_figure",
+    )
     for i, (name, values) in enumerate(costs.items()):
-        source = ColumnDataSource(dict(scenario=[int(s) for s in scenarios], cost=_finite(values),
-                                       controller=[data.controller_label(name)] * len(values)),
-                                  name=f"costs_{name}")
+        source = ColumnDataSource(
+            dict(
+                scenario=[int(s) for s in scenarios],
+                cost=_finite(values),
+                controller=[data.controller_label(name)] * len(values),
+            ),
+            name=f"costs_{name}",
+        )
         marker = "dash" if name == "J_ideal" else "circle"
-        plot.scatter("scenario", "cost", source=source, marker=marker, size=9 if marker == "dash" else 6,
-                     color="black" if name == "J_ideal" else _color(i), legend_label=data.controller_label(name),
-                     line_width=2)
-    plot.add_tools(HoverTool(tooltips=[("controller", "@controller"), ("scenario", "@scenario"), ("J", "@cost{0.000}")]))
+        plot.scatter(
+            "scenario",
+            "cost",
+            source=source,
+            marker=marker,
+            size=9 if marker == "dash" else 6,
+            color="black" if name == "J_ideal" else _color(i),
+            legend_label=data.controller_label(name),
+            line_width=2,
+        )
+    plot.add_tools(
+        HoverTool(tooltips=[("controller", "@controller"), ("scenario", "@scenario"), ("J", "@cost{0.000}")])
+    )
     plot.legend.label_text_font_size = "8pt"
     plot.legend.click_policy = "hide"
     return plot

@@ -36,8 +36,12 @@ def parameter_dispersion(ds: xr.Dataset, title: str = "Parameter dispersion of t
     axis.boxplot(ratios, tick_labels=names)
     shown = ratios[:MAX_JITTER_POINTS]
     for j in range(ratios.shape[1]):
-        axis.scatter(np.full(len(shown), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(shown)),
-                     shown[:, j], s=4, alpha=0.4)
+        axis.scatter(
+            np.full(len(shown), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(shown)),
+            shown[:, j],
+            s=4,
+            alpha=0.4,
+        )
     axis.axhline(1.0, color="gray", lw=0.8)
     axis.set_ylabel("w / w0")
     axis.set_title(f"{title} ({len(ratios)} scenarios)")
@@ -91,8 +95,10 @@ def iteration_histogram(ds: xr.Dataset) -> Figure:
         axis.set_xlabel("solver iterations per scenario (all attempts)")
         axis.set_ylabel("scenarios")
         axis.grid(alpha=0.3)
-    axis.set_title(f"Iterations ({counts.size} attempted scenarios, median "
-                   f"{np.median(counts) if counts.size else float('nan'):.0f})")
+    axis.set_title(
+        f"Iterations ({counts.size} attempted scenarios, median "
+        f"{np.median(counts) if counts.size else float('nan'):.0f})"
+    )
     return figure
 
 
@@ -150,8 +156,7 @@ def confusion_matrices(records: dict[int, dict], split: str = "by_scenario") -> 
     for row, m in enumerate(ms):
         for col, side in enumerate(("train", "test")):
             matrix = np.asarray(records[m]["confusion"][split][side], dtype=float)
-            _draw_confusion(axes[row, col], matrix,
-                            f"m = {m}, {side} ({split}): {data.accuracy_of(matrix):.1%}")
+            _draw_confusion(axes[row, col], matrix, f"m = {m}, {side} ({split}): {data.accuracy_of(matrix):.1%}")
     return figure
 
 
@@ -171,11 +176,11 @@ def cell_confusion(record: dict) -> Figure:
             matrix = data.confusion(record, split, side)
             label = split.replace("_", " ")
             how = f"\n{estimates[split]}" if side == "test" and split in estimates else ""
-            _draw_confusion(axes[row, col], matrix, f"{side}, {label}: {data.accuracy_of(matrix):.1%}{how}",
-                            fontsize=8)
+            _draw_confusion(axes[row, col], matrix, f"{side}, {label}: {data.accuracy_of(matrix):.1%}{how}", fontsize=8)
     cell = record["cell"]
-    figure.suptitle(f"M = {cell['M']}, m = {cell['m']}, n_q = {cell['n_q']}, {cell['learner']}, "
-                    f"seed {cell['seed']}", fontsize=9)
+    figure.suptitle(
+        f"M = {cell['M']}, m = {cell['m']}, n_q = {cell['n_q']}, {cell['learner']}, seed {cell['seed']}", fontsize=9
+    )
     return figure
 
 
@@ -201,8 +206,7 @@ def closed_loop_comparison(results: xr.Dataset) -> Figure:
     costs.legend(fontsize=8)
     costs.grid(alpha=0.3)
     recovered.plot(ms, 100 * mean["recovered_advantage"], "s-", label="paper reading")
-    recovered.fill_between(ms, 100 * mean["recovered_advantage_low"],
-                           100 * mean["recovered_advantage_high"], alpha=0.2)
+    recovered.fill_between(ms, 100 * mean["recovered_advantage_low"], 100 * mean["recovered_advantage_high"], alpha=0.2)
     recovered.plot(ms, 100 * mean["recovered_ratio_of_means"], "^-", label="ratio of means")
     for m, value in PAPER_RECOVERED.items():
         recovered.plot(m, 100 * value, "rx", ms=8)
@@ -222,11 +226,9 @@ def gap_distributions(costs: dict[str, np.ndarray]) -> Figure:
     axis = figure.subplots()
     names = list(gaps)
     values = [100 * gaps[n][np.isfinite(gaps[n])] for n in names]
-    axis.boxplot(values, tick_labels=[data.controller_label(n) for n in names],
-                 orientation="horizontal")
+    axis.boxplot(values, tick_labels=[data.controller_label(n) for n in names], orientation="horizontal")
     for j, v in enumerate(values):
-        axis.scatter(v, np.full(v.size, j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, v.size),
-                     s=6, alpha=0.5)
+        axis.scatter(v, np.full(v.size, j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, v.size), s=6, alpha=0.5)
     axis.axvline(0.0, color="gray", lw=0.8)
     finite = np.concatenate(values) if values else np.empty(0)
     if finite.size and np.max(np.abs(finite)) > 200:  # a J* near 0 makes gaps explode
@@ -261,8 +263,13 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
     gap_axis.set_yticks(rows, names, fontsize=8)
     advantages = [comparisons[n].advantages.get(headline) for n in names]
     shown = [a.ratio_of_means if a else np.nan for a in advantages]
-    interval_bars(advantage_axis, shown, [a.ci[0] if a else np.nan for a in advantages],
-                  [a.ci[1] if a else np.nan for a in advantages], "C2")
+    interval_bars(
+        advantage_axis,
+        shown,
+        [a.ci[0] if a else np.nan for a in advantages],
+        [a.ci[1] if a else np.nan for a in advantages],
+        "C2",
+    )
     for row, advantage in zip(rows, advantages):
         if advantage is None:
             advantage_axis.text(0.0, row, " (baseline)", va="center", fontsize=8, color="0.3")

@@ -27,10 +27,10 @@ from prefect.artifacts import create_markdown_artifact
 from pydantic import ConfigDict, Field
 
 from closed_loop.metrics import gap_to_ideal, recovered_advantage
-from optimal_control.relabel import switch_schedule
 from flows.config import ClusterOptions
 from flows.generate import ClusterStartup, largest_first
 from flows.sweep import LearnerName
+from optimal_control.relabel import switch_schedule
 from storage import schema
 from storage.lease import StoreLease
 from storage.store import TrajectoryStore
@@ -52,35 +52,44 @@ class AggregateConfig(ClusterOptions):
 
     train_store: str = Field(..., min_length=1, description="Training campaign store (round 0's data).")
     ideal_store: str = Field(..., min_length=1, description="Validation campaign solved with the true w (J*).")
-    nominal_store: str = Field(..., min_length=1,
-                               description="The validation x0s solved with w = w0 (the nominal replay).")
-    out: str = Field("runs/aggregate", min_length=1,
-                     description="Directory of the relabel stores, aggregate.zarr and aggregate.md.")
+    nominal_store: str = Field(
+        ..., min_length=1, description="The validation x0s solved with w = w0 (the nominal replay)."
+    )
+    out: str = Field(
+        "runs/aggregate", min_length=1, description="Directory of the relabel stores, aggregate.zarr and aggregate.md."
+    )
     M: Annotated[int, Field(ge=0)] = Field(10, description="Observation window M.")
     m: Annotated[int, Field(ge=1)] = Field(200, description="Samples per trajectory (and per relabel), m.")
     n_q: Annotated[int, Field(ge=1)] | None = Field(
-        None, description="Training scenarios of round 0 (the first n_q solved); empty: all solved.")
+        None, description="Training scenarios of round 0 (the first n_q solved); empty: all solved."
+    )
     learner: LearnerName = Field("rf_classifier", description="Learner fitted every round.")
-    seeds: list[Annotated[int, Field(ge=0)]] = Field([0], min_length=1,
-                                                     description="Learner seeds: one chain of rounds each.")
+    seeds: list[Annotated[int, Field(ge=0)]] = Field(
+        [0], min_length=1, description="Learner seeds: one chain of rounds each."
+    )
     rounds: Annotated[int, Field(ge=0, le=50)] = Field(3, description="Relabel rounds after round 0.")
     cloud_size: Annotated[int, Field(ge=1, le=100_000)] = Field(
-        50, description="Scenarios the controller runs on per round (each relabelled at every switch).")
+        50, description="Scenarios the controller runs on per round (each relabelled at every switch)."
+    )
     switch_stride: Annotated[int, Field(ge=1)] = Field(25, description="Steps between switch times.")
-    first_switch: Annotated[int, Field(ge=1)] | None = Field(
-        None, description="First switch time; empty: the stride.")
+    first_switch: Annotated[int, Field(ge=1)] | None = Field(None, description="First switch time; empty: the stride.")
     cloud_seed: Annotated[int, Field(ge=0, le=2**40)] = Field(
-        0, description="Base of the relabel clouds' seeds (round r draws from its own stream).")
+        0, description="Base of the relabel clouds' seeds (round r draws from its own stream)."
+    )
     relabel_samples: Annotated[int, Field(ge=1)] | None = Field(
-        None, description="Samples per relabel, from its switch time on; empty: m, as the paper harvests a "
-                          "trajectory (a small value keeps only the states near the controller's own).")
+        None,
+        description="Samples per relabel, from its switch time on; empty: m, as the paper harvests a "
+        "trajectory (a small value keeps only the states near the controller's own).",
+    )
     relabel_starts: Literal["continuation", "continuation_and_guesses"] = Field(
         "continuation_and_guesses",
         description="Starts of each relabel solve: the controller's own continuation, then the campaign's "
-                    "initial guesses (lowest cost wins), or the continuation only (half the time).")
+        "initial guesses (lowest cost wins), or the continuation only (half the time).",
+    )
     chunk_size: Annotated[int, Field(ge=1)] = Field(8, description="Relabels per Dask task.")
     warmup: Literal["pad", "upper", "lower"] = Field(
-        "pad", description="Input before M + 1 measurements exist (as in the sweep).")
+        "pad", description="Input before M + 1 measurements exist (as in the sweep)."
+    )
 
 
 def _loaded(url: str) -> xr.Dataset:
@@ -100,26 +109,33 @@ def _solve_relabels(store: TrajectoryStore, config: AggregateConfig, startup_box
         try:
             solve_chunks_task(store.url, pending)
         except ChunksFailed as error:
-            raise RuntimeError(f"relabel chunks {sorted(error.failed)} of {store.url} failed after retries; "
-                               "the others are written, re-run the same config to resume") from None
+            raise RuntimeError(
+                f"relabel chunks {sorted(error.failed)} of {store.url} failed after retries; "
+                "the others are written, re-run the same config to resume"
+            ) from None
 
 
-def _round_record(j: np.ndarray, j_star: np.ndarray, j_replay: np.ndarray, j_round0: np.ndarray
-                  ) -> dict[str, Any]:
+def _round_record(j: np.ndarray, j_star: np.ndarray, j_replay: np.ndarray, j_round0: np.ndarray) -> dict[str, Any]:
     gap = gap_to_ideal(j, j_star)
     over_replay = recovered_advantage(j, j_replay, j_star, baseline="nominal replay")
     return {
         "mean_cost": float(np.mean(j)),
-        "gap": gap.mean, "gap_ci": list(gap.ci),
-        "advantage_over_replay": over_replay.ratio_of_means, "advantage_ci": list(over_replay.ci),
-        "difference_to_replay": over_replay.difference, "difference_ci": list(over_replay.difference_ci),
+        "gap": gap.mean,
+        "gap_ci": list(gap.ci),
+        "advantage_over_replay": over_replay.ratio_of_means,
+        "advantage_ci": list(over_replay.ci),
+        "difference_to_replay": over_replay.difference,
+        "difference_ci": list(over_replay.difference_ci),
         "gap_vs_round0": float(gap.mean / gap_to_ideal(j_round0, j_star).mean),
     }
 
 
-@flow(name="aggregate", description="On-policy data (DAgger): relabel the states the learned feedback visits, "
-                                    "refit on the union, evaluate on the validation cloud; resumes.",
-      validate_parameters=True)
+@flow(
+    name="aggregate",
+    description="On-policy data (DAgger): relabel the states the learned feedback visits, "
+    "refit on the union, evaluate on the validation cloud; resumes.",
+    validate_parameters=True,
+)
 def aggregate(config: AggregateConfig) -> dict[str, Any]:
     logger = get_run_logger()
     started = time.perf_counter()
@@ -129,13 +145,16 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
     warmup = warmup_policy(config.warmup, train.attrs["model"])
     horizon = train.sizes["time"] - 1
     switch_times = switch_schedule(horizon, config.switch_stride, config.first_switch)
-    taken = {int(json.loads(ds.attrs["campaign_config"])["seed"]): name
-             for name, ds in (("training", train), ("validation", ideal))}
+    taken = {
+        int(json.loads(ds.attrs["campaign_config"])["seed"]): name
+        for name, ds in (("training", train), ("validation", ideal))
+    }
     for r in range(1, config.rounds + 1):
         clash = taken.get(cloud_seed(config.cloud_seed, r))
         if clash:
-            raise ValueError(f"cloud_seed: round {r}'s relabel cloud would be the {clash} campaign's stream; "
-                             "pick another cloud_seed")
+            raise ValueError(
+                f"cloud_seed: round {r}'s relabel cloud would be the {clash} campaign's stream; pick another cloud_seed"
+            )
     solved = np.isin(ideal["status"].values, schema.SOLVED_CODES)
     scenarios = ideal["scenario"].values[solved]
     j_star = ideal["cost"].values[solved]
@@ -144,9 +163,18 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
 
     n_rounds, seeds = config.rounds + 1, sorted(set(config.seeds))
     costs = np.full((len(seeds), n_rounds, scenarios.size), np.nan)
-    per_round = {name: np.zeros((len(seeds), n_rounds)) for name in
-                 ("samples", "relabel_solves", "relabel_solve_seconds", "relabel_failed", "fit_seconds",
-                  "round_seconds", "cloud_cost")}
+    per_round = {
+        name: np.zeros((len(seeds), n_rounds))
+        for name in (
+            "samples",
+            "relabel_solves",
+            "relabel_solve_seconds",
+            "relabel_failed",
+            "fit_seconds",
+            "round_seconds",
+            "cloud_cost",
+        )
+    }
     records: list[dict] = []
     startup_box: dict = {}
     try:
@@ -156,12 +184,21 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
             for r in range(n_rounds):
                 round_started = time.perf_counter()
                 if r > 0:
-                    description = (f"{config.learner} M={config.M} m={config.m} seed={seed} "
-                                   f"trained on the campaign and relabel rounds 1..{r - 1}")
+                    description = (
+                        f"{config.learner} M={config.M} m={config.m} seed={seed} "
+                        f"trained on the campaign and relabel rounds 1..{r - 1}"
+                    )
                     spec, applied, cloud_costs = relabel_campaign(
-                        controller, train, round_index=r, cloud_size=config.cloud_size, switch_times=switch_times,
-                        base_seed=config.cloud_seed, description=description, warmup=warmup,
-                        starts=config.relabel_starts)
+                        controller,
+                        train,
+                        round_index=r,
+                        cloud_size=config.cloud_size,
+                        switch_times=switch_times,
+                        base_seed=config.cloud_seed,
+                        description=description,
+                        warmup=warmup,
+                        starts=config.relabel_starts,
+                    )
                     per_round["cloud_cost"][s, r] = float(np.mean(cloud_costs))
                     url = str(out / "stores" / f"seed{seed}" / f"round{r}.zarr")
                     lease = StoreLease(url, None).acquire()
@@ -177,32 +214,54 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
                     per_round["relabel_failed"][s, r] = int(np.sum(status == schema.FAILED))
                     per_round["relabel_solve_seconds"][s, r] = float(np.nansum(relabel["solve_time"].values))
                 fit_started = time.perf_counter()
-                controller, n_samples = fit_on_union(train, relabels, M=config.M, m=config.m,
-                                                     learner=config.learner, seed=seed, n_q=config.n_q,
-                                                     relabel_m=config.relabel_samples)
+                controller, n_samples = fit_on_union(
+                    train,
+                    relabels,
+                    M=config.M,
+                    m=config.m,
+                    learner=config.learner,
+                    seed=seed,
+                    n_q=config.n_q,
+                    relabel_m=config.relabel_samples,
+                )
                 per_round["fit_seconds"][s, r] = time.perf_counter() - fit_started
                 per_round["samples"][s, r] = n_samples
                 _, costs[s, r] = validation_costs(controller, ideal, warmup)
                 per_round["round_seconds"][s, r] = time.perf_counter() - round_started
-                record = {"seed": seed, "round": r, "samples": n_samples,
-                          "relabel_solves": int(per_round["relabel_solves"][s, r]),
-                          **_round_record(costs[s, r][usable], j_star[usable], j_replay[usable],
-                                          costs[s, 0][usable])}
+                record = {
+                    "seed": seed,
+                    "round": r,
+                    "samples": n_samples,
+                    "relabel_solves": int(per_round["relabel_solves"][s, r]),
+                    **_round_record(costs[s, r][usable], j_star[usable], j_replay[usable], costs[s, 0][usable]),
+                }
                 records.append(record)
-                logger.info("seed %d round %d: %d samples, mean J %.4f, gap to J* %.2f %% [%.2f, %.2f]",
-                            seed, r, n_samples, record["mean_cost"], 100 * record["gap"],
-                            100 * record["gap_ci"][0], 100 * record["gap_ci"][1])
-                create_markdown_artifact(key=f"aggregate-seed{seed}-round{r}", markdown=round_markdown(record),
-                                         description=f"Aggregation seed {seed}, round {r}")
+                logger.info(
+                    "seed %d round %d: %d samples, mean J %.4f, gap to J* %.2f %% [%.2f, %.2f]",
+                    seed,
+                    r,
+                    n_samples,
+                    record["mean_cost"],
+                    100 * record["gap"],
+                    100 * record["gap_ci"][0],
+                    100 * record["gap_ci"][1],
+                )
+                create_markdown_artifact(
+                    key=f"aggregate-seed{seed}-round{r}",
+                    markdown=round_markdown(record),
+                    description=f"Aggregation seed {seed}, round {r}",
+                )
     finally:
         if "startup" in startup_box:
             startup_box["startup"].close()
 
     results = xr.Dataset(
-        {"cost": (("seed", "round", "scenario"), costs),
-         "ideal_cost": ("scenario", j_star),
-         "replay_cost": ("scenario", j_replay),
-         **{name: (("seed", "round"), values) for name, values in per_round.items()}},
+        {
+            "cost": (("seed", "round", "scenario"), costs),
+            "ideal_cost": ("scenario", j_star),
+            "replay_cost": ("scenario", j_replay),
+            **{name: (("seed", "round"), values) for name, values in per_round.items()},
+        },
         coords={"seed": seeds, "round": np.arange(n_rounds), "scenario": scenarios},
         attrs={"config": config.model_dump_json(), "switch_times": json.dumps(switch_times)},
     )
@@ -212,5 +271,10 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
     pooled = pooled_rounds(results)
     report = out / REPORT
     report.write_text(report_markdown(results, pooled, figure=gap_figure(pooled, out / FIGURE)))
-    return {"results": str(out / RESULTS), "report": str(report), "rounds": pooled, "records": records,
-            "wall_time": time.perf_counter() - started}
+    return {
+        "results": str(out / RESULTS),
+        "report": str(report),
+        "rounds": pooled,
+        "records": records,
+        "wall_time": time.perf_counter() - started,
+    }

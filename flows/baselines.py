@@ -40,8 +40,11 @@ class BaselinesConfig(ClusterOptions):
     train_store: str = Field(..., min_length=1, description="Training campaign store (sampled w).")
     ideal_store: str = Field(..., min_length=1, description="Validation campaign solved with the true w (J*).")
     nominal_store: str = Field(..., min_length=1, description="The validation x0s solved with w = w0.")
-    out: str = Field("runs/baselines", min_length=1,
-                     description="Directory of the fitted feedbacks, the chunk records and baselines.zarr.")
+    out: str = Field(
+        "runs/baselines",
+        min_length=1,
+        description="Directory of the fitted feedbacks, the chunk records and baselines.zarr.",
+    )
     M: int = Field(10, ge=0, description="Observation window of the learned feedbacks.")
     m: int = Field(200, ge=1, description="Receding moves per NLP of the learned feedbacks' training set.")
     learner: LearnerName = Field("rf_classifier", description="Learner of the window feedbacks.")
@@ -49,10 +52,12 @@ class BaselinesConfig(ClusterOptions):
     every: int = Field(10, ge=1, description="K: steps between the NMPCs' re-solves (and estimates).")
     sigma_y: float = Field(1e-3, gt=0, description="Output noise (std) the CE NMPC's estimator assumes.")
     mode: Literal["per_horizon", "weighted"] = Field(
-        "per_horizon", description="NMPC NLPs: one per remaining horizon, or one stage-weighted NLP of length N.")
+        "per_horizon", description="NMPC NLPs: one per remaining horizon, or one stage-weighted NLP of length N."
+    )
     chunk_size: int = Field(10, ge=1, le=100_000, description="Validation scenarios per task.")
     n_scenarios: int | None = Field(
-        None, ge=1, description="Only the first n usable validation scenarios (store order); empty: all.")
+        None, ge=1, description="Only the first n usable validation scenarios (store order); empty: all."
+    )
 
 
 def _store_context(url: str) -> dict:
@@ -60,8 +65,11 @@ def _store_context(url: str) -> dict:
     return {"campaign_config": store.attrs["campaign_config"], "counts": store.counts()}
 
 
-@flow(name="baselines", description="Every controller on the validation cloud: replays, NMPCs, learned feedbacks.",
-      validate_parameters=True)
+@flow(
+    name="baselines",
+    description="Every controller on the validation cloud: replays, NMPCs, learned feedbacks.",
+    validate_parameters=True,
+)
 def baselines(config: BaselinesConfig) -> dict[str, Any]:
     started = time.perf_counter()
     logger = get_run_logger()
@@ -70,35 +78,68 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
     check_window_lengths(config.M, config.m, min(horizon, train_horizon))
     scenarios = usable_scenarios(config.ideal_store, config.nominal_store)[: config.n_scenarios]
     if not scenarios:
-        raise ValueError(f"ideal_store, nominal_store: no validation scenario is solved in both "
-                         f"({config.ideal_store}, {config.nominal_store})")
+        raise ValueError(
+            f"ideal_store, nominal_store: no validation scenario is solved in both "
+            f"({config.ideal_store}, {config.nominal_store})"
+        )
     out = Path(config.out)
     settings = {"every": config.every, "sigma_y": config.sigma_y, "mode": config.mode}
-    chunks = [scenarios[i: i + config.chunk_size] for i in range(0, len(scenarios), config.chunk_size)]
+    chunks = [scenarios[i : i + config.chunk_size] for i in range(0, len(scenarios), config.chunk_size)]
     timings: dict[str, float] = {}
     with task_runner_for(config) as runner, workers_report_here():
         fit_started = time.perf_counter()
-        manifest = runner.submit(fit_feedbacks_task, parameters={
-            "train_url": config.train_store, "nominal_url": config.nominal_store,
-            "directory": str(out / "controllers"), "M": config.M, "m": config.m,
-            "learner": config.learner, "seed": config.seed,
-        }).result()
+        manifest = runner.submit(
+            fit_feedbacks_task,
+            parameters={
+                "train_url": config.train_store,
+                "nominal_url": config.nominal_store,
+                "directory": str(out / "controllers"),
+                "M": config.M,
+                "m": config.m,
+                "learner": config.learner,
+                "seed": config.seed,
+            },
+        ).result()
         timings["fit"] = time.perf_counter() - fit_started
-        context = {"fit": manifest["fit"], "settings": settings,
-                   "ideal": _store_context(config.ideal_store), "nominal": _store_context(config.nominal_store)}
+        context = {
+            "fit": manifest["fit"],
+            "settings": settings,
+            "ideal": _store_context(config.ideal_store),
+            "nominal": _store_context(config.nominal_store),
+        }
         keys = [chunk_key(context, chunk) for chunk in chunks]
         todo = [(key, chunk) for key, chunk in zip(keys, chunks) if load_chunk(out, key) is None]
-        logger.info("%d scenarios in %d chunks, %d already recorded", len(scenarios), len(chunks),
-                    len(chunks) - len(todo))
+        logger.info(
+            "%d scenarios in %d chunks, %d already recorded", len(scenarios), len(chunks), len(chunks) - len(todo)
+        )
         closed_loop_started = time.perf_counter()
-        futures = [runner.submit(baseline_chunk_task, parameters={
-            "ideal_url": config.ideal_store, "nominal_url": config.nominal_store, "scenarios": chunk,
-            "manifest": manifest, "settings": settings, "directory": str(out), "key": key, "context": context,
-        }) for key, chunk in todo]
+        futures = [
+            runner.submit(
+                baseline_chunk_task,
+                parameters={
+                    "ideal_url": config.ideal_store,
+                    "nominal_url": config.nominal_store,
+                    "scenarios": chunk,
+                    "manifest": manifest,
+                    "settings": settings,
+                    "directory": str(out),
+                    "key": key,
+                    "context": context,
+                },
+            )
+            for key, chunk in todo
+        ]
         summaries = [future.result() for future in as_completed(futures)]
         timings["closed loops"] = time.perf_counter() - closed_loop_started
     url = write_baselines(out, [load_chunk(out, key) for key in keys])
     timings["total"] = time.perf_counter() - started
-    return {"results": url, "scenarios": len(scenarios), "chunks": len(chunks), "computed": len(todo),
-            "reused": len(chunks) - len(todo), "timings": timings, "summaries": summaries,
-            "controllers": str(out / "controllers")}
+    return {
+        "results": url,
+        "scenarios": len(scenarios),
+        "chunks": len(chunks),
+        "computed": len(todo),
+        "reused": len(chunks) - len(todo),
+        "timings": timings,
+        "summaries": summaries,
+        "controllers": str(out / "controllers"),
+    }

@@ -8,7 +8,7 @@ import json
 import os
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import click
 import typer
@@ -16,8 +16,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-app = typer.Typer(help="mpc-data-factory: learn output-feedback controllers from many OCP solves.",
-                  no_args_is_help=True, add_completion=False)
+app = typer.Typer(
+    help="mpc-data-factory: learn output-feedback controllers from many OCP solves.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 console = Console()
 errors = Console(stderr=True)
 
@@ -27,8 +30,11 @@ _debug = {"on": False}
 
 
 @app.callback()
-def _options(debug: Annotated[bool, typer.Option(
-        "--debug", help=f"Show the traceback of an error (also: {DEBUG_ENV}=1).")] = False) -> None:
+def _options(
+    debug: Annotated[
+        bool, typer.Option("--debug", help=f"Show the traceback of an error (also: {DEBUG_ENV}=1).")
+    ] = False,
+) -> None:
     _debug["on"] = debug or bool(os.environ.get(DEBUG_ENV))
 
 
@@ -66,13 +72,27 @@ def _user_errors(command):
         from plants.model import ModelNotAvailable
         from storage.store import StoreConfigMismatch, StoreError
 
-        refused = (ValidationError, StoreError, StoreConfigMismatch, ModelNotAvailable,
-                   FileNotFoundError, FileExistsError, NotADirectoryError)
+        refused = (
+            ValidationError,
+            StoreError,
+            StoreConfigMismatch,
+            ModelNotAvailable,
+            FileNotFoundError,
+            FileExistsError,
+            NotADirectoryError,
+        )
         try:
             return command(*args, **kwargs)
         # Usage errors and exits are typer's (which vendors its click) or click's to show.
-        except (typer.Exit, typer.Abort, typer.TyperException, click.exceptions.Exit,
-                click.ClickException, click.Abort, KeyboardInterrupt):
+        except (
+            typer.Exit,
+            typer.Abort,
+            typer.TyperException,
+            click.exceptions.Exit,
+            click.ClickException,
+            click.Abort,
+            KeyboardInterrupt,
+        ):
             raise
         except Exception as error:
             if _debug["on"]:
@@ -82,8 +102,13 @@ def _user_errors(command):
             elif isinstance(error, refused):
                 line, code = _one_line(error), 2
             else:
-                line, code = (f"{command.__name__} failed: {type(error).__name__}: {_one_line(error)} "
-                              "(--debug shows the traceback)"), 1
+                line, code = (
+                    (
+                        f"{command.__name__} failed: {type(error).__name__}: {_one_line(error)} "
+                        "(--debug shows the traceback)"
+                    ),
+                    1,
+                )
             errors.print(line, style="red", markup=False, highlight=False, soft_wrap=True)
             raise typer.Exit(code) from None
 
@@ -98,9 +123,15 @@ def models() -> None:
     table = Table("name", "states", "inputs", "outputs", "parameters", "N", "dt")
     for name in available_models():
         plant = get_model(name)
-        table.add_row(name, ", ".join(plant.state_names), ", ".join(plant.input_names),
-                      ", ".join(plant.output_names), ", ".join(plant.param_names),
-                      str(plant.horizon), str(plant.dt))
+        table.add_row(
+            name,
+            ", ".join(plant.state_names),
+            ", ".join(plant.input_names),
+            ", ".join(plant.output_names),
+            ", ".join(plant.param_names),
+            str(plant.horizon),
+            str(plant.dt),
+        )
     console.print(table)
 
 
@@ -115,8 +146,10 @@ def info(store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")]
     # The config as stored: reading it needs no model, and imports no code it names.
     console.print_json(handle.attrs["campaign_config"])
     if not is_registered(handle.spec.model):
-        console.print(f"model {handle.spec.model!r} is not loaded here (a store never imports "
-                      "code); the data reads without it", highlight=False)
+        console.print(
+            f"model {handle.spec.model!r} is not loaded here (a store never imports code); the data reads without it",
+            highlight=False,
+        )
     console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios")
     console.print(handle.counts())
 
@@ -126,8 +159,9 @@ def info(store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")]
 def check(
     store: Annotated[str, typer.Argument(help="Store path or fsspec URL.")],
     sample: Annotated[int, typer.Option(min=0, help="Solved scenarios re-simulated with scipy's Radau.")] = 8,
-    tolerance: Annotated[float, typer.Option(
-        min=0.0, help="Largest relative state / cost error of the re-simulation.")] = 1e-3,
+    tolerance: Annotated[
+        float, typer.Option(min=0.0, help="Largest relative state / cost error of the re-simulation.")
+    ] = 1e-3,
     seed: Annotated[int, typer.Option(help="Seed of the re-simulated sample.")] = 0,
 ) -> None:
     """Integrity report of a store: config and schema, pending or partly written chunks,
@@ -137,19 +171,30 @@ def check(
 
     report = check_store(store, sample=sample, seed=seed, tolerance=tolerance)
     config = json.loads(report.campaign_config)
-    console.print(f"store {report.url}: schema {report.schema_version}, model {config.get('model')!r}, "
-                  f"{config.get('n_scenarios')} scenarios in {report.n_chunks} chunks", highlight=False)
+    console.print(
+        f"store {report.url}: schema {report.schema_version}, model {config.get('model')!r}, "
+        f"{config.get('n_scenarios')} scenarios in {report.n_chunks} chunks",
+        highlight=False,
+    )
     if report.counts:
         console.print(", ".join(f"{name} {count}" for name, count in report.counts.items()), highlight=False)
     if report.resimulated:
         worst_state = max(r.state_error for r in report.resimulated)
         worst_cost = max(r.cost_error for r in report.resimulated)
-        console.print(f"re-simulated {len(report.resimulated)} solved scenarios with Radau: max relative "
-                      f"state error {worst_state:.2e}, cost error {worst_cost:.2e}", highlight=False)
+        console.print(
+            f"re-simulated {len(report.resimulated)} solved scenarios with Radau: max relative "
+            f"state error {worst_state:.2e}, cost error {worst_cost:.2e}",
+            highlight=False,
+        )
     for finding in report.findings:
         style = "red" if finding.severity == "error" else "yellow"
-        console.print(f"{finding.severity}: {finding.what}: {finding.detail}", style=style, markup=False,
-                      highlight=False, soft_wrap=True)
+        console.print(
+            f"{finding.severity}: {finding.what}: {finding.detail}",
+            style=style,
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
     console.print("OK" if report.ok else "DAMAGED: see the errors above", style="green" if report.ok else "red")
     if not report.ok:
         raise typer.Exit(1)
@@ -163,9 +208,9 @@ def solve_local(
     seed: Annotated[int, typer.Option(help="Campaign seed.")] = 0,
     model: Annotated[str, typer.Option(help="Registered model name.")] = "parallel_reactor",
     nominal_w: Annotated[bool, typer.Option(help="Fix w at its nominal value.")] = False,
-    horizon: Annotated[Optional[int], typer.Option(help="Horizon N (model default if unset).")] = None,
+    horizon: Annotated[int | None, typer.Option(help="Horizon N (model default if unset).")] = None,
     chunk_size: Annotated[int, typer.Option(help="Scenarios per chunk.")] = 8,
-    config: Annotated[Optional[Path], typer.Option(help="JSON file with CampaignSpec fields.")] = None,
+    config: Annotated[Path | None, typer.Option(help="JSON file with CampaignSpec fields.")] = None,
 ) -> None:
     """Solve a campaign in this process, chunk by chunk (no Prefect, no Dask); resumes."""
     from optimal_control.campaign import CampaignSpec
@@ -210,10 +255,12 @@ def _dies_with_this_process(argv: list[str]) -> list[str]:
 
     if not sys.platform.startswith("linux"):
         return argv
-    launcher = ("import ctypes, os, signal, sys; "
-                "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM); "  # PR_SET_PDEATHSIG
-                "os.getppid() == int(sys.argv[1]) or sys.exit(1); "  # the parent died before prctl
-                "os.execvp(sys.argv[2], sys.argv[2:])")
+    launcher = (
+        "import ctypes, os, signal, sys; "
+        "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM); "  # PR_SET_PDEATHSIG
+        "os.getppid() == int(sys.argv[1]) or sys.exit(1); "  # the parent died before prctl
+        "os.execvp(sys.argv[2], sys.argv[2:])"
+    )
     return [sys.executable, "-c", launcher, str(os.getpid()), *argv]
 
 
@@ -233,16 +280,23 @@ def _prefect_api():
     import time
     import urllib.request
 
-    from prefect.settings import (PREFECT_API_URL, PREFECT_HOME,
-                                  PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, temporary_settings)
+    from prefect.settings import (
+        PREFECT_API_URL,
+        PREFECT_HOME,
+        PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS,
+        temporary_settings,
+    )
 
     api_url = PREFECT_API_URL.value()
     if api_url:
         console.print(f"Prefect: reporting to {api_url}", highlight=False)
         yield
         return
-    console.print("Prefect: no PREFECT_API_URL, running on a temporary local server "
-                  f"(runs recorded under {PREFECT_HOME.value()})", highlight=False)
+    console.print(
+        "Prefect: no PREFECT_API_URL, running on a temporary local server "
+        f"(runs recorded under {PREFECT_HOME.value()})",
+        highlight=False,
+    )
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -253,8 +307,13 @@ def _prefect_api():
 
     server_log = tempfile.TemporaryFile()  # a file, not a pipe: a full pipe would block the server
     argv = [program, "server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-services", "--no-ui"]
-    server = subprocess.Popen(_dies_with_this_process(argv), stdin=subprocess.DEVNULL,
-                              stdout=server_log, stderr=subprocess.STDOUT, start_new_session=True)
+    server = subprocess.Popen(
+        _dies_with_this_process(argv),
+        stdin=subprocess.DEVNULL,
+        stdout=server_log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + float(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
         health = f"http://127.0.0.1:{port}/api/health"
@@ -265,8 +324,10 @@ def _prefect_api():
             except OSError:
                 if server.poll() is not None:
                     server_log.seek(0)
-                    raise RuntimeError("the temporary Prefect server exited: "
-                                       + _one_line(server_log.read().decode(errors="replace")[-500:]))
+                    raise RuntimeError(
+                        "the temporary Prefect server exited: "
+                        + _one_line(server_log.read().decode(errors="replace")[-500:])
+                    )
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the temporary Prefect server did not answer {health} in time")
                 time.sleep(0.25)
@@ -310,9 +371,14 @@ def _stop_on_signals():
 
 
 def _interrupted(what: str, resume: str) -> None:
-    errors.print(f"{what} interrupted: what was written is kept (in-flight chunks stay pending), "
-                 f"the Prefect run is marked Crashed; {resume}", style="yellow", markup=False,
-                 highlight=False, soft_wrap=True)
+    errors.print(
+        f"{what} interrupted: what was written is kept (in-flight chunks stay pending), "
+        f"the Prefect run is marked Crashed; {resume}",
+        style="yellow",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
     raise typer.Exit(130)
 
 
@@ -344,34 +410,51 @@ def _read_config_file(path: Path) -> dict:
 @app.command()
 @_user_errors
 def generate(
-    store: Annotated[Optional[str], typer.Option(
-        help=_field_help("store", "Required unless the --config file sets it."),
-        show_default=False)] = None,
-    n_scenarios: Annotated[Optional[int], typer.Option(
-        help=_field_help("n_scenarios", "Required unless the --config file sets it."),
-        show_default=False)] = None,
-    seed: Annotated[Optional[int], typer.Option(
-        help=_field_help("seed", "Required unless the --config file sets it."),
-        show_default=False)] = None,
-    model: Annotated[Optional[str], typer.Option(
-        help=_field_help("model"), show_default=str(_field_default("model")))] = None,
-    nominal_w: Annotated[Optional[bool], typer.Option(
-        "--nominal-w/--sampled-w", help=_field_help("nominal_w"),
-        show_default="--sampled-w")] = None,
-    horizon: Annotated[Optional[int], typer.Option(
-        help=_field_help("horizon"), show_default="the model's")] = None,
-    chunk_size: Annotated[Optional[int], typer.Option(
-        help=_field_help("chunk_size"), show_default=str(_field_default("chunk_size")))] = None,
-    workers: Annotated[Optional[int], typer.Option(
-        help=_field_help("workers"), show_default="one per CPU core")] = None,
-    dask_address: Annotated[Optional[str], typer.Option(
-        help=_field_help("dask_address"), envvar="MPC_FACTORY_DASK_ADDRESS",
-        show_default="none: a temporary LocalCluster")] = None,
-    config: Annotated[Optional[Path], typer.Option(
-        help="JSON or YAML file with generate config fields (campaign and execution: "
-             "model, n_scenarios, seed, horizon, dt, w_sigma, ipopt_options, store, "
-             "chunk_size, ...); the flags above override it.",
-        exists=True, dir_okay=False, show_default="none")] = None,
+    store: Annotated[
+        str | None,
+        typer.Option(help=_field_help("store", "Required unless the --config file sets it."), show_default=False),
+    ] = None,
+    n_scenarios: Annotated[
+        int | None,
+        typer.Option(help=_field_help("n_scenarios", "Required unless the --config file sets it."), show_default=False),
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option(help=_field_help("seed", "Required unless the --config file sets it."), show_default=False),
+    ] = None,
+    model: Annotated[
+        str | None, typer.Option(help=_field_help("model"), show_default=str(_field_default("model")))
+    ] = None,
+    nominal_w: Annotated[
+        bool | None,
+        typer.Option("--nominal-w/--sampled-w", help=_field_help("nominal_w"), show_default="--sampled-w"),
+    ] = None,
+    horizon: Annotated[int | None, typer.Option(help=_field_help("horizon"), show_default="the model's")] = None,
+    chunk_size: Annotated[
+        int | None, typer.Option(help=_field_help("chunk_size"), show_default=str(_field_default("chunk_size")))
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(help=_field_help("workers"), show_default="one per CPU core")
+    ] = None,
+    dask_address: Annotated[
+        str | None,
+        typer.Option(
+            help=_field_help("dask_address"),
+            envvar="MPC_FACTORY_DASK_ADDRESS",
+            show_default="none: a temporary LocalCluster",
+        ),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            help="JSON or YAML file with generate config fields (campaign and execution: "
+            "model, n_scenarios, seed, horizon, dt, w_sigma, ipopt_options, store, "
+            "chunk_size, ...); the flags above override it.",
+            exists=True,
+            dir_okay=False,
+            show_default="none",
+        ),
+    ] = None,
 ) -> None:
     """Run the generate flow: solve a campaign's pending chunks on Dask, under Prefect; resumes.
 
@@ -383,9 +466,17 @@ def generate(
     from flows.config import GenerateConfig
 
     fields = _read_config_file(config) if config else {}
-    given = dict(store=store, n_scenarios=n_scenarios, seed=seed, model=model,
-                 nominal_w=nominal_w, horizon=horizon, chunk_size=chunk_size,
-                 workers=workers, dask_address=dask_address)
+    given = dict(
+        store=store,
+        n_scenarios=n_scenarios,
+        seed=seed,
+        model=model,
+        nominal_w=nominal_w,
+        horizon=horizon,
+        chunk_size=chunk_size,
+        workers=workers,
+        dask_address=dask_address,
+    )
     fields.update({name: value for name, value in given.items() if value is not None})
     missing = [name for name in ("store", "n_scenarios", "seed") if name not in fields]
     if missing:
@@ -400,10 +491,10 @@ def generate(
     TrajectoryStore.open_existing(cfg.store, cfg.campaign, cfg.chunk_size, cfg.storage_options)
     refuse_if_held(cfg.store, cfg.storage_options)
 
-    from flows.generate import generate as generate_flow, listening
+    from flows.generate import generate as generate_flow
+    from flows.generate import listening
 
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn())
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
         with _stop_on_signals(), _prefect_api():
             console.print(f"cluster: {cfg.dask_address or f'LocalCluster of {cfg.n_workers} workers'}")
@@ -412,8 +503,9 @@ def generate(
 
                 def on_event(event: str, payload: dict) -> None:
                     if event == "planned":
-                        progress.update(bar, total=len(payload["pending"]), completed=0,
-                                        description=f"chunks of {payload['store']}")
+                        progress.update(
+                            bar, total=len(payload["pending"]), completed=0, description=f"chunks of {payload['store']}"
+                        )
                     elif event == "chunk":
                         progress.advance(bar)
 
@@ -425,9 +517,14 @@ def generate(
                 except Exception as error:  # failed chunks: the rest is written, a re-run resumes
                     if _debug["on"]:
                         raise
-                    errors.print(f"generate failed: {_one_line(error)}; the chunks written so far are "
-                                 "kept and the same command resumes (--debug shows the traceback)",
-                                 style="red", markup=False, highlight=False, soft_wrap=True)
+                    errors.print(
+                        f"generate failed: {_one_line(error)}; the chunks written so far are "
+                        "kept and the same command resumes (--debug shows the traceback)",
+                        style="red",
+                        markup=False,
+                        highlight=False,
+                        soft_wrap=True,
+                    )
                     raise typer.Exit(1)
     except KeyboardInterrupt:
         if _debug["on"]:
@@ -445,10 +542,14 @@ def generate(
     console.print(table)
     times = summary["solve_time"]
     if times:
-        console.print(f"solve time: median {times['q50']:.3g} s, p90 {times['q90']:.3g} s, "
-                      f"max {times['q100']:.3g} s, sum {times['sum']:.3g} s over {times['n']}")
-    console.print(f"{len(summary['chunks_solved'])} chunks solved in this run "
-                  f"({summary['scenarios_solved']} scenarios), wall {summary['wall_time']:.1f} s")
+        console.print(
+            f"solve time: median {times['q50']:.3g} s, p90 {times['q90']:.3g} s, "
+            f"max {times['q100']:.3g} s, sum {times['sum']:.3g} s over {times['n']}"
+        )
+    console.print(
+        f"{len(summary['chunks_solved'])} chunks solved in this run "
+        f"({summary['scenarios_solved']} scenarios), wall {summary['wall_time']:.1f} s"
+    )
     console.print(f"open it with: xarray.open_zarr({summary['store']!r})")
 
 
@@ -460,39 +561,57 @@ class Scale(str, Enum):
 @app.command()
 @_user_errors
 def reproduce(
-    scale: Annotated[Scale, typer.Option(
-        help="quick: minutes on 2 cores (n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds.")]
-        = Scale.quick,
-    out: Annotated[Path, typer.Option(help="Output directory: stores, results, report.md, controllers.")]
-        = Path("runs/reproduce"),
-    workers: Annotated[Optional[int], typer.Option(min=1, help="LocalCluster workers.",
-                                                   show_default="one per CPU core")] = None,
-    dask_address: Annotated[Optional[str], typer.Option(
-        envvar="MPC_FACTORY_DASK_ADDRESS", help="Existing Dask scheduler.",
-        show_default="none: a temporary LocalCluster")] = None,
-    n_q: Annotated[Optional[int], typer.Option(min=2, help="Training scenarios.",
-                                               show_default="the scale's")] = None,
-    n_v: Annotated[Optional[int], typer.Option(min=2, help="Validation scenarios.",
-                                               show_default="the scale's")] = None,
-    baselines: Annotated[bool, typer.Option(
-        "--baselines/--no-baselines",
-        help="Also run every controller (replays, nominal and CE output NMPC, learned with and without the "
-             "clock, the paper's nominal learner) on the validation cloud: one more table and figure in the "
-             "report. The NMPCs solve on line (paper scale: tens of minutes per worker).")] = False,
-    baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")]
-        = 10,
+    scale: Annotated[
+        Scale,
+        typer.Option(help="quick: minutes on 2 cores (n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds."),
+    ] = Scale.quick,
+    out: Annotated[Path, typer.Option(help="Output directory: stores, results, report.md, controllers.")] = Path(
+        "runs/reproduce"
+    ),
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="LocalCluster workers.", show_default="one per CPU core")
+    ] = None,
+    dask_address: Annotated[
+        str | None,
+        typer.Option(
+            envvar="MPC_FACTORY_DASK_ADDRESS",
+            help="Existing Dask scheduler.",
+            show_default="none: a temporary LocalCluster",
+        ),
+    ] = None,
+    n_q: Annotated[int | None, typer.Option(min=2, help="Training scenarios.", show_default="the scale's")] = None,
+    n_v: Annotated[int | None, typer.Option(min=2, help="Validation scenarios.", show_default="the scale's")] = None,
+    baselines: Annotated[
+        bool,
+        typer.Option(
+            "--baselines/--no-baselines",
+            help="Also run every controller (replays, nominal and CE output NMPC, learned with and without the "
+            "clock, the paper's nominal learner) on the validation cloud: one more table and figure in the "
+            "report. The NMPCs solve on line (paper scale: tens of minutes per worker).",
+        ),
+    ] = False,
+    baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")] = 10,
 ) -> None:
     """The main job: the paper's pipeline end to end (campaigns, sweep over m, report).
 
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
     _prefect_environment()
-    from flows.reproduce import ReproduceConfig, reproduce as reproduce_flow
+    from flows.reproduce import ReproduceConfig
+    from flows.reproduce import reproduce as reproduce_flow
 
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
-    config = ReproduceConfig(scale=scale.value, out=str(out), workers=workers, dask_address=dask_address,
-                             n_q=n_q, n_v=n_v, baselines=baselines, baselines_every=baselines_every)
+    config = ReproduceConfig(
+        scale=scale.value,
+        out=str(out),
+        workers=workers,
+        dask_address=dask_address,
+        n_q=n_q,
+        n_v=n_v,
+        baselines=baselines,
+        baselines_every=baselines_every,
+    )
     try:
         with _stop_on_signals(), _prefect_api():
             summary = reproduce_flow(config)
@@ -500,15 +619,26 @@ def reproduce(
         if _debug["on"]:
             raise
         _interrupted("reproduce", f"run the same command to resume (stores under {out}/stores)")
-    table = Table("m", "samples", "ideal gain", "learned gain", "recovered (paper reading) [95 % CI]",
-                  "ratio of means [95 % CI]", "test acc. (by scenario)",
-                  title=f"Closed loop on the validation cloud, M = {config.M}")
+    table = Table(
+        "m",
+        "samples",
+        "ideal gain",
+        "learned gain",
+        "recovered (paper reading) [95 % CI]",
+        "ratio of means [95 % CI]",
+        "test acc. (by scenario)",
+        title=f"Closed loop on the validation cloud, M = {config.M}",
+    )
     for row in summary["rows"]:
-        table.add_row(str(row["m"]), str(row["samples"]), f"{row['gain_ideal']:.1%}",
-                      f"{row['gain_learned']:.1%}",
-                      f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}]",
-                      f"{row['ratio_of_means']:.1%} [{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}]",
-                      f"{row['test_accuracy']:.1%}")
+        table.add_row(
+            str(row["m"]),
+            str(row["samples"]),
+            f"{row['gain_ideal']:.1%}",
+            f"{row['gain_learned']:.1%}",
+            f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}]",
+            f"{row['ratio_of_means']:.1%} [{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}]",
+            f"{row['test_accuracy']:.1%}",
+        )
     console.print(table)
     console.print(f"report: {summary['report']}")
 
@@ -516,46 +646,73 @@ def reproduce(
 @app.command()
 @_user_errors
 def aggregate(
-    stores: Annotated[Path, typer.Option(
-        help="Directory holding train.zarr, ideal.zarr and nominal.zarr (the stores reproduce writes).")]
-        = Path("runs/reproduce/stores"),
-    out: Annotated[Path, typer.Option(help="Output directory: relabel stores, aggregate.zarr, aggregate.md.")]
-        = Path("runs/aggregate"),
+    stores: Annotated[
+        Path,
+        typer.Option(help="Directory holding train.zarr, ideal.zarr and nominal.zarr (the stores reproduce writes)."),
+    ] = Path("runs/reproduce/stores"),
+    out: Annotated[Path, typer.Option(help="Output directory: relabel stores, aggregate.zarr, aggregate.md.")] = Path(
+        "runs/aggregate"
+    ),
     rounds: Annotated[int, typer.Option(min=0, max=50, help="Relabel rounds after round 0.")] = 3,
-    seeds: Annotated[list[int], typer.Option("--seed", min=0, help="Learner seed (repeat for several).")]
-        = [0],
+    seeds: Annotated[list[int], typer.Option("--seed", min=0, help="Learner seed (repeat for several).")] = [0],
     cloud_size: Annotated[int, typer.Option(min=1, help="Scenarios the controller runs on per round.")] = 50,
     switch_stride: Annotated[int, typer.Option(min=1, help="Steps between relabel switch times.")] = 25,
-    relabel_samples: Annotated[Optional[int], typer.Option(
-        min=1, help="Samples per relabel from its switch on.", show_default="m, the paper's harvest")] = None,
-    relabel_starts: Annotated[str, typer.Option(
-        help="continuation (the controller's own inputs) or continuation_and_guesses (then the campaign's "
-             "initial guesses; about twice the solve time).")] = "continuation_and_guesses",
+    relabel_samples: Annotated[
+        int | None,
+        typer.Option(min=1, help="Samples per relabel from its switch on.", show_default="m, the paper's harvest"),
+    ] = None,
+    relabel_starts: Annotated[
+        str,
+        typer.Option(
+            help="continuation (the controller's own inputs) or continuation_and_guesses (then the campaign's "
+            "initial guesses; about twice the solve time)."
+        ),
+    ] = "continuation_and_guesses",
     window: Annotated[int, typer.Option("--M", min=0, help="Observation window M.")] = 10,
     samples: Annotated[int, typer.Option("--m", min=1, help="Samples per trajectory and per relabel, m.")] = 200,
-    n_q: Annotated[Optional[int], typer.Option(min=1, help="Round 0's training scenarios.",
-                                               show_default="all solved")] = None,
+    n_q: Annotated[
+        int | None, typer.Option(min=1, help="Round 0's training scenarios.", show_default="all solved")
+    ] = None,
     learner: Annotated[str, typer.Option(help="Learner fitted every round.")] = "rf_classifier",
-    workers: Annotated[Optional[int], typer.Option(min=1, help="LocalCluster workers.",
-                                                   show_default="one per CPU core")] = None,
-    dask_address: Annotated[Optional[str], typer.Option(
-        envvar="MPC_FACTORY_DASK_ADDRESS", help="Existing Dask scheduler.",
-        show_default="none: a temporary LocalCluster")] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="LocalCluster workers.", show_default="one per CPU core")
+    ] = None,
+    dask_address: Annotated[
+        str | None,
+        typer.Option(
+            envvar="MPC_FACTORY_DASK_ADDRESS",
+            help="Existing Dask scheduler.",
+            show_default="none: a temporary LocalCluster",
+        ),
+    ] = None,
 ) -> None:
     """On-policy data (DAgger): relabel the states the learned feedback visits, refit, evaluate.
 
     Resumes: the same command finds each round's relabel store and solves only what is pending.
     """
     _prefect_environment()
-    from flows.aggregate import AggregateConfig, aggregate as aggregate_flow
+    from flows.aggregate import AggregateConfig
+    from flows.aggregate import aggregate as aggregate_flow
     from storage.store import TrajectoryStore
 
     config = AggregateConfig(
-        train_store=str(stores / "train.zarr"), ideal_store=str(stores / "ideal.zarr"),
-        nominal_store=str(stores / "nominal.zarr"), out=str(out), rounds=rounds, seeds=seeds,
-        cloud_size=cloud_size, switch_stride=switch_stride, relabel_samples=relabel_samples,
-        relabel_starts=relabel_starts, M=window, m=samples, n_q=n_q, learner=learner,
-        workers=workers, dask_address=dask_address)
+        train_store=str(stores / "train.zarr"),
+        ideal_store=str(stores / "ideal.zarr"),
+        nominal_store=str(stores / "nominal.zarr"),
+        out=str(out),
+        rounds=rounds,
+        seeds=seeds,
+        cloud_size=cloud_size,
+        switch_stride=switch_stride,
+        relabel_samples=relabel_samples,
+        relabel_starts=relabel_starts,
+        M=window,
+        m=samples,
+        n_q=n_q,
+        learner=learner,
+        workers=workers,
+        dask_address=dask_address,
+    )
     for name in ("train_store", "ideal_store", "nominal_store"):
         TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
     try:
@@ -565,15 +722,24 @@ def aggregate(
         if _debug["on"]:
             raise
         _interrupted("aggregate", f"run the same command to resume (relabel stores under {out}/stores)")
-    table = Table("round", "relabel solves", "mean J", "gap to J* [95 % CI]", "vs round 0",
-                  "advantage over the nominal replay [95 % CI]",
-                  title=f"Learned output feedback on the validation cloud, M = {window}, m = {samples}")
+    table = Table(
+        "round",
+        "relabel solves",
+        "mean J",
+        "gap to J* [95 % CI]",
+        "vs round 0",
+        "advantage over the nominal replay [95 % CI]",
+        title=f"Learned output feedback on the validation cloud, M = {window}, m = {samples}",
+    )
     for row in summary["rounds"]:
-        table.add_row(str(row["round"]), str(row["relabel_solves"]), f"{row['mean_cost']:.4f}",
-                      f"{row['gap']:.1%} [{row['gap_ci'][0]:.1%}, {row['gap_ci'][1]:.1%}]",
-                      f"{row['gap_vs_round0']:.2f}",
-                      f"{row['advantage_over_replay']:.1%} [{row['advantage_ci'][0]:.1%}, "
-                      f"{row['advantage_ci'][1]:.1%}]")
+        table.add_row(
+            str(row["round"]),
+            str(row["relabel_solves"]),
+            f"{row['mean_cost']:.4f}",
+            f"{row['gap']:.1%} [{row['gap_ci'][0]:.1%}, {row['gap_ci'][1]:.1%}]",
+            f"{row['gap_vs_round0']:.2f}",
+            f"{row['advantage_over_replay']:.1%} [{row['advantage_ci'][0]:.1%}, {row['advantage_ci'][1]:.1%}]",
+        )
     console.print(table)
     console.print(f"report: {summary['report']}")
 

@@ -10,7 +10,7 @@ gives back the pure content, which is what the store records and compares on res
 from __future__ import annotations
 
 import os
-from typing import Any, Annotated
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -69,7 +69,7 @@ class ClusterOptions(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _workers_need_local_cluster(self) -> "ClusterOptions":
+    def _workers_need_local_cluster(self) -> ClusterOptions:
         if self.dask_address is not None and self.workers is not None:
             raise ValueError(
                 "workers: sizes the temporary LocalCluster only; with dask_address "

@@ -23,4 +23,3 @@ PREFECT_PORT = 4200
 
 #: Dask scheduler port.
 DASK_SCHEDULER_PORT = 8786
-

@@ -12,7 +12,7 @@ import json
 import os
 import signal
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 from prefect import serve
@@ -35,28 +35,39 @@ def _join(root: str, name: str) -> str:
     return f"{root.rstrip('/')}/{name}"
 
 
-def default_parameters(store_root: str, dask_address: str | None,
-                       workers: int | None = None) -> dict[str, dict[str, Any]]:
+def default_parameters(
+    store_root: str, dask_address: str | None, workers: int | None = None
+) -> dict[str, dict[str, Any]]:
     """Each deployment's default parameters (what the UI's form starts from)."""
     cluster = {"dask_address": dask_address} if dask_address else {"workers": workers}
     return {
-        "generate": {"config": GenerateConfig(store=_join(store_root, "campaign.zarr"), **cluster)
-                     .model_dump(mode="json")},
-        "generate-nightly": {"config": GenerateConfig(
-            store=_join(store_root, "nightly/{date}.zarr"), n_scenarios=200, **cluster
-        ).model_dump(mode="json")},
-        "sweep": {"config": {
-            "train_store": _join(store_root, "reproduce/stores/train.zarr"),
-            "ideal_store": _join(store_root, "reproduce/stores/ideal.zarr"),
-            "nominal_store": _join(store_root, "reproduce/stores/nominal.zarr"),
-            "results": _join(store_root, "sweep"), **cluster}},
-        "reproduce": {"config": ReproduceConfig(out=_join(store_root, "reproduce"), **cluster)
-                      .model_dump(mode="json")},
-        "aggregate": {"config": AggregateConfig(
-            train_store=_join(store_root, "reproduce/stores/train.zarr"),
-            ideal_store=_join(store_root, "reproduce/stores/ideal.zarr"),
-            nominal_store=_join(store_root, "reproduce/stores/nominal.zarr"),
-            out=_join(store_root, "aggregate"), **cluster).model_dump(mode="json")},
+        "generate": {
+            "config": GenerateConfig(store=_join(store_root, "campaign.zarr"), **cluster).model_dump(mode="json")
+        },
+        "generate-nightly": {
+            "config": GenerateConfig(
+                store=_join(store_root, "nightly/{date}.zarr"), n_scenarios=200, **cluster
+            ).model_dump(mode="json")
+        },
+        "sweep": {
+            "config": {
+                "train_store": _join(store_root, "reproduce/stores/train.zarr"),
+                "ideal_store": _join(store_root, "reproduce/stores/ideal.zarr"),
+                "nominal_store": _join(store_root, "reproduce/stores/nominal.zarr"),
+                "results": _join(store_root, "sweep"),
+                **cluster,
+            }
+        },
+        "reproduce": {"config": ReproduceConfig(out=_join(store_root, "reproduce"), **cluster).model_dump(mode="json")},
+        "aggregate": {
+            "config": AggregateConfig(
+                train_store=_join(store_root, "reproduce/stores/train.zarr"),
+                ideal_store=_join(store_root, "reproduce/stores/ideal.zarr"),
+                nominal_store=_join(store_root, "reproduce/stores/nominal.zarr"),
+                out=_join(store_root, "aggregate"),
+                **cluster,
+            ).model_dump(mode="json")
+        },
     }
 
 
@@ -75,21 +86,37 @@ def build_deployments(
         merged = {**defaults["generate-nightly"]["config"], **nightly_overrides}
         defaults["generate-nightly"]["config"] = GenerateConfig(**merged).model_dump(mode="json")
     return [
-        generate.to_deployment(name="generate", parameters=defaults["generate"],
-                               description="Solve a campaign into a store (launch from the form).",
-                               tags=["mpc-data-factory"]),
+        generate.to_deployment(
+            name="generate",
+            parameters=defaults["generate"],
+            description="Solve a campaign into a store (launch from the form).",
+            tags=["mpc-data-factory"],
+        ),
         generate_nightly.to_deployment(
-            name="generate-nightly", parameters=defaults["generate-nightly"],
+            name="generate-nightly",
+            parameters=defaults["generate-nightly"],
             schedule=Cron(nightly_cron, timezone=timezone),
-            description=f"Tonight's campaign at '{nightly_cron}' ({timezone}).", tags=["mpc-data-factory"]),
-        sweep.to_deployment(name="sweep", parameters=defaults["sweep"],
-                            description="Sweep (M, m, n_q, learner, seed) from stored solves.",
-                            tags=["mpc-data-factory"]),
-        reproduce.to_deployment(name="reproduce", parameters=defaults["reproduce"],
-                                description="The paper's pipeline end to end.", tags=["mpc-data-factory"]),
-        aggregate.to_deployment(name="aggregate", parameters=defaults["aggregate"],
-                                description="On-policy relabel rounds (DAgger) from reproduce's stores.",
-                                tags=["mpc-data-factory"]),
+            description=f"Tonight's campaign at '{nightly_cron}' ({timezone}).",
+            tags=["mpc-data-factory"],
+        ),
+        sweep.to_deployment(
+            name="sweep",
+            parameters=defaults["sweep"],
+            description="Sweep (M, m, n_q, learner, seed) from stored solves.",
+            tags=["mpc-data-factory"],
+        ),
+        reproduce.to_deployment(
+            name="reproduce",
+            parameters=defaults["reproduce"],
+            description="The paper's pipeline end to end.",
+            tags=["mpc-data-factory"],
+        ),
+        aggregate.to_deployment(
+            name="aggregate",
+            parameters=defaults["aggregate"],
+            description="On-policy relabel rounds (DAgger) from reproduce's stores.",
+            tags=["mpc-data-factory"],
+        ),
     ]
 
 
@@ -115,20 +142,36 @@ def _sigterm_as_ctrl_c(signum, frame) -> None:
 
 
 def serve_command(
-    store_root: Annotated[Optional[str], typer.Option(
-        help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; default: {DEFAULT_STORE_ROOT}).")] = None,
-    dask_address: Annotated[Optional[str], typer.Option(
-        help=f"Dask scheduler for every run (env {DASK_ADDRESS_ENV}; default: a LocalCluster per run).")] = None,
+    store_root: Annotated[
+        str | None,
+        typer.Option(
+            help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; default: {DEFAULT_STORE_ROOT})."
+        ),
+    ] = None,
+    dask_address: Annotated[
+        str | None,
+        typer.Option(help=f"Dask scheduler for every run (env {DASK_ADDRESS_ENV}; default: a LocalCluster per run)."),
+    ] = None,
     nightly_cron: Annotated[str, typer.Option(help="Cron schedule of generate-nightly.")] = DEFAULT_NIGHTLY_CRON,
     timezone: Annotated[str, typer.Option(help="Timezone of the nightly schedule (IANA name).")] = "UTC",
-    nightly_config: Annotated[Optional[Path], typer.Option(
-        help="JSON file of GenerateConfig fields for the nightly campaign (store may contain {date}).")] = None,
-    workers: Annotated[Optional[int], typer.Option(
-        min=1, help="LocalCluster workers in the deployments' defaults (default: one per core).")] = None,
+    nightly_config: Annotated[
+        Path | None,
+        typer.Option(help="JSON file of GenerateConfig fields for the nightly campaign (store may contain {date})."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(min=1, help="LocalCluster workers in the deployments' defaults (default: one per core)."),
+    ] = None,
 ) -> None:
     """Register and serve the deployments of every flow (generate, generate-nightly, sweep,
     reproduce, aggregate) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
     overrides = json.loads(nightly_config.read_text()) if nightly_config else None
     signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
-    serve_deployments(store_root=store_root, dask_address=dask_address, nightly_cron=nightly_cron,
-                      timezone=timezone, nightly_overrides=overrides, workers=workers)
+    serve_deployments(
+        store_root=store_root,
+        dask_address=dask_address,
+        nightly_cron=nightly_cron,
+        timezone=timezone,
+        nightly_overrides=overrides,
+        workers=workers,
+    )

@@ -177,11 +177,7 @@ def _summary_markdown(summary: dict) -> str:
         lines += [
             "| solve time (s) | value |",
             "|---|---:|",
-            *[
-                f"| {name} | {value:.4g} |"
-                for name, value in quantiles.items()
-                if name != "n"
-            ],
+            *[f"| {name} | {value:.4g} |" for name, value in quantiles.items() if name != "n"],
             "",
             f"Solve times over {quantiles['n']} attempted scenarios.",
         ]
@@ -249,8 +245,13 @@ class ClusterStartup:
             client = self._runner.client  # creates the cluster (or connects) on first use
         workers = client.scheduler_info(n_workers=-1)["workers"]
         self._warmups = [
-            client.submit(prepare_solver, spec_json, workers=[address], pure=False,
-                          key=f"prepare-solver-{index}-{uuid.uuid4().hex[:8]}")
+            client.submit(
+                prepare_solver,
+                spec_json,
+                workers=[address],
+                pure=False,
+                key=f"prepare-solver-{index}-{uuid.uuid4().hex[:8]}",
+            )
             for index, address in enumerate(workers)
         ]
         return time.perf_counter() - started
@@ -289,6 +290,7 @@ class ClusterStartup:
 def largest_first(store: TrajectoryStore, chunks: list[int]) -> list[int]:
     """``chunks`` with the fuller chunks first (stable): only the short last chunk moves,
     to the end, where it fills the gap while the other workers finish."""
+
     def size(chunk: int) -> int:
         start, stop = store.chunk_bounds(chunk)
         return stop - start
@@ -316,9 +318,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         if not TrajectoryStore.exists(config.store, config.storage_options):
             # A new store: every chunk will be pending, start the cluster now.
             startup = ClusterStartup(config, config.campaign.to_json())
-        store = TrajectoryStore.open_or_create(
-            config.store, config.campaign, config.chunk_size, config.storage_options
-        )
+        store = TrajectoryStore.open_or_create(config.store, config.campaign, config.chunk_size, config.storage_options)
         pending = largest_first(store, store.pending_chunks())
         n_chunks = store.n_chunks
         if pending and startup is None:
@@ -326,7 +326,11 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         timings["planned"] = time.perf_counter() - started
         logger.info(
             "store %s: %d chunks of %d scenarios, %d pending; cluster %s",
-            store.url, n_chunks, store.chunk_size, len(pending), cluster,
+            store.url,
+            n_chunks,
+            store.chunk_size,
+            len(pending),
+            cluster,
         )
         _notify("planned", {"pending": sorted(pending), "n_chunks": n_chunks, "store": store.url})
 
@@ -344,9 +348,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
             update_progress_artifact(
                 artifact_id=progress_id,
                 progress=100.0 * done / n_chunks,
-                description=(
-                    f"Chunks of {store.url} finished: {done} of {n_chunks} ({failures} failed)."
-                ),
+                description=(f"Chunks of {store.url} finished: {done} of {n_chunks} ({failures} failed)."),
             )
             for result in results:
                 _notify("chunk", result)

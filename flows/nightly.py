@@ -22,20 +22,25 @@ from flows.generate import generate  # noqa: E402
 
 
 def night_of(run_start: dt.datetime | None) -> dt.date:
-    return (run_start or dt.datetime.now(dt.timezone.utc)).date()
+    return (run_start or dt.datetime.now(dt.UTC)).date()
 
 
 def nightly_campaign(config: GenerateConfig, night: dt.date) -> GenerateConfig:
     if "{date}" not in config.store:
         raise ValueError(f"store: a nightly store URL must contain {{date}}, got {config.store!r}")
-    return config.model_copy(update={
-        "store": config.store.replace("{date}", night.isoformat()),
-        "seed": config.seed + int(night.strftime("%Y%m%d")),
-    })
+    return config.model_copy(
+        update={
+            "store": config.store.replace("{date}", night.isoformat()),
+            "seed": config.seed + int(night.strftime("%Y%m%d")),
+        }
+    )
 
 
-@flow(name="generate-nightly", description="Tonight's campaign: a fresh cloud into a dated store; resumable.",
-      validate_parameters=True)
+@flow(
+    name="generate-nightly",
+    description="Tonight's campaign: a fresh cloud into a dated store; resumable.",
+    validate_parameters=True,
+)
 def generate_nightly(config: GenerateConfig, night: dt.date | None = None) -> dict[str, Any]:
     if night is None:
         context = FlowRunContext.get()

@@ -27,17 +27,17 @@ from typing import Annotated, Any, Literal
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
+import dask  # noqa: E402
+import xarray as xr  # noqa: E402
+from distributed import LocalCluster  # noqa: E402
 from prefect import flow, get_run_logger  # noqa: E402
 from prefect.artifacts import create_markdown_artifact  # noqa: E402
-import xarray as xr  # noqa: E402
 from pydantic import ConfigDict, Field  # noqa: E402
 
-import dask  # noqa: E402
-from distributed import LocalCluster  # noqa: E402
-
-from flows.baselines import BaselinesConfig, baselines as baselines_flow  # noqa: E402
+from flows.baselines import BaselinesConfig  # noqa: E402
+from flows.baselines import baselines as baselines_flow
 from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
-from flows.generate import local_cluster_settings, generate  # noqa: E402
+from flows.generate import generate, local_cluster_settings  # noqa: E402
 from flows.sweep import SweepConfig, sweep  # noqa: E402
 from storage.baselines import open_baselines  # noqa: E402
 from storage.store import TrajectoryStore, load_here  # noqa: E402
@@ -68,20 +68,27 @@ class ReproduceConfig(ClusterOptions):
     horizon: int | None = Field(None, ge=1, description="Horizon N; empty: the model's.")
     M: int = Field(M_PAPER, ge=0, description="Observation window M (paper: 10).")
     m_values: list[Annotated[int, Field(ge=1)]] = Field(
-        M_VALUES, min_length=1, description="Receding moves m to sweep (paper: 10, 50, 100, 150, 200).")
+        M_VALUES, min_length=1, description="Receding moves m to sweep (paper: 10, 50, 100, 150, 200)."
+    )
     n_q: int | None = Field(None, ge=2, description="Training scenarios; empty: the scale's.")
     n_v: int | None = Field(None, ge=2, description="Validation scenarios; empty: the scale's.")
     baselines: bool = Field(
-        False, description="Also run every controller (nominal replay, nominal and certainty-equivalence output "
-                           "NMPC, learned feedback with and without the clock k, the paper's nominal learner) on "
-                           "the validation cloud and report them; the NMPCs solve on line (paper scale: tens of "
-                           "minutes per worker).")
+        False,
+        description="Also run every controller (nominal replay, nominal and certainty-equivalence output "
+        "NMPC, learned feedback with and without the clock k, the paper's nominal learner) on "
+        "the validation cloud and report them; the NMPCs solve on line (paper scale: tens of "
+        "minutes per worker).",
+    )
     baselines_every: int = Field(10, ge=1, description="K: steps between the baselines' NMPC re-solves.")
 
 
 def _campaign(config: ReproduceConfig, name: str, n: int, seed: int, nominal_w: bool = False) -> GenerateConfig:
     return GenerateConfig(
-        model=config.model, n_scenarios=n, seed=seed, nominal_w=nominal_w, horizon=config.horizon,
+        model=config.model,
+        n_scenarios=n,
+        seed=seed,
+        nominal_w=nominal_w,
+        horizon=config.horizon,
         store=str(Path(config.out) / "stores" / f"{name}.zarr"),
         chunk_size=SCALES[config.scale]["chunk_size"],
         dask_address=config.dask_address,
@@ -94,8 +101,15 @@ def _confusion_ms(ms: list[int]) -> list[int]:
     return chosen if chosen else sorted({ms[0], ms[len(ms) // 2], ms[-1]})
 
 
-def write_report(out: Path, config: ReproduceConfig, train_url: str, results: dict, timings: dict,
-                 stores: dict | None = None, baselines_url: str | None = None) -> Path:
+def write_report(
+    out: Path,
+    config: ReproduceConfig,
+    train_url: str,
+    results: dict,
+    timings: dict,
+    stores: dict | None = None,
+    baselines_url: str | None = None,
+) -> Path:
     train = TrajectoryStore(train_url).load()
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
@@ -106,17 +120,20 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
         "dispersion": report.parameter_dispersion(train, figures / "parameter_dispersion.png"),
         "solve_times": report.solve_time_cdf(train, figures / "solve_time_cdf.png"),
         "inputs": report.optimal_input_histogram(train, figures / "optimal_inputs.png"),
-        "confusion": report.confusion_matrices({m: by_m[m] for m in _confusion_ms(sorted(by_m))},
-                                               figures / "confusion_matrices.png"),
+        "confusion": report.confusion_matrices(
+            {m: by_m[m] for m in _confusion_ms(sorted(by_m))}, figures / "confusion_matrices.png"
+        ),
         "closed_loop": report.closed_loop_comparison(results_ds, figures / "closed_loop.png"),
     }
     rows = report.comparison_rows(results_ds)
     table = report.comparison_markdown(rows)
     baselines = []
     if stores:  # the nominal open-loop replay needs the validation stores (no NLP solved)
-        j_replay = nominal_replay_costs(TrajectoryStore(stores["ideal"]).load(),
-                                        TrajectoryStore(stores["nominal"]).load(),
-                                        results_ds["validation_scenario"].values)
+        j_replay = nominal_replay_costs(
+            TrajectoryStore(stores["ideal"]).load(),
+            TrajectoryStore(stores["nominal"]).load(),
+            results_ds["validation_scenario"].values,
+        )
         baselines = [
             "",
             "## Beside the paper: the nominal open-loop replay (issue 8)",
@@ -149,32 +166,34 @@ def write_report(out: Path, config: ReproduceConfig, train_url: str, results: di
             "",
             f"![every controller](figures/{names['controllers']})",
         ]
-    text = "\n".join([
-        f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
-        "",
-        f"Training campaign: {train.sizes['scenario']} scenarios; validation cloud: "
-        f"{results_ds.sizes['validation_scenario']} scenarios; M = {config.M}; learner "
-        f"RandomForestClassifier(max_leaf_nodes=500); seeds {[int(s) for s in results_ds['seed'].values]}.",
-        "",
-        "Gains are relative to the nominal controller, per scenario, averaged; the recovered advantage",
-        "is the paper's reading mean(gain learned) / mean(gain ideal) with a bootstrap 95 % interval;",
-        "the ratio of means and the median per scenario are the robust readings.",
-        "",
-        table,
-        *baselines,
-        *controllers,
-        "",
-        "Timings [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
-        "",
-        f"![parameter dispersion](figures/{names['dispersion']})",
-        f"![solve times](figures/{names['solve_times']})",
-        f"![optimal inputs](figures/{names['inputs']})",
-        f"![confusion matrices](figures/{names['confusion']})",
-        f"![closed loop](figures/{names['closed_loop']})",
-        "",
-        "Controllers: `controllers/m<m>/` (model.skops + controller.json; load with",
-        "`learning.export.load_controller`, run with `learning.export.OutputFeedback`).",
-    ])
+    text = "\n".join(
+        [
+            f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
+            "",
+            f"Training campaign: {train.sizes['scenario']} scenarios; validation cloud: "
+            f"{results_ds.sizes['validation_scenario']} scenarios; M = {config.M}; learner "
+            f"RandomForestClassifier(max_leaf_nodes=500); seeds {[int(s) for s in results_ds['seed'].values]}.",
+            "",
+            "Gains are relative to the nominal controller, per scenario, averaged; the recovered advantage",
+            "is the paper's reading mean(gain learned) / mean(gain ideal) with a bootstrap 95 % interval;",
+            "the ratio of means and the median per scenario are the robust readings.",
+            "",
+            table,
+            *baselines,
+            *controllers,
+            "",
+            "Timings [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
+            "",
+            f"![parameter dispersion](figures/{names['dispersion']})",
+            f"![solve times](figures/{names['solve_times']})",
+            f"![optimal inputs](figures/{names['inputs']})",
+            f"![confusion matrices](figures/{names['confusion']})",
+            f"![closed loop](figures/{names['closed_loop']})",
+            "",
+            "Controllers: `controllers/m<m>/` (model.skops + controller.json; load with",
+            "`learning.export.load_controller`, run with `learning.export.OutputFeedback`).",
+        ]
+    )
     path = out / "report.md"
     path.write_text(text)
     return path
@@ -189,14 +208,24 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
         return
     # generate's settings: forkserver workers that have imported the solving code once,
     # a next chunk handed out only to a free worker; forked workers get today's environment.
-    with dask.config.set(local_cluster_settings()), LocalCluster(
-            n_workers=config.n_workers, threads_per_worker=1, processes=True,
-            dashboard_address="127.0.0.1:0", env=dict(os.environ)) as cluster:
+    with (
+        dask.config.set(local_cluster_settings()),
+        LocalCluster(
+            n_workers=config.n_workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address="127.0.0.1:0",
+            env=dict(os.environ),
+        ) as cluster,
+    ):
         yield cluster.scheduler_address
 
 
-@flow(name="reproduce", description="The paper's pipeline end to end: campaigns, sweep over m, report.",
-      validate_parameters=True)
+@flow(
+    name="reproduce",
+    description="The paper's pipeline end to end: campaigns, sweep over m, report.",
+    validate_parameters=True,
+)
 def reproduce(config: ReproduceConfig) -> dict[str, Any]:
     with _cluster_address(config) as address:
         return _reproduce(config.model_copy(update={"dask_address": address, "workers": None}))
@@ -210,40 +239,64 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     stores = {}
     n_q, n_v = config.n_q or scale["n_q"], config.n_v or scale["n_v"]
-    for name, n, seed, nominal in (("train", n_q, TRAIN_SEED, False),
-                                   ("ideal", n_v, VALIDATION_SEED, False),
-                                   ("nominal", n_v, VALIDATION_SEED, True)):
+    for name, n, seed, nominal in (
+        ("train", n_q, TRAIN_SEED, False),
+        ("ideal", n_v, VALIDATION_SEED, False),
+        ("nominal", n_v, VALIDATION_SEED, True),
+    ):
         started = time.perf_counter()
         campaign = _campaign(config, name, n, seed, nominal)
         generate(campaign)
         stores[name] = campaign.store
         timings[f"generate {name}"] = time.perf_counter() - started
     started = time.perf_counter()
-    results = sweep(SweepConfig(
-        train_store=stores["train"], ideal_store=stores["ideal"], nominal_store=stores["nominal"],
-        results=str(out / "results"), M=[config.M], m=config.m_values, seeds=scale["seeds"],
-        dask_address=config.dask_address,
-        # the first seed's cells export the controllers their closed loops ran
-        export_controllers=str(out / "controllers"),
-    ))
+    results = sweep(
+        SweepConfig(
+            train_store=stores["train"],
+            ideal_store=stores["ideal"],
+            nominal_store=stores["nominal"],
+            results=str(out / "results"),
+            M=[config.M],
+            m=config.m_values,
+            seeds=scale["seeds"],
+            dask_address=config.dask_address,
+            # the first seed's cells export the controllers their closed loops ran
+            export_controllers=str(out / "controllers"),
+        )
+    )
     timings["sweep"] = time.perf_counter() - started
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()
-        baselines_url = baselines_flow(BaselinesConfig(
-            train_store=stores["train"], ideal_store=stores["ideal"], nominal_store=stores["nominal"],
-            out=str(out / "baselines"), M=config.M, m=max(config.m_values), seed=min(scale["seeds"]),
-            every=config.baselines_every, chunk_size=scale["chunk_size"], dask_address=config.dask_address,
-        ))["results"]
+        baselines_url = baselines_flow(
+            BaselinesConfig(
+                train_store=stores["train"],
+                ideal_store=stores["ideal"],
+                nominal_store=stores["nominal"],
+                out=str(out / "baselines"),
+                M=config.M,
+                m=max(config.m_values),
+                seed=min(scale["seeds"]),
+                every=config.baselines_every,
+                chunk_size=scale["chunk_size"],
+                dask_address=config.dask_address,
+            )
+        )["results"]
         timings["baselines"] = time.perf_counter() - started
-    path = write_report(out, config, stores["train"], results, timings, stores=stores,
-                        baselines_url=baselines_url)
+    path = write_report(out, config, stores["train"], results, timings, stores=stores, baselines_url=baselines_url)
     from dashboards.app import export_html  # Panel loads only here
 
     export_html(out / "report.html", str(out), store="stores/train.zarr", results="results")
-    create_markdown_artifact(markdown=path.read_text(), key="reproduce-report",
-                             description=f"Reproduction report in {path}")
+    create_markdown_artifact(
+        markdown=path.read_text(), key="reproduce-report", description=f"Reproduction report in {path}"
+    )
     logger.info("report written to %s", path)
     rows = report.comparison_rows(load_here(xr.open_zarr(results["results"])))
-    return {"report": str(path), "results": results["results"], "rows": rows, "timings": timings,
-            "stores": stores, "baselines": baselines_url}
+    return {
+        "report": str(path),
+        "results": results["results"],
+        "rows": rows,
+        "timings": timings,
+        "stores": stores,
+        "baselines": baselines_url,
+    }

@@ -22,9 +22,9 @@ from prefect.artifacts import create_table_artifact  # noqa: E402
 from prefect.futures import as_completed  # noqa: E402
 from pydantic import ConfigDict, Field  # noqa: E402
 
-from learning.learners import LEARNERS  # noqa: E402
 from flows.config import ClusterOptions  # noqa: E402
 from flows.generate import task_runner_for, workers_report_here  # noqa: E402
+from learning.learners import LEARNERS  # noqa: E402
 from storage.results import cell_key, load_cell, save_cell, write_results  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from storage.training import check_window_lengths  # noqa: E402
@@ -58,12 +58,15 @@ class SweepConfig(ClusterOptions):
         "pad", description="Input before M + 1 measurements exist: pad with y_0, or hold a bound."
     )
     scores: Literal["held_out", "splits"] = Field(
-        "held_out", description="Accuracies of the learned controller itself (by scenario on the ideal campaign, "
-                                "by sample out of bag), or the paper's 33 % splits (two more forest fits per cell)."
+        "held_out",
+        description="Accuracies of the learned controller itself (by scenario on the ideal campaign, "
+        "by sample out of bag), or the paper's 33 % splits (two more forest fits per cell).",
     )
     export_controllers: str | None = Field(
-        None, description="Directory to export the learned controllers of the first seed's cells to "
-                          "(skops + JSON); empty: no export.")
+        None,
+        description="Directory to export the learned controllers of the first seed's cells to "
+        "(skops + JSON); empty: no export.",
+    )
 
 
 def _cells(config: SweepConfig, n_solved: int) -> list[dict]:
@@ -71,8 +74,12 @@ def _cells(config: SweepConfig, n_solved: int) -> list[dict]:
     return [
         {"M": M, "m": m, "n_q": n_q, "learner": learner, "seed": seed}
         for M, m, n_q, learner, seed in itertools.product(
-            sorted(set(config.M)), sorted(set(config.m)), sorted(set(n_q_values)),
-            sorted(set(config.learners)), sorted(set(config.seeds)))
+            sorted(set(config.M)),
+            sorted(set(config.m)),
+            sorted(set(n_q_values)),
+            sorted(set(config.learners)),
+            sorted(set(config.seeds)),
+        )
     ]
 
 
@@ -82,8 +89,7 @@ def controller_directory(config: SweepConfig, cell: dict) -> Path | None:
     if not config.export_controllers or cell["seed"] != min(config.seeds):
         return None
     single = len(set(config.M)) == 1 and len(set(config.learners)) == 1 and len(set(config.n_q or [0])) == 1
-    name = (f"m{cell['m']}" if single
-            else f"M{cell['M']}-m{cell['m']}-nq{cell['n_q']}-{cell['learner']}")
+    name = f"m{cell['m']}" if single else f"M{cell['M']}-m{cell['m']}-nq{cell['n_q']}-{cell['learner']}"
     return Path(config.export_controllers) / name
 
 
@@ -97,21 +103,26 @@ def _table_rows(records: list[dict]) -> list[dict[str, Any]]:
     rows = []
     for record in records:
         metrics = record["metrics"]
-        rows.append({
-            **record["cell"],
-            "gain_ideal": round(metrics["gain_ideal"], 4),
-            "gain_learned": round(metrics["gain_learned"], 4),
-            "recovered_advantage": round(metrics["recovered_advantage"], 4),
-            "ci_low": round(metrics["recovered_advantage_low"], 4),
-            "ci_high": round(metrics["recovered_advantage_high"], 4),
-            "ratio_of_means": round(metrics["recovered_ratio_of_means"], 4),
-            "test_accuracy": round(metrics["test_accuracy"], 4),
-        })
+        rows.append(
+            {
+                **record["cell"],
+                "gain_ideal": round(metrics["gain_ideal"], 4),
+                "gain_learned": round(metrics["gain_learned"], 4),
+                "recovered_advantage": round(metrics["recovered_advantage"], 4),
+                "ci_low": round(metrics["recovered_advantage_low"], 4),
+                "ci_high": round(metrics["recovered_advantage_high"], 4),
+                "ratio_of_means": round(metrics["recovered_ratio_of_means"], 4),
+                "test_accuracy": round(metrics["test_accuracy"], 4),
+            }
+        )
     return rows
 
 
-@flow(name="sweep", description="Sweep the (M, m, n_q, learner, seed) grid from stored solves; solves no NLP.",
-      validate_parameters=True)
+@flow(
+    name="sweep",
+    description="Sweep the (M, m, n_q, learner, seed) grid from stored solves; solves no NLP.",
+    validate_parameters=True,
+)
 def sweep(config: SweepConfig) -> dict[str, Any]:
     started = time.perf_counter()
     logger = get_run_logger()
@@ -124,26 +135,36 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
     for n_q in config.n_q or []:
         if n_q > n_solved:
             raise ValueError(f"n_q: must be <= {n_solved} (solved scenarios of {train.url}), got {n_q}")
-    context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup,
-                            config.scores)
+    context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup, config.scores)
     cells = _cells(config, n_solved)
     keys = [cell_key(context, cell) for cell in cells]
     exports = {key: controller_directory(config, cell) for key, cell in zip(keys, cells)}
     # A recorded cell whose export is missing (a new export directory) is computed again.
-    todo = _largest_first([(key, cell) for key, cell in zip(keys, cells)
-                           if load_cell(config.results, key) is None
-                           or (exports[key] is not None and not (exports[key] / "controller.json").exists())])
+    todo = _largest_first(
+        [
+            (key, cell)
+            for key, cell in zip(keys, cells)
+            if load_cell(config.results, key) is None
+            or (exports[key] is not None and not (exports[key] / "controller.json").exists())
+        ]
+    )
     logger.info("%d cells, %d already recorded, %d to compute", len(cells), len(cells) - len(todo), len(todo))
     solves = 0
     if todo:
         with task_runner_for(config) as runner, workers_report_here():
             futures = {
-                runner.submit(evaluate_cell_task, parameters={
-                    "train_url": train.url, "ideal_url": config.ideal_store,
-                    "nominal_url": config.nominal_store, "cell": cell,
-                    "warmup": config.warmup, "context": context,
-                    "export_to": None if exports[key] is None else str(exports[key]),
-                }): key
+                runner.submit(
+                    evaluate_cell_task,
+                    parameters={
+                        "train_url": train.url,
+                        "ideal_url": config.ideal_store,
+                        "nominal_url": config.nominal_store,
+                        "cell": cell,
+                        "warmup": config.warmup,
+                        "context": context,
+                        "export_to": None if exports[key] is None else str(exports[key]),
+                    },
+                ): key
                 for key, cell in todo
             }
             for future in as_completed(list(futures)):
@@ -152,8 +173,9 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
                 solves += record["metrics"]["solves_during_cell"]
     records = [load_cell(config.results, key) for key in keys]
     url = write_results(config.results, records)
-    create_table_artifact(table=_table_rows(records), key="sweep-results",
-                          description=f"Sweep results, written to {url}")
+    create_table_artifact(
+        table=_table_rows(records), key="sweep-results", description=f"Sweep results, written to {url}"
+    )
     return {
         "results": url,
         "cells": len(cells),

@@ -21,15 +21,22 @@ from pathlib import Path
 import numpy as np
 import skops.io
 
-from plants.labels import InputBins
 from learning.learners import FittedController
+from plants.labels import InputBins
 
 FORMAT_VERSION = 1
 _TRUSTED_PREFIXES = ("sklearn.", "numpy.")
 
 
-def export_controller(controller: FittedController, directory, *, output_names, dt: float,
-                      warmup: str = "pad", training: dict | None = None) -> Path:
+def export_controller(
+    controller: FittedController,
+    directory,
+    *,
+    output_names,
+    dt: float,
+    warmup: str = "pad",
+    training: dict | None = None,
+) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     skops.io.dump(controller.estimator, directory / "model.skops")
@@ -40,13 +47,14 @@ def export_controller(controller: FittedController, directory, *, output_names, 
         "M": controller.M,
         "output_names": list(output_names),
         "feature_order": "newest first: [y_k, y_(k-1), ..., y_(k-M)], outputs inner"
-                         + (", then [u_(k-1), ..., u_(k-M)], inputs inner" if controller.past_inputs else ""),
+        + (", then [u_(k-1), ..., u_(k-M)], inputs inner" if controller.past_inputs else ""),
         "past_inputs": controller.past_inputs,
         "dt": dt,
         "input_lower": controller.input_lower.tolist(),
         "input_upper": controller.input_upper.tolist(),
-        "bins": None if controller.bins is None else {
-            "thresholds": list(controller.bins.thresholds), "values": list(controller.bins.values)},
+        "bins": None
+        if controller.bins is None
+        else {"thresholds": list(controller.bins.thresholds), "values": list(controller.bins.values)},
         "warmup": warmup,
         "training": training or {},
         "scores": [
@@ -102,13 +110,13 @@ class OutputFeedback:
         """Take the measurement y_k, return u_k (and remember it)."""
         self._outputs.append(np.atleast_1d(np.asarray(y, dtype=float)))
         M = self.controller.M
-        recent = self._outputs[-(M + 1):]
+        recent = self._outputs[-(M + 1) :]
         features = [recent[0]] * (M + 1 - len(recent)) + recent
         features = features[::-1]
         if self.controller.past_inputs and M:
             middle = 0.5 * (self.controller.input_lower + self.controller.input_upper)
             applied = self._inputs[-M:]
-            features += (applied[::-1] + [middle] * (M - len(applied)))
+            features += applied[::-1] + [middle] * (M - len(applied))
         u = self.controller(np.concatenate(features)[None])[0]
         self._inputs.append(u)
         return u

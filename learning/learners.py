@@ -19,8 +19,8 @@ trees in sklearn's order, so the predictions are bit-identical to ``predict``.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from sklearn.ensemble import (
@@ -35,7 +35,6 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from plants.labels import InputBins
-
 
 FORESTS = (RandomForestClassifier, RandomForestRegressor)
 
@@ -54,12 +53,17 @@ class LearnerSpec:
 LEARNERS = {
     "rf_classifier": LearnerSpec(_forest_classifier, "classes"),
     "rf_regressor": LearnerSpec(
-        lambda seed: RandomForestRegressor(max_leaf_nodes=500, random_state=seed, n_jobs=1), "inputs"),
+        lambda seed: RandomForestRegressor(max_leaf_nodes=500, random_state=seed, n_jobs=1), "inputs"
+    ),
     "gradient_boosting": LearnerSpec(lambda seed: HistGradientBoostingClassifier(random_state=seed), "classes"),
     # A small neural network on standardized windows (the outputs' scales differ).
     "mlp_classifier": LearnerSpec(
-        lambda seed: make_pipeline(StandardScaler(), MLPClassifier(
-            hidden_layer_sizes=(64, 64), early_stopping=True, max_iter=200, random_state=seed)), "classes"),
+        lambda seed: make_pipeline(
+            StandardScaler(),
+            MLPClassifier(hidden_layer_sizes=(64, 64), early_stopping=True, max_iter=200, random_state=seed),
+        ),
+        "classes",
+    ),
     # Beyond the paper: the same forest also sees the inputs it applied.
     "rf_classifier_past_inputs": LearnerSpec(_forest_classifier, "classes", past_inputs=True),
 }
@@ -183,8 +187,7 @@ def _score(predict, kind, labels, x_train, y_train, x_test, y_test, split) -> Sp
     return _score_predictions(kind, labels, y_train, predict(x_train), y_test, predict(x_test), split, "33 % split")
 
 
-def _score_predictions(kind, labels, y_train, train_prediction, y_test, test_prediction, split,
-                       estimate) -> SplitScore:
+def _score_predictions(kind, labels, y_train, train_prediction, y_test, test_prediction, split, estimate) -> SplitScore:
     if kind == "classes":
         return SplitScore(
             split=split,
@@ -217,8 +220,9 @@ def forest_threads() -> int:
         return os.cpu_count() or 1
 
 
-def fit_learner(learner: str, seed: int, x: np.ndarray, y: np.ndarray, *, n_jobs: int | None = None,
-                out_of_bag: bool = False):
+def fit_learner(
+    learner: str, seed: int, x: np.ndarray, y: np.ndarray, *, n_jobs: int | None = None, out_of_bag: bool = False
+):
     """``learner_spec(learner).factory(seed).fit(x, y)``, the same estimator, sooner.
 
     A forest grows its trees on ``n_jobs`` threads (default: :func:`forest_threads`),
@@ -289,9 +293,21 @@ def fit_controller(
         y = y[:, 0]
     labels = bins.classes if kind == "classes" else None
     if evaluate_splits and validation is not None:
-        return _fit_scored_on_held_out(x, y, validation, M=M, input_lower=input_lower, input_upper=input_upper,
-                                       learner=learner, kind=kind, bins=bins, labels=labels, seed=seed,
-                                       test_size=test_size, n_jobs=n_jobs)
+        return _fit_scored_on_held_out(
+            x,
+            y,
+            validation,
+            M=M,
+            input_lower=input_lower,
+            input_upper=input_upper,
+            learner=learner,
+            kind=kind,
+            bins=bins,
+            labels=labels,
+            seed=seed,
+            test_size=test_size,
+            n_jobs=n_jobs,
+        )
     scores = []
     if evaluate_splits:
         by_sample = train_test_split(np.arange(len(y)), test_size=test_size, random_state=seed)
@@ -313,29 +329,36 @@ def fit_controller(
     )
 
 
-def _fit_scored_on_held_out(x, y, validation, *, M, input_lower, input_upper, learner, kind, bins, labels,
-                            seed, test_size, n_jobs) -> FittedController:
+def _fit_scored_on_held_out(
+    x, y, validation, *, M, input_lower, input_upper, learner, kind, bins, labels, seed, test_size, n_jobs
+) -> FittedController:
     """The controller, scored on ``validation`` (by scenario) and out of bag (by sample)."""
     x_validation = np.asarray(validation[0], dtype=float)
     y_validation = np.asarray(validation[1])
     if kind == "inputs" and y_validation.ndim == 2 and y_validation.shape[1] == 1:
         y_validation = y_validation[:, 0]
-    if x_validation.ndim != 2 or x_validation.shape[1] != x.shape[1] or len(x_validation) != len(y_validation) \
-            or len(x_validation) == 0:
-        raise ValueError(f"validation: need (features, targets) with {x.shape[1]} features per sample and one "
-                         f"target each, got shapes {x_validation.shape}, {y_validation.shape}")
+    if (
+        x_validation.ndim != 2
+        or x_validation.shape[1] != x.shape[1]
+        or len(x_validation) != len(y_validation)
+        or len(x_validation) == 0
+    ):
+        raise ValueError(
+            f"validation: need (features, targets) with {x.shape[1]} features per sample and one "
+            f"target each, got shapes {x_validation.shape}, {y_validation.shape}"
+        )
     estimator, out_of_bag = fit_learner(learner, seed, x, y, n_jobs=n_jobs, out_of_bag=True)
     predict = predictor(estimator)
     train_prediction = predict(x)
     if out_of_bag is None:  # no bootstrap: the paper's sample split, one more fit
         train, test = train_test_split(np.arange(len(y)), test_size=test_size, random_state=seed)
         split_estimator, _ = fit_learner(learner, seed, x[train], y[train], n_jobs=n_jobs)
-        by_sample = _score(predictor(split_estimator), kind, labels, x[train], y[train], x[test], y[test],
-                           "by_sample")
+        by_sample = _score(predictor(split_estimator), kind, labels, x[train], y[train], x[test], y[test], "by_sample")
     else:
         by_sample = _score_predictions(kind, labels, y, train_prediction, y, out_of_bag, "by_sample", "out of bag")
-    by_scenario = _score_predictions(kind, labels, y, train_prediction, y_validation, predict(x_validation),
-                                     "by_scenario", "validation campaign")
+    by_scenario = _score_predictions(
+        kind, labels, y, train_prediction, y_validation, predict(x_validation), "by_scenario", "validation campaign"
+    )
     return FittedController(
         estimator=estimator,
         learner=learner,

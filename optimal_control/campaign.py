@@ -12,8 +12,7 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import (BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator,
-                      model_validator)
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator, model_validator
 
 from plants.model import ModelNotAvailable, PlantModel, get_model, trust_model
 
@@ -39,17 +38,22 @@ class RelabelSpec(BaseModel):
 
     round: Annotated[int, Field(ge=1, le=1000)] = Field(description="Aggregation round (1 = the first relabel).")
     controller: Annotated[str, Field(min_length=1, max_length=500)] = Field(
-        description="What produced the applied inputs (learner, M, m, seed, training rounds).")
+        description="What produced the applied inputs (learner, M, m, seed, training rounds)."
+    )
     cloud_size: Annotated[int, Field(ge=1, le=1_000_000)] = Field(
-        description="Scenarios (x0, w) the controller ran on.")
+        description="Scenarios (x0, w) the controller ran on."
+    )
     switch_times: list[Annotated[int, Field(ge=1)]] = Field(
-        min_length=1, description="Steps k after which the OCP takes over, increasing.")
+        min_length=1, description="Steps k after which the OCP takes over, increasing."
+    )
     applied_digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] = Field(
-        description="SHA-256 of the applied inputs (the store's applied_u, float64).")
+        description="SHA-256 of the applied inputs (the store's applied_u, float64)."
+    )
     starts: Literal["continuation", "continuation_and_guesses"] = Field(
         "continuation_and_guesses",
         description="Starts of each relabel: the controller's continuation only, or it and then the "
-                    "campaign's initial_guesses (lowest cost wins; about twice the solve time).")
+        "campaign's initial_guesses (lowest cost wins; about twice the solve time).",
+    )
 
     @field_validator("switch_times")
     @classmethod
@@ -89,19 +93,21 @@ class CampaignSpec(BaseModel):
         False, description="Fix w at its nominal value (training data of the nominal controller)."
     )
     ipopt_options: dict[str, IpoptValue] = Field(
-        default_factory=dict, description="Extra IPOPT options, e.g. {\"tol\": 1e-8}."
+        default_factory=dict, description='Extra IPOPT options, e.g. {"tol": 1e-8}.'
     )
     nlp_solver: Literal["fatrop", "ipopt"] = Field(
         "fatrop", description="Primary NLP solver (IPOPT rescues a failed fatrop solve)."
     )
     fatrop_options: dict[str, IpoptValue] = Field(
-        default_factory=dict, description="Extra fatrop options, e.g. {\"mu_init\": 0.01}."
+        default_factory=dict, description='Extra fatrop options, e.g. {"mu_init": 0.01}.'
     )
     initial_guesses: list[Literal["mid", "upper", "lower", "lower_then_upper"]] = Field(
-        default_factory=lambda: ["mid"], min_length=1, max_length=4,
+        default_factory=lambda: ["mid"],
+        min_length=1,
+        max_length=4,
         description="Multi-start: the primary solver runs from each input profile (mid, upper, "
-                    "lower: a constant input; lower_then_upper: one switch a quarter in) and "
-                    "the lowest cost wins.",
+        "lower: a constant input; lower_then_upper: one switch a quarter in) and "
+        "the lowest cost wins.",
     )
 
     @field_validator("initial_guesses")
@@ -119,16 +125,16 @@ class CampaignSpec(BaseModel):
             return options
         for name, value in options.items():
             if isinstance(value, bool):
-                raise ValueError(f"{info.field_name}.{name}: the solver takes 'yes' / 'no', not a boolean "
-                                 f"({value!r})")
+                raise ValueError(f"{info.field_name}.{name}: the solver takes 'yes' / 'no', not a boolean ({value!r})")
             non_finite = (isinstance(value, float) and not math.isfinite(value)) or (
-                isinstance(value, str) and value.strip().lower().lstrip("+-") in _NON_FINITE_WORDS)
+                isinstance(value, str) and value.strip().lower().lstrip("+-") in _NON_FINITE_WORDS
+            )
             if non_finite:
                 raise ValueError(f"{info.field_name}.{name}: not a finite number, got {value!r}")
         return options
 
     @model_validator(mode="after")
-    def _check_against_model(self, info: ValidationInfo) -> "CampaignSpec":
+    def _check_against_model(self, info: ValidationInfo) -> CampaignSpec:
         if (info.context or {}).get("stored"):
             # Opening a store must neither import code it names nor fail on a model this
             # process lacks: its data stays readable, and what needs the model says so.
@@ -147,7 +153,7 @@ class CampaignSpec(BaseModel):
         return self
 
     @classmethod
-    def from_stored_json(cls, text: str) -> "CampaignSpec":
+    def from_stored_json(cls, text: str) -> CampaignSpec:
         """A campaign config read from a store (or any data): names no code to import.
         A relabel campaign's config comes back as a :class:`RelabelCampaignSpec`."""
         if cls is CampaignSpec and "relabel" in json.loads(text):
@@ -155,7 +161,7 @@ class CampaignSpec(BaseModel):
         return cls.model_validate_json(text, context=STORED)
 
     @property
-    def relabelling(self) -> "RelabelSpec | None":
+    def relabelling(self) -> RelabelSpec | None:
         """The relabel this campaign is, or None for a plain campaign."""
         return None
 
@@ -167,7 +173,7 @@ class CampaignSpec(BaseModel):
     def is_resolved(self) -> bool:
         return None not in (self.horizon, self.dt, self.substeps, self.w_sigma)
 
-    def resolved(self) -> "CampaignSpec":
+    def resolved(self) -> CampaignSpec:
         """The same campaign with every model default written out."""
         if self.is_resolved:
             return self  # a stored config: no need for the model to read it
@@ -209,14 +215,16 @@ class RelabelCampaignSpec(CampaignSpec):
         return self.relabel
 
     @model_validator(mode="after")
-    def _check_relabel_rows(self) -> "RelabelCampaignSpec":
+    def _check_relabel_rows(self) -> RelabelCampaignSpec:
         relabel = self.relabel
         if self.n_scenarios != relabel.cloud_size * len(relabel.switch_times):
             raise ValueError(
                 f"n_scenarios: a relabel campaign has cloud_size x len(switch_times) = "
-                f"{relabel.cloud_size * len(relabel.switch_times)} scenarios, got {self.n_scenarios}")
+                f"{relabel.cloud_size * len(relabel.switch_times)} scenarios, got {self.n_scenarios}"
+            )
         horizon = self.horizon if self.horizon is not None else self.plant.horizon
         if relabel.switch_times[-1] >= horizon:
-            raise ValueError(f"relabel.switch_times: each must be in [1, N - 1 = {horizon - 1}], "
-                             f"got {relabel.switch_times[-1]}")
+            raise ValueError(
+                f"relabel.switch_times: each must be in [1, N - 1 = {horizon - 1}], got {relabel.switch_times[-1]}"
+            )
         return self

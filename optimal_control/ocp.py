@@ -31,8 +31,8 @@ scenario whose rescue fails too is recorded as failed; nothing raises.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -83,6 +83,7 @@ def _constant(fraction: float) -> Callable[[PlantModel, int], np.ndarray]:
         lower = np.asarray(model.input_lower, dtype=float)
         upper = np.asarray(model.input_upper, dtype=float)
         return np.broadcast_to(lower + fraction * (upper - lower), (horizon, model.n_u)).copy()
+
     return profile
 
 
@@ -171,8 +172,10 @@ class OcpSolver:
         guesses = tuple(initial_guesses)
         unknown = [g for g in guesses if g not in INITIAL_GUESSES]
         if not guesses or unknown or len(set(guesses)) != len(guesses):
-            raise ValueError(f"initial_guesses: a non-empty list of distinct names among "
-                             f"{', '.join(INITIAL_GUESSES)}; got {list(guesses)}")
+            raise ValueError(
+                f"initial_guesses: a non-empty list of distinct names among "
+                f"{', '.join(INITIAL_GUESSES)}; got {list(guesses)}"
+            )
         self.nlp_solver = nlp_solver
         self.stage_weighted = bool(stage_weighted)
         self.initial_guesses = guesses
@@ -213,8 +216,7 @@ class OcpSolver:
             "f": objective,
             "g": constraints,
         }
-        self._structure = {"structure_detection": "auto",
-                           "equality": [True] * int(constraints.shape[0])}
+        self._structure = {"structure_detection": "auto", "equality": [True] * int(constraints.shape[0])}
         stage_lo = np.concatenate([m.lower_state_bounds, np.asarray(m.input_lower, dtype=float)])
         stage_hi = np.concatenate([m.upper_state_bounds, np.asarray(m.input_upper, dtype=float)])
         self._lbx = np.concatenate([np.tile(stage_lo, n), m.lower_state_bounds])
@@ -225,8 +227,9 @@ class OcpSolver:
     def _library(self, plugin: str):
         if plugin not in self._libraries:
             options = self._structure if plugin == "fatrop" else {}
-            self._libraries[plugin] = (compiled_nlp(self._nlp, f"ocp_{plugin}", plugin, options)
-                                       if self.compile else None)
+            self._libraries[plugin] = (
+                compiled_nlp(self._nlp, f"ocp_{plugin}", plugin, options) if self.compile else None
+            )
         return self._libraries[plugin] or self._nlp
 
     def _solver(self, variant: str) -> ca.Function:
@@ -253,9 +256,15 @@ class OcpSolver:
         """Build the primary solver now (code generation, compile or cache load)."""
         self._solver("primary")
 
-    def initial_guess(self, x0: np.ndarray, w: np.ndarray, guess: str, remaining: int | None = None,
-                      initial_inputs: np.ndarray | None = None,
-                      fixed_inputs: np.ndarray | None = None) -> np.ndarray:
+    def initial_guess(
+        self,
+        x0: np.ndarray,
+        w: np.ndarray,
+        guess: str,
+        remaining: int | None = None,
+        initial_inputs: np.ndarray | None = None,
+        fixed_inputs: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Decision vector: the named input profile and its simulated states.
 
         With ``remaining`` R < N (stage-weighted NLP) the profile is that of a horizon-R
@@ -263,14 +272,20 @@ class OcpSolver:
         (R, n_u), when given, replaces the profile (a warm start); ``fixed_inputs``
         (k, n_u) replace its first k inputs."""
         if remaining is None or remaining == self.horizon:
-            u = (INITIAL_GUESSES[guess](self.model, self.horizon) if initial_inputs is None
-                 else np.asarray(initial_inputs, dtype=float).reshape(self.horizon, self.model.n_u))
+            u = (
+                INITIAL_GUESSES[guess](self.model, self.horizon)
+                if initial_inputs is None
+                else np.asarray(initial_inputs, dtype=float).reshape(self.horizon, self.model.n_u)
+            )
         else:
-            head = (INITIAL_GUESSES[guess](self.model, remaining) if initial_inputs is None
-                    else np.asarray(initial_inputs, dtype=float).reshape(remaining, self.model.n_u))
+            head = (
+                INITIAL_GUESSES[guess](self.model, remaining)
+                if initial_inputs is None
+                else np.asarray(initial_inputs, dtype=float).reshape(remaining, self.model.n_u)
+            )
             u = np.concatenate([head, np.repeat(head[-1:], self.horizon - remaining, axis=0)])
         if fixed_inputs is not None and len(fixed_inputs):
-            u = np.concatenate([fixed_inputs, u[len(fixed_inputs):]])
+            u = np.concatenate([fixed_inputs, u[len(fixed_inputs) :]])
         x, _, _ = self.plant.simulate(x0[None], u[None], w[None])
         x = np.clip(x[0], self.model.lower_state_bounds, self.model.upper_state_bounds)
         decision = np.concatenate([np.hstack([x[:-1], u]).reshape(-1), x[-1]])
@@ -308,8 +323,9 @@ class OcpSolver:
             raise ValueError(f"fixed_inputs: must lie in U = [{list(lower)}, {list(upper)}]")
         return np.clip(fixed, lower, upper)
 
-    def _run(self, attempt: _Attempt, x0, w, remaining=None, initial_inputs=None, fixed_inputs=None
-             ) -> tuple[np.ndarray | None, str, int]:
+    def _run(
+        self, attempt: _Attempt, x0, w, remaining=None, initial_inputs=None, fixed_inputs=None
+    ) -> tuple[np.ndarray | None, str, int]:
         # Measured: after a solve with some inputs fixed (equal bounds), fatrop's instance
         # answers later solves differently, its first solve differently from the next.
         # So a relabel gets an instance of its own, and its result does not depend on
@@ -321,10 +337,10 @@ class OcpSolver:
             parameters.append((np.arange(self.horizon) < remaining).astype(float))
         lbx, ubx = self._input_bounds(fixed_inputs)
         try:
-            guess = self.initial_guess(x0, w, attempt.guess, remaining,
-                                       initial_inputs if attempt.guess == _WARM else None, fixed_inputs)
-            result = solver(x0=guess, p=np.concatenate(parameters),
-                            lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+            guess = self.initial_guess(
+                x0, w, attempt.guess, remaining, initial_inputs if attempt.guess == _WARM else None, fixed_inputs
+            )
+            result = solver(x0=guess, p=np.concatenate(parameters), lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
             stats = solver.stats()
         except Exception as error:  # CasADi raises RuntimeError on NaN evaluations
             return None, f"exception: {error}", 0
@@ -340,10 +356,16 @@ class OcpSolver:
             return None, status, iterations
         return decision, status, iterations
 
-    def solve(self, x0, w, *, remaining: int | None = None,
-              initial_inputs: np.ndarray | None = None,
-              fixed_inputs: np.ndarray | None = None,
-              guesses: bool = True) -> OcpSolution:
+    def solve(
+        self,
+        x0,
+        w,
+        *,
+        remaining: int | None = None,
+        initial_inputs: np.ndarray | None = None,
+        fixed_inputs: np.ndarray | None = None,
+        guesses: bool = True,
+    ) -> OcpSolution:
         """Solve one scenario; never raises on a numerical failure.
 
         ``remaining`` (stage-weighted solvers only): solve the horizon-R problem from
@@ -422,16 +444,23 @@ class OcpSolver:
         if remaining is not None:  # the unweighted stages past the horizon are free
             n, stages = remaining, stages[:remaining]
         # IPOPT and fatrop relax bounds by ~1e-8; store admissible inputs.
-        u = np.clip(stages[:, m.n_x :], np.asarray(m.input_lower, dtype=float),
-                    np.asarray(m.input_upper, dtype=float))
+        u = np.clip(stages[:, m.n_x :], np.asarray(m.input_lower, dtype=float), np.asarray(m.input_upper, dtype=float))
         if fixed_inputs is not None and len(fixed_inputs):
             u[: len(fixed_inputs)] = fixed_inputs
         # Report the cost and outputs of the inputs re-simulated from x0, so what is
         # stored is exactly what these inputs do to the discrete plant (the NLP's
         # shooting gaps are closed only to the solver's tolerance).
         x_sim, y_sim, cost = self.plant.simulate(stages[:1, : m.n_x], u[None], w[None])
-        return OcpSolution(x=x_sim[0], u=u, y=y_sim[0], cost=float(cost[0]), outcome=outcome,
-                           return_status=status, iterations=0, solve_time=0.0)
+        return OcpSolution(
+            x=x_sim[0],
+            u=u,
+            y=y_sim[0],
+            cost=float(cost[0]),
+            outcome=outcome,
+            return_status=status,
+            iterations=0,
+            solve_time=0.0,
+        )
 
     def _failed(self, status, remaining=None) -> OcpSolution:
         m, n = self.model, self.horizon if remaining is None else remaining

@@ -55,8 +55,7 @@ def relabel_rows(applied: np.ndarray, switch_times) -> RelabelRows:
     times = np.asarray(switch_times, dtype=np.int64)
     horizon = applied.shape[1]
     if times.size == 0 or np.any(times < 1) or np.any(times >= horizon) or np.any(np.diff(times) <= 0):
-        raise ValueError(f"switch_times: strictly increasing, each in [1, N - 1 = {horizon - 1}], "
-                         f"got {times.tolist()}")
+        raise ValueError(f"switch_times: strictly increasing, each in [1, N - 1 = {horizon - 1}], got {times.tolist()}")
     source = np.repeat(np.arange(applied.shape[0]), times.size)
     switch = np.tile(times, applied.shape[0])
     return RelabelRows(source=source, switch_time=switch, applied=applied[source])

@@ -97,8 +97,7 @@ class BatchPlant:
             u = ca.SX.sym("u", m.n_u)
             w = ca.SX.sym("w", m.n_w)
             x_next = self._step(x, u, w)
-            one = ca.Function("advance", [x, u, w],
-                              [x_next, self._output(x, u, w), self._cost(x_next, u, w)])
+            one = ca.Function("advance", [x, u, w], [x_next, self._output(x, u, w), self._cost(x_next, u, w)])
             self._rollouts[key] = one.map(batch).mapaccum("rollout", horizon, [0], [0])
         return self._rollouts[key]
 
@@ -115,7 +114,8 @@ class BatchPlant:
         # Columns of the rollout's inputs and outputs: time-major, then scenario.
         u_cols = np.transpose(u, (2, 1, 0)).reshape(u.shape[2], horizon * batch)
         x_next, y_cols, cost_cols = self._rollout(batch, horizon)(
-            np.asarray(x0, dtype=float).T, u_cols, np.tile(np.asarray(w, dtype=float).T, horizon))
+            np.asarray(x0, dtype=float).T, u_cols, np.tile(np.asarray(w, dtype=float).T, horizon)
+        )
         x = np.empty((batch, horizon + 1, n_x))
         y = np.empty((batch, horizon + 1, n_y))
         x[:, 0] = x0

@@ -21,8 +21,7 @@ class InputBins:
     def __post_init__(self) -> None:
         if len(self.values) != len(self.thresholds) + 1:
             raise ValueError(
-                f"values: need len(thresholds) + 1 = {len(self.thresholds) + 1} class values, "
-                f"got {len(self.values)}"
+                f"values: need len(thresholds) + 1 = {len(self.thresholds) + 1} class values, got {len(self.values)}"
             )
         if np.any(np.diff(self.thresholds) <= 0):
             raise ValueError(f"thresholds: must be strictly increasing, got {self.thresholds}")

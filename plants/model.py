@@ -10,8 +10,8 @@ from __future__ import annotations
 import importlib
 import os
 import pkgutil
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -73,23 +73,17 @@ class PlantModel:
             checks["state_upper"] = (self.state_upper, self.n_x)
         for field_name, (values, expected) in checks.items():
             if len(values) != expected:
-                raise ValueError(
-                    f"model {self.name!r}: {field_name} has {len(values)} entries, "
-                    f"expected {expected}"
-                )
+                raise ValueError(f"model {self.name!r}: {field_name} has {len(values)} entries, expected {expected}")
         if np.any(np.asarray(self.input_lower) > np.asarray(self.input_upper)):
             raise ValueError(f"model {self.name!r}: input_lower must not exceed input_upper")
         if np.any(np.asarray(self.x0_lower) > np.asarray(self.x0_upper)):
             raise ValueError(f"model {self.name!r}: x0_lower must not exceed x0_upper")
         if self.substeps < 1:
             raise ValueError(f"model {self.name!r}: substeps must be >= 1")
-        y = self.output(
-            ca.SX.sym("x", self.n_x), ca.SX.sym("u", self.n_u), ca.SX.sym("w", self.n_w)
-        )
+        y = self.output(ca.SX.sym("x", self.n_x), ca.SX.sym("u", self.n_u), ca.SX.sym("w", self.n_w))
         if y.numel() != self.n_y:
             raise ValueError(
-                f"model {self.name!r}: output() returns {y.numel()} values, "
-                f"but {self.n_y} output names are declared"
+                f"model {self.name!r}: output() returns {y.numel()} values, but {self.n_y} output names are declared"
             )
 
     @property
@@ -211,15 +205,9 @@ def get_model(name: str) -> PlantModel:
         try:
             model = getattr(importlib.import_module(module_name), attr)
         except (ImportError, AttributeError) as error:
-            raise ModelNotAvailable(
-                f"model: cannot load {name!r} ({type(error).__name__}: {error})"
-            ) from None
+            raise ModelNotAvailable(f"model: cannot load {name!r} ({type(error).__name__}: {error})") from None
         if not isinstance(model, PlantModel):
-            raise ModelNotAvailable(
-                f"model: {name!r} is a {type(model).__name__}, not a PlantModel"
-            )
+            raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
         _IMPORTED[name] = register_model(model)
         return model
-    raise ModelNotAvailable(
-        f"model: unknown model {name!r}; registered models are {available_models()}"
-    )
+    raise ModelNotAvailable(f"model: unknown model {name!r}; registered models are {available_models()}")

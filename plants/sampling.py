@@ -80,7 +80,5 @@ def draw_scenarios(
     w = np.empty((ids.size, model.n_w))
     redraws = np.empty(ids.size, dtype=np.int32)
     for i, scenario_id in enumerate(ids):
-        x0[i], w[i], redraws[i] = draw_scenario(
-            model, seed, int(scenario_id), nominal_w=nominal_w, w_sigma=w_sigma
-        )
+        x0[i], w[i], redraws[i] = draw_scenario(model, seed, int(scenario_id), nominal_w=nominal_w, w_sigma=w_sigma)
     return ScenarioDraws(ids, x0, w, redraws)

@@ -29,17 +29,40 @@ import zarr
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from tests.processes import (alive, alive_in_group, descendants, servers_on,  # noqa: E402
-                             store_status as status, temporary_server_environment as environment, written)
+from tests.processes import (
+    alive,
+    alive_in_group,
+    descendants,
+    servers_on,  # noqa: E402
+    written,
+)
+from tests.processes import store_status as status
+from tests.processes import temporary_server_environment as environment
+
 BIN = Path(sys.executable).parent
 CAMPAIGN = dict(model="van_der_pol", n_scenarios=200, seed=1, horizon=60)
 CHUNK, FAULT_AFTER = 2, 10  # scenarios written before the fault
 
 
 def command(store, n_scenarios=CAMPAIGN["n_scenarios"]) -> list[str]:
-    return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", CAMPAIGN["model"],
-            "--n-scenarios", str(n_scenarios), "--seed", str(CAMPAIGN["seed"]),
-            "--horizon", str(CAMPAIGN["horizon"]), "--chunk-size", str(CHUNK), "--workers", "2"]
+    return [
+        str(BIN / "mpc-factory"),
+        "generate",
+        "--store",
+        str(store),
+        "--model",
+        CAMPAIGN["model"],
+        "--n-scenarios",
+        str(n_scenarios),
+        "--seed",
+        str(CAMPAIGN["seed"]),
+        "--horizon",
+        str(CAMPAIGN["horizon"]),
+        "--chunk-size",
+        str(CHUNK),
+        "--workers",
+        "2",
+    ]
 
 
 def solve_times(store) -> np.ndarray:
@@ -57,9 +80,11 @@ def clean_store(path, n_scenarios=CAMPAIGN["n_scenarios"]) -> Path:
     from storage.store import TrajectoryStore
     from tasks.solving import solve_chunk
 
-    store = TrajectoryStore.create(str(path), GenerateConfig(**{**CAMPAIGN, "n_scenarios": n_scenarios},
-                                                                store=str(path)).campaign,
-                                   chunk_size=CHUNK)
+    store = TrajectoryStore.create(
+        str(path),
+        GenerateConfig(**{**CAMPAIGN, "n_scenarios": n_scenarios}, store=str(path)).campaign,
+        chunk_size=CHUNK,
+    )
     for chunk in range(store.n_chunks):
         solve_chunk(str(path), chunk)
     return path
@@ -110,8 +135,9 @@ def signal_row(name: str, fault, clean, work: Path) -> dict:
     store, home, log = work / f"{name}.zarr", work / f"{name}-home", work / f"{name}.log"
     env = environment(home)
     with open(log, "w") as out:
-        process = subprocess.Popen(command(store), env=env, stdout=out, stderr=subprocess.STDOUT,
-                                   start_new_session=True)
+        process = subprocess.Popen(
+            command(store), env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
     wait_written(store, process, FAULT_AFTER, log)
     at_fault = written(store)
     tree = descendants(process.pid)
@@ -127,9 +153,15 @@ def signal_row(name: str, fault, clean, work: Path) -> dict:
         except ProcessLookupError:
             pass
     states = flow_run_states(home)
-    row = {"fault": name, "written_at_fault": at_fault, "exit": process.returncode, "stop_s": round(stop_s, 1),
-           "left_running": len(left), "flow_run_states": states,
-           "last_line": text.strip().splitlines()[-1][:160] if text.strip() else ""}
+    row = {
+        "fault": name,
+        "written_at_fault": at_fault,
+        "exit": process.returncode,
+        "stop_s": round(stop_s, 1),
+        "left_running": len(left),
+        "flow_run_states": states,
+        "last_line": text.strip().splitlines()[-1][:160] if text.strip() else "",
+    }
     row.update(resume_and_count(store, clean, env))
     row["flow_run_states_after_resume"] = flow_run_states(home)
     return row
@@ -152,8 +184,18 @@ def lease_row(clean, work: Path) -> dict:
     runs = []
     for index in (1, 2):
         log = open(work / f"lease-{index}.log", "w")
-        runs.append((subprocess.Popen(command(store), env=environment(work / f"lease-home-{index}"),
-                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True), log))
+        runs.append(
+            (
+                subprocess.Popen(
+                    command(store),
+                    env=environment(work / f"lease-home-{index}"),
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                ),
+                log,
+            )
+        )
         time.sleep(3.0)
     started = time.monotonic()
     ends = []
@@ -176,9 +218,14 @@ def lease_row(clean, work: Path) -> dict:
         xr.testing.assert_identical(comparable(store), comparable(clean))
     except AssertionError:
         identical = False
-    return {"fault": "two concurrent generate on one store", "exits": [p.returncode for p, _ in runs],
-            "ended_at_s": ends, "refusal": message[:300], "lost": int(np.sum(status(store) == 0)),
-            "identical_to_clean": identical}
+    return {
+        "fault": "two concurrent generate on one store",
+        "exits": [p.returncode for p, _ in runs],
+        "ended_at_s": ends,
+        "refusal": message[:300],
+        "lost": int(np.sum(status(store) == 0)),
+        "identical_to_clean": identical,
+    }
 
 
 def serve_row(how: str, with_run: bool, work: Path) -> dict:
@@ -193,8 +240,13 @@ def serve_row(how: str, with_run: bool, work: Path) -> dict:
         env = {**environment(home), "PREFECT_API_URL": api_url, "MPC_FACTORY_STORE_ROOT": str(work / tag)}
         log = work / f"{tag}.log"
         with open(log, "w") as out:
-            process = subprocess.Popen([str(BIN / "mpc-factory"), "serve", "--workers", "2"], env=env,
-                                       stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+            process = subprocess.Popen(
+                [str(BIN / "mpc-factory"), "serve", "--workers", "2"],
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
         from prefect.client.orchestration import get_client
         from prefect.settings import PREFECT_API_URL, temporary_settings
 
@@ -237,9 +289,11 @@ def serve_row(how: str, with_run: bool, work: Path) -> dict:
         row.update(exit=process.returncode, stop_s=round(time.monotonic() - signalled, 1))
         left = leftovers(process, "", tree)
         row["left_running"] = len(left)
-        row["left_commands"] = [" ".join((Path("/proc") / str(p) / "cmdline").read_bytes()
-                                         .decode(errors="replace").split("\0"))[:120] for p in left
-                                if (Path("/proc") / str(p)).exists()]
+        row["left_commands"] = [
+            " ".join((Path("/proc") / str(p) / "cmdline").read_bytes().decode(errors="replace").split("\0"))[:120]
+            for p in left
+            if (Path("/proc") / str(p)).exists()
+        ]
         for pid in left:
             try:
                 os.kill(pid, signal.SIGKILL)
@@ -258,7 +312,11 @@ def serve_row(how: str, with_run: bool, work: Path) -> dict:
 def main(rows: list[str]) -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     work = Path(tempfile.mkdtemp(prefix="fault-probe-"))
-    clean = clean_store(work / "clean.zarr") if set(rows) & {"sigint", "sigterm", "sigkill", "sigkill-group", "lease"} else None
+    clean = (
+        clean_store(work / "clean.zarr")
+        if set(rows) & {"sigint", "sigterm", "sigkill", "sigkill-group", "lease"}
+        else None
+    )
     faults = {
         "sigint": ("SIGINT to the process group (Ctrl-C)", lambda p: os.killpg(p.pid, signal.SIGINT)),
         "sigterm": ("SIGTERM to the CLI process", lambda p: os.kill(p.pid, signal.SIGTERM)),
@@ -279,5 +337,17 @@ def main(rows: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ["sigint", "sigterm", "sigkill", "sigkill-group", "lease",
-                          "serve-SIGINT-idle", "serve-SIGTERM-idle", "serve-SIGINT-run", "serve-SIGTERM-run"])
+    main(
+        sys.argv[1:]
+        or [
+            "sigint",
+            "sigterm",
+            "sigkill",
+            "sigkill-group",
+            "lease",
+            "serve-SIGINT-idle",
+            "serve-SIGTERM-idle",
+            "serve-SIGINT-run",
+            "serve-SIGTERM-run",
+        ]
+    )

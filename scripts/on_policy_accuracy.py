@@ -6,16 +6,18 @@ trained on) and on the validation campaign's optimal trajectories.
 
 (M = 10, m = 200, 10 samples per relabel, as the aggregate run of the README.)
 """
+
 import sys
 
 import numpy as np
 
 
 def main():
+    from plants.model import get_model
     from storage.store import TrajectoryStore
     from storage.training import derive_training_set
     from tasks.aggregating import fit_on_union
-    from plants.model import get_model
+
     out, stores, seed, last = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     load = lambda u: TrajectoryStore(u).load()
     train, ideal = load(f"{stores}/train.zarr"), load(f"{stores}/ideal.zarr")
@@ -27,9 +29,16 @@ def main():
         on_policy = derive_training_set(held, 10, 10, bins=bins)  # next round's labels at the states it visits
         first = on_policy.k == held["switch_time"].sel(scenario=on_policy.scenario).values
         optimal = derive_training_set(ideal, 10, 200, bins=bins)
-        acc = lambda ts, mask=None: float(np.mean((c.predict(ts.features) == ts.targets)[mask if mask is not None else slice(None)]))
-        print(f"trained on campaign + rounds 1..{used} ({n} samples): accuracy on round {used + 1}'s relabels "
-              f"{acc(on_policy):.3f} (at the switch itself {acc(on_policy, first):.3f}); on the validation "
-              f"campaign's optimal trajectories {acc(optimal):.3f}", flush=True)
+        acc = lambda ts, mask=None: float(
+            np.mean((c.predict(ts.features) == ts.targets)[mask if mask is not None else slice(None)])
+        )
+        print(
+            f"trained on campaign + rounds 1..{used} ({n} samples): accuracy on round {used + 1}'s relabels "
+            f"{acc(on_policy):.3f} (at the switch itself {acc(on_policy, first):.3f}); on the validation "
+            f"campaign's optimal trajectories {acc(optimal):.3f}",
+            flush=True,
+        )
+
+
 if __name__ == "__main__":
     main()

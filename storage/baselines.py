@@ -65,23 +65,38 @@ def assemble(records: list[dict]) -> xr.Dataset:
         per_chunk = [np.stack([np.asarray(r[variable][name], dtype=dtype) for name in names]) for r in records]
         return np.concatenate(per_chunk, axis=1)[:, order]
 
-    data = {variable: (("controller", "validation_scenario"),
-                       stacked(variable, bool if variable == "left_validity" else
-                               (np.int64 if variable.startswith("failed") else float)))
-            for variable in PER_SCENARIO}
+    data = {
+        variable: (
+            ("controller", "validation_scenario"),
+            stacked(
+                variable,
+                bool if variable == "left_validity" else (np.int64 if variable.startswith("failed") else float),
+            ),
+        )
+        for variable in PER_SCENARIO
+    }
     # Records hold step seconds as (step, scenario) lists, the closed loop's layout.
-    seconds = np.concatenate([np.stack([np.asarray(r["step_seconds"][name], dtype=float).T for name in names])
-                              for r in records], axis=1)[:, order]
+    seconds = np.concatenate(
+        [np.stack([np.asarray(r["step_seconds"][name], dtype=float).T for name in names]) for r in records], axis=1
+    )[:, order]
     data["step_seconds"] = (("controller", "validation_scenario", "step"), seconds)
-    data["J_ideal"] = (("validation_scenario",),
-                       np.concatenate([np.asarray(r["J_ideal"], dtype=float) for r in records])[order])
+    data["J_ideal"] = (
+        ("validation_scenario",),
+        np.concatenate([np.asarray(r["J_ideal"], dtype=float) for r in records])[order],
+    )
     data["knows"] = (("controller",), np.asarray([records[0]["knows"][n] for n in names], dtype=object))
-    ds = xr.Dataset(data, coords={"controller": np.asarray(names, dtype=object),
-                                  "validation_scenario": scenario[order],
-                                  "step": np.arange(seconds.shape[2])})
+    ds = xr.Dataset(
+        data,
+        coords={
+            "controller": np.asarray(names, dtype=object),
+            "validation_scenario": scenario[order],
+            "step": np.arange(seconds.shape[2]),
+        },
+    )
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
-    ds["step_seconds"].attrs["long_name"] = ("wall seconds of the control step; a batched controller's call "
-                                             "divided by its chunk's scenarios")
+    ds["step_seconds"].attrs["long_name"] = (
+        "wall seconds of the control step; a batched controller's call divided by its chunk's scenarios"
+    )
     return ds
 
 

@@ -80,8 +80,10 @@ def _read_chunks(store: TrajectoryStore, report: IntegrityReport) -> dict[str, n
                 parts.append(np.asarray(array[start:stop]))
             except Exception as error:  # a truncated or garbled chunk file: any decode error
                 unreadable = True
-                report.error("unreadable chunk", f"{name}, chunk {chunk} (scenarios {start}..{stop - 1}): "
-                             f"{type(error).__name__}: {error}")
+                report.error(
+                    "unreadable chunk",
+                    f"{name}, chunk {chunk} (scenarios {start}..{stop - 1}): {type(error).__name__}: {error}",
+                )
                 parts.append(None)
         if all(part is not None for part in parts):
             data[name] = np.concatenate(parts)
@@ -105,9 +107,15 @@ def resimulate(plant: PlantModel, x0, u, w, dt: float, rtol: float = 1e-10, atol
     x[0] = x0
     total = 0.0
     for k, u_k in enumerate(u):
-        solution = solve_ivp(lambda _t, z: np.asarray(rhs(z, u_k, w)).ravel(), (0.0, dt), x[k],
-                             method="Radau", rtol=rtol, atol=atol,
-                             jac=lambda _t, z: np.asarray(jac(z, u_k, w)))
+        solution = solve_ivp(
+            lambda _t, z: np.asarray(rhs(z, u_k, w)).ravel(),
+            (0.0, dt),
+            x[k],
+            method="Radau",
+            rtol=rtol,
+            atol=atol,
+            jac=lambda _t, z: np.asarray(jac(z, u_k, w)),
+        )
         if not solution.success:
             raise RuntimeError(f"Radau failed at step {k}: {solution.message}")
         x[k + 1] = solution.y[:, -1]
@@ -115,21 +123,29 @@ def resimulate(plant: PlantModel, x0, u, w, dt: float, rtol: float = 1e-10, atol
     return x, total
 
 
-def check_store(url: str, storage_options: dict | None = None, *, sample: int = 8, seed: int = 0,
-                tolerance: float = 1e-3) -> IntegrityReport:
+def check_store(
+    url: str, storage_options: dict | None = None, *, sample: int = 8, seed: int = 0, tolerance: float = 1e-3
+) -> IntegrityReport:
     """The integrity report of the store at ``url`` (see the module docstring).
 
     ``tolerance`` bounds the relative state and cost errors of the re-simulation: the
     campaign's own discretization error (proven per model) must sit well below it.
     """
     store = TrajectoryStore(url, storage_options)
-    report = IntegrityReport(url=store.url, schema_version=store.attrs.get("schema_version"),
-                             campaign_config=store.attrs["campaign_config"], counts={},
-                             n_chunks=store.n_chunks)
+    report = IntegrityReport(
+        url=store.url,
+        schema_version=store.attrs.get("schema_version"),
+        campaign_config=store.attrs["campaign_config"],
+        counts={},
+        n_chunks=store.n_chunks,
+    )
     version = report.schema_version
     if isinstance(version, int) and 1 <= version < schema.SCHEMA_VERSION:
-        report.note("schema version", f"store has schema {version}, this version writes "
-                    f"{schema.SCHEMA_VERSION}: readable, not resumable by this version")
+        report.note(
+            "schema version",
+            f"store has schema {version}, this version writes "
+            f"{schema.SCHEMA_VERSION}: readable, not resumable by this version",
+        )
     elif version != schema.SCHEMA_VERSION:
         report.error("schema version", f"store has {version!r}, this version knows 1..{schema.SCHEMA_VERSION}")
     data = _read_chunks(store, report)
@@ -139,8 +155,10 @@ def check_store(url: str, storage_options: dict | None = None, *, sample: int = 
     report.counts = {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
     unknown = ~np.isin(status, np.arange(len(schema.STATUS_MEANINGS)))
     if unknown.any():
-        report.error("unknown status", f"codes {sorted(set(status[unknown].tolist()))} in scenarios "
-                     f"{_ids(np.flatnonzero(unknown))}")
+        report.error(
+            "unknown status",
+            f"codes {sorted(set(status[unknown].tolist()))} in scenarios {_ids(np.flatnonzero(unknown))}",
+        )
     pending = status == schema.PENDING
     written = np.isfinite(data["x"]).any(axis=(1, 2)) | np.isfinite(data["cost"])
     for chunk in range(store.n_chunks):
@@ -152,16 +170,25 @@ def check_store(url: str, storage_options: dict | None = None, *, sample: int = 
     if report.pending_chunks:
         report.note("pending chunks", f"{_ids(report.pending_chunks)}: a resume solves them")
     if report.partial_chunks:
-        report.note("partially written chunks", f"{_ids(report.partial_chunks)}: data without its "
-                    "status mark (an interrupted write); a resume solves them again")
+        report.note(
+            "partially written chunks",
+            f"{_ids(report.partial_chunks)}: data without its "
+            "status mark (an interrupted write); a resume solves them again",
+        )
 
     solved = np.isin(status, schema.SOLVED_CODES)
     u_applied = data["u"][:, :-1]
-    finite = (np.isfinite(data["x"]).all(axis=(1, 2)) & np.isfinite(u_applied).all(axis=(1, 2))
-              & np.isfinite(data["y"]).all(axis=(1, 2)) & np.isfinite(data["cost"]))
+    finite = (
+        np.isfinite(data["x"]).all(axis=(1, 2))
+        & np.isfinite(u_applied).all(axis=(1, 2))
+        & np.isfinite(data["y"]).all(axis=(1, 2))
+        & np.isfinite(data["cost"])
+    )
     bad = solved & ~finite
     if bad.any():
-        report.error("non-finite solved data", f"NaN or inf in x, u, y or cost of solved scenarios {_ids(np.flatnonzero(bad))}")
+        report.error(
+            "non-finite solved data", f"NaN or inf in x, u, y or cost of solved scenarios {_ids(np.flatnonzero(bad))}"
+        )
     if (~np.isnan(data["u"][:, -1])).any():
         report.error("input after the horizon", "u at the last time must be NaN (held on [t_k, t_k+1))")
     start_off = solved & finite & ~np.isclose(data["x"][:, 0], data["x0"], rtol=0, atol=1e-12).all(axis=1)
@@ -177,24 +204,34 @@ def check_store(url: str, storage_options: dict | None = None, *, sample: int = 
     slack = 1e-7 * (1.0 + np.maximum(np.abs(lower), np.abs(upper)))
     outside = solved & finite & ((u_applied < lower - slack) | (u_applied > upper + slack)).any(axis=(1, 2))
     if outside.any():
-        report.error("input bounds", f"stored inputs outside [{lower.tolist()}, {upper.tolist()}] in "
-                     f"scenarios {_ids(np.flatnonzero(outside))}")
+        report.error(
+            "input bounds",
+            f"stored inputs outside [{lower.tolist()}, {upper.tolist()}] in scenarios {_ids(np.flatnonzero(outside))}",
+        )
 
     candidates = np.flatnonzero(solved & finite)
-    chosen = np.sort(np.random.default_rng(seed).choice(candidates, size=min(sample, candidates.size),
-                                                        replace=False)) if candidates.size else []
+    chosen = (
+        np.sort(np.random.default_rng(seed).choice(candidates, size=min(sample, candidates.size), replace=False))
+        if candidates.size
+        else []
+    )
     dt = float(store.spec.resolved().dt)
     for scenario in chosen:
         x_ref, cost_ref = resimulate(plant, data["x0"][scenario], u_applied[scenario], data["w"][scenario], dt)
         stored_x, stored_cost = data["x"][scenario], float(data["cost"][scenario])
-        report.resimulated.append(Resimulation(
-            scenario=int(scenario),
-            state_error=float(np.max(np.abs(x_ref - stored_x)) / (1.0 + np.max(np.abs(stored_x)))),
-            cost_error=abs(cost_ref - stored_cost) / (1.0 + abs(stored_cost)),
-        ))
+        report.resimulated.append(
+            Resimulation(
+                scenario=int(scenario),
+                state_error=float(np.max(np.abs(x_ref - stored_x)) / (1.0 + np.max(np.abs(stored_x)))),
+                cost_error=abs(cost_ref - stored_cost) / (1.0 + abs(stored_cost)),
+            )
+        )
     off = [r for r in report.resimulated if max(r.state_error, r.cost_error) > tolerance]
     if off:
-        report.error("re-simulation", "stored states or cost differ from an independent Radau integration "
-                     f"of the stored inputs by more than {tolerance:g} (relative) in scenarios "
-                     f"{_ids(r.scenario for r in off)}")
+        report.error(
+            "re-simulation",
+            "stored states or cost differ from an independent Radau integration "
+            f"of the stored inputs by more than {tolerance:g} (relative) in scenarios "
+            f"{_ids(r.scenario for r in off)}",
+        )
     return report

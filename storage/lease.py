@@ -62,15 +62,17 @@ def _default_ttl() -> float:
 
 
 def _iso(seconds: float) -> str:
-    return dt.datetime.fromtimestamp(seconds, dt.timezone.utc).isoformat(timespec="seconds")
+    return dt.datetime.fromtimestamp(seconds, dt.UTC).isoformat(timespec="seconds")
 
 
 def describe(record: dict) -> str:
     """Who holds a lease, for a message."""
     expires_in = record.get("expires", 0) - time.time()
-    return (f"{record.get('user', '?')}@{record.get('host', '?')} pid {record.get('pid', '?')} "
-            f"(`{record.get('command', '?')}`, since {record.get('acquired_at', '?')}, last heartbeat "
-            f"{record.get('heartbeat_at', '?')}, expires in {max(expires_in, 0):.0f} s)")
+    return (
+        f"{record.get('user', '?')}@{record.get('host', '?')} pid {record.get('pid', '?')} "
+        f"(`{record.get('command', '?')}`, since {record.get('acquired_at', '?')}, last heartbeat "
+        f"{record.get('heartbeat_at', '?')}, expires in {max(expires_in, 0):.0f} s)"
+    )
 
 
 def _owner_died(record: dict) -> bool:
@@ -108,11 +110,18 @@ class StoreLease:
 
     def _record(self, now: float) -> dict:
         return {
-            "owner": self.token, "store": self.url, "user": getpass.getuser(), "host": socket.gethostname(),
-            "pid": os.getpid(), "command": " ".join(os.path.basename(a) if i == 0 else a
-                                                   for i, a in enumerate(sys.argv))[:200],
-            "acquired": self._acquired, "acquired_at": _iso(self._acquired),
-            "heartbeat": now, "heartbeat_at": _iso(now), "expires": now + self.ttl, "ttl": self.ttl,
+            "owner": self.token,
+            "store": self.url,
+            "user": getpass.getuser(),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "command": " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))[:200],
+            "acquired": self._acquired,
+            "acquired_at": _iso(self._acquired),
+            "heartbeat": now,
+            "heartbeat_at": _iso(now),
+            "expires": now + self.ttl,
+            "ttl": self.ttl,
         }
 
     def read(self) -> dict | None:
@@ -132,8 +141,14 @@ class StoreLease:
             modified = self.fs.modified(self.path).timestamp()
         except (FileNotFoundError, NotImplementedError):
             modified = time.time()
-        return {"owner": "unknown", "user": "?", "host": "?", "pid": "?", "command": "unreadable lease",
-                "expires": modified + self.ttl}
+        return {
+            "owner": "unknown",
+            "user": "?",
+            "host": "?",
+            "pid": "?",
+            "command": "unreadable lease",
+            "expires": modified + self.ttl,
+        }
 
     def _create(self, record: dict) -> bool:
         """Exclusive create; False if a lease exists."""
@@ -187,18 +202,22 @@ class StoreLease:
 
     # -- taking and giving back -----------------------------------------------------------
 
-    def acquire(self) -> "StoreLease":
+    def acquire(self) -> StoreLease:
         now = time.time()
         self._acquired = now
         if not self._create(self._record(now)):
             current = self.read()
             if current is not None and current.get("expires", 0) > time.time() and not _owner_died(current):
-                raise StoreBusy(f"store: {self.url} is in use by {describe(current)}; nothing was "
-                                f"written. Wait for that run, or stop it; a lease whose owner died is "
-                                f"taken over after it expires ({self.path_url}).")
+                raise StoreBusy(
+                    f"store: {self.url} is in use by {describe(current)}; nothing was "
+                    f"written. Wait for that run, or stop it; a lease whose owner died is "
+                    f"taken over after it expires ({self.path_url})."
+                )
             if current is not None and not self._remove_expired(current):
-                raise StoreBusy(f"store: {self.url}: another run took over its expired lease "
-                                f"just now ({self.path_url}); nothing was written.")
+                raise StoreBusy(
+                    f"store: {self.url}: another run took over its expired lease "
+                    f"just now ({self.path_url}); nothing was written."
+                )
             if not self._create(self._record(time.time())):
                 current = self.read() or {}
                 raise StoreBusy(f"store: {self.url} is in use by {describe(current)}; nothing was written.")
@@ -246,7 +265,7 @@ class StoreLease:
             except FileNotFoundError:
                 pass
 
-    def __enter__(self) -> "StoreLease":
+    def __enter__(self) -> StoreLease:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:
@@ -259,6 +278,8 @@ def refuse_if_held(url: str, storage_options: dict | None = None) -> None:
     probe = StoreLease(url, storage_options, ttl=DEFAULT_TTL)
     current = probe.read()
     if current is not None and current.get("expires", 0) > time.time() and not _owner_died(current):
-        raise StoreBusy(f"store: {probe.url} is in use by {describe(current)}; nothing was written. "
-                        "Wait for that run, or stop it; a lease whose owner died is taken over "
-                        f"after it expires ({probe.path_url}).")
+        raise StoreBusy(
+            f"store: {probe.url} is in use by {describe(current)}; nothing was written. "
+            "Wait for that run, or stop it; a lease whose owner died is taken over "
+            f"after it expires ({probe.path_url})."
+        )

@@ -20,11 +20,23 @@ import xarray as xr
 
 GRID_DIMS = ("M", "m", "n_q", "learner", "seed")
 SCALAR_VARIABLES = (
-    "recovered_advantage", "recovered_advantage_low", "recovered_advantage_high",
-    "recovered_ratio_of_means", "recovered_ratio_of_means_low", "recovered_ratio_of_means_high",
-    "recovered_median_per_scenario", "gain_ideal", "gain_learned",
-    "test_accuracy", "train_accuracy", "test_accuracy_by_sample", "train_accuracy_by_sample",
-    "learned_beats_ideal", "nominal_beats_ideal", "n_samples", "solves_during_cell",
+    "recovered_advantage",
+    "recovered_advantage_low",
+    "recovered_advantage_high",
+    "recovered_ratio_of_means",
+    "recovered_ratio_of_means_low",
+    "recovered_ratio_of_means_high",
+    "recovered_median_per_scenario",
+    "gain_ideal",
+    "gain_learned",
+    "test_accuracy",
+    "train_accuracy",
+    "test_accuracy_by_sample",
+    "train_accuracy_by_sample",
+    "learned_beats_ideal",
+    "nominal_beats_ideal",
+    "n_samples",
+    "solves_during_cell",
 )
 PER_SCENARIO_VARIABLES = ("J_ideal", "J_nominal", "J_learned")
 
@@ -78,12 +90,10 @@ def assemble(records: list[dict]) -> xr.Dataset:
             scalars[name][index] = record["metrics"].get(name, np.nan)
         for name in PER_SCENARIO_VARIABLES:
             per_scenario[name][index] = record[name]
-    coords = {dim: np.asarray(values, dtype=object if dim == "learner" else None)
-              for dim, values in axes.items()}
+    coords = {dim: np.asarray(values, dtype=object if dim == "learner" else None) for dim, values in axes.items()}
     coords["validation_scenario"] = scenarios
     data = {name: (GRID_DIMS, values) for name, values in scalars.items()}
-    data.update({name: (GRID_DIMS + ("validation_scenario",), values)
-                 for name, values in per_scenario.items()})
+    data.update({name: (GRID_DIMS + ("validation_scenario",), values) for name, values in per_scenario.items()})
     ds = xr.Dataset(data, coords=coords)
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
     ds["recovered_advantage"].attrs["long_name"] = "mean(gain_learned) / mean(gain_ideal), the paper's reading"

@@ -54,8 +54,18 @@ def ipopt_status_code(return_status: str) -> int:
 
 
 # Variables written by a solve task, per chunk of scenarios; ``status`` goes last.
-RESULT_VARIABLES = ("x", "u", "y", "cost", "iterations", "solve_time", "attempts", "ipopt_status",
-                    "start", "start_cost_spread")
+RESULT_VARIABLES = (
+    "x",
+    "u",
+    "y",
+    "cost",
+    "iterations",
+    "solve_time",
+    "attempts",
+    "ipopt_status",
+    "start",
+    "start_cost_spread",
+)
 
 PACKAGES_RECORDED = ("mpc-data-factory", "casadi", "numpy", "xarray", "zarr")
 

@@ -83,12 +83,25 @@ def with_timeouts(url: str, storage_options: dict | None) -> dict | None:
 
 def _unreachable(error: BaseException) -> bool:
     try:
-        from botocore.exceptions import (ConnectionClosedError, ConnectTimeoutError, EndpointConnectionError,
-                                         ReadTimeoutError)
+        from botocore.exceptions import (
+            ConnectionClosedError,
+            ConnectTimeoutError,
+            EndpointConnectionError,
+            ReadTimeoutError,
+        )
     except ImportError:  # no S3 support installed
         return isinstance(error, (TimeoutError, ConnectionError))
-    return isinstance(error, (TimeoutError, ConnectionError, ConnectTimeoutError, ReadTimeoutError,
-                              EndpointConnectionError, ConnectionClosedError))
+    return isinstance(
+        error,
+        (
+            TimeoutError,
+            ConnectionError,
+            ConnectTimeoutError,
+            ReadTimeoutError,
+            EndpointConnectionError,
+            ConnectionClosedError,
+        ),
+    )
 
 
 def _root_metadata(url: str, storage_options: dict | None) -> dict | None:
@@ -110,8 +123,10 @@ def _root_metadata(url: str, storage_options: dict | None) -> dict | None:
 
     # A daemon thread: if the store never answers, the process may still exit.
     threading.Thread(target=probe, name=f"probe {url}", daemon=True).start()
-    advice = (f"connect timeout {connect:g} s, read timeout {read:g} s ({S3_CONNECT_TIMEOUT_ENV}, "
-              f"{S3_READ_TIMEOUT_ENV} or storage_options config_kwargs change them); nothing was written")
+    advice = (
+        f"connect timeout {connect:g} s, read timeout {read:g} s ({S3_CONNECT_TIMEOUT_ENV}, "
+        f"{S3_READ_TIMEOUT_ENV} or storage_options config_kwargs change them); nothing was written"
+    )
     try:
         ok, value = outcome.get(timeout=deadline)
     except queue.Empty:
@@ -119,8 +134,10 @@ def _root_metadata(url: str, storage_options: dict | None) -> dict | None:
     if ok:
         return value
     if _unreachable(value):
-        raise StoreError(f"store: {url}: the object store is unreachable or silent "
-                         f"({type(value).__name__}: {' '.join(str(value).split())}); {advice}") from None
+        raise StoreError(
+            f"store: {url}: the object store is unreachable or silent "
+            f"({type(value).__name__}: {' '.join(str(value).split())}); {advice}"
+        ) from None
     raise value
 
 
@@ -135,25 +152,32 @@ def _inspect_root(url: str, storage_options: dict | None) -> dict | None:
     path = path.rstrip("/")
     metadata_path = f"{path}/{ROOT_METADATA}"
     if fs.isfile(path):
-        raise StoreError(f"store: {url} is a file, not a store directory; give a new path "
-                         "(it will be created) or an existing campaign store")
+        raise StoreError(
+            f"store: {url} is a file, not a store directory; give a new path "
+            "(it will be created) or an existing campaign store"
+        )
     try:
         raw = fs.cat_file(metadata_path)
     except (FileNotFoundError, NotADirectoryError):
         if fs.isdir(path) and fs.ls(path, detail=False):
-            raise StoreError(f"store: {url} is a directory that is not a campaign store "
-                             f"(it has no {ROOT_METADATA}); give a new path (it will be created) "
-                             "or an existing campaign store") from None
+            raise StoreError(
+                f"store: {url} is a directory that is not a campaign store "
+                f"(it has no {ROOT_METADATA}); give a new path (it will be created) "
+                "or an existing campaign store"
+            ) from None
         return None
     where = f"{url.rstrip('/')}/{ROOT_METADATA}"
     try:
         metadata = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise StoreError(f"store: {url} is damaged: its metadata file {where} is not valid JSON "
-                         f"({error}); {_DAMAGED_ADVICE}") from None
+        raise StoreError(
+            f"store: {url} is damaged: its metadata file {where} is not valid JSON ({error}); {_DAMAGED_ADVICE}"
+        ) from None
     if not isinstance(metadata, dict) or metadata.get("zarr_format") != 3 or metadata.get("node_type") != "group":
-        raise StoreError(f"store: {url} is damaged or not a campaign store: {where} is not the "
-                         f"metadata of a zarr v3 group; {_DAMAGED_ADVICE}")
+        raise StoreError(
+            f"store: {url} is damaged or not a campaign store: {where} is not the "
+            f"metadata of a zarr v3 group; {_DAMAGED_ADVICE}"
+        )
     return metadata
 
 
@@ -184,8 +208,10 @@ def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
         return {}
     expected = (relabel.cloud_size, spec.horizon, spec.plant.n_u)
     if applied is None or np.shape(applied) != expected:
-        raise ValueError(f"applied: a relabel campaign needs the cloud's applied inputs of shape "
-                         f"{expected}, got {None if applied is None else np.shape(applied)}")
+        raise ValueError(
+            f"applied: a relabel campaign needs the cloud's applied inputs of shape "
+            f"{expected}, got {None if applied is None else np.shape(applied)}"
+        )
     if applied_digest(applied) != relabel.applied_digest:
         raise ValueError("applied: these inputs do not match relabel.applied_digest of the config")
     rows = relabel_rows(applied, relabel.switch_times)
@@ -197,8 +223,7 @@ def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
     }
 
 
-def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None
-              ) -> tuple[xr.Dataset, dict]:
+def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None) -> tuple[xr.Dataset, dict]:
     spec = spec.resolved()
     plant = spec.plant
     n, horizon = spec.n_scenarios, spec.horizon
@@ -254,9 +279,7 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
     ds["y"].attrs.update(long_name="measured output along the optimal trajectory")
     ds["x0"].attrs.update(long_name="sampled initial state")
     ds["w"].attrs.update(long_name="sampled (true) parameters")
-    ds["w_redraws"].attrs.update(
-        long_name="redraws of w until every w_i > 0 (normal truncated to w > 0)"
-    )
+    ds["w_redraws"].attrs.update(long_name="redraws of w until every w_i > 0 (normal truncated to w > 0)")
     ds["cost"].attrs.update(long_name="optimal cost J* of the re-simulated optimal inputs")
     ds["status"].attrs.update(schema.status_attrs())
     ds["iterations"].attrs.update(long_name="NLP solver iterations over all attempts")
@@ -265,25 +288,32 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
     ds["ipopt_status"].attrs.update(schema.ipopt_status_attrs())
     ds["start"].attrs.update(
         long_name="index in campaign_config.initial_guesses of the start whose optimum was "
-                  "kept (lowest cost); -1 when a rescue attempt solved it or it failed")
+        "kept (lowest cost); -1 when a rescue attempt solved it or it failed"
+    )
     ds["start_cost_spread"].attrs.update(
-        long_name="max - min optimal cost over the starts that succeeded (0 with one start)")
+        long_name="max - min optimal cost over the starts that succeeded (0 with one start)"
+    )
 
     if relabel_variables:
         ds.attrs["title"] = f"mpc-data-factory relabel campaign of {plant.name}"
         ds["source_scenario"].attrs.update(
-            long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels")
+            long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels"
+        )
         ds["switch_time"].attrs.update(
-            long_name="step k from which the inputs are optimal; before it, the controller's")
+            long_name="step k from which the inputs are optimal; before it, the controller's"
+        )
         ds["applied_u"].attrs.update(
             long_name="inputs the controller applied in closed loop: fixed in the OCP before "
-                      "switch_time, its first start after; NaN at the last time")
+            "switch_time, its first start after; NaN at the last time"
+        )
         ds["start"].attrs.update(
             long_name="start whose optimum was kept: 0 the controller's continuation (applied_u), "
-                      "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed")
+            "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed"
+        )
         ds["x"].attrs.update(long_name="state trajectory: the controller's before switch_time, optimal after")
-        ds["u"].attrs.update(long_name="input: the controller's before switch_time, optimal after; "
-                                       "NaN at the last time")
+        ds["u"].attrs.update(
+            long_name="input: the controller's before switch_time, optimal after; NaN at the last time"
+        )
     encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
     return ds, encoding
 
@@ -347,8 +377,9 @@ class TrajectoryStore:
         # schema lacks newer ones, and stays readable.
         missing = [name for name in ("x", "u", "y", "x0", "w", "cost", "status") if name not in group]
         if missing:
-            raise StoreError(f"store: {self.url} is damaged: {where} lists no {', '.join(missing)} "
-                             f"array; {_DAMAGED_ADVICE}")
+            raise StoreError(
+                f"store: {self.url} is damaged: {where} lists no {', '.join(missing)} array; {_DAMAGED_ADVICE}"
+            )
         self.attrs = attrs
 
     # -- creation ------------------------------------------------------------------
@@ -368,14 +399,13 @@ class TrajectoryStore:
         chunk_size: int,
         storage_options: dict | None = None,
         applied: np.ndarray | None = None,
-    ) -> "TrajectoryStore":
+    ) -> TrajectoryStore:
         """Write the template of ``spec``; refuses to touch an existing store.  A relabel
         campaign also needs ``applied``, the cloud's applied inputs (C, N, n_u)."""
         if chunk_size < 1:
             raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
         if cls.exists(url, storage_options):
-            raise FileExistsError(f"store: {normalize_url(url)} already holds a store; "
-                                  "nothing was written")
+            raise FileExistsError(f"store: {normalize_url(url)} already holds a store; nothing was written")
         ds, encoding = _template(spec, chunk_size, applied)
         ds.to_zarr(
             normalize_url(url),
@@ -394,7 +424,7 @@ class TrajectoryStore:
         spec: CampaignSpec,
         chunk_size: int,
         storage_options: dict | None = None,
-    ) -> "TrajectoryStore | None":
+    ) -> TrajectoryStore | None:
         """The store at ``url`` if it holds ``spec`` chunked by ``chunk_size``, None if there
         is none yet; anything else raises before any write (a mismatch, a file, damage)."""
         if chunk_size < 1:
@@ -408,7 +438,8 @@ class TrajectoryStore:
                 f"schema_version: store {store.url} was written with schema {version}, this "
                 f"version writes schema {schema.SCHEMA_VERSION} (another solver, other optima); "
                 "nothing was written. It stays readable with xarray; resume it with the version "
-                "that wrote it or start a new store URL.")
+                "that wrote it or start a new store URL."
+            )
         stored = json.loads(store.attrs["campaign_config"])
         given = json.loads(spec.to_json())
         if stored != given:
@@ -430,7 +461,7 @@ class TrajectoryStore:
         chunk_size: int,
         storage_options: dict | None = None,
         applied: np.ndarray | None = None,
-    ) -> "TrajectoryStore":
+    ) -> TrajectoryStore:
         """Open ``url`` for resuming ``spec``, or create it; a mismatch raises before any write."""
         store = cls.open_existing(url, spec, chunk_size, storage_options)
         return store if store is not None else cls.create(url, spec, chunk_size, storage_options, applied)
@@ -470,8 +501,10 @@ class TrajectoryStore:
             return None
         group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
         horizon = self.spec.resolved().horizon
-        return (np.asarray(group["applied_u"][start:stop])[:, :horizon],
-                np.asarray(group["switch_time"][start:stop]).astype(np.int64))
+        return (
+            np.asarray(group["applied_u"][start:stop])[:, :horizon],
+            np.asarray(group["switch_time"][start:stop]).astype(np.int64),
+        )
 
     def pending_chunks(self) -> list[int]:
         """Chunks with at least one pending scenario: the work left to resume."""
@@ -484,10 +517,7 @@ class TrajectoryStore:
 
     def counts(self) -> dict[str, int]:
         status = self.status()
-        return {
-            meaning: int(np.sum(status == code))
-            for code, meaning in enumerate(schema.STATUS_MEANINGS)
-        }
+        return {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
 
     # -- writing -------------------------------------------------------------------
 

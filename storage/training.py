@@ -21,14 +21,14 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
-from plants.labels import InputBins
-from plants.model import get_model
 from closed_loop.windows import (
     output_windows,
     past_input_feature_names,
     past_input_windows,
     window_feature_names,
 )
+from plants.labels import InputBins
+from plants.model import get_model
 from storage import schema
 
 
@@ -103,8 +103,9 @@ def derive_training_set(
     if targets == "classes" and bins is None:
         bins = get_model(ds.attrs["model"]).input_bins
         if bins is None:
-            raise ValueError(f"bins: model {ds.attrs['model']!r} declares no input classes; "
-                             "pass bins or use targets='inputs'")
+            raise ValueError(
+                f"bins: model {ds.attrs['model']!r} declares no input classes; pass bins or use targets='inputs'"
+            )
     # Only the times that feed a window or a target are read from the store: k in
     # [M, M + m) for a campaign, up to the horizon for a relabel.
     last = horizon if relabelled else M + m
@@ -150,8 +151,9 @@ def derive_training_sets(datasets, M: int, m: int, *, relabel_m: int | None = No
     shapes = {(ds.attrs.get("model"), ds.sizes["time"]) for ds in datasets}
     if len(shapes) != 1:
         raise ValueError(f"datasets: the stores must share model and horizon, got {sorted(shapes)}")
-    parts = [derive_training_set(ds, M, relabel_m if relabel_m and "switch_time" in ds else m, **options)
-             for ds in datasets]
+    parts = [
+        derive_training_set(ds, M, relabel_m if relabel_m and "switch_time" in ds else m, **options) for ds in datasets
+    ]
     first = parts[0]
     return TrainingSet(
         features=np.concatenate([part.features for part in parts]),

@@ -23,19 +23,21 @@ def _percent(value: float, ci=None) -> str:
 
 
 def round_markdown(record: dict) -> str:
-    return "\n".join([
-        f"# Aggregation, seed {record['seed']}, round {record['round']}",
-        "",
-        f"Training samples: {record['samples']}; relabel solves this round: {record['relabel_solves']}.",
-        "",
-        "| mean J | gap to J* [95 % CI] | advantage over the nominal replay [95 % CI] | "
-        "mean J_replay - mean J [95 % CI] | gap / round 0's |",
-        "|---:|---:|---:|---:|---:|",
-        f"| {record['mean_cost']:.4f} | {_percent(record['gap'], record['gap_ci'])} | "
-        f"{_percent(record['advantage_over_replay'], record['advantage_ci'])} | "
-        f"{record['difference_to_replay']:.3f} [{record['difference_ci'][0]:.3f}, {record['difference_ci'][1]:.3f}] | "
-        f"{record['gap_vs_round0']:.2f} |",
-    ])
+    return "\n".join(
+        [
+            f"# Aggregation, seed {record['seed']}, round {record['round']}",
+            "",
+            f"Training samples: {record['samples']}; relabel solves this round: {record['relabel_solves']}.",
+            "",
+            "| mean J | gap to J* [95 % CI] | advantage over the nominal replay [95 % CI] | "
+            "mean J_replay - mean J [95 % CI] | gap / round 0's |",
+            "|---:|---:|---:|---:|---:|",
+            f"| {record['mean_cost']:.4f} | {_percent(record['gap'], record['gap_ci'])} | "
+            f"{_percent(record['advantage_over_replay'], record['advantage_ci'])} | "
+            f"{record['difference_to_replay']:.3f} [{record['difference_ci'][0]:.3f}, {record['difference_ci'][1]:.3f}] | "
+            f"{record['gap_vs_round0']:.2f} |",
+        ]
+    )
 
 
 def pooled_rounds(results: xr.Dataset) -> list[dict]:
@@ -50,18 +52,26 @@ def pooled_rounds(results: xr.Dataset) -> list[dict]:
         gap = gap_to_ideal(j, j_star[usable])
         over = recovered_advantage(j, j_replay[usable], j_star[usable], baseline="nominal replay")
         round0_gap = gap.mean if round0_gap is None else round0_gap
-        rows.append({
-            "round": int(r), "mean_cost": float(j.mean()), "gap": gap.mean, "gap_ci": list(gap.ci),
-            "advantage_over_replay": over.ratio_of_means, "advantage_ci": list(over.ci),
-            "difference_to_replay": over.difference, "difference_ci": list(over.difference_ci),
-            "better_than_replay": over.better_than_baseline, "n_scenarios": int(usable.sum()),
-            "gap_vs_round0": float(gap.mean / round0_gap),
-            "samples": float(results["samples"].sel(round=r).mean()),
-            "relabel_solves": int(results["relabel_solves"].sel(round=r).sum()),
-            "relabel_solve_seconds": float(results["relabel_solve_seconds"].sel(round=r).sum()),
-            "relabel_failed": int(results["relabel_failed"].sel(round=r).sum()),
-            "fit_seconds": float(results["fit_seconds"].sel(round=r).sum()),
-        })
+        rows.append(
+            {
+                "round": int(r),
+                "mean_cost": float(j.mean()),
+                "gap": gap.mean,
+                "gap_ci": list(gap.ci),
+                "advantage_over_replay": over.ratio_of_means,
+                "advantage_ci": list(over.ci),
+                "difference_to_replay": over.difference,
+                "difference_ci": list(over.difference_ci),
+                "better_than_replay": over.better_than_baseline,
+                "n_scenarios": int(usable.sum()),
+                "gap_vs_round0": float(gap.mean / round0_gap),
+                "samples": float(results["samples"].sel(round=r).mean()),
+                "relabel_solves": int(results["relabel_solves"].sel(round=r).sum()),
+                "relabel_solve_seconds": float(results["relabel_solve_seconds"].sel(round=r).sum()),
+                "relabel_failed": int(results["relabel_failed"].sel(round=r).sum()),
+                "fit_seconds": float(results["fit_seconds"].sel(round=r).sum()),
+            }
+        )
     replay = gap_to_ideal(j_replay[usable], j_star[usable])
     for row in rows:
         row["replay_gap"], row["replay_gap_ci"] = replay.mean, list(replay.ci)
@@ -114,7 +124,8 @@ def report_markdown(results: xr.Dataset, rows: list[dict], figure: str) -> str:
             f"{row['mean_cost']:.4f} | {_percent(row['gap'], row['gap_ci'])} | {row['gap_vs_round0']:.2f} | "
             f"{_percent(row['advantage_over_replay'], row['advantage_ci'])} | "
             f"{row['difference_to_replay']:.3f} [{row['difference_ci'][0]:.3f}, {row['difference_ci'][1]:.3f}] | "
-            f"{row['better_than_replay']} / {row['n_scenarios']} |")
+            f"{row['better_than_replay']} / {row['n_scenarios']} |"
+        )
     last = rows[-1]
     beats = last["difference_ci"][0] > 0
     halves = last["gap_vs_round0"] <= 0.5
@@ -123,9 +134,12 @@ def report_markdown(results: xr.Dataset, rows: list[dict], figure: str) -> str:
         f"Nominal open-loop replay (knows x0 and w0): gap to J* {_percent(last['replay_gap'], last['replay_gap_ci'])}.",
         "",
         f"After round {last['round']}: the learned output feedback "
-        + ("**beats** the nominal replay (the 95 % interval of mean J_replay - mean J excludes 0)"
-           if beats else "does **not** beat the nominal replay (the interval of mean J_replay - mean J "
-                         "does not exclude 0, or is below it)")
+        + (
+            "**beats** the nominal replay (the 95 % interval of mean J_replay - mean J excludes 0)"
+            if beats
+            else "does **not** beat the nominal replay (the interval of mean J_replay - mean J "
+            "does not exclude 0, or is below it)"
+        )
         + f", and its mean gap to J* is {last['gap_vs_round0']:.2f} times round 0's "
         + ("(halved or better)." if halves else "(not halved)."),
         "",

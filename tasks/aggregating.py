@@ -15,16 +15,16 @@ import json
 import numpy as np
 import xarray as xr
 
-from optimal_control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
 from closed_loop.feedback import Warmup
 from closed_loop.simulation import simulate_closed_loop
-from plants.model import get_model
-from optimal_control.relabel import applied_digest
-from plants.sampling import draw_scenarios
 from learning.learners import FittedController, fit_controller, learner_spec
+from optimal_control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
+from optimal_control.relabel import applied_digest
+from plants.model import get_model
+from plants.sampling import draw_scenarios
 from storage import schema
-from tasks.evaluation import solved_ids
 from storage.training import derive_training_set, derive_training_sets
+from tasks.evaluation import solved_ids
 
 
 def cloud_seed(base_seed: int, round_index: int) -> int:
@@ -35,9 +35,18 @@ def cloud_seed(base_seed: int, round_index: int) -> int:
     return int(state[0] >> np.uint64(2))
 
 
-def fit_on_union(train_ds: xr.Dataset, relabel_datasets: list[xr.Dataset], *, M: int, m: int, learner: str,
-                 seed: int, n_q: int | None = None, relabel_m: int | None = None,
-                 validation_ds: xr.Dataset | None = None) -> tuple[FittedController, int]:
+def fit_on_union(
+    train_ds: xr.Dataset,
+    relabel_datasets: list[xr.Dataset],
+    *,
+    M: int,
+    m: int,
+    learner: str,
+    seed: int,
+    n_q: int | None = None,
+    relabel_m: int | None = None,
+    validation_ds: xr.Dataset | None = None,
+) -> tuple[FittedController, int]:
     """The learner fitted on the campaign's first ``n_q`` solved scenarios plus every
     relabel store given; scored (when ``validation_ds``) on the validation campaign's own
     (M, m) samples and out of bag, as a sweep cell is.  Returns (controller, samples)."""
@@ -50,10 +59,19 @@ def fit_on_union(train_ds: xr.Dataset, relabel_datasets: list[xr.Dataset], *, M:
     if validation_ds is not None:
         held_out = derive_training_set(validation_ds, M, m, **options)
         validation = (held_out.features, held_out.targets)
-    controller = fit_controller(union.features, union.targets, union.groups, M=M,
-                                input_lower=plant.input_lower, input_upper=plant.input_upper,
-                                learner=learner, bins=plant.input_bins, seed=seed,
-                                evaluate_splits=validation is not None, validation=validation)
+    controller = fit_controller(
+        union.features,
+        union.targets,
+        union.groups,
+        M=M,
+        input_lower=plant.input_lower,
+        input_upper=plant.input_upper,
+        learner=learner,
+        bins=plant.input_bins,
+        seed=seed,
+        evaluate_splits=validation is not None,
+        validation=validation,
+    )
     return controller, len(union)
 
 
@@ -61,10 +79,18 @@ def _campaign_of(ds: xr.Dataset) -> dict:
     return json.loads(ds.attrs["campaign_config"])
 
 
-def relabel_campaign(controller: FittedController, train_ds: xr.Dataset, *, round_index: int, cloud_size: int,
-                     switch_times: list[int], base_seed: int, description: str,
-                     warmup: Warmup = Warmup(), starts: str = "continuation_and_guesses"
-                     ) -> tuple[RelabelCampaignSpec, np.ndarray, np.ndarray]:
+def relabel_campaign(
+    controller: FittedController,
+    train_ds: xr.Dataset,
+    *,
+    round_index: int,
+    cloud_size: int,
+    switch_times: list[int],
+    base_seed: int,
+    description: str,
+    warmup: Warmup = Warmup(),
+    starts: str = "continuation_and_guesses",
+) -> tuple[RelabelCampaignSpec, np.ndarray, np.ndarray]:
     """The relabel campaign of one round: ``controller`` in closed loop on a cloud drawn
     like ``train_ds``'s campaign (seed :func:`cloud_seed`), and the config naming the
     inputs it applied.  Returns (spec, applied inputs (C, N, n_u), closed-loop costs)."""
@@ -72,26 +98,52 @@ def relabel_campaign(controller: FittedController, train_ds: xr.Dataset, *, roun
     cloud = CampaignSpec(**{**campaign, "seed": cloud_seed(base_seed, round_index), "n_scenarios": cloud_size})
     cloud = cloud.resolved()
     plant = cloud.plant
-    draws = draw_scenarios(plant, cloud.seed, np.arange(cloud_size), nominal_w=cloud.nominal_w,
-                           w_sigma=tuple(cloud.w_sigma))
-    run = simulate_closed_loop(plant, controller, draws.x0, draws.w, M=controller.M, horizon=cloud.horizon,
-                               dt=cloud.dt, substeps=cloud.substeps, warmup=warmup,
-                               past_inputs=controller.past_inputs)
-    relabel = RelabelSpec(round=round_index, controller=description, cloud_size=cloud_size,
-                          switch_times=list(switch_times), applied_digest=applied_digest(run.u), starts=starts)
-    spec = RelabelCampaignSpec(**{**cloud.model_dump(), "n_scenarios": cloud_size * len(switch_times),
-                                  "relabel": relabel})
+    draws = draw_scenarios(
+        plant, cloud.seed, np.arange(cloud_size), nominal_w=cloud.nominal_w, w_sigma=tuple(cloud.w_sigma)
+    )
+    run = simulate_closed_loop(
+        plant,
+        controller,
+        draws.x0,
+        draws.w,
+        M=controller.M,
+        horizon=cloud.horizon,
+        dt=cloud.dt,
+        substeps=cloud.substeps,
+        warmup=warmup,
+        past_inputs=controller.past_inputs,
+    )
+    relabel = RelabelSpec(
+        round=round_index,
+        controller=description,
+        cloud_size=cloud_size,
+        switch_times=list(switch_times),
+        applied_digest=applied_digest(run.u),
+        starts=starts,
+    )
+    spec = RelabelCampaignSpec(
+        **{**cloud.model_dump(), "n_scenarios": cloud_size * len(switch_times), "relabel": relabel}
+    )
     return spec, run.u, run.cost
 
 
-def validation_costs(controller: FittedController, ideal_ds: xr.Dataset, warmup: Warmup = Warmup()
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def validation_costs(
+    controller: FittedController, ideal_ds: xr.Dataset, warmup: Warmup = Warmup()
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop cost of ``controller`` on the solved validation scenarios; returns
     (scenario ids, costs)."""
     ideal = ideal_ds.isel(scenario=np.flatnonzero(np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)))
     config = _campaign_of(ideal_ds)
-    run = simulate_closed_loop(get_model(ideal_ds.attrs["model"]), controller, ideal["x0"].values,
-                               ideal["w"].values, M=controller.M, horizon=ideal.sizes["time"] - 1,
-                               dt=float(config["dt"]), substeps=int(config["substeps"]), warmup=warmup,
-                               past_inputs=controller.past_inputs)
+    run = simulate_closed_loop(
+        get_model(ideal_ds.attrs["model"]),
+        controller,
+        ideal["x0"].values,
+        ideal["w"].values,
+        M=controller.M,
+        horizon=ideal.sizes["time"] - 1,
+        dt=float(config["dt"]),
+        substeps=int(config["substeps"]),
+        warmup=warmup,
+        past_inputs=controller.past_inputs,
+    )
     return ideal["scenario"].values, run.cost

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
-from plants.model import get_model
 from learning.export import export_controller, load_controller
+from plants.model import get_model
 from storage import schema
 from storage.baselines import save_chunk
 from storage.results import load_record, save_record
@@ -30,8 +30,11 @@ MANIFEST = "manifest"
 
 def feedback_names(M: int, m: int) -> dict[str, str]:
     """The window feedbacks of the comparison, by role."""
-    return {"learned": f"learned (M={M}, m={m})", "clocked": f"learned + clock k (M={M}, m={m})",
-            "paper_nominal": f"paper's nominal learner (M={M}, m={m})"}
+    return {
+        "learned": f"learned (M={M}, m={m})",
+        "clocked": f"learned + clock k (M={M}, m={m})",
+        "paper_nominal": f"paper's nominal learner (M={M}, m={m})",
+    }
 
 
 def usable_scenarios(ideal_url: str, nominal_url: str) -> list[int]:
@@ -42,8 +45,7 @@ def usable_scenarios(ideal_url: str, nominal_url: str) -> list[int]:
     return [int(s) for s in ids[both]]
 
 
-def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m: int, learner: str,
-                  seed: int) -> dict:
+def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m: int, learner: str, seed: int) -> dict:
     """Fit the learned feedback (training store), its clocked variant and the paper's
     nominal learner (nominal store, same (M, m)), export them under ``directory`` and
     return the manifest (``directory/manifest.json``).  A manifest of the same fit is
@@ -51,25 +53,48 @@ def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     train, nominal = loaded_store(train_url), loaded_store(nominal_url)
-    fit = {"M": M, "m": m, "learner": learner, "seed": seed,
-           "train": train.attrs["campaign_config"], "train_counts": TrajectoryStore(train_url).counts(),
-           "nominal": nominal.attrs["campaign_config"], "nominal_counts": TrajectoryStore(nominal_url).counts()}
+    fit = {
+        "M": M,
+        "m": m,
+        "learner": learner,
+        "seed": seed,
+        "train": train.attrs["campaign_config"],
+        "train_counts": TrajectoryStore(train_url).counts(),
+        "nominal": nominal.attrs["campaign_config"],
+        "nominal_counts": TrajectoryStore(nominal_url).counts(),
+    }
     previous = load_record(directory, MANIFEST)
     if previous is not None and previous["fit"] == fit:
         return previous
     names = feedback_names(M, m)
     feedbacks = []
-    for role, store_url, clock in (("learned", train_url, False), ("clocked", train_url, True),
-                                   ("paper_nominal", nominal_url, False)):
+    for role, store_url, clock in (
+        ("learned", train_url, False),
+        ("clocked", train_url, True),
+        ("paper_nominal", nominal_url, False),
+    ):
         started = time.perf_counter()
-        controller, n_samples = fit_on_store(loaded_store(store_url), M, m, learner, seed, evaluate_splits=False,
-                                             clock=clock)
+        controller, n_samples = fit_on_store(
+            loaded_store(store_url), M, m, learner, seed, evaluate_splits=False, clock=clock
+        )
         path = directory / role
-        export_controller(controller, path, output_names=[str(v) for v in train["output"].values],
-                          dt=float(train["time"].values[1]), warmup="pad",
-                          training={"store": store_url, "M": M, "m": m, "clock": clock, "samples": n_samples})
-        feedbacks.append({"name": names[role], "role": role, "path": str(path), "clock": clock,
-                          "fit_seconds": time.perf_counter() - started})
+        export_controller(
+            controller,
+            path,
+            output_names=[str(v) for v in train["output"].values],
+            dt=float(train["time"].values[1]),
+            warmup="pad",
+            training={"store": store_url, "M": M, "m": m, "clock": clock, "samples": n_samples},
+        )
+        feedbacks.append(
+            {
+                "name": names[role],
+                "role": role,
+                "path": str(path),
+                "clock": clock,
+                "fit_seconds": time.perf_counter() - started,
+            }
+        )
     manifest = {"fit": fit, "feedbacks": feedbacks}
     save_record(directory, MANIFEST, manifest)
     return manifest
@@ -85,8 +110,16 @@ def _machinery(model_name: str, horizon: int, settings: NmpcSettings, dt: float,
     return nmpc_machinery(get_model(model_name), horizon, settings, dt=dt, substeps=substeps)
 
 
-def run_chunk(ideal_url: str, nominal_url: str, scenarios: list[int], manifest: dict, settings: dict,
-              directory: str, key: str, context: dict) -> dict:
+def run_chunk(
+    ideal_url: str,
+    nominal_url: str,
+    scenarios: list[int],
+    manifest: dict,
+    settings: dict,
+    directory: str,
+    key: str,
+    context: dict,
+) -> dict:
     """Every controller on the validation ``scenarios``; writes the chunk's record under
     ``directory`` (storage.baselines) and returns a summary, no arrays."""
     started = time.perf_counter()
@@ -105,11 +138,24 @@ def run_chunk(ideal_url: str, nominal_url: str, scenarios: list[int], manifest: 
     feedbacks = []
     for entry in manifest["feedbacks"]:
         controller = _feedback(entry["path"], digest)
-        feedbacks.append(LearnedFeedback(entry["name"], controller, controller.M,
-                                         past_inputs=controller.past_inputs, clock=entry["clock"]))
-    run = run_baselines(plant, ideal["x0"].values, ideal["w"].values, ideal["u"].values[:, :horizon],
-                        nominal["u"].values[:, :horizon], feedbacks, nmpc, horizon=horizon, dt=dt,
-                        substeps=substeps, machinery=machinery)
+        feedbacks.append(
+            LearnedFeedback(
+                entry["name"], controller, controller.M, past_inputs=controller.past_inputs, clock=entry["clock"]
+            )
+        )
+    run = run_baselines(
+        plant,
+        ideal["x0"].values,
+        ideal["w"].values,
+        ideal["u"].values[:, :horizon],
+        nominal["u"].values[:, :horizon],
+        feedbacks,
+        nmpc,
+        horizon=horizon,
+        dt=dt,
+        substeps=substeps,
+        machinery=machinery,
+    )
     names = list(run.results)
     zeros = [0] * len(scenarios)
     record = {
@@ -121,13 +167,19 @@ def run_chunk(ideal_url: str, nominal_url: str, scenarios: list[int], manifest: 
         "cost": {n: r.cost.tolist() for n, r in run.results.items()},
         "left_validity": {n: r.left_validity.tolist() for n, r in run.results.items()},
         "failed_solves": {n: run.failed_solves[n].tolist() if n in run.failed_solves else zeros for n in names},
-        "failed_estimates": {n: run.failed_estimates[n].tolist() if n in run.failed_estimates else zeros
-                             for n in names},
+        "failed_estimates": {
+            n: run.failed_estimates[n].tolist() if n in run.failed_estimates else zeros for n in names
+        },
         "step_seconds": {n: r.step_seconds.tolist() for n, r in run.results.items()},
         "build_seconds": build_seconds,
         "seconds": time.perf_counter() - started,
     }
     save_chunk(directory, key, record)
-    return {"key": key, "scenarios": len(scenarios), "seconds": record["seconds"], "build_seconds": build_seconds,
-            "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
-            "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values()))}
+    return {
+        "key": key,
+        "scenarios": len(scenarios),
+        "seconds": record["seconds"],
+        "build_seconds": build_seconds,
+        "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
+        "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values())),
+    }

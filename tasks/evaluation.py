@@ -20,13 +20,13 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
+from closed_loop.evaluation import ClosedLoopMetrics, closed_loop_metrics
 from closed_loop.feedback import Warmup
 from closed_loop.simulation import simulate_closed_loops
-from closed_loop.evaluation import ClosedLoopMetrics, closed_loop_metrics
-from plants.labels import InputBins
-from learning.learners import FittedController, fit_controller, learner_spec
-from plants.model import get_model
 from closed_loop.windows import append_clock
+from learning.learners import FittedController, fit_controller, learner_spec
+from plants.labels import InputBins
+from plants.model import get_model
 from storage import schema
 from storage.training import derive_training_set
 
@@ -53,11 +53,19 @@ def solved_ids(ds: xr.Dataset, limit: int | None = None) -> np.ndarray:
     return ids
 
 
-def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
-                 n_q: int | None = None, bins: InputBins | None = None,
-                 evaluate_splits: bool = True,
-                 validation_ds: xr.Dataset | None = None,
-                 clock: bool = False) -> tuple[FittedController, int]:
+def fit_on_store(
+    ds: xr.Dataset,
+    M: int,
+    m: int,
+    learner: str,
+    seed: int,
+    *,
+    n_q: int | None = None,
+    bins: InputBins | None = None,
+    evaluate_splits: bool = True,
+    validation_ds: xr.Dataset | None = None,
+    clock: bool = False,
+) -> tuple[FittedController, int]:
     """Fit ``learner`` on the (M, m) training set of the first ``n_q`` solved scenarios.
 
     Classes are the model's ``input_bins`` unless ``bins`` is given.  With
@@ -72,31 +80,51 @@ def fit_on_store(ds: xr.Dataset, M: int, m: int, learner: str, seed: int, *,
     if spec.target_kind == "classes" and bins is None:
         raise ValueError(f"learner: model {plant.name!r} declares no input_bins; use a regressor")
     scenarios = None if n_q is None else solved_ids(ds, n_q)
-    train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins,
-                                scenarios=scenarios, past_inputs=spec.past_inputs)
+    train = derive_training_set(
+        ds, M, m, targets=spec.target_kind, bins=bins, scenarios=scenarios, past_inputs=spec.past_inputs
+    )
     validation = None
     if evaluate_splits and validation_ds is not None:
-        held_out = derive_training_set(validation_ds, M, m, targets=spec.target_kind, bins=bins,
-                                       past_inputs=spec.past_inputs)
-        validation = (append_clock(held_out.features, held_out.k) if clock else held_out.features,
-                      held_out.targets)
+        held_out = derive_training_set(
+            validation_ds, M, m, targets=spec.target_kind, bins=bins, past_inputs=spec.past_inputs
+        )
+        validation = (append_clock(held_out.features, held_out.k) if clock else held_out.features, held_out.targets)
     features = append_clock(train.features, train.k) if clock else train.features
-    controller = fit_controller(features, train.targets, train.scenario, M=M,
-                                input_lower=plant.input_lower, input_upper=plant.input_upper,
-                                learner=learner, bins=bins, seed=seed,
-                                evaluate_splits=evaluate_splits, validation=validation)
+    controller = fit_controller(
+        features,
+        train.targets,
+        train.scenario,
+        M=M,
+        input_lower=plant.input_lower,
+        input_upper=plant.input_upper,
+        learner=learner,
+        bins=bins,
+        seed=seed,
+        evaluate_splits=evaluate_splits,
+        validation=validation,
+    )
     return controller, len(train)
 
 
-def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, *,
-                  M: int, m: int, learner: str = "rf_classifier", seed: int = 0,
-                  n_q: int | None = None, warmup: Warmup = Warmup(),
-                  scores: Literal["held_out", "splits"] = "held_out") -> CellResult:
+def evaluate_cell(
+    train_ds: xr.Dataset,
+    ideal_ds: xr.Dataset,
+    nominal_ds: xr.Dataset,
+    *,
+    M: int,
+    m: int,
+    learner: str = "rf_classifier",
+    seed: int = 0,
+    n_q: int | None = None,
+    warmup: Warmup = Warmup(),
+    scores: Literal["held_out", "splits"] = "held_out",
+) -> CellResult:
     if scores not in ("held_out", "splits"):
         raise ValueError(f"scores: must be 'held_out' or 'splits', got {scores!r}")
     plant = get_model(ideal_ds.attrs["model"])
-    learned, n_samples = fit_on_store(train_ds, M, m, learner, seed, n_q=n_q,
-                                      validation_ds=ideal_ds if scores == "held_out" else None)
+    learned, n_samples = fit_on_store(
+        train_ds, M, m, learner, seed, n_q=n_q, validation_ds=ideal_ds if scores == "held_out" else None
+    )
     nominal, _ = fit_on_store(nominal_ds, M, m, learner, seed, evaluate_splits=False)
     solved = np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)
     ideal = ideal_ds.isel(scenario=np.flatnonzero(solved))
@@ -107,14 +135,28 @@ def evaluate_cell(train_ds: xr.Dataset, ideal_ds: xr.Dataset, nominal_ds: xr.Dat
 
     # Both controllers share the learner, hence the features; one batch for both.
     nominal_run, learned_run = simulate_closed_loops(
-        plant, [nominal, learned], x0, w, M=M, horizon=horizon, dt=dt, substeps=substeps, warmup=warmup,
-        past_inputs=learned.past_inputs)
+        plant,
+        [nominal, learned],
+        x0,
+        w,
+        M=M,
+        horizon=horizon,
+        dt=dt,
+        substeps=substeps,
+        warmup=warmup,
+        past_inputs=learned.past_inputs,
+    )
     j_ideal = ideal["cost"].values
     j_nominal, j_learned = nominal_run.cost, learned_run.cost
     return CellResult(
         metrics=closed_loop_metrics(j_ideal, j_nominal, j_learned, seed=seed),
-        learned=learned, nominal=nominal, scenario=ideal["scenario"].values,
-        j_ideal=j_ideal, j_nominal=j_nominal, j_learned=j_learned, n_samples=n_samples,
+        learned=learned,
+        nominal=nominal,
+        scenario=ideal["scenario"].values,
+        j_ideal=j_ideal,
+        j_nominal=j_nominal,
+        j_learned=j_learned,
+        n_samples=n_samples,
     )
 
 
@@ -129,8 +171,9 @@ def nominal_replay_costs(ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, scenarios
     ideal, nominal = ideal_ds.sel(scenario=ids), nominal_ds.sel(scenario=ids)
     if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
         raise ValueError("nominal store: its x0s are not the ideal validation campaign's")
-    usable = (np.isin(ideal["status"].values, schema.SOLVED_CODES)
-              & np.isin(nominal["status"].values, schema.SOLVED_CODES))
+    usable = np.isin(ideal["status"].values, schema.SOLVED_CODES) & np.isin(
+        nominal["status"].values, schema.SOLVED_CODES
+    )
     costs = np.full(ids.size, np.nan)
     if not usable.any():
         return costs
@@ -138,7 +181,14 @@ def nominal_replay_costs(ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, scenarios
     horizon = ideal.sizes["time"] - 1
     config = json.loads(ideal_ds.attrs["campaign_config"])
     replay = OpenLoopReplay("nominal replay", nominal["u"].values[usable, :horizon], Knowledge(x0=True))
-    run = simulate_controllers(plant, [replay], ideal["x0"].values[usable], ideal["w"].values[usable],
-                               horizon=horizon, dt=float(config["dt"]), substeps=int(config["substeps"]))
+    run = simulate_controllers(
+        plant,
+        [replay],
+        ideal["x0"].values[usable],
+        ideal["w"].values[usable],
+        horizon=horizon,
+        dt=float(config["dt"]),
+        substeps=int(config["substeps"]),
+    )
     costs[usable] = run[replay.name].cost
     return costs

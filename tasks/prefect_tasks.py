@@ -91,8 +91,12 @@ def solve_chunks_task(
         def submit(chunk: int):
             attempts[chunk] = attempts.get(chunk, 0) + 1
             future = client.submit(
-                solve_chunk, store_url, chunk, storage_options,
-                key=f"solve-chunk-{chunk}-{run}-{attempts[chunk]}", pure=False,
+                solve_chunk,
+                store_url,
+                chunk,
+                storage_options,
+                key=f"solve-chunk-{chunk}-{run}-{attempts[chunk]}",
+                pure=False,
             )
             owners[future.key] = chunk
             return future
@@ -110,8 +114,13 @@ def solve_chunks_task(
                 error = future.exception()
                 message = f"{type(error).__name__}: {error}"
                 if attempts[chunk] < CHUNK_ATTEMPTS:
-                    logger.warning("chunk %d failed (attempt %d of %d), retrying: %s",
-                                   chunk, attempts[chunk], CHUNK_ATTEMPTS, message)
+                    logger.warning(
+                        "chunk %d failed (attempt %d of %d), retrying: %s",
+                        chunk,
+                        attempts[chunk],
+                        CHUNK_ATTEMPTS,
+                        message,
+                    )
                     finished.add(submit(chunk))
                 else:
                     logger.error("chunk %d failed after %d attempts: %s", chunk, CHUNK_ATTEMPTS, message)
@@ -147,13 +156,18 @@ def solve_chunk_task(store_url: str, chunk_index: int, storage_options: dict | N
     cache_policy=NO_CACHE,  # finished cells are recorded by the sweep flow itself
     persist_result=False,
 )
-def evaluate_cell_task(train_url: str, ideal_url: str, nominal_url: str, cell: dict,
-                       warmup: str = "pad", context: dict | None = None,
-                       export_to: str | None = None) -> dict:
+def evaluate_cell_task(
+    train_url: str,
+    ideal_url: str,
+    nominal_url: str,
+    cell: dict,
+    warmup: str = "pad",
+    context: dict | None = None,
+    export_to: str | None = None,
+) -> dict:
     """Derive, fit and evaluate one sweep cell (exporting its controller when asked);
     solves no NLP."""
-    return run_cell(train_url, ideal_url, nominal_url, cell, warmup=warmup, context=context,
-                    export_to=export_to)
+    return run_cell(train_url, ideal_url, nominal_url, cell, warmup=warmup, context=context, export_to=export_to)
 
 
 @task(
@@ -163,8 +177,9 @@ def evaluate_cell_task(train_url: str, ideal_url: str, nominal_url: str, cell: d
     cache_policy=NO_CACHE,  # the manifest on disk is the cache
     persist_result=False,
 )
-def fit_feedbacks_task(train_url: str, nominal_url: str, directory: str, M: int, m: int, learner: str,
-                       seed: int) -> dict:
+def fit_feedbacks_task(
+    train_url: str, nominal_url: str, directory: str, M: int, m: int, learner: str, seed: int
+) -> dict:
     """Fit and export the window feedbacks the baselines stage compares; their manifest."""
     return baselines.fit_feedbacks(train_url, nominal_url, directory, M=M, m=m, learner=learner, seed=seed)
 
@@ -184,7 +199,15 @@ def _baseline_chunk_run_name() -> str:
     cache_policy=NO_CACHE,  # finished chunks are recorded on disk
     persist_result=False,
 )
-def baseline_chunk_task(ideal_url: str, nominal_url: str, scenarios: list[int], manifest: dict, settings: dict,
-                        directory: str, key: str, context: dict) -> dict:
+def baseline_chunk_task(
+    ideal_url: str,
+    nominal_url: str,
+    scenarios: list[int],
+    manifest: dict,
+    settings: dict,
+    directory: str,
+    key: str,
+    context: dict,
+) -> dict:
     """Every controller on one chunk of validation scenarios; writes its record."""
     return baselines.run_chunk(ideal_url, nominal_url, scenarios, manifest, settings, directory, key, context)

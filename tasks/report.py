@@ -53,23 +53,26 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
     rows = []
     for m in cells["m"].values:
         cell = cells.sel(m=m)
-        rows.append({
-            "m": int(m),
-            "samples": int(cell["n_samples"].mean()),
-            "gain_ideal": float(cell["gain_ideal"].mean()),
-            "gain_learned": float(cell["gain_learned"].mean()),
-            "recovered_advantage": float(cell["recovered_advantage"].mean()),
-            "ci": (float(cell["recovered_advantage_low"].mean()), float(cell["recovered_advantage_high"].mean())),
-            "ratio_of_means": float(cell["recovered_ratio_of_means"].mean()),
-            "ratio_ci": (float(cell["recovered_ratio_of_means_low"].mean()),
-                         float(cell["recovered_ratio_of_means_high"].mean())),
-            "median_per_scenario": float(cell["recovered_median_per_scenario"].mean()),
-            "test_accuracy": float(cell["test_accuracy"].mean()),
-            "test_accuracy_by_sample": float(cell["test_accuracy_by_sample"].mean()),
-            "beats": int(cell["learned_beats_ideal"].sum()),
-        })
+        rows.append(
+            {
+                "m": int(m),
+                "samples": int(cell["n_samples"].mean()),
+                "gain_ideal": float(cell["gain_ideal"].mean()),
+                "gain_learned": float(cell["gain_learned"].mean()),
+                "recovered_advantage": float(cell["recovered_advantage"].mean()),
+                "ci": (float(cell["recovered_advantage_low"].mean()), float(cell["recovered_advantage_high"].mean())),
+                "ratio_of_means": float(cell["recovered_ratio_of_means"].mean()),
+                "ratio_ci": (
+                    float(cell["recovered_ratio_of_means_low"].mean()),
+                    float(cell["recovered_ratio_of_means_high"].mean()),
+                ),
+                "median_per_scenario": float(cell["recovered_median_per_scenario"].mean()),
+                "test_accuracy": float(cell["test_accuracy"].mean()),
+                "test_accuracy_by_sample": float(cell["test_accuracy_by_sample"].mean()),
+                "beats": int(cell["learned_beats_ideal"].sum()),
+            }
+        )
     return rows
-
 
 
 def comparison_markdown(rows: list[dict]) -> str:
@@ -138,14 +141,16 @@ def controllers_markdown(baselines: xr.Dataset) -> str:
     solves = ", ".join(f"{name} {int(total['failed_solves'].sel(controller=name))}" for name in (state, output))
     estimates = int(total["failed_estimates"].sel(controller=output))
     attempts = j_star.size * -(-baselines.sizes["step"] // settings.every)  # one estimate per re-solve
-    return "\n".join([
-        comparison_table(comparisons, j_star, headline=REPLAY, knows=knows, step_times=step_times),
-        "",
-        f"Failed NMPC solves (the previous plan kept): {solves}; estimates IPOPT did not call converged "
-        f"(used anyway): {estimates} of {attempts}.",
-        "",
-        *learned_verdict(baselines, comparisons, output, step_times),
-    ])
+    return "\n".join(
+        [
+            comparison_table(comparisons, j_star, headline=REPLAY, knows=knows, step_times=step_times),
+            "",
+            f"Failed NMPC solves (the previous plan kept): {solves}; estimates IPOPT did not call converged "
+            f"(used anyway): {estimates} of {attempts}.",
+            "",
+            *learned_verdict(baselines, comparisons, output, step_times),
+        ]
+    )
 
 
 def learned_verdict(baselines: xr.Dataset, comparisons: dict, output_nmpc: str, step_times: dict) -> list[str]:
@@ -156,18 +161,24 @@ def learned_verdict(baselines: xr.Dataset, comparisons: dict, output_nmpc: str, 
     learned = next(n for n in names if n.startswith("learned ("))
     j_star = baselines["J_ideal"].values
     cost = {name: baselines["cost"].sel(controller=name).values for name in (learned, output_nmpc)}
-    advantages = {REPLAY: comparisons[learned].advantages[REPLAY],
-                  output_nmpc: recovered_advantage(cost[learned], cost[output_nmpc], j_star, baseline=output_nmpc)}
+    advantages = {
+        REPLAY: comparisons[learned].advantages[REPLAY],
+        output_nmpc: recovered_advantage(cost[learned], cost[output_nmpc], j_star, baseline=output_nmpc),
+    }
     lines = []
     for other, a in advantages.items():
         low, high = a.difference_ci
         verdict = "beats" if low > 0 else "does not beat" if high < 0 else "is not distinguishable from"
-        lines.append(f"- {learned} **{verdict}** the {other}: mean J of the {other} minus the learned one's "
-                     f"{a.difference:.3f} [{low:.3f}, {high:.3f}] (> 0: the learned is better); better in "
-                     f"{a.better_than_baseline} of {j_star.size} scenarios.")
+        lines.append(
+            f"- {learned} **{verdict}** the {other}: mean J of the {other} minus the learned one's "
+            f"{a.difference:.3f} [{low:.3f}, {high:.3f}] (> 0: the learned is better); better in "
+            f"{a.better_than_baseline} of {j_star.size} scenarios."
+        )
     ce, fb = step_times[output_nmpc], step_times[learned]
-    lines.append(f"- On-line cost, {output_nmpc} / {learned}: mean time per step {ce['mean_s'] / fb['mean_s']:.3g}x, "
-                 f"p99 {ce['p99_s'] / fb['p99_s']:.3g}x.")
+    lines.append(
+        f"- On-line cost, {output_nmpc} / {learned}: mean time per step {ce['mean_s'] / fb['mean_s']:.3g}x, "
+        f"p99 {ce['p99_s'] / fb['p99_s']:.3g}x."
+    )
     return lines
 
 

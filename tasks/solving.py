@@ -40,11 +40,20 @@ def _solver_for(spec_json: str) -> OcpSolver:
 def _solver_key(spec: CampaignSpec) -> str:
     """What the solver depends on: the campaign without its size, seed or relabel (every
     relabel round of a campaign shares the plain campaign's compiled solver)."""
-    solver_fields = {"model", "horizon", "dt", "substeps", "w_sigma", "nominal_w", "ipopt_options",
-                     "nlp_solver", "fatrop_options", "initial_guesses"}
+    solver_fields = {
+        "model",
+        "horizon",
+        "dt",
+        "substeps",
+        "w_sigma",
+        "nominal_w",
+        "ipopt_options",
+        "nlp_solver",
+        "fatrop_options",
+        "initial_guesses",
+    }
     # STORED: what a store names is data, never a reason to trust (and import) its model.
-    return CampaignSpec.model_validate(spec.resolved().model_dump(include=solver_fields),
-                                       context=STORED).to_json()
+    return CampaignSpec.model_validate(spec.resolved().model_dump(include=solver_fields), context=STORED).to_json()
 
 
 def prepare_solver(spec_json: str) -> float:
@@ -58,8 +67,9 @@ def prepare_solver(spec_json: str) -> float:
     return time.perf_counter() - started
 
 
-def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray,
-                    relabel_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> ChunkResults:
+def solve_scenarios(
+    spec: CampaignSpec, scenario_ids: np.ndarray, relabel_inputs: tuple[np.ndarray, np.ndarray] | None = None
+) -> ChunkResults:
     """Solve the scenarios ``scenario_ids`` of ``spec``.  A relabel campaign's
     ``relabel_inputs`` (the store's applied inputs and switch times of those scenarios):
     each keeps its first switch_time inputs fixed and starts from the applied ones."""
@@ -73,8 +83,10 @@ def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray,
     else:
         applied, switch = relabel_inputs
         guesses = spec.relabelling.starts == "continuation_and_guesses"
-        solutions = [solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u, guesses=guesses)
-                     for x0, w, u, k in zip(draws.x0, draws.w, applied, switch)]
+        solutions = [
+            solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u, guesses=guesses)
+            for x0, w, u, k in zip(draws.x0, draws.w, applied, switch)
+        ]
     return ChunkResults(
         x=np.stack([s.x for s in solutions]),
         u=np.stack([s.u for s in solutions]),
@@ -84,9 +96,7 @@ def solve_scenarios(spec: CampaignSpec, scenario_ids: np.ndarray,
         iterations=np.array([s.iterations for s in solutions], dtype=np.int32),
         solve_time=np.array([s.solve_time for s in solutions]),
         attempts=np.array([s.attempts for s in solutions], dtype=np.int8),
-        ipopt_status=np.array(
-            [schema.ipopt_status_code(s.return_status) for s in solutions], dtype=np.int8
-        ),
+        ipopt_status=np.array([schema.ipopt_status_code(s.return_status) for s in solutions], dtype=np.int8),
         start=np.array([s.start for s in solutions], dtype=np.int8),
         start_cost_spread=np.array([s.start_cost_spread for s in solutions]),
     )

@@ -13,8 +13,8 @@ import xarray as xr
 
 from closed_loop.feedback import Warmup
 from learning.export import export_controller
-from plants.model import get_model
 from optimal_control.ocp import OcpSolver
+from plants.model import get_model
 from storage.store import TrajectoryStore
 from tasks.evaluation import evaluate_cell
 
@@ -59,9 +59,17 @@ def warmup_policy(name: str, model_name: str) -> Warmup:
     raise ValueError(f"warmup: must be one of pad, upper, lower; got {name!r}")
 
 
-def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
-             warmup: str = "pad", context: dict | None = None, scores: str | None = None,
-             export_to: str | None = None) -> dict:
+def run_cell(
+    train_url: str,
+    ideal_url: str,
+    nominal_url: str,
+    cell: dict,
+    *,
+    warmup: str = "pad",
+    context: dict | None = None,
+    scores: str | None = None,
+    export_to: str | None = None,
+) -> dict:
     """One cell's record; ``scores`` defaults to the context's (else ``SCORES``).
 
     With ``export_to``, the cell's learned controller (the one its closed loop ran) is
@@ -71,17 +79,32 @@ def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
     scores = scores or (context or {}).get("scores", SCORES)
     ideal = loaded_store(ideal_url)
     result = evaluate_cell(
-        loaded_store(train_url), ideal, loaded_store(nominal_url),
-        M=int(cell["M"]), m=int(cell["m"]), learner=cell["learner"], seed=int(cell["seed"]),
-        n_q=int(cell["n_q"]), warmup=warmup_policy(warmup, ideal.attrs["model"]), scores=scores,
+        loaded_store(train_url),
+        ideal,
+        loaded_store(nominal_url),
+        M=int(cell["M"]),
+        m=int(cell["m"]),
+        learner=cell["learner"],
+        seed=int(cell["seed"]),
+        n_q=int(cell["n_q"]),
+        warmup=warmup_policy(warmup, ideal.attrs["model"]),
+        scores=scores,
     )
     if export_to:
         train = loaded_store(train_url)
         export_controller(
-            result.learned, export_to, output_names=[str(v) for v in train["output"].values],
-            dt=float(train["time"].values[1]), warmup=warmup,
-            training={"store": train_url, "campaign_config": train.attrs["campaign_config"],
-                      "M": int(cell["M"]), "m": int(cell["m"])})
+            result.learned,
+            export_to,
+            output_names=[str(v) for v in train["output"].values],
+            dt=float(train["time"].values[1]),
+            warmup=warmup,
+            training={
+                "store": train_url,
+                "campaign_config": train.attrs["campaign_config"],
+                "M": int(cell["M"]),
+                "m": int(cell["m"]),
+            },
+        )
     metrics = result.metrics
     scores_by_split = {s.split: s for s in result.learned.scores}
     accuracy = {}
@@ -92,7 +115,8 @@ def run_cell(train_url: str, ideal_url: str, nominal_url: str, cell: dict, *,
         accuracy[f"train_accuracy{suffix}"] = score.train_score if classifier else float("nan")
     confusion = {
         split: {"train": s.train_confusion.tolist(), "test": s.test_confusion.tolist()}
-        for split, s in scores_by_split.items() if s.train_confusion is not None
+        for split, s in scores_by_split.items()
+        if s.train_confusion is not None
     }
     return {
         "cell": dict(cell),

@@ -52,8 +52,11 @@ def alive(pids) -> list[int]:
 
 def alive_in_group(pgid: int) -> list[int]:
     """Live (not zombie) processes of a process group."""
-    return [int(entry.name) for entry in _processes()
-            if (fields := _stat_fields(entry)) is not None and fields[0] != "Z" and int(fields[2]) == pgid]
+    return [
+        int(entry.name)
+        for entry in _processes()
+        if (fields := _stat_fields(entry)) is not None and fields[0] != "Z" and int(fields[2]) == pgid
+    ]
 
 
 def servers_on(port: str) -> list[int]:
@@ -65,8 +68,7 @@ def servers_on(port: str) -> list[int]:
         except OSError:
             continue
         fields = _stat_fields(entry)
-        if fields is not None and fields[0] != "Z" and b"server" in argv and b"start" in argv \
-                and port.encode() in argv:
+        if fields is not None and fields[0] != "Z" and b"server" in argv and b"start" in argv and port.encode() in argv:
             found.append(int(entry.name))
     return found
 

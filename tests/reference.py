@@ -62,9 +62,7 @@ def radau_trajectories(rhs, x0, u, w, dt, jacobian=None, rtol=1e-10, atol=1e-12)
             def jac(_t, z):
                 return csr_matrix(block_diag(list(jacobian(z.reshape(batch, n_x), w))))
 
-        sol = solve_ivp(
-            f, (0.0, dt), x[:, k].reshape(-1), method="Radau", rtol=rtol, atol=atol, jac=jac
-        )
+        sol = solve_ivp(f, (0.0, dt), x[:, k].reshape(-1), method="Radau", rtol=rtol, atol=atol, jac=jac)
         if not sol.success:
             raise RuntimeError(sol.message)
         x[:, k + 1] = sol.y[:, -1].reshape(batch, n_x)

@@ -49,8 +49,10 @@ class MissingVariable(KeyError):
     """A ``${VAR:?message}`` (or ``${VAR?message}``) whose variable is not set."""
 
 
-_VARIABLE = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)"
-                       r"(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}|(?P<bare>[A-Za-z_][A-Za-z0-9_]*))")
+_VARIABLE = re.compile(
+    r"\$(?:(?P<escaped>\$)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)"
+    r"(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}|(?P<bare>[A-Za-z_][A-Za-z0-9_]*))"
+)
 
 
 def interpolate(value, variables: dict[str, str]):
@@ -372,16 +374,17 @@ def test_dockerfile_installs_the_project_with_the_constraints():
     keywords = [i for i, _ in instructions]
     assert instructions[0] == ("FROM", "python:3.11-slim")
     runs = [args for i, args in instructions if i == "RUN"]
-    assert any("apt-get install" in r and "build-essential" in r for r in runs), \
+    assert any("apt-get install" in r and "build-essential" in r for r in runs), (
         "gcc is needed at run time (CasADi code generation)"
+    )
 
     pip_index = [n for n, (i, a) in enumerate(instructions) if i == "RUN" and "pip install" in a]
     assert len(pip_index) == 1
     pip = shlex.split(instructions[pip_index[0]][1])
-    pip = pip[pip.index("install") + 1:]
+    pip = pip[pip.index("install") + 1 :]
     assert option(pip, "-c") == "constraints.txt" or option(pip, "--constraint") == "constraints.txt"
     assert "." in pip, "installs this project"
-    copies = [shlex.split(a) for i, a in instructions[:pip_index[0]] if i == "COPY"]
+    copies = [shlex.split(a) for i, a in instructions[: pip_index[0]] if i == "COPY"]
     copied = {src for c in copies for src in c[:-1] if not src.startswith("--")}
     assert copied & {".", "constraints.txt"} and copied & {".", "pyproject.toml"}
 
@@ -419,16 +422,25 @@ def test_docker_compose_config_validates(tmp_path):
     client = _compose_client()
     if client is None:
         pytest.skip("no docker compose plugin and no docker-compose binary")
-    result = subprocess.run([*client, "--env-file", str(ENV_EXAMPLE), "-f", str(COMPOSE_FILE),
-                             "config", "-q"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    result = subprocess.run(
+        [*client, "--env-file", str(ENV_EXAMPLE), "-f", str(COMPOSE_FILE), "config", "-q"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr or result.stdout
     # Without the credentials compose refuses to start (no .env: run it in an empty env dir).
     no_credentials = tmp_path / "empty.env"  # an empty file: some clients refuse /dev/null
     no_credentials.write_text("")
-    empty = subprocess.run([*client, "--env-file", str(no_credentials), "-f", str(COMPOSE_FILE),
-                            "config", "-q"],
-                           capture_output=True, text=True, cwd=ROOT, timeout=120,
-                           env={"PATH": os.environ.get("PATH", "")})
+    empty = subprocess.run(
+        [*client, "--env-file", str(no_credentials), "-f", str(COMPOSE_FILE), "config", "-q"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env={"PATH": os.environ.get("PATH", "")},
+    )
     assert empty.returncode != 0 and "POSTGRES_" in (empty.stderr + empty.stdout)
 
 
@@ -452,21 +464,26 @@ def test_publishing_beyond_loopback_is_one_deliberate_setting(raw_compose, examp
 def test_the_dask_scheduler_is_not_published(raw_compose, example_env):
     opened = interpolate(raw_compose, {**example_env, "MPC_FACTORY_PUBLISH_ADDRESS": "0.0.0.0"})
     for name, service in opened["services"].items():
-        assert ds.DASK_SCHEDULER_PORT not in published_targets(service), \
+        assert ds.DASK_SCHEDULER_PORT not in published_targets(service), (
             f"{name} publishes the Dask scheduler: whoever reaches it runs code on the workers"
+        )
 
 
-CREDENTIALS = {"postgres": ("POSTGRES_USER", "POSTGRES_PASSWORD"),
-               "prefect-server": ("PREFECT_SERVER_API_AUTH_STRING",),
-               "runner": ("PREFECT_API_AUTH_STRING",), "dask-worker": ("PREFECT_API_AUTH_STRING",)}
+CREDENTIALS = {
+    "postgres": ("POSTGRES_USER", "POSTGRES_PASSWORD"),
+    "prefect-server": ("PREFECT_SERVER_API_AUTH_STRING",),
+    "runner": ("PREFECT_API_AUTH_STRING",),
+    "dask-worker": ("PREFECT_API_AUTH_STRING",),
+}
 
 
 def test_credentials_come_only_from_the_uncommitted_env_file(raw_compose, example_env):
     for name, keys in CREDENTIALS.items():
         raw = env(raw_compose["services"][name])
         for key in keys:
-            assert re.fullmatch(r"\$\{[A-Z_]+:\?[^}]+\}", raw[key] or ""), \
+            assert re.fullmatch(r"\$\{[A-Z_]+:\?[^}]+\}", raw[key] or ""), (
                 f"{name}: {key} must be a required variable of .env, got {raw[key]!r}"
+            )
     required = set(re.findall(r"\$\{([A-Z_]+):\?", COMPOSE_FILE.read_text()))
     assert required <= set(example_env), f".env.example lacks {required - set(example_env)}"
     for variable in required:  # compose refuses to start without each of them
@@ -478,8 +495,9 @@ def test_credentials_come_only_from_the_uncommitted_env_file(raw_compose, exampl
     if shutil.which("git") and (ROOT / ".git").exists():
         ignored = subprocess.run(["git", "check-ignore", "-q", ".env"], cwd=ROOT)
         assert ignored.returncode == 0, ".env must be git-ignored"
-        tracked = subprocess.run(["git", "ls-files", ".env", ".env.example"], cwd=ROOT,
-                                 capture_output=True, text=True).stdout.split()
+        tracked = subprocess.run(
+            ["git", "ls-files", ".env", ".env.example"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.split()
         assert ".env" not in tracked
     dockerignored = {line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()}
     assert ".env" in dockerignored, "credentials must not be baked into the image"
@@ -496,8 +514,9 @@ def test_the_prefect_api_asks_for_basic_auth(services):
     assert user and password, "the auth string is user:password"
     for name, service in services.items():
         if "PREFECT_API_URL" in env(service):
-            assert env(service).get("PREFECT_API_AUTH_STRING") == secret, \
+            assert env(service).get("PREFECT_API_AUTH_STRING") == secret, (
                 f"{name} talks to the API without its basic-auth string"
+            )
     # The healthcheck uses the one path the server leaves open to probes.
     probe = " ".join(services["prefect-server"]["healthcheck"]["test"])
     assert "/api/health" in probe

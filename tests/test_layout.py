@@ -12,14 +12,31 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # Lowest first: the science (plants, their optimal control, the closed loop), the learners,
 # the store, the figures, the units of work, the dashboards, the orchestration.
-PACKAGE_ORDER = ["plants", "optimal_control", "closed_loop", "learning", "storage", "figures", "tasks",
-                 "dashboards", "flows"]
+PACKAGE_ORDER = [
+    "plants",
+    "optimal_control",
+    "closed_loop",
+    "learning",
+    "storage",
+    "figures",
+    "tasks",
+    "dashboards",
+    "flows",
+]
 OUTSIDE = {"benchmarks", "scripts", "tests"}
 MODULE_ORDER = {
     "plants": ["labels", "model", "models", "discretization", "sampling"],
     "optimal_control": ["compiled", "campaign", "relabel", "ocp"],
-    "closed_loop": ["windows", "feedback", "metrics", "evaluation", "estimation", "controllers", "simulation",
-                    "baselines"],
+    "closed_loop": [
+        "windows",
+        "feedback",
+        "metrics",
+        "evaluation",
+        "estimation",
+        "controllers",
+        "simulation",
+        "baselines",
+    ],
     "learning": ["learners", "export"],
 }
 

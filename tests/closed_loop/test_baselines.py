@@ -6,8 +6,8 @@ import pytest
 
 from closed_loop.baselines import IDEAL_REPLAY, REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
 from closed_loop.controllers import solve_open_loop
-from plants.sampling import draw_scenarios
 from closed_loop.windows import append_clock
+from plants.sampling import draw_scenarios
 
 HORIZON = 16
 SETTINGS = NmpcSettings(every=4, compile=False)
@@ -29,15 +29,26 @@ def case(van_der_pol):
     nominal_w = np.tile(van_der_pol.w_nominal, (5, 1))
     nominal, _ = solve_open_loop(van_der_pol, draws.x0, nominal_w, horizon=HORIZON, compile=False)
     machinery = nmpc_machinery(van_der_pol, HORIZON, SETTINGS)
-    feedbacks = [LearnedFeedback("rule", position_feedback, 2),
-                 LearnedFeedback("rule + clock", clocked_feedback, 2, clock=True)]
+    feedbacks = [
+        LearnedFeedback("rule", position_feedback, 2),
+        LearnedFeedback("rule + clock", clocked_feedback, 2, clock=True),
+    ]
     return draws, ideal, nominal, j_star, machinery, feedbacks
 
 
 def run(van_der_pol, case, rows):
     draws, ideal, nominal, _, machinery, feedbacks = case
-    return run_baselines(van_der_pol, draws.x0[rows], draws.w[rows], ideal[rows], nominal[rows], feedbacks,
-                         SETTINGS, horizon=HORIZON, machinery=machinery)
+    return run_baselines(
+        van_der_pol,
+        draws.x0[rows],
+        draws.w[rows],
+        ideal[rows],
+        nominal[rows],
+        feedbacks,
+        SETTINGS,
+        horizon=HORIZON,
+        machinery=machinery,
+    )
 
 
 def test_every_controller_runs_and_the_ideal_replay_reproduces_j_star(van_der_pol, case):
@@ -65,7 +76,9 @@ def test_chunks_give_the_costs_of_one_batch(van_der_pol, case):
             for variable in ("x", "u", "y", "cost", "left_validity"):
                 np.testing.assert_array_equal(
                     np.concatenate([getattr(p.results[name], variable) for p in parts]),
-                    getattr(result, variable), err_msg=f"{name} {variable}")
+                    getattr(result, variable),
+                    err_msg=f"{name} {variable}",
+                )
         for name, failed in whole.failed_solves.items():
             np.testing.assert_array_equal(np.concatenate([p.failed_solves[name] for p in parts]), failed)
 
@@ -82,8 +95,9 @@ def test_settings_refuse_bad_values():
 def test_machinery_of_another_horizon_is_refused(van_der_pol, case):
     draws, ideal, nominal, _, machinery, _ = case
     with pytest.raises(ValueError, match="horizon"):
-        run_baselines(van_der_pol, draws.x0, draws.w, ideal[:, :8], nominal[:, :8], [], SETTINGS, horizon=8,
-                      machinery=machinery)
+        run_baselines(
+            van_der_pol, draws.x0, draws.w, ideal[:, :8], nominal[:, :8], [], SETTINGS, horizon=8, machinery=machinery
+        )
 
 
 def test_the_clock_column_is_k_for_a_step_or_for_each_sample():

@@ -3,16 +3,14 @@ import pytest
 
 from closed_loop.feedback import Warmup
 from closed_loop.simulation import simulate_closed_loop, simulate_closed_loops
+from closed_loop.windows import output_windows
 from plants.discretization import BatchPlant
 from plants.sampling import draw_scenarios
-from closed_loop.windows import output_windows
 
 
 def test_constant_feedback_reproduces_the_open_loop(reactor):
     draws = draw_scenarios(reactor, 0, range(6))
-    result = simulate_closed_loop(
-        reactor, lambda windows: np.full((windows.shape[0], 1), 0.3), draws.x0, draws.w, M=10
-    )
+    result = simulate_closed_loop(reactor, lambda windows: np.full((windows.shape[0], 1), 0.3), draws.x0, draws.w, M=10)
     u = np.full((6, reactor.horizon, 1), 0.3)
     x, y, cost = BatchPlant(reactor).simulate(draws.x0, u, draws.w)
     np.testing.assert_allclose(result.x, x)
@@ -59,8 +57,7 @@ def test_warmup_policies_apply_inputs_before_the_first_full_window(reactor, warm
 def test_unknown_warmup_policy_is_rejected(reactor):
     draws = draw_scenarios(reactor, 2, range(1))
     with pytest.raises(ValueError, match="warmup.policy: must be one of"):
-        simulate_closed_loop(reactor, lambda w: w[:, :1], draws.x0, draws.w, M=2, horizon=3,
-                             warmup=Warmup("magic"))
+        simulate_closed_loop(reactor, lambda w: w[:, :1], draws.x0, draws.w, M=2, horizon=3, warmup=Warmup("magic"))
 
 
 def test_feedbacks_simulated_together_equal_each_one_alone(reactor):
@@ -71,8 +68,9 @@ def test_feedbacks_simulated_together_equal_each_one_alone(reactor):
 
     sequence = np.full((4, 3, 1), 0.2)
     for warmup in (Warmup(), Warmup("sequence", sequence=sequence)):
-        together = simulate_closed_loops(reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3,
-                                         horizon=25, warmup=warmup)
+        together = simulate_closed_loops(
+            reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3, horizon=25, warmup=warmup
+        )
         for level, result in zip((0.05, 0.1), together):
             alone = simulate_closed_loop(reactor, bang(level), draws.x0, draws.w, M=3, horizon=25, warmup=warmup)
             for name in ("x", "u", "y", "cost", "left_validity"):

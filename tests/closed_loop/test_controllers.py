@@ -1,13 +1,20 @@
 import numpy as np
 import pytest
 
-from closed_loop.feedback import Warmup
-from closed_loop.simulation import simulate_closed_loops
 from closed_loop.controllers import (
-    CertaintyEquivalenceNmpc, Controller, HorizonSolvers, Knowledge, OpenLoopReplay,
-    ShrinkingHorizonNmpc, WindowFeedback, simulate_controllers, solve_open_loop,
+    CertaintyEquivalenceNmpc,
+    Controller,
+    HorizonSolvers,
+    Knowledge,
+    OpenLoopReplay,
+    ShrinkingHorizonNmpc,
+    WindowFeedback,
+    simulate_controllers,
+    solve_open_loop,
 )
 from closed_loop.estimation import FullInformationEstimator
+from closed_loop.feedback import Warmup
+from closed_loop.simulation import simulate_closed_loops
 from plants.sampling import draw_scenarios
 
 HORIZON = 30
@@ -21,10 +28,12 @@ def test_window_feedback_equals_the_paper_closed_loop(reactor):
     draws = draw_scenarios(reactor, 3, range(4))
     sequence = np.full((4, 3, 1), 0.2)
     for warmup, past in ((Warmup(), False), (Warmup("sequence", sequence=sequence), True)):
-        expected = simulate_closed_loops(reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3,
-                                         horizon=25, warmup=warmup, past_inputs=past)
-        controllers = [WindowFeedback(f"bang {level}", bang(level), 3, warmup=warmup, past_inputs=past)
-                       for level in (0.05, 0.1)]
+        expected = simulate_closed_loops(
+            reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3, horizon=25, warmup=warmup, past_inputs=past
+        )
+        controllers = [
+            WindowFeedback(f"bang {level}", bang(level), 3, warmup=warmup, past_inputs=past) for level in (0.05, 0.1)
+        ]
         got = simulate_controllers(reactor, controllers, draws.x0, draws.w, horizon=25)
         for result, controller in zip(expected, controllers):
             mine = got[controller.name]

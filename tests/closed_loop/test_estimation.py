@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from plants.discretization import BatchPlant
 from closed_loop.estimation import FullInformationEstimator, identifiability
+from plants.discretization import BatchPlant
 from plants.sampling import draw_scenarios
 
 HORIZON = 60
@@ -37,6 +37,7 @@ def test_every_unknown_is_locally_identifiable_on_an_excited_trajectory(reactor,
 def test_with_a_constant_input_at_steady_state_w_is_not_identifiable(reactor):
     # From the steady state of one input the outputs are constant: 6 unknowns, one number.
     from plants.discretization import BatchPlant
+
     w0 = np.asarray(reactor.w_nominal)
     u = np.full((1, 400, 1), 0.3)
     x, _, _ = BatchPlant(reactor).simulate(np.array([[0.3, 0.1, 0.2]]), u, w0[None])

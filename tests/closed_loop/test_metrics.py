@@ -4,7 +4,11 @@ import numpy as np
 import pytest
 
 from closed_loop.metrics import (
-    compare_controllers, comparison_table, gap_to_ideal, paper_reading, recovered_advantage,
+    compare_controllers,
+    comparison_table,
+    gap_to_ideal,
+    paper_reading,
+    recovered_advantage,
 )
 
 
@@ -60,17 +64,24 @@ def test_a_near_zero_nominal_cost_is_never_reported_without_saying_so():
 def test_compare_controllers_builds_one_table_with_every_baseline():
     rng = np.random.default_rng(0)
     j_star = -40 + rng.normal(0, 2, 30)
-    costs = {"replay": j_star + 4 + rng.normal(0, 1, 30), "learned": j_star + 5 + rng.normal(0, 1, 30),
-             "nominal": j_star * 0 + 0.1}
+    costs = {
+        "replay": j_star + 4 + rng.normal(0, 1, 30),
+        "learned": j_star + 5 + rng.normal(0, 1, 30),
+        "nominal": j_star * 0 + 0.1,
+    }
     result = compare_controllers(costs, j_star, baselines=["replay", "nominal"], n_bootstrap=300)
     assert set(result["learned"].advantages) == {"replay", "nominal"}
     assert set(result["replay"].advantages) == {"nominal"}
     learned = result["learned"].advantages["replay"]
     assert learned.ci[0] <= learned.ratio_of_means <= learned.ci[1]
     assert learned.ratio_of_means < 0  # worse than the replay on average, by construction
-    table = comparison_table(result, j_star, headline="replay",
-                             knows={"replay": "outputs + x0", "learned": "outputs only"},
-                             step_times={"learned": {"median_s": 2e-5, "p99_s": 1e-4, "mean_s": 3e-5}})
+    table = comparison_table(
+        result,
+        j_star,
+        headline="replay",
+        knows={"replay": "outputs + x0", "learned": "outputs only"},
+        step_times={"learned": {"median_s": 2e-5, "p99_s": 1e-4, "mean_s": 3e-5}},
+    )
     assert "| learned | outputs only |" in table and "20 µs / 100 µs / 30 µs" in table
     assert "(baseline)" in table.splitlines()[3]  # the replay row
     assert "CAUTION" in table  # the 'nominal' costs are all near zero

@@ -166,8 +166,10 @@ def test_sweep_numbers_equal_the_cell_records(factory_root):
         assert data.accuracy_of(test) == pytest.approx(metrics["test_accuracy"])
     accuracy = data.accuracies(results, GRID["M"][0], GRID["n_q"], GRID["learner"])
     first = [r for r in records if r["cell"]["M"] == GRID["M"][0]]
-    np.testing.assert_allclose(accuracy["test_accuracy"]["mean"],
-                               [r["metrics"]["test_accuracy"] for r in sorted(first, key=lambda r: r["cell"]["m"])])
+    np.testing.assert_allclose(
+        accuracy["test_accuracy"]["mean"],
+        [r["metrics"]["test_accuracy"] for r in sorted(first, key=lambda r: r["cell"]["m"])],
+    )
 
 
 # --------------------------------------------------------------------------- app and views
@@ -287,18 +289,27 @@ def test_a_campaign_of_100000_scenarios_shows_without_reading_its_trajectories(t
     from storage.store import ChunkResults, TrajectoryStore
 
     n, size, horizon = 100_000, 2_000, 100
-    store = TrajectoryStore.create(str(tmp_path / "big.zarr"),
-                                   CampaignSpec(model="van_der_pol", n_scenarios=n, seed=0, horizon=horizon),
-                                   chunk_size=size)
+    store = TrajectoryStore.create(
+        str(tmp_path / "big.zarr"),
+        CampaignSpec(model="van_der_pol", n_scenarios=n, seed=0, horizon=horizon),
+        chunk_size=size,
+    )
     rng = np.random.default_rng(0)
 
     def chunk(status):
         return ChunkResults(
-            x=rng.normal(size=(size, horizon + 1, 2)), u=rng.uniform(-1, 1, (size, horizon, 1)),
-            y=rng.normal(size=(size, horizon + 1, 1)), cost=rng.uniform(1, 5, size),
-            status=np.full(size, status, np.int8), iterations=rng.integers(5, 30, size).astype("i4"),
-            solve_time=rng.uniform(1e-3, 1e-2, size), attempts=np.ones(size, "i1"),
-            ipopt_status=np.full(size, 3, "i1"), start=np.zeros(size, "i1"), start_cost_spread=np.zeros(size))
+            x=rng.normal(size=(size, horizon + 1, 2)),
+            u=rng.uniform(-1, 1, (size, horizon, 1)),
+            y=rng.normal(size=(size, horizon + 1, 1)),
+            cost=rng.uniform(1, 5, size),
+            status=np.full(size, status, np.int8),
+            iterations=rng.integers(5, 30, size).astype("i4"),
+            solve_time=rng.uniform(1e-3, 1e-2, size),
+            attempts=np.ones(size, "i1"),
+            ipopt_status=np.full(size, 3, "i1"),
+            start=np.zeros(size, "i1"),
+            start_cost_spread=np.zeros(size),
+        )
 
     store.write_chunk(0, chunk(schema.SOLVED))
     store.write_chunk(7, chunk(schema.FAILED))

@@ -17,11 +17,10 @@ from pathlib import Path
 import pytest
 
 from tasks.solving import solve_chunk
-
-from .conftest import make_half_solved_store
-
 from tests.browser import launch_chromium, requires_chromium
 from tests.prefect_server import free_port
+
+from .conftest import make_half_solved_store
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -45,29 +44,38 @@ NEWEST = """(name) => {
   return best;
 }"""
 # A source's columns by its name: the data drawn.
-READ_SOURCE = """(name) => {
+READ_SOURCE = (
+    """(name) => {
   const model = (%s)(name);
   if (model == null) return null;
   const data = model.data;
   const keys = data instanceof Map ? [...data.keys()] : Object.keys(data);
   const column = (k) => Array.from(data instanceof Map ? data.get(k) : data[k]);
   return Object.fromEntries(keys.map((k) => [k, column(k)]));
-}""" % NEWEST
-READ_MODEL = """([name, attribute]) => {
+}"""
+    % NEWEST
+)
+READ_MODEL = (
+    """([name, attribute]) => {
   const model = (%s)(name);
   return model == null ? null : model[attribute];
-}""" % NEWEST
+}"""
+    % NEWEST
+)
 COUNT = """(name) => {
   let n = 0;
   for (const doc of Bokeh.documents) for (const m of doc._all_models.values()) if (m.name === name) n++;
   return n;
 }"""
-SELECT_ROW = """([name, row]) => {
+SELECT_ROW = (
+    """([name, row]) => {
   const model = (%s)(name);
   if (model == null) return false;
   model.selected.indices = [row];
   return true;
-}""" % NEWEST
+}"""
+    % NEWEST
+)
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +95,18 @@ def served(tmp_path, factory_root):
     port = free_port()
     log = open(tmp_path / "dashboard.log", "w+")
     process = subprocess.Popen(
-        [sys.executable, "-c", "import typer; from dashboards.cli import dashboard; typer.run(dashboard)",
-         "--port", str(port), "--store-root", str(root)],
-        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-c",
+            "import typer; from dashboards.cli import dashboard; typer.run(dashboard)",
+            "--port",
+            str(port),
+            "--store-root",
+            str(root),
+        ],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
         env={**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"},
     )
     url = f"http://127.0.0.1:{port}/"
@@ -142,8 +159,9 @@ def wait_for_source(page, name, predicate, timeout=15.0):
 
 
 def open_tab(page, name):
-    page.get_by_role("tab", name=name).click() if page.get_by_role("tab", name=name).count() \
-        else page.get_by_text(name, exact=True).first.click()
+    page.get_by_role("tab", name=name).click() if page.get_by_role("tab", name=name).count() else page.get_by_text(
+        name, exact=True
+    ).first.click()
 
 
 def test_every_view_renders_and_follows_its_widgets(served, screenshots):
@@ -235,8 +253,9 @@ def test_the_export_opens_without_a_server_and_shows_every_view(factory_root, tm
 
     root, _records = factory_root
     path = tmp_path / "report.html"
-    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(root), "--export", str(path),
-                                                "--store", "stores/train.zarr"])
+    result = CliRunner().invoke(
+        scratch_app(), ["dashboard", "--store-root", str(root), "--export", str(path), "--store", "stores/train.zarr"]
+    )
     assert result.exit_code == 0, result.output
     assert path.is_file() and f"written to {path}" in result.output
     with sync_playwright() as p:

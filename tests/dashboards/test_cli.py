@@ -48,8 +48,10 @@ def test_compose_command_line_parses():
 
 def test_an_export_of_a_store_that_is_not_there_is_refused_naming_it(tmp_path):
     (tmp_path / "a.zarr").mkdir()
-    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(tmp_path),
-                                                "--export", str(tmp_path / "r.html"), "--store", "b.zarr"])
+    result = CliRunner().invoke(
+        scratch_app(),
+        ["dashboard", "--store-root", str(tmp_path), "--export", str(tmp_path / "r.html"), "--store", "b.zarr"],
+    )
     assert result.exit_code == 2, result.output
     assert "'b.zarr' is not among" in result.output and not (tmp_path / "r.html").exists()
 
@@ -92,7 +94,10 @@ def test_dashboard_serves_on_its_port_and_refuses_websockets_of_other_origins(tm
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
             [str(BIN / "mpc-factory"), "dashboard", "--port", str(port), "--store-root", str(tmp_path)],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     try:
         deadline = time.monotonic() + 90
         while True:
@@ -121,7 +126,7 @@ def test_the_dashboard_page_is_the_app(monkeypatch, tmp_path):
     monkeypatch.setattr(pn, "serve", lambda panels, **kwargs: calls.append((panels, kwargs)))
     result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(tmp_path)])
     assert result.exit_code == 0, result.output
-    (panels, kwargs), = calls
+    ((panels, kwargs),) = calls
     assert isinstance(panels(), pn.viewable.Viewable)
 
 

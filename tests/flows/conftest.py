@@ -43,7 +43,6 @@ def comparable(url) -> xr.Dataset:
     return ds
 
 
-
 @pytest.fixture(scope="session")
 def reference_run(prefect_server, tmp_path_factory):
     """The uninterrupted reference: SMALL on a 2-worker LocalCluster, chunks of 8.
@@ -107,14 +106,31 @@ def served(prefect_server, tmp_path_factory):
     env.pop("MPC_FACTORY_DASK_ADDRESS", None)
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
-            [str(BIN / "mpc-factory"), "serve", "--nightly-cron", NIGHTLY_CRON, "--timezone", TIMEZONE,
-             "--workers", "2"],
-            env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+            [
+                str(BIN / "mpc-factory"),
+                "serve",
+                "--nightly-cron",
+                NIGHTLY_CRON,
+                "--timezone",
+                TIMEZONE,
+                "--workers",
+                "2",
+            ],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
         try:
             deployments = _wait_for_deployments(
-                ["generate/generate", "generate-nightly/generate-nightly", "sweep/sweep", "reproduce/reproduce",
-                 "aggregate/aggregate"])
+                [
+                    "generate/generate",
+                    "generate-nightly/generate-nightly",
+                    "sweep/sweep",
+                    "reproduce/reproduce",
+                    "aggregate/aggregate",
+                ]
+            )
             _SERVING.append(process)
             yield root, deployments, process
         finally:

@@ -118,8 +118,10 @@ def test_generate_cli_refuses_non_finite_numbers(field, spelling, existing_store
 
 def test_generate_cli_refuses_json_infinity(existing_store, tmp_path):
     config = tmp_path / "campaign.json"
-    config.write_text('{"model": "van_der_pol", "n_scenarios": 8, "seed": 3, "dt": Infinity, '
-                      f'"store": {json.dumps(str(existing_store))}}}')
+    config.write_text(
+        '{"model": "van_der_pol", "n_scenarios": 8, "seed": 3, "dt": Infinity, '
+        f'"store": {json.dumps(str(existing_store))}}}'
+    )
     before = _digest(existing_store)
     assert_one_line_naming(*_cli("generate", "--config", config)[:2], "dt: not a finite number")
     assert _digest(existing_store) == before
@@ -140,8 +142,11 @@ def _refused_everywhere(config_class, flow, parameters, named, problem="not a fi
 @pytest.mark.parametrize("field", GENERATE_NUMERIC)
 def test_nightly_refuses_non_finite_numbers(field, spelling, existing_store):
     template, named = GENERATE_NUMERIC[field]
-    parameters = {**BASE_GENERATE, "store": str(existing_store.parent / "{date}.zarr"),
-                  **_fill(template, NON_FINITE[spelling])}
+    parameters = {
+        **BASE_GENERATE,
+        "store": str(existing_store.parent / "{date}.zarr"),
+        **_fill(template, NON_FINITE[spelling]),
+    }
     before = _digest(existing_store)
     _refused_everywhere(GenerateConfig, generate_nightly, parameters, named)
     assert _digest(existing_store) == before
@@ -151,9 +156,13 @@ def test_nightly_refuses_non_finite_numbers(field, spelling, existing_store):
 @pytest.mark.parametrize("field", SWEEP_NUMERIC)
 def test_sweep_refuses_non_finite_numbers(field, spelling, existing_store, tmp_path):
     template, named = SWEEP_NUMERIC[field]
-    parameters = {"train_store": str(existing_store), "ideal_store": str(existing_store),
-                  "nominal_store": str(existing_store), "results": str(tmp_path / "results"),
-                  **_fill(template, NON_FINITE[spelling])}
+    parameters = {
+        "train_store": str(existing_store),
+        "ideal_store": str(existing_store),
+        "nominal_store": str(existing_store),
+        "results": str(tmp_path / "results"),
+        **_fill(template, NON_FINITE[spelling]),
+    }
     before = _digest(existing_store)
     _refused_everywhere(SweepConfig, sweep, parameters, named)
     assert _digest(existing_store) == before and not (tmp_path / "results").exists()
@@ -170,8 +179,9 @@ def test_reproduce_refuses_non_finite_numbers(field, spelling, tmp_path):
 
 def test_reproduce_cli_refuses_a_non_finite_worker_count(tmp_path):
     """Click's own usage error (a short box, no traceback) for a flag typed as an integer."""
-    result = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "out"), "--workers", "nan"],
-                                env={"COLUMNS": "200"})
+    result = CliRunner().invoke(
+        app, ["reproduce", "--out", str(tmp_path / "out"), "--workers", "nan"], env={"COLUMNS": "200"}
+    )
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert "Invalid value for '--workers'" in result.stderr and "valid integer" in result.stderr
     assert not (tmp_path / "out").exists()
@@ -183,8 +193,10 @@ STRICT_BOOLEANS = {
     "nominal_w 'yes'": ({"nominal_w": "yes"}, "nominal_w: must be true or false"),
     "nominal_w 'false'": ({"nominal_w": "false"}, "nominal_w: must be true or false"),
     "nominal_w 1": ({"nominal_w": 1}, "nominal_w: must be true or false"),
-    "ipopt option true": ({"ipopt_options": {"print_timing_statistics": True}},
-                          "ipopt_options.print_timing_statistics: the solver takes 'yes' / 'no'"),
+    "ipopt option true": (
+        {"ipopt_options": {"print_timing_statistics": True}},
+        "ipopt_options.print_timing_statistics: the solver takes 'yes' / 'no'",
+    ),
     "ipopt option 'nan'": ({"ipopt_options": {"tol": "nan"}}, "ipopt_options.tol: not a finite number"),
 }
 
@@ -226,6 +238,7 @@ def _damaged(change):
         shutil.copytree(existing, path)
         change(path / "zarr.json")
         return path
+
     return make
 
 
@@ -257,14 +270,14 @@ def _drop_status(metadata: Path) -> None:
 
 STORE_TARGETS = {
     "plain file": (lambda path, existing: _plain_file(path), ["is a file, not a store directory"]),
-    "non-store directory": (lambda path, existing: _foreign_directory(path),
-                            ["is a directory that is not a campaign store", "zarr.json"]),
+    "non-store directory": (
+        lambda path, existing: _foreign_directory(path),
+        ["is a directory that is not a campaign store", "zarr.json"],
+    ),
     "truncated zarr.json": (_damaged(_truncate), ["is damaged", "zarr.json is not valid JSON"]),
     "zarr.json not a group": (_damaged(_not_a_group), ["is damaged", "zarr.json", "zarr v3 group"]),
-    "garbled campaign_config": (_damaged(_garble_config),
-                                ["is damaged", "campaign_config", "zarr.json"]),
-    "no campaign_config (interrupted creation)": (_damaged(_drop_config),
-                                                  ["not a complete mpc-data-factory store"]),
+    "garbled campaign_config": (_damaged(_garble_config), ["is damaged", "campaign_config", "zarr.json"]),
+    "no campaign_config (interrupted creation)": (_damaged(_drop_config), ["not a complete mpc-data-factory store"]),
     "no status array": (_damaged(_drop_status), ["is damaged", "status"]),
 }
 
@@ -276,8 +289,7 @@ def test_store_that_is_not_a_usable_store(command, target, existing_store, tmp_p
     path = make(tmp_path / "target.zarr", existing_store)
     before, existing_before = _digest(path), _digest(existing_store)
     if command == "generate":
-        args = ["generate", "--store", path, "--model", "van_der_pol", "--n-scenarios", 8, "--seed", 3,
-                "--horizon", 20]
+        args = ["generate", "--store", path, "--model", "van_der_pol", "--n-scenarios", 8, "--seed", 3, "--horizon", 20]
     else:
         args = ["info", path]
     code, stderr, _ = _cli(*args)
@@ -299,8 +311,19 @@ def test_debug_shows_the_traceback(tmp_path):
 
 def test_generate_on_a_store_of_another_campaign(existing_store):
     before = _digest(existing_store)
-    code, stderr, _ = _cli("generate", "--store", existing_store, "--model", "van_der_pol",
-                           "--n-scenarios", 8, "--seed", 4, "--horizon", 20)
+    code, stderr, _ = _cli(
+        "generate",
+        "--store",
+        existing_store,
+        "--model",
+        "van_der_pol",
+        "--n-scenarios",
+        8,
+        "--seed",
+        4,
+        "--horizon",
+        20,
+    )
     assert_one_line_naming(code, stderr, "seed: stored 3, given 4", "nothing was written")
     assert _digest(existing_store) == before
 
@@ -320,10 +343,22 @@ def test_generate_cli_on_a_store_in_use(existing_store):
 
     before = _digest(existing_store)
     with StoreLease(str(existing_store), ttl=60):
-        code, stderr, _ = _cli("generate", "--store", existing_store, "--model", "van_der_pol",
-                               "--n-scenarios", 8, "--seed", 3, "--horizon", 20)
-    assert_one_line_naming(code, stderr, f"store: {existing_store} is in use by", f"pid {os.getpid()}",
-                           "nothing was written")
+        code, stderr, _ = _cli(
+            "generate",
+            "--store",
+            existing_store,
+            "--model",
+            "van_der_pol",
+            "--n-scenarios",
+            8,
+            "--seed",
+            3,
+            "--horizon",
+            20,
+        )
+    assert_one_line_naming(
+        code, stderr, f"store: {existing_store} is in use by", f"pid {os.getpid()}", "nothing was written"
+    )
     assert _digest(existing_store) == before
 
 
@@ -352,8 +387,13 @@ SWEEP_CONFIG_RANGES = {
 @pytest.mark.parametrize("row", SWEEP_CONFIG_RANGES)
 def test_sweep_config_ranges(row, validation_stores, tmp_path):
     change, message = SWEEP_CONFIG_RANGES[row]
-    parameters = {"train_store": validation_stores["train"], "ideal_store": validation_stores["ideal"],
-                  "nominal_store": validation_stores["nominal"], "results": str(tmp_path / "r"), **change}
+    parameters = {
+        "train_store": validation_stores["train"],
+        "ideal_store": validation_stores["ideal"],
+        "nominal_store": validation_stores["nominal"],
+        "results": str(tmp_path / "r"),
+        **change,
+    }
     named, _, problem = message.partition(": ")
     _refused_everywhere(SweepConfig, sweep, parameters, named, problem)
 
@@ -369,9 +409,14 @@ SWEEP_GRID_RANGES = {
 def test_sweep_grid_out_of_range_for_the_stores(row, prefect_server, validation_stores, tmp_path):
     change, message = SWEEP_GRID_RANGES[row]
     before = {name: _digest(url) for name, url in validation_stores.items()}
-    config = SweepConfig(train_store=validation_stores["train"], ideal_store=validation_stores["ideal"],
-                         nominal_store=validation_stores["nominal"], results=str(tmp_path / "r"),
-                         workers=1, **change)
+    config = SweepConfig(
+        train_store=validation_stores["train"],
+        ideal_store=validation_stores["ideal"],
+        nominal_store=validation_stores["nominal"],
+        results=str(tmp_path / "r"),
+        workers=1,
+        **change,
+    )
     with pytest.raises(ValueError) as error:
         sweep(config)
     assert message in str(error.value)
@@ -390,15 +435,32 @@ def test_generate_flow_refuses_a_plain_file_as_store(prefect_server, tmp_path):
 
 
 def test_the_docs_table_counts_and_names_every_row():
-    rows = (2 * 3 * len(GENERATE_NUMERIC) + 1 + 3 * len(SWEEP_NUMERIC) + 3 * len(REPRODUCE_NUMERIC) + 1
-            + 2 * len(STRICT_BOOLEANS) + 2 * len(STORE_TARGETS) + 6
-            + len(SWEEP_CONFIG_RANGES) + len(SWEEP_GRID_RANGES))
+    rows = (
+        2 * 3 * len(GENERATE_NUMERIC)
+        + 1
+        + 3 * len(SWEEP_NUMERIC)
+        + 3 * len(REPRODUCE_NUMERIC)
+        + 1
+        + 2 * len(STRICT_BOOLEANS)
+        + 2 * len(STORE_TARGETS)
+        + 6
+        + len(SWEEP_CONFIG_RANGES)
+        + len(SWEEP_GRID_RANGES)
+    )
     text = (Path(__file__).resolve().parents[2] / "docs" / "reliability.md").read_text()
     assert f"**{rows} rows**" in text
     for field in (*GENERATE_NUMERIC, *SWEEP_NUMERIC, *REPRODUCE_NUMERIC):
         assert f"`{field}`" in text, field
-    for message in ("is a file, not a store directory", "is a directory that is not a campaign store",
-                    "is not valid JSON", "zarr v3 group", "campaign_config", "lists no status array",
-                    "no campaign store at", "--out: PATH is a file", "made for another campaign",
-                    "is in use by"):
+    for message in (
+        "is a file, not a store directory",
+        "is a directory that is not a campaign store",
+        "is not valid JSON",
+        "zarr v3 group",
+        "campaign_config",
+        "lists no status array",
+        "no campaign store at",
+        "--out: PATH is a file",
+        "made for another campaign",
+        "is in use by",
+    ):
         assert message in text, message

@@ -29,9 +29,15 @@ def test_every_controller_is_recorded_per_scenario(two_chunkings, validation_sto
     assert summary["chunks"] == 3 and summary["computed"] == 3 and summary["scenarios"] == 8
     ds = open_baselines(summary["results"])
     names = feedback_names(2, 8)
-    assert list(ds["controller"].values) == [IDEAL_REPLAY, REPLAY, "nominal NMPC (state, K=5)",
-                                             "CE output NMPC (K=5)", names["learned"], names["clocked"],
-                                             names["paper_nominal"]]
+    assert list(ds["controller"].values) == [
+        IDEAL_REPLAY,
+        REPLAY,
+        "nominal NMPC (state, K=5)",
+        "CE output NMPC (K=5)",
+        names["learned"],
+        names["clocked"],
+        names["paper_nominal"],
+    ]
     ideal = xr.open_zarr(validation_stores["ideal"]).load()
     np.testing.assert_array_equal(ds["validation_scenario"].values, ideal["scenario"].values)
     np.testing.assert_array_equal(ds["J_ideal"].values, ideal["cost"].values)

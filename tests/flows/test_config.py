@@ -3,15 +3,22 @@
 import pytest
 from pydantic import ValidationError
 
-from optimal_control.campaign import CampaignSpec
 from flows.config import EXECUTION_FIELDS, GenerateConfig, available_cores
 from flows.generate import generate, task_runner_for
+from optimal_control.campaign import CampaignSpec
 
 
 def test_campaign_is_the_content_alone():
-    config = GenerateConfig(model="van_der_pol", n_scenarios=12, seed=3, horizon=20,
-                            store="s3://bucket/c.zarr", chunk_size=4, workers=2,
-                            storage_options={"anon": True})
+    config = GenerateConfig(
+        model="van_der_pol",
+        n_scenarios=12,
+        seed=3,
+        horizon=20,
+        store="s3://bucket/c.zarr",
+        chunk_size=4,
+        workers=2,
+        storage_options={"anon": True},
+    )
     spec = CampaignSpec(model="van_der_pol", n_scenarios=12, seed=3, horizon=20)
     assert config.campaign == spec and config.campaign.to_json() == spec.to_json()
     assert set(GenerateConfig.model_fields) == set(CampaignSpec.model_fields) | set(EXECUTION_FIELDS)
@@ -19,8 +26,13 @@ def test_campaign_is_the_content_alone():
 
 def test_defaults():
     config = GenerateConfig()
-    assert (config.store, config.chunk_size, config.workers, config.dask_address,
-            config.storage_options) == ("runs/campaign.zarr", 8, None, None, None)
+    assert (config.store, config.chunk_size, config.workers, config.dask_address, config.storage_options) == (
+        "runs/campaign.zarr",
+        8,
+        None,
+        None,
+        None,
+    )
     assert config.n_workers == available_cores() >= 1
 
 

@@ -51,9 +51,7 @@ def _task_run_names(flow_run_id, expected: int, timeout: float = 60.0) -> list[s
     deadline = time.monotonic() + timeout
     while True:
         with _client() as client:
-            runs = client.read_task_runs(
-                flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id]))
-            )
+            runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
         names = sorted(run.name for run in runs)
         if len(names) >= expected:
             return names
@@ -103,8 +101,7 @@ def test_other_chunking_and_worker_count_give_the_same_store(reference_run, tmp_
 
 def test_chunks_go_largest_first(tmp_path):
     """Only the short last chunk moves, to the end: it fills the gap while the others finish."""
-    store = TrajectoryStore.create(str(tmp_path / "order.zarr"),
-                                   GenerateConfig(**SMALL).campaign, chunk_size=5)
+    store = TrajectoryStore.create(str(tmp_path / "order.zarr"), GenerateConfig(**SMALL).campaign, chunk_size=5)
     assert store.chunk_bounds(4) == (20, 24)
     assert largest_first(store, [4, 0, 2, 3]) == [0, 2, 3, 4]
     assert largest_first(store, [3, 1]) == [3, 1]
@@ -129,8 +126,12 @@ def test_workers_get_the_environment_of_the_cluster_start(monkeypatch):
 def _benchmark_smoke(script: str, prefect_server: str) -> list[str]:
     env = {**os.environ, "PREFECT_API_URL": prefect_server}
     result = subprocess.run(
-        [sys.executable, script, "--smoke"], env=env, capture_output=True,
-        text=True, timeout=300, cwd=Path(__file__).resolve().parents[2],
+        [sys.executable, script, "--smoke"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).resolve().parents[2],
     )
     assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
     return result.stdout.strip().splitlines()
@@ -161,16 +162,33 @@ def dask_cluster(tmp_path):
     env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
     logs = [open(tmp_path / name, "w") for name in ("scheduler.log", "w1.log", "w2.log")]
     commands = [
-        [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-         "--no-dashboard"],
-        *[[str(BIN / "dask"), "worker", address, "--nthreads", "1", "--nworkers", "1",
-           "--host", "127.0.0.1", "--no-dashboard", "--name", f"w{i}"] for i in (1, 2)],
+        [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        *[
+            [
+                str(BIN / "dask"),
+                "worker",
+                address,
+                "--nthreads",
+                "1",
+                "--nworkers",
+                "1",
+                "--host",
+                "127.0.0.1",
+                "--no-dashboard",
+                "--name",
+                f"w{i}",
+            ]
+            for i in (1, 2)
+        ],
     ]
     processes = []
     try:
         for command, log in zip(commands, logs):
-            processes.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
-                                              env=env, cwd=tmp_path, start_new_session=True))
+            processes.append(
+                subprocess.Popen(
+                    command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path, start_new_session=True
+                )
+            )
         from distributed import Client
 
         with Client(address, timeout=30) as client:
@@ -226,9 +244,11 @@ def test_resume_solves_only_what_is_pending(reference_run, tmp_path):
     horizon = store.spec.resolved().horizon
     u_full = np.concatenate([results.u, np.full((8, 1, results.u.shape[2]), np.nan)], axis=1)
     xr.Dataset(  # a crash after the data, before the status: chunk 2 still reads pending
-        {"x": (("scenario", "time", "state"), results.x),
-         "u": (("scenario", "time", "input"), u_full),
-         "cost": ("scenario", results.cost)}
+        {
+            "x": (("scenario", "time", "state"), results.x),
+            "u": (("scenario", "time", "input"), u_full),
+            "cost": ("scenario", results.cost),
+        }
     ).to_zarr(path, region={"scenario": slice(16, 24)}, zarr_format=3)
     assert u_full.shape[1] == horizon + 1
     assert store.pending_chunks() == [0, 2]
@@ -279,6 +299,7 @@ def test_a_failing_chunk_fails_the_run_and_a_rerun_resumes_it(reference_run, tmp
 
 def test_mismatched_resume_is_refused(reference_run, tmp_path):
     from prefect.exceptions import PrefectException  # noqa: F401  (flow errors re-raise)
+
     from storage.store import StoreConfigMismatch
 
     url, _, _ = reference_run
@@ -295,13 +316,25 @@ def test_killed_cli_run_resumes_to_the_same_store(reference_run, prefect_server,
     path = tmp_path / "killed.zarr"
     config_file = tmp_path / "campaign.json"
     config_file.write_text('{"model": "van_der_pol", "horizon": 20}')
-    command = [str(BIN / "mpc-factory"), "generate", "--store", str(path), "--n-scenarios",
-               "24", "--seed", str(SMALL["seed"]), "--chunk-size", "1", "--workers", "1",
-               "--config", str(config_file)]
+    command = [
+        str(BIN / "mpc-factory"),
+        "generate",
+        "--store",
+        str(path),
+        "--n-scenarios",
+        "24",
+        "--seed",
+        str(SMALL["seed"]),
+        "--chunk-size",
+        "1",
+        "--workers",
+        "1",
+        "--config",
+        str(config_file),
+    ]
     env = {**os.environ, "PREFECT_API_URL": prefect_server}
     log = open(tmp_path / "cli.log", "w")
-    process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
-                               start_new_session=True)
+    process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         solved = 0
@@ -339,12 +372,27 @@ def test_cli_help_lists_every_flag_with_its_default():
     result = CliRunner().invoke(app, ["generate", "--help"], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     text = result.output
-    for flag in ("--store", "--n-scenarios", "--seed", "--model", "--nominal-w", "--chunk-size",
-                 "--workers", "--dask-address", "--config", "--horizon"):
+    for flag in (
+        "--store",
+        "--n-scenarios",
+        "--seed",
+        "--model",
+        "--nominal-w",
+        "--chunk-size",
+        "--workers",
+        "--dask-address",
+        "--config",
+        "--horizon",
+    ):
         assert flag in text, flag
-    for default in ("[default: (parallel_reactor)]", "[default: (8)]",
-                    "[default: (--sampled-w)]", "[default: (one per CPU core)]",
-                    "Required unless the --config file sets it", "PREFECT_API_URL"):
+    for default in (
+        "[default: (parallel_reactor)]",
+        "[default: (8)]",
+        "[default: (--sampled-w)]",
+        "[default: (one per CPU core)]",
+        "Required unless the --config file sets it",
+        "PREFECT_API_URL",
+    ):
         assert default in text, default
 
 
@@ -352,8 +400,9 @@ def test_cli_rejects_bad_values_naming_the_field(tmp_path):
     from flows.cli import app
 
     runner = CliRunner()
-    result = runner.invoke(app, ["generate", "--store", str(tmp_path / "s.zarr"),
-                                 "--n-scenarios", "4", "--seed", "0", "--chunk-size", "0"])
+    result = runner.invoke(
+        app, ["generate", "--store", str(tmp_path / "s.zarr"), "--n-scenarios", "4", "--seed", "0", "--chunk-size", "0"]
+    )
     assert result.exit_code == 2 and "chunk_size" in result.output
     result = runner.invoke(app, ["generate", "--store", str(tmp_path / "s.zarr")])
     assert result.exit_code == 2 and "--n-scenarios" in result.output
@@ -368,12 +417,26 @@ def test_cli_generate_on_the_embedded_server(reference_run, tmp_path):
     config_file = tmp_path / "campaign.yaml"
     config_file.write_text("model: van_der_pol\nhorizon: 20\nchunk_size: 6\n")
     env = {key: value for key, value in os.environ.items() if key != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), COLUMNS="200",
-               PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), COLUMNS="200", PREFECT_SERVER_ANALYTICS_ENABLED="false")
     result = subprocess.run(
-        [str(BIN / "mpc-factory"), "generate", "--store", str(path), "--n-scenarios", "24",
-         "--seed", str(SMALL["seed"]), "--workers", "2", "--config", str(config_file)],
-        env=env, capture_output=True, text=True, timeout=240,
+        [
+            str(BIN / "mpc-factory"),
+            "generate",
+            "--store",
+            str(path),
+            "--n-scenarios",
+            "24",
+            "--seed",
+            str(SMALL["seed"]),
+            "--workers",
+            "2",
+            "--config",
+            str(config_file),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-4000:]

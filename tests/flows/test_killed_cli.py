@@ -16,16 +16,33 @@ from tests.processes import servers_on, temporary_server_environment, written
 
 
 def _command(store):
-    return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", "van_der_pol",
-            "--n-scenarios", "200", "--seed", "1", "--horizon", "60", "--chunk-size", "2", "--workers", "2"]
+    return [
+        str(BIN / "mpc-factory"),
+        "generate",
+        "--store",
+        str(store),
+        "--model",
+        "van_der_pol",
+        "--n-scenarios",
+        "200",
+        "--seed",
+        "1",
+        "--horizon",
+        "60",
+        "--chunk-size",
+        "2",
+        "--workers",
+        "2",
+    ]
 
 
 def test_sigkilled_generate_leaves_no_server_behind_and_resumes(tmp_path):
     store, home, log_path = tmp_path / "k.zarr", tmp_path / "prefect-home", tmp_path / "cli.log"
     env = temporary_server_environment(home)
     with open(log_path, "w") as log:
-        process = subprocess.Popen(_command(store), env=env, stdout=log, stderr=subprocess.STDOUT,
-                                   start_new_session=True)
+        process = subprocess.Popen(
+            _command(store), env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
     try:
         deadline = time.monotonic() + 240
         while written(store) < 4:

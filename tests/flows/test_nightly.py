@@ -22,9 +22,15 @@ def test_a_nightly_store_without_a_date_is_rejected():
 
 
 def test_nightly_deployment_defaults_and_overrides(tmp_path):
-    deployments = {d.name: d for d in build_deployments(
-        store_root=str(tmp_path), nightly_cron="0 3 * * 1-5", timezone="Europe/Paris",
-        nightly_overrides={"n_scenarios": 64, "model": "van_der_pol"})}
+    deployments = {
+        d.name: d
+        for d in build_deployments(
+            store_root=str(tmp_path),
+            nightly_cron="0 3 * * 1-5",
+            timezone="Europe/Paris",
+            nightly_overrides={"n_scenarios": 64, "model": "van_der_pol"},
+        )
+    }
     nightly = deployments["generate-nightly"]
     assert nightly.schedules[0].schedule.cron == "0 3 * * 1-5"
     assert nightly.schedules[0].schedule.timezone == "Europe/Paris"

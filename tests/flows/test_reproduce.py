@@ -4,24 +4,41 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from closed_loop.simulation import simulate_closed_loop
 from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.simulation import simulate_closed_loop
+from flows.reproduce import ReproduceConfig, reproduce
 from learning.export import OutputFeedback, load_controller
 from plants.model import get_model
-from flows.reproduce import ReproduceConfig, reproduce
 from storage.baselines import open_baselines
 from tasks import report as report_module
 
 
 def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp_path):
     out = tmp_path / "repro"
-    config = ReproduceConfig(scale="quick", out=str(out), model="van_der_pol", horizon=20, M=2,
-                             m_values=[4, 8], n_q=10, n_v=6, workers=2, baselines=True, baselines_every=5)
+    config = ReproduceConfig(
+        scale="quick",
+        out=str(out),
+        model="van_der_pol",
+        horizon=20,
+        M=2,
+        m_values=[4, 8],
+        n_q=10,
+        n_v=6,
+        workers=2,
+        baselines=True,
+        baselines_every=5,
+    )
     summary = reproduce(config)
     report = (out / "report.md").read_text()
     assert "| 4 |" in report and "| 8 |" in report
-    for name in ("parameter_dispersion", "solve_time_cdf", "optimal_inputs", "confusion_matrices", "closed_loop",
-                 "controllers"):
+    for name in (
+        "parameter_dispersion",
+        "solve_time_cdf",
+        "optimal_inputs",
+        "confusion_matrices",
+        "closed_loop",
+        "controllers",
+    ):
         png = out / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert f"figures/{name}.png" in report
@@ -41,8 +58,7 @@ def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp
     controller = load_controller(out / "controllers" / "m8")
     plant = get_model("van_der_pol")
     ideal = stores["ideal"].load()
-    batch = simulate_closed_loop(plant, controller, ideal["x0"].values[:1], ideal["w"].values[:1],
-                                 M=2, horizon=20)
+    batch = simulate_closed_loop(plant, controller, ideal["x0"].values[:1], ideal["w"].values[:1], M=2, horizon=20)
     runtime = OutputFeedback(controller)
     np.testing.assert_array_equal([runtime.step(batch.y[0, k]) for k in range(20)], batch.u[0])
 
@@ -52,14 +68,17 @@ def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp
     for row in summary["rows"]:
         cell = results.sel(M=2, m=row["m"], seed=0).isel(n_q=0, learner=0)
         np.testing.assert_allclose(cell["J_ideal"].values, ideal["cost"].values)  # J* of the ideal store
-        expected = closed_loop_metrics(cell["J_ideal"].values, cell["J_nominal"].values,
-                                       cell["J_learned"].values, seed=0)
+        expected = closed_loop_metrics(
+            cell["J_ideal"].values, cell["J_nominal"].values, cell["J_learned"].values, seed=0
+        )
         assert row["recovered_advantage"] == pytest.approx(expected.recovered_advantage)
         assert row["gain_ideal"] == pytest.approx(expected.gain_ideal)
         assert row["gain_learned"] == pytest.approx(expected.gain_learned)
         assert row["samples"] == solved * row["m"]
-        assert (f"| {row['m']} | {row['samples']} | {expected.gain_ideal:.1%} | {expected.gain_learned:.1%} | "
-                f"{expected.recovered_advantage:.1%} [") in report
+        assert (
+            f"| {row['m']} | {row['samples']} | {expected.gain_ideal:.1%} | {expected.gain_learned:.1%} | "
+            f"{expected.recovered_advantage:.1%} ["
+        ) in report
     # The exported m = 8 controller is the forest whose closed-loop costs the report shows.
     whole = simulate_closed_loop(plant, controller, ideal["x0"].values, ideal["w"].values, M=2, horizon=20)
     np.testing.assert_allclose(whole.cost, results.sel(M=2, m=8, seed=0).isel(n_q=0, learner=0)["J_learned"].values)

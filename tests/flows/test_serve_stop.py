@@ -29,14 +29,20 @@ def test_sigterm_stops_serve_and_its_run_within_seconds(prefect_server, no_other
     env.pop("MPC_FACTORY_DASK_ADDRESS", None)
     log_path = tmp_path / "serve.log"
     with open(log_path, "wb") as log:
-        process = subprocess.Popen([str(BIN / "mpc-factory"), "serve", "--workers", "2"], env=env,
-                                   stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        process = subprocess.Popen(
+            [str(BIN / "mpc-factory"), "serve", "--workers", "2"],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     try:
         deployment = _wait_for_deployments(["generate/generate"])["generate/generate"]
         store = tmp_path / "served.zarr"
         config = dict(deployment.parameters["config"])
-        config.update(model="van_der_pol", n_scenarios=400, seed=1, horizon=60, chunk_size=2,
-                      store=str(store), workers=2)
+        config.update(
+            model="van_der_pol", n_scenarios=400, seed=1, horizon=60, chunk_size=2, store=str(store), workers=2
+        )
         flow_run = run_deployment(deployment.id, parameters={"config": config}, timeout=0)
         deadline = time.monotonic() + 240
         while not 0 <= _pending(store) <= 396:

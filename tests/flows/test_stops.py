@@ -22,8 +22,24 @@ STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI
 def _command(store):
     # Long enough (~25 s even with a warm compile cache, fatrop's solves being fast) that a signal sent
     # once 4 chunks are written lands mid-run even on a loaded machine.
-    return [str(BIN / "mpc-factory"), "generate", "--store", str(store), "--model", "van_der_pol",
-            "--n-scenarios", "600", "--seed", "1", "--horizon", "120", "--chunk-size", "2", "--workers", "2"]
+    return [
+        str(BIN / "mpc-factory"),
+        "generate",
+        "--store",
+        str(store),
+        "--model",
+        "van_der_pol",
+        "--n-scenarios",
+        "600",
+        "--seed",
+        "1",
+        "--horizon",
+        "120",
+        "--chunk-size",
+        "2",
+        "--workers",
+        "2",
+    ]
 
 
 def _flow_run_states(home) -> list[str]:
@@ -39,9 +55,14 @@ def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_pat
     with open(log_path, "w") as log:
         # As from a terminal: SIGINT at its default. A child inherits an ignored SIGINT
         # (whatever in this test session ignored it), and Python then leaves it ignored.
-        process = subprocess.Popen(_command(store), env=env, stdout=log, stderr=subprocess.STDOUT,
-                                   start_new_session=True,
-                                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        process = subprocess.Popen(
+            _command(store),
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
     try:
         deadline = time.monotonic() + 240
         while written(store) < 4:

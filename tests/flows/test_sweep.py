@@ -12,9 +12,15 @@ from tasks.sweeping import run_cell
 def sweep_run(prefect_server, validation_stores, tmp_path_factory):
     results = tmp_path_factory.mktemp("sweep") / "results"
     config = SweepConfig(
-        train_store=validation_stores["train"], ideal_store=validation_stores["ideal"],
-        nominal_store=validation_stores["nominal"], results=str(results),
-        M=[0, 2], m=[4, 8], n_q=[8, 16], seeds=[0], workers=2,
+        train_store=validation_stores["train"],
+        ideal_store=validation_stores["ideal"],
+        nominal_store=validation_stores["nominal"],
+        results=str(results),
+        M=[0, 2],
+        m=[4, 8],
+        n_q=[8, 16],
+        seeds=[0],
+        workers=2,
     )
     return config, sweep(config)
 
@@ -47,10 +53,13 @@ def test_recorded_cells_are_not_recomputed(sweep_run):
     np.testing.assert_array_equal(xr.open_zarr(summary["results"])["m"].values, [4, 8, 12])
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"m": [25]}, r"M \+ m: must be <= N = 20"),
-    ({"n_q": [99]}, r"n_q: must be <= 16"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"m": [25]}, r"M \+ m: must be <= N = 20"),
+        ({"n_q": [99]}, r"n_q: must be <= 16"),
+    ],
+)
 def test_bad_grids_are_rejected_before_any_cell(sweep_run, change, message):
     config, _ = sweep_run
     with pytest.raises(ValueError, match=message):
@@ -67,14 +76,21 @@ def test_controller_export_names_and_largest_cells_first():
 
     base = dict(train_store="t", ideal_store="i", nominal_store="n", seeds=[3, 1])
     single = SweepConfig(**base, export_controllers="/x")
-    assert str(controller_directory(single, {"M": 10, "m": 50, "n_q": 9, "learner": "rf_classifier",
-                                              "seed": 1})) == "/x/m50"
-    assert controller_directory(single, {"M": 10, "m": 50, "n_q": 9, "learner": "rf_classifier",
-                                         "seed": 3}) is None  # only the first seed exports
+    assert (
+        str(controller_directory(single, {"M": 10, "m": 50, "n_q": 9, "learner": "rf_classifier", "seed": 1}))
+        == "/x/m50"
+    )
+    assert (
+        controller_directory(single, {"M": 10, "m": 50, "n_q": 9, "learner": "rf_classifier", "seed": 3}) is None
+    )  # only the first seed exports
     grid = SweepConfig(**base, M=[2, 4], export_controllers="/x")
-    assert str(controller_directory(grid, {"M": 4, "m": 8, "n_q": 9, "learner": "rf_classifier",
-                                            "seed": 1})) == "/x/M4-m8-nq9-rf_classifier"
-    assert controller_directory(SweepConfig(**base), {"M": 4, "m": 8, "n_q": 9,
-                                                      "learner": "rf_classifier", "seed": 1}) is None
+    assert (
+        str(controller_directory(grid, {"M": 4, "m": 8, "n_q": 9, "learner": "rf_classifier", "seed": 1}))
+        == "/x/M4-m8-nq9-rf_classifier"
+    )
+    assert (
+        controller_directory(SweepConfig(**base), {"M": 4, "m": 8, "n_q": 9, "learner": "rf_classifier", "seed": 1})
+        is None
+    )
     todo = [("a", {"m": 10, "n_q": 50}), ("b", {"m": 200, "n_q": 50}), ("c", {"m": 50, "n_q": 500})]
     assert [key for key, _ in _largest_first(todo)] == ["c", "b", "a"]

@@ -70,10 +70,15 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             page.on("pageerror", lambda error: page_errors.append(str(error)))
             page.on("console", lambda msg: console_errors.append(msg.text) if msg.type == "error" else None)
-            page.on("requestfailed", lambda request: failed_requests.append(
-                f"{request.url} ({request.failure})"))
-            page.on("response", lambda response: server_errors.append(f"{response.status} {response.url}")
-                    if response.status >= 500 and response.url.startswith(origin) else None)
+            page.on("requestfailed", lambda request: failed_requests.append(f"{request.url} ({request.failure})"))
+            page.on(
+                "response",
+                lambda response: (
+                    server_errors.append(f"{response.status} {response.url}")
+                    if response.status >= 500 and response.url.startswith(origin)
+                    else None
+                ),
+            )
             # The UI may greet a first visit with a newsletter dialog; dismiss it whenever it shows.
             page.add_locator_handler(
                 page.get_by_role("dialog", name="Join the Prefect Community"),
@@ -117,10 +122,16 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
         finally:
             browser.close()
 
-    print(f"UI flow run {flow_run_id}: {final} in the UI {finished - submitted:.1f} s after Submit "
-          f"({finished - started:.1f} s in the browser)")
-    for kind, items in [("page errors", page_errors), ("console errors", console_errors),
-                        ("failed requests", failed_requests), ("server 5xx", server_errors)]:
+    print(
+        f"UI flow run {flow_run_id}: {final} in the UI {finished - submitted:.1f} s after Submit "
+        f"({finished - started:.1f} s in the browser)"
+    )
+    for kind, items in [
+        ("page errors", page_errors),
+        ("console errors", console_errors),
+        ("failed requests", failed_requests),
+        ("server 5xx", server_errors),
+    ]:
         if items:
             print(f"{kind} ({len(items)}):", *sorted(set(items)), sep="\n  ")
 

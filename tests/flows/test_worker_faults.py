@@ -46,9 +46,13 @@ def _written(path) -> int:
 
 def _chunk_transitions(client) -> list[tuple[str, str, str, str]]:
     """(key, start, finish, stimulus) of every solve-chunk key the scheduler moved."""
+
     def read(dask_scheduler):
-        return [(str(t.key), t.start, t.finish, t.stimulus_id) for t in dask_scheduler.transition_log
-                if str(t.key).startswith("solve-chunk-")]
+        return [
+            (str(t.key), t.start, t.finish, t.stimulus_id)
+            for t in dask_scheduler.transition_log
+            if str(t.key).startswith("solve-chunk-")
+        ]
 
     return client.run_on_scheduler(read)
 
@@ -58,8 +62,7 @@ def _chunk(key: str) -> int:
 
 
 @pytest.mark.parametrize("victim", ["worker", "worker and its nanny"])
-def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(
-        victim, prefect_server, dask_cluster, tmp_path):  # noqa: F811
+def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(victim, prefect_server, dask_cluster, tmp_path):  # noqa: F811
     """``worker``: the worker process dies, its nanny starts a new one. ``worker and its
     nanny``: the whole ``dask worker`` is gone, the other worker finishes the campaign."""
     from distributed import Client
@@ -80,8 +83,10 @@ def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(
                 assert time.monotonic() < deadline, "no chunk written in 120 s"
                 time.sleep(0.005)
             # The victim: a worker holding a chunk right now (executing or next in its queue).
-            holding = {address: [key for key in keys if str(key).startswith("solve-chunk-")]
-                       for address, keys in client.processing().items()}
+            holding = {
+                address: [key for key in keys if str(key).startswith("solve-chunk-")]
+                for address, keys in client.processing().items()
+            }
             victim_address = next((address for address, keys in holding.items() if keys), None)
             assert victim_address is not None, "the kill came too late: no chunk in flight"
             written_at_kill = _written(path)
@@ -103,18 +108,22 @@ def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(
     # held: in flight, or finished with a result not yet gathered (a result lives on its
     # worker), which Dask reruns or the flow resubmits. A rerun rewrites the same bytes,
     # so the store holds each scenario once either way.
-    runs = Counter(_chunk(key) for key, start, finish, _ in transitions
-                   if (start, finish) == ("processing", "memory"))
+    runs = Counter(_chunk(key) for key, start, finish, _ in transitions if (start, finish) == ("processing", "memory"))
     assert sorted(runs) == list(range(n_chunks))
-    taken_back = {_chunk(key): start for key, start, finish, stimulus in transitions
-                  if finish == "released" and stimulus.startswith("handle-worker-cleanup")}
+    taken_back = {
+        _chunk(key): start
+        for key, start, finish, stimulus in transitions
+        if finish == "released" and stimulus.startswith("handle-worker-cleanup")
+    }
     rerun = sorted(chunk for chunk, count in runs.items() if count > 1)
     assert set(rerun) <= set(taken_back), (rerun, taken_back)
     # The kill hit work in flight: the scheduler took a running or queued chunk back.
     assert "processing" in taken_back.values(), f"no chunk was in flight on the killed worker: {taken_back}"
-    print(f"killed the {victim} at {written_at_kill}/{CAMPAIGN['n_scenarios']} scenarios written; "
-          f"taken back from it: {len(taken_back)} chunks "
-          f"({sum(s == 'processing' for s in taken_back.values())} in flight); "
-          f"chunk runs {sum(runs.values())} for {n_chunks} chunks (run again: {rerun}); "
-          f"summary: {len(summary['chunks_solved'])} chunks, {summary['scenarios_solved']} scenarios")
+    print(
+        f"killed the {victim} at {written_at_kill}/{CAMPAIGN['n_scenarios']} scenarios written; "
+        f"taken back from it: {len(taken_back)} chunks "
+        f"({sum(s == 'processing' for s in taken_back.values())} in flight); "
+        f"chunk runs {sum(runs.values())} for {n_chunks} chunks (run again: {rerun}); "
+        f"summary: {len(summary['chunks_solved'])} chunks, {summary['scenarios_solved']} scenarios"
+    )
     assert_identical(comparable(path), comparable(clean))

@@ -21,8 +21,10 @@ def _prefixes(dask_scheduler) -> list[str]:
 
 @task
 def read_on_a_worker(url: str) -> dict:
-    loaded = {"sweep cell": int(_loaded_at(url, "worker-reads")["cost"].size),
-              "store": int(TrajectoryStore(url).load()["cost"].size)}
+    loaded = {
+        "sweep cell": int(_loaded_at(url, "worker-reads")["cost"].size),
+        "store": int(TrajectoryStore(url).load()["cost"].size),
+    }
     return {"sizes": loaded, "prefixes": distributed.get_client().run_on_scheduler(_prefixes)}
 
 

@@ -7,8 +7,8 @@ from sklearn.preprocessing import FunctionTransformer
 
 from closed_loop.simulation import simulate_closed_loop
 from learning.export import OutputFeedback, export_controller, load_controller
-from plants.labels import PAPER_BINS
 from learning.learners import fit_controller
+from plants.labels import PAPER_BINS
 from plants.sampling import draw_scenarios
 
 
@@ -17,8 +17,15 @@ def controller():
     rng = np.random.default_rng(0)
     windows = rng.uniform(0, 0.2, size=(400, 4))
     u = np.where(windows[:, 0] > windows[:, 3], 0.449, 0.049)
-    return fit_controller(windows, PAPER_BINS.classify(u), np.repeat(np.arange(40), 10), M=3,
-                          input_lower=(0.049,), input_upper=(0.449,), bins=PAPER_BINS)
+    return fit_controller(
+        windows,
+        PAPER_BINS.classify(u),
+        np.repeat(np.arange(40), 10),
+        M=3,
+        input_lower=(0.049,),
+        input_upper=(0.449,),
+        bins=PAPER_BINS,
+    )
 
 
 def test_controller_round_trips_through_its_export(tmp_path, controller, reactor):
@@ -54,9 +61,16 @@ def test_past_input_controller_sees_its_inputs_in_closed_loop_and_at_runtime(rea
     M = 3
     features = rng.uniform(0, 0.45, size=(600, 2 * M + 1))
     u = np.where(features[:, M + 1] > 0.25, 0.449, 0.049)  # "repeat the last input"
-    controller = fit_controller(features, PAPER_BINS.classify(u), np.repeat(np.arange(60), 10), M=M,
-                                input_lower=(0.049,), input_upper=(0.449,), bins=PAPER_BINS,
-                                learner="rf_classifier_past_inputs")
+    controller = fit_controller(
+        features,
+        PAPER_BINS.classify(u),
+        np.repeat(np.arange(60), 10),
+        M=M,
+        input_lower=(0.049,),
+        input_upper=(0.449,),
+        bins=PAPER_BINS,
+        learner="rf_classifier_past_inputs",
+    )
     assert controller.past_inputs
     seen = []
 
@@ -67,7 +81,7 @@ def test_past_input_controller_sees_its_inputs_in_closed_loop_and_at_runtime(rea
     draws = draw_scenarios(reactor, 0, range(2))
     batch = simulate_closed_loop(reactor, spy, draws.x0, draws.w, M=M, horizon=12, past_inputs=True)
     for k in range(M, 12):  # the previous inputs are the applied ones, newest first
-        np.testing.assert_array_equal(seen[k][:, M + 1:], batch.u[:, k - M:k, 0][:, ::-1])
+        np.testing.assert_array_equal(seen[k][:, M + 1 :], batch.u[:, k - M : k, 0][:, ::-1])
     export_controller(controller, tmp_path / "ctl", output_names=["x2"], dt=0.02)
     runtime = OutputFeedback(load_controller(tmp_path / "ctl"))
     np.testing.assert_array_equal([runtime.step(batch.y[0, k]) for k in range(12)], batch.u[0])

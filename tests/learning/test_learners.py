@@ -1,12 +1,11 @@
 import numpy as np
 import pytest
-
-from plants.labels import PAPER_BINS
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.metrics import mean_absolute_error
 from sklearn.model_selection import GroupShuffleSplit
 
 from learning.learners import ForestPredictor, fit_controller, fit_learner, learner_spec
+from plants.labels import PAPER_BINS
 
 
 def _synthetic(n_groups=30, per_group=20, seed=0):
@@ -19,8 +18,9 @@ def _synthetic(n_groups=30, per_group=20, seed=0):
 
 def test_classifier_learns_a_separable_rule_and_applies_class_values():
     features, u, groups = _synthetic()
-    controller = fit_controller(features, PAPER_BINS.classify(u), groups, M=3, input_lower=(0.049,),
-                                input_upper=(0.449,), bins=PAPER_BINS)
+    controller = fit_controller(
+        features, PAPER_BINS.classify(u), groups, M=3, input_lower=(0.049,), input_upper=(0.449,), bins=PAPER_BINS
+    )
     scores = {s.split: s for s in controller.scores}
     assert set(scores) == {"by_sample", "by_scenario"}
     assert scores["by_scenario"].test_score > 0.9
@@ -33,8 +33,9 @@ def test_classifier_learns_a_separable_rule_and_applies_class_values():
 
 def test_regressor_predicts_raw_inputs_learns_the_rule_and_clips_to_the_bounds():
     features, u, groups = _synthetic()
-    controller = fit_controller(features, u[:, None], groups, M=3, input_lower=(0.049,),
-                                input_upper=(0.449,), learner="rf_regressor")
+    controller = fit_controller(
+        features, u[:, None], groups, M=3, input_lower=(0.049,), input_upper=(0.449,), learner="rf_regressor"
+    )
     # The same estimator as the plain sklearn recipe of the learner on float64 rows.
     plain = learner_spec("rf_regressor").factory(0).fit(features, u)
     fresh = np.random.default_rng(5).normal(size=(400, 4))
@@ -43,16 +44,24 @@ def test_regressor_predicts_raw_inputs_learns_the_rule_and_clips_to_the_bounds()
     rule = np.where(fresh[:, 0] > 0, 0.449, 0.049)
     assert np.mean(np.abs(controller(fresh)[:, 0] - rule)) < 0.05
     # The by-scenario score is the mean absolute error of an independent split and fit.
-    train, test = next(GroupShuffleSplit(n_splits=1, test_size=0.33, random_state=0)
-                       .split(features, u, groups))
+    train, test = next(GroupShuffleSplit(n_splits=1, test_size=0.33, random_state=0).split(features, u, groups))
     held_out = learner_spec("rf_regressor").factory(0).fit(features[train], u[train])
     by_scenario = {s.split: s for s in controller.scores}["by_scenario"]
     assert by_scenario.metric == "mean_absolute_error"
     assert by_scenario.test_score == pytest.approx(
-        mean_absolute_error(u[test], held_out.predict(features[test])), rel=1e-12)
+        mean_absolute_error(u[test], held_out.predict(features[test])), rel=1e-12
+    )
     # Inputs beyond the bounds are clipped to them, exactly.
-    narrow = fit_controller(features, u[:, None], groups, M=3, input_lower=(0.1,), input_upper=(0.3,),
-                            learner="rf_regressor", evaluate_splits=False)
+    narrow = fit_controller(
+        features,
+        u[:, None],
+        groups,
+        M=3,
+        input_lower=(0.1,),
+        input_upper=(0.3,),
+        learner="rf_regressor",
+        evaluate_splits=False,
+    )
     raw = plain.predict(fresh)
     assert np.any(raw > 0.3) and np.any(raw < 0.1)
     np.testing.assert_array_equal(narrow(fresh)[:, 0], np.clip(raw, 0.1, 0.3))
@@ -63,8 +72,7 @@ def test_unknown_learner_and_bad_split_are_rejected():
     with pytest.raises(ValueError, match="learner: must be one of"):
         fit_controller(features, u, groups, M=0, input_lower=(0,), input_upper=(1,), learner="svm")
     with pytest.raises(ValueError, match=r"test_size: must be in \(0, 1\)"):
-        fit_controller(features, u, groups, M=0, input_lower=(0,), input_upper=(1,),
-                       bins=PAPER_BINS, test_size=1.5)
+        fit_controller(features, u, groups, M=0, input_lower=(0,), input_upper=(1,), bins=PAPER_BINS, test_size=1.5)
 
 
 def _forest_data(seed=0, n=3000):
@@ -116,8 +124,20 @@ def test_forest_fits_do_not_depend_on_threads_and_predict_in_one_order():
 def test_fit_controller_scores_do_not_depend_on_threads():
     features, u, groups = _synthetic()
     labels = PAPER_BINS.classify(u)
-    runs = [fit_controller(features, labels, groups, M=3, input_lower=(0.049,), input_upper=(0.449,),
-                           bins=PAPER_BINS, seed=2, n_jobs=n_jobs) for n_jobs in (1, 2)]
+    runs = [
+        fit_controller(
+            features,
+            labels,
+            groups,
+            M=3,
+            input_lower=(0.049,),
+            input_upper=(0.449,),
+            bins=PAPER_BINS,
+            seed=2,
+            n_jobs=n_jobs,
+        )
+        for n_jobs in (1, 2)
+    ]
     for a, b in zip(runs[0].scores, runs[1].scores):
         assert (a.split, a.train_score, a.test_score) == (b.split, b.train_score, b.test_score)
         np.testing.assert_array_equal(a.test_confusion, b.test_confusion)
@@ -160,8 +180,17 @@ def test_the_other_classifiers_learn_a_separable_law_and_round_trip_through_expo
 
     features, u = _forest_data(3, 3000)
     labels = PAPER_BINS.classify(u)
-    controller = fit_controller(features[:2000], labels[:2000], np.arange(2000) // 20, M=4, input_lower=(0.049,),
-                                input_upper=(0.449,), learner=learner, bins=PAPER_BINS, seed=1)
+    controller = fit_controller(
+        features[:2000],
+        labels[:2000],
+        np.arange(2000) // 20,
+        M=4,
+        input_lower=(0.049,),
+        input_upper=(0.449,),
+        learner=learner,
+        bins=PAPER_BINS,
+        seed=1,
+    )
     accuracy = np.mean(controller.predict(features[2000:]) == labels[2000:])
     assert accuracy > 0.9, accuracy  # the law is two thresholds on the features
     export_controller(controller, tmp_path / learner, output_names=["y"], dt=0.1)

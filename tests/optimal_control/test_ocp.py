@@ -60,11 +60,9 @@ def test_numerical_failure_is_recorded_not_raised(van_der_pol):
 
 
 def test_failed_fatrop_is_rescued_by_ipopt_then_recorded(van_der_pol):
-    solver = OcpSolver(van_der_pol, horizon=20, fatrop_options={"max_iter": 1},
-                       ipopt_options={"max_iter": 1})
+    solver = OcpSolver(van_der_pol, horizon=20, fatrop_options={"max_iter": 1}, ipopt_options={"max_iter": 1})
     solution = solver.solve(np.array([1.0, -0.5]), np.array([1.0]))
-    assert [m.split(":")[0] for m in solution.messages] == [
-        "primary[mid]", "ipopt[mid]", "fallback[upper]"]
+    assert [m.split(":")[0] for m in solution.messages] == ["primary[mid]", "ipopt[mid]", "fallback[upper]"]
     assert solution.messages[0].endswith("Fatrop_Failed")
     assert solution.outcome == FAILED and solution.start == -1
 

@@ -4,9 +4,9 @@ reactor: the OCP from a visited state, with the inputs that led there fixed."""
 import numpy as np
 import pytest
 
-from plants.model import get_model
 from optimal_control.ocp import OcpSolver
 from optimal_control.relabel import applied_digest, relabel_rows, switch_schedule
+from plants.model import get_model
 from plants.sampling import draw_scenarios
 
 REACTOR = get_model("parallel_reactor")
@@ -22,10 +22,10 @@ def scenarios():
     return draw_scenarios(REACTOR, 0, np.arange(3))
 
 
-@pytest.mark.parametrize("index, k, same_inputs", [(0, 60, False), (1, 125, False), (2, 200, True),
-                                                    (2, 30, True)])
-def test_a_relabel_from_a_state_on_the_optimal_trajectory_reproduces_the_optimal_inputs(solver, scenarios,
-                                                                                        index, k, same_inputs):
+@pytest.mark.parametrize("index, k, same_inputs", [(0, 60, False), (1, 125, False), (2, 200, True), (2, 30, True)])
+def test_a_relabel_from_a_state_on_the_optimal_trajectory_reproduces_the_optimal_inputs(
+    solver, scenarios, index, k, same_inputs
+):
     """Bellman: the optimum's tail is optimal from the state it reaches, so the relabel
     (first start: the optimum itself) is as good, to the solver's tolerance, or better
     where another start finds a better tail (J* is a local optimum: measured on

@@ -22,9 +22,7 @@ def test_reactor_discretization_matches_radau_on_sampled_distribution(reactor):
     n = 50
     draws = draw_scenarios(reactor, seed=2024, scenario_ids=range(n))
     u = _random_admissible_inputs(reactor, n, reactor.horizon, np.random.default_rng(7))
-    reference = radau_trajectories(
-        reactor_rhs, draws.x0, u, draws.w, reactor.dt, jacobian=reactor_jacobian
-    )
+    reference = radau_trajectories(reactor_rhs, draws.x0, u, draws.w, reactor.dt, jacobian=reactor_jacobian)
     x, _, _ = BatchPlant(reactor).simulate(draws.x0, u[..., None], draws.w)
     error = np.abs(x - reference).max(axis=(1, 2))
     print(f"reactor: worst max-abs state error {error.max():.3e}, median {np.median(error):.3e}")
@@ -37,9 +35,7 @@ def test_reactor_single_rk4_step_per_period_is_not_enough(reactor):
     draws = draw_scenarios(reactor, seed=2024, scenario_ids=range(n))
     u = np.full((n, 60, 1), reactor.input_upper[0])
     x, _, _ = BatchPlant(reactor, substeps=1).simulate(draws.x0, u, draws.w)
-    reference = radau_trajectories(
-        reactor_rhs, draws.x0, u[..., 0], draws.w, reactor.dt, jacobian=reactor_jacobian
-    )
+    reference = radau_trajectories(reactor_rhs, draws.x0, u[..., 0], draws.w, reactor.dt, jacobian=reactor_jacobian)
     with np.errstate(invalid="ignore"):
         error = np.nan_to_num(np.abs(x - reference), nan=np.inf).max()
     assert error > TOLERANCE

@@ -33,7 +33,7 @@ def test_inconsistent_model_is_rejected():
         PlantModel(**{**fields, "name": "broken", "w_nominal": (1.0, 2.0)})
 
 
-USER_PLANT = '''
+USER_PLANT = """
 import casadi as ca
 from plants.model import PlantModel
 
@@ -50,7 +50,7 @@ TANK = PlantModel(
     w_nominal=(0.5,), w_sigma=(0.2,),
     dt=0.1, horizon=15, state_lower=(0.0,), state_upper=(10.0,),
 )
-'''
+"""
 
 
 def test_a_user_adds_a_plant_by_writing_one_file(tmp_path, monkeypatch):

@@ -9,11 +9,18 @@ from storage.baselines import assemble, chunk_key, load_chunk, save_chunk
 def record(scenarios, names=("a", "b"), steps=3):
     n = len(scenarios)
     values = {name: [float(s) + i for s in scenarios] for i, name in enumerate(names)}
-    return {"context": {"run": 1}, "scenario": list(scenarios), "J_ideal": [-float(s) for s in scenarios],
-            "controllers": list(names), "knows": {name: f"knows {name}" for name in names},
-            "cost": values, "left_validity": {name: [False] * n for name in names},
-            "failed_solves": {name: [0] * n for name in names}, "failed_estimates": {name: [1] * n for name in names},
-            "step_seconds": {name: [[0.1 * k + s for s in scenarios] for k in range(steps)] for name in names}}
+    return {
+        "context": {"run": 1},
+        "scenario": list(scenarios),
+        "J_ideal": [-float(s) for s in scenarios],
+        "controllers": list(names),
+        "knows": {name: f"knows {name}" for name in names},
+        "cost": values,
+        "left_validity": {name: [False] * n for name in names},
+        "failed_solves": {name: [0] * n for name in names},
+        "failed_estimates": {name: [1] * n for name in names},
+        "step_seconds": {name: [[0.1 * k + s for s in scenarios] for k in range(steps)] for name in names},
+    }
 
 
 def test_chunks_in_any_order_give_one_dataset_by_scenario():

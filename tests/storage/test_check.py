@@ -59,8 +59,9 @@ def test_a_corrupted_chunk_file_is_named(copy_of):
     chunk_file.write_bytes(b"\x00garbage" + chunk_file.read_bytes()[9:40])
     report = check_store(str(copy_of), sample=4)
     assert not report.ok
-    assert any(f.what == "unreadable chunk" and f.detail.startswith("x, chunk 1 (scenarios 4..7)")
-               for f in report.findings), report.findings
+    assert any(
+        f.what == "unreadable chunk" and f.detail.startswith("x, chunk 1 (scenarios 4..7)") for f in report.findings
+    ), report.findings
     code, output = _check(copy_of)
     assert code == 1 and "unreadable chunk: x, chunk 1" in output
 

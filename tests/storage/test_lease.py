@@ -44,11 +44,19 @@ def test_the_heartbeat_keeps_a_short_lease_alive(tmp_path):
 
 def _dead_owner_lease(url, expires_in):
     """A lease left by a process that died (SIGKILL: no release)."""
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
-                          text=True).stdout.strip()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
     now = time.time()
-    record = {"owner": "dead-owner", "user": "someone", "host": "elsewhere", "pid": int(dead),
-              "command": "mpc-factory generate", "heartbeat": now, "expires": now + expires_in}
+    record = {
+        "owner": "dead-owner",
+        "user": "someone",
+        "host": "elsewhere",
+        "pid": int(dead),
+        "command": "mpc-factory generate",
+        "heartbeat": now,
+        "expires": now + expires_in,
+    }
     with open(lease_url(url), "w") as handle:
         json.dump(record, handle)
     return record
@@ -99,11 +107,26 @@ def test_two_concurrent_cli_runs_one_solves_the_other_writes_nothing(tmp_path, s
     for the lease within a second or two of each other, while the winner solves for
     several seconds (400 scenarios); the loser refuses, naming the winner."""
     url = str(tmp_path / "race.zarr")
-    command = [str(BIN / "mpc-factory"), "solve-local", "--store", url, "--model", "van_der_pol",
-               "--n-scenarios", "400", "--seed", "4", "--horizon", "20", "--chunk-size", "8"]
+    command = [
+        str(BIN / "mpc-factory"),
+        "solve-local",
+        "--store",
+        url,
+        "--model",
+        "van_der_pol",
+        "--n-scenarios",
+        "400",
+        "--seed",
+        "4",
+        "--horizon",
+        "20",
+        "--chunk-size",
+        "8",
+    ]
     env = {**os.environ, "COLUMNS": "300"}
-    runs = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-            for _ in range(2)]
+    runs = [
+        subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) for _ in range(2)
+    ]
     try:
         results = [(run.pid, *run.communicate(timeout=600), run.returncode) for run in runs]
     finally:
@@ -113,8 +136,8 @@ def test_two_concurrent_cli_runs_one_solves_the_other_writes_nothing(tmp_path, s
     codes = sorted(code for *_, code in results)
     assert codes != [0, 0], "both ran in turn: no contest (the winner finished before the other asked)"
     assert codes == [0, 2], results
-    (winner, *_), = [r for r in results if r[-1] == 0]
-    (_, loser_out, loser_err, _), = [r for r in results if r[-1] == 2]
+    ((winner, *_),) = [r for r in results if r[-1] == 0]
+    ((_, loser_out, loser_err, _),) = [r for r in results if r[-1] == 2]
     loser = loser_err.strip()
     assert "is in use by" in loser and f"pid {winner}" in loser and "nothing was written" in loser
     assert "\n" not in loser and loser_out == ""
@@ -134,9 +157,27 @@ def test_a_cli_run_on_a_store_in_use_is_refused_and_the_store_is_unchanged(tmp_p
     shutil.copytree(solved_store.url, url)
     before = tree_digest(url)
     with StoreLease(url, ttl=60):
-        result = subprocess.run([str(BIN / "mpc-factory"), "solve-local", "--store", url, "--model",
-                                 "van_der_pol", "--n-scenarios", "10", "--seed", "4", "--horizon", "20",
-                                 "--chunk-size", "4"], capture_output=True, text=True, timeout=120)
+        result = subprocess.run(
+            [
+                str(BIN / "mpc-factory"),
+                "solve-local",
+                "--store",
+                url,
+                "--model",
+                "van_der_pol",
+                "--n-scenarios",
+                "10",
+                "--seed",
+                "4",
+                "--horizon",
+                "20",
+                "--chunk-size",
+                "4",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert result.returncode == 2 and "is in use by" in result.stderr, result.stderr
     assert tree_digest(url) == before
 
@@ -157,7 +198,9 @@ def test_the_lease_on_s3(bucket):
         assert first.renew() and not first.lost
     assert not fs.exists("campaigns/leased.zarr.lease")
     # A dead owner's expired lease is taken over.
-    fs.pipe_file("campaigns/leased.zarr.lease", json.dumps(
-        {"owner": "dead", "host": "gone", "pid": 1, "expires": time.time() - 1}).encode())
+    fs.pipe_file(
+        "campaigns/leased.zarr.lease",
+        json.dumps({"owner": "dead", "host": "gone", "pid": 1, "expires": time.time() - 1}).encode(),
+    )
     with StoreLease(url, storage_options=bucket, ttl=30) as taker:
         assert json.loads(fs.cat_file("campaigns/leased.zarr.lease"))["owner"] == taker.token

@@ -9,8 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from flows.cli import app
-from storage.store import (S3_CONNECT_TIMEOUT_ENV, S3_READ_TIMEOUT_ENV, StoreError, TrajectoryStore,
-                           with_timeouts)
+from storage.store import S3_CONNECT_TIMEOUT_ENV, S3_READ_TIMEOUT_ENV, StoreError, TrajectoryStore, with_timeouts
 
 CREDENTIALS = {"key": "testing", "secret": "testing"}
 
@@ -62,15 +61,19 @@ def test_timeouts_are_bounded_by_default_and_given_options_win(monkeypatch):
 
 
 @pytest.mark.parametrize("kind", ["silent", "refusing"])
-def test_an_object_store_that_does_not_answer_is_refused_in_seconds(kind, silent_endpoint, refusing_endpoint,
-                                                                     monkeypatch):
+def test_an_object_store_that_does_not_answer_is_refused_in_seconds(
+    kind, silent_endpoint, refusing_endpoint, monkeypatch
+):
     monkeypatch.setenv(S3_CONNECT_TIMEOUT_ENV, "1")
     monkeypatch.setenv(S3_READ_TIMEOUT_ENV, "1")
     endpoint = silent_endpoint if kind == "silent" else refusing_endpoint
     options = {"client_kwargs": {"endpoint_url": endpoint}, **CREDENTIALS}
     started = time.monotonic()
-    with pytest.raises(StoreError, match=r"store: s3://campaigns/c.zarr: the object store (did not answer|is "
-                                         r"unreachable or silent).*connect timeout 1 s, read timeout 1 s"):
+    with pytest.raises(
+        StoreError,
+        match=r"store: s3://campaigns/c.zarr: the object store (did not answer|is "
+        r"unreachable or silent).*connect timeout 1 s, read timeout 1 s",
+    ):
         TrajectoryStore("s3://campaigns/c.zarr", options)
     assert time.monotonic() - started < 15
 
@@ -79,9 +82,11 @@ def test_the_generate_cli_says_so_in_one_line(silent_endpoint, tmp_path, monkeyp
     monkeypatch.setenv(S3_CONNECT_TIMEOUT_ENV, "1")
     monkeypatch.setenv(S3_READ_TIMEOUT_ENV, "1")
     config = tmp_path / "c.yaml"
-    config.write_text(f"model: van_der_pol\nn_scenarios: 4\nseed: 0\nstore: s3://campaigns/c.zarr\n"
-                      f"storage_options: {{key: testing, secret: testing, client_kwargs: "
-                      f"{{endpoint_url: '{silent_endpoint}'}}}}\n")
+    config.write_text(
+        f"model: van_der_pol\nn_scenarios: 4\nseed: 0\nstore: s3://campaigns/c.zarr\n"
+        f"storage_options: {{key: testing, secret: testing, client_kwargs: "
+        f"{{endpoint_url: '{silent_endpoint}'}}}}\n"
+    )
     started = time.monotonic()
     result = CliRunner().invoke(app, ["generate", "--config", str(config)])
     assert time.monotonic() - started < 15

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from optimal_control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
 from closed_loop.simulation import simulate_closed_loop
+from optimal_control.campaign import CampaignSpec, RelabelCampaignSpec, RelabelSpec
 from optimal_control.relabel import applied_digest
 from plants.sampling import draw_scenarios
 from storage.store import StoreConfigMismatch, TrajectoryStore
@@ -26,10 +26,16 @@ def _feedback(windows):
 
 
 def _relabel(applied, controller="proportional 0.8"):
-    relabel = RelabelSpec(round=1, controller=controller, cloud_size=CLOUD.n_scenarios,
-                          switch_times=SWITCH_TIMES, applied_digest=applied_digest(applied))
-    return RelabelCampaignSpec(**{**CLOUD.model_dump(), "n_scenarios": CLOUD.n_scenarios * len(SWITCH_TIMES),
-                                  "relabel": relabel})
+    relabel = RelabelSpec(
+        round=1,
+        controller=controller,
+        cloud_size=CLOUD.n_scenarios,
+        switch_times=SWITCH_TIMES,
+        applied_digest=applied_digest(applied),
+    )
+    return RelabelCampaignSpec(
+        **{**CLOUD.model_dump(), "n_scenarios": CLOUD.n_scenarios * len(SWITCH_TIMES), "relabel": relabel}
+    )
 
 
 @pytest.fixture(scope="module")
@@ -111,10 +117,15 @@ def test_relabel_samples_are_the_windows_after_each_switch(relabel_store, M, m):
     np.testing.assert_array_equal(derived.k, ks)
 
 
-def test_derivation_over_several_rounds_equals_the_concatenation_of_each(solved_store, relabel_store, closed_loop,
-                                                                         tmp_path):
-    second = _solved(str(tmp_path / "round2.zarr"), _relabel(closed_loop.u[::-1].copy(), "reversed"),
-                     closed_loop.u[::-1].copy(), chunk_size=4)
+def test_derivation_over_several_rounds_equals_the_concatenation_of_each(
+    solved_store, relabel_store, closed_loop, tmp_path
+):
+    second = _solved(
+        str(tmp_path / "round2.zarr"),
+        _relabel(closed_loop.u[::-1].copy(), "reversed"),
+        closed_loop.u[::-1].copy(),
+        chunk_size=4,
+    )
     datasets = [solved_store.dataset().load(), relabel_store.dataset().load(), second.dataset().load()]
     union = derive_training_sets(datasets, 3, 6, targets="inputs")
     parts = [derive_training_set(ds, 3, 6, targets="inputs") for ds in datasets]

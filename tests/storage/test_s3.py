@@ -24,8 +24,11 @@ CREDENTIALS = {"key": "testing", "secret": "testing"}
 def s3_endpoint(tmp_path_factory):
     port = free_port()
     log = open(tmp_path_factory.mktemp("s3") / "moto.log", "wb")
-    process = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1",
-                                "-p", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    process = subprocess.Popen(
+        [str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     endpoint = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 30
     while True:
@@ -78,5 +81,6 @@ def test_mismatched_resume_on_s3_is_refused(bucket):
     url = "s3://campaigns/refuse.zarr"
     TrajectoryStore.create(url, spec, chunk_size=2, storage_options=bucket)
     with pytest.raises(StoreConfigMismatch, match="seed: stored 4, given 5"):
-        TrajectoryStore.open_or_create(url, CampaignSpec(**{**SMALL, "n_scenarios": 4, "seed": 5}), 2,
-                                       storage_options=bucket)
+        TrajectoryStore.open_or_create(
+            url, CampaignSpec(**{**SMALL, "n_scenarios": 4, "seed": 5}), 2, storage_options=bucket
+        )

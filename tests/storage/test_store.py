@@ -31,8 +31,18 @@ def test_written_chunks_round_trip_identically(tmp_path, small_spec):
     results = solve_scenarios(small_spec, np.arange(4, 8))
     store.write_chunk(1, results)
     expected["u"].values[4:8, :-1] = results.u
-    for name in ("x", "y", "cost", "status", "iterations", "solve_time", "attempts", "ipopt_status",
-                 "start", "start_cost_spread"):
+    for name in (
+        "x",
+        "y",
+        "cost",
+        "status",
+        "iterations",
+        "solve_time",
+        "attempts",
+        "ipopt_status",
+        "start",
+        "start_cost_spread",
+    ):
         expected[name].values[4:8] = getattr(results, name)
     assert_identical(store.dataset().load(), expected)
     assert store.pending_chunks() == [0, 2]
@@ -85,8 +95,13 @@ def test_resume_with_the_same_config_opens_the_store(solved_store, small_spec):
 
 @pytest.mark.parametrize(
     "change, field",
-    [({"seed": 5}, "seed"), ({"horizon": 30}, "horizon"), ({"nominal_w": True}, "nominal_w"),
-     ({"n_scenarios": 12}, "n_scenarios"), ({"ipopt_options": {"tol": 1e-6}}, "ipopt_options")],
+    [
+        ({"seed": 5}, "seed"),
+        ({"horizon": 30}, "horizon"),
+        ({"nominal_w": True}, "nominal_w"),
+        ({"n_scenarios": 12}, "n_scenarios"),
+        ({"ipopt_options": {"tol": 1e-6}}, "ipopt_options"),
+    ],
 )
 def test_resume_with_another_config_is_refused_without_writing(solved_store, change, field):
     before = tree_digest(solved_store.url)
@@ -112,9 +127,15 @@ def test_create_refuses_an_existing_store(solved_store, small_spec):
 
 @pytest.mark.parametrize(
     "kwargs, message",
-    [({"n_scenarios": 0}, "n_scenarios"), ({"seed": -1}, "seed"), ({"horizon": 0}, "horizon"),
-     ({"dt": 0.0}, "dt"), ({"w_sigma": [0.1, 0.2]}, "w_sigma: model 'van_der_pol' has 1"),
-     ({"model": "nope"}, "model: unknown model 'nope'"), ({"bogus": 1}, "bogus")],
+    [
+        ({"n_scenarios": 0}, "n_scenarios"),
+        ({"seed": -1}, "seed"),
+        ({"horizon": 0}, "horizon"),
+        ({"dt": 0.0}, "dt"),
+        ({"w_sigma": [0.1, 0.2]}, "w_sigma: model 'van_der_pol' has 1"),
+        ({"model": "nope"}, "model: unknown model 'nope'"),
+        ({"bogus": 1}, "bogus"),
+    ],
 )
 def test_bad_campaign_config_is_rejected_early(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -135,8 +156,9 @@ def test_opening_a_missing_store_names_it(tmp_path):
 
 
 def test_failed_scenarios_are_marked_and_stay_nan(tmp_path):
-    spec = CampaignSpec(**{**SMALL, "n_scenarios": 3, "ipopt_options": {"max_iter": 1},
-                           "fatrop_options": {"max_iter": 1}})
+    spec = CampaignSpec(
+        **{**SMALL, "n_scenarios": 3, "ipopt_options": {"max_iter": 1}, "fatrop_options": {"max_iter": 1}}
+    )
     url = str(tmp_path / "failing.zarr")
     store = TrajectoryStore.create(url, spec, chunk_size=3)
     summary = solve_chunk(url, 0)
@@ -165,7 +187,9 @@ def test_resuming_a_store_of_another_schema_is_refused_and_writes_nothing(tmp_pa
     TrajectoryStore.create(url, small_spec, chunk_size=4)
     zarr.open_group(url, mode="r+").attrs["schema_version"] = schema.SCHEMA_VERSION - 1
     before = tree_digest(tmp_path / "old.zarr")
-    with pytest.raises(StoreConfigMismatch, match=f"schema_version: .* written with schema {schema.SCHEMA_VERSION - 1}"):
+    with pytest.raises(
+        StoreConfigMismatch, match=f"schema_version: .* written with schema {schema.SCHEMA_VERSION - 1}"
+    ):
         TrajectoryStore.open_or_create(url, small_spec, chunk_size=4)
     assert tree_digest(tmp_path / "old.zarr") == before
     assert TrajectoryStore(url).dataset().sizes["scenario"] == 10  # still readable

@@ -63,10 +63,12 @@ def test_class_targets_bin_the_raw_inputs(solved_store):
 
 @pytest.mark.parametrize(
     "M, m, message",
-    [(-1, 5, r"M: must be an integer >= 0, got -1"),
-     (2, 0, r"m: must be an integer >= 1, got 0"),
-     (5, 16, r"M \+ m: must be <= N = 20 .* allowed m for this M is 1\.\.15"),
-     (20, 1, r"M: must be < N = 20")],
+    [
+        (-1, 5, r"M: must be an integer >= 0, got -1"),
+        (2, 0, r"m: must be an integer >= 1, got 0"),
+        (5, 16, r"M \+ m: must be <= N = 20 .* allowed m for this M is 1\.\.15"),
+        (20, 1, r"M: must be < N = 20"),
+    ],
 )
 def test_bad_window_lengths_are_rejected_and_the_store_is_unchanged(solved_store, M, m, message):
     before = tree_digest(solved_store.url)
@@ -86,8 +88,9 @@ def test_past_input_features_equal_a_naive_loop(solved_store, M, m):
     derived = derive_training_set(ds, M, m, targets="inputs", past_inputs=True)
     features, _, _, _ = naive_training_set(ds, M, m)
     u = ds["u"].values[np.isin(ds["status"].values, (1, 2))]
-    expected_inputs = [[u[i, k - lag, 0] for lag in range(1, M + 1)]
-                       for i in range(u.shape[0]) for k in range(M, M + m)]
+    expected_inputs = [
+        [u[i, k - lag, 0] for lag in range(1, M + 1)] for i in range(u.shape[0]) for k in range(M, M + m)
+    ]
     np.testing.assert_array_equal(derived.features[:, : M + 1], features)
-    np.testing.assert_array_equal(derived.features[:, M + 1:], np.array(expected_inputs).reshape(len(derived), M))
-    assert derived.feature_names[M + 1:] == tuple(f"force[k-{lag}]" for lag in range(1, M + 1))
+    np.testing.assert_array_equal(derived.features[:, M + 1 :], np.array(expected_inputs).reshape(len(derived), M))
+    assert derived.feature_names[M + 1 :] == tuple(f"force[k-{lag}]" for lag in range(1, M + 1))

@@ -8,7 +8,6 @@ so "never imported" is checked on disk, not only in ``sys.modules``.
 
 import json
 import sys
-import textwrap
 import uuid
 
 import numpy as np
@@ -16,21 +15,21 @@ import pytest
 from typer.testing import CliRunner
 
 import plants.model as model_registry
-from optimal_control.campaign import CampaignSpec
-from plants.model import TRUSTED_MODELS_ENV, ModelNotAvailable
 from flows.cli import app
 from flows.config import GenerateConfig
+from optimal_control.campaign import CampaignSpec
+from plants.model import TRUSTED_MODELS_ENV, ModelNotAvailable
 from storage.store import TrajectoryStore
 from storage.training import derive_training_set
 from tasks.solving import solve_chunk
 from tests.storage.conftest import tree_digest
 
-MARKER_MODULE = '''
+MARKER_MODULE = """
 import pathlib
 pathlib.Path({marker!r}).write_text("imported")
 from plants.model import get_model
 PLANT = get_model("van_der_pol")  # a valid model, so a trusted import can solve
-'''
+"""
 
 
 @pytest.fixture
@@ -55,8 +54,9 @@ def marker_model(tmp_path, monkeypatch, clean_trust):
 def _store_naming(tmp_path, model_name: str, solved_chunks=(0,)) -> str:
     """A real van_der_pol store whose metadata was then edited to name ``model_name``."""
     url = str(tmp_path / "foreign.zarr")
-    store = TrajectoryStore.create(url, CampaignSpec(model="van_der_pol", n_scenarios=4, seed=2,
-                                                     horizon=12), chunk_size=2)
+    store = TrajectoryStore.create(
+        url, CampaignSpec(model="van_der_pol", n_scenarios=4, seed=2, horizon=12), chunk_size=2
+    )
     for chunk in solved_chunks:
         solve_chunk(url, chunk)
     meta_path = tmp_path / "foreign.zarr" / "zarr.json"

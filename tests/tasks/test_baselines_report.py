@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from plants.discretization import BatchPlant
 from closed_loop.metrics import compare_controllers
+from plants.discretization import BatchPlant
 from plants.model import get_model
 from storage.store import TrajectoryStore
 from tasks.evaluation import nominal_replay_costs
@@ -27,7 +27,8 @@ def test_the_replay_is_the_nominal_optimum_on_the_true_plant(stores):
     costs = nominal_replay_costs(ideal, nominal)
     horizon = ideal.sizes["time"] - 1
     _, _, expected = BatchPlant(get_model("van_der_pol")).simulate(
-        ideal["x0"].values, nominal["u"].values[:, :horizon], ideal["w"].values)
+        ideal["x0"].values, nominal["u"].values[:, :horizon], ideal["w"].values
+    )
     np.testing.assert_allclose(costs, expected, rtol=1e-12)
     assert np.all(costs >= ideal["cost"].values - 1e-9 * np.abs(ideal["cost"].values))
 
@@ -49,16 +50,27 @@ def test_the_baselines_table_reads_the_sweep_costs():
         return (dims, values.transpose(0, 2, 1)[None, :, None, None])
 
     results = xr.Dataset(
-        {"J_ideal": cells(np.broadcast_to(j_star[None, :, None], (2, 12, 3)).copy()),
-         "J_learned": cells(learned), "J_nominal": cells(nominal)},
-        coords={"M": [4], "m": [10, 20], "n_q": [30], "learner": ["rf"], "seed": [0, 1, 2],
-                "validation_scenario": np.arange(12)})
+        {
+            "J_ideal": cells(np.broadcast_to(j_star[None, :, None], (2, 12, 3)).copy()),
+            "J_learned": cells(learned),
+            "J_nominal": cells(nominal),
+        },
+        coords={
+            "M": [4],
+            "m": [10, 20],
+            "n_q": [30],
+            "learner": ["rf"],
+            "seed": [0, 1, 2],
+            "validation_scenario": np.arange(12),
+        },
+    )
     replay = j_star + 2.0
     replay[3] = np.nan  # a failed nominal solve
     table = baselines_markdown(results, replay)
     keep = np.arange(12) != 3
-    expected = compare_controllers({REPLAY: replay[keep], "learned, m = 20": learned[1].mean(axis=1)[keep]},
-                                   j_star[keep], baselines=[REPLAY])["learned, m = 20"]
+    expected = compare_controllers(
+        {REPLAY: replay[keep], "learned, m = 20": learned[1].mean(axis=1)[keep]}, j_star[keep], baselines=[REPLAY]
+    )["learned, m = 20"]
     row = next(line for line in table.splitlines() if line.startswith("| learned, m = 20 |"))
     assert f"{expected.gap.mean:.2%} [{expected.gap.ci[0]:.2%}, {expected.gap.ci[1]:.2%}]" in row
     assert f"{expected.advantages[REPLAY].ratio_of_means:.1%}" in row

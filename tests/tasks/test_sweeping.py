@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
 
-from closed_loop.simulation import simulate_closed_loop
 from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.simulation import simulate_closed_loop
 from plants.model import get_model
-from storage.results import assemble, save_cell, load_cell, cell_key
+from storage.results import assemble, cell_key, load_cell, save_cell
 from storage.store import TrajectoryStore
 from storage.training import derive_training_set
 from tasks.sweeping import run_cell
@@ -18,8 +18,7 @@ CELL = {"M": 2, "m": 6, "n_q": 12, "learner": "rf_classifier", "seed": 3}
 
 
 def test_a_cell_equals_a_direct_computation_and_solves_nothing(validation_stores):
-    record = run_cell(validation_stores["train"], validation_stores["ideal"],
-                      validation_stores["nominal"], CELL)
+    record = run_cell(validation_stores["train"], validation_stores["ideal"], validation_stores["nominal"], CELL)
     assert record["metrics"]["solves_during_cell"] == 0
 
     # The same cell, written out by hand from the paper's recipe.
@@ -54,8 +53,7 @@ def test_records_assemble_into_the_results_dataset(tmp_path, validation_stores):
     records = []
     for m in (3, 6):
         cell = {**CELL, "m": m}
-        record = run_cell(validation_stores["train"], validation_stores["ideal"],
-                          validation_stores["nominal"], cell)
+        record = run_cell(validation_stores["train"], validation_stores["ideal"], validation_stores["nominal"], cell)
         key = cell_key({"stores": "x"}, cell)
         save_cell(tmp_path, key, record)
         assert load_cell(tmp_path, key) == record
@@ -72,8 +70,7 @@ def test_the_past_inputs_variant_equals_a_direct_computation(validation_stores):
     """The past-inputs learner, written out by hand: windows of y followed by the M inputs
     applied before k, for training (both forests) and in closed loop."""
     cell = {**CELL, "learner": "rf_classifier_past_inputs"}
-    record = run_cell(validation_stores["train"], validation_stores["ideal"],
-                      validation_stores["nominal"], cell)
+    record = run_cell(validation_stores["train"], validation_stores["ideal"], validation_stores["nominal"], cell)
     assert record["metrics"]["solves_during_cell"] == 0
 
     plant = get_model("van_der_pol")
@@ -90,8 +87,9 @@ def test_the_past_inputs_variant_equals_a_direct_computation(validation_stores):
         return lambda features: bins.input_of(model.predict(features))[:, None]
 
     x0, w = ideal["x0"].values, ideal["w"].values
-    j_learned = simulate_closed_loop(plant, forest(train, train["scenario"].values[:12]), x0, w, M=2,
-                                     horizon=20, past_inputs=True).cost
+    j_learned = simulate_closed_loop(
+        plant, forest(train, train["scenario"].values[:12]), x0, w, M=2, horizon=20, past_inputs=True
+    ).cost
     j_nominal = simulate_closed_loop(plant, forest(nominal), x0, w, M=2, horizon=20, past_inputs=True).cost
     np.testing.assert_allclose(record["J_learned"], j_learned)
     np.testing.assert_allclose(record["J_nominal"], j_nominal)
