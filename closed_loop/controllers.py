@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from closed_loop.estimation import FullInformationEstimator
+from closed_loop.features import FeatureMap, OnlineFeatures
 from closed_loop.feedback import Feedback, Warmup, batch_of_scenarios, warmup_input, window_features
 from closed_loop.metrics import step_time_summary
 from closed_loop.windows import append_clock
@@ -133,6 +134,25 @@ class WindowFeedback(Controller):
         if self.clock:
             features = append_clock(features, k)
         return np.asarray(self.feedback(features), dtype=float).reshape(self.batch, self.model.n_u)
+
+
+class PolicyFeedback(Controller):
+    """A learned policy of a :class:`~closed_loop.features.FeatureMap`'s features: the
+    window maps and ``estimate+clock`` need only the outputs; ``state+w+clock`` is the
+    oracle that reads the true state and w."""
+
+    def __init__(self, name: str, policy: Feedback, feature_map: FeatureMap):
+        self.name, self.policy, self.feature_map = name, policy, feature_map
+        self.knows = Knowledge(state=True, w=True) if feature_map.needs_state_and_w else Knowledge()
+
+    def start(self, model, horizon, batch):
+        self.model, self.batch = model, batch
+        self.features = OnlineFeatures(self.feature_map, model)
+        self.features.start(batch)
+
+    def act(self, observation):
+        features = self.features.at(observation.k, observation.y, observation.u, observation.x, observation.w)
+        return np.asarray(self.policy(features), dtype=float).reshape(self.batch, self.model.n_u)
 
 
 class HorizonSolvers:

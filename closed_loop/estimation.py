@@ -221,3 +221,281 @@ def identifiability(model: PlantModel, x0, w, u, *, sigma_y: float = 1e-3) -> di
         "std": dict(zip(names, std)),
         "condition": float(singular[0] / max(singular[-1], 1e-300)),
     }
+
+
+@dataclass(frozen=True)
+class KalmanSettings:
+    """Tuning of :class:`ExtendedKalmanFilter`, in the units of the sampling law.
+
+    ``sigma_y``: the assumed output noise (std, in output units; > 0 even for exact
+    outputs, where it is the filter's trust in them); ``q_state``: process noise on each
+    state per step, as a fraction of the X0 box's width; ``q_param``: process noise on
+    each parameter's coordinate per step (0: constant parameters); ``parametrization``:
+    the filter's coordinate of w, ``log`` (phi = log(w / w0): w > 0 for any phi, and a
+    rate constant's multiplicative uncertainty becomes additive) or ``relative``
+    (theta = w / w0 - 1, the sampling law's own)."""
+
+    sigma_y: float = 1e-3
+    q_state: float = 1e-4
+    q_param: float = 0.0
+    parametrization: str = "log"
+    kind: str = "ekf"  # "ekf": linearized; "ukf": unscented (2 n + 1 sigma points, no Jacobian)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.sigma_y) and self.sigma_y > 0):
+            raise ValueError(f"sigma_y: must be finite and > 0, got {self.sigma_y!r}")
+        for name in ("q_state", "q_param"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: must be finite and >= 0, got {value!r}")
+        if self.kind not in ("ekf", "ukf"):
+            raise ValueError(f"kind: must be 'ekf' or 'ukf', got {self.kind!r}")
+        if self.parametrization not in PARAMETRIZATIONS:
+            raise ValueError(
+                f"parametrization: must be one of {', '.join(PARAMETRIZATIONS)}; got {self.parametrization!r}"
+            )
+
+
+PARAMETRIZATIONS = ("log", "relative")
+
+
+def parameters_from(coordinate, w0, parametrization: str):
+    """w from the filter's coordinate of it (numpy or CasADi)."""
+    if parametrization == "log":
+        return w0 * (np.exp(coordinate) if isinstance(coordinate, np.ndarray) else ca.exp(coordinate))
+    return w0 * (1 + coordinate)
+
+
+def parameter_prior(w_sigma: np.ndarray, parametrization: str) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance of the filter's coordinate of w under the sampling law
+    w = (1 + nu) w0, nu ~ N(0, w_sigma) truncated to nu > -1 (plants.sampling), by
+    quadrature on a fixed grid (deterministic)."""
+    sigma = np.asarray(w_sigma, dtype=float)
+    if parametrization == "relative":
+        return np.zeros_like(sigma), sigma**2
+    means, variances = [], []
+    for s in sigma:
+        if s == 0:
+            means.append(0.0)
+            variances.append(0.0)
+            continue
+        nu = np.linspace(max(-1 + 1e-9, -12 * s), 12 * s, 40001)
+        density = np.exp(-0.5 * (nu / s) ** 2)
+        density /= density.sum()
+        phi = np.log1p(nu)
+        mean = float(np.sum(density * phi))
+        means.append(mean)
+        variances.append(float(np.sum(density * (phi - mean) ** 2)))
+    return np.asarray(means), np.asarray(variances)
+
+
+def _augmented_functions(
+    model: PlantModel, dt: float, substeps: int, parametrization: str
+) -> tuple[ca.Function, ca.Function]:
+    """On z = (x, theta), w from theta (:func:`parameters_from`): ``predict(z, u) -> (z+, dz+/dz)``
+    and ``measure(z, u_before) -> (y, dy/dz)``."""
+    step = rk4_step_function(model, dt, substeps)
+    output = output_function(model)
+    z = ca.SX.sym("z", model.n_x + model.n_w)
+    u = ca.SX.sym("u", model.n_u)
+    x, theta = z[: model.n_x], z[model.n_x :]
+    w = parameters_from(theta, ca.DM(np.asarray(model.w_nominal, dtype=float)), parametrization)
+    z_next = ca.vertcat(step(x, u, w), theta)
+    y = output(x, u, w)
+    predict = ca.Function("ekf_predict", [z, u], [z_next, ca.jacobian(z_next, z)])
+    measure = ca.Function("ekf_measure", [z, u], [y, ca.jacobian(y, z)])
+    return predict, measure
+
+
+class ExtendedKalmanFilter:
+    """An extended Kalman filter of (x, w) from the outputs, on a batch of scenarios.
+
+    The augmented state z = (x, theta), theta the filter's coordinate of w (log(w / w0) by
+    default, see :class:`KalmanSettings`), starts at the prior the scenarios are drawn
+    from: x at the X0 box's centre with the box's uniform variance (width^2 / 12), theta
+    at the sampling law's mean and variance in that coordinate.  Each step
+    costs one CasADi call mapped over the batch (the plant's RK4 step and its Jacobian)
+    and a few (n_x + n_w)-sized matrix products: microseconds, not an NLP.
+
+    Protocol (the closed loop's): :meth:`update` with y_k, measured under the input
+    applied before k (the middle of U at k = 0), then after the input u_k is applied
+    :meth:`predict` with it.  Estimates are kept inside the X0 box at k = 0, inside the
+    model's validity bounds after, and w inside (0.05, 11) w0.
+    """
+
+    def __init__(
+        self,
+        model: PlantModel,
+        settings: KalmanSettings = KalmanSettings(),
+        *,
+        dt: float | None = None,
+        substeps: int | None = None,
+    ):
+        self.model, self.settings = model, settings
+        self.dt = model.dt if dt is None else float(dt)
+        self.substeps = model.substeps if substeps is None else int(substeps)
+        self._predict, self._measure = _augmented_functions(model, self.dt, self.substeps, settings.parametrization)
+        self._mapped: dict[int, tuple[ca.Function, ca.Function]] = {}
+        n_w = model.n_w
+        self.w0 = np.asarray(model.w_nominal, dtype=float)
+        lower, upper = np.asarray(model.x0_lower, dtype=float), np.asarray(model.x0_upper, dtype=float)
+        theta_mean, theta_variance = parameter_prior(np.asarray(model.w_sigma, dtype=float), settings.parametrization)
+        self.z_prior = np.concatenate([0.5 * (lower + upper), theta_mean])
+        width = np.maximum(upper - lower, 1e-12)
+        self.p_prior = np.diag(np.concatenate([width**2 / 12, theta_variance]))
+        self.q = np.diag(np.concatenate([(settings.q_state * width) ** 2, np.full(n_w, settings.q_param**2)]))
+        self.r = np.eye(model.n_y) * settings.sigma_y**2
+        if settings.parametrization == "log":
+            self.z_lower = np.concatenate([model.lower_state_bounds, np.full(n_w, np.log(0.05))])
+            self.z_upper = np.concatenate([model.upper_state_bounds, np.full(n_w, np.log(11.0))])
+        else:
+            self.z_lower = np.concatenate([model.lower_state_bounds, np.full(n_w, -0.95)])
+            self.z_upper = np.concatenate([model.upper_state_bounds, np.full(n_w, 10.0)])
+        self.u_before = 0.5 * (np.asarray(model.input_lower, dtype=float) + np.asarray(model.input_upper, dtype=float))
+
+    def _functions(self, batch: int) -> tuple[ca.Function, ca.Function]:
+        if batch not in self._mapped:
+            self._mapped[batch] = (self._predict.map(batch), self._measure.map(batch))
+        return self._mapped[batch]
+
+    def start(self, batch: int) -> None:
+        """Every scenario of the batch at the prior."""
+        self.z = np.tile(self.z_prior, (batch, 1))
+        self.p = np.tile(self.p_prior, (batch, 1, 1))
+        self.previous_u = np.tile(self.u_before, (batch, 1))
+
+    def update(self, y: np.ndarray) -> None:
+        """Correct with y_k (B, n_y), measured under the last input given to :meth:`predict`."""
+        batch, n_z, n_y = self.z.shape[0], self.z.shape[1], self.model.n_y
+        _, measure = self._functions(batch)
+        predicted, jac = measure(self.z.T, self.previous_u.T)
+        predicted = np.asarray(predicted).T.reshape(batch, n_y)
+        h = np.asarray(jac).reshape(n_y, batch, n_z).transpose(1, 0, 2)  # (B, n_y, n_z)
+        ph = self.p @ h.transpose(0, 2, 1)  # (B, n_z, n_y)
+        s = h @ ph + self.r
+        gain = np.linalg.solve(s, ph.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H' S^-1
+        innovation = np.asarray(y, dtype=float).reshape(batch, n_y) - predicted
+        # Joseph form: stays symmetric positive definite in floating point.
+        i_kh = np.eye(n_z) - gain @ h
+        p_new = i_kh @ self.p @ i_kh.transpose(0, 2, 1) + gain @ self.r @ gain.transpose(0, 2, 1)
+        self._accept(self.z + (gain @ innovation[:, :, None])[:, :, 0], p_new)
+
+    def predict(self, u: np.ndarray) -> None:
+        """Advance the estimate under the input u_k (B, n_u) just applied."""
+        batch, n_z = self.z.shape
+        predict, _ = self._functions(batch)
+        u = np.asarray(u, dtype=float).reshape(batch, self.model.n_u)
+        z_next, jac = predict(self.z.T, u.T)
+        a = np.asarray(jac).reshape(n_z, batch, n_z).transpose(1, 0, 2)
+        self._accept(np.asarray(z_next).T.reshape(batch, n_z), a @ self.p @ a.transpose(0, 2, 1) + self.q)
+        self.previous_u = u
+
+    def _accept(self, z: np.ndarray, p: np.ndarray) -> None:
+        """Take the new estimate where it is finite (a scenario whose step overflowed
+        keeps its previous one rather than poisoning every later step), clipped to the
+        bounds, with P symmetrized."""
+        finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(p), axis=(1, 2))
+        self.z = np.where(
+            finite[:, None], np.clip(np.where(finite[:, None], z, 0.0), self.z_lower, self.z_upper), self.z
+        )
+        self.p = np.where(finite[:, None, None], 0.5 * (p + p.transpose(0, 2, 1)), self.p)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.z[:, : self.model.n_x]
+
+    @property
+    def w(self) -> np.ndarray:
+        return parameters_from(self.z[:, self.model.n_x :], self.w0, self.settings.parametrization)
+
+    def run(self, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Filter whole records: y (B, N+1, n_y) measured the closed loop's way, u (B, N, n_u).
+        Returns the estimates after each y_k: x (B, N+1, n_x) and w (B, N+1, n_w)."""
+        batch, count = y.shape[0], y.shape[1]
+        self.start(batch)
+        xs = np.empty((batch, count, self.model.n_x))
+        ws = np.empty((batch, count, self.model.n_w))
+        for k in range(count):
+            self.update(y[:, k])
+            xs[:, k], ws[:, k] = self.x, self.w
+            if k < u.shape[1]:
+                self.predict(u[:, k])
+        return xs, ws
+
+
+class UnscentedKalmanFilter(ExtendedKalmanFilter):
+    """The same filter with the unscented transform instead of linearization: 2 n + 1
+    sigma points of z (n = n_x + n_w; weights 1 / 2n, none on the mean: alpha = 1,
+    kappa = 0), each advanced by the plant's step, one mapped CasADi call for the batch.
+    Sigma points are clipped to the bounds before they are propagated."""
+
+    def __init__(
+        self,
+        model: PlantModel,
+        settings: KalmanSettings = KalmanSettings(),
+        *,
+        dt: float | None = None,
+        substeps: int | None = None,
+    ):
+        super().__init__(model, settings, dt=dt, substeps=substeps)
+        step, output = rk4_step_function(model, self.dt, self.substeps), output_function(model)
+        z = ca.SX.sym("z", model.n_x + model.n_w)
+        u = ca.SX.sym("u", model.n_u)
+        x, theta = z[: model.n_x], z[model.n_x :]
+        w = parameters_from(theta, ca.DM(self.w0), settings.parametrization)
+        self._advance = ca.Function("ukf_advance", [z, u], [ca.vertcat(step(x, u, w), theta)])
+        self._observe = ca.Function("ukf_observe", [z, u], [output(x, u, w)])
+        self._sigma_maps: dict[int, tuple[ca.Function, ca.Function]] = {}
+
+    def _sigma_functions(self, count: int) -> tuple[ca.Function, ca.Function]:
+        if count not in self._sigma_maps:
+            self._sigma_maps[count] = (self._advance.map(count), self._observe.map(count))
+        return self._sigma_maps[count]
+
+    def _sigma_points(self) -> np.ndarray:
+        """(B, 2n, n): z +- sqrt(n) columns of chol(P)."""
+        batch, n = self.z.shape
+        jitter = 1e-12 * np.eye(n)
+        try:
+            root = np.linalg.cholesky(self.p + jitter)
+        except np.linalg.LinAlgError:
+            values, vectors = np.linalg.eigh(self.p)
+            root = vectors * np.sqrt(np.clip(values, 0, None))[:, None, :]
+        spread = np.sqrt(n) * root.transpose(0, 2, 1)  # rows: the columns of the root
+        points = np.concatenate([self.z[:, None] + spread, self.z[:, None] - spread], axis=1)
+        return np.clip(points, self.z_lower, self.z_upper)
+
+    def _through(self, function_index: int, points: np.ndarray, u: np.ndarray) -> np.ndarray:
+        batch, count, n = points.shape
+        function = self._sigma_functions(batch * count)[function_index]
+        inputs = np.repeat(u, count, axis=0)
+        out = np.asarray(function(points.reshape(batch * count, n).T, inputs.T)).T
+        return out.reshape(batch, count, -1)
+
+    def update(self, y: np.ndarray) -> None:
+        batch, n = self.z.shape
+        points = self._sigma_points()
+        outputs = self._through(1, points, self.previous_u)  # (B, 2n, n_y)
+        y_mean = outputs.mean(axis=1)
+        dy, dz = outputs - y_mean[:, None], points - points.mean(axis=1, keepdims=True)
+        s = np.einsum("bci,bcj->bij", dy, dy) / (2 * n) + self.r
+        cross = np.einsum("bci,bcj->bij", dz, dy) / (2 * n)
+        gain = np.linalg.solve(s, cross.transpose(0, 2, 1)).transpose(0, 2, 1)
+        innovation = np.asarray(y, dtype=float).reshape(batch, -1) - y_mean
+        z_new = self.z + (gain @ innovation[:, :, None])[:, :, 0]
+        self._accept(z_new, self.p - gain @ s @ gain.transpose(0, 2, 1))
+
+    def predict(self, u: np.ndarray) -> None:
+        batch, n = self.z.shape
+        u = np.asarray(u, dtype=float).reshape(batch, self.model.n_u)
+        advanced = self._through(0, self._sigma_points(), u)  # (B, 2n, n)
+        mean = advanced.mean(axis=1)
+        d = advanced - mean[:, None]
+        self._accept(mean, np.einsum("bci,bcj->bij", d, d) / (2 * n) + self.q)
+        self.previous_u = u
+
+
+def kalman_filter(model: PlantModel, settings: KalmanSettings = KalmanSettings(), **timing) -> ExtendedKalmanFilter:
+    """The filter ``settings.kind`` names."""
+    cls = UnscentedKalmanFilter if settings.kind == "ukf" else ExtendedKalmanFilter
+    return cls(model, settings, **timing)

@@ -34,6 +34,7 @@ from sklearn.neural_network import MLPClassifier
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from closed_loop.features import FeatureMap
 from plants.labels import InputBins
 
 FORESTS = (RandomForestClassifier, RandomForestRegressor)
@@ -100,7 +101,11 @@ class SplitScore:
 
 @dataclass
 class FittedController:
-    """A fitted feedback: features (B, (M+1) n_y [+ M n_u with past_inputs]) -> inputs (B, n_u)."""
+    """A fitted feedback: features (B, (M+1) n_y [+ M n_u with past_inputs]) -> inputs (B, n_u).
+
+    ``feature_map``: None for the paper's window (with ``past_inputs``), else the
+    :class:`~closed_loop.features.FeatureMap` whose features the estimator reads (an
+    estimator's settings included), and ``model_name`` the plant it runs on."""
 
     estimator: object
     learner: str
@@ -111,6 +116,8 @@ class FittedController:
     input_upper: np.ndarray
     scores: list[SplitScore] = field(default_factory=list)
     past_inputs: bool = False
+    feature_map: FeatureMap | None = None
+    model_name: str | None = None
 
     _predict: Callable | None = field(default=None, init=False, repr=False, compare=False)
 

@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
+from closed_loop.features import FeatureMap, trajectory_features
 from closed_loop.windows import (
     output_windows,
     past_input_feature_names,
@@ -80,6 +81,7 @@ def derive_training_set(
     bins: InputBins | None = None,
     scenarios: np.ndarray | None = None,
     past_inputs: bool = False,
+    feature_map: FeatureMap | None = None,
 ) -> TrainingSet:
     """Features and targets of the solved scenarios of ``ds`` (a store's Dataset).
 
@@ -87,6 +89,10 @@ def derive_training_set(
 
     With ``past_inputs`` the features go beyond the paper: the output window is
     followed by the M inputs applied before k, ``[u_{k-1}, ..., u_{k-M}]``.
+
+    ``feature_map`` (:mod:`closed_loop.features`, default the paper's window): the same
+    samples k = M .. M+m-1 with another map's features, computed from the stored
+    trajectories (an estimator runs over the outputs the closed loop would have seen).
     """
     horizon = ds.sizes["time"] - 1
     check_window_lengths(M, m, horizon)
@@ -106,6 +112,10 @@ def derive_training_set(
             raise ValueError(
                 f"bins: model {ds.attrs['model']!r} declares no input classes; pass bins or use targets='inputs'"
             )
+    if feature_map is not None and feature_map.name != "window":
+        if past_inputs:
+            raise ValueError("past_inputs: only with the window feature map")
+        return _mapped_training_set(ds, ids, M, m, feature_map, targets, bins, relabelled, horizon)
     # Only the times that feed a window or a target are read from the store: k in
     # [M, M + m) for a campaign, up to the horizon for a relabel.
     last = horizon if relabelled else M + m
@@ -134,6 +144,33 @@ def derive_training_set(
         M=int(M),
         m=int(m),
         feature_names=tuple(names),
+        target_kind=targets,
+        bins=bins if targets == "classes" else None,
+    )
+
+
+def _mapped_training_set(ds, ids, M, m, feature_map, targets, bins, relabelled, horizon) -> TrainingSet:
+    model = get_model(ds.attrs["model"])
+    selected = ds.sel(scenario=ids)
+    x = selected["x"].values
+    u = selected["u"].isel(time=slice(0, horizon)).values
+    w = selected["w"].values
+    features = trajectory_features(feature_map, model, x, u, w)  # (S, N, F): k = 0 .. N-1
+    k = np.broadcast_to(np.arange(horizon), features.shape[:2])
+    if relabelled:
+        switch = selected["switch_time"].values[:, None]
+        taken = (k >= np.maximum(switch, M)) & (k < switch + m)
+    else:
+        taken = (k >= M) & (k < M + m)
+    raw = u[taken]
+    return TrainingSet(
+        features=features[taken],
+        targets=bins.classify(raw[:, 0]) if targets == "classes" else raw,
+        scenario=np.broadcast_to(ids[:, None], k.shape)[taken],
+        k=k[taken],
+        M=int(M),
+        m=int(m),
+        feature_names=tuple(feature_map.names(model)),
         target_kind=targets,
         bins=bins if targets == "classes" else None,
     )

@@ -33,6 +33,7 @@ MODULE_ORDER = {
         "metrics",
         "evaluation",
         "estimation",
+        "features",
         "controllers",
         "simulation",
         "baselines",
