@@ -29,10 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from closed_loop.baselines import REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines  # noqa: E402
-from closed_loop.controllers import HorizonSolvers, solve_open_loop  # noqa: E402
-from closed_loop.metrics import compare_controllers, comparison_table  # noqa: E402
-from plants.model import get_model  # noqa: E402
+from closed_loop.baselines import REPLAY, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
+from closed_loop.controllers import HorizonSolvers, solve_open_loop
+from closed_loop.metrics import compare_controllers, comparison_table
+from plants.model import get_model
 
 
 def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int):
@@ -42,7 +42,9 @@ def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int
     from tasks.baselines import feedback_names
     from tasks.evaluation import fit_on_store
 
-    open_store = lambda name: xr.open_zarr(str(directory / f"{name}.zarr"), zarr_format=3)  # noqa: E731
+    def open_store(name):
+        return xr.open_zarr(str(directory / f"{name}.zarr"), zarr_format=3)
+
     ideal, nominal, train = open_store("ideal"), open_store("nominal"), open_store("train")
     if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
         raise ValueError("nominal.zarr: its x0s are not the ideal validation campaign's")
@@ -57,7 +59,10 @@ def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int
         controller, _ = fit_on_store(store, M, m, learner, seed, evaluate_splits=False, clock=clock)
         feedbacks.append(LearnedFeedback(names[role], controller, M, past_inputs=controller.past_inputs, clock=clock))
     print(f"fitted three {learner} (M={M}, m={m}) in {time.perf_counter() - started:.1f} s")
-    sel = lambda ds, var: ds[var].values[keep]  # noqa: E731
+
+    def sel(ds, var):
+        return ds[var].values[keep]
+
     return (
         plant,
         horizon,

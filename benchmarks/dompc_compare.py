@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from solve_speed import continuous_costs  # noqa: E402
+from solve_speed import continuous_costs
 
-from optimal_control.campaign import CampaignSpec  # noqa: E402
-from plants.sampling import draw_scenarios  # noqa: E402
-from tasks.solving import _solver_for  # noqa: E402
+from optimal_control.campaign import CampaignSpec
+from plants.sampling import draw_scenarios
+from tasks.solving import _solver_for
 
 
 class DoMpcOcp:
@@ -97,7 +97,7 @@ def main() -> None:
     dompc = DoMpcOcp(model, spec.horizon)
     draws = draw_scenarios(model, spec.seed, range(n))
     rows = []
-    for i, (x0, w) in enumerate(zip(draws.x0, draws.w)):
+    for i, (x0, w) in enumerate(zip(draws.x0, draws.w, strict=True)):
         t_d, ok_d, it_d, u_d = dompc.solve(x0, w)
         s = factory.solve(x0, w)
         u_d = np.clip(u_d, model.input_lower, model.input_upper)
@@ -108,7 +108,7 @@ def main() -> None:
             f"factory {s.solve_time:6.3f} s {s.iterations:4d} it  J {j_d:10.5f} / {j_f:10.5f}",
             flush=True,
         )
-    t_d, ok_d, _, t_f, ok_f, _, j_d, j_f = (np.array(c) for c in zip(*rows))
+    t_d, ok_d, _, t_f, ok_f, _, j_d, j_f = (np.array(c) for c in zip(*rows, strict=True))
     both = ok_d.astype(bool) & ok_f.astype(bool)
     rel = (j_f[both] - j_d[both]) / np.abs(j_d[both])
     print(f"do-mpc : median {np.median(t_d):.3f} s, total {t_d.sum():.1f} s, converged {int(ok_d.sum())}/{n}")

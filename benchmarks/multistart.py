@@ -38,7 +38,7 @@ def main() -> None:
     draws = draw_scenarios(model, args.seed, range(args.n_scenarios))
     cost = np.full((args.n_scenarios, len(names)), np.nan)
     seconds = np.zeros((args.n_scenarios, len(names)))
-    for i, (x0, w) in enumerate(zip(draws.x0, draws.w)):
+    for i, (x0, w) in enumerate(zip(draws.x0, draws.w, strict=True)):
         for j, g in enumerate(names):
             s = solvers[g].solve(x0, w)
             seconds[i, j] = s.solve_time

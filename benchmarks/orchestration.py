@@ -157,7 +157,8 @@ def main() -> None:
                 if timings:
                     extra = (
                         f"  [planned {timings['planned']:.2f} s, cluster up {timings['cluster_ready']:.2f} s, "
-                        f"chunks done {timings['chunks_done']:.2f} s, cluster closed {timings['cluster_closed']:.2f} s, "
+                        f"chunks done {timings['chunks_done']:.2f} s, "
+                        f"cluster closed {timings['cluster_closed']:.2f} s, "
                         f"warm-up {max(timings.get('warmup') or [0]):.2f} s]"
                     )
                 if path == "candidate" and not forkserver_started:

@@ -32,7 +32,7 @@ def main() -> None:
     started = time.perf_counter()
     solver.solve(draws.x0[0], draws.w[0])  # builds and compiles (or loads) the NLP
     print(f"first solve incl. build/compile: {time.perf_counter() - started:.1f} s")
-    solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
+    solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w, strict=True)]
     times = np.array([s.solve_time for s in solutions])
     outcomes = [s.outcome for s in solutions]
     print(
@@ -49,9 +49,9 @@ def main() -> None:
         virtual = OcpSolver(reactor, compile=False)
         pairs = [
             (solver.solve(x0, w).solve_time, virtual.solve(x0, w).solve_time)
-            for x0, w in zip(draws.x0[: args.compare], draws.w[: args.compare])
+            for x0, w in zip(draws.x0[: args.compare], draws.w[: args.compare], strict=True)
         ]
-        compiled_total, vm_total = map(sum, zip(*pairs))
+        compiled_total, vm_total = map(sum, zip(*pairs, strict=True))
         print(
             f"compiled vs CasADi VM on {args.compare} scenarios: {compiled_total:.2f} s vs "
             f"{vm_total:.2f} s, ratio {vm_total / compiled_total:.2f}x"

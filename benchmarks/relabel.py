@@ -40,7 +40,7 @@ def main() -> None:
     for k in switches:
         prefix = np.where(np.arange(k)[:, None] % 30 < 15, upper, lower + 0.2 * (upper - lower))
         agree, better, worse, relative, times = 0, 0, 0, [], []
-        for x0, w in zip(draws.x0, draws.w):
+        for x0, w in zip(draws.x0, draws.w, strict=True):
             fixed = relabel.solve(x0, w, fixed_inputs=prefix)
             state = fixed.x[k]
             shrunk = direct.solve(state, w, remaining=horizon - k)

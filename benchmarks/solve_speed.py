@@ -118,7 +118,7 @@ def main() -> None:
     draws = draw_scenarios(model, spec.seed, range(spec.n_scenarios))
 
     rows = []
-    for i, (x0, w) in enumerate(zip(draws.x0, draws.w)):
+    for i, (x0, w) in enumerate(zip(draws.x0, draws.w, strict=True)):
         # Alternate who goes first, so neither always gets the warmer cache.
         order = ("baseline", "candidate") if i % 2 == 0 else ("candidate", "baseline")
         result = {}
@@ -137,7 +137,7 @@ def main() -> None:
             flush=True,
         )
 
-    t_b, ok_b, it_b, t_c, ok_c, it_c, j_b, j_c = (np.array(c) for c in zip(*rows))
+    t_b, ok_b, it_b, t_c, ok_c, it_c, j_b, j_c = (np.array(c) for c in zip(*rows, strict=True))
     both = ok_b.astype(bool) & ok_c.astype(bool)
     relative = (j_c[both] - j_b[both]) / np.abs(j_b[both])
     print(

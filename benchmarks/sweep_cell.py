@@ -35,19 +35,19 @@ from pathlib import Path
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
-from sklearn.metrics import accuracy_score, confusion_matrix  # noqa: E402
-from sklearn.model_selection import GroupShuffleSplit, train_test_split  # noqa: E402
+import numpy as np
+from sklearn.metrics import accuracy_score, confusion_matrix
+from sklearn.model_selection import GroupShuffleSplit, train_test_split
 
-from closed_loop.evaluation import closed_loop_metrics  # noqa: E402
-from closed_loop.windows import latest_window  # noqa: E402
-from learning.learners import learner_spec  # noqa: E402
-from plants.discretization import batch_plant  # noqa: E402
-from plants.model import get_model  # noqa: E402
-from storage import schema  # noqa: E402
-from storage.store import TrajectoryStore  # noqa: E402
-from storage.training import derive_training_set  # noqa: E402
-from tasks.evaluation import evaluate_cell  # noqa: E402
+from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.windows import latest_window
+from learning.learners import learner_spec
+from plants.discretization import batch_plant
+from plants.model import get_model
+from storage import schema
+from storage.store import TrajectoryStore
+from storage.training import derive_training_set
+from tasks.evaluation import evaluate_cell
 
 # --- the cell as it was (commit 3c40100), kept verbatim in what it computes ----------
 

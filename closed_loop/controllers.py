@@ -78,8 +78,8 @@ class Controller(ABC):
     #: scenarios one by one (NMPC); otherwise the loop divides the call's time by B.
     last_scenario_seconds: np.ndarray | None = None
 
-    def start(self, model: PlantModel, horizon: int, batch: int) -> None:
-        """Called once before step 0."""
+    def start(self, model: PlantModel, horizon: int, batch: int) -> None:  # noqa: B027 - an optional hook
+        """Called once before step 0; a controller with nothing to prepare need not define it."""
 
     @abstractmethod
     def act(self, observation: Observation) -> np.ndarray:
@@ -317,7 +317,7 @@ def simulate_controllers(
     for k in range(horizon):
         y[:, k] = plant.measure(x[:, k], previous_u, w_all)
         u_k = np.empty((batch, model.n_u))
-        for index, (controller, part) in enumerate(zip(controllers, parts)):
+        for index, (controller, part) in enumerate(zip(controllers, parts, strict=True)):
             knows = controller.knows
             observation = Observation(
                 k=k,
@@ -350,7 +350,7 @@ def simulate_controllers(
             left_validity=left[p],
             step_seconds=seconds[i],
         )
-        for i, (c, p) in enumerate(zip(controllers, parts))
+        for i, (c, p) in enumerate(zip(controllers, parts, strict=True))
     }
 
 
@@ -360,5 +360,5 @@ def solve_open_loop(
     """Open-loop optima (inputs (B, N, n_u), costs (B,)) of each (x0, w): what the
     ideal and nominal stores hold, for callers without a store (tests, small runs)."""
     solver = OcpSolver(model, horizon=horizon, **solver_options)
-    solutions = [solver.solve(a, b) for a, b in zip(np.atleast_2d(x0), np.atleast_2d(w))]
+    solutions = [solver.solve(a, b) for a, b in zip(np.atleast_2d(x0), np.atleast_2d(w), strict=True)]
     return np.stack([s.u for s in solutions]), np.array([s.cost for s in solutions])

@@ -218,6 +218,6 @@ def identifiability(model: PlantModel, x0, w, u, *, sigma_y: float = 1e-3) -> di
     return {
         "names": names,
         "singular_values": singular,
-        "std": dict(zip(names, std)),
+        "std": dict(zip(names, std, strict=True)),
         "condition": float(singular[0] / max(singular[-1], 1e-300)),
     }

@@ -17,15 +17,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import panel as pn
+import xarray as xr
 
+from dashboards import catalog
+from dashboards.views import CampaignView, ExplorerView, LearningView, TradeoffView
+from figures import data
+
+# A server has no display; pyplot (if Panel loads it) picks its backend at the first figure, after this.
 matplotlib.use("Agg")
-
-import panel as pn  # noqa: E402
-import xarray as xr  # noqa: E402
-
-from dashboards import catalog  # noqa: E402
-from dashboards.views import CampaignView, ExplorerView, LearningView, TradeoffView  # noqa: E402
-from figures import data  # noqa: E402
 
 #: How often a session checks its store for changes (milliseconds).
 REFRESH_PERIOD_MS = 5_000

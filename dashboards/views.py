@@ -248,7 +248,7 @@ class ExplorerView(_View):
         meanings = data.status_meanings(self.ds)
         status = meanings.get(int(scenario["status"].values), "unknown")
         ratios = data.parameter_ratios(self.ds.isel(scenario=[self._row_of(sid)])).values[0]
-        w = ", ".join(f"{p} {r:.3f}" for p, r in zip(self.ds["param"].values, ratios))
+        w = ", ".join(f"{p} {r:.3f}" for p, r in zip(self.ds["param"].values, ratios, strict=True))
         self.caption.object = (
             f"**Scenario {sid}** ({status}), J* = {float(scenario['cost']):.4g}, w / w0: {w}. "
             f"Window M = {M}: each sample sees y_k ... y_(k-M) (first window shaded green); "

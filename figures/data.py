@@ -45,7 +45,7 @@ def flag_meanings(variable: xr.DataArray) -> dict[int, str]:
     meanings = str(attrs["flag_meanings"]).split()
     if len(values) != len(meanings):
         raise ValueError(f"{variable.name}: {len(values)} flag_values but {len(meanings)} flag_meanings")
-    return {int(v): m for v, m in zip(values, meanings)}
+    return {int(v): m for v, m in zip(values, meanings, strict=True)}
 
 
 def status_meanings(ds: xr.Dataset) -> dict[int, str]:
@@ -111,7 +111,7 @@ def solve_time_quantiles(ds: xr.Dataset, q: tuple[float, ...] = SOLVE_TIME_QUANT
     times = solve_times(ds)
     if times.size == 0:
         return {float(p): float("nan") for p in q}
-    return {float(p): float(v) for p, v in zip(q, np.quantile(times, q))}
+    return {float(p): float(v) for p, v in zip(q, np.quantile(times, q), strict=True)}
 
 
 def iterations(ds: xr.Dataset) -> np.ndarray:

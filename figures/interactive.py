@@ -140,7 +140,7 @@ class TrajectoryFigures:
     def __init__(self, scenario: xr.Dataset, M: int, m: int):
         self.sources, self.marks, self.windows, self.harvests, self.plots = {}, {}, {}, {}, []
         x_range = None
-        for variable, dim, kind in self.VARIABLES:
+        for variable, dim, _ in self.VARIABLES:
             names = [str(n) for n in scenario[dim].values]
             self.sources[variable] = ColumnDataSource(
                 {"t": [], **{n: [] for n in names}}, name=f"trajectory_{variable}"
@@ -190,7 +190,7 @@ class TrajectoryFigures:
         time = np.asarray(scenario["time"].values)
         ks = data.harvested_samples(time.size - 1, M, m)
         sid = int(scenario["scenario"].values)
-        for plot, (variable, dim, kind) in zip(self.plots, self.VARIABLES):
+        for plot, (variable, dim, kind) in zip(self.plots, self.VARIABLES, strict=True):
             names = [str(n) for n in scenario[dim].values]
             values = scenario[variable].transpose("time", dim).values
             self.sources[variable].data = {

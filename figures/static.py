@@ -71,7 +71,7 @@ def optimal_input_histogram(ds: xr.Dataset, max_scenarios: int | None = None) ->
     n_solved = min(data.solved_scenarios(ds).size, max_scenarios or np.inf)
     figure = Figure(figsize=(6, 3.2 if len(samples) == 1 else 2.6 * len(samples)))
     axes = np.atleast_1d(figure.subplots(len(samples), 1))
-    for axis, (name, u) in zip(axes, samples.items()):
+    for axis, (name, u) in zip(axes, samples.items(), strict=True):
         if u.size == 0:
             _empty(axis, "no scenario solved yet")
             continue
@@ -270,7 +270,7 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
         [a.ci[1] if a else np.nan for a in advantages],
         "C2",
     )
-    for row, advantage in zip(rows, advantages):
+    for row, advantage in zip(rows, advantages, strict=True):
         if advantage is None:
             advantage_axis.text(0.0, row, " (baseline)", va="center", fontsize=8, color="0.3")
     advantage_axis.axvline(100.0, color="gray", lw=0.8, ls="--")

@@ -108,7 +108,7 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
             "nominal": _store_context(config.nominal_store),
         }
         keys = [chunk_key(context, chunk) for chunk in chunks]
-        todo = [(key, chunk) for key, chunk in zip(keys, chunks) if load_chunk(out, key) is None]
+        todo = [(key, chunk) for key, chunk in zip(keys, chunks, strict=True) if load_chunk(out, key) is None]
         logger.info(
             "%d scenarios in %d chunks, %d already recorded", len(scenarios), len(chunks), len(chunks) - len(todo)
         )

@@ -6,7 +6,7 @@ import contextlib
 import functools
 import json
 import os
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -327,9 +327,9 @@ def _prefect_api():
                     raise RuntimeError(
                         "the temporary Prefect server exited: "
                         + _one_line(server_log.read().decode(errors="replace")[-500:])
-                    )
+                    ) from None
                 if time.monotonic() > deadline:
-                    raise RuntimeError(f"the temporary Prefect server did not answer {health} in time")
+                    raise RuntimeError(f"the temporary Prefect server did not answer {health} in time") from None
                 time.sleep(0.25)
         with temporary_settings(updates={PREFECT_API_URL: f"http://127.0.0.1:{port}/api"}):
             yield
@@ -401,7 +401,7 @@ def _read_config_file(path: Path) -> dict:
     try:
         fields = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as error:
-        raise typer.BadParameter(f"{path}: not JSON/YAML ({error})", param_hint="--config")
+        raise typer.BadParameter(f"{path}: not JSON/YAML ({error})", param_hint="--config") from None
     if not isinstance(fields, dict):
         raise typer.BadParameter(f"{path}: must hold a mapping of config fields", param_hint="--config")
     return fields
@@ -433,9 +433,7 @@ def generate(
     chunk_size: Annotated[
         int | None, typer.Option(help=_field_help("chunk_size"), show_default=str(_field_default("chunk_size")))
     ] = None,
-    workers: Annotated[
-        int | None, typer.Option(help=_field_help("workers"), show_default="one per CPU core")
-    ] = None,
+    workers: Annotated[int | None, typer.Option(help=_field_help("workers"), show_default="one per CPU core")] = None,
     dask_address: Annotated[
         str | None,
         typer.Option(
@@ -458,7 +456,8 @@ def generate(
 ) -> None:
     """Run the generate flow: solve a campaign's pending chunks on Dask, under Prefect; resumes.
 
-    With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
+    With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's
+    temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
     """
     _prefect_environment()
     from pydantic import ValidationError
@@ -525,7 +524,7 @@ def generate(
                         highlight=False,
                         soft_wrap=True,
                     )
-                    raise typer.Exit(1)
+                    raise typer.Exit(1) from None
     except KeyboardInterrupt:
         if _debug["on"]:
             raise
@@ -553,7 +552,7 @@ def generate(
     console.print(f"open it with: xarray.open_zarr({summary['store']!r})")
 
 
-class Scale(str, Enum):
+class Scale(StrEnum):
     quick = "quick"
     paper = "paper"
 
@@ -654,7 +653,7 @@ def aggregate(
         "runs/aggregate"
     ),
     rounds: Annotated[int, typer.Option(min=0, max=50, help="Relabel rounds after round 0.")] = 3,
-    seeds: Annotated[list[int], typer.Option("--seed", min=0, help="Learner seed (repeat for several).")] = [0],
+    seeds: Annotated[list[int], typer.Option("--seed", min=0, help="Learner seed (repeat for several).")] = [0],  # noqa: B006 - only read
     cloud_size: Annotated[int, typer.Option(min=1, help="Scenarios the controller runs on per round.")] = 50,
     switch_stride: Annotated[int, typer.Option(min=1, help="Steps between relabel switch times.")] = 25,
     relabel_samples: Annotated[

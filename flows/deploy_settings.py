@@ -9,7 +9,7 @@ against them; change a value here and in the compose file together.
 from __future__ import annotations
 
 # The dashboard reads these two without importing flows/: they live in storage/.
-from storage.settings import DASHBOARD_PORT, STORE_ROOT_ENV  # noqa: F401
+from storage.settings import DASHBOARD_PORT, STORE_ROOT_ENV  # noqa: F401 - re-exported
 
 #: Environment variable holding the Dask scheduler address (``tcp://host:port``) that
 #: flows submit their chunk tasks to; unset means a temporary LocalCluster.

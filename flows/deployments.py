@@ -145,7 +145,8 @@ def serve_command(
     store_root: Annotated[
         str | None,
         typer.Option(
-            help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; default: {DEFAULT_STORE_ROOT})."
+            help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; "
+            f"default: {DEFAULT_STORE_ROOT})."
         ),
     ] = None,
     dask_address: Annotated[

@@ -138,12 +138,12 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
     context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup, config.scores)
     cells = _cells(config, n_solved)
     keys = [cell_key(context, cell) for cell in cells]
-    exports = {key: controller_directory(config, cell) for key, cell in zip(keys, cells)}
+    exports = {key: controller_directory(config, cell) for key, cell in zip(keys, cells, strict=True)}
     # A recorded cell whose export is missing (a new export directory) is computed again.
     todo = _largest_first(
         [
             (key, cell)
-            for key, cell in zip(keys, cells)
+            for key, cell in zip(keys, cells, strict=True)
             if load_cell(config.results, key) is None
             or (exports[key] is not None and not (exports[key] / "controller.json").exists())
         ]

@@ -168,7 +168,7 @@ class ForestPredictor:
         if x is None:
             return self.forest.predict(np.asarray(features, dtype=float))
         total = np.zeros((x.shape[0], *self.values[0].shape[1:]), dtype=np.float64)
-        for tree, value in zip(self.trees, self.values):
+        for tree, value in zip(self.trees, self.values, strict=True):
             total += value[tree.apply(x)]
         total /= len(self.trees)
         if self.classifier:

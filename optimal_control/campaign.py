@@ -7,6 +7,7 @@ URL, chunk size, Dask address, workers) is not part of it.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from typing import Annotated, Literal
@@ -58,7 +59,7 @@ class RelabelSpec(BaseModel):
     @field_validator("switch_times")
     @classmethod
     def _increasing(cls, times):
-        if any(b <= a for a, b in zip(times, times[1:])):
+        if any(b <= a for a, b in itertools.pairwise(times)):
             raise ValueError(f"switch_times: must be strictly increasing, got {times}")
         return times
 

@@ -53,7 +53,7 @@ def draw_scenario(
     sigma = np.asarray(model.w_sigma if w_sigma is None else w_sigma, dtype=float)
     # nu is drawn even for a nominal campaign, so x0 and the stream are the same as
     # in the sampled campaign with the same seed.
-    for redraws in range(MAX_REDRAWS):
+    for redraws in range(MAX_REDRAWS):  # noqa: B007 - returned after the loop
         w = (1.0 + rng.normal(0.0, sigma)) * w0
         if np.all(w > 0):
             break

@@ -33,7 +33,7 @@ from tests.processes import (
     alive,
     alive_in_group,
     descendants,
-    servers_on,  # noqa: E402
+    servers_on,
     written,
 )
 from tests.processes import store_status as status
@@ -261,7 +261,7 @@ def serve_row(how: str, with_run: bool, work: Path) -> dict:
                 break
             except Exception:
                 if time.monotonic() > deadline or process.poll() is not None:
-                    raise RuntimeError(log.read_text()[-2000:])
+                    raise RuntimeError(log.read_text()[-2000:]) from None
                 time.sleep(0.5)
         row = {"fault": f"serve, {how}" + (", a generate run in flight" if with_run else ", idle")}
         store = work / tag / "served.zarr"

@@ -19,7 +19,10 @@ def main():
     from tasks.aggregating import fit_on_union
 
     out, stores, seed, last = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-    load = lambda u: TrajectoryStore(u).load()
+
+    def load(url):
+        return TrajectoryStore(url).load()
+
     train, ideal = load(f"{stores}/train.zarr"), load(f"{stores}/ideal.zarr")
     rounds = [load(f"{out}/stores/seed{seed}/round{r}.zarr") for r in range(1, last + 1)]
     bins = get_model("parallel_reactor").input_bins
@@ -29,9 +32,10 @@ def main():
         on_policy = derive_training_set(held, 10, 10, bins=bins)  # next round's labels at the states it visits
         first = on_policy.k == held["switch_time"].sel(scenario=on_policy.scenario).values
         optimal = derive_training_set(ideal, 10, 200, bins=bins)
-        acc = lambda ts, mask=None: float(
-            np.mean((c.predict(ts.features) == ts.targets)[mask if mask is not None else slice(None)])
-        )
+
+        def acc(ts, mask=None, c=c):
+            return float(np.mean((c.predict(ts.features) == ts.targets)[mask if mask is not None else slice(None)]))
+
         print(
             f"trained on campaign + rounds 1..{used} ({n} samples): accuracy on round {used + 1}'s relabels "
             f"{acc(on_policy):.3f} (at the switch itself {acc(on_policy, first):.3f}); on the validation "

@@ -37,7 +37,8 @@ def main():
         a = recovered_advantage(j, j_rep, j_star)
         print(
             f"{learner} n_q={n_q} M={M}: gap {100 * g.mean:.2f}% [{100 * g.ci[0]:.2f},{100 * g.ci[1]:.2f}] "
-            f"adv over replay {100 * a.ratio_of_means:.1f}% diff {a.difference:.3f} [{a.difference_ci[0]:.3f},{a.difference_ci[1]:.3f}] fit {fit:.0f}s",
+            f"adv over replay {100 * a.ratio_of_means:.1f}% diff {a.difference:.3f} "
+            f"[{a.difference_ci[0]:.3f},{a.difference_ci[1]:.3f}] fit {fit:.0f}s",
             flush=True,
         )
 

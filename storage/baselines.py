@@ -10,7 +10,8 @@ into ``<directory>/baselines.zarr``, one xarray Dataset:
 | ``J_ideal`` | (validation_scenario) | J* of the ideal store |
 | ``step_seconds`` | (controller, validation_scenario, step) | wall seconds of the control step |
 | ``left_validity`` | (controller, validation_scenario) | the state left the model's validity box |
-| ``failed_solves``, ``failed_estimates`` | (controller, validation_scenario) | NMPC solves / estimates that failed (0 for the others) |
+| ``failed_solves`` | (controller, validation_scenario) | NMPC solves that failed (0 for the others) |
+| ``failed_estimates`` | (controller, validation_scenario) | estimates that failed (0 for the others) |
 | ``knows`` | (controller) | what the controller knows beyond its outputs |
 """
 

@@ -108,13 +108,13 @@ def resimulate(plant: PlantModel, x0, u, w, dt: float, rtol: float = 1e-10, atol
     total = 0.0
     for k, u_k in enumerate(u):
         solution = solve_ivp(
-            lambda _t, z: np.asarray(rhs(z, u_k, w)).ravel(),
+            lambda _t, z, u_k=u_k: np.asarray(rhs(z, u_k, w)).ravel(),
             (0.0, dt),
             x[k],
             method="Radau",
             rtol=rtol,
             atol=atol,
-            jac=lambda _t, z: np.asarray(jac(z, u_k, w)),
+            jac=lambda _t, z, u_k=u_k: np.asarray(jac(z, u_k, w)),
         )
         if not solution.success:
             raise RuntimeError(f"Radau failed at step {k}: {solution.message}")

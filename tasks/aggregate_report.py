@@ -34,7 +34,8 @@ def round_markdown(record: dict) -> str:
             "|---:|---:|---:|---:|---:|",
             f"| {record['mean_cost']:.4f} | {_percent(record['gap'], record['gap_ci'])} | "
             f"{_percent(record['advantage_over_replay'], record['advantage_ci'])} | "
-            f"{record['difference_to_replay']:.3f} [{record['difference_ci'][0]:.3f}, {record['difference_ci'][1]:.3f}] | "
+            f"{record['difference_to_replay']:.3f} "
+            f"[{record['difference_ci'][0]:.3f}, {record['difference_ci'][1]:.3f}] | "
             f"{record['gap_vs_round0']:.2f} |",
         ]
     )
@@ -120,7 +121,8 @@ def report_markdown(results: xr.Dataset, rows: list[dict], figure: str) -> str:
     ]
     for row in rows:
         lines.append(
-            f"| {row['round']} | {row['samples']:.0f} | {row['relabel_solves']} | {row['relabel_solve_seconds']:.0f} s | "
+            f"| {row['round']} | {row['samples']:.0f} | {row['relabel_solves']} | "
+            f"{row['relabel_solve_seconds']:.0f} s | "
             f"{row['mean_cost']:.4f} | {_percent(row['gap'], row['gap_ci'])} | {row['gap_vs_round0']:.2f} | "
             f"{_percent(row['advantage_over_replay'], row['advantage_ci'])} | "
             f"{row['difference_to_replay']:.3f} [{row['difference_ci'][0]:.3f}, {row['difference_ci'][1]:.3f}] | "

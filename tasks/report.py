@@ -15,7 +15,7 @@ import xarray as xr
 from closed_loop.baselines import REPLAY, NmpcSettings
 from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
 from figures import static
-from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
+from figures.static import PAPER_RECOVERED
 
 
 def _save(figure, path: Path) -> str:
@@ -77,7 +77,8 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
 
 def comparison_markdown(rows: list[dict]) -> str:
     lines = [
-        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
+        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | "
+        "ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
         "|---:|---:|---:|---:|---|---:|---:|---:|---|---:|",
     ]
     for row in rows:

@@ -79,13 +79,13 @@ def solve_scenarios(
         spec.plant, spec.seed, spec.draw_ids(scenario_ids), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
     )
     if relabel_inputs is None:
-        solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w)]
+        solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w, strict=True)]
     else:
         applied, switch = relabel_inputs
         guesses = spec.relabelling.starts == "continuation_and_guesses"
         solutions = [
             solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u, guesses=guesses)
-            for x0, w, u, k in zip(draws.x0, draws.w, applied, switch)
+            for x0, w, u, k in zip(draws.x0, draws.w, applied, switch, strict=True)
         ]
     return ChunkResults(
         x=np.stack([s.x for s in solutions]),

@@ -71,7 +71,7 @@ def test_feedbacks_simulated_together_equal_each_one_alone(reactor):
         together = simulate_closed_loops(
             reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3, horizon=25, warmup=warmup
         )
-        for level, result in zip((0.05, 0.1), together):
+        for level, result in zip((0.05, 0.1), together, strict=True):
             alone = simulate_closed_loop(reactor, bang(level), draws.x0, draws.w, M=3, horizon=25, warmup=warmup)
             for name in ("x", "u", "y", "cost", "left_validity"):
                 np.testing.assert_array_equal(getattr(result, name), getattr(alone, name))

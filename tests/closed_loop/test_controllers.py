@@ -35,7 +35,7 @@ def test_window_feedback_equals_the_paper_closed_loop(reactor):
             WindowFeedback(f"bang {level}", bang(level), 3, warmup=warmup, past_inputs=past) for level in (0.05, 0.1)
         ]
         got = simulate_controllers(reactor, controllers, draws.x0, draws.w, horizon=25)
-        for result, controller in zip(expected, controllers):
+        for result, controller in zip(expected, controllers, strict=True):
             mine = got[controller.name]
             for name in ("x", "u", "y", "cost", "left_validity"):
                 np.testing.assert_array_equal(getattr(mine, name), getattr(result, name))
@@ -121,7 +121,7 @@ def test_the_stage_weighted_nlp_solves_each_shorter_horizon_like_its_own_nlp(rea
     weighted = OcpSolver(reactor, horizon=20, stage_weighted=True, compile=False)
     for remaining in (20, 12, 3):
         own = OcpSolver(reactor, horizon=remaining, compile=False)
-        for x0, w in zip(draws.x0, draws.w):
+        for x0, w in zip(draws.x0, draws.w, strict=True):
             a, b = weighted.solve(x0, w, remaining=remaining), own.solve(x0, w)
             assert a.succeeded and a.u.shape == (remaining, 1) and a.x.shape == (remaining + 1, 3)
             assert a.cost == pytest.approx(b.cost, rel=1e-7)

@@ -269,11 +269,11 @@ def test_tradeoff_view_draws_the_grid_and_the_cell(factory_root):
     assert view.variable.value == "recovered_ratio_of_means"
     heat = _source(view.heat.object, "heat_map")
     by_cell = {(str(r["cell"]["M"]), str(r["cell"]["m"])): r["metrics"] for r in records}
-    for M, m, value in zip(heat["M"], heat["m"], heat["value"]):
+    for M, m, value in zip(heat["M"], heat["m"], heat["value"], strict=True):
         assert value == pytest.approx(by_cell[M, m]["recovered_ratio_of_means"])
     view.variable.value = "test_accuracy"
     heat = _source(view.heat.object, "heat_map")
-    for M, m, value in zip(heat["M"], heat["m"], heat["value"]):
+    for M, m, value in zip(heat["M"], heat["m"], heat["value"], strict=True):
         assert value == pytest.approx(by_cell[M, m]["test_accuracy"])
     view.cell["M"].value, view.cell["m"].value = 4, 3
     record = data.record_of(records, view.current_cell())

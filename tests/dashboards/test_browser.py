@@ -43,39 +43,31 @@ NEWEST = """(name) => {
   }
   return best;
 }"""
-# A source's columns by its name: the data drawn.
-READ_SOURCE = (
-    """(name) => {
-  const model = (%s)(name);
+# A source's columns by its name: the data drawn. (NEWEST is put in with str.replace, not a format
+# string, where every JavaScript brace would need doubling.)
+READ_SOURCE = """(name) => {
+  const model = (NEWEST)(name);
   if (model == null) return null;
   const data = model.data;
   const keys = data instanceof Map ? [...data.keys()] : Object.keys(data);
   const column = (k) => Array.from(data instanceof Map ? data.get(k) : data[k]);
   return Object.fromEntries(keys.map((k) => [k, column(k)]));
-}"""
-    % NEWEST
-)
-READ_MODEL = (
-    """([name, attribute]) => {
-  const model = (%s)(name);
+}""".replace("NEWEST", NEWEST)
+READ_MODEL = """([name, attribute]) => {
+  const model = (NEWEST)(name);
   return model == null ? null : model[attribute];
-}"""
-    % NEWEST
-)
+}""".replace("NEWEST", NEWEST)
 COUNT = """(name) => {
   let n = 0;
   for (const doc of Bokeh.documents) for (const m of doc._all_models.values()) if (m.name === name) n++;
   return n;
 }"""
-SELECT_ROW = (
-    """([name, row]) => {
-  const model = (%s)(name);
+SELECT_ROW = """([name, row]) => {
+  const model = (NEWEST)(name);
   if (model == null) return false;
   model.selected.indices = [row];
   return true;
-}"""
-    % NEWEST
-)
+}""".replace("NEWEST", NEWEST)
 
 
 @pytest.fixture(scope="module")

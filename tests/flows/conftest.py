@@ -8,7 +8,7 @@ import time
 import pytest
 import xarray as xr
 
-from tests.prefect_server import BIN, free_port, stop_process_group  # noqa: F401  (free_port re-exported for the tests)
+from tests.prefect_server import BIN, free_port, stop_process_group
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
@@ -33,6 +33,56 @@ def prefect_server(tmp_path_factory):
     with prefect_server_process(home, home / "server.log") as api_url:
         with temporary_settings(updates={PREFECT_API_URL: api_url}):
             yield api_url
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """``dask scheduler`` + two ``dask worker --nthreads 1`` on 127.0.0.1, as processes."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
+    logs = [open(tmp_path / name, "w") for name in ("scheduler.log", "w1.log", "w2.log")]
+    commands = [
+        [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        *[
+            [
+                str(BIN / "dask"),
+                "worker",
+                address,
+                "--nthreads",
+                "1",
+                "--nworkers",
+                "1",
+                "--host",
+                "127.0.0.1",
+                "--no-dashboard",
+                "--name",
+                f"w{i}",
+            ]
+            for i in (1, 2)
+        ],
+    ]
+    processes = []
+    try:
+        for command, log in zip(commands, logs, strict=True):
+            processes.append(
+                subprocess.Popen(
+                    command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path, start_new_session=True
+                )
+            )
+        from distributed import Client
+
+        with Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+            assert len(client.scheduler_info(n_workers=-1)["workers"]) == 2
+        yield address
+    finally:
+        for process in reversed(processes):  # each with its nanny's worker process
+            os.killpg(process.pid, signal.SIGKILL)
+        for process in processes:
+            process.wait()
+        for log in logs:
+            log.close()
 
 
 def comparable(url) -> xr.Dataset:

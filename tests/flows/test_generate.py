@@ -22,7 +22,7 @@ from flows.generate import PROGRESS_KEY, SUMMARY_KEY, generate, largest_first
 from storage import schema
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk, solve_scenarios
-from tests.flows.conftest import SMALL, comparable, free_port
+from tests.flows.conftest import SMALL, comparable
 
 BIN = Path(sys.executable).parent
 
@@ -154,56 +154,6 @@ def test_orchestration_benchmark_smoke(prefect_server):
 # -- (b) a real dask scheduler and two dask worker processes -------------------------
 
 
-@pytest.fixture
-def dask_cluster(tmp_path):
-    """``dask scheduler`` + two ``dask worker --nthreads 1`` on 127.0.0.1, as processes."""
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
-    logs = [open(tmp_path / name, "w") for name in ("scheduler.log", "w1.log", "w2.log")]
-    commands = [
-        [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-        *[
-            [
-                str(BIN / "dask"),
-                "worker",
-                address,
-                "--nthreads",
-                "1",
-                "--nworkers",
-                "1",
-                "--host",
-                "127.0.0.1",
-                "--no-dashboard",
-                "--name",
-                f"w{i}",
-            ]
-            for i in (1, 2)
-        ],
-    ]
-    processes = []
-    try:
-        for command, log in zip(commands, logs):
-            processes.append(
-                subprocess.Popen(
-                    command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path, start_new_session=True
-                )
-            )
-        from distributed import Client
-
-        with Client(address, timeout=30) as client:
-            client.wait_for_workers(2, timeout=60)
-            assert len(client.scheduler_info(n_workers=-1)["workers"]) == 2
-        yield address
-    finally:
-        for process in reversed(processes):  # each with its nanny's worker process
-            os.killpg(process.pid, signal.SIGKILL)
-        for process in processes:
-            process.wait()
-        for log in logs:
-            log.close()
-
-
 def test_flow_on_an_existing_scheduler(reference_run, dask_cluster, tmp_path):
     from distributed import Client
 
@@ -298,8 +248,6 @@ def test_a_failing_chunk_fails_the_run_and_a_rerun_resumes_it(reference_run, tmp
 
 
 def test_mismatched_resume_is_refused(reference_run, tmp_path):
-    from prefect.exceptions import PrefectException  # noqa: F401  (flow errors re-raise)
-
     from storage.store import StoreConfigMismatch
 
     url, _, _ = reference_run

@@ -20,7 +20,6 @@ from storage import schema
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 from tests.flows.conftest import comparable
-from tests.flows.test_generate import dask_cluster  # noqa: F401  (the fixture: scheduler + 2 workers)
 
 #: Tiny and reactor-free: 40 van der Pol scenarios in 20 chunks of 2.
 CAMPAIGN = dict(model="van_der_pol", n_scenarios=40, seed=11, horizon=20)
@@ -62,7 +61,7 @@ def _chunk(key: str) -> int:
 
 
 @pytest.mark.parametrize("victim", ["worker", "worker and its nanny"])
-def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(victim, prefect_server, dask_cluster, tmp_path):  # noqa: F811
+def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(victim, prefect_server, dask_cluster, tmp_path):
     """``worker``: the worker process dies, its nanny starts a new one. ``worker and its
     nanny``: the whole ``dask worker`` is gone, the other worker finishes the campaign."""
     from distributed import Client

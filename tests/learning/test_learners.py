@@ -109,7 +109,7 @@ def test_forest_fits_do_not_depend_on_threads_and_predict_in_one_order():
     one, _ = fit_learner("rf_classifier", 5, features, labels, n_jobs=1)
     two, oob = fit_learner("rf_classifier", 5, features, labels, n_jobs=2, out_of_bag=True)
     assert one.n_jobs == two.n_jobs == 1  # predictions sum the trees in one fixed order
-    for a, b in zip(one.estimators_, two.estimators_):
+    for a, b in zip(one.estimators_, two.estimators_, strict=True):
         for name in ("feature", "threshold", "children_left", "children_right", "value"):
             np.testing.assert_array_equal(getattr(a.tree_, name), getattr(b.tree_, name))
     # The same forest as the plain sklearn recipe on float64 rows.
@@ -138,7 +138,7 @@ def test_fit_controller_scores_do_not_depend_on_threads():
         )
         for n_jobs in (1, 2)
     ]
-    for a, b in zip(runs[0].scores, runs[1].scores):
+    for a, b in zip(runs[0].scores, runs[1].scores, strict=True):
         assert (a.split, a.train_score, a.test_score) == (b.split, b.train_score, b.test_score)
         np.testing.assert_array_equal(a.test_confusion, b.test_confusion)
 

@@ -1,4 +1,8 @@
 import hashlib
+import subprocess
+import sys
+import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -6,8 +10,11 @@ import pytest
 from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
+from tests.prefect_server import free_port
 
 SMALL = dict(model="van_der_pol", n_scenarios=10, seed=4, horizon=20)
+#: moto_server accepts any credentials; s3fs needs some.
+CREDENTIALS = {"key": "testing", "secret": "testing"}
 
 
 def tree_digest(path) -> str:
@@ -33,3 +40,39 @@ def solved_store(tmp_path_factory, small_spec):
     for chunk in range(store.n_chunks):
         solve_chunk(url, chunk)
     return store
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint(tmp_path_factory):
+    port = free_port()
+    log = open(tmp_path_factory.mktemp("s3") / "moto.log", "wb")
+    process = subprocess.Popen(
+        [str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    endpoint = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            urllib.request.urlopen(endpoint, timeout=1)
+            break
+        except OSError:
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError("moto_server did not start") from None
+            time.sleep(0.2)
+    try:
+        yield endpoint
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def bucket(s3_endpoint):
+    import s3fs
+
+    fs = s3fs.S3FileSystem(client_kwargs={"endpoint_url": s3_endpoint}, **CREDENTIALS)
+    fs.mkdir("campaigns")
+    return {"client_kwargs": {"endpoint_url": s3_endpoint}, **CREDENTIALS}

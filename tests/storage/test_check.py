@@ -83,7 +83,7 @@ def test_a_status_flipped_to_solved_without_data_is_found(tmp_path, small_spec):
     from tasks.solving import solve_chunk
 
     url = str(tmp_path / "flipped.zarr")
-    store = TrajectoryStore.create(url, small_spec, chunk_size=4)
+    TrajectoryStore.create(url, small_spec, chunk_size=4)
     solve_chunk(url, 0)
     group = zarr.open_group(url, mode="r+")
     group["status"][8:10] = schema.SOLVED  # chunk 2 says solved, holds only the template's NaN

@@ -182,9 +182,6 @@ def test_a_cli_run_on_a_store_in_use_is_refused_and_the_store_is_unchanged(tmp_p
     assert tree_digest(url) == before
 
 
-from tests.storage.test_s3 import bucket, s3_endpoint  # noqa: E402,F401  (the moto fixtures)
-
-
 def test_the_lease_on_s3(bucket):
     """Exclusive create is a conditional put (If-None-Match) on S3; the same refusals."""
     import s3fs

@@ -1,11 +1,5 @@
 """The store on S3-compatible object storage, against a local S3 server (moto_server)."""
 
-import subprocess
-import sys
-import time
-import urllib.request
-from pathlib import Path
-
 import numpy as np
 import pytest
 import xarray as xr
@@ -14,46 +8,7 @@ from optimal_control.campaign import CampaignSpec
 from storage.store import StoreConfigMismatch, TrajectoryStore
 from storage.training import derive_training_set
 from tasks.solving import solve_chunk
-from tests.prefect_server import free_port
 from tests.storage.conftest import SMALL
-
-CREDENTIALS = {"key": "testing", "secret": "testing"}
-
-
-@pytest.fixture(scope="module")
-def s3_endpoint(tmp_path_factory):
-    port = free_port()
-    log = open(tmp_path_factory.mktemp("s3") / "moto.log", "wb")
-    process = subprocess.Popen(
-        [str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    endpoint = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            urllib.request.urlopen(endpoint, timeout=1)
-            break
-        except OSError:
-            if time.monotonic() > deadline or process.poll() is not None:
-                raise RuntimeError("moto_server did not start")
-            time.sleep(0.2)
-    try:
-        yield endpoint
-    finally:
-        process.terminate()
-        process.wait(timeout=10)
-        log.close()
-
-
-@pytest.fixture(scope="module")
-def bucket(s3_endpoint):
-    import s3fs
-
-    fs = s3fs.S3FileSystem(client_kwargs={"endpoint_url": s3_endpoint}, **CREDENTIALS)
-    fs.mkdir("campaigns")
-    return {"client_kwargs": {"endpoint_url": s3_endpoint}, **CREDENTIALS}
 
 
 def test_a_campaign_round_trips_through_s3(bucket, tmp_path):

@@ -111,7 +111,7 @@ def test_a_store_naming_an_unregistered_model_opens_for_reading(tmp_path, clean_
     store = TrajectoryStore(url)
     assert store.spec.model == "no_such_plant" and store.counts()["solved"] == 2
     with pytest.raises(ModelNotAvailable, match="model: unknown model 'no_such_plant'"):
-        store.spec.plant
+        _ = store.spec.plant
 
 
 def test_the_allow_list_lets_a_named_store_model_load(tmp_path, marker_model, monkeypatch):
