@@ -39,7 +39,7 @@ import numpy as np
 from sklearn.metrics import accuracy_score, confusion_matrix
 from sklearn.model_selection import GroupShuffleSplit, train_test_split
 
-from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.metrics import closed_loop_metrics
 from closed_loop.windows import latest_window
 from learning.learners import learner_spec
 from plants.discretization import batch_plant

@@ -19,6 +19,11 @@ Per controller:
 Intervals are percentile bootstraps over scenarios, paired: every controller and
 baseline is resampled with the same scenario indices (seeded), so intervals of
 differences are consistent with each other.
+
+:func:`closed_loop_metrics` is the sweep's summary of one cell (learned against the
+nominal replay and J*), built from the same functions, bootstrap and tie tolerance as
+the reports' :func:`compare_controllers`; docs/metrics.md says where the sweep's former
+definitions differed.
 """
 
 from __future__ import annotations
@@ -69,6 +74,10 @@ class GapToIdeal:
     tolerance: float
 
 
+def _beats(j: np.ndarray, j_star: np.ndarray, tolerance: float) -> int:
+    return int(np.sum(j < j_star - tolerance * np.abs(j_star)))
+
+
 def gap_to_ideal(j, j_star, *, indices: np.ndarray | None = None, tolerance: float = TIE_TOLERANCE) -> GapToIdeal:
     j_star = _costs("J*", j_star)
     j = _costs("J", j, j_star.size)
@@ -84,7 +93,7 @@ def gap_to_ideal(j, j_star, *, indices: np.ndarray | None = None, tolerance: flo
         ci=_interval(gap[indices].mean(axis=1)),
         median=float(np.median(gap)),
         ties=int(np.sum(np.abs(j - j_star) <= tolerance * scale)),
-        beats_ideal=int(np.sum(j < j_star - tolerance * scale)),
+        beats_ideal=_beats(j, j_star, tolerance),
         n_scenarios=int(j.size),
         tolerance=tolerance,
     )
@@ -163,18 +172,28 @@ class PaperReading:
         return reading
 
 
+def _paper_gains(j, j_base, j_star):
+    """(mean gain, mean ideal gain, their ratio) over the last axis: one set of scenarios or
+    a (resample, scenario) array of bootstrap resamples."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.abs(j_base)
+        gain_ideal = np.mean((j_base - j_star) / scale, axis=-1)
+        gain = np.mean((j_base - j) / scale, axis=-1)
+        return gain, gain_ideal, np.where(gain_ideal != 0, gain / gain_ideal, np.nan)
+
+
 def paper_reading(j, j_base, j_star, *, baseline: str = "baseline") -> PaperReading:
     j_star = _costs("J*", j_star)
     j = _costs("J", j, j_star.size)
     j_base = _costs(f"J of {baseline}", j_base, j_star.size)
     near_zero = np.abs(j_base) < NEAR_ZERO_FRACTION * np.median(np.abs(j_star))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.abs(j_base)
-        gain_ideal = float(np.mean((j_base - j_star) / scale))
-        gain = float(np.mean((j_base - j) / scale))
-        value = gain / gain_ideal if gain_ideal != 0 else float("nan")
+    gain, gain_ideal, value = _paper_gains(j, j_base, j_star)
     return PaperReading(
-        baseline=baseline, value=float(value), gain_ideal=gain_ideal, gain=gain, near_zero_baseline=int(near_zero.sum())
+        baseline=baseline,
+        value=float(value),
+        gain_ideal=float(gain_ideal),
+        gain=float(gain),
+        near_zero_baseline=int(near_zero.sum()),
     )
 
 
@@ -221,6 +240,63 @@ def compare_controllers(
             paper={b: paper_reading(j, checked[b], j_star, baseline=b) for b in others},
         )
     return result
+
+
+@dataclass(frozen=True)
+class ClosedLoopMetrics:
+    """The sweep's summary of one cell: the learned feedback against the nominal replay and J*."""
+
+    n_scenarios: int
+    gain_ideal: float  # mean of g* = (J_nom - J*) / |J_nom|
+    gain_learned: float  # mean of g = (J_nom - J) / |J_nom|
+    recovered_advantage: float  # the paper's reading, mean(g) / mean(g*)
+    recovered_advantage_ci: tuple[float, float]
+    recovered_ratio_of_means: float
+    recovered_ratio_of_means_ci: tuple[float, float]
+    recovered_median_per_scenario: float  # over the scenarios where the replay does not tie with J*
+    learned_beats_ideal: int  # J < J* - tolerance |J*|
+    nominal_beats_ideal: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def closed_loop_metrics(
+    j_ideal,
+    j_nominal,
+    j_learned,
+    *,
+    n_bootstrap: int = DEFAULT_BOOTSTRAP,
+    seed: int = 0,
+    tolerance: float = TIE_TOLERANCE,
+) -> ClosedLoopMetrics:
+    sizes = {
+        name: np.shape(value)
+        for name, value in (("J_ideal", j_ideal), ("J_nominal", j_nominal), ("J_learned", j_learned))
+    }
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"costs: J_ideal, J_nominal and J_learned must be equal-length vectors, got {sizes}")
+    j_ideal = _costs("J_ideal", j_ideal)
+    j_nominal = _costs("J_nominal", j_nominal, j_ideal.size)
+    j_learned = _costs("J_learned", j_learned, j_ideal.size)
+    indices = bootstrap_indices(j_ideal.size, n_bootstrap, seed)
+    advantage = recovered_advantage(
+        j_learned, j_nominal, j_ideal, baseline="nominal", indices=indices, tolerance=tolerance
+    )
+    reading = paper_reading(j_learned, j_nominal, j_ideal, baseline="nominal")
+    _, _, resampled = _paper_gains(j_learned[indices], j_nominal[indices], j_ideal[indices])
+    return ClosedLoopMetrics(
+        n_scenarios=int(j_ideal.size),
+        gain_ideal=reading.gain_ideal,
+        gain_learned=reading.gain,
+        recovered_advantage=reading.value,
+        recovered_advantage_ci=_interval(resampled),
+        recovered_ratio_of_means=advantage.ratio_of_means,
+        recovered_ratio_of_means_ci=advantage.ci,
+        recovered_median_per_scenario=advantage.median_per_scenario,
+        learned_beats_ideal=_beats(j_learned, j_ideal, tolerance),
+        nominal_beats_ideal=_beats(j_nominal, j_ideal, tolerance),
+    )
 
 
 def step_time_summary(seconds) -> dict:

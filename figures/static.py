@@ -7,6 +7,8 @@ report saves it, the dashboard shows it in a ``pn.pane.Matplotlib``.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import xarray as xr
 from matplotlib.figure import Figure
@@ -17,6 +19,14 @@ from figures import data
 PAPER_RECOVERED = {10: 0.12, 50: 0.66, 200: 0.78}
 #: Above this many scenarios the dispersion figure jitters only the first ones.
 MAX_JITTER_POINTS = 5_000
+
+
+def save_png(figure: Figure, path: Path) -> str:
+    """Write ``figure`` as the reports' PNG; returns its file name (the Markdown link)."""
+    if figure.get_layout_engine() is None:  # a figure that lays itself out keeps its engine
+        figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    return Path(path).name
 
 
 def _empty(axis, text: str) -> None:
@@ -289,4 +299,30 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
     time_axis.grid(axis="x", alpha=0.3)
     n = next(iter(comparisons.values())).gap.n_scenarios if comparisons else 0
     figure.suptitle(f"Every controller on the validation cloud ({n} scenarios; intervals: paired bootstrap 95 %)")
+    return figure
+
+
+# --------------------------------------------------------------------------- aggregation
+
+
+def aggregation_gap(rows: list[dict]) -> Figure:
+    """The aggregate report's mean gap to J* against the round (rows of
+    tasks.aggregate_report.pooled_rounds), with the nominal replay's band."""
+    rounds = [row["round"] for row in rows]
+    gap = np.array([row["gap"] for row in rows]) * 100
+    low = np.array([row["gap_ci"][0] for row in rows]) * 100
+    high = np.array([row["gap_ci"][1] for row in rows]) * 100
+    figure = Figure(figsize=(6.4, 4.0))
+    axis = figure.subplots()
+    axis.fill_between(rounds, low, high, alpha=0.25, label="learned feedback, 95 % CI")
+    axis.plot(rounds, gap, marker="o", label="learned output feedback (mean over seeds)")
+    replay = rows[0]["replay_gap"] * 100
+    axis.axhspan(rows[0]["replay_gap_ci"][0] * 100, rows[0]["replay_gap_ci"][1] * 100, color="grey", alpha=0.2)
+    axis.axhline(replay, color="grey", linestyle="--", label="nominal open-loop replay (knows x0)")
+    axis.set_xlabel("aggregation round (0: the paper's learner)")
+    axis.set_ylabel("mean gap to J*, (J - J*) / |J*| [%]")
+    axis.set_xticks(rounds)
+    axis.set_ylim(bottom=0)
+    axis.legend(fontsize=8)
+    axis.grid(alpha=0.3)
     return figure

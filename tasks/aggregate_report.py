@@ -7,14 +7,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import xarray as xr
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
-
-from closed_loop.metrics import gap_to_ideal, recovered_advantage  # noqa: E402
+from closed_loop.metrics import gap_to_ideal, recovered_advantage
+from figures import static
 
 
 def _percent(value: float, ci=None) -> str:
@@ -80,26 +77,7 @@ def pooled_rounds(results: xr.Dataset) -> list[dict]:
 
 
 def gap_figure(rows: list[dict], path: Path) -> str:
-    rounds = [row["round"] for row in rows]
-    gap = np.array([row["gap"] for row in rows]) * 100
-    low = np.array([row["gap_ci"][0] for row in rows]) * 100
-    high = np.array([row["gap_ci"][1] for row in rows]) * 100
-    figure, axis = plt.subplots(figsize=(6.4, 4.0))
-    axis.fill_between(rounds, low, high, alpha=0.25, label="learned feedback, 95 % CI")
-    axis.plot(rounds, gap, marker="o", label="learned output feedback (mean over seeds)")
-    replay = rows[0]["replay_gap"] * 100
-    axis.axhspan(rows[0]["replay_gap_ci"][0] * 100, rows[0]["replay_gap_ci"][1] * 100, color="grey", alpha=0.2)
-    axis.axhline(replay, color="grey", linestyle="--", label="nominal open-loop replay (knows x0)")
-    axis.set_xlabel("aggregation round (0: the paper's learner)")
-    axis.set_ylabel("mean gap to J*, (J - J*) / |J*| [%]")
-    axis.set_xticks(rounds)
-    axis.set_ylim(bottom=0)
-    axis.legend(fontsize=8)
-    axis.grid(alpha=0.3)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return Path(path).name
+    return static.save_png(static.aggregation_gap(rows), path)
 
 
 def report_markdown(results: xr.Dataset, rows: list[dict], figure: str) -> str:

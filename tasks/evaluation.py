@@ -20,8 +20,8 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
-from closed_loop.evaluation import ClosedLoopMetrics, closed_loop_metrics
 from closed_loop.feedback import Warmup
+from closed_loop.metrics import ClosedLoopMetrics, closed_loop_metrics
 from closed_loop.simulation import simulate_closed_loops
 from closed_loop.windows import append_clock
 from learning.learners import FittedController, fit_controller, learner_spec

@@ -17,12 +17,7 @@ from closed_loop.metrics import compare_controllers, comparison_table, recovered
 from figures import static
 from figures.static import PAPER_RECOVERED
 
-
-def _save(figure, path: Path) -> str:
-    if figure.get_layout_engine() is None:  # a figure that lays itself out keeps its engine
-        figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    return path.name
+_save = static.save_png
 
 
 def parameter_dispersion(train: xr.Dataset, path: Path) -> str:

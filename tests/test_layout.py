@@ -31,7 +31,6 @@ MODULE_ORDER = {
         "windows",
         "feedback",
         "metrics",
-        "evaluation",
         "estimation",
         "controllers",
         "simulation",

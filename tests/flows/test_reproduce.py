@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.metrics import closed_loop_metrics
 from closed_loop.simulation import simulate_closed_loop
 from flows.reproduce import ReproduceConfig, reproduce
 from learning.export import OutputFeedback, load_controller

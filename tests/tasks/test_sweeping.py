@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
 
-from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.metrics import closed_loop_metrics
 from closed_loop.simulation import simulate_closed_loop
 from plants.model import get_model
 from storage.results import assemble, cell_key, load_cell, save_cell
