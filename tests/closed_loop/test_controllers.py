@@ -14,7 +14,8 @@ from closed_loop.controllers import (
 )
 from closed_loop.estimation import FullInformationEstimator
 from closed_loop.feedback import Warmup
-from closed_loop.simulation import simulate_closed_loops
+from closed_loop.windows import latest_window
+from plants.discretization import batch_plant
 from plants.sampling import draw_scenarios
 
 HORIZON = 30
@@ -24,22 +25,51 @@ def bang(level):
     return lambda windows: np.where(windows[:, :1] > level, 0.049, 0.449)
 
 
-def test_window_feedback_equals_the_paper_closed_loop(reactor):
+def paper_closed_loop(model, law, x0, w, M, horizon, sequence=None):
+    """The paper's closed loop written out for one scenario at a time: measure y_k, form the
+    window of the last M + 1 outputs (y_0 repeated before k = M), apply the law (or the
+    warm-up sequence before k = M), clip to U, step the plant, add the stage cost."""
+    plant = batch_plant(model, model.dt, model.substeps)
+    lower, upper = np.asarray(model.input_lower), np.asarray(model.input_upper)
+    x, u, cost = [], [], []
+    for x0_j, w_j in zip(x0, w, strict=True):
+        state, outputs, inputs, total = x0_j[None], [], [], 0.0
+        previous = 0.5 * (lower + upper)[None]
+        for k in range(horizon):
+            outputs.append(plant.measure(state, previous, w_j[None])[0])
+            if sequence is not None and k < M:
+                u_k = sequence[k][None]
+            else:
+                history = [outputs[0]] * max(M - k, 0) + outputs[max(k - M, 0) : k + 1]
+                u_k = np.asarray(law(latest_window(np.array(history)[None], M)), dtype=float).reshape(1, -1)
+            u_k = np.clip(u_k, lower, upper)
+            state = plant.step(state, u_k, w_j[None])
+            total += float(plant.stage_cost(state, u_k, w_j[None])[0])
+            inputs.append(u_k[0])
+            previous = u_k
+        x.append(state[0])
+        u.append(inputs)
+        cost.append(total)
+    return np.array(x), np.array(u), np.array(cost)
+
+
+@pytest.mark.parametrize("warmup", ["pad", "sequence"])
+def test_window_feedback_is_the_paper_closed_loop(reactor, warmup):
     draws = draw_scenarios(reactor, 3, range(4))
-    sequence = np.full((4, 3, 1), 0.2)
-    for warmup, past in ((Warmup(), False), (Warmup("sequence", sequence=sequence), True)):
-        expected = simulate_closed_loops(
-            reactor, [bang(0.05), bang(0.1)], draws.x0, draws.w, M=3, horizon=25, warmup=warmup, past_inputs=past
+    sequence = np.full((3, 1), 0.2)
+    policy = Warmup() if warmup == "pad" else Warmup("sequence", sequence=sequence)
+    controllers = [WindowFeedback(f"bang {level}", bang(level), 3, warmup=policy) for level in (0.05, 0.1)]
+    got = simulate_controllers(reactor, controllers, draws.x0, draws.w, horizon=25)
+    for level, controller in zip((0.05, 0.1), controllers, strict=True):
+        x_end, u, cost = paper_closed_loop(
+            reactor, bang(level), draws.x0, draws.w, 3, 25, sequence if warmup == "sequence" else None
         )
-        controllers = [
-            WindowFeedback(f"bang {level}", bang(level), 3, warmup=warmup, past_inputs=past) for level in (0.05, 0.1)
-        ]
-        got = simulate_controllers(reactor, controllers, draws.x0, draws.w, horizon=25)
-        for result, controller in zip(expected, controllers, strict=True):
-            mine = got[controller.name]
-            for name in ("x", "u", "y", "cost", "left_validity"):
-                np.testing.assert_array_equal(getattr(mine, name), getattr(result, name))
-            assert mine.step_seconds.shape == (25, 4) and np.all(mine.step_seconds >= 0)
+        mine = got[controller.name]
+        np.testing.assert_allclose(mine.u, u, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(mine.x[:, -1], x_end, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(mine.cost, cost, rtol=1e-10)
+        assert mine.step_seconds.shape == (25, 4) and np.all(mine.step_seconds >= 0)
+    assert not np.array_equal(got["bang 0.05"].u, got["bang 0.1"].u)  # two different closed loops
 
 
 class Spy(Controller):

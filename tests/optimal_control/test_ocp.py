@@ -42,11 +42,19 @@ def test_reactor_optimum_beats_every_constant_input(reactor, reactor_solver):
         assert solution.cost < cost[0]
 
 
-def test_solver_is_reused_across_scenarios(reactor_solver):
-    reactor_solver.prepare()  # builds the primary solver, whatever ran before
-    first = reactor_solver._solvers["primary"]
-    reactor_solver.solve(X0 * 0.5, W)
-    assert reactor_solver._solvers["primary"] is first
+class CountingSolver(OcpSolver):
+    """Counts the solver instances built per variant (the ~20 ms step reuse saves)."""
+
+    def _new_solver(self, variant):
+        self.built = [*getattr(self, "built", []), variant]
+        return super()._new_solver(variant)
+
+
+def test_solver_is_reused_across_scenarios(van_der_pol):
+    solver = CountingSolver(van_der_pol, horizon=10, nlp_solver="ipopt")  # its own: nothing shared
+    solutions = [solver.solve(np.array([a, 0.0]), np.array([1.0])) for a in (0.2, 0.6, 1.0)]
+    assert all(solution.outcome == "solved" for solution in solutions), [s.outcome for s in solutions]
+    assert solver.built == ["primary"]
 
 
 def test_numerical_failure_is_recorded_not_raised(van_der_pol):
@@ -97,7 +105,7 @@ def test_unknown_initial_guess_is_rejected(van_der_pol):
 
 
 def test_fallback_rescues_a_failed_primary(van_der_pol):
-    """max_iter 5 stops the primary; the fallback doubles the budget and restarts."""
+    """max_iter 6 stops the primary; the fallback doubles the budget and restarts."""
     solver = OcpSolver(van_der_pol, horizon=10, ipopt_options={"max_iter": 6}, nlp_solver="ipopt")
     outcomes = {solver.solve(np.array([a, 0.0]), np.array([1.0])).outcome for a in (0.2, 0.6, 1.0)}
     assert outcomes & {"solved_on_fallback"}, outcomes

@@ -33,11 +33,17 @@ def test_a_second_run_is_refused_naming_the_owner_and_gets_it_after_release(tmp_
 def test_the_heartbeat_keeps_a_short_lease_alive(tmp_path):
     url = str(tmp_path / "c.zarr")
     with StoreLease(url, ttl=1.2) as lease:
-        first = json.loads(open(lease_url(url)).read())["heartbeat"]
-        time.sleep(2.0)  # longer than the ttl: only renewals keep it
-        record = json.loads(open(lease_url(url)).read())
-        assert record["heartbeat"] > first and record["expires"] > time.time()
-        assert not lease.lost
+        first = json.loads(open(lease_url(url)).read())
+        # Renewals, not a sleep against the ttl (a starved heartbeat thread would fail that): the
+        # lease must come to expire a whole ttl after its first expiry, which only renewals do.
+        deadline = time.monotonic() + 60
+        while True:
+            record = json.loads(open(lease_url(url)).read())
+            if record["expires"] > first["expires"] + 1.2 or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert record["heartbeat"] > first["heartbeat"] and record["expires"] > first["expires"] + 1.2
+        assert record["owner"] == first["owner"] and not lease.lost
         with pytest.raises(StoreBusy):
             StoreLease(url, ttl=1.2).acquire()
 
