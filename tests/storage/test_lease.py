@@ -108,6 +108,7 @@ def test_a_taken_over_lease_is_not_renewed_by_its_late_owner(tmp_path):
         assert json.loads(open(lease_url(url)).read())["owner"] == taker.token
 
 
+@pytest.mark.slow
 def test_two_concurrent_cli_runs_one_solves_the_other_writes_nothing(tmp_path, solved_store):
     """Two `mpc-factory solve-local` processes started together on one new store: they ask
     for the lease within a second or two of each other, while the winner solves for
@@ -156,6 +157,7 @@ def test_two_concurrent_cli_runs_one_solves_the_other_writes_nothing(tmp_path, s
     assert not os.path.exists(lease_url(url))
 
 
+@pytest.mark.slow
 def test_a_cli_run_on_a_store_in_use_is_refused_and_the_store_is_unchanged(tmp_path, solved_store):
     import shutil
 

@@ -118,6 +118,7 @@ def test_held_out_and_split_scores_change_only_the_accuracies(validation_stores)
     assert held_out["metrics"]["test_accuracy"] == pytest.approx(np.trace(confusion) / confusion.sum())
 
 
+@pytest.mark.slow
 def test_the_sweep_cell_benchmark_runs_in_smoke_mode():
     script = Path(__file__).resolve().parents[2] / "benchmarks" / "sweep_cell.py"
     done = subprocess.run([sys.executable, str(script), "--smoke"], capture_output=True, text=True, timeout=600)
