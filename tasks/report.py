@@ -15,14 +15,9 @@ import xarray as xr
 from closed_loop.baselines import REPLAY, NmpcSettings
 from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
 from figures import static
-from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
+from figures.static import PAPER_RECOVERED
 
-
-def _save(figure, path: Path) -> str:
-    if figure.get_layout_engine() is None:  # a figure that lays itself out keeps its engine
-        figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    return path.name
+_save = static.save_png
 
 
 def parameter_dispersion(train: xr.Dataset, path: Path) -> str:
@@ -77,7 +72,8 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
 
 def comparison_markdown(rows: list[dict]) -> str:
     lines = [
-        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
+        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | "
+        "ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
         "|---:|---:|---:|---:|---|---:|---:|---:|---|---:|",
     ]
     for row in rows:

@@ -33,11 +33,17 @@ def test_a_second_run_is_refused_naming_the_owner_and_gets_it_after_release(tmp_
 def test_the_heartbeat_keeps_a_short_lease_alive(tmp_path):
     url = str(tmp_path / "c.zarr")
     with StoreLease(url, ttl=1.2) as lease:
-        first = json.loads(open(lease_url(url)).read())["heartbeat"]
-        time.sleep(2.0)  # longer than the ttl: only renewals keep it
-        record = json.loads(open(lease_url(url)).read())
-        assert record["heartbeat"] > first and record["expires"] > time.time()
-        assert not lease.lost
+        first = json.loads(open(lease_url(url)).read())
+        # Renewals, not a sleep against the ttl (a starved heartbeat thread would fail that): the
+        # lease must come to expire a whole ttl after its first expiry, which only renewals do.
+        deadline = time.monotonic() + 60
+        while True:
+            record = json.loads(open(lease_url(url)).read())
+            if record["expires"] > first["expires"] + 1.2 or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert record["heartbeat"] > first["heartbeat"] and record["expires"] > first["expires"] + 1.2
+        assert record["owner"] == first["owner"] and not lease.lost
         with pytest.raises(StoreBusy):
             StoreLease(url, ttl=1.2).acquire()
 
@@ -102,6 +108,7 @@ def test_a_taken_over_lease_is_not_renewed_by_its_late_owner(tmp_path):
         assert json.loads(open(lease_url(url)).read())["owner"] == taker.token
 
 
+@pytest.mark.slow
 def test_two_concurrent_cli_runs_one_solves_the_other_writes_nothing(tmp_path, solved_store):
     """Two `mpc-factory solve-local` processes started together on one new store: they ask
     for the lease within a second or two of each other, while the winner solves for
@@ -150,6 +157,7 @@ def test_two_concurrent_cli_runs_one_solves_the_other_writes_nothing(tmp_path, s
     assert not os.path.exists(lease_url(url))
 
 
+@pytest.mark.slow
 def test_a_cli_run_on_a_store_in_use_is_refused_and_the_store_is_unchanged(tmp_path, solved_store):
     import shutil
 
@@ -180,9 +188,6 @@ def test_a_cli_run_on_a_store_in_use_is_refused_and_the_store_is_unchanged(tmp_p
         )
     assert result.returncode == 2 and "is in use by" in result.stderr, result.stderr
     assert tree_digest(url) == before
-
-
-from tests.storage.test_s3 import bucket, s3_endpoint  # noqa: E402,F401  (the moto fixtures)
 
 
 def test_the_lease_on_s3(bucket):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
 
-from closed_loop.evaluation import closed_loop_metrics
+from closed_loop.metrics import closed_loop_metrics
 from closed_loop.simulation import simulate_closed_loop
 from plants.model import get_model
 from storage.results import assemble, cell_key, load_cell, save_cell
@@ -118,6 +118,7 @@ def test_held_out_and_split_scores_change_only_the_accuracies(validation_stores)
     assert held_out["metrics"]["test_accuracy"] == pytest.approx(np.trace(confusion) / confusion.sum())
 
 
+@pytest.mark.slow
 def test_the_sweep_cell_benchmark_runs_in_smoke_mode():
     script = Path(__file__).resolve().parents[2] / "benchmarks" / "sweep_cell.py"
     done = subprocess.run([sys.executable, str(script), "--smoke"], capture_output=True, text=True, timeout=600)
