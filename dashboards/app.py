@@ -1,12 +1,14 @@
 """The Panel dashboard over the stores and sweep results under one root.
 
-One app, four views in tabs (:mod:`dashboards.views`): Campaign, Trajectory explorer,
-Learning, Trade-off. :class:`FactoryDashboard` is one browser session's state: a
-campaign selector and a results selector (what :mod:`dashboards.catalog` finds under
-the root), a Refresh button, and a periodic callback that re-reads the selected
+One app, five views in tabs (:mod:`dashboards.views`): Campaign, Controllers, Trajectory
+explorer, Learning, Trade-off. :class:`FactoryDashboard` is one browser session's state:
+a campaign, a results and a baselines selector (what :mod:`dashboards.catalog` finds
+under the root), a Refresh button, and a periodic callback that re-reads the selected
 campaign and re-renders only when its status or the listing changed (live progress of
 a running campaign). Every view opens its Dataset lazily (``xr.open_zarr``) and reads
-only what it draws, so a 100 000-scenario store opens as fast as a small one.
+only what it draws, so a 100 000-scenario store opens as fast as a small one. A served
+session draws a view when its tab is first opened (and again after a change), so the
+first page waits for the campaign view only; the export draws them all.
 
 :func:`export_html` writes the same views, rendered once, to one self-contained HTML
 file (Bokeh's and Panel's JavaScript inline, figures embedded): no server needed.
@@ -24,19 +26,25 @@ import panel as pn  # noqa: E402
 import xarray as xr  # noqa: E402
 
 from dashboards import catalog  # noqa: E402
-from dashboards.views import CampaignView, ExplorerView, LearningView, TradeoffView  # noqa: E402
+from dashboards.views import CampaignView, ControllersView, ExplorerView, LearningView, TradeoffView  # noqa: E402
 from figures import data  # noqa: E402
 
 #: How often a session checks its store for changes (milliseconds).
 REFRESH_PERIOD_MS = 5_000
-TAB_NAMES = ("Campaign", "Trajectory explorer", "Learning", "Trade-off")
+TAB_NAMES = ("Campaign", "Controllers", "Trajectory explorer", "Learning", "Trade-off")
+#: Which campaign a session opens on when none is asked for: the training campaign.
+FIRST_CHOICE = "train"
 
 
-def _default(names: list[str], preferred: str | None, field: str) -> str | None:
+def _default(names: list[str], preferred: str | None, field: str, first_choice: str | None = None) -> str | None:
     if preferred is not None:
         if preferred not in names:
             raise ValueError(f"{field}: {preferred!r} is not among those found under the root: {names}")
         return preferred
+    if first_choice is not None:
+        chosen = [n for n in names if catalog.campaign_name(n) == first_choice]
+        if chosen:
+            return chosen[0]
     return names[0] if names else None
 
 
@@ -51,46 +59,58 @@ class FactoryDashboard:
         static_export: bool = False,
         store: str | None = None,
         results: str | None = None,
+        baselines: str | None = None,
     ):
         self.root = catalog.store_root(root)
         self.refresh_period_ms = refresh_period_ms
         self.static = static_export
         self._fingerprint: str | None = None
-        stores, found = catalog.list_stores(self.root), catalog.list_results(self.root)
+        self._ds = None
+        self._results = None
+        self._stale: set[str] = set()
+        stores, found, stages = self._listing = catalog.listing(self.root)
         self.selector = pn.widgets.Select(
-            label="Campaign", options=stores, value=_default(stores, store, "store"), width=320
+            label="Campaign", options=stores, value=_default(stores, store, "store", FIRST_CHOICE), width=320
         )
         self.results_selector = pn.widgets.Select(
             label="Sweep results", options=found, value=_default(found, results, "results"), width=320
+        )
+        self.baselines_selector = pn.widgets.Select(
+            label="Baselines", options=stages, value=_default(stages, baselines, "baselines"), width=320
         )
         self.refresh_button = pn.widgets.Button(label="Refresh", button_type="primary", width=100, align="end")
         self.campaign = CampaignView(static_export)
         self.explorer = ExplorerView(static_export)
         self.learning = LearningView(static_export)
         self.tradeoff = TradeoffView(static_export)
+        self.controllers = ControllersView(static_export)
         self.title = self.campaign.title  # the campaign's heading, as before
         self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.results_message = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.views = pn.Column(self.campaign.layout, name="Campaign")
         # A served session renders a tab when it is opened; the export renders them all.
         self.tabs = pn.Tabs(
-            pn.Column(self.message, self.views, name="Campaign"),
-            pn.Column(self.explorer.layout, name="Trajectory explorer"),
-            pn.Column(self.results_message, self.learning.layout, name="Learning"),
-            pn.Column(self.tradeoff.layout, name="Trade-off"),
+            pn.Column(self.message, self.views, name="Campaign", sizing_mode="stretch_width"),
+            pn.Column(self.controllers.layout, name="Controllers", sizing_mode="stretch_width"),
+            pn.Column(self.explorer.layout, name="Trajectory explorer", sizing_mode="stretch_width"),
+            pn.Column(self.results_message, self.learning.layout, name="Learning", sizing_mode="stretch_width"),
+            pn.Column(self.tradeoff.layout, name="Trade-off", sizing_mode="stretch_width"),
             dynamic=not static_export,
+            sizing_mode="stretch_width",
         )
         self._updating = False
         self.selector.param.watch(self._on_select, "value")
         self.results_selector.param.watch(lambda _e: self.show_results(), "value")
+        self.baselines_selector.param.watch(lambda _e: self.show_results(), "value")
+        self.tabs.param.watch(lambda _e: self._render_stale(), "active")
         self.refresh_button.on_click(lambda _event: self.refresh(force=True))
         header = (
             pn.pane.Markdown(
                 f"Static export of `{self.root}`: campaign `{self.selector.value}`, "
-                f"sweep results `{self.results_selector.value}`."
+                f"sweep results `{self.results_selector.value}`, baselines `{self.baselines_selector.value}`."
             )
             if static_export
-            else pn.Row(self.selector, self.results_selector, self.refresh_button)
+            else pn.Row(self.selector, self.results_selector, self.baselines_selector, self.refresh_button)
         )
         self.layout = pn.Column(
             "# mpc-data-factory",
@@ -101,6 +121,55 @@ class FactoryDashboard:
         )
         self.refresh(force=True)
         self.show_results()
+
+    # -- drawing a view when its tab is open --------------------------------------
+
+    def _active_view(self) -> str:
+        return TAB_NAMES[self.tabs.active]
+
+    def _render_stale(self) -> None:
+        """Draw what changed of the open tab (every view's, in an export)."""
+        names = set(self._stale) if self.static else {self._active_view()} & self._stale
+        if not names:
+            return
+        with pn.io.hold():
+            for name in [n for n in TAB_NAMES if n in names]:
+                self._stale.discard(name)
+                self._render(name)
+
+    def _render(self, name: str) -> None:
+        if name == "Campaign" and self._ds is not None:
+            self.campaign.show(self._ds, self.selector.value)
+        elif name == "Trajectory explorer" and self._ds is not None:
+            self.explorer.show(self._ds, self.selector.value)
+        elif name == "Learning" and self._results is not None:
+            results, directory, label = self._results
+            self.learning.show(results, data.load_records(directory), label)
+        elif name == "Trade-off" and self._results is not None:
+            results, _directory, label = self._results
+            self.tradeoff.show(results, label)
+        elif name == "Controllers":
+            self._render_controllers()
+
+    def _render_controllers(self) -> None:
+        name = self.baselines_selector.value
+        if name:
+            try:
+                baselines = data.open_baselines(catalog.join(self.root, name))
+                self.controllers.show(baselines, name)
+            except (FileNotFoundError, ValueError, KeyError) as error:
+                self.controllers.say(f"**Cannot read {name}/baselines.zarr:** {error}")
+            return
+        if self._results is None:
+            self.controllers.say(
+                f"No baselines stage (`baselines.zarr`) and no sweep results under `{self.root}` yet: "
+                "run `mpc-factory reproduce --baselines`."
+            )
+            return
+        results, _directory, label = self._results
+        grid = data.grid(results)
+        cell = {dim: values[-1] if dim == "m" else values[0] for dim, values in grid.items()}
+        self.controllers.show_sweep(results, cell, label)
 
     # -- campaign -----------------------------------------------------------------
 
@@ -120,7 +189,15 @@ class FactoryDashboard:
     def _refresh(self, force: bool) -> bool:
         """Re-list the stores and re-read the selected one; re-render when something
         changed (or ``force``). Returns whether the views were re-rendered."""
-        names = catalog.list_stores(self.root)
+        listing = catalog.listing(self.root)
+        names = listing[0]
+        if listing[1:] != self._listing[1:]:
+            self._listing = listing
+            for selector, found in ((self.results_selector, listing[1]), (self.baselines_selector, listing[2])):
+                if found != list(selector.options):
+                    current = selector.value
+                    selector.options = found
+                    selector.value = current if current in found else (found[0] if found else None)
         if names != list(self.selector.options):
             current = self.selector.value
             self._updating = True
@@ -147,8 +224,9 @@ class FactoryDashboard:
             return True
         self.message.object = ""
         self.views.visible = True
-        self.campaign.show(ds, self.selector.value)
-        self.explorer.show(ds, self.selector.value)
+        self._ds = ds
+        self._stale |= {"Campaign", "Trajectory explorer"}
+        self._render_stale()
         return True
 
     def _say(self, text: str) -> None:
@@ -164,6 +242,8 @@ class FactoryDashboard:
             self._show_results()
 
     def _show_results(self) -> None:
+        self._results = None
+        self._stale.add("Controllers")
         name = self.results_selector.value
         if not name:
             text = (
@@ -172,6 +252,7 @@ class FactoryDashboard:
             )
             self.learning.say(text)
             self.tradeoff.say(text)
+            self._render_stale()
             return
         directory = catalog.join(self.root, name)
         try:
@@ -179,9 +260,11 @@ class FactoryDashboard:
         except (FileNotFoundError, ValueError, KeyError) as error:
             self.learning.say(f"**Cannot read {name}:** {error}")
             self.tradeoff.say(f"**Cannot read {name}:** {error}")
+            self._render_stale()
             return
-        self.learning.show(results, data.load_records(directory), name)
-        self.tradeoff.show(results, name)
+        self._results = (results, directory, name)
+        self._stale |= {"Learning", "Trade-off"}
+        self._render_stale()
 
     def start_periodic_refresh(self):
         return pn.state.add_periodic_callback(self.refresh, period=self.refresh_period_ms)
@@ -220,17 +303,25 @@ def _inline_stylesheets(doc) -> None:
         model.stylesheets = replaced
 
 
-def export_html(path, store_root: str | None = None, *, store: str | None = None, results: str | None = None) -> Path:
+def export_html(
+    path,
+    store_root: str | None = None,
+    *,
+    store: str | None = None,
+    results: str | None = None,
+    baselines: str | None = None,
+) -> Path:
     """Write every view of the dashboard over ``store_root`` to one self-contained HTML
-    file: the campaign ``store`` and the sweep ``results`` (relative names, default the
-    first found), widgets at their defaults. No request leaves the page: scripts and
+    file: the campaign ``store``, the sweep ``results`` and the ``baselines`` stage
+    (relative names; default the training campaign, else the first found), widgets at
+    their defaults. No request leaves the page: scripts and
     stylesheets are inline, figures embedded."""
     from bokeh.document import Document
     from bokeh.resources import INLINE
     from panel.io.model import add_to_doc
     from pyviz_comms import Comm
 
-    dashboard = FactoryDashboard(store_root, 0, static_export=True, store=store, results=results)
+    dashboard = FactoryDashboard(store_root, 0, static_export=True, store=store, results=results, baselines=baselines)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = Document()

@@ -21,6 +21,7 @@ from storage.settings import STORE_ROOT_ENV
 DEFAULT_STORE_ROOT = "runs/"
 MAX_DEPTH = 3
 RESULTS_STORE = "sweep.zarr"
+BASELINES_STORE = "baselines.zarr"
 
 
 def store_root(root: str | None = None) -> str:
@@ -30,12 +31,12 @@ def store_root(root: str | None = None) -> str:
     return os.environ.get(STORE_ROOT_ENV) or DEFAULT_STORE_ROOT
 
 
-def _walk(root: str) -> tuple[list[str], list[str]]:
+def _walk(root: str) -> tuple[list[str], list[str], list[str]]:
     from fsspec.core import url_to_fs
 
     fs, base = url_to_fs(str(root))
     base = base.rstrip("/")
-    stores, results = [], []
+    stores, results, baselines = [], [], []
 
     def visit(path: str, prefix: str, depth: int) -> None:
         try:
@@ -49,13 +50,20 @@ def _walk(root: str) -> tuple[list[str], list[str]]:
             relative = f"{prefix}{name}"
             if name == RESULTS_STORE:
                 results.append(prefix.rstrip("/") or ".")
+            elif name == BASELINES_STORE:
+                baselines.append(prefix.rstrip("/") or ".")
             elif name.endswith(".zarr"):
                 stores.append(relative)
             elif depth < MAX_DEPTH and not name.startswith("."):
                 visit(entry["name"], relative + "/", depth + 1)
 
     visit(base, "", 1)
-    return sorted(stores), sorted(results)
+    return sorted(stores), sorted(results), sorted(baselines)
+
+
+def listing(root: str) -> tuple[list[str], list[str], list[str]]:
+    """Campaign stores, sweep results and baselines directories under ``root``, in one walk."""
+    return _walk(root)
 
 
 def list_stores(root: str) -> list[str]:
@@ -67,6 +75,11 @@ def list_stores(root: str) -> list[str]:
 def list_results(root: str) -> list[str]:
     """Sweep results directories under ``root`` (``.`` for the root itself), sorted."""
     return _walk(root)[1]
+
+
+def list_baselines(root: str) -> list[str]:
+    """Directories under ``root`` holding a baselines stage's ``baselines.zarr``."""
+    return _walk(root)[2]
 
 
 def join(root: str, name: str) -> str:

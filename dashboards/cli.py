@@ -78,8 +78,16 @@ def dashboard(
         str | None,
         typer.Option("--results", help="With --export: the sweep results shown (e.g. results); default the first."),
     ] = None,
+    baselines: Annotated[
+        str | None,
+        typer.Option(
+            "--baselines",
+            help="With --export: the baselines stage shown (a directory holding baselines.zarr, e.g. baselines); "
+            "default the first.",
+        ),
+    ] = None,
 ) -> None:
-    """Serve the dashboard: campaign, trajectory explorer, learning and trade-off views."""
+    """Serve the dashboard: campaign, controllers, trajectory explorer, learning and trade-off views."""
     from dashboards.catalog import store_root as resolve_root
 
     root = resolve_root(store_root)
@@ -87,9 +95,9 @@ def dashboard(
         from dashboards.app import export_html
 
         try:
-            path = export_html(export, root, store=store, results=results)
+            path = export_html(export, root, store=store, results=results, baselines=baselines)
         except ValueError as error:
-            raise typer.BadParameter(str(error), param_hint="--store / --results") from None
+            raise typer.BadParameter(str(error), param_hint="--store / --results / --baselines") from None
         typer.echo(f"dashboard: views of {root} written to {path}")
         return
 

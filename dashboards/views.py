@@ -442,3 +442,188 @@ class TradeoffView(_View):
         scenarios = np.asarray(self.results["validation_scenario"].values)
         self.costs.object = interactive.controller_costs(costs, scenarios)
         self.gaps.object = _laid_out(static.gap_distributions(costs))
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+def _interval_pct(value, low, high) -> str:
+    return (
+        "–" if value is None or not np.isfinite(value) else f"{100 * value:.1f} % [{100 * low:.1f}, {100 * high:.1f}]"
+    )
+
+
+def _advantage_text(advantage: dict | None) -> str:
+    if advantage is None:
+        return "(baseline)"
+    return _interval_pct(advantage["value"], advantage["low"], advantage["high"])
+
+
+def _seconds(value) -> str:
+    if value is None or not np.isfinite(value):
+        return "not recorded"
+    for unit, factor in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6)):
+        if value >= factor:
+            return f"{value / factor:.3g} {unit}"
+    return f"{value * 1e9:.3g} ns"
+
+
+def controllers_table(rows: list[dict], j_star_mean: float | None = None, *, replay: bool = True) -> str:
+    """The Controllers view's table: percentages, intervals named in the header; without
+    a ``replay`` (a sweep cell) its column says so."""
+    header = [
+        "controller",
+        "knows",
+        "mean J",
+        "mean gap to J* [bootstrap 95 % interval]",
+        "advantage recovered over the nominal replay [interval]",
+        "advantage recovered over the paper's nominal [interval]",
+        "on-line time per step, median / p99",
+    ]
+    lines = []
+    if j_star_mean is not None:
+        lines.append(["ideal J* (w known, open loop)", "x0, w", f"{j_star_mean:.4g}", "0 %", "100 %", "100 %", "–"])
+    for r in rows:
+        colour = f'<span style="color:{r["colour"]}">&#9632;</span> '
+        lines.append(
+            [
+                colour + r["controller"],
+                r["knows"],
+                f"{r['mean_J']:.4g}",
+                _interval_pct(r["gap"], r["gap_low"], r["gap_high"]),
+                _advantage_text(r["vs_replay"]) if replay else "not run",
+                _advantage_text(r["vs_paper"]),
+                f"{_seconds(r['median_s'])} / {_seconds(r['p99_s'])}" if r["median_s"] is not None else "not recorded",
+            ]
+        )
+    return _table(header, lines)
+
+
+class ControllersView(_View):
+    """Every controller of the baselines stage (``baselines.zarr``) side by side on one
+    (M, m) cell, and one validation scenario's closed loops; the sweep's controllers of
+    one cell when the baselines stage was not run."""
+
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.baselines: xr.Dataset | None = None
+        self.figures: interactive.ClosedLoopFigures | None = None
+        self.heading = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.summary = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.gap_time = pn.pane.Bokeh(None, sizing_mode="stretch_width")
+        self.scenario_plot = pn.pane.Bokeh(None, sizing_mode="stretch_width")
+        self.scenario = pn.widgets.Select(label="Validation scenario", width=200)
+        self.caption = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.loops = pn.pane.Bokeh(None, sizing_mode="stretch_width")
+        self.closed_loops = pn.Column(
+            "### Closed loops of one validation scenario",
+            self._controls(self.scenario),
+            self.scenario_plot,
+            self.caption,
+            self.loops,
+            sizing_mode="stretch_width",
+        )
+        self.body = pn.Column(self.heading, self.summary, self.gap_time, self.closed_loops, sizing_mode="stretch_width")
+        self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Controllers")
+        self._busy = False
+        self.scenario.param.watch(lambda _e: self._draw_scenario(), "value")
+
+    @_held
+    def show(self, baselines: xr.Dataset, name: str) -> None:
+        """Every controller ``baselines`` holds, whatever they are."""
+        self.baselines, self.name = baselines, name
+        self.plant = data.baselines_plant(baselines)
+        fit = data.baselines_context(baselines)["fit"]
+        settings = data.baselines_context(baselines)["settings"]
+        rows = data.baselines_rows(baselines)
+        j_star = float(np.mean(baselines["J_ideal"].values))
+        n = rows[0]["n"] if rows else 0
+        self.heading.object = (
+            f"## Every controller on the validation cloud\n"
+            f"`{name}/baselines.zarr`: {len(rows)} controllers on {n} validation scenarios; the window feedbacks "
+            f"fitted at M = {fit['M']}, m = {fit['m']} ({fit['learner']}, seed {fit['seed']}); NMPCs re-solve every "
+            f"K = {settings['every']} steps. Gap to J*: (J - J*) / |J*|, 0 % is the optimum with w known; "
+            "advantage recovered over a baseline b: (mean J_b - mean J) / (mean J_b - mean J*), 100 % recovers all "
+            "that knowing w adds to b, < 0 % is worse than b. Intervals: bootstrap 95 % (paired, over scenarios)."
+        )
+        self.heading.object += f" Mean J* (the ideal replay's mean J): {j_star:.4g}."
+        self.summary.object = controllers_table(rows)
+        self.gap_time.object = interactive.controllers_gap_time(rows)
+        self.gap_time.visible = True
+        ids = [int(s) for s in baselines["validation_scenario"].values]
+        self._gaps = data.scenario_gaps(baselines)
+        self._ids = np.asarray(ids)
+        self.say("")
+        if not data.has_closed_loops(baselines):
+            self.closed_loops.visible = False
+            self.caption.object = ""
+            self.summary.object += (
+                "\n\nThis `baselines.zarr` holds no closed-loop trajectories (written before they were stored): "
+                "rerun `mpc-factory reproduce --baselines` (or the baselines flow) to record them."
+            )
+            return
+        self.closed_loops.visible = True
+        self._busy = True
+        try:
+            self.scenario.options = ids
+            self.scenario.value = ids[0]
+        finally:
+            self._busy = False
+        self._draw_scenario()
+
+    @_held
+    def show_sweep(self, results: xr.Dataset, cell: dict, name: str) -> None:
+        """No baselines stage: the sweep cell's controllers, said plainly."""
+        self.baselines = None
+        rows, left_out = data.sweep_rows(results, cell)
+        label = ", ".join(f"{k} = {v}" for k, v in cell.items())
+        self.heading.object = (
+            "## Controllers of one sweep cell\n"
+            f"**The baselines stage was not run** (no `baselines.zarr` under the root): shown are the sweep's "
+            f"controllers of `{name}`, cell {label}. The nominal replay, the NMPCs and the on-line times come with "
+            "`mpc-factory reproduce --baselines`."
+            + (f" {left_out} scenario(s) without every cost are left out." if left_out else "")
+        )
+        j_star = controller_costs_mean(results, cell)
+        self.summary.object = controllers_table(rows, j_star, replay=False)
+        self.gap_time.visible = False
+        self.closed_loops.visible = False
+        self.say("")
+
+    @_held
+    def _draw_scenario(self) -> None:
+        if self._busy or self.baselines is None or self.scenario.value is None:
+            return
+        sid = int(self.scenario.value)
+        loop = data.closed_loop(self.baselines, sid)
+        from closed_loop.baselines import IDEAL_REPLAY
+
+        plot, source = interactive.scenario_gaps(self._gaps, self._ids, sid)
+        if not self.static:
+            source.selected.on_change("indices", self._on_tap)
+        self.scenario_source = source
+        self.scenario_plot.object = plot
+        if self.figures is None or self.figures.store is not self.baselines:
+            self.figures = interactive.ClosedLoopFigures(loop, self.plant, IDEAL_REPLAY)
+            self.figures.store = self.baselines
+            self.loops.object = column(*self.figures.plots, sizing_mode="stretch_width")
+        else:
+            self.figures.update(loop)
+        switches = self.figures.switching_times
+        self.caption.object = (
+            f"**Validation scenario {sid}**: J* = {float(loop['J_ideal']):.4g}. Every controller's closed loop on "
+            "the true plant; black dashed: the ideal replay (the optimum with w known, what J* is the cost of); "
+            "dotted: the input bounds; dash-dot verticals: the optimum's "
+            f"{len(switches)} switching times (its input class changes)"
+            + (" (first 40 drawn)" if len(switches) > 40 else "")
+            + ". Click a legend entry to hide its line."
+        )
+        self.snapshot.object = f"Static export: validation scenario {sid} (the served dashboard chooses it)."
+
+    def _on_tap(self, _attr, _old, new) -> None:
+        if new:
+            self.scenario.value = int(self.scenario_source.data["scenario"][new[0]])
+
+
+def controller_costs_mean(results: xr.Dataset, cell: dict) -> float:
+    return float(np.nanmean(data.controller_costs(results, cell)["J_ideal"]))

@@ -374,3 +374,249 @@ def confusion(record: dict, split: str, side: str) -> np.ndarray | None:
 
 def accuracy_of(matrix: np.ndarray) -> float:
     return float(np.trace(matrix) / max(matrix.sum(), 1))
+
+
+# --------------------------------------------------------------------------- plant labels
+
+
+def plant_of(model_name: str | None):
+    """The registered plant named by a store, or None (an untrusted ``module:attr``
+    model, or none named): labels then fall back to the stored names."""
+    from plants.model import ModelNotAvailable, get_model
+
+    if not model_name:
+        return None
+    try:
+        return get_model(str(model_name))
+    except ModelNotAvailable:
+        return None
+
+
+def axis_label(plant, name: str) -> str:
+    """The plant's display name and unit of ``name`` (a state, input, output, parameter,
+    ``time`` or ``cost``), or ``name`` itself when the plant is unknown."""
+    return plant.axis_label(name) if plant is not None else name
+
+
+def display_name(plant, name: str) -> str:
+    return plant.display(name) if plant is not None else name
+
+
+def class_labels(plant, n_classes: int) -> list[str]:
+    """The input classes 1..n as "u_min (0.049)", from the plant's input bins."""
+    if plant is None or plant.input_bins is None or len(plant.input_bins.values) != n_classes:
+        return [str(c) for c in range(1, n_classes + 1)]
+    return [plant.class_label(c) for c in range(1, n_classes + 1)]
+
+
+def solver_name(ds: xr.Dataset) -> str:
+    """The NLP solver a campaign was solved with (its config's ``nlp_solver``)."""
+    return str(campaign_config(ds).get("nlp_solver", "the NLP solver"))
+
+
+def is_nominal(ds: xr.Dataset) -> bool:
+    """A nominal campaign: every scenario at w = w0 (no dispersion to show)."""
+    return bool(campaign_config(ds).get("nominal_w", False))
+
+
+# --------------------------------------------------------------------------- controllers
+
+#: A controller's colour, the same in every plot of the dashboard and the report: by
+#: role, read from the name (the baselines stage's names, the sweep's J_* variables and
+#: the report's labels). A controller of no known role (one added later) gets a colour
+#: from its name's hash, stable across processes.
+ROLE_COLOURS = {
+    "ideal": "#000000",
+    "replay": "#7f7f7f",
+    "state_nmpc": "#1f77b4",
+    "output_nmpc": "#9467bd",
+    "clocked": "#17becf",
+    "learned": "#d62728",
+    "paper_nominal": "#2ca02c",
+}
+OTHER_COLOURS = ("#ff7f0e", "#8c564b", "#e377c2", "#bcbd22", "#393b79", "#637939", "#8c6d31", "#843c39")
+
+
+def controller_role(name: str) -> str | None:
+    text = CONTROLLER_LABELS.get(name, name).lower()
+    if text.startswith(("ideal", "j*")):
+        return "ideal"
+    if "replay" in text:
+        return "replay"
+    if text.startswith("nominal nmpc"):
+        return "state_nmpc"
+    if text.startswith("ce output nmpc"):
+        return "output_nmpc"
+    if text.startswith("learned + clock"):
+        return "clocked"
+    if text.startswith("paper's nominal"):
+        return "paper_nominal"
+    if text.startswith("learned"):
+        return "learned"
+    return None
+
+
+def controller_colour(name: str) -> str:
+    role = controller_role(name)
+    if role is not None:
+        return ROLE_COLOURS[role]
+    import hashlib
+
+    digest = int(hashlib.sha1(str(name).encode()).hexdigest(), 16)
+    return OTHER_COLOURS[digest % len(OTHER_COLOURS)]
+
+
+BASELINES_STORE = "baselines.zarr"
+
+
+def open_baselines(directory) -> xr.Dataset:
+    """``<directory>/baselines.zarr`` (storage.baselines), opened lazily."""
+    return xr.open_dataset(
+        str(Path(directory) / BASELINES_STORE), engine="zarr", zarr_format=3, chunks=None, cache=False
+    )
+
+
+def baselines_context(baselines: xr.Dataset) -> dict:
+    """What the baselines stage ran: the feedbacks' fit (M, m, learner, seed), the
+    NMPCs' settings, the validation stores' configs."""
+    return json.loads(baselines.attrs["context"])
+
+
+def baselines_plant(baselines: xr.Dataset):
+    context = baselines_context(baselines)
+    config = json.loads(context["ideal"]["campaign_config"])
+    return plant_of(config.get("model"))
+
+
+def paper_nominal_names(names) -> list[str]:
+    return [n for n in names if controller_role(n) == "paper_nominal"]
+
+
+def controller_comparisons(baselines: xr.Dataset) -> tuple[dict, np.ndarray, dict, dict]:
+    """The baselines stage's Dataset on the metrics of closed_loop.metrics:
+    ``(comparisons, J*, knows, step_times)``, every controller against the nominal replay
+    and the paper's nominal learner, on one set of paired bootstrap resamples."""
+    from closed_loop.baselines import REPLAY
+    from closed_loop.metrics import compare_controllers, step_time_summary
+
+    names = [str(n) for n in baselines["controller"].values]
+    small = baselines[["cost", "J_ideal", "knows", "step_seconds"]].load()
+    j_star = np.asarray(small["J_ideal"].values, dtype=float)
+    costs = {name: small["cost"].sel(controller=name).values for name in names}
+    comparisons = compare_controllers(
+        costs, j_star, baselines=[b for b in (REPLAY,) if b in names] + paper_nominal_names(names)
+    )
+    knows = {name: str(small["knows"].sel(controller=name).item()) for name in names}
+    step_times = {name: step_time_summary(small["step_seconds"].sel(controller=name).values) for name in names}
+    return comparisons, j_star, knows, step_times
+
+
+def _advantage(comparison, baseline: str | None) -> dict | None:
+    a = comparison.advantages.get(baseline) if baseline else None
+    return None if a is None else {"value": a.ratio_of_means, "low": a.ci[0], "high": a.ci[1]}
+
+
+def controller_rows(comparisons: dict, knows: dict, step_times: dict, baselines: tuple[str | None, str | None]):
+    """One row per controller: what it knows, mean J, mean gap to J* with its bootstrap
+    95 % interval, the advantage recovered over the replay and over the paper's nominal
+    (``baselines``; None where the controller is that baseline, or it is absent), on-line
+    time per step (median, p99; None when not recorded), its colour."""
+    replay, paper = baselines
+    rows = []
+    for name, c in comparisons.items():
+        t = step_times.get(name)
+        rows.append(
+            {
+                "controller": name,
+                "knows": knows.get(name, "?"),
+                "mean_J": c.mean_cost,
+                "gap": c.gap.mean,
+                "gap_low": c.gap.ci[0],
+                "gap_high": c.gap.ci[1],
+                "vs_replay": _advantage(c, replay),
+                "vs_paper": _advantage(c, paper),
+                "median_s": t["median_s"] if t else None,
+                "p99_s": t["p99_s"] if t else None,
+                "colour": controller_colour(name),
+                "n": c.gap.n_scenarios,
+            }
+        )
+    return rows
+
+
+def baselines_rows(baselines: xr.Dataset) -> list[dict]:
+    """:func:`controller_rows` of every controller the baselines Dataset holds."""
+    from closed_loop.baselines import REPLAY
+
+    comparisons, _j_star, knows, step_times = controller_comparisons(baselines)
+    paper = paper_nominal_names(comparisons)
+    return controller_rows(
+        comparisons, knows, step_times, (REPLAY if REPLAY in comparisons else None, paper[0] if paper else None)
+    )
+
+
+def sweep_rows(results: xr.Dataset, cell: dict) -> tuple[list[dict], int]:
+    """:func:`controller_rows` of one sweep cell's controllers (no replay, no timing
+    unless the sweep timed them), on the scenarios where every cost is finite; and how
+    many scenarios were left out."""
+    from closed_loop.metrics import compare_controllers
+
+    costs = controller_costs(results, cell)
+    j_star = costs.pop("J_ideal")
+    finite = np.isfinite(j_star) & np.all([np.isfinite(v) for v in costs.values()], axis=0)
+    labelled = {controller_label(name): values[finite] for name, values in costs.items()}
+    paper = controller_label("J_nominal") if "J_nominal" in costs else None
+    comparisons = compare_controllers(labelled, j_star[finite], baselines=[paper] if paper else [])
+    steps = step_times(results, cell)
+    timed = {controller_label(f"J_{k}"): {"median_s": v, "p99_s": float("nan")} for k, v in steps.items()}
+    knows = {label: "outputs only" for label in labelled}
+    return controller_rows(comparisons, knows, timed, (None, paper)), int((~finite).sum())
+
+
+def scenario_gaps(baselines: xr.Dataset) -> dict[str, np.ndarray]:
+    """(J - J*) / |J*| per validation scenario of every controller of the baselines."""
+    small = baselines[["cost", "J_ideal"]].load()
+    j_star = np.asarray(small["J_ideal"].values, dtype=float)
+    return {
+        str(name): (np.asarray(small["cost"].sel(controller=name).values, dtype=float) - j_star) / np.abs(j_star)
+        for name in small["controller"].values
+    }
+
+
+def has_closed_loops(baselines: xr.Dataset) -> bool:
+    return all(name in baselines for name in ("x", "u", "y"))
+
+
+def closed_loop(baselines: xr.Dataset, scenario: int) -> xr.Dataset:
+    """x, u, y and the cost of every controller on one validation scenario (loaded)."""
+    ids = baselines["validation_scenario"].values
+    if int(scenario) not in set(int(i) for i in ids):
+        raise ValueError(
+            f"scenario: must be one of the {ids.size} validation scenarios "
+            f"{int(ids[0])}..{int(ids[-1])}, got {scenario}"
+        )
+    if not has_closed_loops(baselines):
+        raise ValueError(
+            "baselines.zarr: holds no closed-loop trajectories (written before they were stored); "
+            "rerun the baselines stage to record them"
+        )
+    return baselines[["x", "u", "y", "cost", "J_ideal"]].sel(validation_scenario=int(scenario)).load()
+
+
+def switching_times(time: np.ndarray, u: np.ndarray, plant=None) -> np.ndarray:
+    """Times at which an input sequence switches: its input class changes (the plant's
+    input bins), else it moves by more than 1 % of the input range."""
+    u = np.asarray(u, dtype=float)
+    u = u[np.all(np.isfinite(u), axis=1)] if u.ndim == 2 else u[np.isfinite(u)]
+    if u.ndim == 1:
+        u = u[:, None]
+    if len(u) < 2:
+        return np.empty(0)
+    if plant is not None and plant.input_bins is not None and u.shape[1] == 1:
+        level = plant.input_bins.classify(u[:, 0])
+        changed = np.diff(level) != 0
+    else:
+        span = np.ptp(u, axis=0)
+        span = np.where(span > 0, span, 1.0)
+        changed = np.any(np.abs(np.diff(u, axis=0)) > 0.01 * span, axis=1)
+    return np.asarray(time, dtype=float)[1 : len(u)][changed]

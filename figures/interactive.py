@@ -14,7 +14,10 @@ from bokeh.models import (
     ColorBar,
     ColumnDataSource,
     HoverTool,
+    Legend,
+    LegendItem,
     LinearColorMapper,
+    Span,
     TapTool,
 )
 from bokeh.palettes import Category10_10, Viridis256
@@ -369,3 +372,213 @@ def controller_costs(costs: dict[str, np.ndarray], scenarios: np.ndarray):
     plot.legend.label_text_font_size = "8pt"
     plot.legend.click_policy = "hide"
     return plot
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+def controllers_gap_time(rows: list[dict]):
+    """Mean gap to J* (bootstrap 95 % interval as a vertical bar) against the on-line
+    time per control step (median, the bar to the p99), log time axis, one colour per
+    controller. Source ``controllers_gap_time``."""
+    timed = [r for r in rows if r["median_s"] is not None and np.isfinite(r["median_s"])]
+    source = ColumnDataSource(
+        dict(
+            controller=[r["controller"] for r in timed],
+            median_s=_finite([r["median_s"] for r in timed]),
+            p99_s=_finite([r["p99_s"] for r in timed]),
+            gap=_finite([100 * r["gap"] for r in timed]),
+            low=_finite([100 * r["gap_low"] for r in timed]),
+            high=_finite([100 * r["gap_high"] for r in timed]),
+            colour=[r["colour"] for r in timed],
+        ),
+        name="controllers_gap_time",
+    )
+    plot = figure(
+        height=380,
+        sizing_mode="stretch_width",
+        x_axis_type="log",
+        tools=TOOLS,
+        title="Closed-loop cost against on-line computation (bars: bootstrap 95 % interval of the mean gap; "
+        "horizontal: median to p99 time)",
+        x_axis_label="on-line wall time per control step [s] (log scale)",
+        y_axis_label="mean gap to J*: (J - J*) / |J*| [%]",
+        name="controllers_gap_time_figure",
+    )
+    items = []
+    for i, row in enumerate(timed):
+        view = ColumnDataSource({k: [v[i]] for k, v in source.data.items()})
+        renderers = [
+            plot.segment("median_s", "low", "median_s", "high", source=view, color=row["colour"], line_width=2),
+            plot.segment("median_s", "gap", "p99_s", "gap", source=view, color=row["colour"], line_width=1),
+            plot.scatter("median_s", "gap", source=view, color=row["colour"], size=10),
+        ]
+        items.append(LegendItem(label=row["controller"], renderers=renderers))
+    plot.add_layout(Span(location=0.0, dimension="width", line_color="gray", line_dash="dashed"))
+    target = plot.scatter("median_s", "gap", source=source, alpha=0.0, size=12)  # what the hover reads
+    plot.add_tools(
+        HoverTool(
+            renderers=[target],
+            tooltips=[
+                ("controller", "@controller"),
+                ("mean gap to J*", "@gap{0.00} %"),
+                ("bootstrap 95 % interval", "[@low{0.00}, @high{0.00}] %"),
+                ("time per step, median / p99", "@median_s{0.000e0} s / @p99_s{0.000e0} s"),
+            ],
+        )
+    )
+    legend = Legend(items=items, label_text_font_size="8pt", click_policy="hide")
+    plot.add_layout(legend, "right")
+    return plot
+
+
+def scenario_gaps(gaps: dict[str, np.ndarray], scenarios: np.ndarray, selected: int | None = None):
+    """Gap to J* per validation scenario and controller; a tap on a point chooses its
+    scenario. Returns the figure and its source ``scenario_gaps`` (one row per point)."""
+    names = list(gaps)
+    rows = [(int(s), name, float(gaps[name][j])) for name in names for j, s in enumerate(scenarios)]
+    source = ColumnDataSource(
+        dict(
+            scenario=[r[0] for r in rows],
+            controller=[r[1] for r in rows],
+            gap=_finite([100 * r[2] for r in rows]),
+            colour=[data.controller_colour(r[1]) for r in rows],
+        ),
+        name="scenario_gaps",
+    )
+    plot = figure(
+        height=320,
+        sizing_mode="stretch_width",
+        tools=TOOLS,
+        title="Gap to J* per validation scenario: tap a point to draw that scenario's closed loops",
+        x_axis_label="validation scenario",
+        y_axis_label="gap to J*: (J - J*) / |J*| [%]",
+        name="scenario_gaps_figure",
+    )
+    renderer = plot.scatter(
+        "scenario",
+        "gap",
+        source=source,
+        color="colour",
+        size=7,
+        alpha=0.8,
+        selection_color="colour",
+        nonselection_alpha=0.35,
+        line_color="colour",
+    )
+    if selected is not None:
+        plot.add_layout(
+            BoxAnnotation(left=selected - 0.5, right=selected + 0.5, fill_alpha=0.12, fill_color="gray", name="chosen")
+        )
+    items = []
+    for name in names:  # legend entries by colour: one invisible glyph per controller
+        items.append(
+            LegendItem(label=name, renderers=[plot.scatter([], [], color=data.controller_colour(name), size=7)])
+        )
+    plot.add_layout(Legend(items=items, label_text_font_size="8pt"), "right")
+    plot.add_tools(
+        TapTool(renderers=[renderer]),
+        HoverTool(
+            renderers=[renderer],
+            tooltips=[("scenario", "@scenario"), ("controller", "@controller"), ("gap to J*", "@gap{0.00} %")],
+        ),
+    )
+    return plot, source
+
+
+KINDS = {"y": "output", "u": "input", "x": "state"}
+
+
+class ClosedLoopFigures:
+    """One validation scenario's closed loop under every controller: each output, input
+    and state over time, one line per controller (its cost J in the legend), the ideal
+    replay (the optimum under the true w) black and dashed, the input bounds drawn and
+    the optimum's switching times marked. Sources ``closed_loop_<var>_<name>``, columns
+    ``t`` and one per controller; :meth:`update` replaces their data."""
+
+    VARIABLES = (("y", "output"), ("u", "input"), ("x", "state"))
+
+    def __init__(self, loop: xr.Dataset, plant=None, ideal: str | None = None):
+        self.plant, self.ideal = plant, ideal
+        self.controllers = [str(c) for c in loop["controller"].values]
+        self.sources, self.legends, self.plots, self.switches = {}, {}, [], []
+        x_range = None
+        for variable, dim in self.VARIABLES:
+            for component in [str(n) for n in loop[dim].values]:
+                key = f"{variable}_{component}"
+                source = ColumnDataSource({"t": [], **{c: [] for c in self.controllers}}, name=f"closed_loop_{key}")
+                plot = figure(
+                    height=230,
+                    sizing_mode="stretch_width",
+                    tools=TOOLS,
+                    title=f"{KINDS[variable]}: {data.display_name(plant, component)}",
+                    x_axis_label=data.axis_label(plant, "time"),
+                    y_axis_label=data.axis_label(plant, component),
+                    name=f"closed_loop_{key}_figure",
+                    **({"x_range": x_range} if x_range is not None else {}),
+                )
+                x_range = plot.x_range
+                items = []
+                for controller in self.controllers:
+                    colour = data.controller_colour(controller)
+                    style = dict(color=colour, line_width=2.0 if controller == ideal else 1.4)
+                    if controller == ideal:
+                        style["line_dash"] = "dashed"
+                    glyph = (
+                        plot.step("t", controller, source=source, mode="after", **style)
+                        if variable == "u"
+                        else plot.line("t", controller, source=source, **style)
+                    )
+                    items.append(LegendItem(label=controller, renderers=[glyph]))
+                if variable == "u" and plant is not None:
+                    j = plant.input_names.index(component) if component in plant.input_names else None
+                    if j is not None:
+                        for bound, label in ((plant.input_lower[j], "lower"), (plant.input_upper[j], "upper")):
+                            plot.add_layout(
+                                Span(
+                                    location=float(bound),
+                                    dimension="width",
+                                    line_color="#555555",
+                                    line_dash="dotted",
+                                    line_width=1.5,
+                                    name=f"input_bound_{label}_{component}",
+                                )
+                            )
+                legend = Legend(items=items, label_text_font_size="8pt", click_policy="hide")
+                plot.add_layout(legend, "right")
+                plot.add_tools(HoverTool(tooltips=[("t", "@t{0.000}")], mode="vline"))
+                self.sources[key], self.legends[key] = source, legend
+                self.plots.append(plot)
+        self.update(loop)
+
+    def update(self, loop: xr.Dataset) -> None:
+        time = np.asarray(loop["time"].values, dtype=float)
+        costs = {str(c): float(v) for c, v in zip(loop["controller"].values, loop["cost"].values, strict=True)}
+        for variable, dim in self.VARIABLES:
+            values = loop[variable].transpose("controller", "time", dim)
+            for j, component in enumerate(str(n) for n in loop[dim].values):
+                key = f"{variable}_{component}"
+                self.sources[key].data = {
+                    "t": _finite(time),
+                    **{c: _finite(values.values[i, :, j]) for i, c in enumerate(self.controllers)},
+                }
+                for item, controller in zip(self.legends[key].items, self.controllers, strict=True):
+                    item.label = {"value": f"{controller}: J = {costs[controller]:.4g}"}
+        ideal = self.ideal if self.ideal in self.controllers else None
+        times = (
+            data.switching_times(time, loop["u"].sel(controller=ideal).transpose("time", "input").values, self.plant)
+            if ideal
+            else np.empty(0)
+        )
+        for span in self.switches:
+            span.visible = False
+        shown = times[:40]  # a chattering optimum would hide the trajectories under its marks
+        while len(self.switches) < len(shown) * len(self.plots):
+            span = Span(dimension="height", line_color="#999999", line_dash="dashdot", line_width=1, name="switch")
+            self.plots[len(self.switches) % len(self.plots)].add_layout(span)
+            self.switches.append(span)
+        for i, t in enumerate(shown):
+            for p in range(len(self.plots)):
+                span = self.switches[i * len(self.plots) + p]
+                span.location, span.visible = float(t), True
+        self.switching_times = times

@@ -25,7 +25,7 @@ from pydantic import ConfigDict, Field  # noqa: E402
 from flows.config import ClusterOptions  # noqa: E402
 from flows.generate import task_runner_for, workers_report_here  # noqa: E402
 from flows.sweep import LearnerName  # noqa: E402
-from storage.baselines import chunk_key, load_chunk, write_baselines  # noqa: E402
+from storage.baselines import chunk_key, has_trajectories, load_chunk, write_baselines  # noqa: E402
 from storage.store import TrajectoryStore  # noqa: E402
 from storage.training import check_window_lengths  # noqa: E402
 from tasks.baselines import usable_scenarios  # noqa: E402
@@ -108,7 +108,8 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
             "nominal": _store_context(config.nominal_store),
         }
         keys = [chunk_key(context, chunk) for chunk in chunks]
-        todo = [(key, chunk) for key, chunk in zip(keys, chunks) if load_chunk(out, key) is None]
+        # A record from before the closed loops were kept is computed again (same costs).
+        todo = [(key, chunk) for key, chunk in zip(keys, chunks) if not has_trajectories(load_chunk(out, key))]
         logger.info(
             "%d scenarios in %d chunks, %d already recorded", len(scenarios), len(chunks), len(chunks) - len(todo)
         )

@@ -10,8 +10,8 @@ from __future__ import annotations
 import importlib
 import os
 import pkgutil
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -57,6 +57,13 @@ class PlantModel:
     substeps: int = 1
     # Classes of the input for classifiers (paper eq. 18); None: regression only.
     input_bins: InputBins | None = None
+    # How a reader sees the model: a display name and a unit per name of a state, input,
+    # output or parameter, and for "time" and "cost" (the closed-loop cost J). A name
+    # left out is shown as itself, without a unit.
+    display_names: Mapping[str, str] = field(default_factory=dict)
+    units: Mapping[str, str] = field(default_factory=dict)
+    # Names of the input classes (input_bins' order), e.g. ("u_min", "interior", "u_max").
+    class_names: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         checks = {
@@ -80,6 +87,21 @@ class PlantModel:
             raise ValueError(f"model {self.name!r}: x0_lower must not exceed x0_upper")
         if self.substeps < 1:
             raise ValueError(f"model {self.name!r}: substeps must be >= 1")
+        known = {*self.state_names, *self.input_names, *self.output_names, *self.param_names, "time", "cost"}
+        for field_name in ("display_names", "units"):
+            unknown = sorted(set(getattr(self, field_name)) - known)
+            if unknown:
+                raise ValueError(
+                    f"model {self.name!r}: {field_name} names {unknown}, which are not among its states, inputs, "
+                    f"outputs, parameters, 'time' or 'cost'"
+                )
+        if self.class_names is not None:
+            expected = len(self.input_bins.values) if self.input_bins is not None else 0
+            if len(self.class_names) != expected:
+                raise ValueError(
+                    f"model {self.name!r}: class_names has {len(self.class_names)} entries, expected {expected} "
+                    "(one per class of input_bins)"
+                )
         y = self.output(ca.SX.sym("x", self.n_x), ca.SX.sym("u", self.n_u), ca.SX.sym("w", self.n_w))
         if y.numel() != self.n_y:
             raise ValueError(
@@ -101,6 +123,33 @@ class PlantModel:
     @property
     def n_w(self) -> int:
         return len(self.param_names)
+
+    def display(self, name: str) -> str:
+        """``name`` as a reader knows it: "product concentration x2" (the display name,
+        with the symbol when they differ)."""
+        shown = self.display_names.get(name, name)
+        return shown if shown == name or name in ("time", "cost") else f"{shown} {name}"
+
+    def axis_label(self, name: str) -> str:
+        """The display name and the unit in brackets, when the model declares one."""
+        unit = self.units.get(name)
+        return f"{self.display(name)} [{unit}]" if unit else self.display(name)
+
+    def class_label(self, label: int) -> str:
+        """Class ``label`` (1-based) as "u_max (0.449)": its name and the input it applies."""
+        if self.input_bins is None:
+            return str(label)
+        index = int(label) - 1
+        value = self.input_bins.values[index]
+        if self.class_names:
+            name = self.class_names[index]
+        elif self.n_u == 1 and value == self.input_lower[0]:
+            name = "u_min"
+        elif self.n_u == 1 and value == self.input_upper[0]:
+            name = "u_max"
+        else:
+            name = f"class {int(label)}"
+        return f"{name} ({value:g})"
 
     @property
     def lower_state_bounds(self) -> np.ndarray:

@@ -12,6 +12,13 @@ into ``<directory>/baselines.zarr``, one xarray Dataset:
 | ``left_validity`` | (controller, validation_scenario) | the state left the model's validity box |
 | ``failed_solves``, ``failed_estimates`` | (controller, validation_scenario) | NMPC solves / estimates that failed (0 for the others) |
 | ``knows`` | (controller) | what the controller knows beyond its outputs |
+| ``x``, ``u``, ``y`` | (controller, validation_scenario, time, state / input / output) | the closed loop |
+
+``u`` is the applied input, held on [t_k, t_k+1), NaN at the last time (as in a campaign store).
+
+The trajectories are what the closed loops computed anyway; a chunk recorded before they
+were kept (no ``x`` in its record) counts as not recorded (:func:`has_trajectories`), so a
+rerun computes it again rather than assembling a Dataset without them.
 """
 
 from __future__ import annotations
@@ -27,6 +34,12 @@ from storage.results import load_record, save_record
 from storage.store import load_here
 
 PER_SCENARIO = ("cost", "left_validity", "failed_solves", "failed_estimates")
+#: Closed-loop trajectories of a record: variable -> the coordinate of its last axis.
+TRAJECTORIES = {"x": "state", "u": "input", "y": "output"}
+
+
+def has_trajectories(record: dict | None) -> bool:
+    return record is not None and all(name in record for name in (*TRAJECTORIES, "time", "names"))
 
 
 def chunk_key(context: dict, scenarios) -> str:
@@ -85,14 +98,25 @@ def assemble(records: list[dict]) -> xr.Dataset:
         np.concatenate([np.asarray(r["J_ideal"], dtype=float) for r in records])[order],
     )
     data["knows"] = (("controller",), np.asarray([records[0]["knows"][n] for n in names], dtype=object))
-    ds = xr.Dataset(
-        data,
-        coords={
-            "controller": np.asarray(names, dtype=object),
-            "validation_scenario": scenario[order],
-            "step": np.arange(seconds.shape[2]),
-        },
-    )
+    coords = {
+        "controller": np.asarray(names, dtype=object),
+        "validation_scenario": scenario[order],
+        "step": np.arange(seconds.shape[2]),
+    }
+    if all(has_trajectories(r) for r in records):
+        if any(r["names"] != records[0]["names"] or r["time"] != records[0]["time"] for r in records):
+            raise ValueError("records: chunks of different plants or horizons")
+        time = np.asarray(records[0]["time"], dtype=float)
+        for variable, dim in TRAJECTORIES.items():
+            values = np.concatenate(
+                [np.stack([np.asarray(r[variable][name], dtype=float) for name in names]) for r in records], axis=1
+            )[:, order]
+            if variable == "u":  # one input per step: NaN at the last time, as a campaign store holds it
+                values = np.concatenate([values, np.full(values[:, :, :1].shape, np.nan)], axis=2)
+            data[variable] = (("controller", "validation_scenario", "time", dim), values)
+            coords[dim] = np.asarray(records[0]["names"][dim], dtype=object)
+        coords["time"] = time
+    ds = xr.Dataset(data, coords=coords)
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
     ds["step_seconds"].attrs["long_name"] = (
         "wall seconds of the control step; a batched controller's call divided by its chunk's scenarios"

@@ -171,6 +171,16 @@ def run_chunk(
             n: run.failed_estimates[n].tolist() if n in run.failed_estimates else zeros for n in names
         },
         "step_seconds": {n: r.step_seconds.tolist() for n, r in run.results.items()},
+        # The closed loops themselves: cheap beside the solves, and what the dashboard draws.
+        "time": ideal["time"].values.tolist(),
+        "names": {
+            "state": [str(v) for v in ideal["state"].values],
+            "input": [str(v) for v in ideal["input"].values],
+            "output": [str(v) for v in ideal["output"].values],
+        },
+        "x": {n: r.x.tolist() for n, r in run.results.items()},
+        "u": {n: r.u.tolist() for n, r in run.results.items()},
+        "y": {n: r.y.tolist() for n, r in run.results.items()},
         "build_seconds": build_seconds,
         "seconds": time.perf_counter() - started,
     }

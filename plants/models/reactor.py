@@ -57,5 +57,21 @@ PARALLEL_REACTOR = register_model(
         state_upper=(2.0, 2.0, 2.0),
         substeps=12,
         input_bins=PAPER_BINS,
+        # Section IV: x1, x2 the reactant's and the product's concentrations, x3 the
+        # mixture's temperature, u the heat flow; the model is scaled (no physical units),
+        # time in the paper's "time units" (a sampling period of 0.02 of them).
+        display_names={
+            "x1": "reactant concentration",
+            "x2": "product concentration",
+            "x3": "temperature",
+            "u": "heat flow",
+            "w1": "rate constant of the product reaction",
+            "w2": "rate constant of the side reaction",
+            "w3": "activation temperature of the side reaction",
+            "time": "time",
+            "cost": "cost J = -sum of x2",
+        },
+        units={name: "-" for name in ("x1", "x2", "x3", "u", "w1", "w2", "w3", "cost")} | {"time": "time units"},
+        class_names=("u_min", "interior", "u_max"),
     )
 )

@@ -55,3 +55,40 @@ def make_factory_root(root, validation_stores):
 @pytest.fixture(scope="session")
 def factory_root(tmp_path_factory, validation_stores):
     return make_factory_root(tmp_path_factory.mktemp("factory"), validation_stores)
+
+
+#: The tiny baselines stage of the factory root: the window feedbacks at this cell,
+#: NMPCs re-solving every 10 steps (NLPs not compiled: the test's time is not theirs).
+BASELINES_CELL = {"M": 2, "m": 6, "learner": "rf_classifier", "seed": 0}
+BASELINES_SETTINGS = {"every": 10, "sigma_y": 1e-3, "mode": "per_horizon", "compile": False}
+
+
+def make_baselines(root):
+    """``<root>/baselines``, as the baselines flow writes it (its tasks' functions, in this
+    process): every controller on the 8 validation scenarios in two chunks."""
+    from storage.baselines import chunk_key, load_chunk, write_baselines
+    from tasks.baselines import fit_feedbacks, run_chunk, usable_scenarios
+
+    stores = {name: str(root / "stores" / f"{name}.zarr") for name in ("train", "ideal", "nominal")}
+    out = root / "baselines"
+    manifest = fit_feedbacks(stores["train"], stores["nominal"], str(out / "controllers"), **BASELINES_CELL)
+    scenarios = usable_scenarios(stores["ideal"], stores["nominal"])
+    context = {"fit": manifest["fit"], "settings": BASELINES_SETTINGS, "ideal": {"campaign_config": ""}}
+    from storage.store import TrajectoryStore
+
+    context["ideal"] = {"campaign_config": TrajectoryStore(stores["ideal"]).attrs["campaign_config"]}
+    keys = []
+    for chunk in (scenarios[:4], scenarios[4:]):
+        key = chunk_key(context, chunk)
+        run_chunk(stores["ideal"], stores["nominal"], chunk, manifest, BASELINES_SETTINGS, str(out), key, context)
+        keys.append(key)
+    return write_baselines(out, [load_chunk(out, key) for key in keys])
+
+
+@pytest.fixture(scope="session")
+def baselines_root(tmp_path_factory, factory_root):
+    """The factory root with a baselines stage beside its stores and results."""
+    source, records = factory_root
+    root = tmp_path_factory.mktemp("factory-baselines")
+    shutil.copytree(source, root, dirs_exist_ok=True)
+    return root, records, make_baselines(root)
