@@ -7,6 +7,7 @@ imported only when the command runs, so the other commands start as fast as befo
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -97,10 +98,13 @@ def dashboard(
         try:
             path = export_html(export, root, store=store, results=results, baselines=baselines)
         except ValueError as error:
-            raise typer.BadParameter(str(error), param_hint="--store / --results / --baselines") from None
+            raise typer.BadParameter(str(error), param_hint="--store / --results") from None
         typer.echo(f"dashboard: views of {root} written to {path}")
         return
 
+    # Bokeh's and Panel's scripts and stylesheets from this server, never a CDN, whatever
+    # the environment says: the dashboard must work on a machine without internet.
+    os.environ["BOKEH_RESOURCES"] = "server"
     import panel as pn
 
     from dashboards.app import create_app

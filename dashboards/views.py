@@ -24,7 +24,8 @@ from bokeh.layouts import column
 
 from figures import data, interactive, static
 
-MPL = dict(dpi=90, tight=False, format="png", sizing_mode="fixed")
+# Figures scale with the window (their aspect kept), up to their drawn size.
+MPL = dict(dpi=90, tight=False, format="png", sizing_mode="scale_width", max_width=900)
 
 
 def _laid_out(figure):
@@ -151,7 +152,15 @@ class CampaignView(_View):
         self.solve_time_plot.object = _laid_out(static.solve_time_cdf(ds))
         self.iteration_plot.object = _laid_out(static.iteration_histogram(ds))
         self.input_plot.object = _laid_out(static.optimal_input_histogram(ds, data.MAX_INPUT_SCENARIOS))
-        self.dispersion_plot.object = _laid_out(static.parameter_dispersion(ds, "Parameter dispersion"))
+        if data.is_nominal(ds):  # every w is w0: nothing to disperse, and no w_sigma was used
+            self.ratios.object = (
+                "**Nominal campaign**: every scenario is solved at the nominal parameters w = w0 "
+                "(`nominal_w`); the config's `w_sigma` is not used."
+            )
+            self.dispersion_plot.visible = False
+        else:
+            self.dispersion_plot.visible = True
+            self.dispersion_plot.object = _laid_out(static.parameter_dispersion(ds, "Parameter dispersion"))
         self.trajectory_plot.object = _laid_out(static.trajectories(ds))
 
 
@@ -173,11 +182,13 @@ class ExplorerView(_View):
         self.plots = pn.pane.Bokeh(None)
         self.caption = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.problem = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.plots.sizing_mode = "stretch_width"
         self.body = pn.Column(
             self._controls(self.scenario, self.M, self.m, self.x_axis, self.y_axis),
             self.caption,
             self.problem,
-            pn.Row(self.scatter, self.plots),
+            pn.Row(self.scatter, self.plots, sizing_mode="stretch_width"),
+            sizing_mode="stretch_width",
         )
         self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Trajectory explorer")
         self._busy = False
@@ -243,6 +254,7 @@ class ExplorerView(_View):
             ks = data.harvested_samples(self.ds.sizes["time"] - 1, M, m)
         except ValueError as error:
             self.problem.object = f"**Cannot draw:** {error}"
+            self.caption.object = f"Scenario {sid}, M = {M}, m = {m}: not drawn."
             self.plots.visible = False
             return
         meanings = data.status_meanings(self.ds)
@@ -263,9 +275,9 @@ class ExplorerView(_View):
         # One set of figures per store, their data replaced in place: a served session's
         # document then holds one figure per view, however often the scenario changes.
         if self.figures is None or self.figures.store is not self.ds:
-            self.figures = interactive.TrajectoryFigures(scenario, M, m)
+            self.figures = interactive.TrajectoryFigures(scenario, M, m, data.plant_of(self.ds.attrs.get("model")))
             self.figures.store = self.ds
-            self.plots.object = column(*self.figures.plots)
+            self.plots.object = column(*self.figures.plots, sizing_mode="stretch_width")
         else:
             self.figures.update(scenario, M, m)
         self.plots.visible = True
@@ -300,7 +312,7 @@ class LearningView(_View):
         self.records: list[dict] = []
         self.cell = _cell_widgets()
         self.confusion = pn.pane.Matplotlib(None, **MPL)
-        self.accuracy = pn.pane.Bokeh(None)
+        self.accuracy = pn.pane.Bokeh(None, sizing_mode="stretch_width")
         self.scores = pn.pane.Markdown("", width=520)
         self.body = pn.Column(
             self._controls(*self.cell.values()), pn.Row(self.confusion, pn.Column(self.scores, self.accuracy))
@@ -325,6 +337,14 @@ class LearningView(_View):
     def current_cell(self) -> dict:
         return {dim: widget.value for dim, widget in self.cell.items()}
 
+    @staticmethod
+    def _plant(record: dict | None):
+        """The training campaign's plant, whose input bins name the classes."""
+        try:
+            return data.plant_of(json.loads(record["context"]["train"])["model"])
+        except (TypeError, KeyError, ValueError):
+            return None
+
     @_held
     def _draw(self) -> None:
         if self._busy or self.results is None:
@@ -337,18 +357,19 @@ class LearningView(_View):
         if record is None:
             self.scores.object = f"No cell record for {label} under `{self.name}/cells`."
         else:
+            estimates = record.get("score_estimates", {})
             for split in ("by_scenario", "by_sample"):
                 for side in ("train", "test"):
                     matrix = data.confusion(record, split, side)
                     if matrix is not None:
-                        rows.append([split.replace("_", " "), side, _pct(data.accuracy_of(matrix)), int(matrix.sum())])
-            estimates = record.get("score_estimates", {})
+                        shown = f"test ({estimates[split]})" if side == "test" and split in estimates else side
+                        rows.append([split.replace("_", " "), shown, _pct(data.accuracy_of(matrix)), int(matrix.sum())])
             self.scores.object = (
                 f"**Cell {label}**\n\n"
                 + _table(["split", "set", "accuracy", "samples"], rows)
                 + "".join(f"\n\n{k.replace('_', ' ')}: {v}" for k, v in estimates.items())
             )
-        self.confusion.object = _laid_out(static.cell_confusion(record or {"cell": cell}))
+        self.confusion.object = _laid_out(static.cell_confusion(record or {"cell": cell}, self._plant(record)))
         self.accuracy.object = interactive.accuracy_plot(
             data.accuracies(self.results, cell["M"], cell["n_q"], cell["learner"]), cell["m"]
         )
@@ -361,18 +382,19 @@ class TradeoffView(_View):
         self.variable = pn.widgets.Select(label="Metric", width=260)
         self.grid_widgets = _cell_widgets(("n_q", "learner"))
         self.cell = _cell_widgets(("M", "m", "seed"))
-        self.curves = pn.pane.Bokeh(None)
-        self.heat = pn.pane.Bokeh(None)
-        self.costs = pn.pane.Bokeh(None)
+        self.curves = pn.pane.Bokeh(None, sizing_mode="stretch_width")
+        self.heat = pn.pane.Bokeh(None, sizing_mode="stretch_width")
+        self.costs = pn.pane.Bokeh(None, sizing_mode="stretch_width")
         self.gaps = pn.pane.Matplotlib(None, **MPL)
         self.summary = pn.pane.Markdown("", width=640)
         self.body = pn.Column(
             self._controls(self.variable, *self.grid_widgets.values()),
-            pn.Row(self.curves, self.heat),
+            pn.Row(self.curves, self.heat, sizing_mode="stretch_width"),
             "### Per validation scenario, one cell",
             pn.Row(*self.cell.values()) if not static_export else pn.Spacer(height=0),
             self.summary,
-            pn.Row(self.costs, self.gaps),
+            pn.Row(self.costs, self.gaps, sizing_mode="stretch_width"),
+            sizing_mode="stretch_width",
         )
         self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Trade-off")
         self._busy = False

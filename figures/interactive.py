@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 from bokeh.models import (
+    BasicTicker,
     BoxAnnotation,
     ColorBar,
     ColumnDataSource,
@@ -17,6 +18,7 @@ from bokeh.models import (
     Legend,
     LegendItem,
     LinearColorMapper,
+    NumeralTickFormatter,
     Span,
     TapTool,
 )
@@ -40,6 +42,14 @@ TOOLS = "pan,wheel_zoom,box_zoom,reset,save"
 
 def _color(i: int) -> str:
     return Category10_10[i % len(Category10_10)]
+
+
+def _legend_right(plot) -> None:
+    """Move the plot's legend right of the data, where it hides nothing."""
+    for legend in list(plot.legend):
+        plot.center = [item for item in plot.center if item is not legend]
+        legend.label_text_font_size = "8pt"
+        plot.add_layout(legend, "right")
 
 
 def _finite(values) -> list:
@@ -91,7 +101,7 @@ def parameter_scatter(
     )
     shown = f" (first {n} of {table['scenario'].size})" if n < table["scenario"].size else ""
     plot = figure(
-        width=420,
+        width=460,
         height=360,
         tools=TOOLS,
         title=f"Scenarios{shown}: tap one to explore it",
@@ -123,8 +133,7 @@ def parameter_scatter(
             ]
         ),
     )
-    plot.legend.location = "top_right"
-    plot.legend.label_text_font_size = "8pt"
+    _legend_right(plot)
     if selected is not None and 0 <= selected < n:
         source.selected.indices = [int(selected)]
     return plot, source
@@ -140,7 +149,8 @@ class TrajectoryFigures:
 
     VARIABLES = (("y", "output", "outputs y"), ("u", "input", "inputs u"), ("x", "state", "states x"))
 
-    def __init__(self, scenario: xr.Dataset, M: int, m: int):
+    def __init__(self, scenario: xr.Dataset, M: int, m: int, plant=None):
+        self.plant = plant
         self.sources, self.marks, self.windows, self.harvests, self.plots = {}, {}, {}, {}, []
         x_range = None
         for variable, dim, kind in self.VARIABLES:
@@ -149,10 +159,11 @@ class TrajectoryFigures:
                 {"t": [], **{n: [] for n in names}}, name=f"trajectory_{variable}"
             )
             plot = figure(
-                width=640,
                 height=210,
+                sizing_mode="stretch_width",
                 tools=TOOLS,
-                x_axis_label="time",
+                x_axis_label=data.axis_label(plant, "time"),
+                y_axis_label=", ".join(data.axis_label(plant, n) for n in names),
                 name=f"trajectory_{variable}_figure",
                 **({"x_range": x_range} if x_range is not None else {}),
             )
@@ -183,8 +194,7 @@ class TrajectoryFigures:
                         color="#9467bd",
                         legend_label="targets u*_k" if variable == "u" else "y_k of the samples",
                     )
-            plot.legend.label_text_font_size = "8pt"
-            plot.legend.location = "top_right"
+            _legend_right(plot)
             plot.add_tools(HoverTool(tooltips=[("t", "@t{0.000}")] + [(n, f"@{{{n}}}{{0.0000}}") for n in names]))
             self.plots.append(plot)
         self.update(scenario, M, m)
@@ -207,7 +217,7 @@ class TrajectoryFigures:
                 }
             self.windows[variable].update(left=float(time[0]), right=float(time[M]))
             self.harvests[variable].update(left=float(time[ks[0]]), right=float(time[ks[-1]]))
-            plot.title.text = f"scenario {sid}: {kind}"
+            plot.title.text = f"Scenario {sid}: {kind} (optimal trajectory)"
 
 
 # --------------------------------------------------------------------------- sweep
@@ -216,12 +226,12 @@ class TrajectoryFigures:
 def accuracy_plot(accuracy: dict[str, dict[str, np.ndarray]], chosen_m=None):
     """Accuracies against m (mean over seeds, band min..max)."""
     plot = figure(
-        width=520,
         height=300,
+        sizing_mode="stretch_width",
         tools=TOOLS,
-        title="Accuracy against m (band: min..max over seeds)",
-        x_axis_label="m (samples per trajectory)",
-        y_axis_label="accuracy",
+        title="Classifier accuracy against m (band: min..max over seeds)",
+        x_axis_label="m (training samples harvested per optimal trajectory)",
+        y_axis_label="accuracy [%]",
         name="accuracy_figure",
     )
     for i, (name, curve) in enumerate(accuracy.items()):
@@ -234,7 +244,7 @@ def accuracy_plot(accuracy: dict[str, dict[str, np.ndarray]], chosen_m=None):
             ),
             name=f"accuracy_{name}",
         )
-        label = name.replace("_", " ")
+        label = ACCURACY_LABELS.get(name, name.replace("_", " "))
         dash = "dashed" if name.startswith("train") else "solid"
         plot.varea("m", "low", "high", source=source, fill_alpha=0.12, color=_color(i))
         plot.line("m", "mean", source=source, color=_color(i), line_dash=dash, legend_label=label, line_width=2)
@@ -243,42 +253,96 @@ def accuracy_plot(accuracy: dict[str, dict[str, np.ndarray]], chosen_m=None):
         plot.add_layout(
             BoxAnnotation(left=float(chosen_m) - 0.5, right=float(chosen_m) + 0.5, fill_alpha=0.2, fill_color="gray")
         )
-    plot.legend.location = "bottom_right"
-    plot.legend.label_text_font_size = "8pt"
+    _legend_right(plot)
+    plot.yaxis.formatter = NumeralTickFormatter(format="0 %")
     plot.add_tools(
         HoverTool(tooltips=[("m", "@m"), ("mean", "@mean{0.0%}"), ("min..max", "@low{0.0%} .. @high{0.0%}")])
     )
     return plot
 
 
+ACCURACY_LABELS = {
+    "train_accuracy": "training scenarios",
+    "test_accuracy": "held-out scenarios (validation campaign)",
+    "train_accuracy_by_sample": "training samples",
+    "test_accuracy_by_sample": "out of bag (training samples)",
+}
+#: Plain names of the sweep's per-cell numbers; those in PERCENT are fractions shown in %.
+VARIABLE_LABELS = {
+    "recovered_ratio_of_means": "advantage recovered over the paper's nominal (ratio of means)",
+    "recovered_advantage": "advantage recovered over the paper's nominal (the paper's reading)",
+    "recovered_median_per_scenario": "advantage recovered, median per scenario",
+    "test_accuracy": "accuracy on held-out scenarios",
+    "train_accuracy": "accuracy on training scenarios",
+    "test_accuracy_by_sample": "accuracy out of bag",
+    "train_accuracy_by_sample": "accuracy on training samples",
+    "gain_ideal": "gain of the ideal over the nominal",
+    "gain_learned": "gain of the learned over the nominal",
+}
+PERCENT = set(VARIABLE_LABELS)
+
+
+def variable_label(variable: str) -> str:
+    return VARIABLE_LABELS.get(variable, variable.replace("_", " "))
+
+
+def _band_name(variable: str) -> str:
+    return "bootstrap 95 % interval" if variable in data.INTERVAL_VARIABLES else "min..max over seeds"
+
+
 def tradeoff_curves(curve: dict, variable: str):
     """``variable`` against m, one line per M, the interval as a band."""
+    percent = variable in PERCENT
+    scale = 100.0 if percent else 1.0
     plot = figure(
-        width=560,
-        height=320,
+        height=340,
+        sizing_mode="stretch_width",
         tools=TOOLS,
-        title=f"{variable} against m (band: interval)",
-        x_axis_label="m (samples per trajectory)",
-        y_axis_label=variable,
+        title=f"{variable_label(variable).capitalize()} against m (band: {_band_name(variable)})",
+        x_axis_label="m (training samples harvested per optimal trajectory)",
+        y_axis_label=variable_label(variable) + (" [%]" if percent else ""),
         name="tradeoff_figure",
     )
     for i, M in enumerate(curve["M"]):
         source = ColumnDataSource(
             dict(
                 m=[int(v) for v in curve["m"]],
-                mean=_finite(curve["mean"][i]),
-                low=_finite(curve["low"][i]),
-                high=_finite(curve["high"][i]),
+                mean=_finite(scale * np.asarray(curve["mean"][i])),
+                low=_finite(scale * np.asarray(curve["low"][i])),
+                high=_finite(scale * np.asarray(curve["high"][i])),
             ),
             name=f"tradeoff_M{int(M)}",
         )
         plot.varea("m", "low", "high", source=source, fill_alpha=0.15, color=_color(i))
         plot.line("m", "mean", source=source, color=_color(i), legend_label=f"M = {int(M)}", line_width=2)
         plot.scatter("m", "mean", source=source, color=_color(i), size=6, legend_label=f"M = {int(M)}")
+    if variable.startswith("recovered"):  # the paper's 12 / 66 / 78 % (section IV, M = 10)
+        from figures.static import PAPER_RECOVERED
+
+        reference = ColumnDataSource(
+            dict(m=list(PAPER_RECOVERED), value=[100 * v for v in PAPER_RECOVERED.values()]), name="paper_reference"
+        )
+        plot.scatter(
+            "m",
+            "value",
+            source=reference,
+            marker="x",
+            size=12,
+            line_width=3,
+            color="red",
+            legend_label="the paper (M = 10)",
+        )
+    unit = " %" if percent else ""
     plot.add_tools(
-        HoverTool(tooltips=[("m", "@m"), ("value", "@mean{0.000}"), ("interval", "[@low{0.000}, @high{0.000}]")])
+        HoverTool(
+            tooltips=[
+                ("m", "@m"),
+                ("value", "@mean{0.0}" + unit),
+                (_band_name(variable), "[@low{0.0}, @high{0.0}]" + unit),
+            ]
+        )
     )
-    plot.legend.label_text_font_size = "8pt"
+    _legend_right(plot)
     return plot
 
 
@@ -292,8 +356,14 @@ def heat_map(curve: dict, variable: str):
         for j, m in enumerate(ms)
     ]
     values = np.asarray([r[2] for r in rows], dtype=float)
-    finite = values[np.isfinite(values)]
+    # The colour scale spans the intervals, not just the means: two cells differ in
+    # colour only as much as their numbers differ beside their uncertainty.
+    bounds = np.asarray([v for r in rows for v in r[2:5]], dtype=float)
+    finite = bounds[np.isfinite(bounds)]
     low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    percent = variable in PERCENT
+    if percent:
+        low, high = min(low, 0.0), max(high, 1.0) if high <= 1.0 else high
     mapper = LinearColorMapper(
         palette=Viridis256, low=low, high=high if high > low else low + 1e-9, nan_color="#eeeeee"
     )
@@ -304,19 +374,20 @@ def heat_map(curve: dict, variable: str):
             value=_finite(values),
             low=_finite([r[3] for r in rows]),
             high=_finite([r[4] for r in rows]),
-            text=[f"{r[2]:.3g}" if np.isfinite(r[2]) else "" for r in rows],
+            text=[_cell_text(r[2], r[3], r[4], percent) for r in rows],
         ),
         name="heat_map",
     )
     plot = figure(
-        width=560,
-        height=max(180, 70 * len(Ms) + 90),
+        height=max(200, 70 * len(Ms) + 110),
+        sizing_mode="stretch_width",
         x_range=ms,
         y_range=Ms,
         tools="hover,save",
-        title=f"{variable} over the (M, m) grid (mean over seeds)",
-        x_axis_label="m",
-        y_axis_label="M",
+        title=f"{variable_label(variable).capitalize()} over the (M, m) grid (mean over seeds; "
+        f"[{_band_name(variable)}])",
+        x_axis_label="m (samples per optimal trajectory)",
+        y_axis_label="M (observation window)",
         name="heat_map_figure",
         tooltips=[("M", "@M"), ("m", "@m"), ("value", "@value{0.000}"), ("interval", "[@low{0.000}, @high{0.000}]")],
     )
@@ -331,19 +402,32 @@ def heat_map(curve: dict, variable: str):
         text_font_size="9pt",
         text_color="white",
     )
-    plot.add_layout(ColorBar(color_mapper=mapper, width=8), "right")
+    bar = ColorBar(color_mapper=mapper, width=8, ticker=BasicTicker())
+    if percent:
+        bar.formatter = NumeralTickFormatter(format="0 %")
+    plot.add_layout(bar, "right")
     return plot
+
+
+def _cell_text(value, low, high, percent: bool) -> str:
+    if not np.isfinite(value):
+        return ""
+    if percent:
+        interval = f"\n[{100 * low:.0f}, {100 * high:.0f}]" if np.isfinite(low) and np.isfinite(high) else ""
+        return f"{100 * value:.0f} %{interval}"
+    interval = f"\n[{low:.3g}, {high:.3g}]" if np.isfinite(low) and np.isfinite(high) else ""
+    return f"{value:.3g}{interval}"
 
 
 def controller_costs(costs: dict[str, np.ndarray], scenarios: np.ndarray):
     """Per validation scenario, the closed-loop cost of every controller."""
     plot = figure(
-        width=640,
         height=320,
+        sizing_mode="stretch_width",
         tools=TOOLS,
         title="Closed-loop cost per validation scenario",
         x_axis_label="validation scenario",
-        y_axis_label="cost J",
+        y_axis_label="closed-loop cost J",
         name="costs_figure",
     )
     for i, (name, values) in enumerate(costs.items()):
@@ -362,15 +446,15 @@ def controller_costs(costs: dict[str, np.ndarray], scenarios: np.ndarray):
             source=source,
             marker=marker,
             size=9 if marker == "dash" else 6,
-            color="black" if name == "J_ideal" else _color(i),
+            color=data.controller_colour(name),
             legend_label=data.controller_label(name),
             line_width=2,
         )
     plot.add_tools(
         HoverTool(tooltips=[("controller", "@controller"), ("scenario", "@scenario"), ("J", "@cost{0.000}")])
     )
-    plot.legend.label_text_font_size = "8pt"
     plot.legend.click_policy = "hide"
+    _legend_right(plot)
     return plot
 
 

@@ -57,7 +57,7 @@ def solve_time_cdf(ds: xr.Dataset) -> Figure:
         axis.set_title("Cumulative histogram of solve times")
         return figure
     axis.step(times, np.arange(1, len(times) + 1) / len(times), where="post")
-    axis.set_xlabel("IPOPT wall time per OCP [s]")
+    axis.set_xlabel(f"{data.solver_name(ds)} wall time per OCP [s]")
     axis.set_ylabel("fraction of solves")
     axis.set_title(f"Cumulative histogram of solve times (median {np.median(times):.2f} s)")
     axis.grid(alpha=0.3)
@@ -136,13 +136,13 @@ def trajectories(ds: xr.Dataset, n: int = data.N_TRAJECTORIES) -> Figure:
 # --------------------------------------------------------------------------- learning
 
 
-def _draw_confusion(axis, matrix: np.ndarray, title: str, fontsize=9) -> None:
+def _draw_confusion(axis, matrix: np.ndarray, title: str, fontsize=9, labels=None) -> None:
     axis.imshow(matrix, cmap="Blues")
     for (i, j), value in np.ndenumerate(matrix):
         axis.text(j, i, f"{int(value)}", ha="center", va="center", fontsize=8)
-    labels = [str(c) for c in range(1, matrix.shape[0] + 1)]
-    axis.set_xticks(range(len(labels)), labels)
-    axis.set_yticks(range(len(labels)), labels)
+    labels = labels or [str(c) for c in range(1, matrix.shape[0] + 1)]
+    axis.set_xticks(range(len(labels)), labels, fontsize=7)
+    axis.set_yticks(range(len(labels)), labels, fontsize=7)
     axis.set_title(title, fontsize=fontsize)
     axis.set_xlabel("predicted class")
     axis.set_ylabel("true class")
@@ -160,9 +160,10 @@ def confusion_matrices(records: dict[int, dict], split: str = "by_scenario") -> 
     return figure
 
 
-def cell_confusion(record: dict) -> Figure:
+def cell_confusion(record: dict, plant=None) -> Figure:
     """One cell's confusion matrices: train and test (columns), by scenario and by sample
-    (rows, where the record has them)."""
+    (rows, where the record has them); classes named from the plant's input bins, the
+    held-out set by how it was estimated (out of bag, validation campaign)."""
     splits = [s for s in ("by_scenario", "by_sample") if s in record.get("confusion", {})]
     figure = Figure(figsize=(6, 2.8 * max(len(splits), 1)), layout="constrained")
     axes = figure.subplots(max(len(splits), 1), 2, squeeze=False)
@@ -175,8 +176,14 @@ def cell_confusion(record: dict) -> Figure:
         for col, side in enumerate(("train", "test")):
             matrix = data.confusion(record, split, side)
             label = split.replace("_", " ")
-            how = f"\n{estimates[split]}" if side == "test" and split in estimates else ""
-            _draw_confusion(axes[row, col], matrix, f"{side}, {label}: {data.accuracy_of(matrix):.1%}{how}", fontsize=8)
+            shown = estimates.get(split, side) if side == "test" else "training samples"
+            _draw_confusion(
+                axes[row, col],
+                matrix,
+                f"{side} ({shown}), {label}: {data.accuracy_of(matrix):.1%}",
+                fontsize=8,
+                labels=data.class_labels(plant, matrix.shape[0]),
+            )
     cell = record["cell"]
     figure.suptitle(
         f"M = {cell['M']}, m = {cell['m']}, n_q = {cell['n_q']}, {cell['learner']}, seed {cell['seed']}", fontsize=9
@@ -255,8 +262,9 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
         axis.axvline(0.0, color="gray", lw=0.8)
         axis.grid(axis="x", alpha=0.3)
 
+    colours = [data.controller_colour(n) for n in names]  # one colour per controller, as in the dashboard
     gaps = [comparisons[n].gap for n in names]
-    interval_bars(gap_axis, [g.mean for g in gaps], [g.ci[0] for g in gaps], [g.ci[1] for g in gaps], "C0")
+    interval_bars(gap_axis, [g.mean for g in gaps], [g.ci[0] for g in gaps], [g.ci[1] for g in gaps], colours)
     if max(abs(v) for g in gaps for v in g.ci) > 10:  # gaps beyond 1000 % of |J*| would flatten the others
         gap_axis.set_xscale("symlog", linthresh=100)
     gap_axis.set_xlabel("mean gap to J*: (J - J*) / |J*| [%]")
@@ -268,7 +276,7 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
         shown,
         [a.ci[0] if a else np.nan for a in advantages],
         [a.ci[1] if a else np.nan for a in advantages],
-        "C2",
+        colours,
     )
     for row, advantage in zip(rows, advantages):
         if advantage is None:
@@ -280,7 +288,13 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
     advantage_axis.set_xlabel(f"advantage recovered over {headline} [%]")
     timed = [n for n in names if n in step_times]
     time_rows = [rows[names.index(n)] for n in timed]
-    time_axis.barh(time_rows, [step_times[n]["median_s"] for n in timed], color="C1", alpha=0.7, label="median")
+    time_axis.barh(
+        time_rows,
+        [step_times[n]["median_s"] for n in timed],
+        color=[data.controller_colour(n) for n in timed],
+        alpha=0.7,
+        label="median",
+    )
     time_axis.plot([step_times[n]["p99_s"] for n in timed], time_rows, "k|", ms=12, label="p99")
     time_axis.plot([step_times[n]["mean_s"] for n in timed], time_rows, "kD", ms=4, label="mean")
     time_axis.set_xscale("log")
@@ -289,4 +303,42 @@ def controllers_comparison(comparisons: dict, step_times: dict, headline: str) -
     time_axis.grid(axis="x", alpha=0.3)
     n = next(iter(comparisons.values())).gap.n_scenarios if comparisons else 0
     figure.suptitle(f"Every controller on the validation cloud ({n} scenarios; intervals: paired bootstrap 95 %)")
+    return figure
+
+
+def gap_against_time(rows: list[dict]) -> Figure:
+    """Mean gap to J* (bootstrap 95 % interval, vertical) against the on-line wall time
+    per control step (median marker, line to the p99; log axis), one colour per
+    controller, legend outside the axes (rows: figures.data.controller_rows)."""
+    timed = [r for r in rows if r["median_s"] is not None and np.isfinite(r["median_s"])]
+    figure = Figure(figsize=(9, 4.2), layout="constrained")
+    axis = figure.subplots()
+    for r in timed:
+        gap, low, high = (100 * r[k] for k in ("gap", "gap_low", "gap_high"))
+        axis.errorbar(
+            r["median_s"],
+            gap,
+            yerr=[[gap - low], [high - gap]],
+            fmt="o",
+            color=r["colour"],
+            capsize=4,
+            ms=7,
+            label=r["controller"],
+        )
+        if np.isfinite(r["p99_s"]):
+            axis.plot([r["median_s"], r["p99_s"]], [gap, gap], color=r["colour"], lw=1)
+            axis.plot(r["p99_s"], gap, "|", color=r["colour"], ms=10)
+    axis.set_xscale("log")
+    axis.axhline(0.0, color="gray", lw=0.8, ls="--")
+    extent = max([abs(100 * r[k]) for r in timed for k in ("gap_low", "gap_high")] or [0.0])
+    if extent > 1000:  # a far-off controller would flatten the others
+        axis.set_yscale("symlog", linthresh=100)
+    axis.set_xlabel("on-line wall time per control step [s], log scale (marker: median, tick: p99)")
+    axis.set_ylabel("mean gap to J*: (J - J*) / |J*| [%]")
+    n = timed[0]["n"] if timed else 0
+    axis.set_title(
+        f"Gap to the optimum against on-line computation ({n} validation scenarios; bootstrap 95 % interval)"
+    )
+    axis.grid(alpha=0.3, which="both")
+    axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     return figure

@@ -433,9 +433,7 @@ def generate(
     chunk_size: Annotated[
         int | None, typer.Option(help=_field_help("chunk_size"), show_default=str(_field_default("chunk_size")))
     ] = None,
-    workers: Annotated[
-        int | None, typer.Option(help=_field_help("workers"), show_default="one per CPU core")
-    ] = None,
+    workers: Annotated[int | None, typer.Option(help=_field_help("workers"), show_default="one per CPU core")] = None,
     dask_address: Annotated[
         str | None,
         typer.Option(
@@ -745,10 +743,16 @@ def aggregate(
 
 
 def _register_service_commands() -> None:
-    from dashboards.cli import dashboard
-    from flows.deployments import serve_command
+    import sys
 
-    app.command("serve")(serve_command)
+    from dashboards.cli import dashboard
+
+    # flows.deployments imports every flow (prefect, dask, skops: most of the dashboard's
+    # start-up time); `mpc-factory dashboard` needs none of them.
+    if sys.argv[1:2] != ["dashboard"]:
+        from flows.deployments import serve_command
+
+        app.command("serve")(serve_command)
     app.command("dashboard")(dashboard)
 
 

@@ -150,6 +150,7 @@ def write_report(
     if baselines_url:
         every = open_baselines(baselines_url)
         names["controllers"] = report.controllers_figure(every, figures / "controllers.png")
+        names["gap_time"] = report.gap_time_figure(every, figures / "gap_time.png")
         controllers = [
             "",
             "## Every controller on the validation cloud (issue 8)",
@@ -165,6 +166,7 @@ def write_report(
             report.controllers_markdown(every),
             "",
             f"![every controller](figures/{names['controllers']})",
+            f"![gap to J* against on-line time](figures/{names['gap_time']})",
         ]
     text = "\n".join(
         [

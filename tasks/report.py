@@ -14,7 +14,7 @@ import xarray as xr
 
 from closed_loop.baselines import REPLAY, NmpcSettings
 from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
-from figures import static
+from figures import data, static
 from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
 
@@ -119,15 +119,8 @@ def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:
 def controller_comparisons(baselines: xr.Dataset) -> tuple[dict, np.ndarray, dict, dict]:
     """The baselines stage's Dataset (storage.baselines) on the metrics of
     closed_loop.metrics: ``(comparisons, J*, knows, step_times)``, every controller against
-    the nominal replay and the paper's nominal learner."""
-    j_star = baselines["J_ideal"].values
-    names = [str(n) for n in baselines["controller"].values]
-    costs = {name: baselines["cost"].sel(controller=name).values for name in names}
-    paper_nominal = [n for n in names if n.startswith("paper's nominal")]
-    comparisons = compare_controllers(costs, j_star, baselines=[REPLAY, *paper_nominal])
-    knows = {name: str(baselines["knows"].sel(controller=name).item()) for name in names}
-    step_times = {name: step_time_summary(baselines["step_seconds"].sel(controller=name).values) for name in names}
-    return comparisons, j_star, knows, step_times
+    the nominal replay and the paper's nominal learner (the dashboard reads the same)."""
+    return data.controller_comparisons(baselines)
 
 
 def controllers_markdown(baselines: xr.Dataset) -> str:
@@ -185,3 +178,8 @@ def learned_verdict(baselines: xr.Dataset, comparisons: dict, output_nmpc: str, 
 def controllers_figure(baselines: xr.Dataset, path: Path) -> str:
     comparisons, _, _, step_times = controller_comparisons(baselines)
     return _save(static.controllers_comparison(comparisons, step_times, REPLAY), path)
+
+
+def gap_time_figure(baselines: xr.Dataset, path: Path) -> str:
+    """Mean gap to J* against the on-line time per step (log), every controller."""
+    return _save(static.gap_against_time(data.baselines_rows(baselines)), path)

@@ -252,13 +252,16 @@ def test_learning_view_follows_the_chosen_cell(factory_root):
     assert view.current_cell() == {"M": 2, "m": 6, "n_q": 12, "learner": "rf_classifier", "seed": 0}
     before = view.scores.object
     record = data.record_of(records, view.current_cell())
-    assert f"| by scenario | test | {100 * record['metrics']['test_accuracy']:.1f} % |" in before
+    assert f"| by scenario | test (validation campaign) | {100 * record['metrics']['test_accuracy']:.1f} % |" in before
     view.cell["m"].value = 3
     record = data.record_of(records, view.current_cell())
     assert view.scores.object != before
-    assert f"| by scenario | test | {100 * record['metrics']['test_accuracy']:.1f} % |" in view.scores.object
+    assert (
+        f"| by scenario | test (validation campaign) | {100 * record['metrics']['test_accuracy']:.1f} % |"
+        in view.scores.object
+    )
     titles = [axis.get_title() for axis in view.confusion.object.axes]
-    assert any("test, by scenario" in t for t in titles)
+    assert any("test (validation campaign), by scenario" in t for t in titles)
 
 
 def test_tradeoff_view_draws_the_grid_and_the_cell(factory_root):
@@ -335,3 +338,96 @@ def test_a_campaign_of_100000_scenarios_shows_without_reading_its_trajectories(t
     assert len(campaign.trajectory_plot.object.axes[0].lines) == 5
     assert len(explorer.scatter_source.data["scenario"]) == 20_000  # the scatter's cap
     assert not isinstance(ds["x"].variable._data, np.ndarray), "x stays lazy"
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+def test_controllers_view_shows_every_controller_of_the_baselines_dataset(baselines_root):
+    from closed_loop.baselines import IDEAL_REPLAY, REPLAY
+    from closed_loop.metrics import compare_controllers
+    from dashboards.views import ControllersView
+
+    root, _records, url = baselines_root
+    ds = xr.open_zarr(url).load()
+    names = [str(n) for n in ds["controller"].values]
+    view = ControllersView()
+    view.show(data.open_baselines(root / "baselines"), "baselines")
+    costs = {n: ds["cost"].sel(controller=n).values for n in names}
+    paper = next(n for n in names if n.startswith("paper's nominal"))
+    expected = compare_controllers(costs, ds["J_ideal"].values, baselines=[REPLAY, paper])
+    table = view.summary.object
+    for name in names:
+        c = expected[name]
+        row = next(line for line in table.splitlines() if f"</span> {name} |" in line)
+        assert f"| {c.mean_cost:.4g} |" in row
+        assert f"{100 * c.gap.mean:.1f} % [{100 * c.gap.ci[0]:.1f}, {100 * c.gap.ci[1]:.1f}]" in row
+        if name not in (REPLAY,):
+            a = c.advantages[REPLAY]
+            assert f"{100 * a.ratio_of_means:.1f} % [{100 * a.ci[0]:.1f}, {100 * a.ci[1]:.1f}]" in row
+        assert f"color:{data.controller_colour(name)}" in row
+    assert "bootstrap 95 % interval" in table
+    # The closed loops drawn are the stored ones, one line per controller.
+    first = int(ds["validation_scenario"].values[0])
+    y = _source(view.loops.object, "closed_loop_y_position")
+    assert set(y) == {"t", *names}
+    for name in names:
+        np.testing.assert_array_equal(y[name], ds["y"].sel(controller=name, validation_scenario=first).values[:, 0])
+    view.scenario.value = 5
+    u = _source(view.loops.object, "closed_loop_u_force")
+    stored = ds["u"].sel(controller=IDEAL_REPLAY, validation_scenario=5).values[:, 0]
+    np.testing.assert_array_equal(u[IDEAL_REPLAY][:-1], stored[:-1])
+    assert "Validation scenario 5" in view.caption.object
+    view.scenario_source.selected.indices = [2]  # a tap on the first controller's scenario 2
+    assert view.scenario.value == 2
+    # The ideal replay reproduces J*: the stored closed loop is the optimum.
+    np.testing.assert_allclose(ds["cost"].sel(controller=IDEAL_REPLAY).values, ds["J_ideal"].values, rtol=1e-12)
+
+
+def test_a_controller_added_later_appears_with_its_own_colour(baselines_root):
+    from dashboards.views import ControllersView
+
+    root, _records, url = baselines_root
+    ds = xr.open_zarr(url).load()
+    extra = ds.isel(controller=[4]).assign_coords(controller=["distilled NMPC (issue 15)"])
+    grown = xr.concat([ds, extra], dim="controller", data_vars="minimal", coords="minimal", compat="override")
+    view = ControllersView()
+    view.show(grown.assign_attrs(ds.attrs), "grown")
+    assert "</span> distilled NMPC (issue 15) |" in view.summary.object
+    assert data.controller_colour("distilled NMPC (issue 15)") not in data.ROLE_COLOURS.values()
+    assert "distilled NMPC (issue 15)" in _source(view.loops.object, "closed_loop_y_position")
+
+
+def test_without_a_baselines_stage_the_sweep_cell_is_shown_and_says_so(factory_root):
+    root, _records = factory_root
+    board = FactoryDashboard(str(root), refresh_period_ms=0)
+    assert board.baselines_selector.options == []
+    board.tabs.active = 1
+    assert "The baselines stage was not run" in board.controllers.heading.object
+    assert "| not run |" in board.controllers.summary.object
+    assert board.controllers.closed_loops.visible is False
+
+
+def test_colours_and_labels_a_control_engineer_reads(reactor):
+    assert data.controller_colour("J_learned") == data.controller_colour("learned (M=10, m=200)")
+    assert data.controller_colour("J_nominal") == data.controller_colour("paper's nominal learner (M=10, m=200)")
+    assert data.controller_colour("J_ideal") == data.controller_colour("ideal replay") == "#000000"
+    assert reactor.axis_label("x3") == "temperature x3 [-]"
+    assert reactor.axis_label("time") == "time [time units]"
+    assert data.class_labels(reactor, 3) == ["u_min (0.049)", "interior (0.11)", "u_max (0.449)"]
+    assert data.class_labels(None, 3) == ["1", "2", "3"]
+
+
+def test_a_plant_naming_an_unknown_variable_is_refused(van_der_pol):
+    import dataclasses
+
+    with pytest.raises(ValueError, match=r"display_names names \['speed'\]"):
+        dataclasses.replace(van_der_pol, name="vdp_bad", display_names={"speed": "speed"})
+    with pytest.raises(ValueError, match="class_names has 2 entries, expected 3"):
+        dataclasses.replace(van_der_pol, name="vdp_bad", class_names=("a", "b"))
+
+
+def test_the_switching_times_are_where_the_input_class_changes(van_der_pol):
+    time = np.arange(6) * 0.1
+    u = np.array([[-1.0], [-1.0], [0.0], [1.0], [1.0], [np.nan]])
+    np.testing.assert_allclose(data.switching_times(time, u, van_der_pol), [0.2, 0.3])

@@ -86,9 +86,9 @@ def screenshots(tmp_path_factory):
 
 
 @pytest.fixture
-def served(tmp_path, factory_root):
-    """The factory root (stores, results) plus a half-solved campaign, served."""
-    source, _records = factory_root
+def served(tmp_path, baselines_root):
+    """The factory root (stores, results, a baselines stage) plus a half-solved campaign, served."""
+    source, _records, _baselines = baselines_root
     root = tmp_path / "root"
     shutil.copytree(source, root)
     store = make_half_solved_store(root / "vdp_live.zarr")
@@ -175,8 +175,9 @@ def test_every_view_renders_and_follows_its_widgets(served, screenshots):
             problems = watch(page)
             page.goto(url)
 
-            # Campaign: the live store, then its second chunk solved (Refresh).
-            expect(page.get_by_text("Campaign ideal")).to_be_visible(timeout=30_000)
+            # Campaign: the session opens on the training campaign; then the live store,
+            # then its second chunk solved (Refresh).
+            expect(page.get_by_text("Campaign train")).to_be_visible(timeout=30_000)
             page.get_by_label("Campaign").select_option("vdp_live.zarr")
             expect(page.get_by_text("3 / 6 solved (50 %), 1 / 2 chunks done")).to_be_visible(timeout=15_000)
             expect(status_row(page, "pending")).to_have_text(re.compile(r"^\s*pending\s+3\s*$"))
@@ -237,13 +238,65 @@ def test_every_view_renders_and_follows_its_widgets(served, screenshots):
             expect(page.get_by_text("Cell M = 4, m = 6, n_q = 12")).to_be_visible(timeout=15_000)
             wait_for_source(page, "costs_J_learned", lambda d: d["cost"] != costs["cost"])
 
+            # Controllers: every controller of baselines.zarr with its numbers, and the
+            # closed loops of the scenario chosen, one line per controller.
+            open_tab(page, "Controllers")
+            check_controllers_view(page, baselines_ds(root))
+            page.screenshot(path=str(screenshots / "controllers.png"), full_page=True)
+            assert page.evaluate(SELECT_ROW, ["scenario_gaps", 3 + 8])  # a tap: the second controller, scenario 3
+            wait_for_source(page, "closed_loop_y_position", lambda d: d["ideal replay"] == stored_loop(root, 3))
+            page.screenshot(path=str(screenshots / "controllers_scenario3.png"), full_page=True)
+
             assert not problems["errors"], problems["errors"]
             assert not problems["failed"] and not problems["outside"], problems
+            assert_local_stylesheets(page)
         finally:
             browser.close()
 
 
-def test_the_export_opens_without_a_server_and_shows_every_view(factory_root, tmp_path, screenshots):
+def baselines_ds(root):
+    from figures import data
+
+    return data.open_baselines(root / "baselines").load()
+
+
+def stored_loop(root, scenario, controller="ideal replay", variable="y"):
+    ds = baselines_ds(root)
+    return [float(v) for v in ds[variable].sel(controller=controller, validation_scenario=scenario).values[:, 0]]
+
+
+def check_controllers_view(page, ds):
+    """Every controller of the Dataset is a row with its mean J; the overlay draws each
+    controller's stored closed loop of the first validation scenario."""
+    import numpy as np
+    from playwright.sync_api import expect
+
+    names = [str(n) for n in ds["controller"].values]
+    for name in names:
+        mean = float(np.mean(ds["cost"].sel(controller=name).values))
+        row = page.locator("tr").filter(has=page.get_by_role("cell", name=f"\u25a0 {name}", exact=True)).first
+        expect(row).to_contain_text(f"{mean:.4g}", timeout=15_000)
+    first = int(ds["validation_scenario"].values[0])
+    drawn = wait_for_source(page, "closed_loop_y_position", lambda d: len(d["t"]) == ds.sizes["time"])
+    assert set(drawn) == {"t", *names}, "one line per controller"
+    for name in names:
+        stored = ds["y"].sel(controller=name, validation_scenario=first).values[:, 0]
+        assert drawn[name] == pytest.approx([float(v) for v in stored])
+    gap_time = wait_for_source(page, "controllers_gap_time", lambda d: len(d["controller"]) == len(names))
+    assert gap_time["controller"] == names
+
+
+def assert_local_stylesheets(page):
+    """Every stylesheet the page's Bokeh documents link is served from here (or inline)."""
+    urls = page.evaluate(
+        """() => [...Bokeh.documents].flatMap((doc) => [...doc._all_models.values()])
+            .flatMap((m) => m.stylesheets || []).map((s) => (s && s.url) || "").filter((u) => u)"""
+    )
+    outside = sorted({u for u in urls if u.startswith(("http:", "https:", "//")) and "127.0.0.1" not in u})
+    assert not outside, outside
+
+
+def test_the_export_opens_without_a_server_and_shows_every_view(baselines_root, tmp_path, screenshots):
     """``mpc-factory dashboard --export``: one HTML file, opened from disk with every
     request off the machine refused; each tab shows its view."""
     from playwright.sync_api import expect, sync_playwright
@@ -251,7 +304,7 @@ def test_the_export_opens_without_a_server_and_shows_every_view(factory_root, tm
 
     from tests.dashboards.test_cli import scratch_app
 
-    root, _records = factory_root
+    root, _records, _baselines = baselines_root
     path = tmp_path / "report.html"
     result = CliRunner().invoke(
         scratch_app(), ["dashboard", "--store-root", str(root), "--export", str(path), "--store", "stores/train.zarr"]
@@ -277,6 +330,9 @@ def test_the_export_opens_without_a_server_and_shows_every_view(factory_root, tm
                 expect(page.get_by_text(text).first).to_be_visible(timeout=10_000)
                 assert page.evaluate(READ_SOURCE, source), f"{tab}: {source} not drawn"
                 page.screenshot(path=str(screenshots / f"export_{tab.split()[0].lower()}.png"), full_page=True)
+            open_tab(page, "Controllers")
+            check_controllers_view(page, baselines_ds(root))
+            page.screenshot(path=str(screenshots / "export_controllers.png"), full_page=True)
             assert not problems["errors"], problems["errors"]
             assert not problems["failed"] and not problems["outside"], problems
         finally:

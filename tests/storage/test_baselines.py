@@ -49,3 +49,34 @@ def test_a_chunk_record_round_trips_under_its_key(tmp_path):
     assert load_chunk(tmp_path, key) is None
     save_chunk(tmp_path, key, record([1, 2]))
     assert load_chunk(tmp_path, key) == record([1, 2])
+
+
+def with_trajectories(rec, steps=3):
+    rec = dict(rec)
+    rec["time"] = [0.1 * k for k in range(steps + 1)]
+    rec["names"] = {"state": ["p", "v"], "input": ["f"], "output": ["p"]}
+    for variable, n, length in (("x", 2, steps + 1), ("u", 1, steps), ("y", 1, steps + 1)):
+        rec[variable] = {
+            name: [[[100 * s + 10 * k + j + i for j in range(n)] for k in range(length)] for s in rec["scenario"]]
+            for i, name in enumerate(rec["controllers"])
+        }
+    return rec
+
+
+def test_the_closed_loops_are_assembled_by_scenario_with_the_stores_input_layout():
+    ds = assemble([with_trajectories(record([5, 6])), with_trajectories(record([1, 2, 3]))])
+    assert ds["x"].dims == ("controller", "validation_scenario", "time", "state")
+    np.testing.assert_array_equal(ds["x"].sel(controller="b", validation_scenario=6).values[2], [621, 622])
+    u = ds["u"].sel(controller="a", validation_scenario=1).values[:, 0]
+    np.testing.assert_array_equal(u[:3], [100, 110, 120])
+    assert np.isnan(u[3]), "one input per step: NaN at the last time, as in a campaign store"
+    assert list(ds["state"].values) == ["p", "v"] and ds["time"].values[-1] == pytest.approx(0.3)
+
+
+def test_records_without_closed_loops_assemble_without_them_and_count_as_not_recorded():
+    from storage.baselines import has_trajectories
+
+    ds = assemble([with_trajectories(record([1])), record([2])])
+    assert "x" not in ds and "cost" in ds
+    assert not has_trajectories(record([2])) and has_trajectories(with_trajectories(record([2])))
+    assert not has_trajectories(None)
