@@ -13,7 +13,7 @@ import numpy as np
 import xarray as xr
 
 from closed_loop.baselines import REPLAY, NmpcSettings
-from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage, step_time_summary
+from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage
 from figures import data, static
 from figures.static import PAPER_RECOVERED  # noqa: F401  (the report's table reads it)
 
