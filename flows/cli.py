@@ -744,10 +744,16 @@ def aggregate(
 
 
 def _register_service_commands() -> None:
-    from dashboards.cli import dashboard
-    from flows.deployments import serve_command
+    import sys
 
-    app.command("serve")(serve_command)
+    from dashboards.cli import dashboard
+
+    # flows.deployments imports every flow (prefect, dask, skops: most of the dashboard's
+    # start-up time); `mpc-factory dashboard` needs none of them.
+    if sys.argv[1:2] != ["dashboard"]:
+        from flows.deployments import serve_command
+
+        app.command("serve")(serve_command)
     app.command("dashboard")(dashboard)
 
 
