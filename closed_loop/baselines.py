@@ -32,11 +32,13 @@ from closed_loop.controllers import (
     HorizonSolvers,
     Knowledge,
     OpenLoopReplay,
+    PolicyFeedback,
     ShrinkingHorizonNmpc,
     WindowFeedback,
     simulate_controllers,
 )
 from closed_loop.estimation import FullInformationEstimator
+from closed_loop.features import FeatureMap
 from closed_loop.feedback import Feedback
 from plants.model import PlantModel
 
@@ -68,13 +70,21 @@ class NmpcSettings:
 
 @dataclass(frozen=True)
 class LearnedFeedback:
-    """A window feedback to run beside the baselines (see :class:`WindowFeedback`)."""
+    """A learned feedback to run beside the baselines: a window feedback (see
+    :class:`WindowFeedback`), or with ``feature_map`` a policy of that map's features
+    (see :class:`PolicyFeedback`: an estimator's (x, w) estimate, or the oracle's)."""
 
     name: str
     feedback: Feedback
     M: int
     past_inputs: bool = False
     clock: bool = False
+    feature_map: FeatureMap | None = None
+
+    def controller(self) -> WindowFeedback | PolicyFeedback:
+        if self.feature_map is not None and not self.feature_map.name.startswith("window"):
+            return PolicyFeedback(self.name, self.feedback, self.feature_map)
+        return WindowFeedback(self.name, self.feedback, self.M, past_inputs=self.past_inputs, clock=self.clock)
 
 
 @dataclass(frozen=True)
@@ -126,13 +136,15 @@ def run_baselines(
     dt: float | None = None,
     substeps: int | None = None,
     machinery: NmpcMachinery | None = None,
+    output_noise: np.ndarray | None = None,
 ) -> BaselineRun:
     """Every controller on the batch (x0, w) over ``horizon`` steps.
 
     ``ideal_inputs`` / ``nominal_inputs`` (B, N, n_u): the open-loop optima of each x0
     under the true w and under w0 (what the ideal and nominal stores hold).
     ``machinery``: the NLPs of :func:`nmpc_machinery` for these (model, horizon,
-    settings, dt, substeps), to reuse them across batches.
+    settings, dt, substeps), to reuse them across batches.  ``output_noise`` (B, N+1,
+    n_y): measurement noise every controller sees (``closed_loop.feedback.output_noise``).
     """
     machinery = machinery or nmpc_machinery(model, horizon, settings, dt=dt, substeps=substeps)
     if machinery.solvers.horizon != horizon or machinery.estimator.horizon != horizon:
@@ -147,9 +159,11 @@ def run_baselines(
         OpenLoopReplay(REPLAY, nominal_inputs, Knowledge(x0=True)),
         state_nmpc,
         output_nmpc,
-        *(WindowFeedback(f.name, f.feedback, f.M, past_inputs=f.past_inputs, clock=f.clock) for f in feedbacks),
+        *(f.controller() for f in feedbacks),
     ]
-    results = simulate_controllers(model, controllers, x0, w, horizon=horizon, dt=dt, substeps=substeps)
+    results = simulate_controllers(
+        model, controllers, x0, w, horizon=horizon, dt=dt, substeps=substeps, output_noise=output_noise
+    )
     return BaselineRun(
         results=results,
         failed_solves={c.name: c.failed_solves_by_scenario.copy() for c in (state_nmpc, output_nmpc)},

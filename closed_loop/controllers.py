@@ -307,10 +307,21 @@ def simulate_controllers(
     horizon: int | None = None,
     dt: float | None = None,
     substeps: int | None = None,
+    output_noise: np.ndarray | None = None,
 ) -> dict[str, ControllerResult]:
-    """Every controller on the same batch (x0, w), one plant call per step for all."""
+    """Every controller on the same batch (x0, w), one plant call per step for all.
+
+    ``output_noise`` (B, N+1, n_y): added to each measurement y_k the controllers see
+    (:func:`closed_loop.feedback.output_noise` draws it per scenario); the results' ``y``
+    are the measurements as seen, the costs the plant's own."""
     x0, w = batch_of_scenarios(model, x0, w)
     horizon = model.horizon if horizon is None else int(horizon)
+    if output_noise is not None:
+        output_noise = np.asarray(output_noise, dtype=float)
+        if output_noise.shape != (x0.shape[0], horizon + 1, model.n_y):
+            raise ValueError(
+                f"output_noise: expected shape ({x0.shape[0]}, {horizon + 1}, {model.n_y}), got {output_noise.shape}"
+            )
     if horizon < 1:
         raise ValueError(f"horizon: must be >= 1, got {horizon}")
     names = [c.name for c in controllers]
@@ -336,6 +347,8 @@ def simulate_controllers(
     previous_u = np.broadcast_to(0.5 * (lower + upper), (batch, model.n_u))
     for k in range(horizon):
         y[:, k] = plant.measure(x[:, k], previous_u, w_all)
+        if output_noise is not None:
+            y[:, k] += np.tile(output_noise[:, k], (count, 1))
         u_k = np.empty((batch, model.n_u))
         for index, (controller, part) in enumerate(zip(controllers, parts, strict=True)):
             knows = controller.knows
@@ -358,6 +371,8 @@ def simulate_controllers(
         cost += plant.stage_cost(x[:, k + 1], u[:, k], w_all)
         previous_u = u[:, k]
     y[:, horizon] = plant.measure(x[:, horizon], previous_u, w_all)
+    if output_noise is not None:
+        y[:, horizon] += np.tile(output_noise[:, horizon], (count, 1))
     left = np.any((x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x), axis=(1, 2))
     return {
         c.name: ControllerResult(

@@ -71,3 +71,23 @@ def batch_of_scenarios(model: PlantModel, x0, w) -> tuple[np.ndarray, np.ndarray
     if x0.shape != (x0.shape[0], model.n_x) or w.shape != (x0.shape[0], model.n_w):
         raise ValueError(f"x0, w: expected shapes (B, {model.n_x}) and (B, {model.n_w}), got {x0.shape}, {w.shape}")
     return x0, w
+
+
+NOISE_STREAM = 1
+
+
+def output_noise(sigma_y, seed: int, scenario_ids, horizon: int, n_y: int) -> np.ndarray:
+    """Measurement noise of a cloud: (B, N+1, n_y), white and Gaussian with std ``sigma_y``
+    (a scalar or one per output).  Scenario i's noise draws from
+    ``default_rng(SeedSequence([seed, i, 1]))`` (the sampler's stream of a campaign with
+    the same seed is ``[seed, i]``: the noise never repeats the draws of x0 and w), so it
+    depends on (seed, i) only, never on the batch or the chunk the scenario is run in."""
+    sigma = np.broadcast_to(np.asarray(sigma_y, dtype=float), (n_y,))
+    if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+        raise ValueError(f"sigma_y: must be finite and >= 0, got {sigma_y!r}")
+    ids = np.asarray(scenario_ids, dtype=np.int64).reshape(-1)
+    noise = np.empty((ids.size, horizon + 1, n_y))
+    for row, scenario in enumerate(ids):
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(scenario), NOISE_STREAM]))
+        noise[row] = rng.standard_normal((horizon + 1, n_y))
+    return noise * sigma

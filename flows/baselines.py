@@ -54,6 +54,18 @@ class BaselinesConfig(ClusterOptions):
     mode: Literal["per_horizon", "weighted"] = Field(
         "per_horizon", description="NMPC NLPs: one per remaining horizon, or one stage-weighted NLP of length N."
     )
+    deployable: bool = Field(
+        True,
+        description="Also the deployable output feedback (a forest policy of (x, w, k) on an extended Kalman "
+        "filter's estimate) and the same policy on the true x and w (the oracle).",
+    )
+    kalman_sigma_y: float = Field(
+        0.05, gt=0, description="Output noise (std) the deployable controller's Kalman filter assumes."
+    )
+    output_noise: float = Field(
+        0.0, ge=0, description="Measurement noise (std, output units) every controller sees; 0: exact outputs."
+    )
+    noise_seed: int = Field(0, ge=0, description="Seed of the measurement noise (scenario i: stream (seed, i)).")
     chunk_size: int = Field(10, ge=1, le=100_000, description="Validation scenarios per task.")
     n_scenarios: int | None = Field(
         None, ge=1, description="Only the first n usable validation scenarios (store order); empty: all."
@@ -84,6 +96,8 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
         )
     out = Path(config.out)
     settings = {"every": config.every, "sigma_y": config.sigma_y, "mode": config.mode}
+    if config.output_noise > 0:
+        settings |= {"output_noise": config.output_noise, "noise_seed": config.noise_seed}
     chunks = [scenarios[i : i + config.chunk_size] for i in range(0, len(scenarios), config.chunk_size)]
     timings: dict[str, float] = {}
     with task_runner_for(config) as runner, workers_report_here():
@@ -98,6 +112,7 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
                 "m": config.m,
                 "learner": config.learner,
                 "seed": config.seed,
+                "design": {"kalman": {"sigma_y": config.kalman_sigma_y}} if config.deployable else None,
             },
         ).result()
         timings["fit"] = time.perf_counter() - fit_started

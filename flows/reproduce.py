@@ -42,6 +42,8 @@ from flows.sweep import SweepConfig, sweep  # noqa: E402
 from storage.baselines import open_baselines  # noqa: E402
 from storage.store import TrajectoryStore, load_here  # noqa: E402
 from tasks import report  # noqa: E402
+from tasks.deployable import NAME as DEPLOYABLE  # noqa: E402
+from tasks.deployable import build_deployable, deployable_markdown  # noqa: E402
 from tasks.evaluation import nominal_replay_costs  # noqa: E402
 
 SCALES: dict[str, dict[str, Any]] = {
@@ -109,6 +111,7 @@ def write_report(
     timings: dict,
     stores: dict | None = None,
     baselines_url: str | None = None,
+    deployable: dict | None = None,
 ) -> Path:
     train = TrajectoryStore(train_url).load()
     figures = out / "figures"
@@ -182,6 +185,8 @@ def write_report(
             "",
             table,
             *baselines,
+            "",
+            *(deployable_markdown(deployable) if deployable else []),
             *controllers,
             "",
             "Timings [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
@@ -192,8 +197,9 @@ def write_report(
             f"![confusion matrices](figures/{names['confusion']})",
             f"![closed loop](figures/{names['closed_loop']})",
             "",
-            "Controllers: `controllers/m<m>/` (model.skops + controller.json; load with",
-            "`learning.export.load_controller`, run with `learning.export.OutputFeedback`).",
+            "Controllers: `controllers/m<m>/` (the paper's) and `controllers/deployable/` (model.skops +",
+            "controller.json; load with `learning.export.load_controller`, run with",
+            "`learning.export.OutputFeedback`).",
         ]
     )
     path = out / "report.md"
@@ -267,6 +273,11 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
         )
     )
     timings["sweep"] = time.perf_counter() - started
+    started = time.perf_counter()
+    deployable = build_deployable(
+        stores["train"], stores["ideal"], stores["nominal"], out / "controllers" / DEPLOYABLE, seed=min(scale["seeds"])
+    )
+    timings["deployable"] = time.perf_counter() - started
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()
@@ -285,7 +296,16 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
             )
         )["results"]
         timings["baselines"] = time.perf_counter() - started
-    path = write_report(out, config, stores["train"], results, timings, stores=stores, baselines_url=baselines_url)
+    path = write_report(
+        out,
+        config,
+        stores["train"],
+        results,
+        timings,
+        stores=stores,
+        baselines_url=baselines_url,
+        deployable=deployable,
+    )
     from dashboards.app import export_html  # Panel loads only here
 
     export_html(out / "report.html", str(out), store="stores/train.zarr", results="results")
@@ -301,4 +321,5 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
         "timings": timings,
         "stores": stores,
         "baselines": baselines_url,
+        "deployable": deployable,
     }

@@ -34,6 +34,7 @@ from sklearn.neural_network import MLPClassifier
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from closed_loop.estimation import KalmanSettings
 from closed_loop.features import FeatureMap
 from plants.labels import InputBins
 
@@ -376,4 +377,82 @@ def _fit_scored_on_held_out(
         input_upper=np.asarray(input_upper, dtype=float),
         scores=[by_sample, by_scenario],
         past_inputs=learner_spec(learner).past_inputs,
+    )
+
+
+@dataclass(frozen=True)
+class PolicyDesign:
+    """The deployable output feedback: a forest policy of (x, w, k), fitted on the stored
+    optimal trajectories (where, by the principle of optimality, u*_k is exactly a
+    function of them), run on line on a Kalman filter's estimate of (x, w) from the
+    outputs (certainty equivalence; :mod:`closed_loop.features`' ``estimate+clock``).
+
+    ``kalman``: the filter (chosen on a selection cloud, see docs/deployable.md);
+    ``trees`` / ``leaves`` / ``min_samples_leaf``: the forest; ``stride``: every
+    stride-th step of each training trajectory is a sample."""
+
+    kalman: KalmanSettings = field(default_factory=lambda: KalmanSettings(sigma_y=0.05))
+    trees: int = 50
+    leaves: int = 5000
+    min_samples_leaf: int = 2
+    stride: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("trees", "leaves", "min_samples_leaf", "stride"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, np.integer))
+                or value < (2 if name == "leaves" else 1)
+            ):
+                raise ValueError(f"{name}: must be an integer >= {2 if name == 'leaves' else 1}, got {value!r}")
+
+    @property
+    def feature_map(self) -> FeatureMap:
+        """What the policy reads on line."""
+        return FeatureMap("estimate+clock", M=0, kalman=self.kalman)
+
+    def describe(self) -> dict:
+        return {
+            "kalman": vars(self.kalman).copy(),
+            "trees": self.trees,
+            "leaves": self.leaves,
+            "min_samples_leaf": self.min_samples_leaf,
+            "stride": self.stride,
+        }
+
+
+def fit_policy(
+    features: np.ndarray,
+    inputs: np.ndarray,
+    *,
+    design: PolicyDesign,
+    model_name: str,
+    input_lower,
+    input_upper,
+    seed: int = 0,
+    n_jobs: int | None = None,
+) -> FittedController:
+    """A forest regressor of the inputs (n_samples, n_u) on state+w+clock ``features``,
+    returned as the controller that reads ``design.feature_map`` (the estimate) on line."""
+    forest = RandomForestRegressor(
+        n_estimators=design.trees,
+        max_leaf_nodes=design.leaves,
+        min_samples_leaf=design.min_samples_leaf,
+        random_state=seed,
+        n_jobs=n_jobs or forest_threads(),
+    )
+    inputs = np.asarray(inputs, dtype=float)
+    forest.fit(features, inputs[:, 0] if inputs.shape[1] == 1 else inputs)
+    forest.set_params(n_jobs=1)  # on line one scenario at a time: no thread pool per step
+    return FittedController(
+        estimator=forest,
+        learner="rf_policy",
+        target_kind="inputs",
+        M=0,
+        bins=None,
+        input_lower=np.asarray(input_lower, dtype=float),
+        input_upper=np.asarray(input_upper, dtype=float),
+        feature_map=design.feature_map,
+        model_name=model_name,
     )

@@ -10,30 +10,37 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
+from closed_loop.estimation import KalmanSettings
+from closed_loop.features import FeatureMap
+from closed_loop.feedback import output_noise
 from learning.export import export_controller, load_controller
+from learning.learners import PolicyDesign
 from plants.model import get_model
 from storage import schema
 from storage.baselines import save_chunk
 from storage.results import load_record, save_record
 from storage.store import TrajectoryStore
-from tasks.evaluation import fit_on_store
+from tasks.evaluation import fit_on_store, fit_policy_on_store
 from tasks.sweeping import loaded_store
 
 MANIFEST = "manifest"
 
 
 def feedback_names(M: int, m: int) -> dict[str, str]:
-    """The window feedbacks of the comparison, by role."""
+    """The learned feedbacks of the comparison, by role."""
     return {
         "learned": f"learned (M={M}, m={m})",
         "clocked": f"learned + clock k (M={M}, m={m})",
         "paper_nominal": f"paper's nominal learner (M={M}, m={m})",
+        "deployable": "learned policy on a Kalman estimate",
+        "oracle": "learned policy on the true x, w (oracle)",
     }
 
 
@@ -45,11 +52,23 @@ def usable_scenarios(ideal_url: str, nominal_url: str) -> list[int]:
     return [int(s) for s in ids[both]]
 
 
-def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m: int, learner: str, seed: int) -> dict:
+def fit_feedbacks(
+    train_url: str,
+    nominal_url: str,
+    directory: str,
+    *,
+    M: int,
+    m: int,
+    learner: str,
+    seed: int,
+    design: dict | None = None,
+) -> dict:
     """Fit the learned feedback (training store), its clocked variant and the paper's
-    nominal learner (nominal store, same (M, m)), export them under ``directory`` and
-    return the manifest (``directory/manifest.json``).  A manifest of the same fit is
-    reused: nothing is fitted again."""
+    nominal learner (nominal store, same (M, m)), and with ``design``
+    (:class:`learning.learners.PolicyDesign`'s fields) the deployable policy on a
+    Kalman estimate and the same policy on the true (x, w) (the oracle); export them
+    under ``directory`` and return the manifest (``directory/manifest.json``).  A
+    manifest of the same fit is reused: nothing is fitted again."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     train, nominal = loaded_store(train_url), loaded_store(nominal_url)
@@ -62,6 +81,7 @@ def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m
         "train_counts": TrajectoryStore(train_url).counts(),
         "nominal": nominal.attrs["campaign_config"],
         "nominal_counts": TrajectoryStore(nominal_url).counts(),
+        "design": design,
     }
     previous = load_record(directory, MANIFEST)
     if previous is not None and previous["fit"] == fit:
@@ -95,9 +115,37 @@ def fit_feedbacks(train_url: str, nominal_url: str, directory: str, *, M: int, m
                 "fit_seconds": time.perf_counter() - started,
             }
         )
+    if design is not None:
+        feedbacks += _fit_policies(train_url, directory, names, _policy_design(design), seed)
     manifest = {"fit": fit, "feedbacks": feedbacks}
     save_record(directory, MANIFEST, manifest)
     return manifest
+
+
+def _policy_design(fields: dict) -> PolicyDesign:
+    fields = dict(fields)
+    return PolicyDesign(kalman=KalmanSettings(**fields.pop("kalman", {})), **fields)
+
+
+def _fit_policies(train_url: str, directory: Path, names: dict, design: PolicyDesign, seed: int) -> list[dict]:
+    """The deployable policy and its oracle: one forest, exported with either feature map."""
+    started = time.perf_counter()
+    train = loaded_store(train_url)
+    controller, n_samples = fit_policy_on_store(train, design, seed)
+    seconds = time.perf_counter() - started
+    entries = []
+    for role, feature_map in (("deployable", design.feature_map), ("oracle", FeatureMap("state+w+clock"))):
+        path = directory / role
+        export_controller(
+            replace(controller, feature_map=feature_map),
+            path,
+            output_names=[str(v) for v in train["output"].values],
+            dt=float(train["time"].values[1]),
+            warmup="none",
+            training={"store": train_url, "design": design.describe(), "samples": n_samples},
+        )
+        entries.append({"name": names[role], "role": role, "path": str(path), "clock": True, "fit_seconds": seconds})
+    return entries
 
 
 @lru_cache(maxsize=8)
@@ -130,6 +178,9 @@ def run_chunk(
     plant = get_model(ideal.attrs["model"])
     config = json.loads(ideal.attrs["campaign_config"])
     horizon, dt, substeps = ideal.sizes["time"] - 1, float(config["dt"]), int(config["substeps"])
+    settings = dict(settings)
+    noise_sigma, noise_seed = float(settings.pop("output_noise", 0.0)), int(settings.pop("noise_seed", 0))
+    noise = output_noise(noise_sigma, noise_seed, scenarios, horizon, plant.n_y) if noise_sigma > 0 else None
     nmpc = NmpcSettings(**settings)
     build_started = time.perf_counter()
     machinery = _machinery(plant.name, horizon, nmpc, dt, substeps)
@@ -140,7 +191,12 @@ def run_chunk(
         controller = _feedback(entry["path"], digest)
         feedbacks.append(
             LearnedFeedback(
-                entry["name"], controller, controller.M, past_inputs=controller.past_inputs, clock=entry["clock"]
+                entry["name"],
+                controller,
+                controller.M,
+                past_inputs=controller.past_inputs,
+                clock=entry["clock"],
+                feature_map=controller.feature_map,
             )
         )
     run = run_baselines(
@@ -155,6 +211,7 @@ def run_chunk(
         dt=dt,
         substeps=substeps,
         machinery=machinery,
+        output_noise=noise,
     )
     names = list(run.results)
     zeros = [0] * len(scenarios)

@@ -20,11 +20,12 @@ from typing import Literal
 import numpy as np
 import xarray as xr
 
+from closed_loop.features import FeatureMap
 from closed_loop.feedback import Warmup
 from closed_loop.metrics import ClosedLoopMetrics, closed_loop_metrics
 from closed_loop.simulation import simulate_closed_loops
 from closed_loop.windows import append_clock
-from learning.learners import FittedController, fit_controller, learner_spec
+from learning.learners import FittedController, PolicyDesign, fit_controller, fit_policy, learner_spec
 from plants.labels import InputBins
 from plants.model import get_model
 from storage import schema
@@ -192,3 +193,28 @@ def nominal_replay_costs(ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, scenarios
     )
     costs[usable] = run[replay.name].cost
     return costs
+
+
+def fit_policy_on_store(
+    ds: xr.Dataset, design: PolicyDesign, seed: int, *, n_q: int | None = None
+) -> tuple[FittedController, int]:
+    """The deployable controller (:class:`learning.learners.PolicyDesign`) fitted on the
+    first ``n_q`` solved scenarios of ``ds``: samples (x_k, w, k) -> u*_k at every
+    ``design.stride``-th step of each stored optimal trajectory."""
+    plant = get_model(ds.attrs["model"])
+    horizon = ds.sizes["time"] - 1
+    scenarios = None if n_q is None else solved_ids(ds, n_q)
+    train = derive_training_set(
+        ds, 0, horizon, targets="inputs", scenarios=scenarios, feature_map=FeatureMap("state+w+clock")
+    )
+    taken = train.k % design.stride == 0
+    controller = fit_policy(
+        train.features[taken],
+        train.targets[taken],
+        design=design,
+        model_name=ds.attrs["model"],
+        input_lower=plant.input_lower,
+        input_upper=plant.input_upper,
+        seed=seed,
+    )
+    return controller, int(taken.sum())

@@ -178,10 +178,19 @@ def evaluate_cell_task(
     persist_result=False,
 )
 def fit_feedbacks_task(
-    train_url: str, nominal_url: str, directory: str, M: int, m: int, learner: str, seed: int
+    train_url: str,
+    nominal_url: str,
+    directory: str,
+    M: int,
+    m: int,
+    learner: str,
+    seed: int,
+    design: dict | None = None,
 ) -> dict:
-    """Fit and export the window feedbacks the baselines stage compares; their manifest."""
-    return baselines.fit_feedbacks(train_url, nominal_url, directory, M=M, m=m, learner=learner, seed=seed)
+    """Fit and export the learned feedbacks the baselines stage compares; their manifest."""
+    return baselines.fit_feedbacks(
+        train_url, nominal_url, directory, M=M, m=m, learner=learner, seed=seed, design=design
+    )
 
 
 def _baseline_chunk_run_name() -> str:

@@ -61,6 +61,19 @@ def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp
     batch = simulate_closed_loop(plant, controller, ideal["x0"].values[:1], ideal["w"].values[:1], M=2, horizon=20)
     runtime = OutputFeedback(controller)
     np.testing.assert_array_equal([runtime.step(batch.y[0, k]) for k in range(20)], batch.u[0])
+    # The deployable controller: exported beside the paper's, in the report, among every controller,
+    # and its exported runtime gives the inputs of the baselines stage's closed loop.
+    assert "## The deployable output feedback" in report
+    assert summary["deployable"]["directory"] == str(out / "controllers" / "deployable")
+    deployable = load_controller(out / "controllers" / "deployable")
+    assert deployable.feature_map.name == "estimate+clock" and deployable.model_name == "van_der_pol"
+    assert "learned policy on a Kalman estimate" in every["controller"].values
+    assert every["knows"].sel(controller="learned policy on a Kalman estimate").item() == "outputs only"
+    stored = every.sel(controller="learned policy on a Kalman estimate")
+    runtime = OutputFeedback(load_controller(out / "baselines" / "controllers" / "deployable"))
+    scenario = stored.isel(validation_scenario=0)
+    applied = [runtime.step(scenario["y"].values[k]) for k in range(20)]
+    np.testing.assert_allclose(np.asarray(applied), scenario["u"].values[:20], rtol=0, atol=1e-12)
 
     # The report's numbers are the sweep's records, recomputed here from their costs.
     results = xr.open_zarr(summary["results"]).load()

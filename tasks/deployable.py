@@ -1,0 +1,136 @@
+"""The deployable output feedback of a run: fitted on the training store, exported, and
+scored in closed loop on the validation cloud against the replays (no NMPC: that is the
+baselines stage's), with its on-line time per step measured through the exported
+runtime, one scenario at a time, as a plant would call it."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from closed_loop.baselines import IDEAL_REPLAY, REPLAY
+from closed_loop.controllers import Knowledge, OpenLoopReplay, PolicyFeedback, simulate_controllers
+from closed_loop.metrics import bootstrap_indices, gap_to_ideal
+from learning.export import OutputFeedback, export_controller, load_controller
+from learning.learners import PolicyDesign
+from plants.model import get_model
+from storage.store import TrajectoryStore, load_here
+from tasks.evaluation import fit_policy_on_store
+
+NAME = "deployable"
+
+
+def runtime_step_seconds(directory: str | Path, y: np.ndarray) -> np.ndarray:
+    """Wall seconds of each ``OutputFeedback.step`` of the exported controller in
+    ``directory`` fed the recorded outputs y (B, N, n_y), one scenario after the other:
+    (B, N)."""
+    runtime = OutputFeedback(load_controller(directory))
+    seconds = np.empty(y.shape[:2])
+    for j in range(y.shape[0]):
+        runtime.reset()
+        for k in range(y.shape[1]):
+            started = time.perf_counter()
+            runtime.step(y[j, k])
+            seconds[j, k] = time.perf_counter() - started
+    return seconds
+
+
+def build_deployable(
+    train_url: str,
+    ideal_url: str,
+    nominal_url: str,
+    directory: str | Path,
+    *,
+    design: PolicyDesign | None = None,
+    seed: int = 0,
+    runtime_scenarios: int = 5,
+) -> dict:
+    """Fit the deployable controller on ``train_url``, export it to ``directory`` and
+    score it on the validation cloud (ideal and nominal stores): a plain dict for the
+    report.  ``design``: :class:`~learning.learners.PolicyDesign`'s defaults if None."""
+    design = design or PolicyDesign()
+    started = time.perf_counter()
+    train = load_here(TrajectoryStore(train_url).dataset())
+    controller, samples = fit_policy_on_store(train, design, seed)
+    fit_seconds = time.perf_counter() - started
+    directory = Path(directory)
+    export_controller(
+        controller,
+        directory,
+        output_names=[str(v) for v in train["output"].values],
+        dt=float(train["time"].values[1]),
+        warmup="none",
+        training={"store": train_url, "design": design.describe(), "samples": samples},
+    )
+    ideal = load_here(TrajectoryStore(ideal_url).dataset())
+    nominal = load_here(TrajectoryStore(nominal_url).dataset())
+    solved = (ideal["status"].values == 1) & (nominal["status"].values == 1)
+    ideal, nominal = ideal.isel(scenario=np.flatnonzero(solved)), nominal.isel(scenario=np.flatnonzero(solved))
+    plant = get_model(ideal.attrs["model"])
+    horizon = ideal.sizes["time"] - 1
+    controllers = [
+        OpenLoopReplay(IDEAL_REPLAY, ideal["u"].values[:, :horizon], Knowledge(x0=True, w=True)),
+        OpenLoopReplay(REPLAY, nominal["u"].values[:, :horizon], Knowledge(x0=True)),
+        PolicyFeedback(NAME, controller, design.feature_map),
+    ]
+    runs = simulate_controllers(plant, controllers, ideal["x0"].values, ideal["w"].values, horizon=horizon)
+    j_star, j_replay, j = ideal["cost"].values, runs[REPLAY].cost, runs[NAME].cost
+    indices = bootstrap_indices(len(j_star))
+    gap, replay_gap = gap_to_ideal(j, j_star, indices=indices), gap_to_ideal(j_replay, j_star, indices=indices)
+    advantage = j_replay - j
+    low, high = np.percentile(advantage[indices].mean(axis=1), [2.5, 97.5])
+    count = min(runtime_scenarios, len(j))
+    seconds = runtime_step_seconds(directory, runs[NAME].y[:count, :horizon])
+    return {
+        "directory": str(directory),
+        "design": design.describe(),
+        "samples": samples,
+        "fit_seconds": fit_seconds,
+        "scenarios": len(j),
+        "mean_J": float(j.mean()),
+        "gap": gap.mean,
+        "gap_ci": list(gap.ci),
+        "replay_gap": replay_gap.mean,
+        "replay_gap_ci": list(replay_gap.ci),
+        "replay_minus_J": float(advantage.mean()),
+        "replay_minus_J_ci": [float(low), float(high)],
+        "step_seconds": {
+            "median_s": float(np.median(seconds)),
+            "p99_s": float(np.percentile(seconds, 99)),
+            "mean_s": float(seconds.mean()),
+            "scenarios": count,
+        },
+    }
+
+
+def deployable_markdown(summary: dict) -> list[str]:
+    """The report's section on the deployable controller."""
+    times = summary["step_seconds"]
+    low, high = summary["replay_minus_J_ci"]
+    verdict = "beats" if low > 0 else ("loses to" if high < 0 else "does not beat, at 95 %,")
+    kalman = summary["design"]["kalman"]
+    return [
+        "## The deployable output feedback",
+        "",
+        "A forest policy of (x, w, k), fitted on the stored optimal trajectories (where u*_k is exactly a function",
+        f"of them; {summary['samples']} samples), run on line on an {kalman['kind'].upper()}'s estimate of (x, w) from",
+        f"the outputs (assumed output noise {kalman['sigma_y']:g}): it needs only the outputs.  Exported to",
+        f"`{Path(summary['directory']).name}/` beside the paper's controllers (`learning.export.load_controller`,",
+        "`OutputFeedback(controller).step(y_k) -> u_k`).",
+        "",
+        "| controller | mean J | gap to J* [95 % CI] | mean J_replay - mean J [95 % CI] |",
+        "|---|---|---|---|",
+        f"| deployable output feedback | {summary['mean_J']:.3f} | {100 * summary['gap']:.2f} % "
+        f"[{100 * summary['gap_ci'][0]:.2f}, {100 * summary['gap_ci'][1]:.2f}] | {summary['replay_minus_J']:.3f} "
+        f"[{low:.3f}, {high:.3f}] |",
+        f"| nominal open-loop replay | | {100 * summary['replay_gap']:.2f} % "
+        f"[{100 * summary['replay_gap_ci'][0]:.2f}, {100 * summary['replay_gap_ci'][1]:.2f}] | 0 |",
+        "",
+        f"On {summary['scenarios']} validation scenarios it {verdict} the nominal replay.  On-line time per step",
+        f"through `OutputFeedback.step`, one scenario at a time ({times['scenarios']} scenarios): median "
+        f"{1e6 * times['median_s']:.0f} µs, p99 {1e6 * times['p99_s']:.0f} µs, mean {1e6 * times['mean_s']:.0f} µs.",
+        "`--baselines` sets it beside both NMPCs.",
+        "",
+    ]
