@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
 
-from closed_loop.controllers import PolicyFeedback, simulate_controllers
+from closed_loop.controllers import OpenLoopReplay, PolicyFeedback, simulate_controllers
 from closed_loop.estimation import KalmanSettings, identifiability, kalman_filter, parameter_prior
 from closed_loop.features import FEATURE_MAPS, FeatureMap, OnlineFeatures, closed_loop_outputs, trajectory_features
+from closed_loop.feedback import output_noise
 from learning.export import OutputFeedback, export_controller, load_controller
 from learning.learners import FittedController
 from optimal_control.campaign import CampaignSpec
@@ -158,3 +159,34 @@ def test_bad_filter_and_feature_settings_are_refused():
         FeatureMap("windows")
     with pytest.raises(ValueError, match="M"):
         FeatureMap("window", M=True)
+
+
+def test_output_noise_depends_on_seed_and_scenario_only():
+    whole = output_noise(0.01, 5, [3, 4, 9], 20, 2)
+    np.testing.assert_array_equal(output_noise(0.01, 5, [9], 20, 2)[0], whole[2])
+    assert whole.shape == (3, 21, 2) and not np.array_equal(whole, output_noise(0.01, 6, [3, 4, 9], 20, 2))
+    assert abs(whole.std() - 0.01) < 0.002
+    np.testing.assert_array_equal(output_noise(0.0, 5, [3], 20, 1), 0.0)
+    with pytest.raises(ValueError, match="sigma_y"):
+        output_noise(-1.0, 5, [3], 20, 1)
+
+
+def test_controllers_see_the_noisy_outputs_and_the_plant_pays_the_true_cost(van_der_pol, chunked_stores):
+    ds = chunked_stores[0]
+    x0, w = ds.x0.values[:4], ds.w.values[:4]
+    replay = ds.u.values[:4, :20]
+    noise = output_noise(0.05, 1, ds.scenario.values[:4], 20, 1)
+    seen = []
+
+    class Recorder(OpenLoopReplay):
+        def act(self, observation):
+            seen.append(observation.y[:, -1].copy())
+            return super().act(observation)
+
+    noisy = simulate_controllers(van_der_pol, [Recorder("r", replay)], x0, w, horizon=20, output_noise=noise)["r"]
+    exact = simulate_controllers(van_der_pol, [OpenLoopReplay("r", replay)], x0, w, horizon=20)["r"]
+    np.testing.assert_array_equal(noisy.cost, exact.cost)  # an open loop does not read the outputs
+    np.testing.assert_allclose(noisy.y, exact.y + noise, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.stack(seen, axis=1), noisy.y[:, :20], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="output_noise"):
+        simulate_controllers(van_der_pol, [OpenLoopReplay("r", replay)], x0, w, horizon=20, output_noise=noise[:, :5])
