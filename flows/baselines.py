@@ -11,25 +11,22 @@ chunk size or the workers; the time per step of a batched controller does.
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any, Literal
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+from prefect import flow, get_run_logger
+from prefect.futures import as_completed
+from pydantic import ConfigDict, Field
 
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.futures import as_completed  # noqa: E402
-from pydantic import ConfigDict, Field  # noqa: E402
-
-from flows.config import ClusterOptions  # noqa: E402
-from flows.generate import task_runner_for, workers_report_here  # noqa: E402
-from flows.sweep import LearnerName  # noqa: E402
-from storage.baselines import chunk_key, has_trajectories, load_chunk, write_baselines  # noqa: E402
-from storage.store import TrajectoryStore  # noqa: E402
-from storage.training import check_window_lengths  # noqa: E402
-from tasks.baselines import usable_scenarios  # noqa: E402
-from tasks.prefect_tasks import baseline_chunk_task, fit_feedbacks_task  # noqa: E402
+from flows.config import ClusterOptions
+from flows.generate import task_runner_for, workers_report_here
+from flows.sweep import LearnerName
+from storage.baselines import chunk_key, has_trajectories, load_chunk, write_baselines
+from storage.store import TrajectoryStore
+from storage.training import check_window_lengths
+from tasks.baselines import usable_scenarios
+from tasks.prefect_tasks import baseline_chunk_task, fit_feedbacks_task
 
 
 class BaselinesConfig(ClusterOptions):

@@ -69,6 +69,8 @@ def _user_errors(command):
     def wrapper(*args, **kwargs):
         from pydantic import ValidationError
 
+        from flows.environment import InvalidSetting
+        from flows.prefect_server import ServerDidNotStart
         from plants.model import ModelNotAvailable
         from storage.store import StoreConfigMismatch, StoreError
 
@@ -80,6 +82,7 @@ def _user_errors(command):
             FileNotFoundError,
             FileExistsError,
             NotADirectoryError,
+            InvalidSetting,
         )
         try:
             return command(*args, **kwargs)
@@ -101,6 +104,8 @@ def _user_errors(command):
                 line, code = validation_line(f"{command.__name__} config", error), 2
             elif isinstance(error, refused):
                 line, code = _one_line(error), 2
+            elif isinstance(error, ServerDidNotStart):  # says what happened and what to do
+                line, code = f"{command.__name__} failed: {_one_line(error)}", 1
             else:
                 line, code = (
                     (
@@ -235,57 +240,13 @@ def solve_local(
     console.print(handle.counts())
 
 
-def _prefect_environment() -> None:
-    """Defaults for commands that run flows: no telemetry (there is no network), quiet
-    Dask, and time for the temporary server to start on a loaded 2-core machine
-    (Prefect waits 20 s by default)."""
-    import os
-
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
-
-
-def _dies_with_this_process(argv: list[str]) -> list[str]:
-    """``argv`` run so that it gets SIGTERM when this process dies, even by SIGKILL (no
-    handler of ours runs then): a temporary server in its own session would otherwise
-    outlive a killed CLI. Linux's parent-death signal, set by a small Python launcher
-    that then execs ``argv`` (a preexec_fn is unsafe once threads run); elsewhere, as is."""
-    import sys
-
-    if not sys.platform.startswith("linux"):
-        return argv
-    launcher = (
-        "import ctypes, os, signal, sys; "
-        "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM); "  # PR_SET_PDEATHSIG
-        "os.getppid() == int(sys.argv[1]) or sys.exit(1); "  # the parent died before prctl
-        "os.execvp(sys.argv[2], sys.argv[2:])"
-    )
-    return [sys.executable, "-c", launcher, str(os.getpid()), *argv]
-
-
 @contextlib.contextmanager
 def _prefect_api():
-    """Report to PREFECT_API_URL, or to a temporary local server for this command.
+    """Report to PREFECT_API_URL, or to a temporary local server for this command
+    (flows.prefect_server: in its own session, stopped with this process)."""
+    from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
 
-    The temporary server is ``prefect server start`` in its own session: a terminal's
-    Ctrl-C goes to the whole foreground process group, and a server that died with it
-    could not record how the run ended (the run then stayed ``Running`` while the
-    client retried a dead server for minutes).
-    """
-    import shutil
-    import socket
-    import subprocess
-    import sys
-    import time
-    import urllib.request
-
-    from prefect.settings import (
-        PREFECT_API_URL,
-        PREFECT_HOME,
-        PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS,
-        temporary_settings,
-    )
+    from flows.prefect_server import TemporaryServer
 
     api_url = PREFECT_API_URL.value()
     if api_url:
@@ -297,44 +258,18 @@ def _prefect_api():
         f"(runs recorded under {PREFECT_HOME.value()})",
         highlight=False,
     )
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    program = Path(sys.executable).with_name("prefect")
-    program = str(program) if program.exists() else (shutil.which("prefect") or "prefect")
-    console.print(f"Starting temporary server on http://127.0.0.1:{port}", highlight=False)
-    import tempfile
-
-    server_log = tempfile.TemporaryFile()  # a file, not a pipe: a full pipe would block the server
-    argv = [program, "server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-services", "--no-ui"]
-    server = subprocess.Popen(
-        _dies_with_this_process(argv),
-        stdin=subprocess.DEVNULL,
-        stdout=server_log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
+    server = TemporaryServer(dies_with_parent=True)
+    console.print(
+        f"Starting temporary server on http://127.0.0.1:{server.port} (waiting up to {server.timeout:g} s)",
+        highlight=False,
     )
+    server.start()
+    console.print(f"temporary server answered in {server.startup_seconds:.1f} s", highlight=False)
     try:
-        deadline = time.monotonic() + float(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
-        health = f"http://127.0.0.1:{port}/api/health"
-        while True:
-            try:
-                with urllib.request.urlopen(health, timeout=2):
-                    break
-            except OSError:
-                if server.poll() is not None:
-                    server_log.seek(0)
-                    raise RuntimeError(
-                        "the temporary Prefect server exited: "
-                        + _one_line(server_log.read().decode(errors="replace")[-500:])
-                    ) from None
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the temporary Prefect server did not answer {health} in time") from None
-                time.sleep(0.25)
-        with temporary_settings(updates={PREFECT_API_URL: f"http://127.0.0.1:{port}/api"}):
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
             yield
     finally:
-        if server.poll() is None:
+        if server.running():
             # The run's last logs and events go to the server before it stops: Prefect's
             # senders would otherwise retry a dead server for a minute at exit.
             try:
@@ -345,13 +280,7 @@ def _prefect_api():
                 EventsWorker.drain_all(timeout=10)
             except Exception:  # noqa: BLE001 - logs are best effort, the stop is not
                 pass
-            server.terminate()
-            try:
-                server.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                server.kill()
-                server.wait()
-        server_log.close()
+        server.stop()
 
 
 @contextlib.contextmanager
@@ -459,7 +388,6 @@ def generate(
     With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's
     temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
     """
-    _prefect_environment()
     from pydantic import ValidationError
 
     from flows.config import GenerateConfig
@@ -595,7 +523,6 @@ def reproduce(
 
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
-    _prefect_environment()
     from flows.reproduce import ReproduceConfig
     from flows.reproduce import reproduce as reproduce_flow
 
@@ -689,7 +616,6 @@ def aggregate(
 
     Resumes: the same command finds each round's relabel store and solves only what is pending.
     """
-    _prefect_environment()
     from flows.aggregate import AggregateConfig
     from flows.aggregate import aggregate as aggregate_flow
     from storage.store import TrajectoryStore

@@ -41,29 +41,27 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-
-import dask  # noqa: E402
-import distributed  # noqa: E402
-import distributed.utils  # noqa: E402
-import numpy as np  # noqa: E402
-import zarr  # noqa: E402
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.artifacts import (  # noqa: E402
+import dask
+import distributed
+import distributed.utils
+import numpy as np
+import zarr
+from prefect import flow, get_run_logger
+from prefect.artifacts import (
     create_markdown_artifact,
     create_progress_artifact,
     update_progress_artifact,
 )
-from prefect.context import FlowRunContext  # noqa: E402
-from prefect.settings import PREFECT_API_URL, temporary_settings  # noqa: E402
-from prefect_dask import DaskTaskRunner  # noqa: E402
+from prefect.context import FlowRunContext
+from prefect.settings import PREFECT_API_URL, temporary_settings
+from prefect_dask import DaskTaskRunner
 
-from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
-from storage import schema  # noqa: E402
-from storage.lease import StoreLease  # noqa: E402
-from storage.store import TrajectoryStore  # noqa: E402
-from tasks.prefect_tasks import ChunksFailed, solve_chunks_task  # noqa: E402
-from tasks.solving import prepare_solver  # noqa: E402
+from flows.config import ClusterOptions, GenerateConfig
+from storage import schema
+from storage.lease import StoreLease
+from storage.store import TrajectoryStore
+from tasks.prefect_tasks import ChunksFailed, solve_chunks_task
+from tasks.solving import prepare_solver
 
 PROGRESS_KEY = "generate-progress"
 SUMMARY_KEY = "generate-summary"

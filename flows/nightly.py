@@ -9,16 +9,13 @@ scenarios into its own store, and a re-run of the same night resumes it.
 from __future__ import annotations
 
 import datetime as dt
-import os
 from typing import Any
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+from prefect import flow, get_run_logger
+from prefect.context import FlowRunContext
 
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.context import FlowRunContext  # noqa: E402
-
-from flows.config import GenerateConfig  # noqa: E402
-from flows.generate import generate  # noqa: E402
+from flows.config import GenerateConfig
+from flows.generate import generate
 
 
 def night_of(run_start: dt.datetime | None) -> dt.date:

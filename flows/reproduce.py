@@ -25,24 +25,22 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+import dask
+import xarray as xr
+from distributed import LocalCluster
+from prefect import flow, get_run_logger
+from prefect.artifacts import create_markdown_artifact
+from pydantic import ConfigDict, Field
 
-import dask  # noqa: E402
-import xarray as xr  # noqa: E402
-from distributed import LocalCluster  # noqa: E402
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.artifacts import create_markdown_artifact  # noqa: E402
-from pydantic import ConfigDict, Field  # noqa: E402
-
-from flows.baselines import BaselinesConfig  # noqa: E402
+from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
-from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
-from flows.generate import generate, local_cluster_settings  # noqa: E402
-from flows.sweep import SweepConfig, sweep  # noqa: E402
-from storage.baselines import open_baselines  # noqa: E402
-from storage.store import TrajectoryStore, load_here  # noqa: E402
-from tasks import report  # noqa: E402
-from tasks.evaluation import nominal_replay_costs  # noqa: E402
+from flows.config import ClusterOptions, GenerateConfig
+from flows.generate import generate, local_cluster_settings
+from flows.sweep import SweepConfig, sweep
+from storage.baselines import open_baselines
+from storage.store import TrajectoryStore, load_here
+from tasks import report
+from tasks.evaluation import nominal_replay_costs
 
 SCALES: dict[str, dict[str, Any]] = {
     # quick: sized so the ratio-of-means recovered advantage at m = 200 has a 95 %

@@ -10,26 +10,23 @@ artifact shows the grid in Prefect.
 from __future__ import annotations
 
 import itertools
-import os
 import time
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+from prefect import flow, get_run_logger
+from prefect.artifacts import create_table_artifact
+from prefect.futures import as_completed
+from pydantic import ConfigDict, Field
 
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.artifacts import create_table_artifact  # noqa: E402
-from prefect.futures import as_completed  # noqa: E402
-from pydantic import ConfigDict, Field  # noqa: E402
-
-from flows.config import ClusterOptions  # noqa: E402
-from flows.generate import task_runner_for, workers_report_here  # noqa: E402
-from learning.learners import LEARNERS  # noqa: E402
-from storage.results import cell_key, load_cell, save_cell, write_results  # noqa: E402
-from storage.store import TrajectoryStore  # noqa: E402
-from storage.training import check_window_lengths  # noqa: E402
-from tasks.prefect_tasks import evaluate_cell_task  # noqa: E402
-from tasks.sweeping import sweep_context  # noqa: E402
+from flows.config import ClusterOptions
+from flows.generate import task_runner_for, workers_report_here
+from learning.learners import LEARNERS
+from storage.results import cell_key, load_cell, save_cell, write_results
+from storage.store import TrajectoryStore
+from storage.training import check_window_lengths
+from tasks.prefect_tasks import evaluate_cell_task
+from tasks.sweeping import sweep_context
 
 LearnerName = Literal[tuple(sorted(LEARNERS))]  # type: ignore[valid-type]
 

@@ -231,12 +231,13 @@ def lease_row(clean, work: Path) -> dict:
 def serve_row(how: str, with_run: bool, work: Path) -> dict:
     """``mpc-factory serve`` on a real Prefect server, stopped by ``how``; with_run: while a
     generate deployment run is solving."""
-    from tests.prefect_server import prefect_server_process
+    from flows.prefect_server import TemporaryServer
 
     tag = f"serve-{how}-{'run' if with_run else 'idle'}"
     home = work / f"{tag}-home"
     home.mkdir()
-    with prefect_server_process(home, work / f"{tag}-server.log") as api_url:
+    with TemporaryServer(home, services=True, ui=True, log_path=work / f"{tag}-server.log", stop_timeout=20) as server:
+        api_url = server.api_url
         env = {**environment(home), "PREFECT_API_URL": api_url, "MPC_FACTORY_STORE_ROOT": str(work / tag)}
         log = work / f"{tag}.log"
         with open(log, "w") as out:

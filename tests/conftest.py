@@ -1,8 +1,6 @@
-import os
-
 import pytest
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+import flows  # noqa: F401 - its environment defaults, before anything imports Prefect or Dask
 
 
 @pytest.fixture(scope="session")

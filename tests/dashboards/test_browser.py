@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
+from flows.prefect_server import free_port
 from tasks.solving import solve_chunk
 from tests.browser import launch_chromium, requires_chromium
-from tests.prefect_server import free_port
 
 from .conftest import make_half_solved_store
 

@@ -87,7 +87,8 @@ def test_dashboard_serves_on_its_port_and_refuses_websockets_of_other_origins(tm
     origin opens the websocket, a page of another origin is refused (HTTP 403)."""
     import asyncio
 
-    from tests.prefect_server import BIN, free_port, stop_process_group
+    from flows.prefect_server import PROGRAMS as BIN
+    from flows.prefect_server import free_port, stop_process_group
 
     port = free_port()
     log_path = tmp_path / "dashboard.log"

@@ -8,10 +8,8 @@ import time
 import pytest
 import xarray as xr
 
-from tests.prefect_server import BIN, free_port, stop_process_group
-
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+from flows.prefect_server import PROGRAMS as BIN
+from flows.prefect_server import TemporaryServer, free_port, stop_process_group
 
 #: A campaign that solves in milliseconds per scenario: 24 scenarios, 3 chunks of 8.
 SMALL = dict(model="van_der_pol", n_scenarios=24, seed=7, horizon=20)
@@ -27,12 +25,10 @@ def prefect_server(tmp_path_factory):
     process's flows report to."""
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    from tests.prefect_server import prefect_server_process
-
     home = tmp_path_factory.mktemp("prefect-home")
-    with prefect_server_process(home, home / "server.log") as api_url:
-        with temporary_settings(updates={PREFECT_API_URL: api_url}):
-            yield api_url
+    server = TemporaryServer(home, services=True, ui=True, log_path=home / "server.log", stop_timeout=20)
+    with server, temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+        yield server.api_url
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import zarr
 
-from tests.prefect_server import BIN
+from flows.prefect_server import PROGRAMS as BIN
 from tests.processes import servers_on, temporary_server_environment, written
 
 

@@ -9,8 +9,8 @@ import time
 
 import numpy as np
 
+from flows.prefect_server import PROGRAMS as BIN
 from tests.flows.conftest import _wait_for_deployments
-from tests.prefect_server import BIN
 from tests.processes import alive, descendants, store_status
 
 STOP_WITHIN_S = 30.0  # measured 4.6 s on a loaded 2-core machine

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zarr
 
-from tests.prefect_server import BIN
+from flows.prefect_server import PROGRAMS as BIN
 from tests.processes import temporary_server_environment, written
 
 STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI

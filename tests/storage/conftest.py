@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from flows.prefect_server import free_port
 from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
-from tests.prefect_server import free_port
 
 SMALL = dict(model="van_der_pol", n_scenarios=10, seed=4, horizon=20)
 #: moto_server accepts any credentials; s3fs needs some.

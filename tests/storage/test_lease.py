@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from flows.prefect_server import PROGRAMS as BIN
 from storage.lease import StoreBusy, StoreLease, lease_url
-from tests.prefect_server import BIN
 from tests.storage.conftest import tree_digest
 
 
