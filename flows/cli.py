@@ -208,26 +208,34 @@ def check(
 @app.command("solve-local")
 @_user_errors
 def solve_local(
-    store: Annotated[str, typer.Option(help="Store path or fsspec URL (created if missing).")],
+    ctx: typer.Context,
+    store: Annotated[
+        str | None,
+        typer.Option(help="Store path or fsspec URL (created if missing); required unless --config sets it."),
+    ] = None,
     n_scenarios: Annotated[int, typer.Option(help="Number of scenarios.")] = 48,
     seed: Annotated[int, typer.Option(help="Campaign seed.")] = 0,
     model: Annotated[str, typer.Option(help="Registered model name.")] = "parallel_reactor",
     nominal_w: Annotated[bool, typer.Option(help="Fix w at its nominal value.")] = False,
     horizon: Annotated[int | None, typer.Option(help="Horizon N (model default if unset).")] = None,
     chunk_size: Annotated[int, typer.Option(help="Scenarios per chunk.")] = 8,
-    config: Annotated[Path | None, typer.Option(help="JSON file with CampaignSpec fields.")] = None,
+    config: Annotated[
+        Path | None, _config_option("generate config (the campaign, store and chunk_size; no cluster is used)")
+    ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """Solve a campaign in this process, chunk by chunk (no Prefect, no Dask); resumes."""
-    from optimal_control.campaign import CampaignSpec
+    from flows.config import GenerateConfig
     from storage.lease import StoreLease
     from storage.store import TrajectoryStore
     from tasks.solving import solve_chunk
 
-    fields = json.loads(config.read_text()) if config else {}
-    fields.update(model=model, n_scenarios=n_scenarios, seed=seed, nominal_w=nominal_w)
-    if horizon is not None:
-        fields["horizon"] = horizon
-    spec = CampaignSpec(**fields)
+    fields = _layered_config(ctx, config)
+    _missing(fields, ("store",))
+    cfg = GenerateConfig(**fields)
+    if show_config:
+        _show(cfg)
+    store, spec, chunk_size = cfg.store, cfg.campaign, cfg.chunk_size
     with StoreLease(store):  # one writer per store: a second run refuses, naming this one
         handle = TrajectoryStore.open_or_create(store, spec, chunk_size)
         pending = handle.pending_chunks()
@@ -336,9 +344,64 @@ def _read_config_file(path: Path) -> dict:
     return fields
 
 
+def _config_option(what: str):
+    return typer.Option(
+        help=f"JSON or YAML file of {what} fields; a flag given on the command line overrides "
+        "the file, a flag left out does not.",
+        exists=True,
+        dir_okay=False,
+        show_default="none",
+    )
+
+
+_SHOW_CONFIG = typer.Option("--show-config", help="Print the config this command would run with, as JSON, and exit.")
+
+#: Parameters of a command that are not config fields.
+_NOT_FIELDS = ("config", "show_config")
+
+
+def _layered_config(ctx: typer.Context, config: Path | None, rename=None, expand=None) -> dict:
+    """A command's config fields, the same way for every command: the defaults of its
+    flags, then the ``--config`` file, then only the flags actually given (on the command
+    line or through their environment variable).
+
+    ``rename`` maps a parameter to its config field; ``expand`` turns one layer's fields
+    into config fields (a flag that stands for several)."""
+    defaults, given = {}, {}
+    for name, value in ctx.params.items():
+        if name in _NOT_FIELDS:
+            continue
+        source = ctx.get_parameter_source(name)
+        layer = defaults if source is None or source.name in ("DEFAULT", "DEFAULT_MAP") else given
+        if isinstance(value, Enum):
+            value = value.value
+        elif isinstance(value, Path):
+            value = str(value)
+        layer[(rename or {}).get(name, name)] = value
+    layers = [{k: v for k, v in defaults.items() if v is not None}, _read_config_file(config) if config else {}, given]
+    fields: dict = {}
+    for layer in layers:
+        fields.update(expand(layer) if expand else layer)
+    return fields
+
+
+def _missing(fields: dict, required: tuple[str, ...]) -> None:
+    missing = [name for name in required if name not in fields]
+    if missing:
+        flags = ", ".join("--" + name.replace("_", "-") for name in missing)
+        raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
+
+
+def _show(cfg) -> None:
+    """--show-config: the validated config as JSON, then exit."""
+    console.print_json(cfg.model_dump_json())
+    raise typer.Exit(0)
+
+
 @app.command()
 @_user_errors
 def generate(
+    ctx: typer.Context,
     store: Annotated[
         str | None,
         typer.Option(help=_field_help("store", "Required unless the --config file sets it."), show_default=False),
@@ -373,15 +436,12 @@ def generate(
     ] = None,
     config: Annotated[
         Path | None,
-        typer.Option(
-            help="JSON or YAML file with generate config fields (campaign and execution: "
-            "model, n_scenarios, seed, horizon, dt, w_sigma, ipopt_options, store, "
-            "chunk_size, ...); the flags above override it.",
-            exists=True,
-            dir_okay=False,
-            show_default="none",
+        _config_option(
+            "generate config (campaign and execution: model, n_scenarios, seed, horizon, dt, w_sigma, "
+            "ipopt_options, store, chunk_size, ...)"
         ),
     ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """Run the generate flow: solve a campaign's pending chunks on Dask, under Prefect; resumes.
 
@@ -392,24 +452,11 @@ def generate(
 
     from flows.config import GenerateConfig
 
-    fields = _read_config_file(config) if config else {}
-    given = dict(
-        store=store,
-        n_scenarios=n_scenarios,
-        seed=seed,
-        model=model,
-        nominal_w=nominal_w,
-        horizon=horizon,
-        chunk_size=chunk_size,
-        workers=workers,
-        dask_address=dask_address,
-    )
-    fields.update({name: value for name, value in given.items() if value is not None})
-    missing = [name for name in ("store", "n_scenarios", "seed") if name not in fields]
-    if missing:
-        flags = ", ".join("--" + name.replace("_", "-") for name in missing)
-        raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
+    fields = _layered_config(ctx, config)
+    _missing(fields, ("store", "n_scenarios", "seed"))
     cfg = GenerateConfig(**fields)
+    if show_config:
+        _show(cfg)
     from storage.lease import refuse_if_held
     from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
 
@@ -488,6 +535,7 @@ class Scale(StrEnum):
 @app.command()
 @_user_errors
 def reproduce(
+    ctx: typer.Context,
     scale: Annotated[
         Scale,
         typer.Option(help="quick: minutes on 2 cores (n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds."),
@@ -518,6 +566,10 @@ def reproduce(
         ),
     ] = False,
     baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")] = 10,
+    config: Annotated[
+        Path | None, _config_option("reproduce config (scale, out, model, horizon, M, m_values, n_q, n_v, ...)")
+    ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """The main job: the paper's pipeline end to end (campaigns, sweep over m, report).
 
@@ -526,18 +578,12 @@ def reproduce(
     from flows.reproduce import ReproduceConfig
     from flows.reproduce import reproduce as reproduce_flow
 
+    config = ReproduceConfig(**_layered_config(ctx, config))
+    if show_config:
+        _show(config)
+    out = Path(config.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
-    config = ReproduceConfig(
-        scale=scale.value,
-        out=str(out),
-        workers=workers,
-        dask_address=dask_address,
-        n_q=n_q,
-        n_v=n_v,
-        baselines=baselines,
-        baselines_every=baselines_every,
-    )
     try:
         with _stop_on_signals(), _prefect_api():
             summary = reproduce_flow(config)
@@ -569,9 +615,20 @@ def reproduce(
     console.print(f"report: {summary['report']}")
 
 
+def _reproduce_stores(fields: dict) -> dict:
+    """--stores DIR stands for the three stores reproduce writes there."""
+    fields = dict(fields)
+    root = fields.pop("stores", None)
+    if root is not None:
+        for name in ("train", "ideal", "nominal"):
+            fields[f"{name}_store"] = str(Path(root) / f"{name}.zarr")
+    return fields
+
+
 @app.command()
 @_user_errors
 def aggregate(
+    ctx: typer.Context,
     stores: Annotated[
         Path,
         typer.Option(help="Directory holding train.zarr, ideal.zarr and nominal.zarr (the stores reproduce writes)."),
@@ -611,6 +668,11 @@ def aggregate(
             show_default="none: a temporary LocalCluster",
         ),
     ] = None,
+    config: Annotated[
+        Path | None,
+        _config_option("aggregate config (train_store, ideal_store, nominal_store, out, rounds, seeds, M, m, ...)"),
+    ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """On-policy data (DAgger): relabel the states the learned feedback visits, refit, evaluate.
 
@@ -621,23 +683,11 @@ def aggregate(
     from storage.store import TrajectoryStore
 
     config = AggregateConfig(
-        train_store=str(stores / "train.zarr"),
-        ideal_store=str(stores / "ideal.zarr"),
-        nominal_store=str(stores / "nominal.zarr"),
-        out=str(out),
-        rounds=rounds,
-        seeds=seeds,
-        cloud_size=cloud_size,
-        switch_stride=switch_stride,
-        relabel_samples=relabel_samples,
-        relabel_starts=relabel_starts,
-        M=window,
-        m=samples,
-        n_q=n_q,
-        learner=learner,
-        workers=workers,
-        dask_address=dask_address,
+        **_layered_config(ctx, config, rename={"window": "M", "samples": "m"}, expand=_reproduce_stores)
     )
+    if show_config:
+        _show(config)
+    out, window, samples = Path(config.out), config.M, config.m
     for name in ("train_store", "ideal_store", "nominal_store"):
         TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
     try:

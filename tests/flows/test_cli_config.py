@@ -1,0 +1,85 @@
+"""Every command that takes ``--config`` reads it the same way: the defaults of its flags,
+then the file, then only the flags actually given (a flag left out never overrides the
+file, as solve-local's defaults once did: 48 reactor scenarios instead of the file's 3)."""
+
+import json
+
+import pytest
+import typer.main
+import yaml
+from typer.testing import CliRunner
+
+from flows.cli import app
+
+CASES = {
+    "generate": (
+        {"model": "van_der_pol", "n_scenarios": 3, "seed": 4, "store": "{tmp}/file.zarr", "chunk_size": 2},
+        ["--seed", "9"],
+        {"model": "van_der_pol", "n_scenarios": 3, "seed": 9, "store": "{tmp}/file.zarr", "chunk_size": 2},
+    ),
+    "solve-local": (
+        {"model": "van_der_pol", "n_scenarios": 3, "seed": 4, "store": "{tmp}/file.zarr", "horizon": 15},
+        ["--seed", "9", "--chunk-size", "3"],
+        {"model": "van_der_pol", "n_scenarios": 3, "seed": 9, "horizon": 15, "chunk_size": 3, "nominal_w": False},
+    ),
+    "reproduce": (
+        {"scale": "paper", "out": "{tmp}/out", "n_q": 30, "baselines_every": 5, "model": "van_der_pol"},
+        ["--n-v", "12"],
+        {"scale": "paper", "out": "{tmp}/out", "n_q": 30, "n_v": 12, "baselines_every": 5, "baselines": False},
+    ),
+    "aggregate": (
+        {"train_store": "{tmp}/t.zarr", "ideal_store": "{tmp}/i.zarr", "nominal_store": "{tmp}/n.zarr", "M": 5},
+        ["--m", "50", "--rounds", "1"],
+        {"train_store": "{tmp}/t.zarr", "ideal_store": "{tmp}/i.zarr", "M": 5, "m": 50, "rounds": 1, "seeds": [0]},
+    ),
+}
+
+
+def _commands_taking_config() -> set[str]:
+    group = typer.main.get_command(app)
+    return {name for name, command in group.commands.items() if any(p.name == "config" for p in command.params)}
+
+
+def test_every_command_with_a_config_is_covered():
+    assert _commands_taking_config() == set(CASES)
+
+
+def _filled(value, tmp):
+    if isinstance(value, dict):
+        return {k: _filled(v, tmp) for k, v in value.items()}
+    return value.replace("{tmp}", str(tmp)) if isinstance(value, str) else value
+
+
+@pytest.mark.parametrize("command", sorted(CASES))
+@pytest.mark.parametrize("form", ["yaml", "json"])
+def test_the_file_then_only_the_flags_given(command, form, tmp_path):
+    file_fields, flags, expected = (_filled(part, tmp_path) if isinstance(part, dict) else part for part in CASES[command])
+    path = tmp_path / f"config.{form}"
+    path.write_text(yaml.safe_dump(file_fields) if form == "yaml" else json.dumps(file_fields))
+    result = CliRunner().invoke(app, [command, "--config", str(path), *flags, "--show-config"])
+    assert result.exit_code == 0, result.output
+    shown = json.loads(result.stdout)
+    assert {name: shown[name] for name in expected} == expected
+
+
+@pytest.mark.parametrize("command", sorted(CASES))
+def test_an_unknown_field_in_the_file_is_refused_by_name(command, tmp_path):
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump({**_filled(CASES[command][0], tmp_path), "n_sceanrios": 3}))
+    result = CliRunner().invoke(app, [command, "--config", str(path), "--show-config"])
+    assert result.exit_code == 2, result.output
+    assert "n_sceanrios" in result.output
+
+
+def test_solve_local_solves_the_campaign_of_its_config(tmp_path):
+    """The issue's config, run for real: 3 van der Pol scenarios of seed 4, not the flags' defaults."""
+    from storage.store import TrajectoryStore
+
+    store = tmp_path / "vdp.zarr"
+    path = tmp_path / "vdp.yaml"
+    path.write_text(yaml.safe_dump({"model": "van_der_pol", "n_scenarios": 3, "seed": 4, "horizon": 20}))
+    result = CliRunner().invoke(app, ["solve-local", "--store", str(store), "--config", str(path)])
+    assert result.exit_code == 0, result.output
+    handle = TrajectoryStore(str(store))
+    assert (handle.spec.model, handle.n_scenarios, handle.spec.seed) == ("van_der_pol", 3, 4)
+    assert handle.counts()["pending"] == 0
