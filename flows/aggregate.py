@@ -29,6 +29,7 @@ from pydantic import ConfigDict, Field
 from closed_loop.metrics import gap_to_ideal, recovered_advantage
 from flows.config import ClusterOptions
 from flows.generate import ClusterStartup, largest_first
+from flows.runs import label_this_run
 from flows.sweep import LearnerName
 from optimal_control.relabel import switch_schedule
 from storage import schema
@@ -137,6 +138,7 @@ def _round_record(j: np.ndarray, j_star: np.ndarray, j_replay: np.ndarray, j_rou
     validate_parameters=True,
 )
 def aggregate(config: AggregateConfig) -> dict[str, Any]:
+    label_this_run()
     logger = get_run_logger()
     started = time.perf_counter()
     out = Path(config.out)

@@ -21,6 +21,7 @@ from pydantic import ConfigDict, Field
 
 from flows.config import ClusterOptions
 from flows.generate import task_runner_for, workers_report_here
+from flows.runs import label_this_run
 from flows.sweep import LearnerName
 from storage.baselines import chunk_key, has_trajectories, load_chunk, write_baselines
 from storage.store import TrajectoryStore
@@ -68,6 +69,7 @@ def _store_context(url: str) -> dict:
     validate_parameters=True,
 )
 def baselines(config: BaselinesConfig) -> dict[str, Any]:
+    label_this_run()
     started = time.perf_counter()
     logger = get_run_logger()
     horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon

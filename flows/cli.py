@@ -248,6 +248,14 @@ def solve_local(
     console.print(handle.counts())
 
 
+def _reconcile() -> None:
+    import sys
+
+    from flows.runs import reconcile_and_report
+
+    reconcile_and_report(f"`mpc-factory {' '.join(sys.argv[1:2])}` (pid {os.getpid()})", console.print, errors.print)
+
+
 @contextlib.contextmanager
 def _prefect_api():
     """Report to PREFECT_API_URL, or to a temporary local server for this command
@@ -259,6 +267,7 @@ def _prefect_api():
     api_url = PREFECT_API_URL.value()
     if api_url:
         console.print(f"Prefect: reporting to {api_url}", highlight=False)
+        _reconcile()
         yield
         return
     console.print(
@@ -275,6 +284,7 @@ def _prefect_api():
     console.print(f"temporary server answered in {server.startup_seconds:.1f} s", highlight=False)
     try:
         with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            _reconcile()
             yield
     finally:
         if server.running():

@@ -25,6 +25,7 @@ from flows.deploy_settings import DASK_ADDRESS_ENV, STORE_ROOT_ENV
 from flows.generate import generate
 from flows.nightly import generate_nightly
 from flows.reproduce import ReproduceConfig, reproduce
+from flows.runs import reconcile_and_report
 from flows.sweep import sweep
 
 DEFAULT_NIGHTLY_CRON = "0 2 * * *"
@@ -168,6 +169,8 @@ def serve_command(
     reproduce, aggregate) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
     overrides = json.loads(nightly_config.read_text()) if nightly_config else None
     signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
+    # Runs that a serve before this one executed and left Running when it died.
+    reconcile_and_report(f"`mpc-factory serve` (pid {os.getpid()})", print, print)
     serve_deployments(
         store_root=store_root,
         dask_address=dask_address,

@@ -57,6 +57,7 @@ from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
 from flows.config import ClusterOptions, GenerateConfig
+from flows.runs import current_run_id, label_this_run, link_resumed
 from storage import schema
 from storage.lease import StoreLease
 from storage.store import TrajectoryStore
@@ -311,7 +312,13 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     failed: list[int] = []
     timings: dict[str, Any] = {}
     # One writer per store: a second run refuses here, naming this one (storage.lease).
-    lease = StoreLease(config.store, config.storage_options).acquire()
+    run_id = current_run_id()
+    label_this_run()
+    lease = StoreLease(config.store, config.storage_options, run=run_id and str(run_id)).acquire()
+    resumes = (lease.previous or {}).get("run")
+    if resumes:
+        link_resumed(resumes)
+        logger.info("resumes flow run %s, whose process died holding the store's lease", resumes)
     try:
         if not TrajectoryStore.exists(config.store, config.storage_options):
             # A new store: every chunk will be pending, start the cluster now.
@@ -374,6 +381,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         "chunk_size": store.chunk_size,
         "n_chunks": n_chunks,
         "cluster": cluster,
+        "resumes": resumes,
         "chunks_pending": sorted(pending),
         "chunks_solved": sorted(result["chunk"] for result in solved),
         "chunks_failed": sorted(failed),

@@ -16,6 +16,7 @@ from prefect.context import FlowRunContext
 
 from flows.config import GenerateConfig
 from flows.generate import generate
+from flows.runs import label_this_run
 
 
 def night_of(run_start: dt.datetime | None) -> dt.date:
@@ -39,6 +40,7 @@ def nightly_campaign(config: GenerateConfig, night: dt.date) -> GenerateConfig:
     validate_parameters=True,
 )
 def generate_nightly(config: GenerateConfig, night: dt.date | None = None) -> dict[str, Any]:
+    label_this_run()
     if night is None:
         context = FlowRunContext.get()
         expected = context.flow_run.expected_start_time if context and context.flow_run else None

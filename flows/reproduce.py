@@ -36,6 +36,7 @@ from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
 from flows.config import ClusterOptions, GenerateConfig
 from flows.generate import generate, local_cluster_settings
+from flows.runs import label_this_run
 from flows.sweep import SweepConfig, sweep
 from storage.baselines import open_baselines
 from storage.store import TrajectoryStore, load_here
@@ -227,6 +228,7 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
     validate_parameters=True,
 )
 def reproduce(config: ReproduceConfig) -> dict[str, Any]:
+    label_this_run()
     with _cluster_address(config) as address:
         return _reproduce(config.model_copy(update={"dask_address": address, "workers": None}))
 

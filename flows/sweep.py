@@ -21,6 +21,7 @@ from pydantic import ConfigDict, Field
 
 from flows.config import ClusterOptions
 from flows.generate import task_runner_for, workers_report_here
+from flows.runs import label_this_run
 from learning.learners import LEARNERS
 from storage.results import cell_key, load_cell, save_cell, write_results
 from storage.store import TrajectoryStore
@@ -121,6 +122,7 @@ def _table_rows(records: list[dict]) -> list[dict[str, Any]]:
     validate_parameters=True,
 )
 def sweep(config: SweepConfig) -> dict[str, Any]:
+    label_this_run()
     started = time.perf_counter()
     logger = get_run_logger()
     train = TrajectoryStore(config.train_store)

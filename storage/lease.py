@@ -92,8 +92,12 @@ def _owner_died(record: dict) -> bool:
 class StoreLease:
     """The lease on one store; use as a context manager, or :meth:`acquire` / :meth:`release`."""
 
-    def __init__(self, url: str, storage_options: dict | None = None, ttl: float | None = None):
+    def __init__(self, url: str, storage_options: dict | None = None, ttl: float | None = None, run: str | None = None):
         self.url = normalize_url(url)
+        # The orchestrator's id of the run writing (a Prefect flow run): a run that takes
+        # over this lease after a crash learns which run it resumes (``previous``).
+        self.run = run
+        self.previous: dict | None = None
         self.path_url = lease_url(url)
         self.ttl = _default_ttl() if ttl is None else float(ttl)
         options = with_timeouts(self.url, storage_options) or {}
@@ -122,6 +126,7 @@ class StoreLease:
             "heartbeat_at": _iso(now),
             "expires": now + self.ttl,
             "ttl": self.ttl,
+            "run": self.run,
         }
 
     def read(self) -> dict | None:
@@ -221,6 +226,7 @@ class StoreLease:
             if not self._create(self._record(time.time())):
                 current = self.read() or {}
                 raise StoreBusy(f"store: {self.url} is in use by {describe(current)}; nothing was written.")
+            self.previous = current
         self.held = True
         self._stop.clear()
         self._thread = threading.Thread(target=self._heartbeat, name=f"lease {self.url}", daemon=True)

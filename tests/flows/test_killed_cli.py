@@ -1,6 +1,7 @@
 """A SIGKILLed `mpc-factory generate` leaves nothing running: its temporary Prefect server
 (in its own session, out of the CLI's process group) goes with it, and the same command
-then resumes the campaign."""
+then resumes the campaign, marks the killed run Crashed (it could not say so itself) and
+links the resumed run to it."""
 
 import os
 import re
@@ -12,6 +13,8 @@ import numpy as np
 import zarr
 
 from flows.prefect_server import PROGRAMS as BIN
+from flows.prefect_server import TemporaryServer
+from flows.runs import PID, RESUMES
 from tests.processes import servers_on, temporary_server_environment, written
 
 
@@ -70,3 +73,27 @@ def test_sigkilled_generate_leaves_no_server_behind_and_resumes(tmp_path):
     resumed = subprocess.run(_command(store), env=env, capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0)) == 0
+    assert f"was left Running by pid {process.pid}, which is gone: marked Crashed" in " ".join(resumed.stdout.split())
+
+    killed, resuming = _generate_runs(home)
+    assert killed.state.type.value == "CRASHED", killed.state
+    assert f"pid {process.pid} on" in killed.state.message and "is gone" in killed.state.message
+    assert killed.labels[PID] == str(process.pid)
+    assert resuming.state.type.value == "COMPLETED"
+    assert resuming.labels[RESUMES] == str(killed.id)
+
+
+def _generate_runs(home):
+    """The generate runs recorded under ``home``, oldest first (read through a server on it)."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+    from prefect.client.schemas.sorting import FlowRunSort
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    with TemporaryServer(home) as server, temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+        with get_client(sync_client=True) as client:
+            runs = client.read_flow_runs(
+                flow_filter=FlowFilter(name=FlowFilterName(any_=["generate"])), sort=FlowRunSort.START_TIME_ASC
+            )
+    assert len(runs) == 2, [(run.name, run.state) for run in runs]
+    return runs
