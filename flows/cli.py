@@ -71,6 +71,7 @@ def _user_errors(command):
 
         from flows.environment import InvalidSetting
         from flows.prefect_server import ServerDidNotStart
+        from flows.slurm import SlurmUnavailable
         from plants.model import ModelNotAvailable
         from storage.store import StoreConfigMismatch, StoreError
 
@@ -104,7 +105,7 @@ def _user_errors(command):
                 line, code = validation_line(f"{command.__name__} config", error), 2
             elif isinstance(error, refused):
                 line, code = _one_line(error), 2
-            elif isinstance(error, ServerDidNotStart):  # says what happened and what to do
+            elif isinstance(error, (ServerDidNotStart, SlurmUnavailable)):  # says what happened and what to do
                 line, code = f"{command.__name__} failed: {_one_line(error)}", 1
             else:
                 line, code = (
@@ -391,8 +392,31 @@ def _layered_config(ctx: typer.Context, config: Path | None, rename=None, expand
     layers = [{k: v for k, v in defaults.items() if v is not None}, _read_config_file(config) if config else {}, given]
     fields: dict = {}
     for layer in layers:
-        fields.update(expand(layer) if expand else layer)
+        layer = expand(layer) if expand else layer
+        section, kind = fields.get("cluster"), layer.get("cluster")
+        if isinstance(section, dict) and kind == "slurm":  # --cluster slurm keeps the file's section
+            layer = {**layer, "cluster": {**section, "kind": kind}}
+        fields.update(layer)
     return fields
+
+
+class ClusterKind(str, Enum):
+    local = "local"
+    slurm = "slurm"
+
+
+_CLUSTER = typer.Option(
+    help="slurm: Dask workers as Slurm jobs (sized by the config's cluster section: jobs, cores, memory, "
+    "walltime, partition, account; docs/operations.md); local: a temporary LocalCluster.",
+    show_default="the config's, else local",
+)
+
+
+def _check_cluster(cfg) -> None:
+    if cfg.cluster is not None:
+        from flows.slurm import require_slurm
+
+        require_slurm()
 
 
 def _missing(fields: dict, required: tuple[str, ...]) -> None:
@@ -444,6 +468,7 @@ def generate(
             show_default="none: a temporary LocalCluster",
         ),
     ] = None,
+    cluster: Annotated[ClusterKind | None, _CLUSTER] = None,
     config: Annotated[
         Path | None,
         _config_option(
@@ -467,6 +492,7 @@ def generate(
     cfg = GenerateConfig(**fields)
     if show_config:
         _show(cfg)
+    _check_cluster(cfg)
     from storage.lease import refuse_if_held
     from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
 
@@ -481,7 +507,7 @@ def generate(
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
         with _stop_on_signals(), _prefect_api():
-            console.print(f"cluster: {cfg.dask_address or f'LocalCluster of {cfg.n_workers} workers'}")
+            console.print(f"cluster: {cfg.cluster_description}", highlight=False)
             with Progress(*columns, console=console, transient=False) as progress:
                 bar = progress.add_task("planning", total=None)
 
@@ -576,6 +602,7 @@ def reproduce(
         ),
     ] = False,
     baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")] = 10,
+    cluster: Annotated[ClusterKind | None, _CLUSTER] = None,
     config: Annotated[
         Path | None, _config_option("reproduce config (scale, out, model, horizon, M, m_values, n_q, n_v, ...)")
     ] = None,
@@ -591,6 +618,7 @@ def reproduce(
     config = ReproduceConfig(**_layered_config(ctx, config))
     if show_config:
         _show(config)
+    _check_cluster(config)
     out = Path(config.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
@@ -678,6 +706,7 @@ def aggregate(
             show_default="none: a temporary LocalCluster",
         ),
     ] = None,
+    cluster: Annotated[ClusterKind | None, _CLUSTER] = None,
     config: Annotated[
         Path | None,
         _config_option("aggregate config (train_store, ideal_store, nominal_store, out, rounds, seeds, M, m, ...)"),
@@ -697,6 +726,7 @@ def aggregate(
     )
     if show_config:
         _show(config)
+    _check_cluster(config)
     out, window, samples = Path(config.out), config.M, config.m
     for name in ("train_store", "ideal_store", "nominal_store"):
         TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run

@@ -10,13 +10,14 @@ gives back the pure content, which is what the store records and compares on res
 from __future__ import annotations
 
 import os
-from typing import Annotated, Any
+import re
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from optimal_control.campaign import CampaignSpec
 
-EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "storage_options")
+EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "cluster", "storage_options")
 
 
 def _schema_defaults(schema: dict[str, Any]) -> None:
@@ -33,6 +34,69 @@ def available_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+_WALLTIME = re.compile(r"^(\d+-)?\d+(:\d{2}){0,2}$")
+
+
+class SlurmOptions(BaseModel):
+    """Dask workers as Slurm batch jobs (dask-jobqueue's SLURMCluster, see docs/operations.md).
+
+    The flow's process runs the Dask scheduler; each job runs ``cores`` worker processes of
+    one thread each (IPOPT/MUMPS is not thread-safe).  ``jobs`` jobs are kept: a job that
+    ends (``scancel``, pre-emption, its walltime) is a worker lost, its chunk runs again
+    on another worker, and a new job is submitted in its place.
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    kind: Literal["slurm"] = Field("slurm", description="The cluster kind: slurm.")
+    jobs: Annotated[int, Field(ge=1, le=10_000)] = Field(2, description="Slurm jobs kept running for the run.")
+    cores: Annotated[int, Field(ge=1, le=1024)] = Field(
+        1, description="Cores per job: one single-threaded Dask worker process per core."
+    )
+    memory: str = Field("2GiB", description="Memory per job (Dask's notation: 2GiB, 500MB).")
+    walltime: str = Field("01:00:00", description="Walltime per job (Slurm's notation: [D-]HH:MM:SS, MM).")
+    partition: str | None = Field(None, description="Slurm partition (sbatch -p); empty: the default.")
+    account: str | None = Field(None, description="Slurm account (sbatch -A); empty: the user's default.")
+    job_directives: list[str] = Field(
+        [], description="More sbatch options, one per entry (e.g. --qos=normal, --constraint=intel)."
+    )
+    scheduler_host: str | None = Field(
+        None,
+        description="Address the jobs reach this machine's Dask scheduler on; empty: the one Dask picks "
+        "(this host's name). 127.0.0.1 only when the jobs run on this machine.",
+    )
+    log_directory: str | None = Field(None, description="Directory of the jobs' stdout / stderr; empty: here.")
+    python: str | None = Field(None, description="Python of the workers; empty: the one running the flow.")
+    worker_lifetime: str | None = Field(
+        None,
+        description="A worker leaves on its own after this long (e.g. 55m), before its walltime, so its "
+        "chunk moves on instead of being killed; empty: until the walltime.",
+    )
+
+    @field_validator("memory")
+    @classmethod
+    def _memory_shape(cls, value: str) -> str:
+        from dask.utils import parse_bytes
+
+        try:
+            if parse_bytes(value) < 2**20:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"must be an amount of at least 1MiB like 2GiB or 500MB, got {value!r}") from None
+        return value
+
+    @field_validator("walltime")
+    @classmethod
+    def _walltime_shape(cls, value: str) -> str:
+        if not _WALLTIME.match(value.strip()):
+            raise ValueError(f"must be Slurm's [D-]HH:MM:SS (or MM, MM:SS), got {value!r}")
+        return value.strip()
+
+    @property
+    def description(self) -> str:
+        return f"SLURMCluster({self.jobs} jobs x {self.cores} workers x 1 thread)"
 
 
 class ClusterOptions(BaseModel):
@@ -57,6 +121,21 @@ class ClusterOptions(BaseModel):
         ),
     )
 
+    cluster: SlurmOptions | None = Field(
+        None,
+        description="Dask workers as Slurm jobs (the section's fields, or just 'slurm'); empty or 'local': "
+        "a temporary LocalCluster, or the scheduler at dask_address.",
+    )
+
+    @field_validator("cluster", mode="before")
+    @classmethod
+    def _cluster_kind(cls, value):
+        if value == "local":
+            return None
+        if value == "slurm":
+            return {"kind": "slurm"}
+        return value
+
     @field_validator("dask_address")
     @classmethod
     def _address_shape(cls, value: str | None) -> str | None:
@@ -75,7 +154,20 @@ class ClusterOptions(BaseModel):
                 "workers: sizes the temporary LocalCluster only; with dask_address "
                 f"{self.dask_address!r} the cluster's own workers run the chunks, leave it empty"
             )
+        if self.cluster is not None and self.dask_address is not None:
+            raise ValueError(
+                f"cluster: a Slurm cluster starts its own scheduler; with dask_address {self.dask_address!r} "
+                "the chunks go to that one: give one of the two"
+            )
+        if self.cluster is not None and self.workers is not None:
+            raise ValueError("workers: sizes the temporary LocalCluster only; with a Slurm cluster set cluster.jobs")
         return self
+
+    @property
+    def cluster_description(self) -> str:
+        if self.cluster is not None:
+            return self.cluster.description
+        return self.dask_address or f"LocalCluster({self.n_workers} workers x 1 thread)"
 
     @property
     def n_workers(self) -> int:

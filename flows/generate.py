@@ -97,9 +97,18 @@ def _notify(event: str, payload: dict) -> None:
 
 
 def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
-    """The Dask task runner ``config`` asks for: its scheduler, or a temporary LocalCluster."""
+    """The Dask task runner ``config`` asks for: its scheduler, Slurm jobs, or a temporary LocalCluster."""
     if config.dask_address:
         return DaskTaskRunner(address=config.dask_address)
+    if config.cluster is not None:
+        from flows import slurm
+
+        slurm.require_slurm()
+        return DaskTaskRunner(
+            cluster_class=slurm.CLUSTER_CLASS,
+            cluster_kwargs=slurm.cluster_kwargs(config.cluster),
+            adapt_kwargs=slurm.adapt_kwargs(config.cluster),
+        )
     return DaskTaskRunner(
         cluster_class="distributed.LocalCluster",
         cluster_kwargs={
@@ -225,7 +234,7 @@ class ClusterStartup:
 
     def __init__(self, config: ClusterOptions, spec_json: str):
         self._runner = task_runner_for(config)
-        self._local = not config.dask_address
+        self._local = not config.dask_address and config.cluster is None
         if self._local:
             # Forked workers start with the forkserver's environment, as old as the
             # forkserver; give them this process's, as spawned ones would get (a model
@@ -306,7 +315,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     """Solve every pending chunk of ``config``'s campaign into its store; returns a summary."""
     started = time.perf_counter()
     logger = get_run_logger()
-    cluster = config.dask_address or f"LocalCluster({config.n_workers} workers x 1 thread)"
+    cluster = config.cluster_description
     startup: ClusterStartup | None = None
     solved: list[dict] = []
     failed: list[int] = []

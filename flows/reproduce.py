@@ -207,6 +207,12 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
     if config.dask_address:
         yield config.dask_address
         return
+    if config.cluster is not None:
+        from flows.slurm import slurm_cluster
+
+        with slurm_cluster(config.cluster) as address:
+            yield address
+        return
     # generate's settings: forkserver workers that have imported the solving code once,
     # a next chunk handed out only to a free worker; forked workers get today's environment.
     with (
@@ -230,7 +236,7 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
 def reproduce(config: ReproduceConfig) -> dict[str, Any]:
     label_this_run()
     with _cluster_address(config) as address:
-        return _reproduce(config.model_copy(update={"dask_address": address, "workers": None}))
+        return _reproduce(config.model_copy(update={"dask_address": address, "workers": None, "cluster": None}))
 
 
 def _reproduce(config: ReproduceConfig) -> dict[str, Any]:

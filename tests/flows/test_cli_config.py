@@ -53,7 +53,9 @@ def _filled(value, tmp):
 @pytest.mark.parametrize("command", sorted(CASES))
 @pytest.mark.parametrize("form", ["yaml", "json"])
 def test_the_file_then_only_the_flags_given(command, form, tmp_path):
-    file_fields, flags, expected = (_filled(part, tmp_path) if isinstance(part, dict) else part for part in CASES[command])
+    file_fields, flags, expected = (
+        _filled(part, tmp_path) if isinstance(part, dict) else part for part in CASES[command]
+    )
     path = tmp_path / f"config.{form}"
     path.write_text(yaml.safe_dump(file_fields) if form == "yaml" else json.dumps(file_fields))
     result = CliRunner().invoke(app, [command, "--config", str(path), *flags, "--show-config"])
@@ -83,3 +85,46 @@ def test_solve_local_solves_the_campaign_of_its_config(tmp_path):
     handle = TrajectoryStore(str(store))
     assert (handle.spec.model, handle.n_scenarios, handle.spec.seed) == ("van_der_pol", 3, 4)
     assert handle.counts()["pending"] == 0
+
+
+@pytest.mark.parametrize("command", ["generate", "reproduce", "aggregate"])
+@pytest.mark.parametrize(
+    ("flag", "expected"), [([], "file"), (["--cluster", "slurm"], "file"), (["--cluster", "local"], None)]
+)
+def test_the_cluster_section_and_the_cluster_flag(command, flag, expected, tmp_path):
+    """--cluster slurm keeps the file's section (its jobs, partition, ...); --cluster local drops it."""
+    section = {"jobs": 3, "cores": 2, "memory": "3GiB", "walltime": "02:00:00", "partition": "short", "account": "lab"}
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump({**_filled(CASES[command][0], tmp_path), "cluster": section}))
+    result = CliRunner().invoke(app, [command, "--config", str(path), *flag, "--show-config"])
+    assert result.exit_code == 0, result.output
+    shown = json.loads(result.stdout)["cluster"]
+    if expected is None:
+        assert shown is None
+    else:
+        assert {name: shown[name] for name in section} == section and shown["kind"] == "slurm"
+
+
+@pytest.mark.parametrize(
+    ("section", "message"),
+    [
+        ({"memory": "lots"}, "cluster.memory: must be an amount of at least 1MiB like 2GiB or 500MB, got 'lots'"),
+        ({"walltime": "1 hour"}, "cluster.walltime: must be Slurm's [D-]HH:MM:SS (or MM, MM:SS), got '1 hour'"),
+        ({"jobs": 0}, "cluster.jobs: Input should be greater than or equal to 1"),
+        ({"queue": "short"}, "cluster.queue: Extra inputs are not permitted"),
+    ],
+)
+def test_a_bad_cluster_section_is_refused_in_one_line(section, message, tmp_path):
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump({**_filled(CASES["generate"][0], tmp_path), "cluster": section}))
+    result = CliRunner().invoke(app, ["generate", "--config", str(path), "--show-config"])
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.output.split())
+
+
+def test_a_slurm_cluster_with_a_dask_address_is_refused(tmp_path):
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump({**_filled(CASES["generate"][0], tmp_path), "cluster": "slurm"}))
+    result = CliRunner().invoke(app, ["generate", "--config", str(path), "--dask-address", "tcp://h:8786"])
+    assert result.exit_code == 2, result.output
+    assert "cluster: a Slurm cluster starts its own scheduler" in " ".join(result.output.split())
