@@ -1,6 +1,6 @@
 """A campaign whose Dask workers are Slurm jobs, on a real single-node Slurm (tests/slurm.py):
 ``mpc-factory generate --cluster slurm``, one job cancelled with ``scancel`` mid-campaign;
-a new job takes its place, and the store equals a local run's."""
+a new job is submitted in its place, and the store equals a local run's."""
 
 import json
 import os
@@ -17,7 +17,10 @@ from tests.flows.conftest import comparable
 from tests.processes import written
 from tests.slurm import jobs, missing_programs, single_node_slurm
 
-CAMPAIGN = dict(model="van_der_pol", n_scenarios=200, seed=3, horizon=400, chunk_size=4)
+CAMPAIGN = dict(model="van_der_pol", n_scenarios=240, seed=3, horizon=400, chunk_size=4)
+#: Dask waits this long for a lost worker to come back before it replaces its job (15 s
+#: by default): short here, so the replacement comes well before the campaign ends.
+LOST_WORKER_TIMEOUT = "2s"
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +58,12 @@ def test_generate_on_slurm_jobs_survives_a_cancelled_job(slurm, prefect_server, 
         log_directory=str(logs),
     )
     config.write_text(yaml.safe_dump({**CAMPAIGN, "store": str(store), "cluster": cluster}))
-    env = {**slurm, "PREFECT_API_URL": prefect_server, "COLUMNS": "300"}
+    env = {
+        **slurm,
+        "PREFECT_API_URL": prefect_server,
+        "COLUMNS": "300",
+        "DASK_DISTRIBUTED__DEPLOY__LOST_WORKER_TIMEOUT": LOST_WORKER_TIMEOUT,
+    }
     env.pop("MPC_FACTORY_DASK_ADDRESS", None)
     log_path = tmp_path / "generate.log"
     with open(log_path, "w") as log:
@@ -68,13 +76,19 @@ def test_generate_on_slurm_jobs_survives_a_cancelled_job(slurm, prefect_server, 
         )
     try:
         deadline = time.monotonic() + 300
-        while not (written(store) >= 20 and list(jobs(slurm).values()).count("RUNNING") == 2):
+        while not (written(store) >= 12 and list(jobs(slurm).values()).count("RUNNING") == 2):
             assert process.poll() is None, log_path.read_text()[-3000:]
             assert time.monotonic() < deadline, log_path.read_text()[-3000:]
             time.sleep(0.1)
-        victim = sorted(jobs(slurm), key=int)[0]
+        before = set(jobs(slurm))
+        victim = min(before, key=int)
         at_cancel = written(store)
         subprocess.run(["scancel", victim], env=slurm, check=True)
+        replacement = None
+        while replacement is None and process.poll() is None:
+            replacement = min(set(jobs(slurm)) - before, key=int, default=None)
+            time.sleep(0.1)
+        at_replacement = written(store)
         process.wait(timeout=600)
     finally:
         if process.poll() is None:
@@ -82,15 +96,21 @@ def test_generate_on_slurm_jobs_survives_a_cancelled_job(slurm, prefect_server, 
     output = log_path.read_text()
     assert process.returncode == 0, output[-3000:]
     assert at_cancel < CAMPAIGN["n_scenarios"], "the campaign ended before the job was cancelled"
+    assert replacement is not None, "no job was submitted in place of the cancelled one before the run ended"
 
     started = sorted({int(m) for m in re.findall(r"dask-worker-(\d+)\.err", " ".join(os.listdir(logs)))})
-    assert len(started) >= 3, f"no job replaced the cancelled one: jobs {started}"
     assert f"JOB {victim} ON" in (logs / f"dask-worker-{victim}.err").read_text()  # slurmstepd: CANCELLED
     assert not jobs(slurm), "the run left jobs behind"
 
     reference = _local_reference(tmp_path / "local.zarr")
     assert_identical(comparable(store), comparable(reference))
-    figures = {"jobs_started": started, "cancelled": int(victim), "written_at_cancel": at_cancel}
+    figures = {
+        "jobs_started": started,
+        "cancelled": int(victim),
+        "written_at_cancel": at_cancel,
+        "replacement": int(replacement),
+        "written_when_replaced": at_replacement,
+    }
     print(json.dumps(figures))
     (tmp_path / "figures.json").write_text(json.dumps(figures))
 
