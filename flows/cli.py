@@ -6,7 +6,7 @@ import contextlib
 import functools
 import json
 import os
-from enum import StrEnum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -400,7 +400,7 @@ def _layered_config(ctx: typer.Context, config: Path | None, rename=None, expand
     return fields
 
 
-class ClusterKind(str, Enum):
+class ClusterKind(StrEnum):
     local = "local"
     slurm = "slurm"
 

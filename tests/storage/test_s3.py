@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from flows.prefect_server import free_port
 from optimal_control.campaign import CampaignSpec
 from storage.store import StoreConfigMismatch, TrajectoryStore
 from storage.training import derive_training_set
