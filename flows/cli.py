@@ -6,7 +6,7 @@ import contextlib
 import functools
 import json
 import os
-from enum import StrEnum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -69,6 +69,9 @@ def _user_errors(command):
     def wrapper(*args, **kwargs):
         from pydantic import ValidationError
 
+        from flows.environment import InvalidSetting
+        from flows.prefect_server import ServerDidNotStart
+        from flows.slurm import SlurmUnavailable
         from plants.model import ModelNotAvailable
         from storage.store import StoreConfigMismatch, StoreError
 
@@ -80,6 +83,7 @@ def _user_errors(command):
             FileNotFoundError,
             FileExistsError,
             NotADirectoryError,
+            InvalidSetting,
         )
         try:
             return command(*args, **kwargs)
@@ -101,6 +105,8 @@ def _user_errors(command):
                 line, code = validation_line(f"{command.__name__} config", error), 2
             elif isinstance(error, refused):
                 line, code = _one_line(error), 2
+            elif isinstance(error, (ServerDidNotStart, SlurmUnavailable)):  # says what happened and what to do
+                line, code = f"{command.__name__} failed: {_one_line(error)}", 1
             else:
                 line, code = (
                     (
@@ -203,26 +209,34 @@ def check(
 @app.command("solve-local")
 @_user_errors
 def solve_local(
-    store: Annotated[str, typer.Option(help="Store path or fsspec URL (created if missing).")],
+    ctx: typer.Context,
+    store: Annotated[
+        str | None,
+        typer.Option(help="Store path or fsspec URL (created if missing); required unless --config sets it."),
+    ] = None,
     n_scenarios: Annotated[int, typer.Option(help="Number of scenarios.")] = 48,
     seed: Annotated[int, typer.Option(help="Campaign seed.")] = 0,
     model: Annotated[str, typer.Option(help="Registered model name.")] = "parallel_reactor",
     nominal_w: Annotated[bool, typer.Option(help="Fix w at its nominal value.")] = False,
     horizon: Annotated[int | None, typer.Option(help="Horizon N (model default if unset).")] = None,
     chunk_size: Annotated[int, typer.Option(help="Scenarios per chunk.")] = 8,
-    config: Annotated[Path | None, typer.Option(help="JSON file with CampaignSpec fields.")] = None,
+    config: Annotated[
+        Path | None, _config_option("generate config (the campaign, store and chunk_size; no cluster is used)")
+    ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """Solve a campaign in this process, chunk by chunk (no Prefect, no Dask); resumes."""
-    from optimal_control.campaign import CampaignSpec
+    from flows.config import GenerateConfig
     from storage.lease import StoreLease
     from storage.store import TrajectoryStore
     from tasks.solving import solve_chunk
 
-    fields = json.loads(config.read_text()) if config else {}
-    fields.update(model=model, n_scenarios=n_scenarios, seed=seed, nominal_w=nominal_w)
-    if horizon is not None:
-        fields["horizon"] = horizon
-    spec = CampaignSpec(**fields)
+    fields = _layered_config(ctx, config)
+    _missing(fields, ("store",))
+    cfg = GenerateConfig(**fields)
+    if show_config:
+        _show(cfg)
+    store, spec, chunk_size = cfg.store, cfg.campaign, cfg.chunk_size
     with StoreLease(store):  # one writer per store: a second run refuses, naming this one
         handle = TrajectoryStore.open_or_create(store, spec, chunk_size)
         pending = handle.pending_chunks()
@@ -235,61 +249,26 @@ def solve_local(
     console.print(handle.counts())
 
 
-def _prefect_environment() -> None:
-    """Defaults for commands that run flows: no telemetry (there is no network), quiet
-    Dask, and time for the temporary server to start on a loaded 2-core machine
-    (Prefect waits 20 s by default)."""
-    import os
-
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
-
-
-def _dies_with_this_process(argv: list[str]) -> list[str]:
-    """``argv`` run so that it gets SIGTERM when this process dies, even by SIGKILL (no
-    handler of ours runs then): a temporary server in its own session would otherwise
-    outlive a killed CLI. Linux's parent-death signal, set by a small Python launcher
-    that then execs ``argv`` (a preexec_fn is unsafe once threads run); elsewhere, as is."""
+def _reconcile() -> None:
     import sys
 
-    if not sys.platform.startswith("linux"):
-        return argv
-    launcher = (
-        "import ctypes, os, signal, sys; "
-        "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM); "  # PR_SET_PDEATHSIG
-        "os.getppid() == int(sys.argv[1]) or sys.exit(1); "  # the parent died before prctl
-        "os.execvp(sys.argv[2], sys.argv[2:])"
-    )
-    return [sys.executable, "-c", launcher, str(os.getpid()), *argv]
+    from flows.runs import reconcile_and_report
+
+    reconcile_and_report(f"`mpc-factory {' '.join(sys.argv[1:2])}` (pid {os.getpid()})", console.print, errors.print)
 
 
 @contextlib.contextmanager
 def _prefect_api():
-    """Report to PREFECT_API_URL, or to a temporary local server for this command.
+    """Report to PREFECT_API_URL, or to a temporary local server for this command
+    (flows.prefect_server: in its own session, stopped with this process)."""
+    from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
 
-    The temporary server is ``prefect server start`` in its own session: a terminal's
-    Ctrl-C goes to the whole foreground process group, and a server that died with it
-    could not record how the run ended (the run then stayed ``Running`` while the
-    client retried a dead server for minutes).
-    """
-    import shutil
-    import socket
-    import subprocess
-    import sys
-    import time
-    import urllib.request
-
-    from prefect.settings import (
-        PREFECT_API_URL,
-        PREFECT_HOME,
-        PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS,
-        temporary_settings,
-    )
+    from flows.prefect_server import TemporaryServer
 
     api_url = PREFECT_API_URL.value()
     if api_url:
         console.print(f"Prefect: reporting to {api_url}", highlight=False)
+        _reconcile()
         yield
         return
     console.print(
@@ -297,44 +276,19 @@ def _prefect_api():
         f"(runs recorded under {PREFECT_HOME.value()})",
         highlight=False,
     )
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    program = Path(sys.executable).with_name("prefect")
-    program = str(program) if program.exists() else (shutil.which("prefect") or "prefect")
-    console.print(f"Starting temporary server on http://127.0.0.1:{port}", highlight=False)
-    import tempfile
-
-    server_log = tempfile.TemporaryFile()  # a file, not a pipe: a full pipe would block the server
-    argv = [program, "server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-services", "--no-ui"]
-    server = subprocess.Popen(
-        _dies_with_this_process(argv),
-        stdin=subprocess.DEVNULL,
-        stdout=server_log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
+    server = TemporaryServer(dies_with_parent=True)
+    console.print(
+        f"Starting temporary server on http://127.0.0.1:{server.port} (waiting up to {server.timeout:g} s)",
+        highlight=False,
     )
+    server.start()
+    console.print(f"temporary server answered in {server.startup_seconds:.1f} s", highlight=False)
     try:
-        deadline = time.monotonic() + float(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
-        health = f"http://127.0.0.1:{port}/api/health"
-        while True:
-            try:
-                with urllib.request.urlopen(health, timeout=2):
-                    break
-            except OSError:
-                if server.poll() is not None:
-                    server_log.seek(0)
-                    raise RuntimeError(
-                        "the temporary Prefect server exited: "
-                        + _one_line(server_log.read().decode(errors="replace")[-500:])
-                    ) from None
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the temporary Prefect server did not answer {health} in time") from None
-                time.sleep(0.25)
-        with temporary_settings(updates={PREFECT_API_URL: f"http://127.0.0.1:{port}/api"}):
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            _reconcile()
             yield
     finally:
-        if server.poll() is None:
+        if server.running():
             # The run's last logs and events go to the server before it stops: Prefect's
             # senders would otherwise retry a dead server for a minute at exit.
             try:
@@ -345,13 +299,7 @@ def _prefect_api():
                 EventsWorker.drain_all(timeout=10)
             except Exception:  # noqa: BLE001 - logs are best effort, the stop is not
                 pass
-            server.terminate()
-            try:
-                server.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                server.kill()
-                server.wait()
-        server_log.close()
+        server.stop()
 
 
 @contextlib.contextmanager
@@ -407,9 +355,87 @@ def _read_config_file(path: Path) -> dict:
     return fields
 
 
+def _config_option(what: str):
+    return typer.Option(
+        help=f"JSON or YAML file of {what} fields; a flag given on the command line overrides "
+        "the file, a flag left out does not.",
+        exists=True,
+        dir_okay=False,
+        show_default="none",
+    )
+
+
+_SHOW_CONFIG = typer.Option("--show-config", help="Print the config this command would run with, as JSON, and exit.")
+
+#: Parameters of a command that are not config fields.
+_NOT_FIELDS = ("config", "show_config")
+
+
+def _layered_config(ctx: typer.Context, config: Path | None, rename=None, expand=None) -> dict:
+    """A command's config fields, the same way for every command: the defaults of its
+    flags, then the ``--config`` file, then only the flags actually given (on the command
+    line or through their environment variable).
+
+    ``rename`` maps a parameter to its config field; ``expand`` turns one layer's fields
+    into config fields (a flag that stands for several)."""
+    defaults, given = {}, {}
+    for name, value in ctx.params.items():
+        if name in _NOT_FIELDS:
+            continue
+        source = ctx.get_parameter_source(name)
+        layer = defaults if source is None or source.name in ("DEFAULT", "DEFAULT_MAP") else given
+        if isinstance(value, Enum):
+            value = value.value
+        elif isinstance(value, Path):
+            value = str(value)
+        layer[(rename or {}).get(name, name)] = value
+    layers = [{k: v for k, v in defaults.items() if v is not None}, _read_config_file(config) if config else {}, given]
+    fields: dict = {}
+    for layer in layers:
+        layer = expand(layer) if expand else layer
+        section, kind = fields.get("cluster"), layer.get("cluster")
+        if isinstance(section, dict) and kind == "slurm":  # --cluster slurm keeps the file's section
+            layer = {**layer, "cluster": {**section, "kind": kind}}
+        fields.update(layer)
+    return fields
+
+
+class ClusterKind(StrEnum):
+    local = "local"
+    slurm = "slurm"
+
+
+_CLUSTER = typer.Option(
+    help="slurm: Dask workers as Slurm jobs (sized by the config's cluster section: jobs, cores, memory, "
+    "walltime, partition, account; docs/operations.md); local: a temporary LocalCluster.",
+    show_default="the config's, else local",
+)
+
+
+def _check_cluster(cfg) -> None:
+    if cfg.cluster is not None:
+        from flows.slurm import require_slurm
+
+        require_slurm()
+
+
+def _missing(fields: dict, required: tuple[str, ...]) -> None:
+    missing = [name for name in required if name not in fields]
+    if missing:
+        flags = ", ".join("--" + name.replace("_", "-") for name in missing)
+        raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
+
+
+def _show(cfg) -> None:
+    """--show-config: the validated config as JSON, then exit."""
+    console.print_json(cfg.model_dump_json())
+    raise typer.Exit(0)
+
+
 @app.command()
 @_user_errors
 def generate(
+    ctx: typer.Context,
     store: Annotated[
         str | None,
         typer.Option(help=_field_help("store", "Required unless the --config file sets it."), show_default=False),
@@ -442,46 +468,31 @@ def generate(
             show_default="none: a temporary LocalCluster",
         ),
     ] = None,
+    cluster: Annotated[ClusterKind | None, _CLUSTER] = None,
     config: Annotated[
         Path | None,
-        typer.Option(
-            help="JSON or YAML file with generate config fields (campaign and execution: "
-            "model, n_scenarios, seed, horizon, dt, w_sigma, ipopt_options, store, "
-            "chunk_size, ...); the flags above override it.",
-            exists=True,
-            dir_okay=False,
-            show_default="none",
+        _config_option(
+            "generate config (campaign and execution: model, n_scenarios, seed, horizon, dt, w_sigma, "
+            "ipopt_options, store, chunk_size, ...)"
         ),
     ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """Run the generate flow: solve a campaign's pending chunks on Dask, under Prefect; resumes.
 
     With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's
     temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
     """
-    _prefect_environment()
     from pydantic import ValidationError
 
     from flows.config import GenerateConfig
 
-    fields = _read_config_file(config) if config else {}
-    given = dict(
-        store=store,
-        n_scenarios=n_scenarios,
-        seed=seed,
-        model=model,
-        nominal_w=nominal_w,
-        horizon=horizon,
-        chunk_size=chunk_size,
-        workers=workers,
-        dask_address=dask_address,
-    )
-    fields.update({name: value for name, value in given.items() if value is not None})
-    missing = [name for name in ("store", "n_scenarios", "seed") if name not in fields]
-    if missing:
-        flags = ", ".join("--" + name.replace("_", "-") for name in missing)
-        raise typer.BadParameter(f"missing {flags} (give the flags or set them in --config)")
+    fields = _layered_config(ctx, config)
+    _missing(fields, ("store", "n_scenarios", "seed"))
     cfg = GenerateConfig(**fields)
+    if show_config:
+        _show(cfg)
+    _check_cluster(cfg)
     from storage.lease import refuse_if_held
     from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
 
@@ -496,7 +507,7 @@ def generate(
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
         with _stop_on_signals(), _prefect_api():
-            console.print(f"cluster: {cfg.dask_address or f'LocalCluster of {cfg.n_workers} workers'}")
+            console.print(f"cluster: {cfg.cluster_description}", highlight=False)
             with Progress(*columns, console=console, transient=False) as progress:
                 bar = progress.add_task("planning", total=None)
 
@@ -560,6 +571,7 @@ class Scale(StrEnum):
 @app.command()
 @_user_errors
 def reproduce(
+    ctx: typer.Context,
     scale: Annotated[
         Scale,
         typer.Option(help="quick: minutes on 2 cores (n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds."),
@@ -590,27 +602,26 @@ def reproduce(
         ),
     ] = False,
     baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")] = 10,
+    cluster: Annotated[ClusterKind | None, _CLUSTER] = None,
+    config: Annotated[
+        Path | None, _config_option("reproduce config (scale, out, model, horizon, M, m_values, n_q, n_v, ...)")
+    ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """The main job: the paper's pipeline end to end (campaigns, sweep over m, report).
 
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
-    _prefect_environment()
     from flows.reproduce import ReproduceConfig
     from flows.reproduce import reproduce as reproduce_flow
 
+    config = ReproduceConfig(**_layered_config(ctx, config))
+    if show_config:
+        _show(config)
+    _check_cluster(config)
+    out = Path(config.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
-    config = ReproduceConfig(
-        scale=scale.value,
-        out=str(out),
-        workers=workers,
-        dask_address=dask_address,
-        n_q=n_q,
-        n_v=n_v,
-        baselines=baselines,
-        baselines_every=baselines_every,
-    )
     try:
         with _stop_on_signals(), _prefect_api():
             summary = reproduce_flow(config)
@@ -642,9 +653,20 @@ def reproduce(
     console.print(f"report: {summary['report']}")
 
 
+def _reproduce_stores(fields: dict) -> dict:
+    """--stores DIR stands for the three stores reproduce writes there."""
+    fields = dict(fields)
+    root = fields.pop("stores", None)
+    if root is not None:
+        for name in ("train", "ideal", "nominal"):
+            fields[f"{name}_store"] = str(Path(root) / f"{name}.zarr")
+    return fields
+
+
 @app.command()
 @_user_errors
 def aggregate(
+    ctx: typer.Context,
     stores: Annotated[
         Path,
         typer.Option(help="Directory holding train.zarr, ideal.zarr and nominal.zarr (the stores reproduce writes)."),
@@ -684,34 +706,28 @@ def aggregate(
             show_default="none: a temporary LocalCluster",
         ),
     ] = None,
+    cluster: Annotated[ClusterKind | None, _CLUSTER] = None,
+    config: Annotated[
+        Path | None,
+        _config_option("aggregate config (train_store, ideal_store, nominal_store, out, rounds, seeds, M, m, ...)"),
+    ] = None,
+    show_config: Annotated[bool, _SHOW_CONFIG] = False,
 ) -> None:
     """On-policy data (DAgger): relabel the states the learned feedback visits, refit, evaluate.
 
     Resumes: the same command finds each round's relabel store and solves only what is pending.
     """
-    _prefect_environment()
     from flows.aggregate import AggregateConfig
     from flows.aggregate import aggregate as aggregate_flow
     from storage.store import TrajectoryStore
 
     config = AggregateConfig(
-        train_store=str(stores / "train.zarr"),
-        ideal_store=str(stores / "ideal.zarr"),
-        nominal_store=str(stores / "nominal.zarr"),
-        out=str(out),
-        rounds=rounds,
-        seeds=seeds,
-        cloud_size=cloud_size,
-        switch_stride=switch_stride,
-        relabel_samples=relabel_samples,
-        relabel_starts=relabel_starts,
-        M=window,
-        m=samples,
-        n_q=n_q,
-        learner=learner,
-        workers=workers,
-        dask_address=dask_address,
+        **_layered_config(ctx, config, rename={"window": "M", "samples": "m"}, expand=_reproduce_stores)
     )
+    if show_config:
+        _show(config)
+    _check_cluster(config)
+    out, window, samples = Path(config.out), config.M, config.m
     for name in ("train_store", "ideal_store", "nominal_store"):
         TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
     try:

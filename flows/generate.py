@@ -41,29 +41,28 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-
-import dask  # noqa: E402
-import distributed  # noqa: E402
-import distributed.utils  # noqa: E402
-import numpy as np  # noqa: E402
-import zarr  # noqa: E402
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.artifacts import (  # noqa: E402
+import dask
+import distributed
+import distributed.utils
+import numpy as np
+import zarr
+from prefect import flow, get_run_logger
+from prefect.artifacts import (
     create_markdown_artifact,
     create_progress_artifact,
     update_progress_artifact,
 )
-from prefect.context import FlowRunContext  # noqa: E402
-from prefect.settings import PREFECT_API_URL, temporary_settings  # noqa: E402
-from prefect_dask import DaskTaskRunner  # noqa: E402
+from prefect.context import FlowRunContext
+from prefect.settings import PREFECT_API_URL, temporary_settings
+from prefect_dask import DaskTaskRunner
 
-from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
-from storage import schema  # noqa: E402
-from storage.lease import StoreLease  # noqa: E402
-from storage.store import TrajectoryStore  # noqa: E402
-from tasks.prefect_tasks import ChunksFailed, solve_chunks_task  # noqa: E402
-from tasks.solving import prepare_solver  # noqa: E402
+from flows.config import ClusterOptions, GenerateConfig
+from flows.runs import current_run_id, label_this_run, link_resumed
+from storage import schema
+from storage.lease import StoreLease
+from storage.store import TrajectoryStore
+from tasks.prefect_tasks import ChunksFailed, solve_chunks_task
+from tasks.solving import prepare_solver
 
 PROGRESS_KEY = "generate-progress"
 SUMMARY_KEY = "generate-summary"
@@ -98,9 +97,18 @@ def _notify(event: str, payload: dict) -> None:
 
 
 def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
-    """The Dask task runner ``config`` asks for: its scheduler, or a temporary LocalCluster."""
+    """The Dask task runner ``config`` asks for: its scheduler, Slurm jobs, or a temporary LocalCluster."""
     if config.dask_address:
         return DaskTaskRunner(address=config.dask_address)
+    if config.cluster is not None:
+        from flows import slurm
+
+        slurm.require_slurm()
+        return DaskTaskRunner(
+            cluster_class=slurm.CLUSTER_CLASS,
+            cluster_kwargs=slurm.cluster_kwargs(config.cluster),
+            adapt_kwargs=slurm.adapt_kwargs(config.cluster),
+        )
     return DaskTaskRunner(
         cluster_class="distributed.LocalCluster",
         cluster_kwargs={
@@ -226,7 +234,7 @@ class ClusterStartup:
 
     def __init__(self, config: ClusterOptions, spec_json: str):
         self._runner = task_runner_for(config)
-        self._local = not config.dask_address
+        self._local = not config.dask_address and config.cluster is None
         if self._local:
             # Forked workers start with the forkserver's environment, as old as the
             # forkserver; give them this process's, as spawned ones would get (a model
@@ -307,13 +315,19 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     """Solve every pending chunk of ``config``'s campaign into its store; returns a summary."""
     started = time.perf_counter()
     logger = get_run_logger()
-    cluster = config.dask_address or f"LocalCluster({config.n_workers} workers x 1 thread)"
+    cluster = config.cluster_description
     startup: ClusterStartup | None = None
     solved: list[dict] = []
     failed: list[int] = []
     timings: dict[str, Any] = {}
     # One writer per store: a second run refuses here, naming this one (storage.lease).
-    lease = StoreLease(config.store, config.storage_options).acquire()
+    run_id = current_run_id()
+    label_this_run()
+    lease = StoreLease(config.store, config.storage_options, run=run_id and str(run_id)).acquire()
+    resumes = (lease.previous or {}).get("run")
+    if resumes:
+        link_resumed(resumes)
+        logger.info("resumes flow run %s, whose process died holding the store's lease", resumes)
     try:
         if not TrajectoryStore.exists(config.store, config.storage_options):
             # A new store: every chunk will be pending, start the cluster now.
@@ -376,6 +390,7 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         "chunk_size": store.chunk_size,
         "n_chunks": n_chunks,
         "cluster": cluster,
+        "resumes": resumes,
         "chunks_pending": sorted(pending),
         "chunks_solved": sorted(result["chunk"] for result in solved),
         "chunks_failed": sorted(failed),

@@ -9,16 +9,14 @@ scenarios into its own store, and a re-run of the same night resumes it.
 from __future__ import annotations
 
 import datetime as dt
-import os
 from typing import Any
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+from prefect import flow, get_run_logger
+from prefect.context import FlowRunContext
 
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.context import FlowRunContext  # noqa: E402
-
-from flows.config import GenerateConfig  # noqa: E402
-from flows.generate import generate  # noqa: E402
+from flows.config import GenerateConfig
+from flows.generate import generate
+from flows.runs import label_this_run
 
 
 def night_of(run_start: dt.datetime | None) -> dt.date:
@@ -42,6 +40,7 @@ def nightly_campaign(config: GenerateConfig, night: dt.date) -> GenerateConfig:
     validate_parameters=True,
 )
 def generate_nightly(config: GenerateConfig, night: dt.date | None = None) -> dict[str, Any]:
+    label_this_run()
     if night is None:
         context = FlowRunContext.get()
         expected = context.flow_run.expected_start_time if context and context.flow_run else None

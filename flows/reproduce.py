@@ -25,26 +25,25 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+import dask
+import xarray as xr
+from distributed import LocalCluster
+from prefect import flow, get_run_logger
+from prefect.artifacts import create_markdown_artifact
+from pydantic import ConfigDict, Field
 
-import dask  # noqa: E402
-import xarray as xr  # noqa: E402
-from distributed import LocalCluster  # noqa: E402
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.artifacts import create_markdown_artifact  # noqa: E402
-from pydantic import ConfigDict, Field  # noqa: E402
-
-from flows.baselines import BaselinesConfig  # noqa: E402
+from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
-from flows.config import ClusterOptions, GenerateConfig  # noqa: E402
-from flows.generate import generate, local_cluster_settings  # noqa: E402
-from flows.sweep import SweepConfig, sweep  # noqa: E402
-from storage.baselines import open_baselines  # noqa: E402
-from storage.store import TrajectoryStore, load_here  # noqa: E402
-from tasks import report  # noqa: E402
-from tasks.deployable import NAME as DEPLOYABLE  # noqa: E402
-from tasks.deployable import build_deployable, deployable_markdown  # noqa: E402
-from tasks.evaluation import nominal_replay_costs  # noqa: E402
+from flows.config import ClusterOptions, GenerateConfig
+from flows.generate import generate, local_cluster_settings
+from flows.runs import label_this_run
+from flows.sweep import SweepConfig, sweep
+from storage.baselines import open_baselines
+from storage.store import TrajectoryStore, load_here
+from tasks import report
+from tasks.deployable import NAME as DEPLOYABLE
+from tasks.deployable import build_deployable, deployable_markdown
+from tasks.evaluation import nominal_replay_costs
 
 SCALES: dict[str, dict[str, Any]] = {
     # quick: sized so the ratio-of-means recovered advantage at m = 200 has a 95 %
@@ -214,6 +213,12 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
     if config.dask_address:
         yield config.dask_address
         return
+    if config.cluster is not None:
+        from flows.slurm import slurm_cluster
+
+        with slurm_cluster(config.cluster) as address:
+            yield address
+        return
     # generate's settings: forkserver workers that have imported the solving code once,
     # a next chunk handed out only to a free worker; forked workers get today's environment.
     with (
@@ -235,8 +240,9 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
     validate_parameters=True,
 )
 def reproduce(config: ReproduceConfig) -> dict[str, Any]:
+    label_this_run()
     with _cluster_address(config) as address:
-        return _reproduce(config.model_copy(update={"dask_address": address, "workers": None}))
+        return _reproduce(config.model_copy(update={"dask_address": address, "workers": None, "cluster": None}))
 
 
 def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
