@@ -171,6 +171,7 @@ def main() -> None:
                 "replay_minus_J": float(advantage.mean()),
                 "replay_minus_J_ci": [low, high],
                 "step_seconds": times,
+                "scenarios": len(j_star),
             }
         )
         print(

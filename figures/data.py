@@ -433,8 +433,10 @@ ROLE_COLOURS = {
     "clocked": "#17becf",
     "learned": "#d62728",
     "paper_nominal": "#2ca02c",
+    "deployable": "#ff7f0e",
+    "oracle": "#e377c2",
 }
-OTHER_COLOURS = ("#ff7f0e", "#8c564b", "#e377c2", "#bcbd22", "#393b79", "#637939", "#8c6d31", "#843c39")
+OTHER_COLOURS = ("#8c564b", "#bcbd22", "#393b79", "#637939", "#8c6d31", "#843c39")
 
 
 def controller_role(name: str) -> str | None:
@@ -451,6 +453,10 @@ def controller_role(name: str) -> str | None:
         return "clocked"
     if text.startswith("paper's nominal"):
         return "paper_nominal"
+    if text.startswith("learned policy on a kalman"):
+        return "deployable"
+    if text.startswith("learned policy on the true"):
+        return "oracle"
     if text.startswith("learned"):
         return "learned"
     return None
