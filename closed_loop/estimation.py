@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from optimal_control.compiled import compiled_nlp
+from optimal_control.compiled import compiled_function, compiled_nlp
 from plants.discretization import output_function, rk4_step_function
 from plants.model import PlantModel
 
@@ -302,9 +302,34 @@ def _augmented_functions(
     w = parameters_from(theta, ca.DM(np.asarray(model.w_nominal, dtype=float)), parametrization)
     z_next = ca.vertcat(step(x, u, w), theta)
     y = output(x, u, w)
-    predict = ca.Function("ekf_predict", [z, u], [z_next, ca.jacobian(z_next, z)])
-    measure = ca.Function("ekf_measure", [z, u], [y, ca.jacobian(y, z)])
-    return predict, measure
+    # Dense outputs: their buffers are plain column-major arrays (see _Evaluator).
+    predict = ca.Function("ekf_predict", [z, u], [z_next, ca.densify(ca.jacobian(z_next, z))])
+    measure = ca.Function("ekf_measure", [z, u], [ca.densify(y), ca.densify(ca.jacobian(y, z))])
+    # Compiled to C (cached on disk): the virtual machine was most of a step's time.
+    return compiled_function(predict), compiled_function(measure)
+
+
+class _Evaluator:
+    """A CasADi function of dense inputs and outputs called through its buffer, without
+    the DM conversions that cost ten times the evaluation of a small compiled function.
+
+    A column-major (rows, cols) argument or result is a C-ordered numpy (cols, rows)
+    array: for a function mapped over a batch B, (n, B) is the batch's (B, n) rows.  The
+    results are views of buffers the next call overwrites."""
+
+    def __init__(self, function: ca.Function):
+        self.buffer, self.evaluate = function.buffer()
+        self.n_in = function.n_in()
+        self.results = [np.zeros(function.size_out(i)[::-1]) for i in range(function.n_out())]
+        for i, result in enumerate(self.results):
+            self.buffer.set_res(i, memoryview(result))
+
+    def __call__(self, *arguments: np.ndarray) -> list[np.ndarray]:
+        held = [np.ascontiguousarray(a, dtype=float) for a in arguments]  # alive until the call returns
+        for i, argument in enumerate(held):
+            self.buffer.set_arg(i, memoryview(argument))
+        self.evaluate()
+        return self.results
 
 
 class ExtendedKalmanFilter:
@@ -353,9 +378,9 @@ class ExtendedKalmanFilter:
             self.z_upper = np.concatenate([model.upper_state_bounds, np.full(n_w, 10.0)])
         self.u_before = 0.5 * (np.asarray(model.input_lower, dtype=float) + np.asarray(model.input_upper, dtype=float))
 
-    def _functions(self, batch: int) -> tuple[ca.Function, ca.Function]:
+    def _functions(self, batch: int) -> tuple[_Evaluator, _Evaluator]:
         if batch not in self._mapped:
-            self._mapped[batch] = (self._predict.map(batch), self._measure.map(batch))
+            self._mapped[batch] = (_Evaluator(self._predict.map(batch)), _Evaluator(self._measure.map(batch)))
         return self._mapped[batch]
 
     def start(self, batch: int) -> None:
@@ -368,9 +393,8 @@ class ExtendedKalmanFilter:
         """Correct with y_k (B, n_y), measured under the last input given to :meth:`predict`."""
         batch, n_z, n_y = self.z.shape[0], self.z.shape[1], self.model.n_y
         _, measure = self._functions(batch)
-        predicted, jac = measure(self.z.T, self.previous_u.T)
-        predicted = np.asarray(predicted).T.reshape(batch, n_y)
-        h = np.asarray(jac).reshape(n_y, batch, n_z).transpose(1, 0, 2)  # (B, n_y, n_z)
+        predicted, jac = measure(self.z, self.previous_u)  # (B, n_y), (B n_z, n_y)
+        h = jac.reshape(batch, n_z, n_y).transpose(0, 2, 1)  # (B, n_y, n_z)
         ph = self.p @ h.transpose(0, 2, 1)  # (B, n_z, n_y)
         s = h @ ph + self.r
         gain = np.linalg.solve(s, ph.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H' S^-1
@@ -385,9 +409,9 @@ class ExtendedKalmanFilter:
         batch, n_z = self.z.shape
         predict, _ = self._functions(batch)
         u = np.asarray(u, dtype=float).reshape(batch, self.model.n_u)
-        z_next, jac = predict(self.z.T, u.T)
-        a = np.asarray(jac).reshape(n_z, batch, n_z).transpose(1, 0, 2)
-        self._accept(np.asarray(z_next).T.reshape(batch, n_z), a @ self.p @ a.transpose(0, 2, 1) + self.q)
+        z_next, jac = predict(self.z, u)  # (B, n_z), (B n_z, n_z)
+        a = jac.reshape(batch, n_z, n_z).transpose(0, 2, 1)
+        self._accept(z_next.copy(), a @ self.p @ a.transpose(0, 2, 1) + self.q)
         self.previous_u = u
 
     def _accept(self, z: np.ndarray, p: np.ndarray) -> None:

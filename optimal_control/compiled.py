@@ -66,3 +66,31 @@ def compiled_nlp(nlp: dict, name: str, plugin: str = "ipopt", options: dict | No
         # Another worker may have finished the same library meanwhile; replace is atomic.
         os.replace(partial, library)
     return str(library)
+
+
+def compiled_function(function: ca.Function) -> ca.Function:
+    """``function`` compiled to C and loaded back (cached on disk like the NLPs' code);
+    ``function`` itself without a compiler.  For small functions called once per control
+    step, where CasADi's virtual machine is most of the time."""
+    cc = compiler()
+    if cc is None:
+        return function
+    directory = cache_directory()
+    name = function.name()
+    with tempfile.TemporaryDirectory(dir=directory) as scratch:
+        source = Path(scratch) / f"{name}.c"
+        cwd = os.getcwd()
+        try:
+            os.chdir(scratch)  # generate writes into the working directory
+            function.generate(source.name)
+        finally:
+            os.chdir(cwd)
+        digest = hashlib.sha256(source.read_bytes() + " ".join(COMPILE_FLAGS).encode()).hexdigest()
+        library = directory / f"{name}-{digest[:20]}.so"
+        if not library.exists():
+            partial = Path(scratch) / "partial.so"
+            subprocess.run(
+                [cc, *COMPILE_FLAGS, str(source), "-o", str(partial), "-lm"], check=True, capture_output=True
+            )
+            os.replace(partial, library)
+    return ca.external(name, str(library))
