@@ -237,14 +237,14 @@ def solve_local(
     if show_config:
         _show(cfg)
     store, spec, chunk_size = cfg.store, cfg.campaign, cfg.chunk_size
-    with StoreLease(store):  # one writer per store: a second run refuses, naming this one
+    with StoreLease(store) as lease:  # one writer per store: a second run refuses, naming this one
         handle = TrajectoryStore.open_or_create(store, spec, chunk_size)
         pending = handle.pending_chunks()
         columns = (TextColumn("solving"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
         with Progress(*columns, console=console) as progress:
             bar = progress.add_task("chunks", total=len(pending))
             for chunk in pending:
-                solve_chunk(handle.url, chunk)
+                solve_chunk(handle.url, chunk, fence=lease.fence())  # stops if the lease was taken over
                 progress.advance(bar)
     console.print(handle.counts())
 
@@ -493,13 +493,15 @@ def generate(
     if show_config:
         _show(cfg)
     _check_cluster(cfg)
-    from storage.lease import refuse_if_held
+    from storage.lease import StoreLease
     from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
 
     # Refuse a file, a foreign directory, a damaged or mismatched store here, in one line,
     # before Prefect starts (a failure inside the flow comes with Prefect's traceback).
     TrajectoryStore.open_existing(cfg.store, cfg.campaign, cfg.chunk_size, cfg.storage_options)
-    refuse_if_held(cfg.store, cfg.storage_options)
+    # The lease too, before any server or cluster starts: a busy store is refused in one
+    # line naming its owner's host, pid and command; the flow uses this same lease.
+    lease = StoreLease(cfg.store, cfg.storage_options).acquire()
 
     from flows.generate import generate as generate_flow
     from flows.generate import listening
@@ -545,6 +547,8 @@ def generate(
         except Exception:  # noqa: BLE001 - the store may not exist yet
             written = ""
         _interrupted("generate", f"run the same command to resume{written}")
+    finally:
+        lease.release()
 
     table = Table("status", "scenarios", title=f"{summary['store']}")
     for name, count in summary["counts"].items():

@@ -59,7 +59,7 @@ from prefect_dask import DaskTaskRunner
 from flows.config import ClusterOptions, GenerateConfig
 from flows.runs import current_run_id, label_this_run, link_resumed
 from storage import schema
-from storage.lease import StoreLease
+from storage.lease import StoreLease, held
 from storage.store import TrajectoryStore
 from tasks.prefect_tasks import ChunksFailed, solve_chunks_task
 from tasks.solving import prepare_solver
@@ -323,7 +323,19 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     # One writer per store: a second run refuses here, naming this one (storage.lease).
     run_id = current_run_id()
     label_this_run()
-    lease = StoreLease(config.store, config.storage_options, run=run_id and str(run_id)).acquire()
+    # The CLI takes the lease before it starts Prefect and the cluster, and offers it to
+    # this run; a UI or deployment run takes it here, naming its flow run (its argv is
+    # Prefect's engine).
+    given = held(config.store)
+    if given is None:
+        context = FlowRunContext.get()
+        name = context.flow_run.name if context is not None and context.flow_run is not None else "?"
+        lease = StoreLease(
+            config.store, config.storage_options, run=run_id and str(run_id), command=f"generate flow run {name}"
+        ).acquire()
+    else:
+        lease = given
+        lease.run = run_id and str(run_id)  # recorded from its next heartbeat
     resumes = (lease.previous or {}).get("run")
     if resumes:
         link_resumed(resumes)
@@ -372,7 +384,9 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
             timings["cluster_ready"] = time.perf_counter() - started
             try:
                 with startup.as_current():
-                    solved = solve_chunks_task(store.url, pending, config.storage_options, on_finished)
+                    solved = solve_chunks_task(
+                        store.url, pending, config.storage_options, on_finished, fence=lease.fence()
+                    )
             except ChunksFailed as error:
                 solved, failed = error.solved, error.failed
             timings["chunks_done"] = time.perf_counter() - started
@@ -380,7 +394,8 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     finally:
         if startup is not None:
             startup.close()
-        lease.release()
+        if given is None:
+            lease.release()
     timings["cluster_closed"] = time.perf_counter() - started
 
     summary = {

@@ -16,6 +16,15 @@ complete file) on local disk, a conditional put (``If-None-Match: *``, s3fs's
 rename only one process wins, checked against the expired owner's token); on object
 stores it is a delete and an exclusive create, so two takers racing after an expiry
 both see the create of only one of them succeed.
+
+A writer that is paused past its expiry (SIGSTOP, swapped out, cut off from the network)
+may wake up after another run took the lease over.  So every write is fenced
+(:class:`Fence`): before a chunk's data and again before its status mark, the writer
+reads the lease and stops with :class:`LeaseLost` unless the lease still names its own
+owner token and has not expired; the heartbeat does the same check.  What is left is
+the instant between that read and the write it guards: a writer frozen exactly there
+writes one chunk late; a chunk's data is a pure function of (seed, scenario id), so it
+writes the same bytes the new owner writes.
 """
 
 from __future__ import annotations
@@ -42,6 +51,17 @@ DEFAULT_TTL = 60.0
 
 class StoreBusy(StoreError):
     """Another run holds the store's lease."""
+
+
+class LeaseLost(StoreBusy):
+    """This run's lease expired or was taken over: it must not write again."""
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """What the lease records as the owner's command: the program's name and arguments
+    (a flow run started by Prefect names its flow run instead of Prefect's engine.py)."""
+    argv = sys.argv if argv is None else argv
+    return " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(argv))[:200]
 
 
 def lease_url(url: str) -> str:
@@ -89,23 +109,78 @@ def _owner_died(record: dict) -> bool:
     return False
 
 
+def _lost_message(url: str, path_url: str, current: dict | None, what: str) -> str:
+    if current is None:
+        holder = "the lease is gone (taken over by another run, which may have finished)"
+    elif current.get("expires", 0) < time.time() and current.get("owner") != "unknown":
+        holder = "the lease has expired"
+    else:
+        holder = f"it is now held by {describe(current)}"
+    return (
+        f"store: {url}: this run lost its lease ({path_url}): its heartbeat stalled past the "
+        f"expiry (a paused, swapped-out or disconnected process) and {holder}; this run stopped "
+        f"before {what}, so every chunk in the store has one writer. Let the other run finish, "
+        "or run the same command again once it has."
+    )
+
+
+#: Leases this process holds, by store URL: a command that took the lease before it
+#: started Prefect hands the same lease to the flow it runs (:func:`held`).
+_held: dict[str, StoreLease] = {}
+
+
+def held(url: str) -> StoreLease | None:
+    """The lease this process already holds on ``url``, if any."""
+    lease = _held.get(normalize_url(url))
+    return lease if lease is not None and lease.held else None
+
+
+class Fence:
+    """What a writer checks before each write: the lease still names ``token`` and has not
+    expired.  Small and picklable, so it travels with a chunk to a Dask worker."""
+
+    def __init__(self, url: str, storage_options: dict | None, token: str):
+        self.url, self.storage_options, self.token = normalize_url(url), storage_options, token
+
+    def __reduce__(self):
+        return (Fence, (self.url, self.storage_options, self.token))
+
+    def check(self, what: str = "its next write") -> None:
+        """Raise :class:`LeaseLost` unless the lease is still ours and unexpired."""
+        probe = StoreLease(self.url, self.storage_options, ttl=DEFAULT_TTL)
+        current = probe.read()
+        if current is None or current.get("owner") != self.token or current.get("expires", 0) < time.time():
+            raise LeaseLost(_lost_message(self.url, probe.path_url, current, what))
+
+
 class StoreLease:
     """The lease on one store; use as a context manager, or :meth:`acquire` / :meth:`release`."""
 
-    def __init__(self, url: str, storage_options: dict | None = None, ttl: float | None = None, run: str | None = None):
+    def __init__(
+        self,
+        url: str,
+        storage_options: dict | None = None,
+        ttl: float | None = None,
+        run: str | None = None,
+        command: str | None = None,
+    ):
         self.url = normalize_url(url)
         # The orchestrator's id of the run writing (a Prefect flow run): a run that takes
         # over this lease after a crash learns which run it resumes (``previous``).
         self.run = run
         self.previous: dict | None = None
         self.path_url = lease_url(url)
+        self.storage_options = storage_options
         self.ttl = _default_ttl() if ttl is None else float(ttl)
+        self.command = command
         options = with_timeouts(self.url, storage_options) or {}
         self.fs, self.path = fsspec.core.url_to_fs(self.path_url, **options)
         self.local = isinstance(self.fs, LocalFileSystem)
         self.token = uuid.uuid4().hex
         self.held = False
-        self.lost = False  # the heartbeat found the lease gone or taken over
+        self.lost = False  # the heartbeat found the lease gone, expired or taken over
+        self.lost_to: dict | None = None  # the lease the heartbeat found instead of ours
+        self.generation = 1  # one more than the lease this one took over
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._acquired = 0.0
@@ -119,7 +194,8 @@ class StoreLease:
             "user": getpass.getuser(),
             "host": socket.gethostname(),
             "pid": os.getpid(),
-            "command": " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))[:200],
+            "command": self.command or command_line(),
+            "generation": self.generation,
             "acquired": self._acquired,
             "acquired_at": _iso(self._acquired),
             "heartbeat": now,
@@ -218,6 +294,9 @@ class StoreLease:
                     f"written. Wait for that run, or stop it; a lease whose owner died is "
                     f"taken over after it expires ({self.path_url})."
                 )
+            if current is not None:
+                generation = current.get("generation")
+                self.generation = generation + 1 if isinstance(generation, int) and generation > 0 else 2
             if current is not None and not self._remove_expired(current):
                 raise StoreBusy(
                     f"store: {self.url}: another run took over its expired lease "
@@ -228,6 +307,8 @@ class StoreLease:
                 raise StoreBusy(f"store: {self.url} is in use by {describe(current)}; nothing was written.")
             self.previous = current
         self.held = True
+        self.lost, self.lost_to = False, None
+        _held[self.url] = self
         self._stop.clear()
         self._thread = threading.Thread(target=self._heartbeat, name=f"lease {self.url}", daemon=True)
         self._thread.start()
@@ -237,7 +318,7 @@ class StoreLease:
         """One heartbeat: extend the expiry if the lease is still ours and unexpired."""
         current = self.read()
         if current is None or current.get("owner") != self.token or current.get("expires", 0) < time.time():
-            self.lost = True
+            self.lost, self.lost_to = True, current
             return False
         data = json.dumps(self._record(time.time()), indent=1).encode()
         if self.local:
@@ -248,6 +329,21 @@ class StoreLease:
         else:
             self.fs.pipe_file(self.path, data)
         return True
+
+    def fence(self) -> Fence:
+        """The check a writer makes before each write under this lease."""
+        return Fence(self.url, self.storage_options, self.token)
+
+    def check(self, what: str = "its next write") -> None:
+        """Raise :class:`LeaseLost` if the heartbeat found the lease lost, or the lease
+        read now is not ours or has expired."""
+        if self.lost:
+            raise LeaseLost(_lost_message(self.url, self.path_url, self.lost_to, what))
+        try:
+            self.fence().check(what)
+        except LeaseLost:
+            self.lost = True
+            raise
 
     def _heartbeat(self) -> None:
         while not self._stop.wait(self.ttl / 4):
@@ -264,6 +360,8 @@ class StoreLease:
         if self._thread is not None:
             self._thread.join(timeout=10)
         self.held = False
+        if _held.get(self.url) is self:
+            del _held[self.url]
         current = self.read()
         if current is not None and current.get("owner") == self.token:
             try:

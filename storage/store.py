@@ -521,8 +521,10 @@ class TrajectoryStore:
 
     # -- writing -------------------------------------------------------------------
 
-    def write_chunk(self, chunk_index: int, results: ChunkResults) -> None:
-        """Write one chunk's results: data first, ``status`` last (the commit mark)."""
+    def write_chunk(self, chunk_index: int, results: ChunkResults, fence=None) -> None:
+        """Write one chunk's results: data first, ``status`` last (the commit mark).  With a
+        ``fence`` (:class:`storage.lease.Fence`), each of the two writes first checks that
+        this writer still holds the store's lease, and raises ``LeaseLost`` if not."""
         start, stop = self.chunk_bounds(chunk_index)
         n = stop - start
         horizon = self.spec.resolved().horizon
@@ -548,6 +550,10 @@ class TrajectoryStore:
                 "start_cost_spread": ("scenario", np.asarray(results.start_cost_spread, dtype="f8")),
             }
         )
+        if fence is not None:
+            fence.check(f"writing chunk {chunk_index}")
         data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
+        if fence is not None:
+            fence.check(f"marking chunk {chunk_index} done")
         status = xr.Dataset({"status": ("scenario", np.asarray(results.status, dtype="i1"))})
         status.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)

@@ -21,6 +21,7 @@ the same bytes, so the retry is safe.
 
 from __future__ import annotations
 
+import errno
 import uuid
 from collections.abc import Callable
 
@@ -47,6 +48,36 @@ class ChunksFailed(RuntimeError):
         )
 
 
+class RunStopped(RuntimeError):
+    """A chunk failed for a reason no retry can fix (a full disk, a read-only or forbidden
+    store, a model this process lacks); the run stopped at once, the rest is kept."""
+
+
+#: OSError codes no retry fixes, with what the one line tells the user to do.
+_HOPELESS_ERRNO = {
+    errno.ENOSPC: "no space left on the store's filesystem: free space there",
+    errno.EDQUOT: "the disk quota of the store's filesystem is exceeded: free space or raise the quota",
+    errno.EROFS: "the store's filesystem is read-only: remount it read-write or use another --store",
+    errno.EACCES: "permission denied on the store: give this user write access or use another --store",
+    errno.EPERM: "operation not permitted on the store: give this user write access or use another --store",
+}
+
+
+def hopeless(error: BaseException) -> str | None:
+    """The cause and its fix, in words, when retrying ``error`` cannot help; None when a
+    retry might (a lost worker, a transient storage error, a solver crash)."""
+    from plants.model import ModelNotAvailable
+    from storage.lease import LeaseLost
+
+    if isinstance(error, LeaseLost | ModelNotAvailable):
+        return " ".join(str(error).split())
+    if isinstance(error, OSError) and error.errno in _HOPELESS_ERRNO:
+        where = f" ({error.filename})" if error.filename else ""
+        return f"{_HOPELESS_ERRNO[error.errno]}{where} [{error.strerror or errno.errorcode[error.errno]}]"
+    cause = error.__cause__ or error.__context__
+    return hopeless(cause) if cause is not None and cause is not error else None
+
+
 def _solve_chunks_run_name() -> str:
     from prefect.runtime import task_run
 
@@ -67,6 +98,7 @@ def solve_chunks_task(
     chunks: list[int],
     storage_options: dict | None = None,
     on_finished: Callable[[list[dict]], None] | None = None,
+    fence=None,
 ) -> list[dict]:
     """Solve and write ``chunks`` on the run's Dask cluster, in the order given.
 
@@ -75,9 +107,17 @@ def solve_chunks_task(
     caller can follow every chunk without one API call per chunk when several finish
     together.  Returns the summaries of the solved chunks; raises :class:`ChunksFailed`
     after all chunks finished if any failed.
+
+    A chunk that fails for a reason no retry can fix (:func:`hopeless`: a full disk, a
+    lost lease, ...) is not retried: the chunks not yet finished are cancelled and the
+    run stops with :class:`RunStopped` (or the lease's own ``LeaseLost``), naming the
+    cause.  ``fence`` (:class:`storage.lease.Fence`) travels with every chunk, and is
+    checked here as chunks finish, so a run whose lease was taken over stops.
     """
     from distributed import as_completed
     from prefect_dask import get_dask_client
+
+    from storage.lease import LeaseLost
 
     logger = get_run_logger()
     run = uuid.uuid4().hex[:8]  # keys are unique per run: a rerun must not reuse results
@@ -95,6 +135,7 @@ def solve_chunks_task(
                 store_url,
                 chunk,
                 storage_options,
+                fence,
                 key=f"solve-chunk-{chunk}-{run}-{attempts[chunk]}",
                 pure=False,
             )
@@ -113,6 +154,15 @@ def solve_chunks_task(
                     continue
                 error = future.exception()
                 message = f"{type(error).__name__}: {error}"
+                cause = hopeless(error)
+                if cause is not None:
+                    logger.error("chunk %d failed, not retried (no retry can help): %s", chunk, cause)
+                    client.cancel(list(finished.futures))
+                    if on_finished is not None:
+                        on_finished([*done, {"chunk": chunk, "ok": False, "message": message}])
+                    if isinstance(error, LeaseLost):
+                        raise error
+                    raise RunStopped(f"chunk {chunk} of {store_url}: {cause}") from None
                 if attempts[chunk] < CHUNK_ATTEMPTS:
                     logger.warning(
                         "chunk %d failed (attempt %d of %d), retrying: %s",
@@ -129,6 +179,12 @@ def solve_chunks_task(
                     done.append({"chunk": chunk, "ok": False, "message": message})
             if done and on_finished is not None:
                 on_finished(done)
+            if fence is not None:
+                try:
+                    fence.check("handing out its next chunk")
+                except Exception:
+                    client.cancel(list(finished.futures))
+                    raise
     if failed:
         raise ChunksFailed(failed, solved, messages)
     return solved

@@ -102,13 +102,17 @@ def solve_scenarios(
     )
 
 
-def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None = None) -> dict:
-    """Solve and write chunk ``chunk_index``; returns a small summary, never arrays."""
+def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None = None, fence=None) -> dict:
+    """Solve and write chunk ``chunk_index``; returns a small summary, never arrays.  A
+    ``fence`` (:class:`storage.lease.Fence`) is checked before the solve and before each
+    write: a writer that lost the store's lease stops with ``LeaseLost``."""
     started = time.perf_counter()
+    if fence is not None:
+        fence.check(f"solving chunk {chunk_index}")
     store = TrajectoryStore(store_url, storage_options)
     start, stop = store.chunk_bounds(chunk_index)
     results = solve_scenarios(store.spec, np.arange(start, stop), store.relabel_inputs(start, stop))
-    store.write_chunk(chunk_index, results)
+    store.write_chunk(chunk_index, results, fence)
     return {
         "chunk": chunk_index,
         "scenarios": stop - start,
