@@ -4,17 +4,28 @@ Template first, then regions: :meth:`TrajectoryStore.create` writes all metadata
 the coordinates, the scenario plan (x0, w) and a ``pending`` status for every
 scenario; solve tasks then write only ``region={"scenario": slice(a, b)}`` aligned
 to chunks, result variables first and ``status`` last, so a chunk reads as done
-only once all of its data is in.  Any fsspec URL works (``s3://bucket/key`` with
+only once all of its data is in.
+
+Creation is all or nothing, so a creation cut off (a full disk, a killed process, two
+creators at once) leaves either nothing or a store the same command finishes: on local
+disk the template is written under a temporary name beside the store and renamed into
+place (one rename wins); on an object store a ``.creating`` marker goes first, the
+root ``zarr.json`` last (a conditional put), and a prefix holding the marker but no root
+metadata counts as not created yet.  Any fsspec URL works (``s3://bucket/key`` with
 ``storage_options``); a plain path is a local directory.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import queue
+import shutil
+import tempfile
 import threading
+import uuid
 import warnings
 from dataclasses import dataclass
 
@@ -23,6 +34,7 @@ import fsspec
 import numpy as np
 import xarray as xr
 import zarr
+from fsspec.implementations.local import LocalFileSystem
 
 from optimal_control.campaign import CampaignSpec
 from optimal_control.relabel import applied_digest, relabel_rows
@@ -44,6 +56,9 @@ class StoreError(ValueError):
 
 
 ROOT_METADATA = "zarr.json"
+#: On an object store, the object that says "creation under way": written before the
+#: template, removed after its root metadata.
+CREATING_MARKER = ".creating"
 
 _DAMAGED_ADVICE = "restore it from a copy, or create the campaign again under a new URL"
 
@@ -159,6 +174,8 @@ def _inspect_root(url: str, storage_options: dict | None) -> dict | None:
     try:
         raw = fs.cat_file(metadata_path)
     except (FileNotFoundError, NotADirectoryError):
+        if fs.exists(f"{path}/{CREATING_MARKER}"):
+            return None  # a creation cut off before its root metadata: not created yet
         if fs.isdir(path) and fs.ls(path, detail=False):
             raise StoreError(
                 f"store: {url} is a directory that is not a campaign store "
@@ -318,6 +335,54 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
     return ds, encoding
 
 
+def _write_template(where: str, ds: xr.Dataset, encoding: dict) -> None:
+    ds.to_zarr(where, mode="w-", compute=False, zarr_format=3, encoding=encoding)
+
+
+def _create_local(path: str, ds: xr.Dataset, encoding: dict) -> None:
+    """The template under a temporary name beside ``path``, then one rename: a creation
+    cut off leaves no store (its temporary directory goes too, unless the process was
+    killed), and of two creators one rename wins while the other finds the store."""
+    path = os.path.abspath(path)
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    building = os.path.join(parent, f".{os.path.basename(path)}.creating-{uuid.uuid4().hex[:12]}")
+    try:
+        _write_template(building, ds, encoding)
+        try:
+            os.rename(building, path)  # atomic; replaces an empty directory, never a full one
+        except OSError as error:
+            if error.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                raise FileExistsError(f"store: {path} already holds a store; nothing was written") from None
+            raise
+    finally:
+        shutil.rmtree(building, ignore_errors=True)
+
+
+def _create_remote(fs, path: str, ds: xr.Dataset, encoding: dict) -> None:
+    """The template built in a local temporary directory, then uploaded: the marker
+    first, the root metadata last with a conditional put (the first creator's wins)."""
+    # A creation cut off before left part of the same template: it is written over (two
+    # creators of different campaigns at once are kept apart by the lease, not here).
+    fs.pipe_file(f"{path}/{CREATING_MARKER}", b"")
+    with tempfile.TemporaryDirectory(prefix="mpc-factory-template-") as local:
+        built = os.path.join(local, "store.zarr")
+        _write_template(built, ds, encoding)
+        files = sorted(
+            os.path.relpath(os.path.join(folder, name), built) for folder, _, names in os.walk(built) for name in names
+        )
+        for name in files:
+            if name != ROOT_METADATA:
+                fs.put_file(os.path.join(built, name), f"{path}/{name}")
+        with open(os.path.join(built, ROOT_METADATA), "rb") as handle:
+            root = handle.read()
+    try:
+        fs.pipe_file(f"{path}/{ROOT_METADATA}", root, mode="create")
+    except FileExistsError:
+        raise FileExistsError(f"store: {path} already holds a store; nothing was written") from None
+    fs.rm_file(f"{path}/{CREATING_MARKER}")
+
+
 def _mismatch_message(url: str, stored: dict, given: dict) -> str:
     fields = sorted(set(stored) | set(given))
     diffs = [
@@ -407,14 +472,12 @@ class TrajectoryStore:
         if cls.exists(url, storage_options):
             raise FileExistsError(f"store: {normalize_url(url)} already holds a store; nothing was written")
         ds, encoding = _template(spec, chunk_size, applied)
-        ds.to_zarr(
-            normalize_url(url),
-            mode="w-",
-            compute=False,
-            zarr_format=3,
-            encoding=encoding,
-            storage_options=with_timeouts(normalize_url(url), storage_options),
-        )
+        target = normalize_url(url)
+        fs, path = fsspec.core.url_to_fs(target, **(with_timeouts(target, storage_options) or {}))
+        if isinstance(fs, LocalFileSystem):
+            _create_local(path, ds, encoding)
+        else:
+            _create_remote(fs, path.rstrip("/"), ds, encoding)
         return cls(url, storage_options)
 
     @classmethod
@@ -464,7 +527,16 @@ class TrajectoryStore:
     ) -> TrajectoryStore:
         """Open ``url`` for resuming ``spec``, or create it; a mismatch raises before any write."""
         store = cls.open_existing(url, spec, chunk_size, storage_options)
-        return store if store is not None else cls.create(url, spec, chunk_size, storage_options, applied)
+        if store is not None:
+            return store
+        try:
+            return cls.create(url, spec, chunk_size, storage_options, applied)
+        except FileExistsError:
+            # Another creator won the race: its store, if it is this campaign's, is ours too.
+            store = cls.open_existing(url, spec, chunk_size, storage_options)
+            if store is None:
+                raise
+            return store
 
     # -- reading -------------------------------------------------------------------
 
