@@ -302,20 +302,64 @@ def _prefect_api():
         server.stop()
 
 
+#: The signal that stopped this command, for its exit code (128 + the signal's number).
+_stopped_by: dict = {"signal": None}
+
+
+def _silence_dead_pipes() -> None:
+    """Point stdout and stderr at /dev/null as soon as they are pipes whose reader is gone
+    (a Ctrl-C reaches ``| tee`` too; a reader killed on its own): every later write would
+    fail, and a failing write (a log line, the progress bar, the last message) must not
+    turn a stop into a crash.  Blocks until no pipe is left to watch: run it in a thread."""
+    import select
+    import stat
+
+    poller = select.poll()
+    watching = set()
+    for fd in (1, 2):
+        try:
+            if stat.S_ISFIFO(os.fstat(fd).st_mode):
+                poller.register(fd, 0)  # no events asked: poll wakes on POLLERR / POLLHUP only
+                watching.add(fd)
+        except OSError:
+            pass
+    while watching:
+        for fd, _ in poller.poll():
+            if fd in watching:
+                poller.unregister(fd)
+                watching.discard(fd)
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, fd)
+                os.close(devnull)
+
+
 @contextlib.contextmanager
 def _stop_on_signals():
-    """SIGTERM as Ctrl-C: the run unwinds (the flow run is marked Crashed, the cluster
-    and the lease are closed) instead of vanishing with its run left Running."""
+    """Ctrl-C and SIGTERM stop the run within seconds, whatever stdout and stderr are: the
+    run unwinds (the flow run is marked Crashed, the cluster and the lease are closed)
+    instead of vanishing with its run left Running.  A pipe whose reader died (with the
+    same Ctrl-C, or killed) is silenced the moment it breaks; a second signal during the
+    unwinding gives the leases back and exits at once."""
     import signal
+    import threading
+
+    threading.Thread(target=_silence_dead_pipes, name="dead-pipe watch", daemon=True).start()
 
     def interrupt(signum, frame):
+        if _stopped_by["signal"] is not None:  # the second Ctrl-C: stop now, lease released
+            from storage.lease import release_all
+
+            release_all()
+            os._exit(128 + signum)
+        _stopped_by["signal"] = signum
         raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    previous = {number: signal.signal(number, interrupt) for number in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 def _interrupted(what: str, resume: str) -> None:
@@ -327,7 +371,8 @@ def _interrupted(what: str, resume: str) -> None:
         highlight=False,
         soft_wrap=True,
     )
-    raise typer.Exit(130)
+    # 130 for Ctrl-C, 143 for SIGTERM: what a shell reports for a process they stopped.
+    raise typer.Exit(128 + (_stopped_by["signal"] or 2))
 
 
 def _field_help(name: str, extra: str = "") -> str:

@@ -129,6 +129,15 @@ def _lost_message(url: str, path_url: str, current: dict | None, what: str) -> s
 _held: dict[str, StoreLease] = {}
 
 
+def release_all() -> None:
+    """Give back every lease this process holds (a command stopping at once)."""
+    for lease in list(_held.values()):
+        try:
+            lease.release()
+        except Exception:  # noqa: BLE001 - the others still go
+            pass
+
+
 def held(url: str) -> StoreLease | None:
     """The lease this process already holds on ``url``, if any."""
     lease = _held.get(normalize_url(url))

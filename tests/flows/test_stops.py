@@ -91,7 +91,8 @@ def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_pat
             os.killpg(process.pid, signal.SIGKILL)
             process.wait()
     output = log_path.read_text()
-    assert process.returncode == 130, output[-3000:]
+    # What a shell reports for a process stopped by the signal: 128 + 2 (SIGINT), 128 + 15 (SIGTERM).
+    assert process.returncode == (130 if how.startswith("SIGINT") else 143), output[-3000:]
     assert stop_seconds < STOP_WITHIN_S
     assert "generate interrupted" in output and "run the same command to resume" in output
     assert "Traceback" not in output.split("generate interrupted")[-1]
