@@ -72,11 +72,13 @@ def _user_errors(command):
         from flows.environment import InvalidSetting
         from flows.prefect_server import ServerDidNotStart
         from flows.slurm import SlurmUnavailable
+        from optimal_control.ocp import SolverOptionError
         from plants.model import ModelNotAvailable
         from storage.store import StoreConfigMismatch, StoreError
 
         refused = (
             ValidationError,
+            SolverOptionError,
             StoreError,
             StoreConfigMismatch,
             ModelNotAvailable,
@@ -237,6 +239,9 @@ def solve_local(
     if show_config:
         _show(cfg)
     store, spec, chunk_size = cfg.store, cfg.campaign, cfg.chunk_size
+    from optimal_control.ocp import check_solver_options
+
+    check_solver_options(spec.nlp_solver, spec.ipopt_options, spec.fatrop_options)
     with StoreLease(store) as lease:  # one writer per store: a second run refuses, naming this one
         handle = TrajectoryStore.open_or_create(store, spec, chunk_size)
         pending = handle.pending_chunks()
@@ -538,7 +543,11 @@ def generate(
     if show_config:
         _show(cfg)
     _check_cluster(cfg)
-    from storage.lease import StoreLease
+    from optimal_control.ocp import check_solver_options
+    from storage.lease import StoreLease, offered
+
+    campaign = cfg.campaign
+    check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
     from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
 
     # Refuse a file, a foreign directory, a damaged or mismatched store here, in one line,
@@ -553,7 +562,7 @@ def generate(
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
-        with _stop_on_signals(), _prefect_api():
+        with _stop_on_signals(), offered(lease), _prefect_api():
             console.print(f"cluster: {cfg.cluster_description}", highlight=False)
             with Progress(*columns, console=console, transient=False) as progress:
                 bar = progress.add_task("planning", total=None)

@@ -58,6 +58,7 @@ from prefect_dask import DaskTaskRunner
 
 from flows.config import ClusterOptions, GenerateConfig
 from flows.runs import current_run_id, label_this_run, link_resumed
+from optimal_control.ocp import check_solver_options
 from storage import schema
 from storage.lease import StoreLease, held
 from storage.store import TrajectoryStore
@@ -320,6 +321,9 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     solved: list[dict] = []
     failed: list[int] = []
     timings: dict[str, Any] = {}
+    # Options the solvers refuse would fail every scenario on every retry: asked now.
+    campaign = config.campaign
+    check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
     # One writer per store: a second run refuses here, naming this one (storage.lease).
     run_id = current_run_id()
     label_this_run()

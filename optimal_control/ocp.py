@@ -104,6 +104,62 @@ INITIAL_GUESSES: dict[str, Callable[[PlantModel, int], np.ndarray]] = {
 }
 
 
+class SolverOptionError(ValueError):
+    """A solver option that IPOPT or fatrop itself refuses (an unknown name, a wrong type)."""
+
+
+def _option_check_nlp() -> dict:
+    x = ca.MX.sym("x", 2)
+    return {"x": x, "f": ca.sumsqr(x - 1), "g": x[0] - x[1]}
+
+
+def _refusal(plugin: str, options: dict) -> str | None:
+    """What ``plugin`` says of ``options`` on a two-variable NLP, None if it takes them:
+    IPOPT checks its options when the solver is built, fatrop on its first solve."""
+    settings = {"print_time": False, "error_on_fail": False}
+    if plugin == "fatrop":
+        settings.update(structure_detection="auto", equality=[True], fatrop=options)
+    else:
+        settings["ipopt"] = options
+    try:
+        solver = ca.nlpsol("option_check", plugin, _option_check_nlp(), settings)
+        if plugin == "fatrop":
+            solver(x0=[0.0, 0.0], lbg=0.0, ubg=0.0)
+    except RuntimeError as error:
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+        said = lines[-1].split(": ", 1)[-1] if lines else type(error).__name__
+        # fatrop sets its options before it solves: a failure of the solve itself (of this
+        # toy NLP, which is no optimal control problem) means they were all taken.
+        return None if said == "An exception was raised in the solver." else said
+    return None
+
+
+def check_solver_options(nlp_solver: str, ipopt_options: dict, fatrop_options: dict) -> None:
+    """Ask the solvers themselves whether they take a campaign's options, before anything
+    is solved or written: a name or type IPOPT or fatrop refuses would fail every
+    scenario on every retry.  IPOPT's are always checked (the rescue attempts use it),
+    fatrop's when it is the campaign's solver.  Raises :class:`SolverOptionError`
+    naming the option, what the solver said, and the fix."""
+    checks = [("ipopt", "ipopt_options", DEFAULT_IPOPT_OPTIONS, dict(ipopt_options or {}))]
+    if nlp_solver == "fatrop":
+        checks.append(("fatrop", "fatrop_options", DEFAULT_FATROP_OPTIONS, dict(fatrop_options or {})))
+    elif fatrop_options:
+        checks.append(("fatrop", "fatrop_options", DEFAULT_FATROP_OPTIONS, dict(fatrop_options)))
+    quiet = {"ipopt": {"print_level": 0, "sb": "yes"}, "fatrop": {"print_level": 0}}
+    for plugin, field_name, defaults, given in checks:
+        if _refusal(plugin, {**defaults, **given, **quiet[plugin]}) is None:
+            continue
+        for name, value in given.items():
+            said = _refusal(plugin, {**quiet[plugin], name: value})
+            if said is not None:
+                raise SolverOptionError(
+                    f"{field_name}.{name}: {plugin} refuses it ({said}; given {value!r}); nothing was "
+                    f"written. Fix or remove the option (the {plugin} documentation lists its options)."
+                )
+        said = _refusal(plugin, {**defaults, **given, **quiet[plugin]})
+        raise SolverOptionError(f"{field_name}: {plugin} refuses these options together ({said}); nothing was written.")
+
+
 @dataclass
 class OcpSolution:
     """One scenario's result; arrays are NaN when nothing usable was found."""

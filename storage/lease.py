@@ -29,6 +29,7 @@ writes the same bytes the new owner writes.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import getpass
 import json
@@ -124,9 +125,10 @@ def _lost_message(url: str, path_url: str, current: dict | None, what: str) -> s
     )
 
 
-#: Leases this process holds, by store URL: a command that took the lease before it
-#: started Prefect hands the same lease to the flow it runs (:func:`held`).
+#: Every lease this process holds, by owner token (for :func:`release_all`).
 _held: dict[str, StoreLease] = {}
+#: Leases a command took before it started Prefect, offered to the flow it runs, by URL.
+_offered: dict[str, StoreLease] = {}
 
 
 def release_all() -> None:
@@ -138,9 +140,20 @@ def release_all() -> None:
             pass
 
 
+@contextlib.contextmanager
+def offered(lease: StoreLease):
+    """Within this block a flow run in this process on ``lease``'s store uses ``lease``
+    (:func:`held`) instead of asking for its own, which it would be refused."""
+    _offered[lease.url] = lease
+    try:
+        yield lease
+    finally:
+        _offered.pop(lease.url, None)
+
+
 def held(url: str) -> StoreLease | None:
-    """The lease this process already holds on ``url``, if any."""
-    lease = _held.get(normalize_url(url))
+    """The lease offered to flow runs of this process on ``url``, if any."""
+    lease = _offered.get(normalize_url(url))
     return lease if lease is not None and lease.held else None
 
 
@@ -317,7 +330,7 @@ class StoreLease:
             self.previous = current
         self.held = True
         self.lost, self.lost_to = False, None
-        _held[self.url] = self
+        _held[self.token] = self
         self._stop.clear()
         self._thread = threading.Thread(target=self._heartbeat, name=f"lease {self.url}", daemon=True)
         self._thread.start()
@@ -369,8 +382,7 @@ class StoreLease:
         if self._thread is not None:
             self._thread.join(timeout=10)
         self.held = False
-        if _held.get(self.url) is self:
-            del _held[self.url]
+        _held.pop(self.token, None)
         current = self.read()
         if current is not None and current.get("owner") == self.token:
             try:

@@ -464,3 +464,81 @@ def test_the_docs_table_counts_and_names_every_row():
         "is in use by",
     ):
         assert message in text, message
+
+
+# -- Solver options the solvers themselves refuse (asked before anything starts) ---------
+
+SOLVER_OPTION_ROWS = {
+    "unknown IPOPT option, nlp_solver ipopt": (
+        {"nlp_solver": "ipopt", "ipopt_options": {"no_such_option": 3}},
+        "ipopt_options.no_such_option: ipopt refuses it (No such IPOPT option: no_such_option",
+    ),
+    "unknown IPOPT option, fatrop (the default)": (
+        {"ipopt_options": {"no_such_option": 3}},
+        "ipopt_options.no_such_option: ipopt refuses it (No such IPOPT option",
+    ),
+    "unknown fatrop option": (
+        {"fatrop_options": {"no_such_option": 1}},
+        "fatrop_options.no_such_option: fatrop refuses it (Fatrop option not supported: no_such_option",
+    ),
+    "IPOPT option of the wrong type": (
+        {"ipopt_options": {"tol": "tight"}},
+        "ipopt_options.tol: ipopt refuses it (type mismatch; given 'tight')",
+    ),
+}
+
+
+@pytest.mark.parametrize("row", SOLVER_OPTION_ROWS)
+def test_generate_cli_refuses_solver_options_the_solvers_refuse(row, existing_store, tmp_path):
+    """Checked by IPOPT and fatrop on a toy NLP before the lease, the server or the cluster:
+    before, every chunk failed after its retries (ipopt), or fatrop took them silently."""
+    extra, message = SOLVER_OPTION_ROWS[row]
+    config = tmp_path / "campaign.yaml"
+    config.write_text(yaml.safe_dump({**BASE_GENERATE, "store": str(existing_store), **extra}))
+    before = _digest(existing_store)
+    code, stderr, stdout = _cli("generate", "--config", config)
+    assert_one_line_naming(code, stderr, message, "nothing was written")
+    assert "temporary server" not in stdout
+    assert _digest(existing_store) == before
+
+
+def test_generate_flow_refuses_solver_options_before_the_lease(prefect_server, tmp_path):
+    """A UI run meets the same check in the flow: no lease taken, no store created."""
+    from optimal_control.ocp import SolverOptionError
+    from storage.lease import lease_url
+
+    url = str(tmp_path / "new.zarr")
+    with pytest.raises(SolverOptionError, match="No such IPOPT option"):
+        generate(GenerateConfig(**BASE_GENERATE, store=url, workers=1, ipopt_options={"no_such_option": 3}))
+    assert not Path(url).exists() and not Path(lease_url(url)).exists()
+
+
+def test_generate_cli_on_a_busy_store_is_refused_before_any_server_naming_host_pid_and_command(existing_store):
+    """The lease is taken by the CLI itself, before Prefect or Dask start: a busy store is
+    refused in one line naming its owner by host, pid and command, with no traceback
+    in a log (before: after a server and a cluster started, naming `engine.py`)."""
+    import os
+    import socket
+
+    from storage.lease import StoreLease
+
+    before = _digest(existing_store)
+    with StoreLease(str(existing_store), ttl=60, command="mpc-factory generate --store elsewhere"):
+        code, stderr, stdout = _cli(
+            "generate",
+            "--store",
+            existing_store,
+            "--model",
+            "van_der_pol",
+            "--n-scenarios",
+            8,
+            "--seed",
+            3,
+            "--horizon",
+            20,
+        )
+    assert_one_line_naming(
+        code, stderr, f"@{socket.gethostname()} pid {os.getpid()}", "`mpc-factory generate --store elsewhere`"
+    )
+    assert "temporary server" not in stdout and "cluster" not in stdout
+    assert _digest(existing_store) == before

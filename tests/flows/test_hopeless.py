@@ -1,0 +1,89 @@
+"""Failures no retry can fix are not retried and name their cause: a disk that fills
+mid-run stops `generate` at its first failed chunk with "No space left on device" (before:
+every remaining chunk was solved and retried on the full disk, and the last line never
+said why); a read-only store is refused naming it."""
+
+import errno
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from optimal_control.campaign import CampaignSpec
+from storage.store import TrajectoryStore
+from tasks.prefect_tasks import hopeless
+from tasks.solving import solve_chunk, solve_scenarios
+from tests.prefect_server import BIN
+from tests.processes import temporary_server_environment
+from tests.storage.test_creation import small_disk  # noqa: F401  (the 1 MB tmpfs)
+
+CAMPAIGN = dict(model="van_der_pol", n_scenarios=40, seed=2, horizon=20)
+
+
+def _generate(url, env):
+    return subprocess.run(
+        [
+            str(BIN / "mpc-factory"),
+            "generate",
+            "--store",
+            str(url),
+            "--model",
+            CAMPAIGN["model"],
+            "--n-scenarios",
+            str(CAMPAIGN["n_scenarios"]),
+            "--seed",
+            str(CAMPAIGN["seed"]),
+            "--horizon",
+            str(CAMPAIGN["horizon"]),
+            "--chunk-size",
+            "2",
+            "--workers",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+
+
+def test_a_disk_that_fills_mid_run_stops_generate_at_once_naming_the_cause(small_disk, tmp_path):  # noqa: F811
+    url = small_disk / "c.zarr"
+    TrajectoryStore.create(str(url), CampaignSpec(**CAMPAIGN), chunk_size=2)
+    stat = os.statvfs(small_disk)
+    with open(small_disk / "ballast", "wb") as handle:  # room for the lease and its renewals only
+        handle.write(b"\0" * (stat.f_bavail * stat.f_frsize - 16 * 1024))
+    done = _generate(url, temporary_server_environment(tmp_path / "home"))
+    output = done.stdout + done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert done.returncode == 1, output[-3000:]
+    assert "No space left on device" in last and "free space" in last, last
+    assert "retrying" not in output, "a chunk was retried on a full disk"
+    assert "not retried" in output
+    status = np.asarray(TrajectoryStore(str(url)).status())
+    assert np.sum(status != 0) == 0, "nothing fits, nothing is marked done"
+
+
+def test_a_read_only_store_is_named_as_such_and_not_retried(small_disk, tmp_path):  # noqa: F811
+    url = small_disk / "c.zarr"
+    spec = CampaignSpec(**CAMPAIGN)
+    TrajectoryStore.create(str(url), spec, chunk_size=2)
+    if subprocess.run(["mount", "-o", "remount,ro", str(small_disk)]).returncode != 0:
+        pytest.skip("cannot remount the tmpfs read-only")
+    store = TrajectoryStore(str(url))
+    with pytest.raises(OSError) as raised:
+        store.write_chunk(0, solve_scenarios(store.spec, np.arange(2)))
+    assert raised.value.errno == errno.EROFS
+    assert "read-only" in hopeless(raised.value)
+    with pytest.raises(OSError):
+        solve_chunk(str(url), 1)
+    done = _generate(url, temporary_server_environment(tmp_path / "home"))
+    assert done.returncode == 1 and "Read-only file system" in done.stderr, done.stderr
+    assert "temporary server" not in done.stdout, "refused before Prefect starts"
+
+
+def test_errors_a_retry_may_fix_are_retried():
+    assert hopeless(ConnectionResetError(errno.ECONNRESET, "reset")) is None
+    assert hopeless(RuntimeError("a solver crashed")) is None
+    assert "no space" in hopeless(OSError(errno.ENOSPC, "No space left on device", "/x"))
