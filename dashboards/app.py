@@ -86,6 +86,9 @@ class FactoryDashboard:
         self.controllers = ControllersView(static_export)
         self.title = self.campaign.title  # the campaign's heading, as before
         self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.unusable = pn.pane.Markdown("", sizing_mode="stretch_width")  # stores it cannot show, and why
+        self._problems: dict[str, str] = {}
+        self._listed: list[str] | None = None
         self.results_message = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.views = pn.Column(self.campaign.layout, name="Campaign")
         # A served session renders a tab when it is opened; the export renders them all.
@@ -116,6 +119,7 @@ class FactoryDashboard:
             "# mpc-data-factory",
             header,
             pn.pane.Markdown(f"Store root: `{self.root}`"),
+            self.unusable,
             self.tabs,
             sizing_mode="stretch_width",
         )
@@ -138,10 +142,17 @@ class FactoryDashboard:
                 self._render(name)
 
     def _render(self, name: str) -> None:
-        if name == "Campaign" and self._ds is not None:
-            self.campaign.show(self._ds, self.selector.value)
-        elif name == "Trajectory explorer" and self._ds is not None:
-            self.explorer.show(self._ds, self.selector.value)
+        if name in ("Campaign", "Trajectory explorer") and self._ds is not None:
+            try:
+                if name == "Campaign":
+                    self.campaign.show(self._ds, self.selector.value)
+                else:
+                    self.explorer.show(self._ds, self.selector.value)
+            except Exception as error:  # noqa: BLE001 - this store is not shown, the app goes on
+                self._fingerprint = None
+                self._say(
+                    f"**Cannot show {self.selector.value}:** {' '.join(str(error).split())}" + self._damage_lines()
+                )
         elif name == "Learning" and self._results is not None:
             results, directory, label = self._results
             self.learning.show(results, data.load_records(directory), label)
@@ -190,14 +201,29 @@ class FactoryDashboard:
         """Re-list the stores and re-read the selected one; re-render when something
         changed (or ``force``). Returns whether the views were re-rendered."""
         listing = catalog.listing(self.root)
-        names = listing[0]
+        found = listing[0]
         if listing[1:] != self._listing[1:]:
             self._listing = listing
-            for selector, found in ((self.results_selector, listing[1]), (self.baselines_selector, listing[2])):
-                if found != list(selector.options):
+            for selector, found_here in ((self.results_selector, listing[1]), (self.baselines_selector, listing[2])):
+                if found_here != list(selector.options):
                     current = selector.value
-                    selector.options = found
-                    selector.value = current if current in found else (found[0] if found else None)
+                    selector.options = found_here
+                    selector.value = current if current in found_here else (found_here[0] if found_here else None)
+        if found != self._listed or force:
+            # One store it cannot use is listed with its reason; the others stay usable.
+            self._listed = found
+            self._problems = {
+                name: problem
+                for name in found
+                if (problem := catalog.store_problem(catalog.join(self.root, name))) is not None
+            }
+            self.unusable.object = (
+                "**Stores that cannot be shown:**\n\n"
+                + "\n".join(f"- `{name}`: {problem}" for name, problem in self._problems.items())
+                if self._problems
+                else ""
+            )
+        names = [name for name in found if name not in self._problems]
         if names != list(self.selector.options):
             current = self.selector.value
             self._updating = True
@@ -211,23 +237,35 @@ class FactoryDashboard:
             ds = self._open_selected()
             if ds is not None:
                 ds = data.with_small_loaded(ds)
-        except (FileNotFoundError, ValueError, KeyError) as error:
+        except Exception as error:  # noqa: BLE001 - a damaged store: say so, with what check would report
             self._fingerprint = None
-            self._say(f"**Cannot read {self.selector.value}:** {error}")
+            self._say(f"**Cannot read {self.selector.value}:** {' '.join(str(error).split())}" + self._damage_lines())
             return True
         fingerprint = catalog.fingerprint(names, ds)
         if not force and fingerprint == self._fingerprint:
             return False
         self._fingerprint = fingerprint
         if ds is None:
-            self._say(f"No campaign store (`*.zarr`) under `{self.root}` yet.")
+            self._say(
+                f"No campaign store under `{self.root}` that can be shown (see the list above)."
+                if self._problems
+                else f"No campaign store (`*.zarr`) under `{self.root}` yet."
+            )
             return True
         self.message.object = ""
         self.views.visible = True
         self._ds = ds
+        self.campaign.warn(catalog.damage(catalog.join(self.root, self.selector.value)))
         self._stale |= {"Campaign", "Trajectory explorer"}
         self._render_stale()
         return True
+
+    def _damage_lines(self) -> str:
+        try:
+            found = catalog.damage(catalog.join(self.root, self.selector.value))
+        except Exception:  # noqa: BLE001 - the error above already says what is wrong
+            return ""
+        return "".join(f"\n- {line}" for line in found) if found else ""
 
     def _say(self, text: str) -> None:
         self.campaign.title.object = ""

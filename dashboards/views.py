@@ -101,7 +101,19 @@ class CampaignView(_View):
             pn.Row(self.input_plot, pn.Column(self.dispersion_plot, self.ratios)),
             self.trajectory_plot,
         )
-        self.layout = pn.Column(self.title, self.message, self.body, sizing_mode="stretch_width", name="Campaign")
+        self.damage = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.layout = pn.Column(
+            self.title, self.message, self.damage, self.body, sizing_mode="stretch_width", name="Campaign"
+        )
+
+    def warn(self, damage: list[str]) -> None:
+        """Damage the cheap checks found (:func:`dashboards.catalog.damage`); empty: none."""
+        self.damage.object = (
+            "**Warning: this store is damaged** (`mpc-factory check` reports it in full):\n\n"
+            + "\n".join(f"- {line}" for line in damage)
+            if damage
+            else ""
+        )
 
     @_held
     def show(self, ds: xr.Dataset, name: str) -> None:

@@ -210,8 +210,59 @@ def test_dashboard_without_stores_says_so(tmp_path):
 def test_dashboard_reports_an_unreadable_store(tmp_path):
     (tmp_path / "broken.zarr").mkdir()
     board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
-    assert "Cannot read broken.zarr" in board.message.object
+    assert "`broken.zarr`: store: no campaign store at" in board.unusable.object
+    assert board.selector.options == [] and "that can be shown" in board.message.object
     assert board.views.visible is False
+
+
+def test_one_store_it_cannot_use_is_listed_with_its_reason_and_the_others_work(tmp_path, half_solved):
+    """A first store naming a model this process lacks (never imported), one of a newer
+    schema, and a good one: the bad two are listed with their reasons, the good one shows
+    (before: the whole app failed with a raw ModelNotAvailable traceback)."""
+    import json
+
+    _root, store = half_solved
+    for name in ("a_untrusted.zarr", "b_newer.zarr", "c_good.zarr"):
+        shutil.copytree(store.url, tmp_path / name)
+
+    def edit(name, change):
+        metadata = tmp_path / name / "zarr.json"
+        root = json.loads(metadata.read_text())
+        change(root["attributes"])
+        root.pop("consolidated_metadata", None)
+        metadata.write_text(json.dumps(root))
+
+    def untrusted(attrs):
+        config = json.loads(attrs["campaign_config"])
+        config["model"] = "evilmod:PLANT"
+        attrs["campaign_config"] = json.dumps(config)
+
+    edit("a_untrusted.zarr", untrusted)
+    edit("b_newer.zarr", lambda attrs: attrs.update(schema_version=99))
+    board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
+    assert board.selector.options == ["c_good.zarr"] and "Campaign c_good" in board.title.object
+    listed = board.unusable.object
+    assert "`a_untrusted.zarr`:" in listed and "evilmod:PLANT" in listed and "Traceback" not in listed
+    assert "`b_newer.zarr`: written with schema 99" in listed
+    assert board.campaign.damage.object == "" and board.views.visible is True
+
+
+def test_the_campaign_view_warns_of_damage_and_a_store_it_cannot_read_says_why(tmp_path, half_solved):
+    import zarr
+
+    _root, store = half_solved
+    for name in ("a_truncated.zarr", "b_nan.zarr"):
+        shutil.copytree(store.url, tmp_path / name)
+    chunk = tmp_path / "a_truncated.zarr" / "cost" / "c" / "0"
+    chunk.write_bytes(chunk.read_bytes()[:5])
+    zarr.open_group(str(tmp_path / "b_nan.zarr"), mode="r+")["cost"][0] = np.nan  # a solved scenario's
+    board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
+    assert "Cannot read a_truncated.zarr" in board.message.object
+    assert "unreadable chunk: cost, chunk 0 (scenarios 0..2)" in board.message.object
+    board.selector.value = "b_nan.zarr"
+    assert board.views.visible is True and "Campaign b_nan" in board.title.object
+    warning = board.campaign.damage.object
+    assert "this store is damaged" in warning and "non-finite solved data: cost of 1 solved scenarios" in warning
 
 
 def test_explorer_draws_the_chosen_scenario_window_and_samples(factory_root):
