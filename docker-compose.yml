@@ -20,7 +20,8 @@
 # to the host:port the browsers use). The Dask scheduler (8786) is never published:
 # whoever reaches it runs code on the workers, which hold the stores read-write; only
 # the services of this file reach it. The Prefect API asks for basic auth; credentials
-# come from .env, and compose refuses to start without them.
+# come from .env, and compose refuses to start without them or with the placeholders
+# of .env.example (the credentials-check service).
 #
 # Names, paths and ports agree with flows/deploy_settings.py; tests/test_compose.py
 # checks this file against the code without a Docker engine.
@@ -32,8 +33,21 @@ x-factory-image: &factory-image
     dockerfile: Dockerfile
 
 services:
+  # Refuses the placeholder credentials of .env.example (a required variable refuses only
+  # unset ones): the stack's roots below start only once this check has succeeded.
+  credentials-check:
+    <<: *factory-image
+    command: python -m flows.credentials
+    environment:
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (copy .env.example)}
+      PREFECT_AUTH_STRING: ${PREFECT_AUTH_STRING:?set PREFECT_AUTH_STRING in .env (copy .env.example)}
+    restart: "no"
+
   postgres:
     image: postgres:16
+    depends_on:
+      credentials-check:
+        condition: service_completed_successfully
     environment:
       POSTGRES_USER: ${POSTGRES_USER:?set POSTGRES_USER in .env (copy .env.example)}
       POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (copy .env.example)}
@@ -74,6 +88,9 @@ services:
   dask-scheduler:
     <<: *factory-image
     command: dask scheduler --host 0.0.0.0 --port 8786 --dashboard-address :8787
+    depends_on:
+      credentials-check:
+        condition: service_completed_successfully
     # 8786 is not published: only the runner and the workers, on this file's network, reach it.
     ports:
       - "${MPC_FACTORY_PUBLISH_ADDRESS:-127.0.0.1}:8787:8787"
@@ -119,6 +136,9 @@ services:
     # Websocket connections only from the page as the browser addresses it (localhost:5006
     # through the loopback port); set MPC_FACTORY_DASHBOARD_ORIGIN=host:port when opening it.
     command: mpc-factory dashboard --port 5006 --address 0.0.0.0 --allow-websocket-origin ${MPC_FACTORY_DASHBOARD_ORIGIN:-localhost:5006} --allow-websocket-origin 127.0.0.1:5006
+    depends_on:
+      credentials-check:
+        condition: service_completed_successfully
     environment:
       MPC_FACTORY_STORE_ROOT: /data/stores
     volumes:

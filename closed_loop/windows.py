@@ -23,8 +23,8 @@ def output_windows(y: np.ndarray, M: int) -> np.ndarray:
     y = np.asarray(y, dtype=float)
     if y.ndim != 3:
         raise ValueError(f"y: expected (batch, time, output), got shape {y.shape}")
-    if M < 0:
-        raise ValueError(f"M: must be >= 0, got {M}")
+    if isinstance(M, (bool, np.bool_)) or not isinstance(M, (int, np.integer)) or M < 0:
+        raise ValueError(f"M: must be an integer >= 0, got {M!r}")  # a bool is an int to Python
     batch, length, n_y = y.shape
     if length < M + 1:
         raise ValueError(f"y: need at least M + 1 = {M + 1} times, got {length}")

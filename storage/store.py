@@ -335,6 +335,12 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
     return ds, encoding
 
 
+def _check_chunk_size(chunk_size) -> None:
+    # A bool is an int to Python: chunk_size=True would silently be 1.
+    if isinstance(chunk_size, (bool, np.bool_)) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size: must be an integer >= 1, got {chunk_size!r}")
+
+
 def _write_template(where: str, ds: xr.Dataset, encoding: dict) -> None:
     ds.to_zarr(where, mode="w-", compute=False, zarr_format=3, encoding=encoding)
 
@@ -467,8 +473,7 @@ class TrajectoryStore:
     ) -> TrajectoryStore:
         """Write the template of ``spec``; refuses to touch an existing store.  A relabel
         campaign also needs ``applied``, the cloud's applied inputs (C, N, n_u)."""
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
+        _check_chunk_size(chunk_size)
         if cls.exists(url, storage_options):
             raise FileExistsError(f"store: {normalize_url(url)} already holds a store; nothing was written")
         ds, encoding = _template(spec, chunk_size, applied)
@@ -490,8 +495,7 @@ class TrajectoryStore:
     ) -> TrajectoryStore | None:
         """The store at ``url`` if it holds ``spec`` chunked by ``chunk_size``, None if there
         is none yet; anything else raises before any write (a mismatch, a file, damage)."""
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
+        _check_chunk_size(chunk_size)
         if not cls.exists(url, storage_options):
             return None
         store = cls(url, storage_options)

@@ -59,9 +59,10 @@ class TrainingSet:
 
 def check_window_lengths(M: int, m: int, horizon: int) -> None:
     """Reject (M, m) that do not fit an N-step trajectory, naming the field and range."""
-    if not isinstance(M, (int, np.integer)) or M < 0:
+    # A bool is an int to Python: M=True would silently be M = 1.
+    if isinstance(M, (bool, np.bool_)) or not isinstance(M, (int, np.integer)) or M < 0:
         raise ValueError(f"M: must be an integer >= 0, got {M!r}")
-    if not isinstance(m, (int, np.integer)) or m < 1:
+    if isinstance(m, (bool, np.bool_)) or not isinstance(m, (int, np.integer)) or m < 1:
         raise ValueError(f"m: must be an integer >= 1, got {m!r}")
     if M + m > horizon:
         raise ValueError(

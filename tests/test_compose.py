@@ -531,3 +531,48 @@ def test_the_dashboard_accepts_websockets_from_its_own_origin_only(raw_compose, 
     # Opened to a host name, the origin follows the one setting.
     opened = interpolate(raw_compose, {**example_env, "MPC_FACTORY_DASHBOARD_ORIGIN": f"factory.example:{port}"})
     assert f"factory.example:{port}" in command(opened["services"]["dashboard"])
+
+
+def test_the_stack_refuses_the_placeholder_credentials_of_the_example_file(services, example_env):
+    """`cp .env.example .env` then `docker compose up`: every service waits for the
+    credentials check (directly or through what it depends on), and the check, run as
+    the service runs it with the example's values, refuses them in one line each."""
+    import sys
+
+    from flows.credentials import CREDENTIALS, PLACEHOLDER_MARK
+
+    check = services["credentials-check"]
+    assert command(check) == ["python", "-m", "flows.credentials"]
+
+    def waits_for_check(name: str, seen=()) -> bool:
+        depends = services[name].get("depends_on") or {}
+        if isinstance(depends, list):
+            depends = {dependency: {} for dependency in depends}
+        if depends.get("credentials-check", {}).get("condition") == "service_completed_successfully":
+            return True
+        return any(waits_for_check(d, (*seen, name)) for d in depends if d not in seen)
+
+    for name in services:
+        if name != "credentials-check":
+            assert waits_for_check(name), f"{name} starts without the credentials check"
+    for name in CREDENTIALS:
+        assert PLACEHOLDER_MARK in example_env[name], f".env.example's {name} is not a placeholder the check knows"
+
+    def run(environment):
+        return subprocess.run(
+            [sys.executable, *command(check)[1:]],
+            env={**os.environ, **environment, "PYTHONPATH": str(ROOT)},
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
+    refused = run(env(check))
+    assert refused.returncode == 1
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 2 and all("still the placeholder of .env.example" in line for line in lines), lines
+    assert "POSTGRES_PASSWORD" in lines[0] and "PREFECT_AUTH_STRING" in lines[1]
+    short = run({"POSTGRES_PASSWORD": "secret", "PREFECT_AUTH_STRING": "admin:" + "b" * 32})
+    assert short.returncode == 1 and "POSTGRES_PASSWORD: its secret must be at least 12" in short.stderr
+    accepted = run({"POSTGRES_PASSWORD": "a" * 32, "PREFECT_AUTH_STRING": "admin:" + "b" * 32})
+    assert accepted.returncode == 0, accepted.stderr

@@ -542,3 +542,37 @@ def test_generate_cli_on_a_busy_store_is_refused_before_any_server_naming_host_p
     )
     assert "temporary server" not in stdout and "cluster" not in stdout
     assert _digest(existing_store) == before
+
+
+# -- Booleans where a count is expected (a bool is an int to Python) ---------------------
+
+COUNT_ROWS = {
+    "derive_training_set(M=True)": ("derive", {"M": True, "m": 2}, "M: must be an integer >= 0, got True"),
+    "derive_training_set(m=True)": ("derive", {"M": 2, "m": True}, "m: must be an integer >= 1, got True"),
+    "TrajectoryStore.create(chunk_size=True)": ("create", {}, "chunk_size: must be an integer >= 1, got True"),
+    "output_windows(M=False)": ("windows", {}, "M: must be an integer >= 0, got False"),
+}
+
+
+@pytest.mark.parametrize("row", COUNT_ROWS)
+def test_booleans_are_refused_where_a_count_is_expected(row, existing_store, tmp_path):
+    """Before: derive_training_set(M=True) was taken as M = 1."""
+    import numpy as np
+    import xarray as xr
+
+    from closed_loop.windows import output_windows
+    from optimal_control.campaign import CampaignSpec
+    from storage.store import TrajectoryStore
+    from storage.training import derive_training_set
+
+    how, arguments, message = COUNT_ROWS[row]
+    before = _digest(existing_store)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        if how == "derive":
+            derive_training_set(xr.open_zarr(str(existing_store)), **arguments)
+        elif how == "create":
+            TrajectoryStore.create(str(tmp_path / "new.zarr"), CampaignSpec(**BASE_GENERATE), chunk_size=True)
+        else:
+            output_windows(np.zeros((1, 5, 1)), False)
+    assert _digest(existing_store) == before
+    assert not (tmp_path / "new.zarr").exists()

@@ -143,7 +143,7 @@ def test_bad_campaign_config_is_rejected_early(kwargs, message):
 
 
 def test_bad_chunk_size_and_chunk_index_are_rejected(tmp_path, solved_store, small_spec):
-    with pytest.raises(ValueError, match="chunk_size: must be >= 1"):
+    with pytest.raises(ValueError, match="chunk_size: must be an integer >= 1"):
         TrajectoryStore.create(str(tmp_path / "x.zarr"), small_spec, chunk_size=0)
     assert not (tmp_path / "x.zarr").exists()
     with pytest.raises(ValueError, match=r"chunk_index: must be in \[0, 2\]"):
