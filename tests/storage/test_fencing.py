@@ -94,7 +94,9 @@ def _freeze_take_over_wake(url, env, storage_options, digest, tmp_path):
             assert taker.generation == 2
             at_take_over = digest()
             os.kill(run.pid, signal.SIGCONT)
+            woken = time.monotonic()
             _, err = run.communicate(timeout=120)
+            stop_seconds = time.monotonic() - woken
             late = _late_writes(at_take_over, digest())
             assert (probe.read() or {}).get("owner") == taker.token, "the woken run touched the new owner's lease"
         finally:
@@ -108,7 +110,10 @@ def _freeze_take_over_wake(url, env, storage_options, digest, tmp_path):
     line = err.strip()
     assert run.returncode == 2, (run.returncode, err)
     assert "\n" not in line and "lost its lease" in line and f"pid {os.getpid()}" in line, line
-    print(f"after the take-over the woken run changed {len(late)} files: {sorted(late)}")
+    print(
+        f"woken, the run stopped in {stop_seconds:.1f} s (exit {run.returncode}); after the take-over "
+        f"it changed {len(late)} files: {sorted(late)}"
+    )
     return at_take_over
 
 
