@@ -1,3 +1,5 @@
+import subprocess
+
 import pytest
 
 import flows  # noqa: F401 - its environment defaults, before anything imports Prefect or Dask
@@ -39,3 +41,17 @@ def validation_stores(tmp_path_factory):
         "ideal": make_store(root, "ideal", n_scenarios=8, seed=101),
         "nominal": make_store(root, "nominal", n_scenarios=8, seed=101, nominal_w=True),
     }
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MB tmpfs (needs root; skipped where mounting is not permitted)."""
+    mount = tmp_path / "small"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)

@@ -16,7 +16,6 @@ from tasks.prefect_tasks import hopeless
 from tasks.solving import solve_chunk, solve_scenarios
 from tests.prefect_server import BIN
 from tests.processes import temporary_server_environment
-from tests.storage.test_creation import small_disk  # noqa: F401  (the 1 MB tmpfs)
 
 CAMPAIGN = dict(model="van_der_pol", n_scenarios=40, seed=2, horizon=20)
 
@@ -48,7 +47,7 @@ def _generate(url, env):
     )
 
 
-def test_a_disk_that_fills_mid_run_stops_generate_at_once_naming_the_cause(small_disk, tmp_path):  # noqa: F811
+def test_a_disk_that_fills_mid_run_stops_generate_at_once_naming_the_cause(small_disk, tmp_path):
     url = small_disk / "c.zarr"
     TrajectoryStore.create(str(url), CampaignSpec(**CAMPAIGN), chunk_size=2)
     stat = os.statvfs(small_disk)
@@ -65,7 +64,7 @@ def test_a_disk_that_fills_mid_run_stops_generate_at_once_naming_the_cause(small
     assert np.sum(status != 0) == 0, "nothing fits, nothing is marked done"
 
 
-def test_a_read_only_store_is_named_as_such_and_not_retried(small_disk, tmp_path):  # noqa: F811
+def test_a_read_only_store_is_named_as_such_and_not_retried(small_disk, tmp_path):
     url = small_disk / "c.zarr"
     spec = CampaignSpec(**CAMPAIGN)
     TrajectoryStore.create(str(url), spec, chunk_size=2)

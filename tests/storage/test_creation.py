@@ -11,28 +11,12 @@ import time
 import uuid
 
 import numpy as np
-import pytest
 import xarray as xr
 
 from optimal_control.campaign import CampaignSpec
 from storage.store import CREATING_MARKER, TrajectoryStore
 from tests.prefect_server import BIN
 from tests.storage.conftest import SMALL
-from tests.storage.test_s3 import bucket, s3_endpoint  # noqa: F401  (the moto fixtures)
-
-
-@pytest.fixture
-def small_disk(tmp_path):
-    """A 1 MB tmpfs (needs root; skipped where mounting is not permitted)."""
-    mount = tmp_path / "small"
-    mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
-    try:
-        yield mount
-    finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
 def _solve_local(url):
@@ -129,7 +113,7 @@ def test_twelve_racing_pairs_of_creators_both_get_the_one_store(tmp_path):
     assert sorted(name for name in os.listdir(tmp_path) if "creating" in name) == [], "debris of a creation"
 
 
-def test_an_object_store_creation_cut_off_before_its_root_metadata_is_finished(bucket):  # noqa: F811
+def test_an_object_store_creation_cut_off_before_its_root_metadata_is_finished(bucket):
     import s3fs
 
     fs = s3fs.S3FileSystem(**bucket)

@@ -22,7 +22,7 @@ import zarr
 
 from storage.lease import LeaseLost, StoreLease, lease_url
 from tests.prefect_server import BIN
-from tests.storage.test_s3 import CREDENTIALS, bucket, s3_endpoint  # noqa: F401  (the moto fixtures)
+from tests.storage.conftest import CREDENTIALS
 
 TTL = "5"  # seconds: short, so the frozen run's lease expires quickly; long enough for a loaded machine
 
@@ -135,7 +135,7 @@ def test_a_frozen_writer_whose_lease_was_taken_over_stops_before_its_next_write(
     _finish_and_compare(url, env, None, solved_store)
 
 
-def test_the_same_on_s3(tmp_path, bucket, s3_endpoint, solved_store):  # noqa: F811
+def test_the_same_on_s3(tmp_path, bucket, s3_endpoint, solved_store):
     import s3fs
 
     url = "s3://campaigns/fenced.zarr"
