@@ -116,7 +116,7 @@ def _option_check_nlp() -> dict:
 def _refusal(plugin: str, options: dict) -> str | None:
     """What ``plugin`` says of ``options`` on a two-variable NLP, None if it takes them:
     IPOPT checks its options when the solver is built, fatrop on its first solve."""
-    settings = {"print_time": False, "error_on_fail": False}
+    settings: dict[str, object] = {"print_time": False, "error_on_fail": False}
     if plugin == "fatrop":
         settings.update(structure_detection="auto", equality=[True], fatrop=options)
     else:
@@ -145,7 +145,7 @@ def check_solver_options(nlp_solver: str, ipopt_options: dict, fatrop_options: d
         checks.append(("fatrop", "fatrop_options", DEFAULT_FATROP_OPTIONS, dict(fatrop_options or {})))
     elif fatrop_options:
         checks.append(("fatrop", "fatrop_options", DEFAULT_FATROP_OPTIONS, dict(fatrop_options)))
-    quiet = {"ipopt": {"print_level": 0, "sb": "yes"}, "fatrop": {"print_level": 0}}
+    quiet: dict[str, dict] = {"ipopt": {"print_level": 0, "sb": "yes"}, "fatrop": {"print_level": 0}}
     for plugin, field_name, defaults, given in checks:
         if _refusal(plugin, {**defaults, **given, **quiet[plugin]}) is None:
             continue
