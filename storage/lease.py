@@ -22,9 +22,10 @@ may wake up after another run took the lease over.  So every write is fenced
 (:class:`Fence`): before a chunk's data and again before its status mark, the writer
 reads the lease and stops with :class:`LeaseLost` unless the lease still names its own
 owner token and has not expired; the heartbeat does the same check.  What is left is
-the instant between that read and the write it guards: a writer frozen exactly there
-writes one chunk late; a chunk's data is a pure function of (seed, scenario id), so it
-writes the same bytes the new owner writes.
+the time between that read and the region write it guards (on S3 a put per variable,
+much of a chunk's time): a writer frozen there finishes that one write when woken, the
+data or the status mark of the chunk in flight, never a second chunk; a chunk's data
+is a pure function of (seed, scenario id), so it writes the bytes the new owner writes.
 """
 
 from __future__ import annotations

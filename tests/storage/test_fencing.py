@@ -64,14 +64,13 @@ def local_files(url):
 
 
 def _late_writes(before: dict, after: dict) -> set[str]:
-    """What the woken run may still have changed: the data files of the one chunk whose
-    region write was in flight when it froze (zarr writes a region file by file, and a
-    process frozen inside that write finishes it when woken), never a status mark,
-    never metadata, never a second chunk."""
+    """What the woken run may still have changed: the files of the one chunk whose write
+    was in flight when it froze between a fence check and the write it guards (a region
+    write goes file by file, and a process frozen inside it finishes it when woken): that
+    chunk's data, or its status mark after its data.  Never metadata, never a second chunk."""
     changed = {key for key in set(before) | set(after) if before.get(key) != after.get(key)}
     chunks = {key.rsplit("/c/", 1)[1].split("/")[0] for key in changed if "/c/" in key}
     assert all("/c/" in key for key in changed), f"metadata changed: {sorted(changed)}"
-    assert not any(key.startswith("status/") for key in changed), f"a status mark was written: {sorted(changed)}"
     assert len(chunks) <= 1, f"more than one chunk written after the take-over: {sorted(changed)}"
     return changed
 
@@ -142,7 +141,9 @@ def test_the_same_on_s3(tmp_path, bucket, s3_endpoint, solved_store):
     fs = s3fs.S3FileSystem(**bucket)
     env = {
         **os.environ,
-        "MPC_FACTORY_LEASE_TTL": TTL,
+        # Each heartbeat is a read and a put through moto: on a loaded machine a 5 s lease
+        # expired before the first chunk once.
+        "MPC_FACTORY_LEASE_TTL": "15",
         "COLUMNS": "300",
         "AWS_ENDPOINT_URL": s3_endpoint,
         "AWS_ACCESS_KEY_ID": CREDENTIALS["key"],
