@@ -339,7 +339,8 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         ).acquire()
     else:
         lease = given
-        lease.run = run_id and str(run_id)  # recorded from its next heartbeat
+        lease.run = run_id and str(run_id)
+        lease.renew()  # records the run now: a run taking over after a crash learns which it resumes
     resumes = (lease.previous or {}).get("run")
     if resumes:
         link_resumed(resumes)
