@@ -13,7 +13,7 @@ from pathlib import Path
 
 import psutil
 
-from tests.prefect_server import free_port
+from flows.prefect_server import free_port
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "reliability.md"
 WILDCARDS = {"0.0.0.0", "::", ""}

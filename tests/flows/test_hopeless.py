@@ -10,11 +10,11 @@ import subprocess
 import numpy as np
 import pytest
 
+from flows.prefect_server import PROGRAMS as BIN
 from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
 from tasks.prefect_tasks import hopeless
 from tasks.solving import solve_chunk, solve_scenarios
-from tests.prefect_server import BIN
 from tests.processes import temporary_server_environment
 
 CAMPAIGN = dict(model="van_der_pol", n_scenarios=40, seed=2, horizon=20)

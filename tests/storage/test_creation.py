@@ -13,9 +13,9 @@ import uuid
 import numpy as np
 import xarray as xr
 
+from flows.prefect_server import PROGRAMS as BIN
 from optimal_control.campaign import CampaignSpec
 from storage.store import CREATING_MARKER, TrajectoryStore
-from tests.prefect_server import BIN
 from tests.storage.conftest import SMALL
 
 

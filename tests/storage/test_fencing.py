@@ -20,8 +20,8 @@ import pytest
 import xarray as xr
 import zarr
 
+from flows.prefect_server import PROGRAMS as BIN
 from storage.lease import LeaseLost, StoreLease, lease_url
-from tests.prefect_server import BIN
 from tests.storage.conftest import CREDENTIALS
 
 TTL = "5"  # seconds: short, so the frozen run's lease expires quickly; long enough for a loaded machine
