@@ -87,10 +87,26 @@ def dashboard(
             "default the first.",
         ),
     ] = None,
+    model: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--model",
+            help="Your own plant (module:attr) that stores under the root name, to import for their views "
+            "(repeatable); a store alone never imports code. Registered plants need no flag.",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Serve the dashboard: campaign, controllers, trajectory explorer, learning and trade-off views."""
     from dashboards.catalog import store_root as resolve_root
+    from plants.model import get_model, trust_model
 
+    for name in model or []:
+        trust_model(name)  # named here by the user, as --model of generate does
+        try:
+            get_model(name)
+        except ValueError as error:
+            raise typer.BadParameter(str(error), param_hint="--model") from None
     root = resolve_root(store_root)
     if export is not None:
         from dashboards.app import export_html

@@ -32,6 +32,7 @@ from flows.generate import ClusterStartup, largest_first
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
 from optimal_control.relabel import switch_schedule
+from plants.model import get_model
 from storage import schema
 from storage.lease import StoreLease
 from storage.store import TrajectoryStore
@@ -59,12 +60,16 @@ class AggregateConfig(ClusterOptions):
     out: str = Field(
         "runs/aggregate", min_length=1, description="Directory of the relabel stores, aggregate.zarr and aggregate.md."
     )
-    M: Annotated[int, Field(ge=0)] = Field(10, description="Observation window M.")
-    m: Annotated[int, Field(ge=1)] = Field(200, description="Samples per trajectory (and per relabel), m.")
+    M: Annotated[int, Field(ge=0)] | None = Field(None, description="Observation window M; empty: the plant's.")
+    m: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="Samples per trajectory (and per relabel), m; empty: the plant's largest swept m."
+    )
     n_q: Annotated[int, Field(ge=1)] | None = Field(
         None, description="Training scenarios of round 0 (the first n_q solved); empty: all solved."
     )
-    learner: LearnerName = Field("rf_classifier", description="Learner fitted every round.")
+    learner: LearnerName | None = Field(
+        None, description="Learner fitted every round; empty: the plant's (a classifier where it declares classes)."
+    )
     seeds: list[Annotated[int, Field(ge=0)]] = Field(
         [0], min_length=1, description="Learner seeds: one chain of rounds each."
     )
@@ -91,6 +96,14 @@ class AggregateConfig(ClusterOptions):
     warmup: Literal["pad", "upper", "lower"] = Field(
         "pad", description="Input before M + 1 measurements exist (as in the sweep)."
     )
+
+
+def with_plant_defaults(config: AggregateConfig, model_name: str) -> AggregateConfig:
+    """``config`` with M, m and the learner the plant declares where they are empty."""
+    plant = get_model(model_name)
+    sizes = plant.study_sizes
+    defaults = {"M": sizes.M, "m": max(sizes.m_values), "learner": plant.learner}
+    return config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
 
 
 def _loaded(url: str) -> xr.Dataset:
@@ -144,6 +157,7 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
     out = Path(config.out)
     (out / "stores").mkdir(parents=True, exist_ok=True)
     train, ideal, nominal = _loaded(config.train_store), _loaded(config.ideal_store), _loaded(config.nominal_store)
+    config = with_plant_defaults(config, train.attrs["model"])
     warmup = warmup_policy(config.warmup, train.attrs["model"])
     horizon = train.sizes["time"] - 1
     switch_times = switch_schedule(horizon, config.switch_stride, config.first_switch)

@@ -23,6 +23,7 @@ from flows.config import ClusterOptions
 from flows.generate import task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
+from plants.model import get_model
 from storage.baselines import chunk_key, has_trajectories, load_chunk, write_baselines
 from storage.store import TrajectoryStore
 from storage.training import check_window_lengths
@@ -43,9 +44,16 @@ class BaselinesConfig(ClusterOptions):
         min_length=1,
         description="Directory of the fitted feedbacks, the chunk records and baselines.zarr.",
     )
-    M: int = Field(10, ge=0, description="Observation window of the learned feedbacks.")
-    m: int = Field(200, ge=1, description="Receding moves per NLP of the learned feedbacks' training set.")
-    learner: LearnerName = Field("rf_classifier", description="Learner of the window feedbacks.")
+    M: int | None = Field(None, ge=0, description="Observation window of the learned feedbacks; empty: the plant's.")
+    m: int | None = Field(
+        None,
+        ge=1,
+        description="Receding moves per NLP of the learned feedbacks' training set; empty: the plant's largest.",
+    )
+    learner: LearnerName | None = Field(
+        None,
+        description="Learner of the window feedbacks; empty: the plant's (a classifier where it declares classes).",
+    )
     seed: int = Field(0, ge=0, description="Learner seed.")
     every: int = Field(10, ge=1, description="K: steps between the NMPCs' re-solves (and estimates).")
     sigma_y: float = Field(1e-3, gt=0, description="Output noise (std) the CE NMPC's estimator assumes.")
@@ -84,6 +92,9 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
     label_this_run()
     started = time.perf_counter()
     logger = get_run_logger()
+    plant = get_model(TrajectoryStore(config.train_store).spec.model)
+    defaults = {"M": plant.study_sizes.M, "m": max(plant.study_sizes.m_values), "learner": plant.learner}
+    config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
     horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
     train_horizon = TrajectoryStore(config.train_store).spec.resolved().horizon
     check_window_lengths(config.M, config.m, min(horizon, train_horizon))

@@ -632,11 +632,20 @@ def reproduce(
     ctx: typer.Context,
     scale: Annotated[
         Scale,
-        typer.Option(help="quick: minutes on 2 cores (n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds."),
+        typer.Option(
+            help="quick: minutes on 2 cores (the reactor: n_q 200, n_v 60); paper: n_q 500, n_v 100, 3 forest seeds; "
+            "each plant declares its own sizes."
+        ),
     ] = Scale.quick,
     out: Annotated[Path, typer.Option(help="Output directory: stores, results, report.md, controllers.")] = Path(
         "runs/reproduce"
     ),
+    model: Annotated[
+        str,
+        typer.Option(
+            help="Plant: a registered name (mpc-factory models) or your own module:attr (imported because you name it)."
+        ),
+    ] = "parallel_reactor",
     workers: Annotated[
         int | None, typer.Option(min=1, help="LocalCluster workers.", show_default="one per CPU core")
     ] = None,
@@ -648,8 +657,12 @@ def reproduce(
             show_default="none: a temporary LocalCluster",
         ),
     ] = None,
-    n_q: Annotated[int | None, typer.Option(min=2, help="Training scenarios.", show_default="the scale's")] = None,
-    n_v: Annotated[int | None, typer.Option(min=2, help="Validation scenarios.", show_default="the scale's")] = None,
+    n_q: Annotated[
+        int | None, typer.Option(min=2, help="Training scenarios.", show_default="the plant's at this scale")
+    ] = None,
+    n_v: Annotated[
+        int | None, typer.Option(min=2, help="Validation scenarios.", show_default="the plant's at this scale")
+    ] = None,
     baselines: Annotated[
         bool,
         typer.Option(
@@ -695,7 +708,7 @@ def reproduce(
         "recovered (paper reading) [95 % CI]",
         "ratio of means [95 % CI]",
         "test acc. (by scenario)",
-        title=f"Closed loop on the validation cloud, M = {config.M}",
+        title=f"Closed loop on the validation cloud, {config.model}, M = {config.with_plant_sizes().M}",
     )
     for row in summary["rows"]:
         table.add_row(
@@ -705,7 +718,7 @@ def reproduce(
             f"{row['gain_learned']:.1%}",
             f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}]",
             f"{row['ratio_of_means']:.1%} [{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}]",
-            f"{row['test_accuracy']:.1%}",
+            "–" if row["test_accuracy"] != row["test_accuracy"] else f"{row['test_accuracy']:.1%}",
         )
     console.print(table)
     console.print(f"report: {summary['report']}")
@@ -747,12 +760,25 @@ def aggregate(
             "initial guesses; about twice the solve time)."
         ),
     ] = "continuation_and_guesses",
-    window: Annotated[int, typer.Option("--M", min=0, help="Observation window M.")] = 10,
-    samples: Annotated[int, typer.Option("--m", min=1, help="Samples per trajectory and per relabel, m.")] = 200,
+    window: Annotated[
+        int | None, typer.Option("--M", min=0, help="Observation window M.", show_default="the plant's (reactor 10)")
+    ] = None,
+    samples: Annotated[
+        int | None,
+        typer.Option(
+            "--m",
+            min=1,
+            help="Samples per trajectory and per relabel, m.",
+            show_default="the plant's largest swept m (reactor 200)",
+        ),
+    ] = None,
     n_q: Annotated[
         int | None, typer.Option(min=1, help="Round 0's training scenarios.", show_default="all solved")
     ] = None,
-    learner: Annotated[str, typer.Option(help="Learner fitted every round.")] = "rf_classifier",
+    learner: Annotated[
+        str | None,
+        typer.Option(help="Learner fitted every round.", show_default="the plant's (reactor rf_classifier)"),
+    ] = None,
     workers: Annotated[
         int | None, typer.Option(min=1, help="LocalCluster workers.", show_default="one per CPU core")
     ] = None,
@@ -785,9 +811,13 @@ def aggregate(
     if show_config:
         _show(config)
     _check_cluster(config)
-    out, window, samples = Path(config.out), config.M, config.m
+    out = Path(config.out)
     for name in ("train_store", "ideal_store", "nominal_store"):
         TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
+    stored_model = TrajectoryStore(config.train_store).spec.model
+    from flows.aggregate import with_plant_defaults
+
+    config = with_plant_defaults(config, stored_model)
     try:
         with _stop_on_signals(), _prefect_api():
             summary = aggregate_flow(config)
@@ -802,7 +832,7 @@ def aggregate(
         "gap to J* [95 % CI]",
         "vs round 0",
         "advantage over the nominal replay [95 % CI]",
-        title=f"Learned output feedback on the validation cloud, M = {window}, m = {samples}",
+        title=f"Learned output feedback on the validation cloud, {stored_model}, M = {config.M}, m = {config.m}",
     )
     for row in summary["rounds"]:
         table.add_row(

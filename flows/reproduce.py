@@ -30,7 +30,7 @@ import xarray as xr
 from distributed import LocalCluster
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
-from pydantic import ConfigDict, Field
+from pydantic import ConfigDict, Field, field_validator
 
 from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
@@ -38,6 +38,7 @@ from flows.config import ClusterOptions, GenerateConfig
 from flows.generate import generate, local_cluster_settings
 from flows.runs import label_this_run
 from flows.sweep import SweepConfig, sweep
+from plants.model import get_model, trust_model
 from storage.baselines import open_baselines
 from storage.store import TrajectoryStore, load_here
 from tasks import report
@@ -45,15 +46,13 @@ from tasks.deployable import NAME as DEPLOYABLE
 from tasks.deployable import build_deployable, deployable_markdown
 from tasks.evaluation import nominal_replay_costs
 
+# The scenario counts, M and the swept m are the plant's (PlantModel.sizes: the reactor's
+# quick n_q 200, n_v 60 keep the ratio-of-means recovered advantage at m = 200 within
+# +-10 points, 65.0 % [56.7, 71.7]; 50 / 20 gave -33 % ... 55 %); a scale adds these.
 SCALES: dict[str, dict[str, Any]] = {
-    # quick: sized so the ratio-of-means recovered advantage at m = 200 has a 95 %
-    # interval within +-10 points (n_q 200, n_v 60 gave 65.0 % [56.7, 71.7]); 50 / 20 gave
-    # -33 % ... 55 %.
-    "quick": {"n_q": 200, "n_v": 60, "seeds": [0], "chunk_size": 5},
-    "paper": {"n_q": 500, "n_v": 100, "seeds": [0, 1, 2], "chunk_size": 10},
+    "quick": {"seeds": [0], "chunk_size": 5},
+    "paper": {"seeds": [0, 1, 2], "chunk_size": 10},
 }
-M_PAPER = 10
-M_VALUES = [10, 50, 100, 150, 200]
 CONFUSION_M = (10, 100, 200)
 TRAIN_SEED, VALIDATION_SEED = 1, 1_000_001
 
@@ -63,16 +62,24 @@ class ReproduceConfig(ClusterOptions):
 
     model_config = ConfigDict(extra="forbid")
 
-    scale: Literal["quick", "paper"] = Field("quick", description="quick: minutes on 2 cores; paper: n_q 500, n_v 100.")
-    out: str = Field("runs/reproduce", min_length=1, description="Output directory (stores, results, report).")
-    model: str = Field("parallel_reactor", description="Registered plant model.")
-    horizon: int | None = Field(None, ge=1, description="Horizon N; empty: the model's.")
-    M: int = Field(M_PAPER, ge=0, description="Observation window M (paper: 10).")
-    m_values: list[Annotated[int, Field(ge=1)]] = Field(
-        M_VALUES, min_length=1, description="Receding moves m to sweep (paper: 10, 50, 100, 150, 200)."
+    scale: Literal["quick", "paper"] = Field(
+        "quick", description="quick: minutes on 2 cores; paper: the paper's sizes (the reactor: n_q 500, n_v 100)."
     )
-    n_q: int | None = Field(None, ge=2, description="Training scenarios; empty: the scale's.")
-    n_v: int | None = Field(None, ge=2, description="Validation scenarios; empty: the scale's.")
+    out: str = Field("runs/reproduce", min_length=1, description="Output directory (stores, results, report).")
+    model: str = Field(
+        "parallel_reactor",
+        description="Plant model: a registered name (parallel_reactor, cstr, van_der_pol, ...) or your own "
+        "module:attr; its sizes (scenarios per scale, M, the swept m) are the defaults below.",
+    )
+    horizon: int | None = Field(None, ge=1, description="Horizon N; empty: the model's.")
+    M: int | None = Field(None, ge=0, description="Observation window M; empty: the plant's (the reactor: 10).")
+    m_values: list[Annotated[int, Field(ge=1)]] | None = Field(
+        None,
+        min_length=1,
+        description="Receding moves m to sweep; empty: the plant's (the reactor: 10, 50, 100, 150, 200).",
+    )
+    n_q: int | None = Field(None, ge=2, description="Training scenarios; empty: the plant's at this scale.")
+    n_v: int | None = Field(None, ge=2, description="Validation scenarios; empty: the plant's at this scale.")
     baselines: bool = Field(
         False,
         description="Also run every controller (nominal replay, nominal and certainty-equivalence output "
@@ -81,6 +88,21 @@ class ReproduceConfig(ClusterOptions):
         "minutes per worker).",
     )
     baselines_every: int = Field(10, ge=1, description="K: steps between the baselines' NMPC re-solves.")
+
+    @field_validator("model")
+    @classmethod
+    def _model_loads(cls, name: str) -> str:
+        # The user named it: trusted, and a wrong plant is refused here, before any solve.
+        trust_model(name)
+        get_model(name)
+        return name
+
+    def with_plant_sizes(self) -> ReproduceConfig:
+        """This config with the plant's sizes where it leaves them empty."""
+        sizes = get_model(self.model).study_sizes
+        n_q, n_v = sizes.scenarios(self.scale)
+        defaults = {"M": sizes.M, "m_values": list(sizes.m_values), "n_q": n_q, "n_v": n_v}
+        return self.model_copy(update={k: v for k, v in defaults.items() if getattr(self, k) is None})
 
 
 def _campaign(config: ReproduceConfig, name: str, n: int, seed: int, nominal_w: bool = False) -> GenerateConfig:
@@ -94,6 +116,12 @@ def _campaign(config: ReproduceConfig, name: str, n: int, seed: int, nominal_w: 
         chunk_size=SCALES[config.scale]["chunk_size"],
         dask_address=config.dask_address,
     )
+
+
+_LEARNER_WORDS = {
+    "rf_classifier": "RandomForestClassifier(max_leaf_nodes=500)",
+    "rf_regressor": "RandomForestRegressor(max_leaf_nodes=500)",
+}
 
 
 def _confusion_ms(ms: list[int]) -> list[int]:
@@ -122,13 +150,16 @@ def write_report(
         "dispersion": report.parameter_dispersion(train, figures / "parameter_dispersion.png"),
         "solve_times": report.solve_time_cdf(train, figures / "solve_time_cdf.png"),
         "inputs": report.optimal_input_histogram(train, figures / "optimal_inputs.png"),
-        "confusion": report.confusion_matrices(
-            {m: by_m[m] for m in _confusion_ms(sorted(by_m))}, figures / "confusion_matrices.png"
-        ),
         "closed_loop": report.closed_loop_comparison(results_ds, figures / "closed_loop.png"),
     }
+    # A regressor (a plant without input classes) has no confusion matrix.
+    if all(record.get("confusion") for record in by_m.values()):
+        names["confusion"] = report.confusion_matrices(
+            {m: by_m[m] for m in _confusion_ms(sorted(by_m))}, figures / "confusion_matrices.png"
+        )
+    learners = sorted({str(record["cell"]["learner"]) for record in results["records"]})
     rows = report.comparison_rows(results_ds)
-    table = report.comparison_markdown(rows)
+    table = report.comparison_markdown(rows, paper=config.model == "parallel_reactor")
     baselines = []
     if stores:  # the nominal open-loop replay needs the validation stores (no NLP solved)
         j_replay = nominal_replay_costs(
@@ -176,7 +207,8 @@ def write_report(
             "",
             f"Training campaign: {train.sizes['scenario']} scenarios; validation cloud: "
             f"{results_ds.sizes['validation_scenario']} scenarios; M = {config.M}; learner "
-            f"RandomForestClassifier(max_leaf_nodes=500); seeds {[int(s) for s in results_ds['seed'].values]}.",
+            f"{', '.join(_LEARNER_WORDS.get(name, name) for name in learners)}; "
+            f"seeds {[int(s) for s in results_ds['seed'].values]}.",
             "",
             "Gains are relative to the nominal controller, per scenario, averaged; the recovered advantage",
             "is the paper's reading mean(gain learned) / mean(gain ideal) with a bootstrap 95 % interval;",
@@ -193,7 +225,7 @@ def write_report(
             f"![parameter dispersion](figures/{names['dispersion']})",
             f"![solve times](figures/{names['solve_times']})",
             f"![optimal inputs](figures/{names['inputs']})",
-            f"![confusion matrices](figures/{names['confusion']})",
+            *([f"![confusion matrices](figures/{names['confusion']})"] if "confusion" in names else []),
             f"![closed loop](figures/{names['closed_loop']})",
             "",
             "Controllers: `controllers/m<m>/` (the paper's) and `controllers/deployable/` (model.skops +",
@@ -241,6 +273,7 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
 )
 def reproduce(config: ReproduceConfig) -> dict[str, Any]:
     label_this_run()
+    config = config.with_plant_sizes()
     with _cluster_address(config) as address:
         return _reproduce(config.model_copy(update={"dask_address": address, "workers": None, "cluster": None}))
 
@@ -252,7 +285,7 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     stores = {}
-    n_q, n_v = config.n_q or scale["n_q"], config.n_v or scale["n_v"]
+    n_q, n_v = config.n_q, config.n_v
     for name, n, seed, nominal in (
         ("train", n_q, TRAIN_SEED, False),
         ("ideal", n_v, VALIDATION_SEED, False),

@@ -23,6 +23,7 @@ from flows.config import ClusterOptions
 from flows.generate import task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from learning.learners import LEARNERS
+from plants.model import get_model
 from storage.results import cell_key, load_cell, save_cell, write_results
 from storage.store import TrajectoryStore
 from storage.training import check_window_lengths
@@ -43,14 +44,18 @@ class SweepConfig(ClusterOptions):
         ..., min_length=1, description="The validation x0s solved with w = w0: the nominal controller's data."
     )
     results: str = Field("runs/sweep", min_length=1, description="Directory of the cell records and sweep.zarr.")
-    M: list[Annotated[int, Field(ge=0)]] = Field([10], min_length=1, description="Observation windows M.")
-    m: list[Annotated[int, Field(ge=1)]] = Field(
-        [10, 50, 100, 150, 200], min_length=1, description="Receding moves per NLP, m."
+    M: list[Annotated[int, Field(ge=0)]] | None = Field(
+        None, min_length=1, description="Observation windows M; empty: the plant's (the reactor: 10)."
+    )
+    m: list[Annotated[int, Field(ge=1)]] | None = Field(
+        None, min_length=1, description="Receding moves per NLP, m; empty: the plant's (the reactor: 10 ... 200)."
     )
     n_q: list[Annotated[int, Field(ge=1)]] | None = Field(
         None, description="Training scenarios used (the first n_q solved); empty: all solved."
     )
-    learners: list[LearnerName] = Field(["rf_classifier"], min_length=1, description="Learners to fit.")
+    learners: list[LearnerName] | None = Field(
+        None, min_length=1, description="Learners to fit; empty: the plant's (a classifier where it declares classes)."
+    )
     seeds: list[Annotated[int, Field(ge=0)]] = Field([0], min_length=1, description="Learner / split seeds.")
     warmup: Literal["pad", "upper", "lower"] = Field(
         "pad", description="Input before M + 1 measurements exist: pad with y_0, or hold a bound."
@@ -126,6 +131,9 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
     started = time.perf_counter()
     logger = get_run_logger()
     train = TrajectoryStore(config.train_store)
+    plant = get_model(train.spec.model)
+    defaults = {"learners": [plant.learner], "M": [plant.study_sizes.M], "m": list(plant.study_sizes.m_values)}
+    config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
     horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
     train_horizon = train.spec.resolved().horizon
     for M, m in itertools.product(config.M, config.m):

@@ -29,7 +29,7 @@ import skops.io
 from closed_loop.estimation import KalmanSettings
 from closed_loop.features import FeatureMap, OnlineFeatures
 from learning.learners import FittedController
-from plants.labels import InputBins
+from plants.labels import bins_from_dict
 from plants.model import get_model
 
 FORMAT_VERSION = 2  # 2: the feature map and the plant; 1 (window controllers) still loads
@@ -60,9 +60,7 @@ def export_controller(
         "dt": dt,
         "input_lower": controller.input_lower.tolist(),
         "input_upper": controller.input_upper.tolist(),
-        "bins": None
-        if controller.bins is None
-        else {"thresholds": list(controller.bins.thresholds), "values": list(controller.bins.values)},
+        "bins": None if controller.bins is None else controller.bins.to_dict(),
         "warmup": warmup,
         "feature_map": None if controller.feature_map is None else controller.feature_map.describe(),
         "model": controller.model_name,
@@ -88,7 +86,6 @@ def load_controller(directory) -> FittedController:
     if foreign:
         raise ValueError(f"model.skops: refuses to load types outside scikit-learn/numpy: {foreign}")
     estimator = skops.io.load(model_file, trusted=untrusted)
-    bins = description["bins"]
     feature_map = description.get("feature_map")
     if feature_map is not None:
         feature_map = FeatureMap(
@@ -102,7 +99,7 @@ def load_controller(directory) -> FittedController:
         learner=description["learner"],
         target_kind=description["target_kind"],
         M=int(description["M"]),
-        bins=None if bins is None else InputBins(tuple(bins["thresholds"]), tuple(bins["values"])),
+        bins=bins_from_dict(description["bins"]),
         input_lower=np.asarray(description["input_lower"], dtype=float),
         input_upper=np.asarray(description["input_upper"], dtype=float),
         past_inputs=bool(description.get("past_inputs", False)),

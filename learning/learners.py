@@ -36,7 +36,7 @@ from sklearn.preprocessing import StandardScaler
 
 from closed_loop.estimation import KalmanSettings
 from closed_loop.features import FeatureMap
-from plants.labels import InputBins
+from plants.labels import Bins
 
 FORESTS = (RandomForestClassifier, RandomForestRegressor)
 
@@ -112,7 +112,7 @@ class FittedController:
     learner: str
     target_kind: str
     M: int
-    bins: InputBins | None
+    bins: Bins | None
     input_lower: np.ndarray
     input_upper: np.ndarray
     scores: list[SplitScore] = field(default_factory=list)
@@ -131,14 +131,15 @@ class FittedController:
     def __call__(self, windows: np.ndarray) -> np.ndarray:
         prediction = self.predict(np.asarray(windows, dtype=float))
         if self.target_kind == "classes":
-            u = self.bins.input_of(prediction)[:, None]
+            u = self.bins.inputs(prediction)
         else:
             u = np.asarray(prediction, dtype=float).reshape(len(windows), -1)
         return np.clip(u, self.input_lower, self.input_upper)
 
 
 class ForestPredictor:
-    """``predict`` of a fitted sklearn random forest (one output), bit-identical, fast.
+    """``predict`` of a fitted sklearn random forest (a classifier with one output, or a
+    regressor of one or several inputs), bit-identical, fast.
 
     sklearn's forest predicts tree by tree through joblib, with input validation and a
     config context per tree: about a millisecond of Python per tree, which a closed
@@ -153,16 +154,18 @@ class ForestPredictor:
     """
 
     def __init__(self, forest) -> None:
-        if not isinstance(forest, FORESTS) or forest.n_outputs_ != 1:
-            raise ValueError("forest: need a fitted single-output RandomForestClassifier or RandomForestRegressor")
+        if not _forest_it_predicts(forest):
+            raise ValueError("forest: need a fitted single-output RandomForestClassifier or a RandomForestRegressor")
         self.forest = forest
         self.classifier = isinstance(forest, RandomForestClassifier)
         self.trees = [tree.tree_ for tree in forest.estimators_]
         if self.classifier:
             width = int(forest.n_classes_)
             self.values = [np.ascontiguousarray(tree.value[:, 0, :width]) for tree in self.trees]
-        else:
+        elif forest.n_outputs_ == 1:
             self.values = [np.ascontiguousarray(tree.value[:, 0, 0]) for tree in self.trees]
+        else:  # several inputs regressed at once: (nodes, n_outputs), as sklearn's tree.predict
+            self.values = [np.ascontiguousarray(tree.value[:, :, 0]) for tree in self.trees]
 
     def _float32(self, features) -> np.ndarray | None:
         x = np.asarray(features)
@@ -184,9 +187,16 @@ class ForestPredictor:
         return total
 
 
+def _forest_it_predicts(estimator) -> bool:
+    # A multi-output classifier's predict is per output; only its single-output one is here.
+    if isinstance(estimator, RandomForestClassifier):
+        return estimator.n_outputs_ == 1
+    return isinstance(estimator, RandomForestRegressor)
+
+
 def predictor(estimator) -> Callable[[np.ndarray], np.ndarray]:
     """``estimator.predict``, through :class:`ForestPredictor` where it applies."""
-    if isinstance(estimator, FORESTS) and estimator.n_outputs_ == 1:
+    if _forest_it_predicts(estimator):
         return ForestPredictor(estimator).predict
     return estimator.predict
 
@@ -268,7 +278,7 @@ def fit_controller(
     input_lower,
     input_upper,
     learner: str = "rf_classifier",
-    bins: InputBins | None = None,
+    bins: Bins | None = None,
     seed: int = 0,
     test_size: float = 0.33,
     evaluate_splits: bool = True,
@@ -294,7 +304,7 @@ def fit_controller(
     if not 0.0 < test_size < 1.0:
         raise ValueError(f"test_size: must be in (0, 1), got {test_size}")
     if kind == "classes" and bins is None:
-        raise ValueError("bins: a classifier needs the InputBins that define its classes")
+        raise ValueError("bins: a classifier needs the InputBins (PerInputBins) that define its classes")
     x = np.asarray(features, dtype=float)
     y = np.asarray(targets)
     if kind == "inputs" and y.ndim == 2 and y.shape[1] == 1:

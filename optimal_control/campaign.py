@@ -134,6 +134,16 @@ class CampaignSpec(BaseModel):
                 raise ValueError(f"{info.field_name}.{name}: not a finite number, got {value!r}")
         return options
 
+    @field_validator("model")
+    @classmethod
+    def _model_loads(cls, name: str, info: ValidationInfo) -> str:
+        # A model named by the user is loaded (and a wrong plant refused) here, so the
+        # error names the model field; a stored name is data and loads nothing.
+        if not (info.context or {}).get("stored"):
+            trust_model(name)
+            get_model(name)
+        return name
+
     @model_validator(mode="after")
     def _check_against_model(self, info: ValidationInfo) -> CampaignSpec:
         if (info.context or {}).get("stored"):

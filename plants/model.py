@@ -8,18 +8,53 @@ writing one module under ``plants/models/`` (or any importable module) that call
 from __future__ import annotations
 
 import importlib
+import math
 import os
 import pkgutil
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from plants.labels import InputBins
+from plants.labels import Bins, InputBins, PerInputBins
 
 # f(x, u, w) -> dx/dt ;  h(x, u, w) -> y ;  l(x_next, u, w) -> stage cost of one interval
 Expression = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
+
+
+@dataclass(frozen=True)
+class PlantSizes:
+    """How large the trade-off study (``mpc-factory reproduce``) is on one plant.
+
+    ``n_q`` / ``n_v``: training and validation scenarios per scale; ``M``: the
+    observation window; ``m_values``: the receding moves swept (each M + m <= N).
+    The defaults are the paper's, sized for the reactor's N = 250.
+    """
+
+    quick_n_q: int = 200
+    quick_n_v: int = 60
+    paper_n_q: int = 500
+    paper_n_v: int = 100
+    M: int = 10
+    m_values: tuple[int, ...] = (10, 50, 100, 150, 200)
+
+    def __post_init__(self) -> None:
+        for name in ("quick_n_q", "quick_n_v", "paper_n_q", "paper_n_v"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 2:
+                raise ValueError(f"sizes.{name}: must be an integer >= 2, got {getattr(self, name)!r}")
+        if not isinstance(self.M, int) or self.M < 0:
+            raise ValueError(f"sizes.M: must be an integer >= 0, got {self.M!r}")
+        if not self.m_values or any(not isinstance(m, int) or m < 1 for m in self.m_values):
+            raise ValueError(f"sizes.m_values: must be integers >= 1, got {self.m_values!r}")
+
+    def scenarios(self, scale: str) -> tuple[int, int]:
+        """(n_q, n_v) of ``scale`` (quick or paper)."""
+        if scale not in ("quick", "paper"):
+            raise ValueError(f"scale: must be 'quick' or 'paper', got {scale!r}")
+        return getattr(self, f"{scale}_n_q"), getattr(self, f"{scale}_n_v")
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,8 +90,12 @@ class PlantModel:
     # Integrator substeps per sampling period, chosen per model and proven by the
     # model's tests against an independent stiff integrator.
     substeps: int = 1
-    # Classes of the input for classifiers (paper eq. 18); None: regression only.
-    input_bins: InputBins | None = None
+    # Classes of the inputs for classifiers (paper eq. 18; a PerInputBins for several
+    # inputs) where the optimum is bang-bang; None: the optimum is not, learners regress.
+    input_bins: Bins | None = None
+    # The trade-off study's sizes on this plant; None: the paper's scenario counts with
+    # M and m spread over this plant's horizon.
+    sizes: PlantSizes | None = None
     # How a reader sees the model: a display name and a unit per name of a state, input,
     # output or parameter, and for "time" and "cost" (the closed-loop cost J). A name
     # left out is shown as itself, without a unit.
@@ -66,6 +105,14 @@ class PlantModel:
     class_names: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        for field_name in ("state_names", "input_names", "output_names", "param_names"):
+            names = getattr(self, field_name)
+            if isinstance(names, str) or len(names) < 1:
+                raise ValueError(f"model {self.name!r}: {field_name} must be a non-empty tuple of names, got {names!r}")
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+            raise ValueError(f"model {self.name!r}: horizon must be an integer >= 1, got {self.horizon!r}")
+        if not isinstance(self.dt, (int, float)) or not math.isfinite(self.dt) or self.dt <= 0:
+            raise ValueError(f"model {self.name!r}: dt must be positive and finite, got {self.dt!r}")
         checks = {
             "input_lower": (self.input_lower, self.n_u),
             "input_upper": (self.input_upper, self.n_u),
@@ -81,12 +128,27 @@ class PlantModel:
         for field_name, (values, expected) in checks.items():
             if len(values) != expected:
                 raise ValueError(f"model {self.name!r}: {field_name} has {len(values)} entries, expected {expected}")
-        if np.any(np.asarray(self.input_lower) > np.asarray(self.input_upper)):
-            raise ValueError(f"model {self.name!r}: input_lower must not exceed input_upper")
-        if np.any(np.asarray(self.x0_lower) > np.asarray(self.x0_upper)):
-            raise ValueError(f"model {self.name!r}: x0_lower must not exceed x0_upper")
-        if self.substeps < 1:
-            raise ValueError(f"model {self.name!r}: substeps must be >= 1")
+            if not np.all(np.isfinite(values)) and not field_name.startswith("state_"):
+                raise ValueError(f"model {self.name!r}: {field_name} must be finite, got {tuple(values)}")
+        for lower, upper in (("input_lower", "input_upper"), ("x0_lower", "x0_upper"), ("state_lower", "state_upper")):
+            lo, hi = getattr(self, lower), getattr(self, upper)
+            if lo is None or hi is None:
+                continue
+            wrong = np.flatnonzero(np.asarray(lo, dtype=float) > np.asarray(hi, dtype=float))
+            if wrong.size:
+                i = int(wrong[0])
+                raise ValueError(
+                    f"model {self.name!r}: {lower} must not exceed {upper}, got {lo[i]} > {hi[i]} at entry {i}"
+                )
+        if np.any(np.asarray(self.w_nominal, dtype=float) <= 0):
+            raise ValueError(
+                f"model {self.name!r}: w_nominal must be > 0 (w = (1 + nu) w0 is drawn until positive), "
+                f"got {self.w_nominal}"
+            )
+        if np.any(np.asarray(self.w_sigma, dtype=float) < 0):
+            raise ValueError(f"model {self.name!r}: w_sigma must be >= 0, got {self.w_sigma}")
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"model {self.name!r}: substeps must be an integer >= 1, got {self.substeps!r}")
         known = {*self.state_names, *self.input_names, *self.output_names, *self.param_names, "time", "cost"}
         for field_name in ("display_names", "units"):
             unknown = sorted(set(getattr(self, field_name)) - known)
@@ -96,17 +158,87 @@ class PlantModel:
                     f"outputs, parameters, 'time' or 'cost'"
                 )
         if self.class_names is not None:
-            expected = len(self.input_bins.values) if self.input_bins is not None else 0
+            expected = len(self.input_bins.classes) if self.input_bins is not None else 0
             if len(self.class_names) != expected:
                 raise ValueError(
                     f"model {self.name!r}: class_names has {len(self.class_names)} entries, expected {expected} "
                     "(one per class of input_bins)"
                 )
-        y = self.output(ca.SX.sym("x", self.n_x), ca.SX.sym("u", self.n_u), ca.SX.sym("w", self.n_w))
-        if y.numel() != self.n_y:
+        self._check_expressions()
+        self._check_bins()
+        sizes = self.study_sizes
+        if sizes.M + max(sizes.m_values) > self.horizon:
             raise ValueError(
-                f"model {self.name!r}: output() returns {y.numel()} values, but {self.n_y} output names are declared"
+                f"model {self.name!r}: sizes.M + max(sizes.m_values) must be <= horizon = {self.horizon}, "
+                f"got {sizes.M} + {max(sizes.m_values)}"
             )
+
+    def _check_expressions(self) -> None:
+        """f, h and l have the declared sizes, are finite at the centre of X0 (under the
+        middle input and w0), and the output depends on the state (else nothing to learn)."""
+        x, u, w = ca.SX.sym("x", self.n_x), ca.SX.sym("u", self.n_u), ca.SX.sym("w", self.n_w)
+        expressions = {}
+        for field_name, expression, size, expected in (
+            ("dynamics", self.dynamics, self.n_x, f"{self.n_x}, one per state name"),
+            ("output", self.output, self.n_y, f"{self.n_y}, one per output name"),
+            ("stage_cost", self.stage_cost, 1, "1 (a scalar)"),
+        ):
+            try:
+                value = ca.SX(expression(x, u, w))
+            except Exception as error:  # a user's plant: any failure is a wrong f, h or l
+                raise ValueError(
+                    f"model {self.name!r}: {field_name}(x, u, w) fails on symbols of sizes "
+                    f"n_x={self.n_x}, n_u={self.n_u}, n_w={self.n_w} ({type(error).__name__}: {error})"
+                ) from None
+            if value.numel() != size:
+                raise ValueError(
+                    f"model {self.name!r}: {field_name}() returns {value.numel()} values, expected {expected}"
+                )
+            expressions[field_name] = ca.vec(value)
+        if not ca.depends_on(expressions["output"], x):
+            raise ValueError(
+                f"model {self.name!r}: output does not depend on the state, so a window of outputs holds "
+                "nothing to learn a feedback from"
+            )
+        centre = 0.5 * (np.asarray(self.x0_lower, dtype=float) + np.asarray(self.x0_upper, dtype=float))
+        middle = 0.5 * (np.asarray(self.input_lower, dtype=float) + np.asarray(self.input_upper, dtype=float))
+        nominal = np.asarray(self.w_nominal, dtype=float)
+        for field_name, value in expressions.items():
+            numeric = np.asarray(ca.Function("check", [x, u, w], [value])(centre, middle, nominal), dtype=float)
+            if not np.all(np.isfinite(numeric)):
+                raise ValueError(
+                    f"model {self.name!r}: {field_name} is not finite at the centre of X0 "
+                    f"(x = {centre.tolist()}, u = {middle.tolist()}, w = w_nominal): {numeric.ravel().tolist()}"
+                )
+
+    def _check_bins(self) -> None:
+        bins = self.input_bins
+        if bins is None:
+            return
+        if not isinstance(bins, (InputBins, PerInputBins)):
+            raise ValueError(f"model {self.name!r}: input_bins must be InputBins, PerInputBins or None")
+        if bins.n_inputs != self.n_u:
+            raise ValueError(
+                f"model {self.name!r}: input_bins classify {bins.n_inputs} input(s), but {self.n_u} inputs are declared"
+                + ("; use PerInputBins with one InputBins per input" if isinstance(bins, InputBins) else "")
+            )
+
+    @property
+    def study_sizes(self) -> PlantSizes:
+        """The trade-off study's sizes: the declared ones, or the paper's scenario counts
+        with M = min(10, N // 10) and five m up to N - M."""
+        if self.sizes is not None:
+            return self.sizes
+        M = min(10, self.horizon // 10)
+        room = self.horizon - M
+        m_values = tuple(sorted({max(1, round(room * f)) for f in (0.2, 0.4, 0.6, 0.8, 1.0)}))
+        return PlantSizes(M=M, m_values=m_values)
+
+    @property
+    def learner(self) -> str:
+        """The default learner: the paper's forest classifier where the model declares
+        input classes (a bang-bang optimum), the forest regressor where it does not."""
+        return "rf_classifier" if self.input_bins is not None else "rf_regressor"
 
     @property
     def n_x(self) -> int:
@@ -198,6 +330,11 @@ def available_models() -> list[str]:
 #: afterwards (a Dask LocalCluster) may import what the user named here.
 TRUSTED_MODELS_ENV = "MPC_FACTORY_TRUSTED_MODELS"
 
+#: Environment variable: directories (os.pathsep-separated) that trusted ``module:attr``
+#: plants were imported from here; a worker process started since (whose ``sys.path``
+#: was fixed before the user's module was found) looks there too.
+MODEL_PATHS_ENV = "MPC_FACTORY_MODEL_PATHS"
+
 _TRUSTED: set[str] = set()
 _IMPORTED: dict[str, PlantModel] = {}
 
@@ -223,6 +360,18 @@ def trust_model(name: str) -> None:
     _TRUSTED.add(name)
     allowed = [item for item in os.environ.get(TRUSTED_MODELS_ENV, "").split(",") if item.strip()]
     os.environ[TRUSTED_MODELS_ENV] = ",".join([*allowed, name])
+
+
+def _remember_import_root(module, module_name: str) -> None:
+    """Note the ``sys.path`` entry ``module`` was found under, for later worker processes."""
+    path = getattr(module, "__file__", None)
+    if not path:
+        return
+    depth = module_name.count(".") + (Path(path).name == "__init__.py")
+    root = str(Path(path).resolve().parents[depth])
+    known = [item for item in os.environ.get(MODEL_PATHS_ENV, "").split(os.pathsep) if item]
+    if root not in known:
+        os.environ[MODEL_PATHS_ENV] = os.pathsep.join([*known, root])
 
 
 def is_registered(name: str) -> bool:
@@ -251,10 +400,17 @@ def get_model(name: str) -> PlantModel:
                 f"list it in {TRUSTED_MODELS_ENV}. Reading the store's data works without it."
             )
         module_name, _, attr = name.partition(":")
+        for directory in os.environ.get(MODEL_PATHS_ENV, "").split(os.pathsep):
+            if directory and directory not in sys.path:
+                sys.path.append(directory)
         try:
-            model = getattr(importlib.import_module(module_name), attr)
+            module = importlib.import_module(module_name)
+            _remember_import_root(module, module_name)
+            model = getattr(module, attr)
         except (ImportError, AttributeError) as error:
             raise ModelNotAvailable(f"model: cannot load {name!r} ({type(error).__name__}: {error})") from None
+        except ValueError as error:  # the module's PlantModel refused itself (see __post_init__)
+            raise ModelNotAvailable(f"model: {name!r} is refused: {error}") from None
         if not isinstance(model, PlantModel):
             raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
         _IMPORTED[name] = register_model(model)

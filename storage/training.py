@@ -28,7 +28,7 @@ from closed_loop.windows import (
     past_input_windows,
     window_feature_names,
 )
-from plants.labels import InputBins
+from plants.labels import Bins
 from plants.model import get_model
 from storage import schema
 
@@ -43,7 +43,7 @@ class TrainingSet:
     m: int
     feature_names: tuple[str, ...]
     target_kind: str
-    bins: InputBins | None
+    bins: Bins | None
     store: np.ndarray | None = None  # (n_samples,) index of the sample's store in a union
 
     def __len__(self) -> int:
@@ -79,14 +79,15 @@ def derive_training_set(
     m: int,
     *,
     targets: Literal["classes", "inputs"] = "classes",
-    bins: InputBins | None = None,
+    bins: Bins | None = None,
     scenarios: np.ndarray | None = None,
     past_inputs: bool = False,
     feature_map: FeatureMap | None = None,
 ) -> TrainingSet:
     """Features and targets of the solved scenarios of ``ds`` (a store's Dataset).
 
-    Class targets use ``bins``, by default the input classes the store's model declares.
+    Class targets use ``bins``, by default the input classes the store's model declares
+    (several inputs: one label per combination of their classes, see PerInputBins).
 
     With ``past_inputs`` the features go beyond the paper: the output window is
     followed by the M inputs applied before k, ``[u_{k-1}, ..., u_{k-M}]``.
@@ -105,14 +106,17 @@ def derive_training_set(
     ids = ds["scenario"].values[solved]
     if scenarios is not None:
         ids = ids[np.isin(ids, np.asarray(scenarios))]
-    if targets == "classes" and ds.sizes["input"] != 1:
-        raise ValueError("targets: 'classes' needs a single-input model; use 'inputs'")
     if targets == "classes" and bins is None:
         bins = get_model(ds.attrs["model"]).input_bins
         if bins is None:
             raise ValueError(
                 f"bins: model {ds.attrs['model']!r} declares no input classes; pass bins or use targets='inputs'"
             )
+    if targets == "classes" and bins.n_inputs != ds.sizes["input"]:
+        raise ValueError(
+            f"bins: classify {bins.n_inputs} input(s), the store has {ds.sizes['input']}; "
+            "give one InputBins per input (PerInputBins) or use targets='inputs'"
+        )
     if feature_map is not None and feature_map.name != "window":
         if past_inputs:
             raise ValueError("past_inputs: only with the window feature map")
@@ -136,7 +140,7 @@ def derive_training_set(
         taken = np.ones(k.shape, dtype=bool)
     features = windows[taken]
     raw = u[taken]
-    target_values = bins.classify(raw[:, 0]) if targets == "classes" else raw
+    target_values = bins.label(raw) if targets == "classes" else raw
     return TrainingSet(
         features=features,
         targets=target_values,
@@ -166,7 +170,7 @@ def _mapped_training_set(ds, ids, M, m, feature_map, targets, bins, relabelled, 
     raw = u[taken]
     return TrainingSet(
         features=features[taken],
-        targets=bins.classify(raw[:, 0]) if targets == "classes" else raw,
+        targets=bins.label(raw) if targets == "classes" else raw,
         scenario=np.broadcast_to(ids[:, None], k.shape)[taken],
         k=k[taken],
         M=int(M),

@@ -26,7 +26,7 @@ from closed_loop.metrics import ClosedLoopMetrics, closed_loop_metrics
 from closed_loop.simulation import simulate_closed_loops
 from closed_loop.windows import append_clock
 from learning.learners import FittedController, PolicyDesign, fit_controller, fit_policy, learner_spec
-from plants.labels import InputBins
+from plants.labels import Bins
 from plants.model import get_model
 from storage import schema
 from storage.training import derive_training_set
@@ -62,7 +62,7 @@ def fit_on_store(
     seed: int,
     *,
     n_q: int | None = None,
-    bins: InputBins | None = None,
+    bins: Bins | None = None,
     evaluate_splits: bool = True,
     validation_ds: xr.Dataset | None = None,
     clock: bool = False,

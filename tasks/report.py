@@ -70,20 +70,27 @@ def comparison_rows(results: xr.Dataset) -> list[dict]:
     return rows
 
 
-def comparison_markdown(rows: list[dict]) -> str:
+def _share(value: float) -> str:
+    return "–" if not np.isfinite(value) else f"{value:.1%}"
+
+
+def comparison_markdown(rows: list[dict], paper: bool = True) -> str:
+    """The table; ``paper``: with the paper's recovered advantage beside each m (its
+    reactor only).  A regressor's accuracies (none) show as a dash."""
     lines = [
         "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | "
         "ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
         "|---:|---:|---:|---:|---|---:|---:|---:|---|---:|",
     ]
     for row in rows:
-        paper = PAPER_RECOVERED.get(row["m"])
+        published = PAPER_RECOVERED.get(row["m"]) if paper else None
         lines.append(
             f"| {row['m']} | {row['samples']} | {row['gain_ideal']:.1%} | {row['gain_learned']:.1%} | "
             f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}] | "
-            f"{'' if paper is None else f'{paper:.0%}'} | {row['ratio_of_means']:.1%} "
+            f"{'' if published is None else f'{published:.0%}'} | {row['ratio_of_means']:.1%} "
             f"[{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}] | "
-            f"{row['median_per_scenario']:.1%} | {row['test_accuracy']:.1%} / {row['test_accuracy_by_sample']:.1%} | "
+            f"{row['median_per_scenario']:.1%} | {_share(row['test_accuracy'])} / "
+            f"{_share(row['test_accuracy_by_sample'])} | "
             f"{row['beats']} |"
         )
     return "\n".join(lines)

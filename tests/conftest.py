@@ -13,6 +13,13 @@ def reactor():
 
 
 @pytest.fixture(scope="session")
+def cstr():
+    from plants.model import get_model
+
+    return get_model("cstr")
+
+
+@pytest.fixture(scope="session")
 def van_der_pol():
     from plants.model import get_model
 

@@ -37,6 +37,29 @@ def van_der_pol_rhs(x, u, w):
     return np.stack([x[:, 1], w[:, 0] * (1 - x[:, 0] ** 2) * x[:, 1] - x[:, 0] + u], axis=1)
 
 
+def cstr_rhs(x, u, w):
+    """Klatt and Engell's CSTR as do-mpc writes it (kJ/h heat, degrees C); u (B, 2) = (F, Q [MJ/h])."""
+    c_a, c_b, t_r, t_k = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
+    feed, heat = u[:, 0], u[:, 1] * 1000.0
+    alpha, beta = w[:, 0], w[:, 1]
+    k1 = beta * 1.287e12 * np.exp(-9758.3 / (t_r + 273.15))
+    k2 = 1.287e12 * np.exp(-9758.3 / (t_r + 273.15))
+    k3 = 9.043e9 * np.exp(-alpha * 8560.0 / (t_r + 273.15))
+    t_dif = t_r - t_k
+    rho_cp = 0.9342 * 3.01
+    return np.stack(
+        [
+            feed * (5.1 - c_a) - k1 * c_a - k3 * c_a**2,
+            -feed * c_b + k1 * c_a - k2 * c_b,
+            (k1 * c_a * 4.2 + k2 * c_b * -11.0 + k3 * c_a**2 * -41.85) / -rho_cp
+            + feed * (130.0 - t_r)
+            + 4032.0 * 0.215 * -t_dif / (rho_cp * 10.01),
+            (heat + 4032.0 * 0.215 * t_dif) / (5.0 * 2.0),
+        ],
+        axis=1,
+    )
+
+
 def radau_trajectories(rhs, x0, u, w, dt, jacobian=None, rtol=1e-10, atol=1e-12):
     """Integrate a batch under piecewise-constant inputs, one Radau run per period.
 
@@ -44,7 +67,7 @@ def radau_trajectories(rhs, x0, u, w, dt, jacobian=None, rtol=1e-10, atol=1e-12)
     the check fast.  scipy controls the RMS of the scaled error over all components,
     so one scenario's error may be up to sqrt(B) times what it would be alone: at
     rtol 1e-10 that is still five orders below the 1e-4 the checks demand.
-    x0 (B, n_x), u (B, N), w (B, n_w) -> x (B, N+1, n_x).
+    x0 (B, n_x), u (B, N) or (B, N, n_u), w (B, n_w) -> x (B, N+1, n_x).
     """
     batch, n_x = x0.shape
     horizon = u.shape[1]

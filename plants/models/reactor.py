@@ -14,7 +14,7 @@ scheme against scipy's Radau on the whole sampled parameter distribution.
 import casadi as ca
 
 from plants.labels import PAPER_BINS
-from plants.model import PlantModel, register_model
+from plants.model import PlantModel, PlantSizes, register_model
 
 
 def _dynamics(x, u, w):
@@ -73,5 +73,7 @@ PARALLEL_REACTOR = register_model(
         },
         units={name: "-" for name in ("x1", "x2", "x3", "u", "w1", "w2", "w3", "cost")} | {"time": "time units"},
         class_names=("u_min", "interior", "u_max"),
+        # The paper's: n_q 500 and n_v 100, M = 10, m in {10, 50, 100, 150, 200}.
+        sizes=PlantSizes(),
     )
 )

@@ -1,21 +1,23 @@
 """The discrete plant against scipy's Radau (rtol 1e-10) on the sampled distribution."""
 
 import numpy as np
+import pytest
 
 from plants.discretization import BatchPlant
 from plants.sampling import draw_scenarios
-from tests.reference import radau_trajectories, reactor_jacobian, reactor_rhs, van_der_pol_rhs
+from tests.reference import cstr_rhs, radau_trajectories, reactor_jacobian, reactor_rhs, van_der_pol_rhs
 
 TOLERANCE = 1e-4
 
 
 def _random_admissible_inputs(model, n, horizon, rng):
-    """Half uniform in U, half bang-bang (the optimal inputs' shape): both stress it."""
-    lo, hi = model.input_lower[0], model.input_upper[0]
-    u = rng.uniform(lo, hi, size=(n, horizon))
-    bang = rng.random((n // 2, horizon)) < 0.5
+    """Half uniform in U, half bang-bang (the optimal inputs' shape): both stress it.
+    (n, N) for a single input, (n, N, n_u) for several."""
+    lo, hi = np.asarray(model.input_lower), np.asarray(model.input_upper)
+    u = rng.uniform(lo, hi, size=(n, horizon, model.n_u))
+    bang = rng.random((n // 2, horizon, model.n_u)) < 0.5
     u[: n // 2] = np.where(bang, lo, hi)
-    return u
+    return u[..., 0] if model.n_u == 1 else u
 
 
 def test_reactor_discretization_matches_radau_on_sampled_distribution(reactor):
@@ -48,6 +50,36 @@ def test_van_der_pol_discretization_matches_radau(van_der_pol):
     reference = radau_trajectories(van_der_pol_rhs, draws.x0, u, draws.w, van_der_pol.dt)
     x, _, _ = BatchPlant(van_der_pol).simulate(draws.x0, u[..., None], draws.w)
     assert np.abs(x - reference).max() < TOLERANCE
+
+
+@pytest.fixture(scope="module")
+def cstr_reference(cstr):
+    """50 sampled scenarios under random inputs, both at once, bang-bang between do-mpc's
+    bounds or anywhere in them, and their Radau trajectories (a minute: no Jacobian)."""
+    n = 50
+    draws = draw_scenarios(cstr, seed=11, scenario_ids=range(n))
+    u = _random_admissible_inputs(cstr, n, cstr.horizon, np.random.default_rng(5))
+    return draws, u, radau_trajectories(cstr_rhs, draws.x0, u, draws.w, cstr.dt)
+
+
+def _relative_error(x, reference):
+    # Temperatures are of order 100 and concentrations of order 1.
+    return (np.abs(x - reference) / np.maximum(1.0, np.abs(reference))).max(axis=(1, 2))
+
+
+def test_cstr_discretization_matches_radau_on_sampled_distribution(cstr, cstr_reference):
+    draws, u, reference = cstr_reference
+    x, _, _ = BatchPlant(cstr).simulate(draws.x0, u, draws.w)
+    error = _relative_error(x, reference)
+    print(f"cstr: worst max-rel state error {error.max():.3e}, median {np.median(error):.3e}")
+    assert error.max() < TOLERANCE
+
+
+def test_cstr_fewer_substeps_are_not_enough(cstr, cstr_reference):
+    """The check above can fail: 4 RK4 steps per period miss it on this distribution."""
+    draws, u, reference = cstr_reference
+    x, _, _ = BatchPlant(cstr, substeps=4).simulate(draws.x0, u, draws.w)
+    assert _relative_error(x, reference).max() > TOLERANCE
 
 
 def test_one_call_rollout_equals_the_step_by_step_plant(reactor):
