@@ -404,7 +404,7 @@ def display_name(plant, name: str) -> str:
 
 def class_labels(plant, n_classes: int) -> list[str]:
     """The input classes 1..n as "u_min (0.049)", from the plant's input bins."""
-    if plant is None or plant.input_bins is None or len(plant.input_bins.values) != n_classes:
+    if plant is None or plant.input_bins is None or len(plant.input_bins.classes) != n_classes:
         return [str(c) for c in range(1, n_classes + 1)]
     return [plant.class_label(c) for c in range(1, n_classes + 1)]
 

@@ -91,7 +91,8 @@ def controller_directory(config: SweepConfig, cell: dict) -> Path | None:
     fixed, else a name with all of them; None for cells that export nothing."""
     if not config.export_controllers or cell["seed"] != min(config.seeds):
         return None
-    single = len(set(config.M)) == 1 and len(set(config.learners)) == 1 and len(set(config.n_q or [0])) == 1
+    # Empty M or learners: the plant's one value.
+    single = all(len(set(values or [0])) == 1 for values in (config.M, config.learners, config.n_q))
     name = f"m{cell['m']}" if single else f"M{cell['M']}-m{cell['m']}-nq{cell['n_q']}-{cell['learner']}"
     return Path(config.export_controllers) / name
 

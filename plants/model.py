@@ -272,7 +272,8 @@ class PlantModel:
         if self.input_bins is None:
             return str(label)
         index = int(label) - 1
-        value = self.input_bins.values[index]
+        applied = self.input_bins.inputs(np.array([label]))[0]  # one value per input
+        value = applied[0]
         if self.class_names:
             name = self.class_names[index]
         elif self.n_u == 1 and value == self.input_lower[0]:
@@ -281,7 +282,7 @@ class PlantModel:
             name = "u_max"
         else:
             name = f"class {int(label)}"
-        return f"{name} ({value:g})"
+        return f"{name} ({', '.join(f'{v:g}' for v in applied)})"
 
     @property
     def lower_state_bounds(self) -> np.ndarray:

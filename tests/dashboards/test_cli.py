@@ -41,6 +41,7 @@ def test_compose_command_line_parses():
     params = sub.make_context("mpc-factory dashboard", ["--port", "5006", "--address", "0.0.0.0"]).params
     assert not params.pop("allow_websocket_origin")  # unset: the dashboard's own origin
     assert [params.pop(name) for name in ("export", "store", "results", "baselines")] == [None] * 4  # serve
+    assert not params.pop("model")  # no plant of yours to import
     assert params == {"port": 5006, "address": "0.0.0.0", "store_root": None, "show": False}
     defaults = sub.make_context("mpc-factory dashboard", []).params
     assert defaults["port"] == DASHBOARD_PORT and defaults["address"] == "127.0.0.1"
