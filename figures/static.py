@@ -204,8 +204,9 @@ def cell_confusion(record: dict, plant=None) -> Figure:
 # --------------------------------------------------------------------------- closed loop
 
 
-def closed_loop_comparison(results: xr.Dataset) -> Figure:
-    """Mean closed-loop costs per m (left) and the recovered advantage (right).
+def closed_loop_comparison(results: xr.Dataset, paper: bool = True) -> Figure:
+    """Mean closed-loop costs per m (left) and the recovered advantage (right), with the
+    paper's values where ``paper`` (its reactor only).
 
     Costs rather than per-scenario gains on the left: a gain divides by |J_nom|, which
     explodes when a poor nominal controller ends near J = 0.
@@ -225,9 +226,10 @@ def closed_loop_comparison(results: xr.Dataset) -> Figure:
     recovered.plot(ms, 100 * mean["recovered_advantage"], "s-", label="paper reading")
     recovered.fill_between(ms, 100 * mean["recovered_advantage_low"], 100 * mean["recovered_advantage_high"], alpha=0.2)
     recovered.plot(ms, 100 * mean["recovered_ratio_of_means"], "^-", label="ratio of means")
-    for m, value in PAPER_RECOVERED.items():
-        recovered.plot(m, 100 * value, "rx", ms=8)
-    recovered.plot([], [], "rx", label="paper")
+    if paper:
+        for m, value in PAPER_RECOVERED.items():
+            recovered.plot(m, 100 * value, "rx", ms=8)
+        recovered.plot([], [], "rx", label="paper")
     recovered.set_xlabel("m (receding moves per NLP)")
     recovered.set_ylabel("recovered advantage [%]")
     recovered.legend(fontsize=8)

@@ -150,7 +150,9 @@ def write_report(
         "dispersion": report.parameter_dispersion(train, figures / "parameter_dispersion.png"),
         "solve_times": report.solve_time_cdf(train, figures / "solve_time_cdf.png"),
         "inputs": report.optimal_input_histogram(train, figures / "optimal_inputs.png"),
-        "closed_loop": report.closed_loop_comparison(results_ds, figures / "closed_loop.png"),
+        "closed_loop": report.closed_loop_comparison(
+            results_ds, figures / "closed_loop.png", paper=config.model == "parallel_reactor"
+        ),
     }
     # A regressor (a plant without input classes) has no confusion matrix.
     if all(record.get("confusion") for record in by_m.values()):

@@ -37,9 +37,10 @@ def confusion_matrices(records: dict[int, dict], path: Path, split: str = "by_sc
     return _save(static.confusion_matrices(records, split), path)
 
 
-def closed_loop_comparison(results: xr.Dataset, path: Path) -> str:
-    """Mean closed-loop costs per m (left) and the recovered advantage (right)."""
-    return _save(static.closed_loop_comparison(results), path)
+def closed_loop_comparison(results: xr.Dataset, path: Path, paper: bool = True) -> str:
+    """Mean closed-loop costs per m (left) and the recovered advantage (right); ``paper``:
+    with the paper's values (its reactor only)."""
+    return _save(static.closed_loop_comparison(results, paper), path)
 
 
 def comparison_rows(results: xr.Dataset) -> list[dict]:
