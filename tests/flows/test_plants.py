@@ -21,12 +21,12 @@ from xarray.testing import assert_identical
 from closed_loop.simulation import simulate_closed_loop
 from flows.config import GenerateConfig
 from flows.generate import generate
+from flows.prefect_server import PROGRAMS as BIN
 from learning.export import OutputFeedback, load_controller
 from plants.model import MODEL_PATHS_ENV, TRUSTED_MODELS_ENV, get_model
 from storage import schema
 from storage.store import TrajectoryStore
 from tests.flows.conftest import comparable
-from tests.prefect_server import BIN
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "my_plant.py"
