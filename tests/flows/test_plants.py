@@ -69,11 +69,13 @@ def test_a_killed_cstr_campaign_resumes_to_the_clean_one(prefect_server, tmp_pat
 
 
 def test_reproduce_the_cstr_by_name_end_to_end(prefect_server, tmp_path):
-    """`reproduce --model cstr --baselines` at a small size: the plant's own M and m, a
-    regressor of both inputs, and its exported controller stepped by the runtime."""
+    """`reproduce --model cstr` at a small size: the plant's own M and m, a regressor of
+    both inputs, and its exported controller stepped by the runtime.  (Its --baselines
+    stage compiles an NMPC NLP per remaining horizon, 7 minutes on a cold cache: the
+    baselines stage of any plant is tested on van der Pol, tests/flows/test_reproduce.py.)"""
     out = tmp_path / "cstr"
     command = [str(BIN / "mpc-factory"), "reproduce", "--model", "cstr", "--out", str(out)]
-    command += ["--n-q", "8", "--n-v", "6", "--workers", "2", "--baselines", "--baselines-every", "25"]
+    command += ["--n-q", "8", "--n-v", "6", "--workers", "2"]
     result = subprocess.run(command, env=_cli_env(prefect_server), capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     report = (out / "report.md").read_text()
@@ -82,8 +84,8 @@ def test_reproduce_the_cstr_by_name_end_to_end(prefect_server, tmp_path):
     for m in plant.study_sizes.m_values:
         assert f"\n| {m} | " in report
     assert "confusion_matrices" not in report  # a regressor has none
-    assert "## Every controller on the validation cloud" in report
-    for name in ("parameter_dispersion", "solve_time_cdf", "optimal_inputs", "closed_loop", "controllers"):
+    assert "## The deployable output feedback" in report
+    for name in ("parameter_dispersion", "solve_time_cdf", "optimal_inputs", "closed_loop"):
         assert (out / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG", name
     assert (out / "report.html").stat().st_size > 0
     m_last = max(plant.study_sizes.m_values)
