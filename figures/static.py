@@ -344,17 +344,21 @@ def aggregation_gap(rows: list[dict]) -> Figure:
     return figure
 
 
-def gap_against_time(rows: list[dict]) -> Figure:
+def gap_against_time(rows: list[dict], statistic: str = "median") -> Figure:
     """Mean gap to J* (bootstrap 95 % interval, vertical) against the on-line wall time
-    per control step (median marker, line to the p99; log axis), one colour per
-    controller, legend outside the axes (rows: figures.data.controller_rows)."""
-    timed = [r for r in rows if r["median_s"] is not None and np.isfinite(r["median_s"])]
+    per control step (``statistic``'s marker, ``median`` or ``mean``, line to the p99;
+    log axis), one colour per controller, legend outside the axes (rows:
+    figures.data.controller_rows, with ``mean_s`` for the mean).  The mean is the
+    honest marker for an NMPC that re-solves every K steps: its median step only reads
+    the plan."""
+    key = f"{statistic}_s"
+    timed = [r for r in rows if r.get(key) is not None and np.isfinite(r[key]) and r[key] > 0]
     figure = Figure(figsize=(9, 4.2), layout="constrained")
     axis = figure.subplots()
     for r in timed:
         gap, low, high = (100 * r[k] for k in ("gap", "gap_low", "gap_high"))
         axis.errorbar(
-            r["median_s"],
+            r[key],
             gap,
             yerr=[[gap - low], [high - gap]],
             fmt="o",
@@ -364,19 +368,17 @@ def gap_against_time(rows: list[dict]) -> Figure:
             label=r["controller"],
         )
         if np.isfinite(r["p99_s"]):
-            axis.plot([r["median_s"], r["p99_s"]], [gap, gap], color=r["colour"], lw=1)
+            axis.plot([r[key], r["p99_s"]], [gap, gap], color=r["colour"], lw=1)
             axis.plot(r["p99_s"], gap, "|", color=r["colour"], ms=10)
     axis.set_xscale("log")
     axis.axhline(0.0, color="gray", lw=0.8, ls="--")
     extent = max([abs(100 * r[k]) for r in timed for k in ("gap_low", "gap_high")] or [0.0])
     if extent > 1000:  # a far-off controller would flatten the others
         axis.set_yscale("symlog", linthresh=100)
-    axis.set_xlabel("on-line wall time per control step [s], log scale (marker: median, tick: p99)")
+    axis.set_xlabel(f"on-line wall time per control step [s], log scale (marker: {statistic}, tick: p99)")
     axis.set_ylabel("mean gap to J*: (J - J*) / |J*| [%]")
     n = timed[0]["n"] if timed else 0
-    axis.set_title(
-        f"Gap to the optimum against on-line computation ({n} validation scenarios; bootstrap 95 % interval)"
-    )
+    axis.set_title(f"Gap to J* against on-line time per step ({n} scenarios; bootstrap 95 % intervals)", fontsize=10)
     axis.grid(alpha=0.3, which="both")
     axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     return figure
