@@ -37,7 +37,11 @@ def test_every_controller_is_recorded_per_scenario(two_chunkings, validation_sto
         names["learned"],
         names["clocked"],
         names["paper_nominal"],
+        names["deployable"],
+        names["oracle"],
     ]
+    assert str(ds["knows"].sel(controller=names["deployable"]).item()) == "outputs only"
+    assert str(ds["knows"].sel(controller=names["oracle"]).item()) == "outputs + state, w"
     ideal = xr.open_zarr(validation_stores["ideal"]).load()
     np.testing.assert_array_equal(ds["validation_scenario"].values, ideal["scenario"].values)
     np.testing.assert_array_equal(ds["J_ideal"].values, ideal["cost"].values)
