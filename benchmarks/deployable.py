@@ -29,13 +29,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from closed_loop.baselines import IDEAL_REPLAY, REPLAY, LearnedFeedback, NmpcSettings, run_baselines
+from closed_loop.baselines import IDEAL_REPLAY, REPLAY, NmpcSettings, run_baselines
 from closed_loop.feedback import output_noise
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
-from learning.export import OutputFeedback, load_controller
+from learning.export import load_controller
 from plants.model import get_model
 from storage.store import TrajectoryStore, load_here
-from tasks.baselines import fit_feedbacks, usable_scenarios
+from tasks.baselines import fit_feedbacks, learned_feedback, usable_scenarios
+from tasks.deployable import runtime_step_seconds
 
 
 def _interval(values: np.ndarray, indices: np.ndarray) -> tuple[float, float]:
@@ -52,20 +53,6 @@ def _truncated_store(url: str, n: int | None, directory: Path) -> str:
     if not path.exists():
         ds.to_zarr(path, mode="w", consolidated=False)
     return str(path)
-
-
-def measure_runtime(controller_dir: str, y: np.ndarray) -> np.ndarray:
-    """Seconds of each OutputFeedback.step on the recorded outputs y (B, N, n_y), one
-    scenario at a time; returns (B, N)."""
-    runtime = OutputFeedback(load_controller(controller_dir))
-    seconds = np.empty(y.shape[:2])
-    for j in range(y.shape[0]):
-        runtime.reset()
-        for k in range(y.shape[1]):
-            started = time.perf_counter()
-            runtime.step(y[j, k])
-            seconds[j, k] = time.perf_counter() - started
-    return seconds
 
 
 def main() -> None:
@@ -105,19 +92,7 @@ def main() -> None:
         if args.output_noise > 0
         else None
     )
-    feedbacks = []
-    for entry in manifest["feedbacks"]:
-        controller = load_controller(entry["path"])
-        feedbacks.append(
-            LearnedFeedback(
-                entry["name"],
-                controller,
-                controller.M,
-                past_inputs=controller.past_inputs,
-                clock=entry["clock"],
-                feature_map=controller.feature_map,
-            )
-        )
+    feedbacks = [learned_feedback(entry, load_controller(entry["path"])) for entry in manifest["feedbacks"]]
     # The CE NMPC's estimator assumes the noise there is (at least its default 1e-3).
     settings = NmpcSettings(every=args.every, sigma_y=max(1e-3, args.output_noise))
     started = time.perf_counter()
@@ -182,7 +157,7 @@ def main() -> None:
 
     deployable = next(f for f in manifest["feedbacks"] if f["role"] == "deployable")
     count = min(args.runtime_scenarios, len(scenarios))
-    seconds = measure_runtime(deployable["path"], results[deployable["name"]].y[:count, :horizon])
+    seconds = runtime_step_seconds(deployable["path"], results[deployable["name"]].y[:count, :horizon])
     print(
         f"OutputFeedback.step of '{deployable['name']}', one scenario at a time ({count} scenarios x {horizon} steps):"
         f" median {1e6 * np.median(seconds):.0f} µs, p99 {1e6 * np.percentile(seconds, 99):.0f} µs,"

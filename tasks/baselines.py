@@ -148,6 +148,18 @@ def _fit_policies(train_url: str, directory: Path, names: dict, design: PolicyDe
     return entries
 
 
+def learned_feedback(entry: dict, controller) -> LearnedFeedback:
+    """The closed loop's view of a manifest entry and its loaded controller."""
+    return LearnedFeedback(
+        entry["name"],
+        controller,
+        controller.M,
+        past_inputs=controller.past_inputs,
+        clock=entry["clock"],
+        feature_map=controller.feature_map,
+    )
+
+
 @lru_cache(maxsize=8)
 def _feedback(path: str, digest: str):
     return load_controller(path)
@@ -186,19 +198,7 @@ def run_chunk(
     machinery = _machinery(plant.name, horizon, nmpc, dt, substeps)
     build_seconds = time.perf_counter() - build_started
     digest = json.dumps(manifest["fit"], sort_keys=True)
-    feedbacks = []
-    for entry in manifest["feedbacks"]:
-        controller = _feedback(entry["path"], digest)
-        feedbacks.append(
-            LearnedFeedback(
-                entry["name"],
-                controller,
-                controller.M,
-                past_inputs=controller.past_inputs,
-                clock=entry["clock"],
-                feature_map=controller.feature_map,
-            )
-        )
+    feedbacks = [learned_feedback(entry, _feedback(entry["path"], digest)) for entry in manifest["feedbacks"]]
     run = run_baselines(
         plant,
         ideal["x0"].values,
