@@ -109,7 +109,8 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
             _shot(page, "form")
 
             page.get_by_role("button", name="Submit").click()
-            page.get_by_role("button", name="View run").click()
+            # The toast comes once the server has created the run: over 30 s at load 3-4 once.
+            page.get_by_role("button", name="View run").click(timeout=90_000)
             page.wait_for_url(re.compile(r"/runs/flow-run/[0-9a-f-]{36}"))
             flow_run_id = re.search(r"/runs/flow-run/([0-9a-f-]{36})", page.url).group(1)
             submitted = time.monotonic()
