@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from closed_loop.baselines import IDEAL_REPLAY, REPLAY, NmpcSettings, run_baselines
+from closed_loop.baselines import REPLAY, NmpcSettings, run_baselines
 from closed_loop.feedback import output_noise
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import load_controller
@@ -96,29 +96,18 @@ def main() -> None:
     # The CE NMPC's estimator assumes the noise there is (at least its default 1e-3).
     settings = NmpcSettings(every=args.every, sigma_y=max(1e-3, args.output_noise))
     started = time.perf_counter()
-    if args.no_nmpc:
-        from closed_loop.controllers import Knowledge, OpenLoopReplay, simulate_controllers
-
-        controllers = [
-            OpenLoopReplay(IDEAL_REPLAY, ideal["u"].values[:, :horizon], Knowledge(x0=True, w=True)),
-            OpenLoopReplay(REPLAY, nominal["u"].values[:, :horizon], Knowledge(x0=True)),
-            *(f.controller() for f in feedbacks),
-        ]
-        results = simulate_controllers(
-            plant, controllers, ideal["x0"].values, ideal["w"].values, horizon=horizon, output_noise=noise
-        )
-    else:
-        results = run_baselines(
-            plant,
-            ideal["x0"].values,
-            ideal["w"].values,
-            ideal["u"].values[:, :horizon],
-            nominal["u"].values[:, :horizon],
-            feedbacks,
-            settings,
-            horizon=horizon,
-            output_noise=noise,
-        ).results
+    results = run_baselines(
+        plant,
+        ideal["x0"].values,
+        ideal["w"].values,
+        ideal["u"].values[:, :horizon],
+        nominal["u"].values[:, :horizon],
+        feedbacks,
+        settings,
+        horizon=horizon,
+        output_noise=noise,
+        with_nmpc=not args.no_nmpc,
+    ).results
     print(
         f"closed loops in {time.perf_counter() - started:.1f} s, {len(scenarios)} scenarios, noise {args.output_noise}"
     )

@@ -137,6 +137,7 @@ def run_baselines(
     substeps: int | None = None,
     machinery: NmpcMachinery | None = None,
     output_noise: np.ndarray | None = None,
+    with_nmpc: bool = True,
 ) -> BaselineRun:
     """Every controller on the batch (x0, w) over ``horizon`` steps.
 
@@ -145,7 +146,17 @@ def run_baselines(
     ``machinery``: the NLPs of :func:`nmpc_machinery` for these (model, horizon,
     settings, dt, substeps), to reuse them across batches.  ``output_noise`` (B, N+1,
     n_y): measurement noise every controller sees (``closed_loop.feedback.output_noise``).
+    Without ``with_nmpc`` the NMPCs (minutes per scenario batch: they solve on line) are
+    left out and nothing is built for them.
     """
+    replays = [
+        OpenLoopReplay(IDEAL_REPLAY, ideal_inputs, Knowledge(x0=True, w=True)),
+        OpenLoopReplay(REPLAY, nominal_inputs, Knowledge(x0=True)),
+    ]
+    learned = [f.controller() for f in feedbacks]
+    timing = {"horizon": horizon, "dt": dt, "substeps": substeps, "output_noise": output_noise}
+    if not with_nmpc:
+        return BaselineRun(simulate_controllers(model, [*replays, *learned], x0, w, **timing), {}, {})
     machinery = machinery or nmpc_machinery(model, horizon, settings, dt=dt, substeps=substeps)
     if machinery.solvers.horizon != horizon or machinery.estimator.horizon != horizon:
         raise ValueError(f"machinery: built for horizon {machinery.solvers.horizon}, not {horizon}")
@@ -154,16 +165,7 @@ def run_baselines(
     output_nmpc = CertaintyEquivalenceNmpc(
         machinery.solvers, machinery.estimator, every=settings.every, name=output_name
     )
-    controllers = [
-        OpenLoopReplay(IDEAL_REPLAY, ideal_inputs, Knowledge(x0=True, w=True)),
-        OpenLoopReplay(REPLAY, nominal_inputs, Knowledge(x0=True)),
-        state_nmpc,
-        output_nmpc,
-        *(f.controller() for f in feedbacks),
-    ]
-    results = simulate_controllers(
-        model, controllers, x0, w, horizon=horizon, dt=dt, substeps=substeps, output_noise=output_noise
-    )
+    results = simulate_controllers(model, [*replays, state_nmpc, output_nmpc, *learned], x0, w, **timing)
     return BaselineRun(
         results=results,
         failed_solves={c.name: c.failed_solves_by_scenario.copy() for c in (state_nmpc, output_nmpc)},

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from closed_loop.baselines import IDEAL_REPLAY, REPLAY
-from closed_loop.controllers import Knowledge, OpenLoopReplay, PolicyFeedback, simulate_controllers
+from closed_loop.baselines import REPLAY, LearnedFeedback, run_baselines
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback, export_controller, load_controller
 from learning.learners import PolicyDesign
 from plants.model import get_model
 from storage.store import TrajectoryStore, load_here
+from tasks.baselines import usable_scenarios
 from tasks.evaluation import fit_policy_on_store
 
 NAME = "deployable"
@@ -64,18 +64,21 @@ def build_deployable(
         warmup="none",
         training={"store": train_url, "design": design.describe(), "samples": samples},
     )
-    ideal = load_here(TrajectoryStore(ideal_url).dataset())
-    nominal = load_here(TrajectoryStore(nominal_url).dataset())
-    solved = (ideal["status"].values == 1) & (nominal["status"].values == 1)
-    ideal, nominal = ideal.isel(scenario=np.flatnonzero(solved)), nominal.isel(scenario=np.flatnonzero(solved))
+    scenarios = usable_scenarios(ideal_url, nominal_url)
+    ideal = load_here(TrajectoryStore(ideal_url).dataset()).sel(scenario=scenarios)
+    nominal = load_here(TrajectoryStore(nominal_url).dataset()).sel(scenario=scenarios)
     plant = get_model(ideal.attrs["model"])
     horizon = ideal.sizes["time"] - 1
-    controllers = [
-        OpenLoopReplay(IDEAL_REPLAY, ideal["u"].values[:, :horizon], Knowledge(x0=True, w=True)),
-        OpenLoopReplay(REPLAY, nominal["u"].values[:, :horizon], Knowledge(x0=True)),
-        PolicyFeedback(NAME, controller, design.feature_map),
-    ]
-    runs = simulate_controllers(plant, controllers, ideal["x0"].values, ideal["w"].values, horizon=horizon)
+    runs = run_baselines(
+        plant,
+        ideal["x0"].values,
+        ideal["w"].values,
+        ideal["u"].values[:, :horizon],
+        nominal["u"].values[:, :horizon],
+        [LearnedFeedback(NAME, controller, 0, feature_map=design.feature_map)],
+        horizon=horizon,
+        with_nmpc=False,
+    ).results
     j_star, j_replay, j = ideal["cost"].values, runs[REPLAY].cost, runs[NAME].cost
     indices = bootstrap_indices(len(j_star))
     gap, replay_gap = gap_to_ideal(j, j_star, indices=indices), gap_to_ideal(j_replay, j_star, indices=indices)
