@@ -75,7 +75,8 @@ def main() -> None:
     out = Path(args.out or tempfile.mkdtemp(prefix="deployable-"))
     out.mkdir(parents=True, exist_ok=True)
     train_url = _truncated_store(args.train, args.n_train, out)
-    design = {"kalman": {"sigma_y": args.kalman_sigma_y}}
+    # The filter's MAP restarts weigh the outputs as the CE NMPC's estimator does (below).
+    design = {"kalman": {"sigma_y": args.kalman_sigma_y, "anchor_sigma_y": max(1e-3, args.output_noise)}}
     started = time.perf_counter()
     manifest = fit_feedbacks(
         train_url, args.nominal, str(out / "controllers"), M=10, m=200, learner="rf_classifier", seed=0, design=design

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy.optimize import least_squares
 
 from optimal_control.compiled import compiled_function, compiled_nlp
 from plants.discretization import output_function, rk4_step_function
@@ -233,13 +234,24 @@ class KalmanSettings:
     each parameter's coordinate per step (0: constant parameters); ``parametrization``:
     the filter's coordinate of w, ``log`` (phi = log(w / w0): w > 0 for any phi, and a
     rate constant's multiplicative uncertainty becomes additive) or ``relative``
-    (theta = w / w0 - 1, the sampling law's own)."""
+    (theta = w / w0 - 1, the sampling law's own).
+
+    ``anchor_steps``: the steps k at which the filter restarts from the maximum a posteriori
+    estimate of (x_0, w) given every output so far (:class:`MapAnchor`; empty: never), whose
+    residuals are weighted by ``anchor_sigma_y`` (the sensor's noise std; for exact outputs
+    the small trust the CE NMPC's estimator puts in them), solved in at most
+    ``anchor_evaluations`` residual evaluations; ``anchor_covariance``: the restarted
+    filter's covariance, the solution's ``posterior`` or the ``filter``'s own."""
 
     sigma_y: float = 1e-3
     q_state: float = 1e-4
     q_param: float = 0.0
     parametrization: str = "log"
     kind: str = "ekf"  # "ekf": linearized; "ukf": unscented (2 n + 1 sigma points, no Jacobian)
+    anchor_steps: tuple[int, ...] = ()
+    anchor_sigma_y: float = 1e-3
+    anchor_evaluations: int = 30
+    anchor_covariance: str = "posterior"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.sigma_y) and self.sigma_y > 0):
@@ -248,12 +260,26 @@ class KalmanSettings:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: must be finite and >= 0, got {value!r}")
+        steps = tuple(int(k) for k in self.anchor_steps)
+        if any(k < 1 for k in steps) or list(steps) != sorted(set(steps)):
+            raise ValueError(f"anchor_steps: must be increasing steps >= 1, got {self.anchor_steps!r}")
+        object.__setattr__(self, "anchor_steps", steps)
+        if not (np.isfinite(self.anchor_sigma_y) and self.anchor_sigma_y > 0):
+            raise ValueError(f"anchor_sigma_y: must be finite and > 0, got {self.anchor_sigma_y!r}")
+        if isinstance(self.anchor_evaluations, bool) or int(self.anchor_evaluations) < 1:
+            raise ValueError(f"anchor_evaluations: must be an integer >= 1, got {self.anchor_evaluations!r}")
+        if self.anchor_covariance not in ("posterior", "filter"):
+            raise ValueError(f"anchor_covariance: must be 'posterior' or 'filter', got {self.anchor_covariance!r}")
         if self.kind not in ("ekf", "ukf"):
             raise ValueError(f"kind: must be 'ekf' or 'ukf', got {self.kind!r}")
         if self.parametrization not in PARAMETRIZATIONS:
             raise ValueError(
                 f"parametrization: must be one of {', '.join(PARAMETRIZATIONS)}; got {self.parametrization!r}"
             )
+
+    def describe(self) -> dict:
+        """The settings as JSON values (what an export or a manifest records)."""
+        return {**vars(self), "anchor_steps": list(self.anchor_steps)}
 
 
 PARAMETRIZATIONS = ("log", "relative")
@@ -322,12 +348,12 @@ class _Evaluator:
         self.n_in = function.n_in()
         self.results = [np.zeros(function.size_out(i)[::-1]) for i in range(function.n_out())]
         for i, result in enumerate(self.results):
-            self.buffer.set_res(i, memoryview(result))
+            self.buffer.set_res(i, memoryview(result), result.nbytes)
 
     def __call__(self, *arguments: np.ndarray) -> list[np.ndarray]:
         held = [np.ascontiguousarray(a, dtype=float) for a in arguments]  # alive until the call returns
         for i, argument in enumerate(held):
-            self.buffer.set_arg(i, memoryview(argument))
+            self.buffer.set_arg(i, memoryview(argument), argument.nbytes)
         self.evaluate()
         return self.results
 
@@ -360,7 +386,7 @@ class ExtendedKalmanFilter:
         self.dt = model.dt if dt is None else float(dt)
         self.substeps = model.substeps if substeps is None else int(substeps)
         self._predict, self._measure = _augmented_functions(model, self.dt, self.substeps, settings.parametrization)
-        self._mapped: dict[int, tuple[ca.Function, ca.Function]] = {}
+        self._mapped: dict[int, tuple[_Evaluator, _Evaluator]] = {}
         n_w = model.n_w
         self.w0 = np.asarray(model.w_nominal, dtype=float)
         lower, upper = np.asarray(model.x0_lower, dtype=float), np.asarray(model.x0_upper, dtype=float)
@@ -388,9 +414,21 @@ class ExtendedKalmanFilter:
         self.z = np.tile(self.z_prior, (batch, 1))
         self.p = np.tile(self.p_prior, (batch, 1, 1))
         self.previous_u = np.tile(self.u_before, (batch, 1))
+        self.outputs: list[np.ndarray] = []
+        self.inputs: list[np.ndarray] = []
+        self.anchor = MapAnchor(self) if self.settings.anchor_steps else None
+        self.anchor_guesses: list[np.ndarray | None] = [None] * batch
 
     def update(self, y: np.ndarray) -> None:
-        """Correct with y_k (B, n_y), measured under the last input given to :meth:`predict`."""
+        """Correct with y_k (B, n_y), measured under the last input given to :meth:`predict`;
+        at an anchor step, restart from the maximum a posteriori estimate of every output so far."""
+        y = np.asarray(y, dtype=float).reshape(self.z.shape[0], self.model.n_y)
+        self._correct(y)
+        self.outputs.append(y.copy())
+        if self.anchor is not None and len(self.outputs) - 1 in self.settings.anchor_steps:
+            self.anchor.restart(np.stack(self.outputs, axis=1), np.stack(self.inputs, axis=1))
+
+    def _correct(self, y: np.ndarray) -> None:
         batch, n_z, n_y = self.z.shape[0], self.z.shape[1], self.model.n_y
         _, measure = self._functions(batch)
         predicted, jac = measure(self.z, self.previous_u)  # (B, n_y), (B n_z, n_y)
@@ -413,6 +451,7 @@ class ExtendedKalmanFilter:
         a = jac.reshape(batch, n_z, n_z).transpose(0, 2, 1)
         self._accept(z_next.copy(), a @ self.p @ a.transpose(0, 2, 1) + self.q)
         self.previous_u = u
+        self.inputs.append(u.copy())
 
     def _accept(self, z: np.ndarray, p: np.ndarray) -> None:
         """Take the new estimate where it is finite (a scenario whose step overflowed
@@ -496,7 +535,7 @@ class UnscentedKalmanFilter(ExtendedKalmanFilter):
         out = np.asarray(function(points.reshape(batch * count, n).T, inputs.T)).T
         return out.reshape(batch, count, -1)
 
-    def update(self, y: np.ndarray) -> None:
+    def _correct(self, y: np.ndarray) -> None:
         batch, n = self.z.shape
         points = self._sigma_points()
         outputs = self._through(1, points, self.previous_u)  # (B, 2n, n_y)
@@ -517,6 +556,121 @@ class UnscentedKalmanFilter(ExtendedKalmanFilter):
         d = advanced - mean[:, None]
         self._accept(mean, np.einsum("bci,bcj->bij", d, d) / (2 * n) + self.q)
         self.previous_u = u
+        self.inputs.append(u.copy())
+
+
+class MapAnchor:
+    """The maximum a posteriori (x_0, w) of each scenario from every output so far, the
+    filter's restart point at its anchor steps.
+
+    The plant is deterministic given (x_0, w) and the inputs, so the estimate at step k
+    solves, in the filter's coordinates z_0 = (x_0, phi),
+
+        min  sum_{i<=k} ||(y_i - h(z_i, u_(i-1))) / anchor_sigma_y||^2 + ||(phi - m) / s||^2
+             + rho ||(x_0 - c) / width||^2,   z_(i+1) = f(z_i, u_i),  x_0 in the X0 box,
+
+    (m, s: the sampling law's moments of phi; rho = 1e-6 only decides what the outputs leave
+    flat), the full-information problem the CE NMPC's estimator solves, by SciPy's bounded
+    trust-region least squares with the exact Jacobian: the outputs' sensitivities to z_0
+    from the filter's own compiled step Jacobians (dz_(i+1)/dz_0 = A_i dz_i/dz_0).  Each
+    residual costs two small compiled calls per step, so a solve at step k is milliseconds,
+    where the IPOPT estimator's masked horizon-long NLP costs a third of a second.
+
+    The filter then restarts at z_k of the solution, with the posterior covariance
+    propagated to k (``anchor_covariance="posterior"``) or its own (``"filter"``).  A
+    scenario whose solve fails keeps the filter's estimate."""
+
+    PULL = 1e-6
+
+    def __init__(self, kalman: ExtendedKalmanFilter):
+        self.kalman = kalman
+        model, n_x = kalman.model, kalman.model.n_x
+        theta_mean, theta_variance = parameter_prior(
+            np.asarray(model.w_sigma, dtype=float), kalman.settings.parametrization
+        )
+        lower, upper = np.asarray(model.x0_lower, dtype=float), np.asarray(model.x0_upper, dtype=float)
+        self.centre, self.width = 0.5 * (lower + upper), upper - lower
+        self.theta_mean, self.theta_std = theta_mean, np.sqrt(theta_variance)
+        # Unknowns with no spread (a point X0 range, a certain parameter) stay at their value.
+        self.free = np.concatenate([self.width > 0, self.theta_std > 0])
+        self.lower = np.concatenate([lower, kalman.z_lower[n_x:]])[self.free]
+        self.upper = np.concatenate([upper, kalman.z_upper[n_x:]])[self.free]
+        self.predict, self.measure = kalman._functions(1)
+
+    def trajectory(self, z0: np.ndarray, y: np.ndarray, u: np.ndarray):
+        """Weighted output residuals (k+1, n_y), their Jacobian in z_0 (k+1, n_y, n_z), z_k and dz_k/dz_0."""
+        kalman, n_z = self.kalman, z0.size
+        sigma = kalman.settings.anchor_sigma_y
+        z, sensitivity = z0.copy(), np.eye(n_z)
+        residuals, jacobian = np.empty(y.shape), np.empty((*y.shape, n_z))
+        before = kalman.u_before
+        for i in range(y.shape[0]):
+            predicted, d_output = self.measure(z[None], before[None])
+            residuals[i] = (y[i] - predicted[0]) / sigma
+            jacobian[i] = -(d_output.reshape(n_z, -1).T @ sensitivity) / sigma
+            if i < u.shape[0]:
+                z_next, d_state = self.predict(z[None], u[i][None])
+                sensitivity = d_state.reshape(n_z, n_z).T @ sensitivity
+                z, before = z_next[0].copy(), u[i]
+        return residuals, jacobian, z, sensitivity
+
+    def solve(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray):
+        """(z_0, z_k, covariance of z_k) for one scenario, or None where the solve failed."""
+        n_x, free = self.kalman.model.n_x, self.free
+        z_fixed = np.concatenate([self.centre, self.theta_mean])
+        spread = np.concatenate([self.width, self.theta_std])[free]
+        weights = np.concatenate([np.full(n_x, np.sqrt(self.PULL)), np.ones(free.size - n_x)])[free] / spread
+        cache: dict = {}
+
+        def evaluate(v):
+            key = v.tobytes()
+            if key not in cache:
+                z0 = z_fixed.copy()
+                z0[free] = v
+                residuals, jacobian, _, _ = self.trajectory(z0, y, u)
+                prior = weights * (v - z_fixed[free])
+                cache.clear()
+                cache[key] = (
+                    np.nan_to_num(np.concatenate([residuals.ravel(), prior]), nan=1e6, posinf=1e6, neginf=-1e6),
+                    np.nan_to_num(np.concatenate([jacobian.reshape(-1, free.size)[:, free], np.diag(weights)])),
+                )
+            return cache[key]
+
+        start = np.clip(guess[free], self.lower, self.upper)
+        result = least_squares(
+            lambda v: evaluate(v)[0],
+            start,
+            jac=lambda v: evaluate(v)[1],
+            bounds=(self.lower, self.upper),
+            method="trf",
+            x_scale="jac",
+            max_nfev=self.kalman.settings.anchor_evaluations,
+        )
+        if result.status < 0 or not np.all(np.isfinite(result.x)):
+            return None
+        z0 = z_fixed.copy()
+        z0[free] = result.x
+        _, _, z_k, sensitivity = self.trajectory(z0, y, u)
+        if not np.all(np.isfinite(z_k)):
+            return None
+        information = result.jac.T @ result.jac
+        covariance0 = np.zeros((z0.size, z0.size))
+        covariance0[np.ix_(free, free)] = np.linalg.pinv(information)
+        return z0, z_k, sensitivity @ covariance0 @ sensitivity.T
+
+    def restart(self, y: np.ndarray, u: np.ndarray) -> None:
+        """Solve every scenario of the batch on y (B, k+1, n_y), u (B, k, n_u); restart the filter."""
+        kalman = self.kalman
+        z, p = kalman.z.copy(), kalman.p.copy()
+        for j in range(y.shape[0]):
+            guess = kalman.anchor_guesses[j]
+            solved = self.solve(y[j], u[j], kalman.z_prior if guess is None else guess)
+            if solved is None:
+                continue
+            kalman.anchor_guesses[j], z[j] = solved[0], solved[1]
+            if kalman.settings.anchor_covariance == "posterior":
+                p[j] = solved[2] + kalman.q
+        kalman._accept(z, p)
 
 
 def kalman_filter(model: PlantModel, settings: KalmanSettings = KalmanSettings(), **timing) -> ExtendedKalmanFilter:

@@ -62,7 +62,7 @@ class FeatureMap:
         return base + (["k"] if self.clock else [])
 
     def describe(self) -> dict:
-        return {"name": self.name, "M": int(self.M), "kalman": vars(self.kalman).copy()}
+        return {"name": self.name, "M": int(self.M), "kalman": self.kalman.describe()}
 
 
 def closed_loop_outputs(model: PlantModel, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:

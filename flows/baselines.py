@@ -17,8 +17,9 @@ from typing import Any, Literal
 
 from prefect import flow, get_run_logger
 from prefect.futures import as_completed
-from pydantic import ConfigDict, Field
+from pydantic import ConfigDict, Field, model_validator
 
+from closed_loop.estimation import KalmanSettings
 from flows.config import ClusterOptions
 from flows.generate import task_runner_for, workers_report_here
 from flows.runs import label_this_run
@@ -68,6 +69,11 @@ class BaselinesConfig(ClusterOptions):
     kalman_sigma_y: float = Field(
         0.05, gt=0, description="Output noise (std) the deployable controller's Kalman filter assumes."
     )
+    anchor_steps: list[int] = Field(
+        [20, 40, 80, 160],
+        description="Steps at which the deployable controller's filter restarts from the maximum a posteriori "
+        "estimate of every output so far (weighted by sigma_y, as the CE NMPC's estimator); empty: never.",
+    )
     output_noise: float = Field(
         0.0, ge=0, description="Measurement noise (std, output units) every controller sees; 0: exact outputs."
     )
@@ -76,6 +82,21 @@ class BaselinesConfig(ClusterOptions):
     n_scenarios: int | None = Field(
         None, ge=1, description="Only the first n usable validation scenarios (store order); empty: all."
     )
+
+    @model_validator(mode="after")
+    def _filter_settings_are_valid(self) -> BaselinesConfig:
+        KalmanSettings(**deployable_filter(self))  # anchor_steps: refused here, before any work
+        return self
+
+
+def deployable_filter(config: BaselinesConfig) -> dict:
+    """The deployable controller's filter settings: its MAP restarts weigh the outputs as
+    the CE NMPC's estimator does."""
+    return {
+        "sigma_y": config.kalman_sigma_y,
+        "anchor_steps": tuple(config.anchor_steps),
+        "anchor_sigma_y": config.sigma_y,
+    }
 
 
 def _store_context(url: str) -> dict:
@@ -122,7 +143,7 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
                 "m": config.m,
                 "learner": config.learner,
                 "seed": config.seed,
-                "design": {"kalman": {"sigma_y": config.kalman_sigma_y}} if config.deployable else None,
+                "design": {"kalman": deployable_filter(config)} if config.deployable else None,
             },
         ).result()
         timings["fit"] = time.perf_counter() - fit_started

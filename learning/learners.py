@@ -390,6 +390,12 @@ def _fit_scored_on_held_out(
     )
 
 
+# The filter of docs/deployable.md, chosen on the selection cloud: an EKF that trusts its prior
+# (sigma_y 0.05) restarted from the full-information MAP estimate at steps 20, 40, 80 and 160,
+# which trusts the outputs as the CE NMPC's estimator does (1e-3 for exact outputs).
+DEPLOYABLE_KALMAN = KalmanSettings(sigma_y=0.05, anchor_steps=(20, 40, 80, 160), anchor_sigma_y=1e-3)
+
+
 @dataclass(frozen=True)
 class PolicyDesign:
     """The deployable output feedback: a forest policy of (x, w, k), fitted on the stored
@@ -401,7 +407,7 @@ class PolicyDesign:
     ``trees`` / ``leaves`` / ``min_samples_leaf``: the forest; ``stride``: every
     stride-th step of each training trajectory is a sample."""
 
-    kalman: KalmanSettings = field(default_factory=lambda: KalmanSettings(sigma_y=0.05))
+    kalman: KalmanSettings = DEPLOYABLE_KALMAN
     trees: int = 50
     leaves: int = 5000
     min_samples_leaf: int = 2
@@ -424,7 +430,7 @@ class PolicyDesign:
 
     def describe(self) -> dict:
         return {
-            "kalman": vars(self.kalman).copy(),
+            "kalman": self.kalman.describe(),
             "trees": self.trees,
             "leaves": self.leaves,
             "min_samples_leaf": self.min_samples_leaf,

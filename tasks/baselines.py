@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
-from closed_loop.estimation import KalmanSettings
 from closed_loop.features import FeatureMap
 from closed_loop.feedback import output_noise
 from learning.export import export_controller, load_controller
@@ -81,7 +80,7 @@ def fit_feedbacks(
         "train_counts": TrajectoryStore(train_url).counts(),
         "nominal": nominal.attrs["campaign_config"],
         "nominal_counts": TrajectoryStore(nominal_url).counts(),
-        "design": design,
+        "design": None if design is None else _policy_design(design).describe(),
     }
     previous = load_record(directory, MANIFEST)
     if previous is not None and previous["fit"] == fit:
@@ -123,8 +122,10 @@ def fit_feedbacks(
 
 
 def _policy_design(fields: dict) -> PolicyDesign:
+    """``fields`` override :class:`~learning.learners.PolicyDesign`'s defaults, its filter's included."""
     fields = dict(fields)
-    return PolicyDesign(kalman=KalmanSettings(**fields.pop("kalman", {})), **fields)
+    kalman = replace(PolicyDesign().kalman, **fields.pop("kalman", {}))
+    return PolicyDesign(kalman=kalman, **fields)
 
 
 def _fit_policies(train_url: str, directory: Path, names: dict, design: PolicyDesign, seed: int) -> list[dict]:

@@ -111,6 +111,34 @@ def test_a_kalman_filter_recovers_state_and_w_where_the_outputs_identify_them(va
     np.testing.assert_allclose(w_hat[:, 0, 0], van_der_pol.w_nominal[0] * np.exp(mean[0]), rtol=1e-9)
 
 
+ANCHORED = KalmanSettings(sigma_y=0.05, anchor_steps=(15, 40), anchor_sigma_y=1e-3)
+
+
+def test_the_map_anchor_recovers_state_and_w_that_a_prior_trusting_filter_misses(van_der_pol, excited_van_der_pol):
+    """An EKF told sigma_y = 0.05 barely moves off the prior of mu in 40 steps; restarted from
+    the MAP of all 41 noise-free outputs it has the true state and mu (identifiable: see above)."""
+    draws, u, x, y = excited_van_der_pol
+    plain = kalman_filter(van_der_pol, KalmanSettings(sigma_y=0.05))
+    anchored = kalman_filter(van_der_pol, ANCHORED)
+    _, w_plain = plain.run(y[:, :41], u[:, :40])
+    x_hat, w_hat = anchored.run(y[:, :41], u[:, :40])
+    assert np.abs(w_plain[:, -1] / draws.w - 1).max() > 0.02
+    np.testing.assert_allclose(x_hat[:, 40], x[:, 40], atol=1e-4)
+    np.testing.assert_allclose(w_hat[:, 40] / draws.w, 1.0, atol=1e-3)
+    # Before the first anchor it is the plain filter; after the restart the covariance is the MAP's.
+    np.testing.assert_allclose(w_hat[:, :15], w_plain[:, :15], rtol=1e-12)
+    assert np.all(np.sqrt(anchored.p[:, -1, -1]) < 0.01)
+
+
+def test_an_anchored_filter_gives_each_scenario_the_same_estimate_in_any_batch(van_der_pol, excited_van_der_pol):
+    draws, u, x, y = excited_van_der_pol
+    together = kalman_filter(van_der_pol, ANCHORED).run(y[:, :41], u[:, :40])
+    for j in (0, 4):
+        alone = kalman_filter(van_der_pol, ANCHORED).run(y[j : j + 1, :41], u[j : j + 1, :40])
+        for batch, single in zip(together, alone, strict=True):
+            np.testing.assert_allclose(single[0], batch[j], rtol=1e-12, atol=1e-14)
+
+
 def test_the_online_features_are_the_training_features_of_the_trajectory_run(van_der_pol, excited_van_der_pol):
     draws, u, x, y = excited_van_der_pol
     feature_map = FeatureMap("estimate+clock", kalman=KalmanSettings(sigma_y=0.01))
@@ -121,9 +149,10 @@ def test_the_online_features_are_the_training_features_of_the_trajectory_run(van
         np.testing.assert_allclose(online.at(k, y[:, : k + 1], u[:, :k]), expected[:, k], rtol=1e-12, atol=1e-14)
 
 
-def test_an_exported_estimator_controller_gives_the_same_inputs(tmp_path, van_der_pol, chunked_stores):
+@pytest.mark.parametrize("kalman", [KalmanSettings(sigma_y=0.05), ANCHORED], ids=["ekf", "anchored"])
+def test_an_exported_estimator_controller_gives_the_same_inputs(tmp_path, van_der_pol, chunked_stores, kalman):
     ds = chunked_stores[0]
-    feature_map = FeatureMap("estimate+clock", kalman=KalmanSettings(sigma_y=0.05))
+    feature_map = FeatureMap("estimate+clock", kalman=kalman)
     samples = derive_training_set(ds, 0, 20, targets="inputs", feature_map=feature_map)
     forest = RandomForestRegressor(n_estimators=5, max_leaf_nodes=30, random_state=0).fit(
         samples.features, samples.targets[:, 0]
@@ -155,6 +184,15 @@ def test_bad_filter_and_feature_settings_are_refused():
         KalmanSettings(sigma_y=0)
     with pytest.raises(ValueError, match="kind"):
         KalmanSettings(kind="particle")
+    for steps in [(20, 10), (0, 5), (5, 5)]:
+        with pytest.raises(ValueError, match="anchor_steps"):
+            KalmanSettings(anchor_steps=steps)
+    with pytest.raises(ValueError, match="anchor_sigma_y"):
+        KalmanSettings(anchor_sigma_y=0.0)
+    with pytest.raises(ValueError, match="anchor_evaluations"):
+        KalmanSettings(anchor_evaluations=0)
+    with pytest.raises(ValueError, match="anchor_covariance"):
+        KalmanSettings(anchor_covariance="prior")
     with pytest.raises(ValueError, match="feature_map"):
         FeatureMap("windows")
     with pytest.raises(ValueError, match="M"):
