@@ -348,12 +348,13 @@ class _Evaluator:
         self.n_in = function.n_in()
         self.results = [np.zeros(function.size_out(i)[::-1]) for i in range(function.n_out())]
         for i, result in enumerate(self.results):
-            self.buffer.set_res(i, memoryview(result), result.nbytes)
+            # CasADi's stubs name a size argument that SWIG takes from the buffer itself.
+            self.buffer.set_res(i, memoryview(result))  # type: ignore[call-arg]
 
     def __call__(self, *arguments: np.ndarray) -> list[np.ndarray]:
         held = [np.ascontiguousarray(a, dtype=float) for a in arguments]  # alive until the call returns
         for i, argument in enumerate(held):
-            self.buffer.set_arg(i, memoryview(argument), argument.nbytes)
+            self.buffer.set_arg(i, memoryview(argument))  # type: ignore[call-arg]
         self.evaluate()
         return self.results
 

@@ -4,7 +4,7 @@ trajectories (issue 15's estimator study; docs/deployable.md quotes its output).
 For each scenario of the cloud (a campaign store), along its stored optimal inputs:
 the Cramer-Rao standard deviation of each unknown (x0, w / w0) from the outputs y_0..y_k
 (closed_loop.estimation.identifiability, output noise sigma 1e-3, no prior) for a few k,
-and each filter's error against time.
+and each filter's error against time, the deployable controller's (MAP restarts) last.
 
     python scripts/estimation_study.py runs/stores/sel_ideal.zarr [--scenarios 30]
 """
@@ -16,6 +16,7 @@ import numpy as np
 
 from closed_loop.estimation import KalmanSettings, identifiability, kalman_filter
 from closed_loop.features import closed_loop_outputs
+from learning.learners import DEPLOYABLE_KALMAN
 from plants.model import get_model
 from storage.store import TrajectoryStore
 
@@ -45,12 +46,20 @@ for k in times:
 
 y = closed_loop_outputs(model, x, u, w)
 width = np.asarray(model.x0_upper) - np.asarray(model.x0_lower)
-for settings in (KalmanSettings(sigma_y=0.05), KalmanSettings(sigma_y=1e-3), KalmanSettings(sigma_y=0.05, kind="ukf")):
+filters = (
+    KalmanSettings(sigma_y=0.05),
+    KalmanSettings(sigma_y=1e-3),
+    KalmanSettings(sigma_y=0.05, kind="ukf"),
+    DEPLOYABLE_KALMAN,
+)
+for settings in filters:
     started = time.perf_counter()
     x_hat, w_hat = kalman_filter(model, settings).run(y, u)
     per_step = (time.perf_counter() - started) / y.shape[0] / y.shape[1]
     print(
-        f"\n{settings.kind.upper()} sigma_y {settings.sigma_y:g} ({1e6 * per_step:.0f} µs per scenario and step,"
+        f"\n{settings.kind.upper()} sigma_y {settings.sigma_y:g}"
+        + (f", MAP restarts at {settings.anchor_steps}" if settings.anchor_steps else "")
+        + f" ({1e6 * per_step:.0f} µs per scenario and step,"
         f" batched): median |error| over {len(w)} scenarios"
     )
     print(

@@ -108,6 +108,16 @@ def build_deployable(
     }
 
 
+def _anchors(kalman: dict) -> str:
+    steps = kalman.get("anchor_steps") or []
+    if not steps:
+        return ""
+    return (
+        f"; restarted from the maximum a posteriori estimate of all outputs so far at steps "
+        f"{', '.join(map(str, steps))}, weighted by {kalman['anchor_sigma_y']:g}"
+    )
+
+
 def deployable_markdown(summary: dict) -> list[str]:
     """The report's section on the deployable controller."""
     times = summary["step_seconds"]
@@ -119,7 +129,8 @@ def deployable_markdown(summary: dict) -> list[str]:
         "",
         "A forest policy of (x, w, k), fitted on the stored optimal trajectories (where u*_k is exactly a function",
         f"of them; {summary['samples']} samples), run on line on an {kalman['kind'].upper()}'s estimate of (x, w) from",
-        f"the outputs (assumed output noise {kalman['sigma_y']:g}): it needs only the outputs.  Exported to",
+        f"the outputs (assumed output noise {kalman['sigma_y']:g}{_anchors(kalman)}): it needs only the outputs.",
+        "Exported to",
         f"`{Path(summary['directory']).name}/` beside the paper's controllers (`learning.export.load_controller`,",
         "`OutputFeedback(controller).step(y_k) -> u_k`).",
         "",
