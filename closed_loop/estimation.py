@@ -388,6 +388,7 @@ class ExtendedKalmanFilter:
         self.substeps = model.substeps if substeps is None else int(substeps)
         self._predict, self._measure = _augmented_functions(model, self.dt, self.substeps, settings.parametrization)
         self._mapped: dict[int, tuple[_Evaluator, _Evaluator]] = {}
+        self._rollouts: dict[int, _Evaluator] = {}
         n_w = model.n_w
         self.w0 = np.asarray(model.w_nominal, dtype=float)
         lower, upper = np.asarray(model.x0_lower, dtype=float), np.asarray(model.x0_upper, dtype=float)
@@ -404,6 +405,33 @@ class ExtendedKalmanFilter:
             self.z_lower = np.concatenate([model.lower_state_bounds, np.full(n_w, -0.95)])
             self.z_upper = np.concatenate([model.upper_state_bounds, np.full(n_w, 10.0)])
         self.u_before = 0.5 * (np.asarray(model.input_lower, dtype=float) + np.asarray(model.input_upper, dtype=float))
+
+    def sensitivity_rollout(self, count: int) -> _Evaluator:
+        """``(z_0, S_0, before, after) -> (z_(i+1), S_(i+1), y_i, dy_i/dz_0 = C_i S_i)`` for i < count,
+        stacked by columns, with S = dz_i/dz_0 advanced as A_i S_i: the MAP restarts' residuals
+        and exact Jacobian in one compiled call (a loop in C over the steps, one per length)."""
+        if count not in self._rollouts:
+            model = self.model
+            step, output = rk4_step_function(model, self.dt, self.substeps), output_function(model)
+            n_z = model.n_x + model.n_w
+            z, sensitivity = ca.SX.sym("z", n_z), ca.SX.sym("s", n_z, n_z)
+            before, u = ca.SX.sym("before", model.n_u), ca.SX.sym("u", model.n_u)
+            x, theta = z[: model.n_x], z[model.n_x :]
+            w = parameters_from(theta, ca.DM(self.w0), self.settings.parametrization)
+            z_next, y = ca.vertcat(step(x, u, w), theta), output(x, before, w)
+            one = ca.Function(
+                "map_anchor_step",
+                [z, sensitivity, before, u],
+                [
+                    ca.densify(z_next),
+                    ca.densify(ca.mtimes(ca.jacobian(z_next, z), sensitivity)),
+                    ca.densify(y),
+                    ca.densify(ca.mtimes(ca.jacobian(y, z), sensitivity)),
+                ],
+            )
+            rollout = compiled_function(one.mapaccum(f"map_anchor_rollout_{count}", count, 2))
+            self._rollouts[count] = _Evaluator(rollout)
+        return self._rollouts[count]
 
     def _functions(self, batch: int) -> tuple[_Evaluator, _Evaluator]:
         if batch not in self._mapped:
@@ -573,9 +601,9 @@ class MapAnchor:
     (m, s: the sampling law's moments of phi; rho = 1e-6 only decides what the outputs leave
     flat), the full-information problem the CE NMPC's estimator solves, by SciPy's bounded
     trust-region least squares with the exact Jacobian: the outputs' sensitivities to z_0
-    from the filter's own compiled step Jacobians (dz_(i+1)/dz_0 = A_i dz_i/dz_0).  Each
-    residual costs two small compiled calls per step, so a solve at step k is milliseconds,
-    where the IPOPT estimator's masked horizon-long NLP costs a third of a second.
+    propagated along the trajectory (dz_(i+1)/dz_0 = A_i dz_i/dz_0), one compiled call per
+    residual (:meth:`ExtendedKalmanFilter.sensitivity_rollout`), so a solve at step k is
+    milliseconds, where the IPOPT estimator's masked horizon-long NLP costs a third of a second.
 
     The filter then restarts at z_k of the solution, with the posterior covariance
     propagated to k (``anchor_covariance="posterior"``) or its own (``"filter"``).  A
@@ -596,24 +624,25 @@ class MapAnchor:
         self.free = np.concatenate([self.width > 0, self.theta_std > 0])
         self.lower = np.concatenate([lower, kalman.z_lower[n_x:]])[self.free]
         self.upper = np.concatenate([upper, kalman.z_upper[n_x:]])[self.free]
-        self.predict, self.measure = kalman._functions(1)
+        for k in kalman.settings.anchor_steps:  # built (compiled, or loaded from the cache) before the loop runs
+            kalman.sensitivity_rollout(k + 1)
 
     def trajectory(self, z0: np.ndarray, y: np.ndarray, u: np.ndarray):
         """Weighted output residuals (k+1, n_y), their Jacobian in z_0 (k+1, n_y, n_z), z_k and dz_k/dz_0."""
-        kalman, n_z = self.kalman, z0.size
+        kalman, n_z, count = self.kalman, z0.size, y.shape[0]
         sigma = kalman.settings.anchor_sigma_y
-        z, sensitivity = z0.copy(), np.eye(n_z)
-        residuals, jacobian = np.empty(y.shape), np.empty((*y.shape, n_z))
-        before = kalman.u_before
-        for i in range(y.shape[0]):
-            predicted, d_output = self.measure(z[None], before[None])
-            residuals[i] = (y[i] - predicted[0]) / sigma
-            jacobian[i] = -(d_output.reshape(n_z, -1).T @ sensitivity) / sigma
-            if i < u.shape[0]:
-                z_next, d_state = self.predict(z[None], u[i][None])
-                sensitivity = d_state.reshape(n_z, n_z).T @ sensitivity
-                z, before = z_next[0].copy(), u[i]
-        return residuals, jacobian, z, sensitivity
+        before = np.concatenate([kalman.u_before[None], u])  # y_i is measured under u_(i-1)
+        after = np.concatenate([u, u[-1:] if u.shape[0] else kalman.u_before[None]])  # the last one is unused
+        # Buffers in _Evaluator's layout: row i of a result is column i of the CasADi matrix.
+        states, sensitivities, outputs, output_sensitivities = kalman.sensitivity_rollout(count)(
+            z0, np.eye(n_z), before, after
+        )
+        residuals = (y - outputs) / sigma
+        jacobian = -output_sensitivities.reshape(count, n_z, -1).transpose(0, 2, 1) / sigma
+        if count == 1:
+            return residuals, jacobian, z0.copy(), np.eye(n_z)
+        last = count - 2  # z_(i+1) is the i-th
+        return residuals, jacobian, states[last].copy(), sensitivities[last * n_z : (last + 1) * n_z].T.copy()
 
     def solve(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray):
         """(z_0, z_k, covariance of z_k) for one scenario, or None where the solve failed."""

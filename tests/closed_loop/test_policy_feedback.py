@@ -6,7 +6,7 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 from closed_loop.controllers import OpenLoopReplay, PolicyFeedback, simulate_controllers
-from closed_loop.estimation import KalmanSettings, identifiability, kalman_filter, parameter_prior
+from closed_loop.estimation import KalmanSettings, MapAnchor, identifiability, kalman_filter, parameter_prior
 from closed_loop.features import FEATURE_MAPS, FeatureMap, OnlineFeatures, closed_loop_outputs, trajectory_features
 from closed_loop.feedback import output_noise
 from learning.export import OutputFeedback, export_controller, load_controller
@@ -128,6 +128,26 @@ def test_the_map_anchor_recovers_state_and_w_that_a_prior_trusting_filter_misses
     # Before the first anchor it is the plain filter; after the restart the covariance is the MAP's.
     np.testing.assert_allclose(w_hat[:, :15], w_plain[:, :15], rtol=1e-12)
     assert np.all(np.sqrt(anchored.p[:, -1, -1]) < 0.01)
+
+
+def test_the_map_residual_jacobian_is_the_derivative_of_its_residuals(van_der_pol, excited_van_der_pol):
+    draws, u, x, y = excited_van_der_pol
+    kalman = kalman_filter(van_der_pol, ANCHORED)
+    kalman.start(1)
+    anchor = MapAnchor(kalman)
+    z0 = np.concatenate([draws.x0[0], np.log(draws.w[0] / van_der_pol.w_nominal)]) + 0.01
+    residuals, jacobian, z_k, sensitivity = anchor.trajectory(z0, y[0, :41], u[0, :40])
+    for i in range(z0.size):
+        step = np.zeros_like(z0)
+        step[i] = 1e-6
+        plus, _, z_plus, _ = anchor.trajectory(z0 + step, y[0, :41], u[0, :40])
+        minus, _, z_minus, _ = anchor.trajectory(z0 - step, y[0, :41], u[0, :40])
+        np.testing.assert_allclose((plus - minus) / 2e-6, jacobian[:, :, i], rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose((z_plus - z_minus) / 2e-6, sensitivity[:, i], rtol=1e-5, atol=1e-7)
+    # z_k is the plant's state after the 40 inputs from x_0.
+    w = np.asarray(van_der_pol.w_nominal) * np.exp(z0[2:])
+    x_k, _, _ = BatchPlant(van_der_pol).simulate(z0[None, :2], u[:1, :40], w[None])
+    np.testing.assert_allclose(z_k[:2], x_k[0, -1], rtol=1e-10)
 
 
 def test_an_anchored_filter_gives_each_scenario_the_same_estimate_in_any_batch(van_der_pol, excited_van_der_pol):
