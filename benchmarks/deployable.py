@@ -55,7 +55,7 @@ def _truncated_store(url: str, n: int | None, directory: Path) -> str:
     return str(path)
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--train", required=True)
     parser.add_argument("--ideal", required=True)
@@ -70,19 +70,11 @@ def main() -> None:
     parser.add_argument("--runtime-scenarios", type=int, default=10)
     parser.add_argument("--out", default=None, help="directory of the fitted controllers (default: temporary)")
     parser.add_argument("--json", default=None, help="write the rows as JSON here")
-    args = parser.parse_args()
+    return parser.parse_args()
 
-    out = Path(args.out or tempfile.mkdtemp(prefix="deployable-"))
-    out.mkdir(parents=True, exist_ok=True)
-    train_url = _truncated_store(args.train, args.n_train, out)
-    # The filter's MAP restarts weigh the outputs as the CE NMPC's estimator does (below).
-    design = {"kalman": {"sigma_y": args.kalman_sigma_y, "anchor_sigma_y": max(1e-3, args.output_noise)}}
-    started = time.perf_counter()
-    manifest = fit_feedbacks(
-        train_url, args.nominal, str(out / "controllers"), M=10, m=200, learner="rf_classifier", seed=0, design=design
-    )
-    print(f"fitted in {time.perf_counter() - started:.1f} s: {[f['name'] for f in manifest['feedbacks']]}")
 
+def _closed_loops(args: argparse.Namespace, manifest: dict, settings: NmpcSettings):
+    """Every controller of the manifest, the replays and (unless --no-nmpc) both NMPCs on the cloud."""
     scenarios = usable_scenarios(args.ideal, args.nominal)[: args.n_scenarios]
     ideal = load_here(TrajectoryStore(args.ideal).dataset()).sel(scenario=scenarios)
     nominal = load_here(TrajectoryStore(args.nominal).dataset()).sel(scenario=scenarios)
@@ -94,8 +86,6 @@ def main() -> None:
         else None
     )
     feedbacks = [learned_feedback(entry, load_controller(entry["path"])) for entry in manifest["feedbacks"]]
-    # The CE NMPC's estimator assumes the noise there is (at least its default 1e-3).
-    settings = NmpcSettings(every=args.every, sigma_y=max(1e-3, args.output_noise))
     started = time.perf_counter()
     results = run_baselines(
         plant,
@@ -112,8 +102,11 @@ def main() -> None:
     print(
         f"closed loops in {time.perf_counter() - started:.1f} s, {len(scenarios)} scenarios, noise {args.output_noise}"
     )
+    return results, ideal["cost"].values, horizon
 
-    j_star = ideal["cost"].values
+
+def _table(results: dict, j_star: np.ndarray) -> list[dict]:
+    """Print one row per controller; return the rows."""
     indices = bootstrap_indices(len(j_star))
     replay = results[REPLAY].cost
     rows = []
@@ -144,9 +137,14 @@ def main() -> None:
             f"[{100 * gap.ci[0]:.2f}, {100 * gap.ci[1]:.2f}] | {advantage.mean():.3f} [{low:.3f}, {high:.3f}] | "
             f"{1e6 * times['median_s']:.0f} / {1e6 * times['p99_s']:.0f} / {1e6 * times['mean_s']:.0f} µs |"
         )
+    return rows
 
+
+def _runtime(manifest: dict, results: dict, count: int, horizon: int, ce_name: str) -> dict:
+    """The deployable controller stepped through the exported runtime, one scenario at a time,
+    and its mean time per step set against the CE output NMPC's of the same run."""
     deployable = next(f for f in manifest["feedbacks"] if f["role"] == "deployable")
-    count = min(args.runtime_scenarios, len(scenarios))
+    count = min(count, results[deployable["name"]].y.shape[0])
     seconds = runtime_step_seconds(deployable["path"], results[deployable["name"]].y[:count, :horizon])
     print(
         f"OutputFeedback.step of '{deployable['name']}', one scenario at a time ({count} scenarios x {horizon} steps):"
@@ -158,11 +156,30 @@ def main() -> None:
         "p99_s": float(np.percentile(seconds, 99)),
         "mean_s": float(seconds.mean()),
     }
-    ce_name = settings.nmpc_names()[1]
     if ce_name in results:
         ce_mean = results[ce_name].step_time()["mean_s"]
         runtime["ce_nmpc_mean_s"] = ce_mean
         print(f"CE output NMPC mean step time / deployable's (same run): {ce_mean / seconds.mean():.0f}x")
+    return runtime
+
+
+def main() -> None:
+    args = _arguments()
+    out = Path(args.out or tempfile.mkdtemp(prefix="deployable-"))
+    out.mkdir(parents=True, exist_ok=True)
+    train_url = _truncated_store(args.train, args.n_train, out)
+    # The CE NMPC's estimator assumes the noise there is (at least its default 1e-3); the
+    # deployable filter's MAP restarts weigh the outputs the same way.
+    settings = NmpcSettings(every=args.every, sigma_y=max(1e-3, args.output_noise))
+    design = {"kalman": {"sigma_y": args.kalman_sigma_y, "anchor_sigma_y": settings.sigma_y}}
+    started = time.perf_counter()
+    manifest = fit_feedbacks(
+        train_url, args.nominal, str(out / "controllers"), M=10, m=200, learner="rf_classifier", seed=0, design=design
+    )
+    print(f"fitted in {time.perf_counter() - started:.1f} s: {[f['name'] for f in manifest['feedbacks']]}")
+    results, j_star, horizon = _closed_loops(args, manifest, settings)
+    rows = _table(results, j_star)
+    runtime = _runtime(manifest, results, args.runtime_scenarios, horizon, settings.nmpc_names()[1])
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "runtime": runtime, "args": vars(args)}, indent=2))
 

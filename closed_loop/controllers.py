@@ -298,6 +298,32 @@ class ControllerResult:
         return step_time_summary(self.step_seconds)
 
 
+def _checked_noise(output_noise, batch: int, horizon: int, n_y: int) -> np.ndarray | None:
+    if output_noise is None:
+        return None
+    output_noise = np.asarray(output_noise, dtype=float)
+    if output_noise.shape != (batch, horizon + 1, n_y):
+        raise ValueError(f"output_noise: expected shape ({batch}, {horizon + 1}, {n_y}), got {output_noise.shape}")
+    return output_noise
+
+
+def _check_controllers(controllers: Sequence[Controller]) -> None:
+    names = [c.name for c in controllers]
+    if not controllers or len(set(names)) != len(names):
+        raise ValueError(f"controllers: need at least one, with distinct names; got {names}")
+
+
+def _timed_act(controller: Controller, observation: Observation, single: int, n_u: int) -> tuple[np.ndarray, float]:
+    """The controller's inputs (single, n_u) and its seconds per scenario: its own account
+    where it keeps one (``last_scenario_seconds``), else the call's wall time shared out."""
+    controller.last_scenario_seconds = None
+    started = time.perf_counter()
+    inputs = np.asarray(controller.act(observation), dtype=float).reshape(single, n_u)
+    elapsed = time.perf_counter() - started
+    own = controller.last_scenario_seconds
+    return inputs, own if own is not None else elapsed / single
+
+
 def simulate_controllers(
     model: PlantModel,
     controllers: Sequence[Controller],
@@ -316,17 +342,10 @@ def simulate_controllers(
     are the measurements as seen, the costs the plant's own."""
     x0, w = batch_of_scenarios(model, x0, w)
     horizon = model.horizon if horizon is None else int(horizon)
-    if output_noise is not None:
-        output_noise = np.asarray(output_noise, dtype=float)
-        if output_noise.shape != (x0.shape[0], horizon + 1, model.n_y):
-            raise ValueError(
-                f"output_noise: expected shape ({x0.shape[0]}, {horizon + 1}, {model.n_y}), got {output_noise.shape}"
-            )
+    output_noise = _checked_noise(output_noise, x0.shape[0], horizon, model.n_y)
     if horizon < 1:
         raise ValueError(f"horizon: must be >= 1, got {horizon}")
-    names = [c.name for c in controllers]
-    if not controllers or len(set(names)) != len(names):
-        raise ValueError(f"controllers: need at least one, with distinct names; got {names}")
+    _check_controllers(controllers)
     single, count = x0.shape[0], len(controllers)
     plant = batch_plant(
         model, model.dt if dt is None else float(dt), model.substeps if substeps is None else int(substeps)
@@ -335,7 +354,7 @@ def simulate_controllers(
     for controller in controllers:
         controller.start(model, horizon, single)
     batch = single * count
-    x_all, w_all = np.tile(x0, (count, 1)), np.tile(w, (count, 1))
+    w_all = np.tile(w, (count, 1))
     lower = np.asarray(model.input_lower, dtype=float)
     upper = np.asarray(model.input_upper, dtype=float)
     x = np.empty((batch, horizon + 1, model.n_x))
@@ -343,12 +362,16 @@ def simulate_controllers(
     y = np.empty((batch, horizon + 1, model.n_y))
     cost = np.zeros(batch)
     seconds = np.zeros((count, horizon, single))
-    x[:, 0] = x_all
+    x[:, 0] = np.tile(x0, (count, 1))
     previous_u = np.broadcast_to(0.5 * (lower + upper), (batch, model.n_u))
-    for k in range(horizon):
+
+    def measure(k: int) -> None:
         y[:, k] = plant.measure(x[:, k], previous_u, w_all)
         if output_noise is not None:
             y[:, k] += np.tile(output_noise[:, k], (count, 1))
+
+    for k in range(horizon):
+        measure(k)
         u_k = np.empty((batch, model.n_u))
         for index, (controller, part) in enumerate(zip(controllers, parts, strict=True)):
             knows = controller.knows
@@ -360,31 +383,15 @@ def simulate_controllers(
                 x=x[part, k].copy() if knows.state else None,
                 w=w if knows.w else None,
             )
-            controller.last_scenario_seconds = None
-            started = time.perf_counter()
-            u_k[part] = np.asarray(controller.act(observation), dtype=float).reshape(single, model.n_u)
-            elapsed = time.perf_counter() - started
-            own = controller.last_scenario_seconds
-            seconds[index, k] = own if own is not None else elapsed / single
+            u_k[part], seconds[index, k] = _timed_act(controller, observation, single, model.n_u)
         u[:, k] = np.clip(u_k, lower, upper)
         x[:, k + 1] = plant.step(x[:, k], u[:, k], w_all)
         cost += plant.stage_cost(x[:, k + 1], u[:, k], w_all)
         previous_u = u[:, k]
-    y[:, horizon] = plant.measure(x[:, horizon], previous_u, w_all)
-    if output_noise is not None:
-        y[:, horizon] += np.tile(output_noise[:, horizon], (count, 1))
+    measure(horizon)
     left = np.any((x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x), axis=(1, 2))
     return {
-        c.name: ControllerResult(
-            name=c.name,
-            knows=c.knows,
-            x=x[p],
-            u=u[p],
-            y=y[p],
-            cost=cost[p],
-            left_validity=left[p],
-            step_seconds=seconds[i],
-        )
+        c.name: ControllerResult(c.name, c.knows, x[p], u[p], y[p], cost[p], left[p], seconds[i])
         for i, (c, p) in enumerate(zip(controllers, parts, strict=True))
     }
 

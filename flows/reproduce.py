@@ -130,6 +130,51 @@ def _confusion_ms(ms: list[int]) -> list[int]:
     return chosen if chosen else sorted({ms[0], ms[len(ms) // 2], ms[-1]})
 
 
+def _replay_section(stores: dict, results_ds: xr.Dataset) -> list[str]:
+    """The report's section on the nominal open-loop replay (it needs the validation stores; no NLP is solved)."""
+    j_replay = nominal_replay_costs(
+        TrajectoryStore(stores["ideal"]).load(),
+        TrajectoryStore(stores["nominal"]).load(),
+        results_ds["validation_scenario"].values,
+    )
+    return [
+        "",
+        "## Beside the paper: the nominal open-loop replay",
+        "",
+        "The nominal replay applies each validation x0's open-loop optimum under w0 (the nominal",
+        "store) blindly to the true plant: it knows x0, which an output feedback does not.  Gaps",
+        "are (J - J*) / |J*| per scenario; the recovered advantage is the ratio of means against the",
+        "replay (100 %: all of what knowing w adds to it, < 0: worse than it).  The NMPC baselines",
+        "and the time per control step: `mpc-factory reproduce --baselines` (the next section).",
+        "",
+        report.baselines_markdown(results_ds, j_replay),
+    ]
+
+
+def _controllers_section(baselines_url: str, figures: Path, names: dict) -> list[str]:
+    """The report's section on every controller of the baselines stage, with its figures (added to ``names``)."""
+    every = open_baselines(baselines_url)
+    names["controllers"] = report.controllers_figure(every, figures / "controllers.png")
+    names["gap_time"] = report.gap_time_figure(every, figures / "gap_time.png")
+    return [
+        "",
+        "## Every controller on the validation cloud",
+        "",
+        f"All controllers in one closed loop on {every.sizes['validation_scenario']} validation scenarios "
+        "(those solved in both the ideal and the nominal",
+        "campaign), run in chunks over the cluster (`flows/baselines.py`); J* and the replayed inputs are the",
+        "stores'; the NMPCs solve on line.  Gaps are (J - J*) / |J*| per scenario; the recovered advantage",
+        "is the ratio of means against the nominal replay.  Time per step: for batched controllers (replays,",
+        "forests) one call for a chunk's scenarios divided by their number; for the NMPCs each scenario's own",
+        "solve (and estimate).  Nothing was tuned on the validation cloud.",
+        "",
+        report.controllers_markdown(every),
+        "",
+        f"![every controller](figures/{names['controllers']})",
+        f"![gap to J* against on-line time](figures/{names['gap_time']})",
+    ]
+
+
 def write_report(
     out: Path,
     config: ReproduceConfig,
@@ -162,47 +207,8 @@ def write_report(
     learners = sorted({str(record["cell"]["learner"]) for record in results["records"]})
     rows = report.comparison_rows(results_ds)
     table = report.comparison_markdown(rows, paper=config.model == "parallel_reactor")
-    baselines = []
-    if stores:  # the nominal open-loop replay needs the validation stores (no NLP solved)
-        j_replay = nominal_replay_costs(
-            TrajectoryStore(stores["ideal"]).load(),
-            TrajectoryStore(stores["nominal"]).load(),
-            results_ds["validation_scenario"].values,
-        )
-        baselines = [
-            "",
-            "## Beside the paper: the nominal open-loop replay (issue 8)",
-            "",
-            "The nominal replay applies each validation x0's open-loop optimum under w0 (the nominal",
-            "store) blindly to the true plant: it knows x0, which an output feedback does not.  Gaps",
-            "are (J - J*) / |J*| per scenario; the recovered advantage is the ratio of means against the",
-            "replay (100 %: all of what knowing w adds to it, < 0: worse than it).  The NMPC baselines",
-            "and the time per control step: `mpc-factory reproduce --baselines` (the next section).",
-            "",
-            report.baselines_markdown(results_ds, j_replay),
-        ]
-    controllers = []
-    if baselines_url:
-        every = open_baselines(baselines_url)
-        names["controllers"] = report.controllers_figure(every, figures / "controllers.png")
-        names["gap_time"] = report.gap_time_figure(every, figures / "gap_time.png")
-        controllers = [
-            "",
-            "## Every controller on the validation cloud (issue 8)",
-            "",
-            f"All controllers in one closed loop on {every.sizes['validation_scenario']} validation scenarios "
-            "(those solved in both the ideal and the nominal",
-            "campaign), run in chunks over the cluster (`flows/baselines.py`); J* and the replayed inputs are the",
-            "stores'; the NMPCs solve on line.  Gaps are (J - J*) / |J*| per scenario; the recovered advantage",
-            "is the ratio of means against the nominal replay.  Time per step: for batched controllers (replays,",
-            "forests) one call for a chunk's scenarios divided by their number; for the NMPCs each scenario's own",
-            "solve (and estimate).  Nothing was tuned on the validation cloud.",
-            "",
-            report.controllers_markdown(every),
-            "",
-            f"![every controller](figures/{names['controllers']})",
-            f"![gap to J* against on-line time](figures/{names['gap_time']})",
-        ]
+    baselines = _replay_section(stores, results_ds) if stores else []
+    controllers = _controllers_section(baselines_url, figures, names) if baselines_url else []
     text = "\n".join(
         [
             f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
@@ -280,26 +286,24 @@ def reproduce(config: ReproduceConfig) -> dict[str, Any]:
         return _reproduce(config.model_copy(update={"dask_address": address, "workers": None, "cluster": None}))
 
 
-def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
-    logger = get_run_logger()
-    scale = SCALES[config.scale]
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    timings: dict[str, float] = {}
+def _campaigns(config: ReproduceConfig, timings: dict) -> dict[str, str]:
+    """The training campaign and the validation cloud (ideal and nominal) generated: their store URLs."""
     stores = {}
-    n_q, n_v = config.n_q, config.n_v
     for name, n, seed, nominal in (
-        ("train", n_q, TRAIN_SEED, False),
-        ("ideal", n_v, VALIDATION_SEED, False),
-        ("nominal", n_v, VALIDATION_SEED, True),
+        ("train", config.n_q, TRAIN_SEED, False),
+        ("ideal", config.n_v, VALIDATION_SEED, False),
+        ("nominal", config.n_v, VALIDATION_SEED, True),
     ):
         started = time.perf_counter()
         campaign = _campaign(config, name, n, seed, nominal)
         generate(campaign)
         stores[name] = campaign.store
         timings[f"generate {name}"] = time.perf_counter() - started
-    started = time.perf_counter()
-    results = sweep(
+    return stores
+
+
+def _paper_sweep(config: ReproduceConfig, stores: dict, out: Path, seeds: list[int]) -> dict:
+    return sweep(
         SweepConfig(
             train_store=stores["train"],
             ideal_store=stores["ideal"],
@@ -307,12 +311,41 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
             results=str(out / "results"),
             M=[config.M],
             m=config.m_values,
-            seeds=scale["seeds"],
+            seeds=seeds,
             dask_address=config.dask_address,
             # the first seed's cells export the controllers their closed loops ran
             export_controllers=str(out / "controllers"),
         )
     )
+
+
+def _every_controller(config: ReproduceConfig, stores: dict, out: Path, scale: dict) -> str:
+    """The baselines stage on the validation cloud: its results' URL."""
+    return baselines_flow(
+        BaselinesConfig(
+            train_store=stores["train"],
+            ideal_store=stores["ideal"],
+            nominal_store=stores["nominal"],
+            out=str(out / "baselines"),
+            M=config.M,
+            m=max(config.m_values),
+            seed=min(scale["seeds"]),
+            every=config.baselines_every,
+            chunk_size=scale["chunk_size"],
+            dask_address=config.dask_address,
+        )
+    )["results"]
+
+
+def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
+    logger = get_run_logger()
+    scale = SCALES[config.scale]
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    stores = _campaigns(config, timings)
+    started = time.perf_counter()
+    results = _paper_sweep(config, stores, out, scale["seeds"])
     timings["sweep"] = time.perf_counter() - started
     started = time.perf_counter()
     deployable = build_deployable(
@@ -322,20 +355,7 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()
-        baselines_url = baselines_flow(
-            BaselinesConfig(
-                train_store=stores["train"],
-                ideal_store=stores["ideal"],
-                nominal_store=stores["nominal"],
-                out=str(out / "baselines"),
-                M=config.M,
-                m=max(config.m_values),
-                seed=min(scale["seeds"]),
-                every=config.baselines_every,
-                chunk_size=scale["chunk_size"],
-                dask_address=config.dask_address,
-            )
-        )["results"]
+        baselines_url = _every_controller(config, stores, out, scale)
         timings["baselines"] = time.perf_counter() - started
     path = write_report(
         out,

@@ -86,39 +86,45 @@ def fit_feedbacks(
     if previous is not None and previous["fit"] == fit:
         return previous
     names = feedback_names(M, m)
-    feedbacks = []
-    for role, store_url, clock in (
-        ("learned", train_url, False),
-        ("clocked", train_url, True),
-        ("paper_nominal", nominal_url, False),
-    ):
-        started = time.perf_counter()
-        controller, n_samples = fit_on_store(
-            loaded_store(store_url), M, m, learner, seed, evaluate_splits=False, clock=clock
+    feedbacks = [
+        _fit_window_feedback(role, store_url, clock, directory, names, M=M, m=m, learner=learner, seed=seed)
+        for role, store_url, clock in (
+            ("learned", train_url, False),
+            ("clocked", train_url, True),
+            ("paper_nominal", nominal_url, False),
         )
-        path = directory / role
-        export_controller(
-            controller,
-            path,
-            output_names=[str(v) for v in train["output"].values],
-            dt=float(train["time"].values[1]),
-            warmup="pad",
-            training={"store": store_url, "M": M, "m": m, "clock": clock, "samples": n_samples},
-        )
-        feedbacks.append(
-            {
-                "name": names[role],
-                "role": role,
-                "path": str(path),
-                "clock": clock,
-                "fit_seconds": time.perf_counter() - started,
-            }
-        )
+    ]
     if design is not None:
         feedbacks += _fit_policies(train_url, directory, names, _policy_design(design), seed)
     manifest = {"fit": fit, "feedbacks": feedbacks}
     save_record(directory, MANIFEST, manifest)
     return manifest
+
+
+def _fit_window_feedback(
+    role: str, store_url: str, clock: bool, directory: Path, names: dict, *, M: int, m: int, learner: str, seed: int
+) -> dict:
+    """One of the paper's window feedbacks fitted on ``store_url`` and exported under
+    ``directory / role``: its manifest entry."""
+    started = time.perf_counter()
+    store = loaded_store(store_url)
+    controller, n_samples = fit_on_store(store, M, m, learner, seed, evaluate_splits=False, clock=clock)
+    path = directory / role
+    export_controller(
+        controller,
+        path,
+        output_names=[str(v) for v in store["output"].values],
+        dt=float(store["time"].values[1]),
+        warmup="pad",
+        training={"store": store_url, "M": M, "m": m, "clock": clock, "samples": n_samples},
+    )
+    return {
+        "name": names[role],
+        "role": role,
+        "path": str(path),
+        "clock": clock,
+        "fit_seconds": time.perf_counter() - started,
+    }
 
 
 def _policy_design(fields: dict) -> PolicyDesign:
@@ -214,9 +220,25 @@ def run_chunk(
         machinery=machinery,
         output_noise=noise,
     )
+    record = _chunk_record(run, ideal, scenarios, context)
+    record |= {"build_seconds": build_seconds, "seconds": time.perf_counter() - started}
+    save_chunk(directory, key, record)
+    return {
+        "key": key,
+        "scenarios": len(scenarios),
+        "seconds": record["seconds"],
+        "build_seconds": build_seconds,
+        "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
+        "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values())),
+    }
+
+
+def _chunk_record(run, ideal, scenarios: list[int], context: dict) -> dict:
+    """A chunk's record (storage.baselines): every controller's costs, failures, step times
+    and closed loops on the chunk's scenarios."""
     names = list(run.results)
     zeros = [0] * len(scenarios)
-    record = {
+    return {
         "context": context,
         "scenario": [int(s) for s in scenarios],
         "J_ideal": ideal["cost"].values.tolist(),
@@ -239,15 +261,4 @@ def run_chunk(
         "x": {n: r.x.tolist() for n, r in run.results.items()},
         "u": {n: r.u.tolist() for n, r in run.results.items()},
         "y": {n: r.y.tolist() for n, r in run.results.items()},
-        "build_seconds": build_seconds,
-        "seconds": time.perf_counter() - started,
-    }
-    save_chunk(directory, key, record)
-    return {
-        "key": key,
-        "scenarios": len(scenarios),
-        "seconds": record["seconds"],
-        "build_seconds": build_seconds,
-        "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
-        "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values())),
     }
