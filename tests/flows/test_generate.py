@@ -23,6 +23,7 @@ from storage import schema
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk, solve_scenarios
 from tests.flows.conftest import SMALL, comparable
+from tests.flows.hang_after_three_chunks import CHUNKS_BEFORE_HANG
 
 BIN = Path(sys.executable).parent
 
@@ -259,7 +260,9 @@ def test_mismatched_resume_is_refused(reference_run, tmp_path):
 def test_killed_cli_run_resumes_to_the_same_store(reference_run, prefect_server, tmp_path):
     """A real interruption: ``mpc-factory generate`` (reporting to the test server) is
     SIGKILLed with its Dask workers mid-campaign; the store opens and a re-run solves
-    exactly the chunks left pending."""
+    exactly the chunks left pending.  The CLI's worker hangs after three chunks
+    (:mod:`tests.flows.hang_after_three_chunks`), so the run is mid-campaign when it is
+    killed on any machine, however fast its solves."""
     url, _, _ = reference_run
     path = tmp_path / "killed.zarr"
     config_file = tmp_path / "campaign.json"
@@ -280,28 +283,27 @@ def test_killed_cli_run_resumes_to_the_same_store(reference_run, prefect_server,
         "--config",
         str(config_file),
     ]
-    env = {**os.environ, "PREFECT_API_URL": prefect_server}
+    preload = Path(__file__).with_name("hang_after_three_chunks.py")
+    env = {**os.environ, "PREFECT_API_URL": prefect_server, "DASK_DISTRIBUTED__WORKER__PRELOAD": f'["{preload}"]'}
     log = open(tmp_path / "cli.log", "w")
     process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         solved = 0
-        while time.monotonic() < deadline and process.poll() is None:
+        while solved < CHUNKS_BEFORE_HANG and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.1)
             try:
                 solved = int(np.sum(TrajectoryStore(str(path)).status() != schema.PENDING))
             except (ValueError, FileNotFoundError, KeyError):
                 solved = 0  # not there yet, or the template is being written
-            if solved >= 3:
-                break
-            time.sleep(0.02)
     finally:
         os.killpg(process.pid, signal.SIGKILL)  # the CLI and its LocalCluster's processes
         process.wait()
         log.close()
-    assert solved >= 3, (tmp_path / "cli.log").read_text()[-3000:]
+    assert solved == CHUNKS_BEFORE_HANG, (tmp_path / "cli.log").read_text()[-3000:]
     store = TrajectoryStore(str(path))
     pending = store.pending_chunks()
-    assert 0 < len(pending) < 24, "the run finished before it could be interrupted"
+    assert len(pending) == 24 - CHUNKS_BEFORE_HANG
     before = _solve_times(path)
     done = np.flatnonzero(store.status() != schema.PENDING)
 
