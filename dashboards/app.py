@@ -68,7 +68,36 @@ class FactoryDashboard:
         self._ds = None
         self._results = None
         self._stale: set[str] = set()
-        stores, found, stages = self._listing = catalog.listing(self.root)
+        self._problems: dict[str, str] = {}
+        self._listed: list[str] | None = None
+        self._updating = False
+        self._listing = catalog.listing(self.root)
+        self._make_selectors(store, results, baselines)
+        self.campaign = CampaignView(static_export)
+        self.explorer = ExplorerView(static_export)
+        self.learning = LearningView(static_export)
+        self.tradeoff = TradeoffView(static_export)
+        self.controllers = ControllersView(static_export)
+        self.title = self.campaign.title  # the campaign's heading, as before
+        self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.unusable = pn.pane.Markdown("", sizing_mode="stretch_width")  # stores it cannot show, and why
+        self.results_message = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.views = pn.Column(self.campaign.layout, name="Campaign")
+        self._make_tabs()
+        self._watch()
+        self.layout = pn.Column(
+            "# mpc-data-factory",
+            self._header(),
+            pn.pane.Markdown(f"Store root: `{self.root}`"),
+            self.unusable,
+            self.tabs,
+            sizing_mode="stretch_width",
+        )
+        self.refresh(force=True)
+        self.show_results()
+
+    def _make_selectors(self, store: str | None, results: str | None, baselines: str | None) -> None:
+        stores, found, stages = self._listing
         self.selector = pn.widgets.Select(
             label="Campaign", options=stores, value=_default(stores, store, "store", FIRST_CHOICE), width=320
         )
@@ -79,18 +108,8 @@ class FactoryDashboard:
             label="Baselines", options=stages, value=_default(stages, baselines, "baselines"), width=320
         )
         self.refresh_button = pn.widgets.Button(label="Refresh", button_type="primary", width=100, align="end")
-        self.campaign = CampaignView(static_export)
-        self.explorer = ExplorerView(static_export)
-        self.learning = LearningView(static_export)
-        self.tradeoff = TradeoffView(static_export)
-        self.controllers = ControllersView(static_export)
-        self.title = self.campaign.title  # the campaign's heading, as before
-        self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
-        self.unusable = pn.pane.Markdown("", sizing_mode="stretch_width")  # stores it cannot show, and why
-        self._problems: dict[str, str] = {}
-        self._listed: list[str] | None = None
-        self.results_message = pn.pane.Markdown("", sizing_mode="stretch_width")
-        self.views = pn.Column(self.campaign.layout, name="Campaign")
+
+    def _make_tabs(self) -> None:
         # A served session renders a tab when it is opened; the export renders them all.
         self.tabs = pn.Tabs(
             pn.Column(self.message, self.views, name="Campaign", sizing_mode="stretch_width"),
@@ -98,33 +117,24 @@ class FactoryDashboard:
             pn.Column(self.explorer.layout, name="Trajectory explorer", sizing_mode="stretch_width"),
             pn.Column(self.results_message, self.learning.layout, name="Learning", sizing_mode="stretch_width"),
             pn.Column(self.tradeoff.layout, name="Trade-off", sizing_mode="stretch_width"),
-            dynamic=not static_export,
+            dynamic=not self.static,
             sizing_mode="stretch_width",
         )
-        self._updating = False
+
+    def _watch(self) -> None:
         self.selector.param.watch(self._on_select, "value")
         self.results_selector.param.watch(lambda _e: self.show_results(), "value")
         self.baselines_selector.param.watch(lambda _e: self.show_results(), "value")
         self.tabs.param.watch(lambda _e: self._render_stale(), "active")
         self.refresh_button.on_click(lambda _event: self.refresh(force=True))
-        header = (
-            pn.pane.Markdown(
+
+    def _header(self):
+        if self.static:
+            return pn.pane.Markdown(
                 f"Static export of `{self.root}`: campaign `{self.selector.value}`, "
                 f"sweep results `{self.results_selector.value}`, baselines `{self.baselines_selector.value}`."
             )
-            if static_export
-            else pn.Row(self.selector, self.results_selector, self.baselines_selector, self.refresh_button)
-        )
-        self.layout = pn.Column(
-            "# mpc-data-factory",
-            header,
-            pn.pane.Markdown(f"Store root: `{self.root}`"),
-            self.unusable,
-            self.tabs,
-            sizing_mode="stretch_width",
-        )
-        self.refresh(force=True)
-        self.show_results()
+        return pn.Row(self.selector, self.results_selector, self.baselines_selector, self.refresh_button)
 
     # -- drawing a view when its tab is open --------------------------------------
 
@@ -204,34 +214,13 @@ class FactoryDashboard:
         found = listing[0]
         if listing[1:] != self._listing[1:]:
             self._listing = listing
-            for selector, found_here in ((self.results_selector, listing[1]), (self.baselines_selector, listing[2])):
-                if found_here != list(selector.options):
-                    current = selector.value
-                    selector.options = found_here
-                    selector.value = current if current in found_here else (found_here[0] if found_here else None)
+            self._update_result_selectors(listing[1], listing[2])
         if found != self._listed or force:
-            # One store it cannot use is listed with its reason; the others stay usable.
             self._listed = found
-            self._problems = {
-                name: problem
-                for name in found
-                if (problem := catalog.store_problem(catalog.join(self.root, name))) is not None
-            }
-            self.unusable.object = (
-                "**Stores that cannot be shown:**\n\n"
-                + "\n".join(f"- `{name}`: {problem}" for name, problem in self._problems.items())
-                if self._problems
-                else ""
-            )
+            self._list_problems(found)
         names = [name for name in found if name not in self._problems]
         if names != list(self.selector.options):
-            current = self.selector.value
-            self._updating = True
-            try:
-                self.selector.options = names
-                self.selector.value = current if current in names else (names[0] if names else None)
-            finally:
-                self._updating = False
+            self._update_store_selector(names)
             force = True
         try:
             ds = self._open_selected()
@@ -259,6 +248,36 @@ class FactoryDashboard:
         self._stale |= {"Campaign", "Trajectory explorer"}
         self._render_stale()
         return True
+
+    def _update_result_selectors(self, results: list[str], stages: list[str]) -> None:
+        for selector, found_here in ((self.results_selector, results), (self.baselines_selector, stages)):
+            if found_here != list(selector.options):
+                current = selector.value
+                selector.options = found_here
+                selector.value = current if current in found_here else (found_here[0] if found_here else None)
+
+    def _list_problems(self, found: list[str]) -> None:
+        """One store it cannot use is listed with its reason; the others stay usable."""
+        self._problems = {
+            name: problem
+            for name in found
+            if (problem := catalog.store_problem(catalog.join(self.root, name))) is not None
+        }
+        self.unusable.object = (
+            "**Stores that cannot be shown:**\n\n"
+            + "\n".join(f"- `{name}`: {problem}" for name, problem in self._problems.items())
+            if self._problems
+            else ""
+        )
+
+    def _update_store_selector(self, names: list[str]) -> None:
+        current = self.selector.value
+        self._updating = True
+        try:
+            self.selector.options = names
+            self.selector.value = current if current in names else (names[0] if names else None)
+        finally:
+            self._updating = False
 
     def _damage_lines(self) -> str:
         try:

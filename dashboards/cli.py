@@ -99,25 +99,45 @@ def dashboard(
 ) -> None:
     """Serve the dashboard: campaign, controllers, trajectory explorer, learning and trade-off views."""
     from dashboards.catalog import store_root as resolve_root
+
+    _trust_models(model or [])
+    root = resolve_root(store_root)
+    if export is not None:
+        _export(export, root, store=store, results=results, baselines=baselines)
+        return
+    origins = list(allow_websocket_origin or own_origins(address, port))
+    if "*" in origins:
+        raise typer.BadParameter(
+            "'*' would let any web page drive the dashboard; name the host:port origins",
+            param_hint="--allow-websocket-origin",
+        )
+    _serve(root, address, port, origins, show)
+
+
+def _trust_models(names: list[str]) -> None:
     from plants.model import get_model, trust_model
 
-    for name in model or []:
+    for name in names:
         trust_model(name)  # named here by the user, as --model of generate does
         try:
             get_model(name)
         except ValueError as error:
             raise typer.BadParameter(str(error), param_hint="--model") from None
-    root = resolve_root(store_root)
-    if export is not None:
-        from dashboards.app import export_html
 
-        try:
-            path = export_html(export, root, store=store, results=results, baselines=baselines)
-        except ValueError as error:
-            raise typer.BadParameter(str(error), param_hint="--store / --results") from None
-        typer.echo(f"dashboard: views of {root} written to {path}")
-        return
 
+def _export(path: Path, root: str, **shown: str | None) -> None:
+    """Every view of the stores under ``root`` in one HTML file; ``shown`` names which
+    store, results and baselines the views show."""
+    from dashboards.app import export_html
+
+    try:
+        written = export_html(path, root, **shown)
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--store / --results") from None
+    typer.echo(f"dashboard: views of {root} written to {written}")
+
+
+def _serve(root: str, address: str, port: int, origins: list[str], show: bool) -> None:
     # Bokeh's and Panel's scripts and stylesheets from this server, never a CDN, whatever
     # the environment says: the dashboard must work on a machine without internet.
     os.environ["BOKEH_RESOURCES"] = "server"
@@ -125,12 +145,6 @@ def dashboard(
 
     from dashboards.app import create_app
 
-    origins = list(allow_websocket_origin or own_origins(address, port))
-    if "*" in origins:
-        raise typer.BadParameter(
-            "'*' would let any web page drive the dashboard; name the host:port origins",
-            param_hint="--allow-websocket-origin",
-        )
     typer.echo(f"dashboard: stores under {root}, http://{address}:{port}/ (websocket origins: {', '.join(origins)})")
     pn.serve(
         lambda: create_app(root),

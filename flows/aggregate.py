@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -26,11 +27,13 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 from pydantic import ConfigDict, Field
 
+from closed_loop.feedback import Warmup
 from closed_loop.metrics import gap_to_ideal, recovered_advantage
 from flows.config import ClusterOptions
 from flows.generate import ClusterStartup, largest_first
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
+from learning.learners import FittedController
 from optimal_control.relabel import switch_schedule
 from plants.model import get_model
 from storage import schema
@@ -144,23 +147,60 @@ def _round_record(j: np.ndarray, j_star: np.ndarray, j_replay: np.ndarray, j_rou
     }
 
 
-@flow(
-    name="aggregate",
-    description="On-policy data (DAgger): relabel the states the learned feedback visits, "
-    "refit on the union, evaluate on the validation cloud; resumes.",
-    validate_parameters=True,
+#: What each (seed, round) of a run records besides its validation costs.
+ROUND_TALLIES = (
+    "samples",
+    "relabel_solves",
+    "relabel_solve_seconds",
+    "relabel_failed",
+    "fit_seconds",
+    "round_seconds",
+    "cloud_cost",
 )
-def aggregate(config: AggregateConfig) -> dict[str, Any]:
-    label_this_run()
-    logger = get_run_logger()
-    started = time.perf_counter()
-    out = Path(config.out)
-    (out / "stores").mkdir(parents=True, exist_ok=True)
-    train, ideal, nominal = _loaded(config.train_store), _loaded(config.ideal_store), _loaded(config.nominal_store)
-    config = with_plant_defaults(config, train.attrs["model"])
-    warmup = warmup_policy(config.warmup, train.attrs["model"])
-    horizon = train.sizes["time"] - 1
-    switch_times = switch_schedule(horizon, config.switch_stride, config.first_switch)
+
+
+@dataclass
+class _Run:
+    """What every round of a run reads: its config, the campaigns and the validation cloud
+    (the solved validation scenarios, their J* and nominal replay costs, and where the
+    replay is finite), and the cluster it starts on its first relabel."""
+
+    config: AggregateConfig
+    out: Path
+    train: xr.Dataset
+    ideal: xr.Dataset
+    warmup: Warmup
+    switch_times: list[int]
+    scenarios: np.ndarray
+    j_star: np.ndarray
+    j_replay: np.ndarray
+    usable: np.ndarray
+    seeds: list[int]
+    cluster: dict = field(default_factory=dict)
+
+    @property
+    def n_rounds(self) -> int:
+        return self.config.rounds + 1
+
+
+@dataclass
+class _Tally:
+    """The run's numbers, (seed, round[, scenario]) arrays filled round by round: index
+    ``[s, r]`` is round r of the s-th seed of ``_Run.seeds``."""
+
+    costs: np.ndarray
+    per_round: dict[str, np.ndarray]
+
+    @classmethod
+    def empty(cls, run: _Run) -> _Tally:
+        shape = (len(run.seeds), run.n_rounds)
+        return cls(
+            costs=np.full((*shape, run.scenarios.size), np.nan),
+            per_round={name: np.zeros(shape) for name in ROUND_TALLIES},
+        )
+
+
+def _check_cloud_seeds(config: AggregateConfig, train: xr.Dataset, ideal: xr.Dataset) -> None:
     taken = {
         int(json.loads(ds.attrs["campaign_config"])["seed"]): name
         for name, ds in (("training", train), ("validation", ideal))
@@ -171,124 +211,177 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
             raise ValueError(
                 f"cloud_seed: round {r}'s relabel cloud would be the {clash} campaign's stream; pick another cloud_seed"
             )
+
+
+def _prepare_run(config: AggregateConfig) -> _Run:
+    """Load the campaigns, fill the plant's defaults and check the config against them."""
+    out = Path(config.out)
+    (out / "stores").mkdir(parents=True, exist_ok=True)
+    train, ideal, nominal = _loaded(config.train_store), _loaded(config.ideal_store), _loaded(config.nominal_store)
+    config = with_plant_defaults(config, train.attrs["model"])
+    warmup = warmup_policy(config.warmup, train.attrs["model"])
+    switch_times = switch_schedule(train.sizes["time"] - 1, config.switch_stride, config.first_switch)
+    _check_cloud_seeds(config, train, ideal)
     solved = np.isin(ideal["status"].values, schema.SOLVED_CODES)
     scenarios = ideal["scenario"].values[solved]
-    j_star = ideal["cost"].values[solved]
     j_replay = nominal_replay_costs(ideal, nominal, scenarios)
-    usable = np.isfinite(j_replay)
+    return _Run(
+        config=config,
+        out=out,
+        train=train,
+        ideal=ideal,
+        warmup=warmup,
+        switch_times=switch_times,
+        scenarios=scenarios,
+        j_star=ideal["cost"].values[solved],
+        j_replay=j_replay,
+        usable=np.isfinite(j_replay),
+        seeds=sorted(set(config.seeds)),
+    )
 
-    n_rounds, seeds = config.rounds + 1, sorted(set(config.seeds))
-    costs = np.full((len(seeds), n_rounds, scenarios.size), np.nan)
-    per_round = {
-        name: np.zeros((len(seeds), n_rounds))
-        for name in (
-            "samples",
-            "relabel_solves",
-            "relabel_solve_seconds",
-            "relabel_failed",
-            "fit_seconds",
-            "round_seconds",
-            "cloud_cost",
-        )
-    }
-    records: list[dict] = []
-    startup_box: dict = {}
+
+def _relabel_round(run: _Run, tally: _Tally, controller: FittedController, s: int, r: int) -> xr.Dataset:
+    """Round ``r`` >= 1 of seed index ``s``: run ``controller`` (round r - 1's) on the
+    round's cloud and solve the states it visited into the round's relabel store."""
+    config, seed = run.config, run.seeds[s]
+    description = (
+        f"{config.learner} M={config.M} m={config.m} seed={seed} trained on the campaign and relabel rounds 1..{r - 1}"
+    )
+    spec, applied, cloud_costs = relabel_campaign(
+        controller,
+        run.train,
+        round_index=r,
+        cloud_size=config.cloud_size,
+        switch_times=run.switch_times,
+        base_seed=config.cloud_seed,
+        description=description,
+        warmup=run.warmup,
+        starts=config.relabel_starts,
+    )
+    tally.per_round["cloud_cost"][s, r] = float(np.mean(cloud_costs))
+    url = str(run.out / "stores" / f"seed{seed}" / f"round{r}.zarr")
+    lease = StoreLease(url, None).acquire()
     try:
-        for s, seed in enumerate(seeds):
-            relabels: list[xr.Dataset] = []
-            controller = None
-            for r in range(n_rounds):
-                round_started = time.perf_counter()
-                if r > 0:
-                    description = (
-                        f"{config.learner} M={config.M} m={config.m} seed={seed} "
-                        f"trained on the campaign and relabel rounds 1..{r - 1}"
-                    )
-                    spec, applied, cloud_costs = relabel_campaign(
-                        controller,
-                        train,
-                        round_index=r,
-                        cloud_size=config.cloud_size,
-                        switch_times=switch_times,
-                        base_seed=config.cloud_seed,
-                        description=description,
-                        warmup=warmup,
-                        starts=config.relabel_starts,
-                    )
-                    per_round["cloud_cost"][s, r] = float(np.mean(cloud_costs))
-                    url = str(out / "stores" / f"seed{seed}" / f"round{r}.zarr")
-                    lease = StoreLease(url, None).acquire()
-                    try:
-                        store = TrajectoryStore.open_or_create(url, spec, config.chunk_size, applied=applied)
-                        _solve_relabels(store, config, startup_box)
-                    finally:
-                        lease.release()
-                    relabel = _loaded(url)
-                    relabels.append(relabel)
-                    status = relabel["status"].values
-                    per_round["relabel_solves"][s, r] = status.size
-                    per_round["relabel_failed"][s, r] = int(np.sum(status == schema.FAILED))
-                    per_round["relabel_solve_seconds"][s, r] = float(np.nansum(relabel["solve_time"].values))
-                fit_started = time.perf_counter()
-                controller, n_samples = fit_on_union(
-                    train,
-                    relabels,
-                    M=config.M,
-                    m=config.m,
-                    learner=config.learner,
-                    seed=seed,
-                    n_q=config.n_q,
-                    relabel_m=config.relabel_samples,
-                )
-                per_round["fit_seconds"][s, r] = time.perf_counter() - fit_started
-                per_round["samples"][s, r] = n_samples
-                _, costs[s, r] = validation_costs(controller, ideal, warmup)
-                per_round["round_seconds"][s, r] = time.perf_counter() - round_started
-                record = {
-                    "seed": seed,
-                    "round": r,
-                    "samples": n_samples,
-                    "relabel_solves": int(per_round["relabel_solves"][s, r]),
-                    **_round_record(costs[s, r][usable], j_star[usable], j_replay[usable], costs[s, 0][usable]),
-                }
-                records.append(record)
-                logger.info(
-                    "seed %d round %d: %d samples, mean J %.4f, gap to J* %.2f %% [%.2f, %.2f]",
-                    seed,
-                    r,
-                    n_samples,
-                    record["mean_cost"],
-                    100 * record["gap"],
-                    100 * record["gap_ci"][0],
-                    100 * record["gap_ci"][1],
-                )
-                create_markdown_artifact(
-                    key=f"aggregate-seed{seed}-round{r}",
-                    markdown=round_markdown(record),
-                    description=f"Aggregation seed {seed}, round {r}",
-                )
+        store = TrajectoryStore.open_or_create(url, spec, config.chunk_size, applied=applied)
+        _solve_relabels(store, config, run.cluster)
     finally:
-        if "startup" in startup_box:
-            startup_box["startup"].close()
+        lease.release()
+    relabel = _loaded(url)
+    status = relabel["status"].values
+    tally.per_round["relabel_solves"][s, r] = status.size
+    tally.per_round["relabel_failed"][s, r] = int(np.sum(status == schema.FAILED))
+    tally.per_round["relabel_solve_seconds"][s, r] = float(np.nansum(relabel["solve_time"].values))
+    return relabel
 
+
+def _fit_and_score(run: _Run, tally: _Tally, relabels: list[xr.Dataset], s: int, r: int) -> FittedController:
+    """Round ``r``'s controller, fitted on the campaign and ``relabels``, and its
+    closed-loop costs on the validation cloud."""
+    config = run.config
+    fit_started = time.perf_counter()
+    controller, n_samples = fit_on_union(
+        run.train,
+        relabels,
+        M=config.M,
+        m=config.m,
+        learner=config.learner,
+        seed=run.seeds[s],
+        n_q=config.n_q,
+        relabel_m=config.relabel_samples,
+    )
+    tally.per_round["fit_seconds"][s, r] = time.perf_counter() - fit_started
+    tally.per_round["samples"][s, r] = n_samples
+    _, tally.costs[s, r] = validation_costs(controller, run.ideal, run.warmup)
+    return controller
+
+
+def _report_round(run: _Run, tally: _Tally, s: int, r: int) -> dict[str, Any]:
+    """Round ``r``'s record, logged and published as an artifact."""
+    usable, seed = run.usable, run.seeds[s]
+    costs = tally.costs[s]
+    record = {
+        "seed": seed,
+        "round": r,
+        "samples": int(tally.per_round["samples"][s, r]),
+        "relabel_solves": int(tally.per_round["relabel_solves"][s, r]),
+        **_round_record(costs[r][usable], run.j_star[usable], run.j_replay[usable], costs[0][usable]),
+    }
+    get_run_logger().info(
+        "seed %d round %d: %d samples, mean J %.4f, gap to J* %.2f %% [%.2f, %.2f]",
+        seed,
+        r,
+        record["samples"],
+        record["mean_cost"],
+        100 * record["gap"],
+        100 * record["gap_ci"][0],
+        100 * record["gap_ci"][1],
+    )
+    create_markdown_artifact(
+        key=f"aggregate-seed{seed}-round{r}",
+        markdown=round_markdown(record),
+        description=f"Aggregation seed {seed}, round {r}",
+    )
+    return record
+
+
+def _chain_of_rounds(run: _Run, tally: _Tally, s: int) -> list[dict[str, Any]]:
+    """Every round of seed index ``s``: round 0 on the campaign, then each round on the
+    relabels of the ones before it."""
+    relabels: list[xr.Dataset] = []
+    controller: FittedController | None = None
+    records = []
+    for r in range(run.n_rounds):
+        round_started = time.perf_counter()
+        if r > 0:
+            assert controller is not None  # round r - 1's
+            relabels.append(_relabel_round(run, tally, controller, s, r))
+        controller = _fit_and_score(run, tally, relabels, s, r)
+        tally.per_round["round_seconds"][s, r] = time.perf_counter() - round_started
+        records.append(_report_round(run, tally, s, r))
+    return records
+
+
+def _results_dataset(run: _Run, tally: _Tally) -> xr.Dataset:
     results = xr.Dataset(
         {
-            "cost": (("seed", "round", "scenario"), costs),
-            "ideal_cost": ("scenario", j_star),
-            "replay_cost": ("scenario", j_replay),
-            **{name: (("seed", "round"), values) for name, values in per_round.items()},
+            "cost": (("seed", "round", "scenario"), tally.costs),
+            "ideal_cost": ("scenario", run.j_star),
+            "replay_cost": ("scenario", run.j_replay),
+            **{name: (("seed", "round"), values) for name, values in tally.per_round.items()},
         },
-        coords={"seed": seeds, "round": np.arange(n_rounds), "scenario": scenarios},
-        attrs={"config": config.model_dump_json(), "switch_times": json.dumps(switch_times)},
+        coords={"seed": run.seeds, "round": np.arange(run.n_rounds), "scenario": run.scenarios},
+        attrs={"config": run.config.model_dump_json(), "switch_times": json.dumps(run.switch_times)},
     )
     results["cost"].attrs.update(long_name="closed-loop cost of the learned feedback on the validation cloud")
     results["replay_cost"].attrs.update(long_name="nominal open-loop replay (knows x0, w0)")
-    results.to_zarr(out / RESULTS, mode="w", zarr_format=3)
+    return results
+
+
+@flow(
+    name="aggregate",
+    description="On-policy data (DAgger): relabel the states the learned feedback visits, "
+    "refit on the union, evaluate on the validation cloud; resumes.",
+    validate_parameters=True,
+)
+def aggregate(config: AggregateConfig) -> dict[str, Any]:
+    label_this_run()
+    started = time.perf_counter()
+    run = _prepare_run(config)
+    tally = _Tally.empty(run)
+    records: list[dict] = []
+    try:
+        for s in range(len(run.seeds)):
+            records += _chain_of_rounds(run, tally, s)
+    finally:
+        if "startup" in run.cluster:
+            run.cluster["startup"].close()
+    results = _results_dataset(run, tally)
+    results.to_zarr(run.out / RESULTS, mode="w", zarr_format=3)
     pooled = pooled_rounds(results)
-    report = out / REPORT
-    report.write_text(report_markdown(results, pooled, figure=gap_figure(pooled, out / FIGURE)))
+    report = run.out / REPORT
+    report.write_text(report_markdown(results, pooled, figure=gap_figure(pooled, run.out / FIGURE)))
     return {
-        "results": str(out / RESULTS),
+        "results": str(run.out / RESULTS),
         "report": str(report),
         "rounds": pooled,
         "records": records,

@@ -104,6 +104,74 @@ def _store_context(url: str) -> dict:
     return {"campaign_config": store.attrs["campaign_config"], "counts": store.counts()}
 
 
+def _with_plant_defaults(config: BaselinesConfig) -> BaselinesConfig:
+    """``config`` with M, m and the learner the plant declares where they are empty,
+    checked against the campaigns' horizons."""
+    plant = get_model(TrajectoryStore(config.train_store).spec.model)
+    defaults = {"M": plant.study_sizes.M, "m": max(plant.study_sizes.m_values), "learner": plant.learner}
+    config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
+    horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
+    train_horizon = TrajectoryStore(config.train_store).spec.resolved().horizon
+    check_window_lengths(config.M, config.m, min(horizon, train_horizon))
+    return config
+
+
+def _validation_chunks(config: BaselinesConfig) -> list[list[int]]:
+    """The usable validation scenarios (the first ``n_scenarios``), by ``chunk_size``."""
+    scenarios = usable_scenarios(config.ideal_store, config.nominal_store)[: config.n_scenarios]
+    if not scenarios:
+        raise ValueError(
+            f"ideal_store, nominal_store: no validation scenario is solved in both "
+            f"({config.ideal_store}, {config.nominal_store})"
+        )
+    return [scenarios[i : i + config.chunk_size] for i in range(0, len(scenarios), config.chunk_size)]
+
+
+def _closed_loop_settings(config: BaselinesConfig) -> dict[str, Any]:
+    settings: dict[str, Any] = {"every": config.every, "sigma_y": config.sigma_y, "mode": config.mode}
+    if config.output_noise > 0:
+        settings |= {"output_noise": config.output_noise, "noise_seed": config.noise_seed}
+    return settings
+
+
+def _fit_feedbacks(runner, config: BaselinesConfig) -> dict:
+    """The fitted feedbacks' manifest (one task; reused when the fit is the same)."""
+    return runner.submit(
+        fit_feedbacks_task,
+        parameters={
+            "train_url": config.train_store,
+            "nominal_url": config.nominal_store,
+            "directory": str(Path(config.out) / "controllers"),
+            "M": config.M,
+            "m": config.m,
+            "learner": config.learner,
+            "seed": config.seed,
+            "design": {"kalman": deployable_filter(config)} if config.deployable else None,
+        },
+    ).result()
+
+
+def _run_chunks(runner, config: BaselinesConfig, todo: list[tuple[str, list[int]]], manifest, context, settings):
+    """One task per chunk left to record; their summaries as they finish."""
+    futures = [
+        runner.submit(
+            baseline_chunk_task,
+            parameters={
+                "ideal_url": config.ideal_store,
+                "nominal_url": config.nominal_store,
+                "scenarios": chunk,
+                "manifest": manifest,
+                "settings": settings,
+                "directory": str(Path(config.out)),
+                "key": key,
+                "context": context,
+            },
+        )
+        for key, chunk in todo
+    ]
+    return [future.result() for future in as_completed(futures)]
+
+
 @flow(
     name="baselines",
     description="Every controller on the validation cloud: replays, NMPCs, learned feedbacks.",
@@ -112,40 +180,14 @@ def _store_context(url: str) -> dict:
 def baselines(config: BaselinesConfig) -> dict[str, Any]:
     label_this_run()
     started = time.perf_counter()
-    logger = get_run_logger()
-    plant = get_model(TrajectoryStore(config.train_store).spec.model)
-    defaults = {"M": plant.study_sizes.M, "m": max(plant.study_sizes.m_values), "learner": plant.learner}
-    config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
-    horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
-    train_horizon = TrajectoryStore(config.train_store).spec.resolved().horizon
-    check_window_lengths(config.M, config.m, min(horizon, train_horizon))
-    scenarios = usable_scenarios(config.ideal_store, config.nominal_store)[: config.n_scenarios]
-    if not scenarios:
-        raise ValueError(
-            f"ideal_store, nominal_store: no validation scenario is solved in both "
-            f"({config.ideal_store}, {config.nominal_store})"
-        )
+    config = _with_plant_defaults(config)
+    chunks = _validation_chunks(config)
     out = Path(config.out)
-    settings = {"every": config.every, "sigma_y": config.sigma_y, "mode": config.mode}
-    if config.output_noise > 0:
-        settings |= {"output_noise": config.output_noise, "noise_seed": config.noise_seed}
-    chunks = [scenarios[i : i + config.chunk_size] for i in range(0, len(scenarios), config.chunk_size)]
+    settings = _closed_loop_settings(config)
     timings: dict[str, float] = {}
     with task_runner_for(config) as runner, workers_report_here():
         fit_started = time.perf_counter()
-        manifest = runner.submit(
-            fit_feedbacks_task,
-            parameters={
-                "train_url": config.train_store,
-                "nominal_url": config.nominal_store,
-                "directory": str(out / "controllers"),
-                "M": config.M,
-                "m": config.m,
-                "learner": config.learner,
-                "seed": config.seed,
-                "design": {"kalman": deployable_filter(config)} if config.deployable else None,
-            },
-        ).result()
+        manifest = _fit_feedbacks(runner, config)
         timings["fit"] = time.perf_counter() - fit_started
         context = {
             "fit": manifest["fit"],
@@ -158,33 +200,18 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
         todo = [
             (key, chunk) for key, chunk in zip(keys, chunks, strict=True) if not has_trajectories(load_chunk(out, key))
         ]
-        logger.info(
-            "%d scenarios in %d chunks, %d already recorded", len(scenarios), len(chunks), len(chunks) - len(todo)
+        n_scenarios = sum(len(chunk) for chunk in chunks)
+        get_run_logger().info(
+            "%d scenarios in %d chunks, %d already recorded", n_scenarios, len(chunks), len(chunks) - len(todo)
         )
         closed_loop_started = time.perf_counter()
-        futures = [
-            runner.submit(
-                baseline_chunk_task,
-                parameters={
-                    "ideal_url": config.ideal_store,
-                    "nominal_url": config.nominal_store,
-                    "scenarios": chunk,
-                    "manifest": manifest,
-                    "settings": settings,
-                    "directory": str(out),
-                    "key": key,
-                    "context": context,
-                },
-            )
-            for key, chunk in todo
-        ]
-        summaries = [future.result() for future in as_completed(futures)]
+        summaries = _run_chunks(runner, config, todo, manifest, context, settings)
         timings["closed loops"] = time.perf_counter() - closed_loop_started
     url = write_baselines(out, [load_chunk(out, key) for key in keys])
     timings["total"] = time.perf_counter() - started
     return {
         "results": url,
-        "scenarios": len(scenarios),
+        "scenarios": n_scenarios,
         "chunks": len(chunks),
         "computed": len(todo),
         "reused": len(chunks) - len(todo),

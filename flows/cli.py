@@ -8,7 +8,7 @@ import json
 import os
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import click
 import typer
@@ -367,7 +367,7 @@ def _stop_on_signals():
             signal.signal(number, handler)
 
 
-def _interrupted(what: str, resume: str) -> None:
+def _interrupted(what: str, resume: str) -> NoReturn:
     errors.print(
         f"{what} interrupted: what was written is kept (in-flight chunks stay pending), "
         f"the Prefect run is marked Crashed; {resume}",
@@ -533,9 +533,32 @@ def generate(
     With PREFECT_API_URL set the run reports to that Prefect server; without it, it runs on Prefect's
     temporary local (ephemeral) server, recording to the database of PREFECT_HOME.
     """
-    from pydantic import ValidationError
+    from storage.lease import StoreLease, offered
 
+    cfg = _generate_config(ctx, config, show_config)
+    # The lease too, before any server or cluster starts: a busy store is refused in one
+    # line naming its owner's host, pid and command; the flow uses this same lease.
+    lease = StoreLease(cfg.store, cfg.storage_options).acquire()
+    try:
+        with _stop_on_signals(), offered(lease), _prefect_api():
+            console.print(f"cluster: {cfg.cluster_description}", highlight=False)
+            summary = _generate_with_progress(cfg)
+    except KeyboardInterrupt:
+        if _debug["on"]:
+            raise
+        _interrupted("generate", f"run the same command to resume{_pending_note(cfg)}")
+    finally:
+        lease.release()
+    _print_generate_summary(summary)
+
+
+def _generate_config(ctx: typer.Context, config: Path | None, show_config: bool):
+    """The command's GenerateConfig, checked against its solver options and its store: a
+    file, a foreign directory, a damaged or mismatched store is refused here, in one line,
+    before Prefect starts (a failure inside the flow comes with Prefect's traceback)."""
     from flows.config import GenerateConfig
+    from optimal_control.ocp import check_solver_options
+    from storage.store import TrajectoryStore
 
     fields = _layered_config(ctx, config)
     _missing(fields, ("store", "n_scenarios", "seed"))
@@ -543,67 +566,64 @@ def generate(
     if show_config:
         _show(cfg)
     _check_cluster(cfg)
-    from optimal_control.ocp import check_solver_options
-    from storage.lease import StoreLease, offered
-
     campaign = cfg.campaign
     check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
-    from storage.store import StoreConfigMismatch, StoreError, TrajectoryStore
-
-    # Refuse a file, a foreign directory, a damaged or mismatched store here, in one line,
-    # before Prefect starts (a failure inside the flow comes with Prefect's traceback).
     TrajectoryStore.open_existing(cfg.store, cfg.campaign, cfg.chunk_size, cfg.storage_options)
-    # The lease too, before any server or cluster starts: a busy store is refused in one
-    # line naming its owner's host, pid and command; the flow uses this same lease.
-    lease = StoreLease(cfg.store, cfg.storage_options).acquire()
+    return cfg
+
+
+def _generate_with_progress(cfg) -> dict:
+    """The generate flow's summary, a progress bar following its chunks; a run whose chunks
+    failed ends the command with one line (refused input goes to :func:`_user_errors`)."""
+    from pydantic import ValidationError
 
     from flows.generate import generate as generate_flow
     from flows.generate import listening
+    from storage.store import StoreConfigMismatch, StoreError
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    try:
-        with _stop_on_signals(), offered(lease), _prefect_api():
-            console.print(f"cluster: {cfg.cluster_description}", highlight=False)
-            with Progress(*columns, console=console, transient=False) as progress:
-                bar = progress.add_task("planning", total=None)
+    with Progress(*columns, console=console, transient=False) as progress:
+        bar = progress.add_task("planning", total=None)
 
-                def on_event(event: str, payload: dict) -> None:
-                    if event == "planned":
-                        progress.update(
-                            bar, total=len(payload["pending"]), completed=0, description=f"chunks of {payload['store']}"
-                        )
-                    elif event == "chunk":
-                        progress.advance(bar)
+        def on_event(event: str, payload: dict) -> None:
+            if event == "planned":
+                progress.update(
+                    bar, total=len(payload["pending"]), completed=0, description=f"chunks of {payload['store']}"
+                )
+            elif event == "chunk":
+                progress.advance(bar)
 
-                try:
-                    with listening(on_event):
-                        summary = generate_flow(cfg)
-                except (StoreConfigMismatch, StoreError, ValidationError):
-                    raise
-                except Exception as error:  # failed chunks: the rest is written, a re-run resumes
-                    if _debug["on"]:
-                        raise
-                    errors.print(
-                        f"generate failed: {_one_line(error)}; the chunks written so far are "
-                        "kept and the same command resumes (--debug shows the traceback)",
-                        style="red",
-                        markup=False,
-                        highlight=False,
-                        soft_wrap=True,
-                    )
-                    raise typer.Exit(1) from None
-    except KeyboardInterrupt:
-        if _debug["on"]:
-            raise
         try:
-            counts = TrajectoryStore(cfg.store, cfg.storage_options).counts()
-            written = f" ({counts['pending']} scenarios pending)"
-        except Exception:  # noqa: BLE001 - the store may not exist yet
-            written = ""
-        _interrupted("generate", f"run the same command to resume{written}")
-    finally:
-        lease.release()
+            with listening(on_event):
+                return generate_flow(cfg)
+        except (StoreConfigMismatch, StoreError, ValidationError):
+            raise
+        except Exception as error:  # failed chunks: the rest is written, a re-run resumes
+            if _debug["on"]:
+                raise
+            errors.print(
+                f"generate failed: {_one_line(error)}; the chunks written so far are "
+                "kept and the same command resumes (--debug shows the traceback)",
+                style="red",
+                markup=False,
+                highlight=False,
+                soft_wrap=True,
+            )
+            raise typer.Exit(1) from None
 
+
+def _pending_note(cfg) -> str:
+    """How many scenarios the interrupted store has left, for the resume hint."""
+    from storage.store import TrajectoryStore
+
+    try:
+        counts = TrajectoryStore(cfg.store, cfg.storage_options).counts()
+    except Exception:  # noqa: BLE001 - the store may not exist yet
+        return ""
+    return f" ({counts['pending']} scenarios pending)"
+
+
+def _print_generate_summary(summary: dict) -> None:
     table = Table("status", "scenarios", title=f"{summary['store']}")
     for name, count in summary["counts"].items():
         table.add_row(name, str(count))
@@ -700,6 +720,10 @@ def reproduce(
         if _debug["on"]:
             raise
         _interrupted("reproduce", f"run the same command to resume (stores under {out}/stores)")
+    _print_reproduce_summary(summary, config)
+
+
+def _print_reproduce_summary(summary: dict, config) -> None:
     table = Table(
         "m",
         "samples",
@@ -801,30 +825,38 @@ def aggregate(
 
     Resumes: the same command finds each round's relabel store and solves only what is pending.
     """
-    from flows.aggregate import AggregateConfig
     from flows.aggregate import aggregate as aggregate_flow
-    from storage.store import TrajectoryStore
 
-    config = AggregateConfig(
-        **_layered_config(ctx, config, rename={"window": "M", "samples": "m"}, expand=_reproduce_stores)
-    )
-    if show_config:
-        _show(config)
-    _check_cluster(config)
-    out = Path(config.out)
-    for name in ("train_store", "ideal_store", "nominal_store"):
-        TrajectoryStore(getattr(config, name))  # a missing or damaged store says so before any run
-    stored_model = TrajectoryStore(config.train_store).spec.model
-    from flows.aggregate import with_plant_defaults
-
-    config = with_plant_defaults(config, stored_model)
+    config, stored_model = _aggregate_config(ctx, config, show_config)
     try:
         with _stop_on_signals(), _prefect_api():
             summary = aggregate_flow(config)
     except KeyboardInterrupt:
         if _debug["on"]:
             raise
-        _interrupted("aggregate", f"run the same command to resume (relabel stores under {out}/stores)")
+        _interrupted("aggregate", f"run the same command to resume (relabel stores under {config.out}/stores)")
+    _print_aggregate_summary(summary, config, stored_model)
+
+
+def _aggregate_config(ctx: typer.Context, config: Path | None, show_config: bool):
+    """The command's AggregateConfig with the plant's defaults filled in, and the plant of its
+    training store; a missing or damaged store says so before any run."""
+    from flows.aggregate import AggregateConfig, with_plant_defaults
+    from storage.store import TrajectoryStore
+
+    cfg = AggregateConfig(
+        **_layered_config(ctx, config, rename={"window": "M", "samples": "m"}, expand=_reproduce_stores)
+    )
+    if show_config:
+        _show(cfg)
+    _check_cluster(cfg)
+    for name in ("train_store", "ideal_store", "nominal_store"):
+        TrajectoryStore(getattr(cfg, name))
+    stored_model = TrajectoryStore(cfg.train_store).spec.model
+    return with_plant_defaults(cfg, stored_model), stored_model
+
+
+def _print_aggregate_summary(summary: dict, config, stored_model: str) -> None:
     table = Table(
         "round",
         "relabel solves",

@@ -307,109 +307,108 @@ def largest_first(store: TrajectoryStore, chunks: list[int]) -> list[int]:
     return sorted(chunks, key=lambda chunk: -size(chunk))
 
 
-@flow(
-    name="generate",
-    description="Solve a campaign of OCPs into a chunked zarr store on Dask, one Dask task per chunk; resumes.",
-    validate_parameters=True,
-)
-def generate(config: GenerateConfig) -> dict[str, Any]:
-    """Solve every pending chunk of ``config``'s campaign into its store; returns a summary."""
-    started = time.perf_counter()
-    logger = get_run_logger()
-    cluster = config.cluster_description
-    startup: ClusterStartup | None = None
-    solved: list[dict] = []
-    failed: list[int] = []
-    timings: dict[str, Any] = {}
-    # Options the solvers refuse would fail every scenario on every retry: asked now.
-    campaign = config.campaign
-    check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
-    # One writer per store: a second run refuses here, naming this one (storage.lease).
+def _take_lease(config: GenerateConfig) -> tuple[StoreLease, bool]:
+    """The store's lease for this run, and whether this run took it (and so releases it).
+
+    One writer per store: a second run refuses here, naming this one (storage.lease).
+    The CLI takes the lease before it starts Prefect and the cluster, and offers it to
+    this run; a UI or deployment run takes it here, naming its flow run (its argv is
+    Prefect's engine)."""
     run_id = current_run_id()
-    label_this_run()
-    # The CLI takes the lease before it starts Prefect and the cluster, and offers it to
-    # this run; a UI or deployment run takes it here, naming its flow run (its argv is
-    # Prefect's engine).
     given = held(config.store)
-    if given is None:
-        context = FlowRunContext.get()
-        name = context.flow_run.name if context is not None and context.flow_run is not None else "?"
-        lease = StoreLease(
-            config.store, config.storage_options, run=run_id and str(run_id), command=f"generate flow run {name}"
-        ).acquire()
-    else:
-        lease = given
-        lease.run = run_id and str(run_id)
-        lease.renew()  # records the run now: a run taking over after a crash learns which it resumes
-    resumes = (lease.previous or {}).get("run")
-    if resumes:
-        link_resumed(resumes)
-        logger.info("resumes flow run %s, whose process died holding the store's lease", resumes)
+    if given is not None:
+        given.run = run_id and str(run_id)
+        given.renew()  # records the run now: a run taking over after a crash learns which it resumes
+        return given, False
+    context = FlowRunContext.get()
+    name = context.flow_run.name if context is not None and context.flow_run is not None else "?"
+    lease = StoreLease(
+        config.store, config.storage_options, run=run_id and str(run_id), command=f"generate flow run {name}"
+    ).acquire()
+    return lease, True
+
+
+def _open_and_plan(config: GenerateConfig) -> tuple[TrajectoryStore, list[int], ClusterStartup | None]:
+    """The store (created if new), its pending chunks in submission order, and the cluster
+    started as soon as there is work (for a new store, before its template is written)."""
+    startup = None
+    if not TrajectoryStore.exists(config.store, config.storage_options):
+        startup = ClusterStartup(config, config.campaign.to_json())
     try:
-        if not TrajectoryStore.exists(config.store, config.storage_options):
-            # A new store: every chunk will be pending, start the cluster now.
-            startup = ClusterStartup(config, config.campaign.to_json())
         store = TrajectoryStore.open_or_create(config.store, config.campaign, config.chunk_size, config.storage_options)
         pending = largest_first(store, store.pending_chunks())
-        n_chunks = store.n_chunks
         if pending and startup is None:
             startup = ClusterStartup(config, store.spec.to_json())
-        timings["planned"] = time.perf_counter() - started
-        logger.info(
-            "store %s: %d chunks of %d scenarios, %d pending; cluster %s",
-            store.url,
-            n_chunks,
-            store.chunk_size,
-            len(pending),
-            cluster,
-        )
-        _notify("planned", {"pending": sorted(pending), "n_chunks": n_chunks, "store": store.url})
-
-        done = n_chunks - len(pending)
-        progress_id = create_progress_artifact(
-            progress=100.0 * done / n_chunks,
-            key=PROGRESS_KEY,
-            description=f"Chunks of {store.url} written ({done} of {n_chunks} at start).",
-        )
-
-        def on_finished(results: list[dict]) -> None:
-            nonlocal done
-            done += len(results)
-            failures = len(failed) + sum(not result["ok"] for result in results)
-            update_progress_artifact(
-                artifact_id=progress_id,
-                progress=100.0 * done / n_chunks,
-                description=(f"Chunks of {store.url} finished: {done} of {n_chunks} ({failures} failed)."),
-            )
-            for result in results:
-                _notify("chunk", result)
-
-        if pending:
-            timings["cluster_start"] = startup.wait()
-            timings["cluster_ready"] = time.perf_counter() - started
-            try:
-                with startup.as_current():
-                    solved = solve_chunks_task(
-                        store.url, pending, config.storage_options, on_finished, fence=lease.fence()
-                    )
-            except ChunksFailed as error:
-                solved, failed = error.solved, error.failed
-            timings["chunks_done"] = time.perf_counter() - started
-            timings["warmup"] = startup.warmup_seconds()
-    finally:
+    except BaseException:
         if startup is not None:
             startup.close()
-        if given is None:
-            lease.release()
-    timings["cluster_closed"] = time.perf_counter() - started
+        raise
+    return store, pending, startup
 
-    summary = {
+
+class _ChunkProgress:
+    """The run's progress artifact and listeners, following chunks as they finish."""
+
+    def __init__(self, store: TrajectoryStore, pending: list[int]):
+        self.url, self.n_chunks = store.url, store.n_chunks
+        self.done, self.failures = self.n_chunks - len(pending), 0
+        self.artifact = create_progress_artifact(
+            progress=100.0 * self.done / self.n_chunks,
+            key=PROGRESS_KEY,
+            description=f"Chunks of {self.url} written ({self.done} of {self.n_chunks} at start).",
+        )
+
+    def __call__(self, results: list[dict]) -> None:
+        self.done += len(results)
+        self.failures += sum(not result["ok"] for result in results)
+        update_progress_artifact(
+            artifact_id=self.artifact,
+            progress=100.0 * self.done / self.n_chunks,
+            description=f"Chunks of {self.url} finished: {self.done} of {self.n_chunks} ({self.failures} failed).",
+        )
+        for result in results:
+            _notify("chunk", result)
+
+
+def _solve_pending(
+    config: GenerateConfig,
+    store: TrajectoryStore,
+    pending: list[int],
+    startup: ClusterStartup,
+    lease: StoreLease,
+    run_started: float,
+) -> tuple[list[dict], list[int], dict[str, Any]]:
+    """Solve ``pending`` on the started cluster: (summaries of the solved chunks, failed
+    chunks, timings: the cluster's start-up seconds and seconds into the run)."""
+    timings: dict[str, Any] = {"cluster_start": startup.wait(), "cluster_ready": time.perf_counter() - run_started}
+    progress = _ChunkProgress(store, pending)
+    failed: list[int] = []
+    try:
+        with startup.as_current():
+            solved = solve_chunks_task(store.url, pending, config.storage_options, progress, fence=lease.fence())
+    except ChunksFailed as error:
+        solved, failed = error.solved, error.failed
+    timings["chunks_done"] = time.perf_counter() - run_started
+    timings["warmup"] = startup.warmup_seconds()
+    return solved, failed, timings
+
+
+def _summary(
+    config: GenerateConfig,
+    store: TrajectoryStore,
+    pending: list[int],
+    outcome: tuple[list[dict], list[int]],
+    resumes: str | None,
+    timings: dict[str, Any],
+) -> dict[str, Any]:
+    solved, failed = outcome
+    return {
         "store": store.url,
         "model": store.spec.model,
         "n_scenarios": store.n_scenarios,
         "chunk_size": store.chunk_size,
-        "n_chunks": n_chunks,
-        "cluster": cluster,
+        "n_chunks": store.n_chunks,
+        "cluster": config.cluster_description,
         "resumes": resumes,
         "chunks_pending": sorted(pending),
         "chunks_solved": sorted(result["chunk"] for result in solved),
@@ -419,8 +418,55 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
         "solve_time": solve_time_quantiles(store),
         "task_wall_time": float(sum(result["wall_time"] for result in solved)),
         "timings": timings,
-        "wall_time": time.perf_counter() - started,
     }
+
+
+@flow(
+    name="generate",
+    description="Solve a campaign of OCPs into a chunked zarr store on Dask, one Dask task per chunk; resumes.",
+    validate_parameters=True,
+)
+def generate(config: GenerateConfig) -> dict[str, Any]:
+    """Solve every pending chunk of ``config``'s campaign into its store; returns a summary."""
+    started = time.perf_counter()
+    logger = get_run_logger()
+    # Options the solvers refuse would fail every scenario on every retry: asked now.
+    campaign = config.campaign
+    check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
+    label_this_run()
+    lease, taken_here = _take_lease(config)
+    resumes = (lease.previous or {}).get("run")
+    if resumes:
+        link_resumed(resumes)
+        logger.info("resumes flow run %s, whose process died holding the store's lease", resumes)
+    startup: ClusterStartup | None = None
+    solved: list[dict] = []
+    failed: list[int] = []
+    timings: dict[str, Any] = {}
+    try:
+        store, pending, startup = _open_and_plan(config)
+        timings["planned"] = time.perf_counter() - started
+        logger.info(
+            "store %s: %d chunks of %d scenarios, %d pending; cluster %s",
+            store.url,
+            store.n_chunks,
+            store.chunk_size,
+            len(pending),
+            config.cluster_description,
+        )
+        _notify("planned", {"pending": sorted(pending), "n_chunks": store.n_chunks, "store": store.url})
+        if pending:
+            assert startup is not None  # _open_and_plan starts one whenever there is work
+            solved, failed, solve_timings = _solve_pending(config, store, pending, startup, lease, started)
+            timings.update(solve_timings)
+    finally:
+        if startup is not None:
+            startup.close()
+        if taken_here:
+            lease.release()
+    timings["cluster_closed"] = time.perf_counter() - started
+    summary = _summary(config, store, pending, (solved, failed), resumes, timings)
+    summary["wall_time"] = time.perf_counter() - started
     create_markdown_artifact(
         markdown=_summary_markdown(summary),
         key=SUMMARY_KEY,

@@ -122,16 +122,9 @@ def _table_rows(records: list[dict]) -> list[dict[str, Any]]:
     return rows
 
 
-@flow(
-    name="sweep",
-    description="Sweep the (M, m, n_q, learner, seed) grid from stored solves; solves no NLP.",
-    validate_parameters=True,
-)
-def sweep(config: SweepConfig) -> dict[str, Any]:
-    label_this_run()
-    started = time.perf_counter()
-    logger = get_run_logger()
-    train = TrajectoryStore(config.train_store)
+def _checked_against_stores(config: SweepConfig, train: TrajectoryStore) -> tuple[SweepConfig, int]:
+    """``config`` with the plant's learners, M and m where they are empty, checked against
+    the campaigns' horizons and the training store's solved scenarios (also returned)."""
     plant = get_model(train.spec.model)
     defaults = {"learners": [plant.learner], "M": [plant.study_sizes.M], "m": list(plant.study_sizes.m_values)}
     config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
@@ -143,6 +136,46 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
     for n_q in config.n_q or []:
         if n_q > n_solved:
             raise ValueError(f"n_q: must be <= {n_solved} (solved scenarios of {train.url}), got {n_q}")
+    return config, n_solved
+
+
+def _compute_cells(config: SweepConfig, train_url: str, context: dict, todo: list[tuple[str, dict]], exports) -> int:
+    """One task per cell of ``todo``, each record saved as it lands; the NLP solves the
+    cells made (which must be 0)."""
+    solves = 0
+    with task_runner_for(config) as runner, workers_report_here():
+        futures = {
+            runner.submit(
+                evaluate_cell_task,
+                parameters={
+                    "train_url": train_url,
+                    "ideal_url": config.ideal_store,
+                    "nominal_url": config.nominal_store,
+                    "cell": cell,
+                    "warmup": config.warmup,
+                    "context": context,
+                    "export_to": None if exports[key] is None else str(exports[key]),
+                },
+            ): key
+            for key, cell in todo
+        }
+        for future in as_completed(list(futures)):
+            record = future.result()
+            save_cell(config.results, futures[future], record)
+            solves += record["metrics"]["solves_during_cell"]
+    return solves
+
+
+@flow(
+    name="sweep",
+    description="Sweep the (M, m, n_q, learner, seed) grid from stored solves; solves no NLP.",
+    validate_parameters=True,
+)
+def sweep(config: SweepConfig) -> dict[str, Any]:
+    label_this_run()
+    started = time.perf_counter()
+    train = TrajectoryStore(config.train_store)
+    config, n_solved = _checked_against_stores(config, train)
     context = sweep_context(config.train_store, config.ideal_store, config.nominal_store, config.warmup, config.scores)
     cells = _cells(config, n_solved)
     keys = [cell_key(context, cell) for cell in cells]
@@ -156,29 +189,8 @@ def sweep(config: SweepConfig) -> dict[str, Any]:
             or (exports[key] is not None and not (exports[key] / "controller.json").exists())
         ]
     )
-    logger.info("%d cells, %d already recorded, %d to compute", len(cells), len(cells) - len(todo), len(todo))
-    solves = 0
-    if todo:
-        with task_runner_for(config) as runner, workers_report_here():
-            futures = {
-                runner.submit(
-                    evaluate_cell_task,
-                    parameters={
-                        "train_url": train.url,
-                        "ideal_url": config.ideal_store,
-                        "nominal_url": config.nominal_store,
-                        "cell": cell,
-                        "warmup": config.warmup,
-                        "context": context,
-                        "export_to": None if exports[key] is None else str(exports[key]),
-                    },
-                ): key
-                for key, cell in todo
-            }
-            for future in as_completed(list(futures)):
-                record = future.result()
-                save_cell(config.results, futures[future], record)
-                solves += record["metrics"]["solves_during_cell"]
+    get_run_logger().info("%d cells, %d already recorded, %d to compute", len(cells), len(cells) - len(todo), len(todo))
+    solves = _compute_cells(config, train.url, context, todo, exports) if todo else 0
     records = [load_cell(config.results, key) for key in keys]
     url = write_results(config.results, records)
     create_table_artifact(
