@@ -135,10 +135,38 @@ def check_store(
     report = IntegrityReport(
         url=store.url,
         schema_version=store.attrs.get("schema_version"),
-        campaign_config=store.attrs["campaign_config"],
+        campaign_config=str(store.attrs["campaign_config"]),
         counts={},
         n_chunks=store.n_chunks,
     )
+    _check_schema_version(report)
+    data = _read_chunks(store, report)
+    if data is None:
+        return report
+    _check_status(store, data, report)
+    checkable = _check_solved_data(data, report)
+    try:
+        plant = store.spec.plant
+    except ModelNotAvailable as error:
+        report.note("model checks skipped", str(error))
+        return report
+    _check_input_bounds(plant, data, checkable, report)
+    dt = float(store.spec.resolved().dt)
+    report.resimulated = [
+        _resimulated(plant, data, int(scenario), dt) for scenario in _resimulation_sample(checkable, sample, seed)
+    ]
+    off = [r for r in report.resimulated if max(r.state_error, r.cost_error) > tolerance]
+    if off:
+        report.error(
+            "re-simulation",
+            "stored states or cost differ from an independent Radau integration "
+            f"of the stored inputs by more than {tolerance:g} (relative) in scenarios "
+            f"{_ids(r.scenario for r in off)}",
+        )
+    return report
+
+
+def _check_schema_version(report: IntegrityReport) -> None:
     version = report.schema_version
     if isinstance(version, int) and 1 <= version < schema.SCHEMA_VERSION:
         report.note(
@@ -148,9 +176,11 @@ def check_store(
         )
     elif version != schema.SCHEMA_VERSION:
         report.error("schema version", f"store has {version!r}, this version knows 1..{schema.SCHEMA_VERSION}")
-    data = _read_chunks(store, report)
-    if data is None:
-        return report
+
+
+def _check_status(store: TrajectoryStore, data: dict[str, np.ndarray], report: IntegrityReport) -> None:
+    """Counts, unknown codes, and the chunks a resume would solve: pending ones and those
+    written without their status mark."""
     status = data["status"]
     report.counts = {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
     unknown = ~np.isin(status, np.arange(len(schema.STATUS_MEANINGS)))
@@ -176,11 +206,14 @@ def check_store(
             "status mark (an interrupted write); a resume solves them again",
         )
 
-    solved = np.isin(status, schema.SOLVED_CODES)
-    u_applied = data["u"][:, :-1]
+
+def _check_solved_data(data: dict[str, np.ndarray], report: IntegrityReport) -> np.ndarray:
+    """Solved scenarios must hold finite data, no input after the horizon, and start at
+    their x0; returns the solved scenarios with finite data (the ones the model checks take)."""
+    solved = np.isin(data["status"], schema.SOLVED_CODES)
     finite = (
         np.isfinite(data["x"]).all(axis=(1, 2))
-        & np.isfinite(u_applied).all(axis=(1, 2))
+        & np.isfinite(data["u"][:, :-1]).all(axis=(1, 2))
         & np.isfinite(data["y"]).all(axis=(1, 2))
         & np.isfinite(data["cost"])
     )
@@ -194,44 +227,37 @@ def check_store(
     start_off = solved & finite & ~np.isclose(data["x"][:, 0], data["x0"], rtol=0, atol=1e-12).all(axis=1)
     if start_off.any():
         report.error("trajectory start", f"x at t = 0 differs from x0 in scenarios {_ids(np.flatnonzero(start_off))}")
+    return solved & finite
 
-    try:
-        plant = store.spec.plant
-    except ModelNotAvailable as error:
-        report.note("model checks skipped", str(error))
-        return report
+
+def _check_input_bounds(
+    plant: PlantModel, data: dict[str, np.ndarray], checkable: np.ndarray, report: IntegrityReport
+) -> None:
     lower, upper = np.asarray(plant.input_lower), np.asarray(plant.input_upper)
     slack = 1e-7 * (1.0 + np.maximum(np.abs(lower), np.abs(upper)))
-    outside = solved & finite & ((u_applied < lower - slack) | (u_applied > upper + slack)).any(axis=(1, 2))
+    u_applied = data["u"][:, :-1]
+    outside = checkable & ((u_applied < lower - slack) | (u_applied > upper + slack)).any(axis=(1, 2))
     if outside.any():
         report.error(
             "input bounds",
             f"stored inputs outside [{lower.tolist()}, {upper.tolist()}] in scenarios {_ids(np.flatnonzero(outside))}",
         )
 
-    candidates = np.flatnonzero(solved & finite)
-    chosen = (
-        np.sort(np.random.default_rng(seed).choice(candidates, size=min(sample, candidates.size), replace=False))
-        if candidates.size
-        else []
+
+def _resimulation_sample(checkable: np.ndarray, sample: int, seed: int) -> np.ndarray:
+    """``sample`` of the checkable scenarios (all where fewer), drawn by ``seed``, in order."""
+    candidates = np.flatnonzero(checkable)
+    if not candidates.size:
+        return candidates
+    return np.sort(np.random.default_rng(seed).choice(candidates, size=min(sample, candidates.size), replace=False))
+
+
+def _resimulated(plant: PlantModel, data: dict[str, np.ndarray], scenario: int, dt: float) -> Resimulation:
+    x0, u, w = data["x0"][scenario], data["u"][scenario, :-1], data["w"][scenario]
+    x_ref, cost_ref = resimulate(plant, x0, u, w, dt)
+    stored_x, stored_cost = data["x"][scenario], float(data["cost"][scenario])
+    return Resimulation(
+        scenario=scenario,
+        state_error=float(np.max(np.abs(x_ref - stored_x)) / (1.0 + np.max(np.abs(stored_x)))),
+        cost_error=abs(cost_ref - stored_cost) / (1.0 + abs(stored_cost)),
     )
-    dt = float(store.spec.resolved().dt)
-    for scenario in chosen:
-        x_ref, cost_ref = resimulate(plant, data["x0"][scenario], u_applied[scenario], data["w"][scenario], dt)
-        stored_x, stored_cost = data["x"][scenario], float(data["cost"][scenario])
-        report.resimulated.append(
-            Resimulation(
-                scenario=int(scenario),
-                state_error=float(np.max(np.abs(x_ref - stored_x)) / (1.0 + np.max(np.abs(stored_x)))),
-                cost_error=abs(cost_ref - stored_cost) / (1.0 + abs(stored_cost)),
-            )
-        )
-    off = [r for r in report.resimulated if max(r.state_error, r.cost_error) > tolerance]
-    if off:
-        report.error(
-            "re-simulation",
-            "stored states or cost differ from an independent Radau integration "
-            f"of the stored inputs by more than {tolerance:g} (relative) in scenarios "
-            f"{_ids(r.scenario for r in off)}",
-        )
-    return report

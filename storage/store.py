@@ -38,7 +38,8 @@ from fsspec.implementations.local import LocalFileSystem
 
 from optimal_control.campaign import CampaignSpec
 from optimal_control.relabel import applied_digest, relabel_rows
-from plants.sampling import draw_scenarios
+from plants.model import PlantModel
+from plants.sampling import ScenarioDraws, draw_scenarios
 from storage import schema
 
 # zarr warns that consolidated metadata is not in the v3 spec yet; xarray users
@@ -249,28 +250,9 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
         plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
     )
     chunks = min(chunk_size, n)
-
-    def lazy(shape, dtype, fill):
-        return da.full(shape, fill, dtype=dtype, chunks=(chunks,) + shape[1:])
-
     ds = xr.Dataset(
         {
-            "x": (("scenario", "time", "state"), lazy((n, horizon + 1, plant.n_x), "f8", np.nan)),
-            "u": (("scenario", "time", "input"), lazy((n, horizon + 1, plant.n_u), "f8", np.nan)),
-            "y": (("scenario", "time", "output"), lazy((n, horizon + 1, plant.n_y), "f8", np.nan)),
-            "x0": (("scenario", "state"), draws.x0),
-            "w": (("scenario", "param"), draws.w),
-            "w_redraws": ("scenario", draws.w_redraws),
-            "cost": ("scenario", lazy((n,), "f8", np.nan)),
-            "status": ("scenario", np.full(n, schema.PENDING, dtype=np.int8)),
-            "iterations": ("scenario", lazy((n,), "i4", 0)),
-            "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
-            "attempts": ("scenario", lazy((n,), "i1", 0)),
-            "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
-            # Written (1 byte a scenario, like status): a lazy -1 would read back as the
-            # array's fill value 0, a real start index.
-            "start": ("scenario", np.full(n, -1, dtype=np.int8)),
-            "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
+            **_scenario_variables(horizon, plant, chunks, draws),
             **relabel_variables,
         },
         coords={
@@ -290,6 +272,42 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
             "chunk_size": chunks,
         },
     )
+    _describe(ds)
+    if relabel_variables:
+        _describe_relabel(ds, plant.name)
+    encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
+    return ds, encoding
+
+
+def _scenario_variables(horizon: int, plant: PlantModel, chunks: int, draws: ScenarioDraws) -> dict:
+    """The sampled (x0, w) of every scenario, and its results pending: lazy fill values
+    (the template writes their metadata only), except the two a lazy fill would misread."""
+    n = draws.x0.shape[0]
+
+    def lazy(shape, dtype, fill):
+        return da.full(shape, fill, dtype=dtype, chunks=(chunks,) + shape[1:])
+
+    return {
+        "x": (("scenario", "time", "state"), lazy((n, horizon + 1, plant.n_x), "f8", np.nan)),
+        "u": (("scenario", "time", "input"), lazy((n, horizon + 1, plant.n_u), "f8", np.nan)),
+        "y": (("scenario", "time", "output"), lazy((n, horizon + 1, plant.n_y), "f8", np.nan)),
+        "x0": (("scenario", "state"), draws.x0),
+        "w": (("scenario", "param"), draws.w),
+        "w_redraws": ("scenario", draws.w_redraws),
+        "cost": ("scenario", lazy((n,), "f8", np.nan)),
+        "status": ("scenario", np.full(n, schema.PENDING, dtype=np.int8)),
+        "iterations": ("scenario", lazy((n,), "i4", 0)),
+        "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
+        "attempts": ("scenario", lazy((n,), "i1", 0)),
+        "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
+        # Written (1 byte a scenario, like status): a lazy -1 would read back as the
+        # array's fill value 0, a real start index.
+        "start": ("scenario", np.full(n, -1, dtype=np.int8)),
+        "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
+    }
+
+
+def _describe(ds: xr.Dataset) -> None:
     ds["time"].attrs.update(long_name="time", units="model time units")
     ds["x"].attrs.update(long_name="optimal state trajectory")
     ds["u"].attrs.update(long_name="optimal input, held on [t_k, t_k+1); NaN at the last time")
@@ -311,28 +329,24 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
         long_name="max - min optimal cost over the starts that succeeded (0 with one start)"
     )
 
-    if relabel_variables:
-        ds.attrs["title"] = f"mpc-data-factory relabel campaign of {plant.name}"
-        ds["source_scenario"].attrs.update(
-            long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels"
-        )
-        ds["switch_time"].attrs.update(
-            long_name="step k from which the inputs are optimal; before it, the controller's"
-        )
-        ds["applied_u"].attrs.update(
-            long_name="inputs the controller applied in closed loop: fixed in the OCP before "
-            "switch_time, its first start after; NaN at the last time"
-        )
-        ds["start"].attrs.update(
-            long_name="start whose optimum was kept: 0 the controller's continuation (applied_u), "
-            "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed"
-        )
-        ds["x"].attrs.update(long_name="state trajectory: the controller's before switch_time, optimal after")
-        ds["u"].attrs.update(
-            long_name="input: the controller's before switch_time, optimal after; NaN at the last time"
-        )
-    encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
-    return ds, encoding
+
+def _describe_relabel(ds: xr.Dataset, plant_name: str) -> None:
+    """A relabel store's own variables, and what its trajectories hold instead of optima."""
+    ds.attrs["title"] = f"mpc-data-factory relabel campaign of {plant_name}"
+    ds["source_scenario"].attrs.update(
+        long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels"
+    )
+    ds["switch_time"].attrs.update(long_name="step k from which the inputs are optimal; before it, the controller's")
+    ds["applied_u"].attrs.update(
+        long_name="inputs the controller applied in closed loop: fixed in the OCP before "
+        "switch_time, its first start after; NaN at the last time"
+    )
+    ds["start"].attrs.update(
+        long_name="start whose optimum was kept: 0 the controller's continuation (applied_u), "
+        "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed"
+    )
+    ds["x"].attrs.update(long_name="state trajectory: the controller's before switch_time, optimal after")
+    ds["u"].attrs.update(long_name="input: the controller's before switch_time, optimal after; NaN at the last time")
 
 
 def _check_chunk_size(chunk_size) -> None:

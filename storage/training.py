@@ -98,32 +98,52 @@ def derive_training_set(
     """
     horizon = ds.sizes["time"] - 1
     check_window_lengths(M, m, horizon)
-    relabelled = "switch_time" in ds
     if targets not in ("classes", "inputs"):
         raise ValueError(f"targets: must be 'classes' or 'inputs', got {targets!r}")
-    status = ds["status"].values
-    solved = np.isin(status, schema.SOLVED_CODES)
-    ids = ds["scenario"].values[solved]
+    ids = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
     if scenarios is not None:
         ids = ids[np.isin(ids, np.asarray(scenarios))]
-    if targets == "classes" and bins is None:
+    class_bins = _class_bins(ds, bins) if targets == "classes" else None
+    if feature_map is not None and feature_map.name != "window":
+        if past_inputs:
+            raise ValueError("past_inputs: only with the window feature map")
+        return _mapped_training_set(ds, ids, M, m, feature_map, targets, class_bins)
+    features, names, u, k = _window_features(ds, ids, M, m, past_inputs)
+    if "switch_time" in ds:
+        switch = ds["switch_time"].sel(scenario=ids).values[:, None]
+        taken = (k >= switch) & (k < switch + m)
+    else:
+        taken = np.ones(k.shape, dtype=bool)
+    return _samples(features, u, ids, k, taken, M, m, names, targets, class_bins)
+
+
+def _class_bins(ds: xr.Dataset, bins: Bins | None) -> Bins:
+    """``bins``, else the input classes the store's model declares; they must classify
+    every input of the store."""
+    if bins is None:
         bins = get_model(ds.attrs["model"]).input_bins
         if bins is None:
             raise ValueError(
                 f"bins: model {ds.attrs['model']!r} declares no input classes; pass bins or use targets='inputs'"
             )
-    if targets == "classes" and bins.n_inputs != ds.sizes["input"]:
+    if bins.n_inputs != ds.sizes["input"]:
         raise ValueError(
             f"bins: classify {bins.n_inputs} input(s), the store has {ds.sizes['input']}; "
             "give one InputBins per input (PerInputBins) or use targets='inputs'"
         )
-    if feature_map is not None and feature_map.name != "window":
-        if past_inputs:
-            raise ValueError("past_inputs: only with the window feature map")
-        return _mapped_training_set(ds, ids, M, m, feature_map, targets, bins, relabelled, horizon)
-    # Only the times that feed a window or a target are read from the store: k in
-    # [M, M + m) for a campaign, up to the horizon for a relabel.
-    last = horizon if relabelled else M + m
+    return bins
+
+
+def _window_features(
+    ds: xr.Dataset, ids: np.ndarray, M: int, m: int, past_inputs: bool
+) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """The paper's window of every k = M ..., of the scenarios ``ids``: (features (S, K, F),
+    their names, u_k (S, K, n_u), k (S, K)).
+
+    Only the times that feed a window or a target are read from the store: k in
+    [M, M + m) for a campaign, up to the horizon for a relabel."""
+    horizon = ds.sizes["time"] - 1
+    last = horizon if "switch_time" in ds else M + m
     y = ds["y"].sel(scenario=ids).isel(time=slice(0, last)).values  # (S, last, n_y)
     u = ds["u"].sel(scenario=ids).isel(time=slice(M, last)).values  # (S, last - M, n_u)
     windows = output_windows(y, M)  # (S, last - M, (M+1) n_y): k = M ... last - 1
@@ -133,52 +153,60 @@ def derive_training_set(
         windows = np.concatenate([windows, past_input_windows(history, M)[:, : last - M]], axis=2)
         names += past_input_feature_names([str(name) for name in ds["input"].values], M)
     k = np.broadcast_to(np.arange(M, last), windows.shape[:2])
-    if relabelled:
-        switch = ds["switch_time"].sel(scenario=ids).values[:, None]
-        taken = (k >= switch) & (k < switch + m)
-    else:
-        taken = np.ones(k.shape, dtype=bool)
-    features = windows[taken]
+    return windows, names, u, k
+
+
+def _samples(
+    features: np.ndarray,
+    u: np.ndarray,
+    ids: np.ndarray,
+    k: np.ndarray,
+    taken: np.ndarray,
+    M: int,
+    m: int,
+    names,
+    targets: Literal["classes", "inputs"],
+    bins: Bins | None,
+) -> TrainingSet:
+    """The training set of the (scenario, k) that ``taken`` marks; class targets where
+    ``bins`` are given."""
     raw = u[taken]
-    target_values = bins.label(raw) if targets == "classes" else raw
     return TrainingSet(
-        features=features,
-        targets=target_values,
+        features=features[taken],
+        targets=raw if bins is None else bins.label(raw),
         scenario=np.broadcast_to(ids[:, None], k.shape)[taken],
         k=k[taken],
         M=int(M),
         m=int(m),
         feature_names=tuple(names),
         target_kind=targets,
-        bins=bins if targets == "classes" else None,
+        bins=bins,
     )
 
 
-def _mapped_training_set(ds, ids, M, m, feature_map, targets, bins, relabelled, horizon) -> TrainingSet:
+def _mapped_training_set(
+    ds: xr.Dataset,
+    ids: np.ndarray,
+    M: int,
+    m: int,
+    feature_map: FeatureMap,
+    targets: Literal["classes", "inputs"],
+    bins: Bins | None,
+) -> TrainingSet:
     model = get_model(ds.attrs["model"])
+    horizon = ds.sizes["time"] - 1
     selected = ds.sel(scenario=ids)
     x = selected["x"].values
     u = selected["u"].isel(time=slice(0, horizon)).values
     w = selected["w"].values
     features = trajectory_features(feature_map, model, x, u, w)  # (S, N, F): k = 0 .. N-1
     k = np.broadcast_to(np.arange(horizon), features.shape[:2])
-    if relabelled:
+    if "switch_time" in ds:
         switch = selected["switch_time"].values[:, None]
         taken = (k >= np.maximum(switch, M)) & (k < switch + m)
     else:
         taken = (k >= M) & (k < M + m)
-    raw = u[taken]
-    return TrainingSet(
-        features=features[taken],
-        targets=bins.label(raw) if targets == "classes" else raw,
-        scenario=np.broadcast_to(ids[:, None], k.shape)[taken],
-        k=k[taken],
-        M=int(M),
-        m=int(m),
-        feature_names=tuple(feature_map.names(model)),
-        target_kind=targets,
-        bins=bins if targets == "classes" else None,
-    )
+    return _samples(features, u, ids, k, taken, M, m, feature_map.names(model), targets, bins)
 
 
 def derive_training_sets(datasets, M: int, m: int, *, relabel_m: int | None = None, **options) -> TrainingSet:

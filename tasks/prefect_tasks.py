@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import uuid
 from collections.abc import Callable
+from typing import NoReturn
 
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
@@ -117,66 +118,25 @@ def solve_chunks_task(
     from distributed import as_completed
     from prefect_dask import get_dask_client
 
-    from storage.lease import LeaseLost
-
-    logger = get_run_logger()
-    run = uuid.uuid4().hex[:8]  # keys are unique per run: a rerun must not reuse results
-    attempts: dict[int, int] = {}
-    solved: list[dict] = []
-    failed: list[int] = []
-    messages: dict[int, str] = {}
     with get_dask_client() as client:
-        owners = {}
-
-        def submit(chunk: int):
-            attempts[chunk] = attempts.get(chunk, 0) + 1
-            future = client.submit(
-                solve_chunk,
-                store_url,
-                chunk,
-                storage_options,
-                fence,
-                key=f"solve-chunk-{chunk}-{run}-{attempts[chunk]}",
-                pure=False,
-            )
-            owners[future.key] = chunk
-            return future
-
-        finished = as_completed([submit(chunk) for chunk in chunks], raise_errors=False)
+        dispatch = _ChunkDispatch(client, store_url, storage_options, fence)
+        finished = as_completed([dispatch.submit(chunk) for chunk in chunks], raise_errors=False)
         for batch in finished.batches():
             done = []
             for future in batch:
-                chunk = owners.pop(future.key)
+                chunk = dispatch.owners.pop(future.key)
                 if future.status == "finished":
-                    summary = future.result()
-                    solved.append(summary)
-                    done.append({**summary, "ok": True})
+                    done.append(dispatch.solved_one(future))
                     continue
                 error = future.exception()
-                message = f"{type(error).__name__}: {error}"
                 cause = hopeless(error)
                 if cause is not None:
-                    logger.error("chunk %d failed, not retried (no retry can help): %s", chunk, cause)
                     client.cancel(list(finished.futures))
-                    if on_finished is not None:
-                        on_finished([*done, {"chunk": chunk, "ok": False, "message": message}])
-                    if isinstance(error, LeaseLost):
-                        raise error
-                    raise RunStopped(f"chunk {chunk} of {store_url}: {cause}") from None
-                if attempts[chunk] < CHUNK_ATTEMPTS:
-                    logger.warning(
-                        "chunk %d failed (attempt %d of %d), retrying: %s",
-                        chunk,
-                        attempts[chunk],
-                        CHUNK_ATTEMPTS,
-                        message,
-                    )
-                    finished.add(submit(chunk))
+                    _stop_run(store_url, chunk, error, cause, done, on_finished)
+                if dispatch.retries(chunk, error):
+                    finished.add(dispatch.submit(chunk))
                 else:
-                    logger.error("chunk %d failed after %d attempts: %s", chunk, CHUNK_ATTEMPTS, message)
-                    failed.append(chunk)
-                    messages[chunk] = message
-                    done.append({"chunk": chunk, "ok": False, "message": message})
+                    done.append(dispatch.failed_one(chunk, error))
             if done and on_finished is not None:
                 on_finished(done)
             if fence is not None:
@@ -185,9 +145,87 @@ def solve_chunks_task(
                 except Exception:
                     client.cancel(list(finished.futures))
                     raise
-    if failed:
-        raise ChunksFailed(failed, solved, messages)
-    return solved
+    if dispatch.failed:
+        raise ChunksFailed(dispatch.failed, dispatch.solved, dispatch.messages)
+    return dispatch.solved
+
+
+def _message(error: BaseException) -> str:
+    return f"{type(error).__name__}: {error}"
+
+
+class _ChunkDispatch:
+    """The chunks of one run on its Dask cluster: what was submitted, how often, and how
+    each ended."""
+
+    def __init__(self, client, store_url: str, storage_options: dict | None, fence):
+        self.client, self.store_url, self.storage_options, self.fence = client, store_url, storage_options, fence
+        self.run = uuid.uuid4().hex[:8]  # keys are unique per run: a rerun must not reuse results
+        self.attempts: dict[int, int] = {}
+        self.owners: dict[str, int] = {}  # future key -> chunk
+        self.solved: list[dict] = []
+        self.failed: list[int] = []
+        self.messages: dict[int, str] = {}
+        self.logger = get_run_logger()
+
+    def submit(self, chunk: int):
+        self.attempts[chunk] = self.attempts.get(chunk, 0) + 1
+        future = self.client.submit(
+            solve_chunk,
+            self.store_url,
+            chunk,
+            self.storage_options,
+            self.fence,
+            key=f"solve-chunk-{chunk}-{self.run}-{self.attempts[chunk]}",
+            pure=False,
+        )
+        self.owners[future.key] = chunk
+        return future
+
+    def solved_one(self, future) -> dict:
+        summary = future.result()
+        self.solved.append(summary)
+        return {**summary, "ok": True}
+
+    def retries(self, chunk: int, error: BaseException) -> bool:
+        """Whether a failed chunk has an attempt left (the caller resubmits it)."""
+        if self.attempts[chunk] >= CHUNK_ATTEMPTS:
+            return False
+        self.logger.warning(
+            "chunk %d failed (attempt %d of %d), retrying: %s",
+            chunk,
+            self.attempts[chunk],
+            CHUNK_ATTEMPTS,
+            _message(error),
+        )
+        return True
+
+    def failed_one(self, chunk: int, error: BaseException) -> dict:
+        message = _message(error)
+        self.logger.error("chunk %d failed after %d attempts: %s", chunk, CHUNK_ATTEMPTS, message)
+        self.failed.append(chunk)
+        self.messages[chunk] = message
+        return {"chunk": chunk, "ok": False, "message": message}
+
+
+def _stop_run(
+    store_url: str,
+    chunk: int,
+    error: BaseException,
+    cause: str,
+    done: list[dict],
+    on_finished: Callable[[list[dict]], None] | None,
+) -> NoReturn:
+    """End the run on a chunk no retry can help: report it with the batch's other chunks,
+    then raise the lease's own ``LeaseLost`` or :class:`RunStopped` naming the cause."""
+    from storage.lease import LeaseLost
+
+    get_run_logger().error("chunk %d failed, not retried (no retry can help): %s", chunk, cause)
+    if on_finished is not None:
+        on_finished([*done, {"chunk": chunk, "ok": False, "message": _message(error)}])
+    if isinstance(error, LeaseLost):
+        raise error
+    raise RunStopped(f"chunk {chunk} of {store_url}: {cause}") from None
 
 
 @task(
