@@ -356,17 +356,8 @@ def heat_map(curve: dict, variable: str):
         for j, m in enumerate(ms)
     ]
     values = np.asarray([r[2] for r in rows], dtype=float)
-    # The colour scale spans the intervals, not just the means: two cells differ in
-    # colour only as much as their numbers differ beside their uncertainty.
-    bounds = np.asarray([v for r in rows for v in r[2:5]], dtype=float)
-    finite = bounds[np.isfinite(bounds)]
-    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     percent = variable in PERCENT
-    if percent:
-        low, high = min(low, 0.0), max(high, 1.0) if high <= 1.0 else high
-    mapper = LinearColorMapper(
-        palette=Viridis256, low=low, high=high if high > low else low + 1e-9, nan_color="#eeeeee"
-    )
+    mapper = _heat_map_colours(rows, percent)
     source = ColumnDataSource(
         dict(
             M=[r[0] for r in rows],
@@ -407,6 +398,18 @@ def heat_map(curve: dict, variable: str):
         bar.formatter = NumeralTickFormatter(format="0 %")
     plot.add_layout(bar, "right")
     return plot
+
+
+def _heat_map_colours(rows: list[tuple], percent: bool) -> LinearColorMapper:
+    """The colour scale spans the intervals, not just the means: two cells differ in
+    colour only as much as their numbers differ beside their uncertainty.  A share's
+    scale holds 0 to 100 % at least."""
+    bounds = np.asarray([v for r in rows for v in r[2:5]], dtype=float)
+    finite = bounds[np.isfinite(bounds)]
+    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    if percent:
+        low, high = min(low, 0.0), max(high, 1.0)
+    return LinearColorMapper(palette=Viridis256, low=low, high=high if high > low else low + 1e-9, nan_color="#eeeeee")
 
 
 def _cell_text(value, low, high, percent: bool) -> str:

@@ -326,14 +326,7 @@ def fit_controller(
             test_size=test_size,
             n_jobs=n_jobs,
         )
-    scores = []
-    if evaluate_splits:
-        by_sample = train_test_split(np.arange(len(y)), test_size=test_size, random_state=seed)
-        splitter = GroupShuffleSplit(n_splits=1, test_size=test_size, random_state=seed)
-        by_scenario = next(splitter.split(x, y, groups))
-        for name, (train, test) in (("by_sample", by_sample), ("by_scenario", by_scenario)):
-            estimator, _ = fit_learner(learner, seed, x[train], y[train], n_jobs=n_jobs)
-            scores.append(_score(predictor(estimator), kind, labels, x[train], y[train], x[test], y[test], name))
+    scores = _split_scores(x, y, groups, learner, seed, test_size, n_jobs, labels) if evaluate_splits else []
     return FittedController(
         estimator=fit_learner(learner, seed, x, y, n_jobs=n_jobs)[0],
         learner=learner,
@@ -345,6 +338,20 @@ def fit_controller(
         scores=scores,
         past_inputs=learner_spec(learner).past_inputs,
     )
+
+
+def _split_scores(x, y, groups, learner: str, seed: int, test_size: float, n_jobs, labels) -> list[SplitScore]:
+    """The paper's scores: a ``test_size`` split by sample and one by scenario (``groups``),
+    each fitting its own estimator on the rest."""
+    kind = learner_target_kind(learner)
+    by_sample = train_test_split(np.arange(len(y)), test_size=test_size, random_state=seed)
+    splitter = GroupShuffleSplit(n_splits=1, test_size=test_size, random_state=seed)
+    by_scenario = next(splitter.split(x, y, groups))
+    scores = []
+    for name, (train, test) in (("by_sample", by_sample), ("by_scenario", by_scenario)):
+        estimator, _ = fit_learner(learner, seed, x[train], y[train], n_jobs=n_jobs)
+        scores.append(_score(predictor(estimator), kind, labels, x[train], y[train], x[test], y[test], name))
+    return scores
 
 
 def _fit_scored_on_held_out(

@@ -186,6 +186,34 @@ _WARM = "warm start"  # the guess name of a caller's initial_inputs
 
 
 @dataclass(frozen=True)
+class _Problem:
+    """One scenario as :meth:`OcpSolver.solve` was asked to solve it."""
+
+    x0: np.ndarray
+    w: np.ndarray
+    remaining: int | None
+    initial_inputs: np.ndarray | None
+    fixed_inputs: np.ndarray | None
+
+
+@dataclass
+class _SolveLog:
+    """What one scenario's attempts cost and said, for its solution."""
+
+    seconds: float = 0.0
+    iterations: int = 0
+    messages: list[str] = field(default_factory=list)
+    status: str = "not_run"
+
+    def finish(self, solution: OcpSolution) -> OcpSolution:
+        solution.iterations = self.iterations
+        solution.solve_time = self.seconds
+        solution.attempts = len(self.messages)
+        solution.messages = self.messages
+        return solution
+
+
+@dataclass(frozen=True)
 class _Attempt:
     variant: str  # "primary", "ipopt" (rescue) or "fallback"
     plugin: str
@@ -432,15 +460,7 @@ class OcpSolver:
         With both, ``initial_inputs`` (N, n_u) is the first start (its first k replaced).
         ``guesses`` False (only with ``initial_inputs``): the warm start is the only one."""
         fixed_inputs = self._fixed(fixed_inputs)
-        if fixed_inputs is not None and remaining is not None:
-            raise ValueError("fixed_inputs: not with remaining (a relabel spans the whole horizon)")
-        if not guesses and initial_inputs is None:
-            raise ValueError("guesses: False needs initial_inputs (a solve needs a start)")
-        if remaining is not None and not self.stage_weighted:
-            raise ValueError("remaining: needs an OcpSolver built with stage_weighted=True")
-        if remaining is not None and not 1 <= int(remaining) <= self.horizon:
-            raise ValueError(f"remaining: must be in [1, {self.horizon}], got {remaining}")
-        remaining = self.horizon if self.stage_weighted and remaining is None else remaining
+        remaining = self._checked_remaining(remaining, initial_inputs, fixed_inputs, guesses)
         OcpSolver.solves_in_process += 1
         x0 = np.asarray(x0, dtype=float).reshape(self.model.n_x)
         w = np.asarray(w, dtype=float).reshape(self.model.n_w)
@@ -449,49 +469,57 @@ class OcpSolver:
             primary = []
         if initial_inputs is not None:
             primary.insert(0, _Attempt("primary", self.nlp_solver, _WARM))
-        seconds, iterations, messages = 0.0, 0, []
-        status = "not_run"
-
-        def run(attempt: _Attempt):
-            nonlocal seconds, iterations, status
-            # Built (and compiled) once per process, lazily (a rescue solver only when a
-            # scenario needs it), and never inside the timing.
-            self._solver(attempt.variant)
-            started = time.perf_counter()
-            decision, status, used = self._run(attempt, x0, w, remaining, initial_inputs, fixed_inputs)
-            seconds += time.perf_counter() - started
-            iterations += used
-            messages.append(f"{attempt.variant}[{attempt.guess}]: {status}")
-            return decision
-
+        problem = _Problem(x0, w, remaining, initial_inputs, fixed_inputs)
+        log = _SolveLog()
         successes: list[tuple[float, int, OcpSolution]] = []
         for index, attempt in enumerate(primary):
-            decision = run(attempt)
+            decision = self._timed_attempt(attempt, problem, log)
             if decision is not None:
-                resimulated = time.perf_counter()
-                solution = self._solution(decision, w, SOLVED, status, remaining, fixed_inputs)
-                seconds += time.perf_counter() - resimulated
+                solution = self._timed_solution(decision, SOLVED, problem, log)
                 successes.append((solution.cost, index, solution))
         if successes:
             costs = [cost for cost, _, _ in successes]
             _, index, best = min(successes, key=lambda item: (item[0], item[1]))
             best.start, best.start_cost_spread = index, float(max(costs) - min(costs))
-            return self._finish(best, iterations, seconds, len(messages), messages)
+            return log.finish(best)
         for attempt in rescue:
-            decision = run(attempt)
+            decision = self._timed_attempt(attempt, problem, log)
             if decision is not None:
-                resimulated = time.perf_counter()
-                solution = self._solution(decision, w, SOLVED_ON_FALLBACK, status, remaining, fixed_inputs)
-                seconds += time.perf_counter() - resimulated
-                return self._finish(solution, iterations, seconds, len(messages), messages)
-        return self._finish(self._failed(status, remaining), iterations, seconds, len(messages), messages)
+                return log.finish(self._timed_solution(decision, SOLVED_ON_FALLBACK, problem, log))
+        return log.finish(self._failed(log.status, remaining))
 
-    @staticmethod
-    def _finish(solution: OcpSolution, iterations, seconds, attempts, messages) -> OcpSolution:
-        solution.iterations = iterations
-        solution.solve_time = seconds
-        solution.attempts = attempts
-        solution.messages = messages
+    def _checked_remaining(self, remaining, initial_inputs, fixed_inputs, guesses: bool) -> int | None:
+        """``remaining`` checked against the other arguments of :meth:`solve`; a
+        stage-weighted solver's default is the whole horizon."""
+        if fixed_inputs is not None and remaining is not None:
+            raise ValueError("fixed_inputs: not with remaining (a relabel spans the whole horizon)")
+        if not guesses and initial_inputs is None:
+            raise ValueError("guesses: False needs initial_inputs (a solve needs a start)")
+        if remaining is not None and not self.stage_weighted:
+            raise ValueError("remaining: needs an OcpSolver built with stage_weighted=True")
+        if remaining is not None and not 1 <= int(remaining) <= self.horizon:
+            raise ValueError(f"remaining: must be in [1, {self.horizon}], got {remaining}")
+        return self.horizon if self.stage_weighted and remaining is None else remaining
+
+    def _timed_attempt(self, attempt: _Attempt, problem: _Problem, log: _SolveLog) -> np.ndarray | None:
+        """One attempt's decision vector (None when it failed), its cost in ``log``."""
+        # Built (and compiled) once per process, lazily (a rescue solver only when a
+        # scenario needs it), and never inside the timing.
+        self._solver(attempt.variant)
+        started = time.perf_counter()
+        decision, log.status, used = self._run(
+            attempt, problem.x0, problem.w, problem.remaining, problem.initial_inputs, problem.fixed_inputs
+        )
+        log.seconds += time.perf_counter() - started
+        log.iterations += used
+        log.messages.append(f"{attempt.variant}[{attempt.guess}]: {log.status}")
+        return decision
+
+    def _timed_solution(self, decision: np.ndarray, outcome: str, problem: _Problem, log: _SolveLog) -> OcpSolution:
+        """The solution of a successful attempt; its re-simulation counts as solve time."""
+        started = time.perf_counter()
+        solution = self._solution(decision, problem.w, outcome, log.status, problem.remaining, problem.fixed_inputs)
+        log.seconds += time.perf_counter() - started
         return solution
 
     def _solution(self, decision, w, outcome, status, remaining=None, fixed_inputs=None) -> OcpSolution:

@@ -105,6 +105,20 @@ class PlantModel:
     class_names: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        self._check_names_and_grid()
+        self._check_vectors()
+        self._check_parameters()
+        self._check_presentation()
+        self._check_expressions()
+        self._check_bins()
+        sizes = self.study_sizes
+        if sizes.M + max(sizes.m_values) > self.horizon:
+            raise ValueError(
+                f"model {self.name!r}: sizes.M + max(sizes.m_values) must be <= horizon = {self.horizon}, "
+                f"got {sizes.M} + {max(sizes.m_values)}"
+            )
+
+    def _check_names_and_grid(self) -> None:
         for field_name in ("state_names", "input_names", "output_names", "param_names"):
             names = getattr(self, field_name)
             if isinstance(names, str) or len(names) < 1:
@@ -113,6 +127,10 @@ class PlantModel:
             raise ValueError(f"model {self.name!r}: horizon must be an integer >= 1, got {self.horizon!r}")
         if not isinstance(self.dt, (int, float)) or not math.isfinite(self.dt) or self.dt <= 0:
             raise ValueError(f"model {self.name!r}: dt must be positive and finite, got {self.dt!r}")
+
+    def _check_vectors(self) -> None:
+        """Bounds and parameter vectors: one entry per name, finite (state bounds may be
+        infinite), each lower bound at most its upper one."""
         checks = {
             "input_lower": (self.input_lower, self.n_u),
             "input_upper": (self.input_upper, self.n_u),
@@ -140,6 +158,8 @@ class PlantModel:
                 raise ValueError(
                     f"model {self.name!r}: {lower} must not exceed {upper}, got {lo[i]} > {hi[i]} at entry {i}"
                 )
+
+    def _check_parameters(self) -> None:
         if np.any(np.asarray(self.w_nominal, dtype=float) <= 0):
             raise ValueError(
                 f"model {self.name!r}: w_nominal must be > 0 (w = (1 + nu) w0 is drawn until positive), "
@@ -149,6 +169,9 @@ class PlantModel:
             raise ValueError(f"model {self.name!r}: w_sigma must be >= 0, got {self.w_sigma}")
         if not isinstance(self.substeps, int) or self.substeps < 1:
             raise ValueError(f"model {self.name!r}: substeps must be an integer >= 1, got {self.substeps!r}")
+
+    def _check_presentation(self) -> None:
+        """Display names and units name only what the model has; one class name per class."""
         known = {*self.state_names, *self.input_names, *self.output_names, *self.param_names, "time", "cost"}
         for field_name in ("display_names", "units"):
             unknown = sorted(set(getattr(self, field_name)) - known)
@@ -164,14 +187,6 @@ class PlantModel:
                     f"model {self.name!r}: class_names has {len(self.class_names)} entries, expected {expected} "
                     "(one per class of input_bins)"
                 )
-        self._check_expressions()
-        self._check_bins()
-        sizes = self.study_sizes
-        if sizes.M + max(sizes.m_values) > self.horizon:
-            raise ValueError(
-                f"model {self.name!r}: sizes.M + max(sizes.m_values) must be <= horizon = {self.horizon}, "
-                f"got {sizes.M} + {max(sizes.m_values)}"
-            )
 
     def _check_expressions(self) -> None:
         """f, h and l have the declared sizes, are finite at the centre of X0 (under the
