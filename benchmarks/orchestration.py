@@ -101,7 +101,7 @@ def _run(flow_fn, config) -> dict:
     }
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n-scenarios", type=int, default=200)
     parser.add_argument("--model", default="parallel_reactor")
@@ -116,82 +116,98 @@ def main() -> None:
     if args.smoke:
         args.model, args.n_scenarios, args.horizon, args.chunk_size = "van_der_pol", 6, 20, "2"
         args.baseline, args.repeats = True, 1
-    worker_counts = [int(value) for value in args.workers.split(",")]
-    chunk_sizes = [int(value) for value in args.chunk_size.split(",")]
+    args.worker_counts = [int(value) for value in args.workers.split(",")]
+    args.chunk_sizes = [int(value) for value in args.chunk_size.split(",")]
+    return args
 
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
 
+def _campaign(args: argparse.Namespace) -> dict:
+    """The campaign of every run, its NLP built once here, untimed."""
     from flows.config import GenerateConfig
-    from flows.generate import generate
     from tasks.solving import prepare_solver
 
     campaign = dict(model=args.model, n_scenarios=args.n_scenarios, seed=args.seed)
     if args.horizon is not None:
         campaign["horizon"] = args.horizon
-    built = prepare_solver(GenerateConfig(**campaign).campaign.to_json())  # compile once, untimed
+    built = prepare_solver(GenerateConfig(**campaign).campaign.to_json())
     print(
         f"NLP built (compiled or loaded from the cache) in {built:.1f} s, before any run; "
         f"load average {os.getloadavg()[0]:.2f}"
     )
+    return campaign
 
-    paths = {"candidate": generate}
-    if args.baseline:
-        paths["baseline"] = _baseline_flow()
+
+def _run_line(variant: tuple, result: dict, first_cluster: bool) -> str:
+    chunk, workers, path = variant
+    timings = result["timings"]
+    extra = ""
+    if timings:
+        extra = (
+            f"  [planned {timings['planned']:.2f} s, cluster up {timings['cluster_ready']:.2f} s, "
+            f"chunks done {timings['chunks_done']:.2f} s, "
+            f"cluster closed {timings['cluster_closed']:.2f} s, "
+            f"warm-up {max(timings.get('warmup') or [0]):.2f} s]"
+        )
+    if first_cluster:
+        extra += "  (this process's first cluster: it started the forkserver)"
+    return (
+        f"{path:9s} chunk {chunk:3d} workers {workers}: wall {result['wall']:7.2f} s "
+        f"(flow body {result['flow_body']:7.2f} s), sum(solve)/workers {result['ideal']:7.2f} s, "
+        f"ratio {result['ratio']:.3f}, median solve {result['median_solve']:.3f} s, "
+        f"load {os.getloadavg()[0]:.2f}{extra}"
+    )
+
+
+def _run_all(args: argparse.Namespace, campaign: dict, paths: dict) -> dict[tuple, list[dict]]:
+    """Every (chunk size, workers, path) ``args.repeats`` times, interleaved, each into a
+    fresh store: their results by variant."""
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    from flows.config import GenerateConfig
+
     server = contextlib.nullcontext() if PREFECT_API_URL.value() else prefect_test_harness(server_startup_timeout=120)
-    variants = list(itertools.product(chunk_sizes, worker_counts, paths))
+    variants = list(itertools.product(args.chunk_sizes, args.worker_counts, paths))
     results: dict[tuple, list[dict]] = {variant: [] for variant in variants}
     forkserver_started = False
     with server, tempfile.TemporaryDirectory() as root:
         for repeat in range(args.repeats):
             # Rotate the order so that neither path always runs first (or on a cold disk cache).
             shift = repeat % len(variants)
-            for index, (chunk, workers, path) in enumerate(variants[shift:] + variants[:shift]):
+            for index, variant in enumerate(variants[shift:] + variants[:shift]):
+                chunk, workers, path = variant
                 config = GenerateConfig(
                     **campaign, store=f"{root}/r{repeat}-{index}.zarr", chunk_size=chunk, workers=workers
                 )
                 result = _run(paths[path], config)
-                results[(chunk, workers, path)].append(result)
-                timings = result["timings"]
-                extra = ""
-                if timings:
-                    extra = (
-                        f"  [planned {timings['planned']:.2f} s, cluster up {timings['cluster_ready']:.2f} s, "
-                        f"chunks done {timings['chunks_done']:.2f} s, "
-                        f"cluster closed {timings['cluster_closed']:.2f} s, "
-                        f"warm-up {max(timings.get('warmup') or [0]):.2f} s]"
-                    )
-                if path == "candidate" and not forkserver_started:
-                    forkserver_started = True
-                    extra += "  (this process's first cluster: it started the forkserver)"
-                print(
-                    f"{path:9s} chunk {chunk:3d} workers {workers}: wall {result['wall']:7.2f} s "
-                    f"(flow body {result['flow_body']:7.2f} s), sum(solve)/workers {result['ideal']:7.2f} s, "
-                    f"ratio {result['ratio']:.3f}, median solve {result['median_solve']:.3f} s, "
-                    f"load {os.getloadavg()[0]:.2f}{extra}",
-                    flush=True,
-                )
+                results[variant].append(result)
+                first_cluster = path == "candidate" and not forkserver_started
+                forkserver_started = forkserver_started or path == "candidate"
+                print(_run_line(variant, result, first_cluster), flush=True)
+    return results
 
+
+def _print_summary(args: argparse.Namespace, results: dict[tuple, list[dict]], paths: dict) -> None:
     def median(variant, key="ratio"):
         return statistics.median(result[key] for result in results[variant])
 
     print("medians over repeats:")
-    for variant in variants:
+    for variant in results:
         print(
             f"  {variant[2]:9s} chunk {variant[0]:3d} workers {variant[1]}: ratio {median(variant):.3f}, "
             f"wall {median(variant, 'wall'):.2f} s"
         )
-    if len(worker_counts) > 1:
-        one = min(worker_counts)
-        for chunk, path in itertools.product(chunk_sizes, paths):
-            for workers in worker_counts:
+    if len(args.worker_counts) > 1:
+        one = min(args.worker_counts)
+        for chunk, path in itertools.product(args.chunk_sizes, paths):
+            for workers in args.worker_counts:
                 if workers != one:
                     speedup = median((chunk, one, path), "wall") / median((chunk, workers, path), "wall")
                     print(
                         f"  {path:9s} chunk {chunk:3d}: {one} -> {workers} workers speed-up {speedup:.2f}x, "
                         f"efficiency per worker {speedup * one / workers:.2f}"
                     )
-    first = (chunk_sizes[0], worker_counts[0], "candidate")
+    first = (args.chunk_sizes[0], args.worker_counts[0], "candidate")
     line = (
         f"ratio wall / (sum solve_time / workers), chunk {first[0]}, {first[1]} workers, "
         f"{args.n_scenarios} scenarios: {median(first):.3f}"
@@ -203,6 +219,18 @@ def main() -> None:
             f"{median(base, 'wall') / median(first, 'wall'):.2f}x"
         )
     print(line)
+
+
+def main() -> None:
+    args = _arguments()
+    from flows.generate import generate
+
+    campaign = _campaign(args)
+    paths = {"candidate": generate}
+    if args.baseline:
+        paths["baseline"] = _baseline_flow()
+    results = _run_all(args, campaign, paths)
+    _print_summary(args, results, paths)
 
 
 if __name__ == "__main__":

@@ -91,7 +91,7 @@ def continuous_costs(model, x0, w, inputs):
     return -x[:, 1:, 1].sum(axis=1)
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n-scenarios", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
@@ -102,21 +102,18 @@ def main() -> None:
     args = parser.parse_args()
     if args.smoke:
         args.n_scenarios, args.horizon = 4, 40
+    return args
 
-    spec = CampaignSpec(
-        model="parallel_reactor",
-        n_scenarios=args.n_scenarios,
-        seed=args.seed,
-        horizon=args.horizon,
-        nlp_solver=args.nlp_solver,
-        initial_guesses=args.multistart.split(","),
-    ).resolved()
+
+def _solve_both(spec: CampaignSpec) -> list[tuple]:
+    """Every scenario of ``spec`` solved by both, alternating who goes first: rows of
+    (baseline seconds, solved, iterations, candidate seconds, solved, iterations, and the
+    two continuous-time costs)."""
     model = spec.plant
     candidate = _solver_for(spec.to_json())
     candidate.prepare()
     baseline = PlainIpopt(model, spec.horizon, spec.substeps)
     draws = draw_scenarios(model, spec.seed, range(spec.n_scenarios))
-
     rows = []
     for i, (x0, w) in enumerate(zip(draws.x0, draws.w, strict=True)):
         # Alternate who goes first, so neither always gets the warmer cache.
@@ -136,7 +133,10 @@ def main() -> None:
             f"J {cost_b:10.5f} / {cost_c:10.5f}",
             flush=True,
         )
+    return rows
 
+
+def _print_totals(spec: CampaignSpec, rows: list[tuple]) -> None:
     t_b, ok_b, it_b, t_c, ok_c, it_c, j_b, j_c = (np.array(c) for c in zip(*rows, strict=True))
     both = ok_b.astype(bool) & ok_c.astype(bool)
     relative = (j_c[both] - j_b[both]) / np.abs(j_b[both])
@@ -157,6 +157,19 @@ def main() -> None:
     )
     print(f"total-time ratio {t_b.sum() / t_c.sum():.2f}x")
     print(f"median solve-time ratio (baseline / candidate): {np.median(t_b) / np.median(t_c):.2f}x")
+
+
+def main() -> None:
+    args = _arguments()
+    spec = CampaignSpec(
+        model="parallel_reactor",
+        n_scenarios=args.n_scenarios,
+        seed=args.seed,
+        horizon=args.horizon,
+        nlp_solver=args.nlp_solver,
+        initial_guesses=args.multistart.split(","),
+    ).resolved()
+    _print_totals(spec, _solve_both(spec))
 
 
 if __name__ == "__main__":

@@ -226,7 +226,7 @@ def _closed_loop_part(record: dict) -> str:
     return json.dumps({key: record[key] for key in ("metrics", "n_samples", "J_nominal", "J_learned")}, sort_keys=True)
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--train")
     parser.add_argument("--ideal")
@@ -244,68 +244,92 @@ def main() -> None:
         action="store_true",
         help="Also run the candidate with the paper's 33 %% splits; its record must equal the baseline's.",
     )
-    args = parser.parse_args()
+    return parser
 
+
+def _stores(parser: argparse.ArgumentParser, args: argparse.Namespace, root: Path) -> dict[str, str]:
+    """The three stores of the cell: made under ``root`` with --smoke (which also sets its
+    sizes), else the ones given."""
+    if args.smoke:
+        args.M, args.m, args.repeats, args.check_splits = 2, 6, 1, True
+        return make_smoke_stores(root)
+    if not (args.train and args.ideal and args.nominal):
+        parser.error("--train, --ideal and --nominal are needed unless --smoke")
+    return {"train": args.train, "ideal": args.ideal, "nominal": args.nominal}
+
+
+def _cell(parser: argparse.ArgumentParser, args: argparse.Namespace, model: str) -> dict:
     from tasks.sweeping import warmup_policy
 
+    if args.warmup != "pad" and args.learner.endswith("past_inputs"):
+        parser.error("--warmup: the baseline copy covers pad / upper / lower for the plain learners")
+    cell = dict(
+        M=args.M, m=args.m, learner=args.learner, seed=args.seed, n_q=args.n_q, warmup=warmup_policy(args.warmup, model)
+    )
+    if cell["warmup"].policy not in ("pad", "constant"):
+        raise SystemExit("warmup: the baseline copy covers pad and constant")
+    return cell
+
+
+def _timed_runs(data: dict, cell: dict, repeats: int) -> tuple[dict, dict[str, list[float]], dict[str, list[float]]]:
+    """Baseline and candidate alternated ``repeats`` times: the last record of each, and
+    their wall and CPU seconds per run."""
+    times: dict[str, list[float]] = {"baseline": [], "candidate": []}
+    cpu: dict[str, list[float]] = {"baseline": [], "candidate": []}
+    records = {}
+    for repeat in range(repeats):
+        for name, run in (("baseline", baseline_cell), ("candidate", candidate_cell)):
+            started, started_cpu = time.perf_counter(), time.process_time()
+            records[name] = run(data["train"], data["ideal"], data["nominal"], **cell)
+            times[name].append(time.perf_counter() - started)
+            cpu[name].append(time.process_time() - started_cpu)
+            print(
+                f"run {repeat + 1} {name}: {times[name][-1]:.2f} s wall, {cpu[name][-1]:.2f} s CPU "
+                f"(all threads; load {os.getloadavg()[0]:.2f})",
+                flush=True,
+            )
+    return records, times, cpu
+
+
+def _check_records(records: dict) -> None:
+    for name in ("baseline", "candidate"):
+        print(f"{name} metrics: {_summary(records[name])}")
+    for name, estimate in (("baseline", "33 % splits"), ("candidate", "out of bag / validation campaign")):
+        print(f"{name} accuracies ({estimate}): {_accuracies(records[name])}")
+    same = _closed_loop_part(records["baseline"]) == _closed_loop_part(records["candidate"])
+    print(f"closed-loop costs and all metrics identical: {same}")
+    if not same:
+        raise SystemExit("the candidate's closed loop differs from the baseline's")
+
+
+def _check_splits(data: dict, cell: dict, baseline_record: dict) -> None:
+    started = time.perf_counter()
+    splits = candidate_cell(data["train"], data["ideal"], data["nominal"], **cell, scores="splits")
+    identical = json.dumps(splits, sort_keys=True) == json.dumps(baseline_record, sort_keys=True)
+    print(
+        f"candidate with scores='splits' ({time.perf_counter() - started:.2f} s, untimed): whole record "
+        f"(33 % split accuracies and confusions included) identical to the baseline's: {identical}"
+    )
+    if not identical:
+        raise SystemExit("scores='splits' does not reproduce the baseline's record")
+
+
+def main() -> None:
+    parser = _parser()
+    args = parser.parse_args()
     with tempfile.TemporaryDirectory() as root:
-        if args.smoke:
-            stores = make_smoke_stores(Path(root))
-            args.M, args.m, args.repeats, args.check_splits = 2, 6, 1, True
-        else:
-            if not (args.train and args.ideal and args.nominal):
-                parser.error("--train, --ideal and --nominal are needed unless --smoke")
-            stores = {"train": args.train, "ideal": args.ideal, "nominal": args.nominal}
+        stores = _stores(parser, args, Path(root))
         data = {name: TrajectoryStore(url).dataset().load() for name, url in stores.items()}
-        if args.warmup != "pad" and args.learner.endswith("past_inputs"):
-            parser.error("--warmup: the baseline copy covers pad / upper / lower for the plain learners")
-        cell = dict(
-            M=args.M,
-            m=args.m,
-            learner=args.learner,
-            seed=args.seed,
-            n_q=args.n_q,
-            warmup=warmup_policy(args.warmup, data["ideal"].attrs["model"]),
-        )
-        if cell["warmup"].policy not in ("pad", "constant"):
-            raise SystemExit("warmup: the baseline copy covers pad and constant")
+        cell = _cell(parser, args, data["ideal"].attrs["model"])
         print(
             f"cell M {args.M}, m {args.m}, n_q {args.n_q or 'all'}, {args.learner}, seed {args.seed}; "
             f"stores {stores}; {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}",
             flush=True,
         )
-        times: dict[str, list[float]] = {"baseline": [], "candidate": []}
-        cpu: dict[str, list[float]] = {"baseline": [], "candidate": []}
-        records = {}
-        for repeat in range(args.repeats):
-            for name, run in (("baseline", baseline_cell), ("candidate", candidate_cell)):
-                started, started_cpu = time.perf_counter(), time.process_time()
-                records[name] = run(data["train"], data["ideal"], data["nominal"], **cell)
-                times[name].append(time.perf_counter() - started)
-                cpu[name].append(time.process_time() - started_cpu)
-                print(
-                    f"run {repeat + 1} {name}: {times[name][-1]:.2f} s wall, {cpu[name][-1]:.2f} s CPU "
-                    f"(all threads; load {os.getloadavg()[0]:.2f})",
-                    flush=True,
-                )
-        for name in ("baseline", "candidate"):
-            print(f"{name} metrics: {_summary(records[name])}")
-        for name, estimate in (("baseline", "33 % splits"), ("candidate", "out of bag / validation campaign")):
-            print(f"{name} accuracies ({estimate}): {_accuracies(records[name])}")
-        same = _closed_loop_part(records["baseline"]) == _closed_loop_part(records["candidate"])
-        print(f"closed-loop costs and all metrics identical: {same}")
-        if not same:
-            raise SystemExit("the candidate's closed loop differs from the baseline's")
+        records, times, cpu = _timed_runs(data, cell, args.repeats)
+        _check_records(records)
         if args.check_splits:
-            started = time.perf_counter()
-            splits = candidate_cell(data["train"], data["ideal"], data["nominal"], **cell, scores="splits")
-            identical = json.dumps(splits, sort_keys=True) == json.dumps(records["baseline"], sort_keys=True)
-            print(
-                f"candidate with scores='splits' ({time.perf_counter() - started:.2f} s, untimed): whole record "
-                f"(33 % split accuracies and confusions included) identical to the baseline's: {identical}"
-            )
-            if not identical:
-                raise SystemExit("scores='splits' does not reproduce the baseline's record")
+            _check_splits(data, cell, records["baseline"])
     baseline, candidate = statistics.median(times["baseline"]), statistics.median(times["candidate"])
     cpu_baseline, cpu_candidate = statistics.median(cpu["baseline"]), statistics.median(cpu["candidate"])
     print(

@@ -228,17 +228,66 @@ def lease_row(clean, work: Path) -> dict:
     }
 
 
+def _served_deployment(process: subprocess.Popen, log: Path):
+    """The generate deployment, once ``mpc-factory serve`` has registered it."""
+    from prefect.client.orchestration import get_client
+
+    deadline = time.monotonic() + 180
+    while True:
+        try:
+            with get_client(sync_client=True) as client:
+                return client.read_deployment_by_name("generate/generate")
+        except Exception:
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError(log.read_text()[-2000:]) from None
+            time.sleep(0.5)
+
+
+def _stop_serve(process: subprocess.Popen, how: str, row: dict) -> None:
+    """Signal ``serve`` as ``how`` says and wait for it: its exit code and stop time in ``row``."""
+    signalled = time.monotonic()
+    if how == "SIGINT":
+        os.killpg(process.pid, signal.SIGINT)
+    else:
+        os.kill(process.pid, signal.SIGTERM)
+    try:
+        process.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        row["note"] = "still running 120 s after the signal"
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    row.update(exit=process.returncode, stop_s=round(time.monotonic() - signalled, 1))
+
+
+def _reap_leftovers(process: subprocess.Popen, tree, row: dict) -> None:
+    """Record which of serve's descendants outlived it, then kill them."""
+    left = leftovers(process, "", tree)
+    row["left_running"] = len(left)
+    row["left_commands"] = [
+        " ".join((Path("/proc") / str(p) / "cmdline").read_bytes().decode(errors="replace").split("\0"))[:120]
+        for p in left
+        if (Path("/proc") / str(p)).exists()
+    ]
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def serve_row(how: str, with_run: bool, work: Path) -> dict:
     """``mpc-factory serve`` on a real Prefect server, stopped by ``how``; with_run: while a
     generate deployment run is solving."""
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
     from flows.prefect_server import TemporaryServer
 
     tag = f"serve-{how}-{'run' if with_run else 'idle'}"
     home = work / f"{tag}-home"
     home.mkdir()
     with TemporaryServer(home, services=True, ui=True, log_path=work / f"{tag}-server.log", stop_timeout=20) as server:
-        api_url = server.api_url
-        env = {**environment(home), "PREFECT_API_URL": api_url, "MPC_FACTORY_STORE_ROOT": str(work / tag)}
+        env = {**environment(home), "PREFECT_API_URL": server.api_url, "MPC_FACTORY_STORE_ROOT": str(work / tag)}
         log = work / f"{tag}.log"
         with open(log, "w") as out:
             process = subprocess.Popen(
@@ -248,66 +297,29 @@ def serve_row(how: str, with_run: bool, work: Path) -> dict:
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
             )
-        from prefect.client.orchestration import get_client
-        from prefect.settings import PREFECT_API_URL, temporary_settings
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            deployment = _served_deployment(process, log)
+            row = {"fault": f"serve, {how}" + (", a generate run in flight" if with_run else ", idle")}
+            store = work / tag / "served.zarr"
+            flow_run_id = None
+            if with_run:
+                from prefect.deployments import run_deployment
 
-        settings = temporary_settings(updates={PREFECT_API_URL: api_url})
-        settings.__enter__()
-
-        deadline = time.monotonic() + 180
-        while True:
-            try:
+                config = dict(deployment.parameters["config"])
+                config.update(**CAMPAIGN, store=str(store), chunk_size=CHUNK, workers=2)
+                flow_run_id = run_deployment("generate/generate", parameters={"config": config}, timeout=0).id
+                wait_written(store, process, FAULT_AFTER, log)
+                row["written_at_fault"] = written(store)
+            tree = descendants(process.pid)
+            _stop_serve(process, how, row)
+            _reap_leftovers(process, tree, row)
+            if flow_run_id is not None:
+                time.sleep(3)
                 with get_client(sync_client=True) as client:
-                    deployment = client.read_deployment_by_name("generate/generate")
-                break
-            except Exception:
-                if time.monotonic() > deadline or process.poll() is not None:
-                    raise RuntimeError(log.read_text()[-2000:]) from None
-                time.sleep(0.5)
-        row = {"fault": f"serve, {how}" + (", a generate run in flight" if with_run else ", idle")}
-        store = work / tag / "served.zarr"
-        flow_run_id = None
-        if with_run:
-            from prefect.deployments import run_deployment
-
-            config = dict(deployment.parameters["config"])
-            config.update(**CAMPAIGN, store=str(store), chunk_size=CHUNK, workers=2)
-            flow_run_id = run_deployment("generate/generate", parameters={"config": config}, timeout=0).id
-            wait_written(store, process, FAULT_AFTER, log)
-            row["written_at_fault"] = written(store)
-        tree = descendants(process.pid)
-        signalled = time.monotonic()
-        if how == "SIGINT":
-            os.killpg(process.pid, signal.SIGINT)
-        else:
-            os.kill(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=120)
-        except subprocess.TimeoutExpired:
-            row["note"] = "still running 120 s after the signal"
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-        row.update(exit=process.returncode, stop_s=round(time.monotonic() - signalled, 1))
-        left = leftovers(process, "", tree)
-        row["left_running"] = len(left)
-        row["left_commands"] = [
-            " ".join((Path("/proc") / str(p) / "cmdline").read_bytes().decode(errors="replace").split("\0"))[:120]
-            for p in left
-            if (Path("/proc") / str(p)).exists()
-        ]
-        for pid in left:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        if flow_run_id is not None:
-            time.sleep(3)
-            with get_client(sync_client=True) as client:
-                row["flow_run_state"] = client.read_flow_run(flow_run_id).state.type.value
-            row["pending_after"] = int(np.sum(status(store) == 0))
-        row["last_line"] = (log.read_text().strip().splitlines() or [""])[-1][:160]
-        settings.__exit__(None, None, None)
-        return row
+                    row["flow_run_state"] = client.read_flow_run(flow_run_id).state.type.value
+                row["pending_after"] = int(np.sum(status(store) == 0))
+            row["last_line"] = (log.read_text().strip().splitlines() or [""])[-1][:160]
+            return row
 
 
 def main(rows: list[str]) -> None:
