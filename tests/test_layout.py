@@ -1,6 +1,8 @@
 """The layering of docs/architecture.md, read from the source: each package imports only
 the packages below it in ``PACKAGE_ORDER``, and inside the science rooms each module
-imports only the modules before it in ``MODULE_ORDER`` (so no import cycle anywhere)."""
+imports only the modules before it in ``MODULE_ORDER`` (so no import cycle anywhere).
+No function outside tests/ is longer than ``MAX_FUNCTION_LINES`` unless ``LONG_FUNCTIONS``
+says why."""
 
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ PACKAGE_ORDER = [
     "flows",
 ]
 OUTSIDE = {"benchmarks", "scripts", "tests"}
+#: Folders of Python run as files, beside the packages.
+SCRIPT_FOLDERS = ["benchmarks", "scripts", "examples"]
 MODULE_ORDER = {
     "plants": ["labels", "model", "models", "discretization", "sampling"],
     "optimal_control": ["compiled", "campaign", "relabel", "ocp"],
@@ -111,3 +115,89 @@ def test_modules_import_only_the_modules_before_them(package):
 def test_no_import_name_of_python_control():
     """python-control installs ``control``; a control engineer's environment has it."""
     assert not (ROOT / "control").exists()
+
+
+#: Lines of a function's body, its docstring included; the signature does not count (a
+#: typer command's options are its signature), nor do the functions nested in it, which
+#: are measured on their own.
+MAX_FUNCTION_LINES = 60
+_AFTER_ISSUE_15 = "pending: split after the controller work (issue 15) lands"
+#: "path::qualified name" -> why it may be longer.
+LONG_FUNCTIONS = {
+    "benchmarks/deployable.py::main": _AFTER_ISSUE_15,
+    "closed_loop/controllers.py::simulate_controllers": _AFTER_ISSUE_15,
+    "flows/reproduce.py::_reproduce": _AFTER_ISSUE_15,
+    "flows/reproduce.py::write_report": _AFTER_ISSUE_15,
+    "tasks/baselines.py::run_chunk": _AFTER_ISSUE_15,
+}
+
+
+def function_lengths(source: str) -> dict[str, int]:
+    """Qualified name (``Class.method``, ``outer.inner``) -> body lines of every function
+    of ``source``, each without the functions nested in it."""
+    lengths: dict[str, int] = {}
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef):
+                name = prefix + child.name
+                lines = set(range(child.body[0].lineno, child.end_lineno + 1))
+                for inner in ast.walk(child):
+                    if inner is not child and isinstance(inner, ast.FunctionDef | ast.AsyncFunctionDef):
+                        lines -= set(range(inner.lineno, inner.end_lineno + 1))
+                lengths[name] = max(lengths.get(name, 0), len(lines))
+                visit(child, name + ".")
+            elif isinstance(child, ast.ClassDef):
+                visit(child, prefix + child.name + ".")
+            else:
+                visit(child, prefix)
+
+    visit(ast.parse(source), "")
+    return lengths
+
+
+def project_function_lengths() -> dict[str, int]:
+    """``path::qualified name`` -> body lines, for every function outside tests/."""
+    paths = [path for folder in PACKAGE_ORDER + SCRIPT_FOLDERS for path in sorted((ROOT / folder).rglob("*.py"))]
+    return {
+        f"{path.relative_to(ROOT).as_posix()}::{name}": length
+        for path in paths
+        for name, length in function_lengths(path.read_text()).items()
+    }
+
+
+def test_function_lengths_count_the_body_without_nested_functions():
+    source = (
+        "class A:\n"
+        "    def method(\n"
+        "        self,\n"
+        "        option=1,\n"
+        "    ):\n"
+        '        """Doc."""\n'
+        "        def inner():\n"
+        "            return 1\n"
+        "\n"
+        "        return inner()\n"
+    )
+    assert function_lengths(source) == {"A.method": 3, "A.method.inner": 1}
+
+
+def test_no_function_is_longer_than_the_limit_without_a_reason():
+    too_long = {
+        name: length
+        for name, length in project_function_lengths().items()
+        if length > MAX_FUNCTION_LINES and name not in LONG_FUNCTIONS
+    }
+    assert not too_long, (
+        f"functions over {MAX_FUNCTION_LINES} lines (split them into named steps, or add each to "
+        f"LONG_FUNCTIONS with its reason): {too_long}"
+    )
+
+
+def test_every_long_function_allowed_is_still_long():
+    """The allow-list shrinks as functions are split: an entry names a function that is
+    still over the limit, and says why."""
+    lengths = project_function_lengths()
+    stale = [name for name in LONG_FUNCTIONS if lengths.get(name, 0) <= MAX_FUNCTION_LINES]
+    assert not stale, f"LONG_FUNCTIONS entries that are no longer over {MAX_FUNCTION_LINES} lines (or gone): {stale}"
+    assert all(isinstance(reason, str) and reason.strip() for reason in LONG_FUNCTIONS.values())
