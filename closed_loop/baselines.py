@@ -102,11 +102,12 @@ def nmpc_machinery(
     """Build every NLP the NMPCs will solve (remaining horizons N, N - K, ...) before any
     closed loop runs, so that builds stay out of the on-line timing."""
     started = time.perf_counter()
-    timing = {"dt": dt, "substeps": substeps}
-    solvers = HorizonSolvers(model, horizon, mode=settings.mode, compile=settings.compile, **timing)
+    solvers = HorizonSolvers(model, horizon, mode=settings.mode, compile=settings.compile, dt=dt, substeps=substeps)
     for remaining in range(horizon, 0, -settings.every):
         solvers.solver(remaining)
-    estimator = FullInformationEstimator(model, horizon, sigma_y=settings.sigma_y, compile=settings.compile, **timing)
+    estimator = FullInformationEstimator(
+        model, horizon, sigma_y=settings.sigma_y, compile=settings.compile, dt=dt, substeps=substeps
+    )
     return NmpcMachinery(solvers, estimator, time.perf_counter() - started)
 
 
@@ -154,9 +155,11 @@ def run_baselines(
         OpenLoopReplay(REPLAY, nominal_inputs, Knowledge(x0=True)),
     ]
     learned = [f.controller() for f in feedbacks]
-    timing = {"horizon": horizon, "dt": dt, "substeps": substeps, "output_noise": output_noise}
     if not with_nmpc:
-        return BaselineRun(simulate_controllers(model, [*replays, *learned], x0, w, **timing), {}, {})
+        loop = simulate_controllers(
+            model, [*replays, *learned], x0, w, horizon=horizon, dt=dt, substeps=substeps, output_noise=output_noise
+        )
+        return BaselineRun(loop, {}, {})
     machinery = machinery or nmpc_machinery(model, horizon, settings, dt=dt, substeps=substeps)
     if machinery.solvers.horizon != horizon or machinery.estimator.horizon != horizon:
         raise ValueError(f"machinery: built for horizon {machinery.solvers.horizon}, not {horizon}")
@@ -165,7 +168,16 @@ def run_baselines(
     output_nmpc = CertaintyEquivalenceNmpc(
         machinery.solvers, machinery.estimator, every=settings.every, name=output_name
     )
-    results = simulate_controllers(model, [*replays, state_nmpc, output_nmpc, *learned], x0, w, **timing)
+    results = simulate_controllers(
+        model,
+        [*replays, state_nmpc, output_nmpc, *learned],
+        x0,
+        w,
+        horizon=horizon,
+        dt=dt,
+        substeps=substeps,
+        output_noise=output_noise,
+    )
     return BaselineRun(
         results=results,
         failed_solves={c.name: c.failed_solves_by_scenario.copy() for c in (state_nmpc, output_nmpc)},

@@ -89,7 +89,7 @@ def simulate_closed_loops(
         raise ValueError("feedbacks: need at least one feedback")
     single = x0.shape[0]
     if warmup.policy == "sequence":
-        shape = np.shape(warmup.sequence)
+        shape = np.shape(warmup.sequence) if warmup.sequence is not None else None
         if shape not in ((M, model.n_u), (single, M, model.n_u)):
             raise ValueError(
                 f"warmup.sequence: expected ({M}, {model.n_u}) or ({single}, {M}, {model.n_u}), got {shape}"

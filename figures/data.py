@@ -133,7 +133,7 @@ def failures(ds: xr.Dataset, limit: int = 20) -> list[dict]:
         result.append(
             {
                 "scenario": int(sid),
-                "solver_status": meanings.get(code, str(code)),
+                "solver_status": str(code) if code is None else meanings.get(code, str(code)),
                 "attempts": int(rows["attempts"].values[i]) if "attempts" in rows else None,
                 "iterations": int(rows["iterations"].values[i]) if "iterations" in rows else None,
             }
@@ -259,14 +259,18 @@ def grid(results: xr.Dataset) -> dict[str, list]:
 def scalar_variables(results: xr.Dataset) -> list[str]:
     """Per-cell numbers (no per-scenario dim), intervals' bounds excluded."""
     names = [
-        name for name, v in results.data_vars.items() if v.dims == GRID_DIMS and not name.endswith(("_low", "_high"))
+        str(name)
+        for name, v in results.data_vars.items()
+        if v.dims == GRID_DIMS and not str(name).endswith(("_low", "_high"))
     ]
     return sorted(names)
 
 
 def controllers(results: xr.Dataset) -> list[str]:
     """Per-scenario cost variables ``J_*``, the known ones first."""
-    present = [n for n, v in results.data_vars.items() if n.startswith("J_") and "validation_scenario" in v.dims]
+    present = [
+        str(n) for n, v in results.data_vars.items() if str(n).startswith("J_") and "validation_scenario" in v.dims
+    ]
     known = [n for n in CONTROLLER_LABELS if n in present]
     return known + sorted(set(present) - set(known))
 
@@ -323,7 +327,7 @@ def gaps_to_ideal(costs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def step_times(results: xr.Dataset, cell: dict) -> dict[str, float]:
     """Wall seconds per control step of every controller the results time
     (``step_time_<controller>``); empty when the sweep records none."""
-    names = [n for n in results.data_vars if n.startswith("step_time_")]
+    names = [str(n) for n in results.data_vars if str(n).startswith("step_time_")]
     if not names:
         return {}
     selection = cell_selection(results[names], cell).load()

@@ -7,21 +7,23 @@ Bokeh document rather than from pixels. Numbers come from :mod:`figures.data`.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import xarray as xr
 from bokeh.models import (
     BasicTicker,
-    BoxAnnotation,
-    ColorBar,
     ColumnDataSource,
+    FactorRange,
     HoverTool,
-    Legend,
-    LegendItem,
     LinearColorMapper,
     NumeralTickFormatter,
-    Span,
     TapTool,
 )
+
+# Where bokeh's stubs declare them (bokeh.models re-exports them at run time only).
+from bokeh.models.annotations import BoxAnnotation, ColorBar, Legend, LegendItem, Span, Title
+from bokeh.models.renderers import GlyphRenderer
 from bokeh.palettes import Category10_10, Viridis256
 from bokeh.plotting import figure
 
@@ -151,23 +153,29 @@ class TrajectoryFigures:
 
     def __init__(self, scenario: xr.Dataset, M: int, m: int, plant=None):
         self.plant = plant
-        self.sources, self.marks, self.windows, self.harvests, self.plots = {}, {}, {}, {}, []
-        x_range = None
+        self.sources: dict[str, ColumnDataSource] = {}
+        self.marks: dict[str, ColumnDataSource] = {}
+        self.windows: dict[str, BoxAnnotation] = {}
+        self.harvests: dict[str, BoxAnnotation] = {}
+        self.plots: list[figure] = []
+        self.titles: dict[str, Title] = {}
         for variable, dim, _ in self.VARIABLES:
             names = [str(n) for n in scenario[dim].values]
             self.sources[variable] = ColumnDataSource(
                 {"t": [], **{n: [] for n in names}}, name=f"trajectory_{variable}"
             )
+            self.titles[variable] = Title(text="")
             plot = figure(
                 height=210,
                 sizing_mode="stretch_width",
                 tools=TOOLS,
+                title=self.titles[variable],
                 x_axis_label=data.axis_label(plant, "time"),
                 y_axis_label=", ".join(data.axis_label(plant, n) for n in names),
                 name=f"trajectory_{variable}_figure",
-                **({"x_range": x_range} if x_range is not None else {}),
             )
-            x_range = plot.x_range
+            if self.plots:
+                plot.x_range = self.plots[0].x_range  # linked in time
             for j, name in enumerate(names):
                 if variable == "u":
                     plot.step(
@@ -203,7 +211,7 @@ class TrajectoryFigures:
         time = np.asarray(scenario["time"].values)
         ks = data.harvested_samples(time.size - 1, M, m)
         sid = int(scenario["scenario"].values)
-        for plot, (variable, dim, kind) in zip(self.plots, self.VARIABLES, strict=True):
+        for variable, dim, kind in self.VARIABLES:
             names = [str(n) for n in scenario[dim].values]
             values = scenario[variable].transpose("time", dim).values
             self.sources[variable].data = {
@@ -217,7 +225,7 @@ class TrajectoryFigures:
                 }
             self.windows[variable].update(left=float(time[0]), right=float(time[M]))
             self.harvests[variable].update(left=float(time[ks[0]]), right=float(time[ks[-1]]))
-            plot.title.text = f"Scenario {sid}: {kind} (optimal trajectory)"
+            self.titles[variable].text = f"Scenario {sid}: {kind} (optimal trajectory)"
 
 
 # --------------------------------------------------------------------------- sweep
@@ -372,8 +380,8 @@ def heat_map(curve: dict, variable: str):
     plot = figure(
         height=max(200, 70 * len(Ms) + 110),
         sizing_mode="stretch_width",
-        x_range=ms,
-        y_range=Ms,
+        x_range=FactorRange(factors=ms),
+        y_range=FactorRange(factors=Ms),
         tools="hover,save",
         title=f"{variable_label(variable).capitalize()} over the (M, m) grid (mean over seeds; "
         f"[{_band_name(variable)}])",
@@ -495,7 +503,8 @@ def controllers_gap_time(rows: list[dict]):
     items = []
     for i, row in enumerate(timed):
         view = ColumnDataSource({k: [v[i]] for k, v in source.data.items()})
-        renderers = [
+        # GlyphRenderer[Any]: bokeh's stubs type LegendItem's list invariantly in the glyph.
+        renderers: list[GlyphRenderer[Any]] = [
             plot.segment("median_s", "low", "median_s", "high", source=view, color=row["colour"], line_width=2),
             plot.segment("median_s", "gap", "p99_s", "gap", source=view, color=row["colour"], line_width=1),
             plot.scatter("median_s", "gap", source=view, color=row["colour"], size=10),
@@ -559,9 +568,8 @@ def scenario_gaps(gaps: dict[str, np.ndarray], scenarios: np.ndarray, selected: 
         )
     items = []
     for name in names:  # legend entries by colour: one invisible glyph per controller
-        items.append(
-            LegendItem(label=name, renderers=[plot.scatter([], [], color=data.controller_colour(name), size=7)])
-        )
+        marker: GlyphRenderer[Any] = plot.scatter([], [], color=data.controller_colour(name), size=7)
+        items.append(LegendItem(label=name, renderers=[marker]))
     plot.add_layout(Legend(items=items, label_text_font_size="8pt"), "right")
     plot.add_tools(
         TapTool(renderers=[renderer]),
@@ -588,8 +596,10 @@ class ClosedLoopFigures:
     def __init__(self, loop: xr.Dataset, plant=None, ideal: str | None = None):
         self.plant, self.ideal = plant, ideal
         self.controllers = [str(c) for c in loop["controller"].values]
-        self.sources, self.legends, self.plots, self.switches = {}, {}, [], []
-        x_range = None
+        self.sources: dict[str, ColumnDataSource] = {}
+        self.legend_items: dict[str, list[LegendItem]] = {}  # each plot's, in controller order
+        self.plots: list[figure] = []
+        self.switches: list[Span] = []
         for variable, dim in self.VARIABLES:
             for component in [str(n) for n in loop[dim].values]:
                 key = f"{variable}_{component}"
@@ -602,16 +612,16 @@ class ClosedLoopFigures:
                     x_axis_label=data.axis_label(plant, "time"),
                     y_axis_label=data.axis_label(plant, component),
                     name=f"closed_loop_{key}_figure",
-                    **({"x_range": x_range} if x_range is not None else {}),
                 )
-                x_range = plot.x_range
-                items = []
+                if self.plots:
+                    plot.x_range = self.plots[0].x_range  # linked in time
+                items: list[LegendItem] = []
                 for controller in self.controllers:
                     colour = data.controller_colour(controller)
-                    style = dict(color=colour, line_width=2.0 if controller == ideal else 1.4)
+                    style: dict[str, Any] = dict(color=colour, line_width=2.0 if controller == ideal else 1.4)
                     if controller == ideal:
                         style["line_dash"] = "dashed"
-                    glyph = (
+                    glyph: GlyphRenderer[Any] = (
                         plot.step("t", controller, source=source, mode="after", **style)
                         if variable == "u"
                         else plot.line("t", controller, source=source, **style)
@@ -634,7 +644,7 @@ class ClosedLoopFigures:
                 legend = Legend(items=items, label_text_font_size="8pt", click_policy="hide")
                 plot.add_layout(legend, "right")
                 plot.add_tools(HoverTool(tooltips=[("t", "@t{0.000}")], mode="vline"))
-                self.sources[key], self.legends[key] = source, legend
+                self.sources[key], self.legend_items[key] = source, items
                 self.plots.append(plot)
         self.update(loop)
 
@@ -649,7 +659,7 @@ class ClosedLoopFigures:
                     "t": _finite(time),
                     **{c: _finite(values.values[i, :, j]) for i, c in enumerate(self.controllers)},
                 }
-                for item, controller in zip(self.legends[key].items, self.controllers, strict=True):
+                for item, controller in zip(self.legend_items[key], self.controllers, strict=True):
                     item.label = {"value": f"{controller}: J = {costs[controller]:.4g}"}
         ideal = self.ideal if self.ideal in self.controllers else None
         times = (

@@ -185,6 +185,9 @@ def cell_confusion(record: dict, plant=None) -> Figure:
     for row, split in enumerate(splits):
         for col, side in enumerate(("train", "test")):
             matrix = data.confusion(record, split, side)
+            if matrix is None:
+                _empty(axes[row, col], f"no {side} confusion matrix {split.replace('_', ' ')}")
+                continue
             label = split.replace("_", " ")
             shown = estimates.get(split, side) if side == "test" else "training samples"
             _draw_confusion(

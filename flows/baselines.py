@@ -110,8 +110,8 @@ def _with_plant_defaults(config: BaselinesConfig) -> BaselinesConfig:
     plant = get_model(TrajectoryStore(config.train_store).spec.model)
     defaults = {"M": plant.study_sizes.M, "m": max(plant.study_sizes.m_values), "learner": plant.learner}
     config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
-    horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
-    train_horizon = TrajectoryStore(config.train_store).spec.resolved().horizon
+    horizon = TrajectoryStore(config.ideal_store).spec.grid.horizon
+    train_horizon = TrajectoryStore(config.train_store).spec.grid.horizon
     check_window_lengths(config.M, config.m, min(horizon, train_horizon))
     return config
 

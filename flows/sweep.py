@@ -128,8 +128,8 @@ def _checked_against_stores(config: SweepConfig, train: TrajectoryStore) -> tupl
     plant = get_model(train.spec.model)
     defaults = {"learners": [plant.learner], "M": [plant.study_sizes.M], "m": list(plant.study_sizes.m_values)}
     config = config.model_copy(update={k: v for k, v in defaults.items() if getattr(config, k) is None})
-    horizon = TrajectoryStore(config.ideal_store).spec.resolved().horizon
-    train_horizon = train.spec.resolved().horizon
+    horizon = TrajectoryStore(config.ideal_store).spec.grid.horizon
+    train_horizon = train.spec.grid.horizon
     for M, m in itertools.product(config.M, config.m):
         check_window_lengths(M, m, min(horizon, train_horizon))
     n_solved = train.counts()["solved"] + train.counts()["solved_on_fallback"]

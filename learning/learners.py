@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 from sklearn.ensemble import (
@@ -41,13 +42,21 @@ from plants.labels import Bins
 FORESTS = (RandomForestClassifier, RandomForestRegressor)
 
 
+class Estimator(Protocol):
+    """What the learners are: sklearn estimators (which ship no type information)."""
+
+    def fit(self, x: np.ndarray, y: np.ndarray) -> Any: ...
+
+    def predict(self, x: np.ndarray) -> np.ndarray: ...
+
+
 def _forest_classifier(seed):
     return RandomForestClassifier(max_leaf_nodes=500, random_state=seed, n_jobs=1)
 
 
 @dataclass(frozen=True)
 class LearnerSpec:
-    factory: Callable[[int], object]  # seed -> unfitted estimator
+    factory: Callable[[int], Estimator]  # seed -> unfitted estimator
     target_kind: str  # "classes" or "inputs"
     past_inputs: bool = False  # features: output window, then the M previous inputs
 
@@ -130,10 +139,12 @@ class FittedController:
 
     def __call__(self, windows: np.ndarray) -> np.ndarray:
         prediction = self.predict(np.asarray(windows, dtype=float))
-        if self.target_kind == "classes":
-            u = self.bins.inputs(prediction)
-        else:
+        if self.target_kind != "classes":
             u = np.asarray(prediction, dtype=float).reshape(len(windows), -1)
+        elif self.bins is None:
+            raise ValueError("bins: a classifier's controller needs the InputBins that define its classes")
+        else:
+            u = self.bins.inputs(prediction)
         return np.clip(u, self.input_lower, self.input_upper)
 
 
@@ -309,7 +320,7 @@ def fit_controller(
     y = np.asarray(targets)
     if kind == "inputs" and y.ndim == 2 and y.shape[1] == 1:
         y = y[:, 0]
-    labels = bins.classes if kind == "classes" else None
+    labels = bins.classes if kind == "classes" and bins is not None else None
     if evaluate_splits and validation is not None:
         return _fit_scored_on_held_out(
             x,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
@@ -23,6 +24,22 @@ STORED = {"stored": True}
 
 IpoptValue = int | float | str
 _NON_FINITE_WORDS = {"nan", "inf", "infinity"}
+InitialGuess = Literal["mid", "upper", "lower", "lower_then_upper"]
+
+
+def _one_start() -> list[InitialGuess]:
+    return ["mid"]
+
+
+@dataclass(frozen=True)
+class CampaignGrid:
+    """What a campaign takes from its model where it leaves a field empty: N steps of
+    dt, the RK4 substeps per step, and the relative dispersion of w."""
+
+    horizon: int
+    dt: float
+    substeps: int
+    w_sigma: tuple[float, ...]
 
 
 class RelabelSpec(BaseModel):
@@ -102,8 +119,8 @@ class CampaignSpec(BaseModel):
     fatrop_options: dict[str, IpoptValue] = Field(
         default_factory=dict, description='Extra fatrop options, e.g. {"mu_init": 0.01}.'
     )
-    initial_guesses: list[Literal["mid", "upper", "lower", "lower_then_upper"]] = Field(
-        default_factory=lambda: ["mid"],
+    initial_guesses: list[InitialGuess] = Field(
+        default_factory=_one_start,
         min_length=1,
         max_length=4,
         description="Multi-start: the primary solver runs from each input profile (mid, upper, "
@@ -184,18 +201,27 @@ class CampaignSpec(BaseModel):
     def is_resolved(self) -> bool:
         return None not in (self.horizon, self.dt, self.substeps, self.w_sigma)
 
+    @property
+    def grid(self) -> CampaignGrid:
+        """The campaign's grid and dispersion, the model's defaults filled in (a stored,
+        resolved config needs no model for it)."""
+        if self.horizon is not None and self.dt is not None and self.substeps is not None and self.w_sigma is not None:
+            return CampaignGrid(self.horizon, self.dt, self.substeps, tuple(self.w_sigma))
+        plant = self.plant
+        return CampaignGrid(
+            horizon=plant.horizon if self.horizon is None else self.horizon,
+            dt=plant.dt if self.dt is None else self.dt,
+            substeps=plant.substeps if self.substeps is None else self.substeps,
+            w_sigma=tuple(plant.w_sigma if self.w_sigma is None else self.w_sigma),
+        )
+
     def resolved(self) -> CampaignSpec:
         """The same campaign with every model default written out."""
         if self.is_resolved:
             return self  # a stored config: no need for the model to read it
-        plant = self.plant
+        grid = self.grid
         return self.model_copy(
-            update={
-                "horizon": plant.horizon if self.horizon is None else self.horizon,
-                "dt": plant.dt if self.dt is None else self.dt,
-                "substeps": plant.substeps if self.substeps is None else self.substeps,
-                "w_sigma": list(plant.w_sigma) if self.w_sigma is None else list(self.w_sigma),
-            }
+            update={"horizon": grid.horizon, "dt": grid.dt, "substeps": grid.substeps, "w_sigma": list(grid.w_sigma)}
         )
 
     def draw_ids(self, scenario_ids) -> np.ndarray:

@@ -24,7 +24,7 @@ COMPILE_FLAGS = ("-O1", "-shared", "-fPIC")
 
 def cache_directory() -> Path:
     root = os.environ.get("MPC_FACTORY_CACHE") or Path.home() / ".cache" / "mpc-data-factory"
-    path = Path(root) / f"casadi-{ca.__version__}"
+    path = Path(root) / f"casadi-{ca.CasadiMeta.version()}"
     path.mkdir(parents=True, exist_ok=True)
     return path
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -116,7 +117,7 @@ def _option_check_nlp() -> dict:
 def _refusal(plugin: str, options: dict) -> str | None:
     """What ``plugin`` says of ``options`` on a two-variable NLP, None if it takes them:
     IPOPT checks its options when the solver is built, fatrop on its first solve."""
-    settings: dict[str, object] = {"print_time": False, "error_on_fail": False}
+    settings: dict[str, Any] = {"print_time": False, "error_on_fail": False}
     if plugin == "fatrop":
         settings.update(structure_detection="auto", equality=[True], fatrop=options)
     else:
@@ -325,7 +326,7 @@ class OcpSolver:
     def _new_solver(self, variant: str) -> ca.Function:
         """A new solver instance over the variant's compiled library (~20 ms, no compile)."""
         plugin = self.nlp_solver if variant == "primary" else "ipopt"
-        common = {"print_time": False, "error_on_fail": False}
+        common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
         if plugin == "fatrop":
             options = {**common, **self._structure, "fatrop": dict(self.fatrop_options)}
         else:

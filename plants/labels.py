@@ -101,7 +101,13 @@ def bins_from_dict(description: dict | None) -> Bins | None:
     if description is None:
         return None
     if "per_input" in description:
-        return PerInputBins(tuple(bins_from_dict(b) for b in description["per_input"]))
+        return PerInputBins(tuple(_input_bins_from_dict(b) for b in description["per_input"]))
+    return _input_bins_from_dict(description)
+
+
+def _input_bins_from_dict(description: dict) -> InputBins:
+    if "per_input" in description:
+        raise ValueError("per_input: need one InputBins per input")
     return InputBins(tuple(description["thresholds"]), tuple(description["values"]))
 
 

@@ -79,7 +79,7 @@ def assemble(records: list[dict]) -> xr.Dataset:
         per_chunk = [np.stack([np.asarray(r[variable][name], dtype=dtype) for name in names]) for r in records]
         return np.concatenate(per_chunk, axis=1)[:, order]
 
-    data = {
+    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {
         variable: (
             ("controller", "validation_scenario"),
             stacked(

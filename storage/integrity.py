@@ -19,7 +19,7 @@ from scipy.integrate import solve_ivp
 
 from plants.model import ModelNotAvailable, PlantModel
 from storage import schema
-from storage.store import TrajectoryStore
+from storage.store import TrajectoryStore, stored_array
 
 CHUNKED_VARIABLES = ("x", "u", "y", "x0", "w", "cost", "status", "iterations", "solve_time")
 
@@ -72,7 +72,7 @@ def _read_chunks(store: TrajectoryStore, report: IntegrityReport) -> dict[str, n
     group = zarr.open_group(store.url, mode="r", storage_options=store.storage_options)
     data, unreadable = {}, False
     for name in CHUNKED_VARIABLES:
-        array = group[name]
+        array = stored_array(group, name)
         parts = []
         for chunk in range(store.n_chunks):
             start, stop = store.chunk_bounds(chunk)
@@ -84,8 +84,7 @@ def _read_chunks(store: TrajectoryStore, report: IntegrityReport) -> dict[str, n
                     "unreadable chunk",
                     f"{name}, chunk {chunk} (scenarios {start}..{stop - 1}): {type(error).__name__}: {error}",
                 )
-                parts.append(None)
-        if all(part is not None for part in parts):
+        if len(parts) == store.n_chunks:
             data[name] = np.concatenate(parts)
     return None if unreadable else data
 
@@ -151,7 +150,7 @@ def check_store(
         report.note("model checks skipped", str(error))
         return report
     _check_input_bounds(plant, data, checkable, report)
-    dt = float(store.spec.resolved().dt)
+    dt = float(store.spec.grid.dt)
     report.resimulated = [
         _resimulated(plant, data, int(scenario), dt) for scenario in _resimulation_sample(checkable, sample, seed)
     ]

@@ -92,7 +92,9 @@ def assemble(records: list[dict]) -> xr.Dataset:
             per_scenario[name][index] = record[name]
     coords = {dim: np.asarray(values, dtype=object if dim == "learner" else None) for dim, values in axes.items()}
     coords["validation_scenario"] = scenarios
-    data = {name: (GRID_DIMS, values) for name, values in scalars.items()}
+    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {
+        name: (GRID_DIMS, values) for name, values in scalars.items()
+    }
     data.update({name: (GRID_DIMS + ("validation_scenario",), values) for name, values in per_scenario.items()})
     ds = xr.Dataset(data, coords=coords)
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)

@@ -28,6 +28,7 @@ import threading
 import uuid
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import dask.array as da
 import fsspec
@@ -243,11 +244,11 @@ def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
 
 def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None) -> tuple[xr.Dataset, dict]:
     spec = spec.resolved()
-    plant = spec.plant
-    n, horizon = spec.n_scenarios, spec.horizon
+    plant, grid = spec.plant, spec.grid
+    n, horizon = spec.n_scenarios, grid.horizon
     relabel_variables = _relabel_variables(spec, applied)
     draws = draw_scenarios(
-        plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+        plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=grid.w_sigma
     )
     chunks = min(chunk_size, n)
     ds = xr.Dataset(
@@ -257,7 +258,7 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
         },
         coords={
             "scenario": np.arange(n, dtype=np.int64),
-            "time": np.arange(horizon + 1) * spec.dt,
+            "time": np.arange(horizon + 1) * grid.dt,
             "state": np.array(plant.state_names, dtype=object),
             "input": np.array(plant.input_names, dtype=object),
             "output": np.array(plant.output_names, dtype=object),
@@ -416,6 +417,14 @@ def _mismatch_message(url: str, stored: dict, given: dict) -> str:
     )
 
 
+def stored_array(group: zarr.Group, name: str) -> zarr.Array:
+    """The array ``name`` of a store's group; a group of that name is damage, said so."""
+    member = group[name]
+    if not isinstance(member, zarr.Array):
+        raise StoreError(f"store: {name} in {group.store} is a group, not an array; {_DAMAGED_ADVICE}")
+    return member
+
+
 def normalize_url(url) -> str:
     """``file://`` URLs become plain paths: zarr's local store creates directories,
     fsspec's local filesystem does not."""
@@ -442,7 +451,7 @@ class TrajectoryStore:
             group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
         except (FileNotFoundError, zarr.errors.GroupNotFoundError) as error:
             raise FileNotFoundError(f"store: no campaign store at {self.url}") from error
-        attrs = dict(group.attrs)
+        attrs: dict[str, Any] = dict(group.attrs)  # JSON values, checked where they are read
         if "campaign_config" not in attrs:
             raise StoreError(
                 f"store: {self.url} is not a complete mpc-data-factory store "
@@ -567,7 +576,7 @@ class TrajectoryStore:
 
     def status(self) -> np.ndarray:
         group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
-        return np.asarray(group["status"][:])
+        return np.asarray(stored_array(group, "status")[:])
 
     @property
     def n_scenarios(self) -> int:
@@ -590,10 +599,10 @@ class TrajectoryStore:
         if self.spec.relabelling is None:
             return None
         group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
-        horizon = self.spec.resolved().horizon
+        horizon = self.spec.grid.horizon
         return (
-            np.asarray(group["applied_u"][start:stop])[:, :horizon],
-            np.asarray(group["switch_time"][start:stop]).astype(np.int64),
+            np.asarray(stored_array(group, "applied_u")[start:stop])[:, :horizon],
+            np.asarray(stored_array(group, "switch_time")[start:stop]).astype(np.int64),
         )
 
     def pending_chunks(self) -> list[int]:
@@ -617,7 +626,7 @@ class TrajectoryStore:
         this writer still holds the store's lease, and raises ``LeaseLost`` if not."""
         start, stop = self.chunk_bounds(chunk_index)
         n = stop - start
-        horizon = self.spec.resolved().horizon
+        horizon = self.spec.grid.horizon
         u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
         u_full[:, :horizon] = results.u
         if results.x.shape[:2] != (n, horizon + 1):

@@ -11,6 +11,7 @@ is never trained on.
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import xarray as xr
@@ -52,7 +53,7 @@ def fit_on_union(
     (M, m) samples and out of bag, as a sweep cell is.  Returns (controller, samples)."""
     plant = get_model(train_ds.attrs["model"])
     spec = learner_spec(learner)
-    options = dict(targets=spec.target_kind, bins=plant.input_bins, past_inputs=spec.past_inputs)
+    options: dict[str, Any] = dict(targets=spec.target_kind, bins=plant.input_bins, past_inputs=spec.past_inputs)
     campaign = train_ds.sel(scenario=solved_ids(train_ds, n_q))
     union = derive_training_sets([campaign, *relabel_datasets], M, m, relabel_m=relabel_m, **options)
     validation = None
@@ -99,7 +100,7 @@ def relabel_campaign(
     cloud = cloud.resolved()
     plant = cloud.plant
     draws = draw_scenarios(
-        plant, cloud.seed, np.arange(cloud_size), nominal_w=cloud.nominal_w, w_sigma=tuple(cloud.w_sigma)
+        plant, cloud.seed, np.arange(cloud_size), nominal_w=cloud.nominal_w, w_sigma=cloud.grid.w_sigma
     )
     run = simulate_closed_loop(
         plant,

@@ -76,13 +76,16 @@ def solve_scenarios(
     spec = spec.resolved()
     solver = _solver_for(_solver_key(spec))
     draws = draw_scenarios(
-        spec.plant, spec.seed, spec.draw_ids(scenario_ids), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+        spec.plant, spec.seed, spec.draw_ids(scenario_ids), nominal_w=spec.nominal_w, w_sigma=spec.grid.w_sigma
     )
+    relabel = spec.relabelling
     if relabel_inputs is None:
         solutions = [solver.solve(x0, w) for x0, w in zip(draws.x0, draws.w, strict=True)]
+    elif relabel is None:
+        raise ValueError("relabel_inputs: only for a relabel campaign")
     else:
         applied, switch = relabel_inputs
-        guesses = spec.relabelling.starts == "continuation_and_guesses"
+        guesses = relabel.starts == "continuation_and_guesses"
         solutions = [
             solver.solve(x0, w, fixed_inputs=u[:k], initial_inputs=u, guesses=guesses)
             for x0, w, u, k in zip(draws.x0, draws.w, applied, switch, strict=True)
