@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -113,25 +113,6 @@ def _loaded(url: str) -> xr.Dataset:
     return TrajectoryStore(url).load()
 
 
-def _solve_relabels(store: TrajectoryStore, config: AggregateConfig, startup_box: dict) -> None:
-    """Solve the store's pending chunks on the run's cluster (started on first need)."""
-    pending = largest_first(store, store.pending_chunks())
-    if not pending:
-        return
-    if "startup" not in startup_box:
-        startup_box["startup"] = ClusterStartup(config, store.spec.to_json())
-    startup = startup_box["startup"]
-    startup.wait()
-    with startup.as_current():
-        try:
-            solve_chunks_task(store.url, pending)
-        except ChunksFailed as error:
-            raise RuntimeError(
-                f"relabel chunks {sorted(error.failed)} of {store.url} failed after retries; "
-                "the others are written, re-run the same config to resume"
-            ) from None
-
-
 def _round_record(j: np.ndarray, j_star: np.ndarray, j_replay: np.ndarray, j_round0: np.ndarray) -> dict[str, Any]:
     gap = gap_to_ideal(j, j_star)
     over_replay = recovered_advantage(j, j_replay, j_star, baseline="nominal replay")
@@ -163,7 +144,7 @@ ROUND_TALLIES = (
 class _Run:
     """What every round of a run reads: its config, the campaigns and the validation cloud
     (the solved validation scenarios, their J* and nominal replay costs, and where the
-    replay is finite), and the cluster it starts on its first relabel."""
+    replay is finite), and the cluster, started on the first relabel that has chunks to solve."""
 
     config: AggregateConfig
     out: Path
@@ -176,7 +157,7 @@ class _Run:
     j_replay: np.ndarray
     usable: np.ndarray
     seeds: list[int]
-    cluster: dict = field(default_factory=dict)
+    startup: ClusterStartup | None = None
 
     @property
     def n_rounds(self) -> int:
@@ -240,6 +221,24 @@ def _prepare_run(config: AggregateConfig) -> _Run:
     )
 
 
+def _solve_relabels(store: TrajectoryStore, run: _Run) -> None:
+    """Solve the store's pending chunks on the run's cluster (started on first need)."""
+    pending = largest_first(store, store.pending_chunks())
+    if not pending:
+        return
+    if run.startup is None:
+        run.startup = ClusterStartup(run.config, store.spec.to_json())
+    run.startup.wait()
+    with run.startup.as_current():
+        try:
+            solve_chunks_task(store.url, pending)
+        except ChunksFailed as error:
+            raise RuntimeError(
+                f"relabel chunks {sorted(error.failed)} of {store.url} failed after retries; "
+                "the others are written, re-run the same config to resume"
+            ) from None
+
+
 def _relabel_round(run: _Run, tally: _Tally, controller: FittedController, s: int, r: int) -> xr.Dataset:
     """Round ``r`` >= 1 of seed index ``s``: run ``controller`` (round r - 1's) on the
     round's cloud and solve the states it visited into the round's relabel store."""
@@ -263,7 +262,7 @@ def _relabel_round(run: _Run, tally: _Tally, controller: FittedController, s: in
     lease = StoreLease(url, None).acquire()
     try:
         store = TrajectoryStore.open_or_create(url, spec, config.chunk_size, applied=applied)
-        _solve_relabels(store, config, run.cluster)
+        _solve_relabels(store, run)
     finally:
         lease.release()
     relabel = _loaded(url)
@@ -373,8 +372,8 @@ def aggregate(config: AggregateConfig) -> dict[str, Any]:
         for s in range(len(run.seeds)):
             records += _chain_of_rounds(run, tally, s)
     finally:
-        if "startup" in run.cluster:
-            run.cluster["startup"].close()
+        if run.startup is not None:
+            run.startup.close()
     results = _results_dataset(run, tally)
     results.to_zarr(run.out / RESULTS, mode="w", zarr_format=3)
     pooled = pooled_rounds(results)
