@@ -536,7 +536,7 @@ def generate(
     from storage.lease import StoreLease, offered
 
     cfg = _generate_config(ctx, config, show_config)
-    # The lease too, before any server or cluster starts: a busy store is refused in one
+    # The lease, before any server or cluster starts: a busy store is refused in one
     # line naming its owner's host, pid and command; the flow uses this same lease.
     lease = StoreLease(cfg.store, cfg.storage_options).acquire()
     try:
@@ -834,7 +834,7 @@ def aggregate(
     except KeyboardInterrupt:
         if _debug["on"]:
             raise
-        _interrupted("aggregate", f"run the same command to resume (relabel stores under {config.out}/stores)")
+        _interrupted("aggregate", f"run the same command to resume (relabel stores under {Path(config.out)}/stores)")
     _print_aggregate_summary(summary, config, stored_model)
 
 
