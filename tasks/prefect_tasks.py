@@ -128,7 +128,7 @@ def solve_chunks_task(
                 if future.status == "finished":
                     done.append(dispatch.solved_one(future))
                     continue
-                error = future.exception()
+                error = chunk_failure(future)
                 cause = hopeless(error)
                 if cause is not None:
                     client.cancel(list(finished.futures))
@@ -148,6 +148,16 @@ def solve_chunks_task(
     if dispatch.failed:
         raise ChunksFailed(dispatch.failed, dispatch.solved, dispatch.messages)
     return dispatch.solved
+
+
+def chunk_failure(future) -> BaseException:
+    """Why a chunk's Dask future did not finish: its exception, or, for a future that ended
+    without one (the scheduler cancels a task whose worker was SIGKILLed at the wrong
+    moment), an error saying so, which a retry may fix."""
+    error = future.exception()
+    if error is None:
+        return RuntimeError(f"the chunk's Dask task ended {future.status} without a result or an error (a lost worker)")
+    return error
 
 
 def _message(error: BaseException) -> str:

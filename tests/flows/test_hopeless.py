@@ -13,7 +13,7 @@ import pytest
 from flows.prefect_server import PROGRAMS as BIN
 from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
-from tasks.prefect_tasks import hopeless
+from tasks.prefect_tasks import chunk_failure, hopeless
 from tasks.solving import solve_chunk, solve_scenarios
 from tests.processes import temporary_server_environment
 
@@ -80,6 +80,25 @@ def test_a_read_only_store_is_named_as_such_and_not_retried(small_disk, tmp_path
     done = _generate(url, temporary_server_environment(tmp_path / "home"))
     assert done.returncode == 1 and "Read-only file system" in done.stderr, done.stderr
     assert "temporary server" not in done.stdout, "refused before Prefect starts"
+
+
+def test_a_chunk_task_that_ends_without_an_error_is_a_failure_a_retry_may_fix():
+    """A future the scheduler cancelled (its worker was killed) has no exception: the
+    dispatch retries it instead of failing the run on ``None``."""
+    import time
+
+    from distributed import Client, LocalCluster
+
+    with (
+        LocalCluster(n_workers=1, processes=False, threads_per_worker=1, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        future = client.submit(time.sleep, 30, pure=False)
+        future.cancel()
+        assert future.exception() is None  # what the dispatch is given
+        error = chunk_failure(future)
+    assert "cancelled" in str(error)
+    assert hopeless(error) is None
 
 
 def test_errors_a_retry_may_fix_are_retried():
