@@ -146,8 +146,11 @@ class OnlineFeatures:
     def from_estimate(self, k: int, y_k: np.ndarray, u_before: np.ndarray | None) -> np.ndarray:
         """``estimate+clock`` at step k from y_k (B, n_y) and the input applied at k - 1
         (None at k = 0): the filter advances under it, then corrects with y_k."""
+        kalman = self.filter
+        if kalman is None:
+            raise ValueError(f"from_estimate: the {self.feature_map.name!r} feature map has no estimator")
         if u_before is not None:
-            self.filter.predict(u_before)
-        self.filter.update(y_k)
-        theta = self.filter.w / self.w0 - 1
-        return np.concatenate([self.filter.x, theta, np.full((y_k.shape[0], 1), float(k))], axis=1)
+            kalman.predict(u_before)
+        kalman.update(y_k)
+        theta = kalman.w / self.w0 - 1
+        return np.concatenate([kalman.x, theta, np.full((y_k.shape[0], 1), float(k))], axis=1)

@@ -120,10 +120,12 @@ class OutputFeedback:
         self._outputs: list[np.ndarray] = []
         self._inputs: list[np.ndarray] = []
         feature_map = self.controller.feature_map
-        self._online = None
+        self._online: OnlineFeatures | None = None
         if feature_map is not None and not feature_map.name.startswith("window"):
             if feature_map.needs_state_and_w:
                 raise ValueError("feature_map: state+w+clock reads the true state and w; it is no output feedback")
+            if self.controller.model_name is None:
+                raise ValueError("model: a controller with a feature map must name its plant")
             self._online = OnlineFeatures(feature_map, get_model(self.controller.model_name))
         self.reset()
 
@@ -155,6 +157,7 @@ class OutputFeedback:
 
     def _estimator_step(self, y) -> np.ndarray:
         y_k = np.asarray(y, dtype=float).reshape(1, -1)
+        assert self._online is not None  # _estimator_step runs only for a controller with an estimator
         features = self._online.from_estimate(self._k, y_k, self._u_before if self._k > 0 else None)
         u = self.controller(features)[0]
         self._u_before = u[None]

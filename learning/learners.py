@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from sklearn.ensemble import (
@@ -57,7 +57,7 @@ def _forest_classifier(seed):
 @dataclass(frozen=True)
 class LearnerSpec:
     factory: Callable[[int], Estimator]  # seed -> unfitted estimator
-    target_kind: str  # "classes" or "inputs"
+    target_kind: Literal["classes", "inputs"]
     past_inputs: bool = False  # features: output window, then the M previous inputs
 
 

@@ -68,8 +68,8 @@ def fit_feedbacks(
     Kalman estimate and the same policy on the true (x, w) (the oracle); export them
     under ``directory`` and return the manifest (``directory/manifest.json``).  A
     manifest of the same fit is reused: nothing is fitted again."""
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
     train, nominal = loaded_store(train_url), loaded_store(nominal_url)
     fit = {
         "M": M,
@@ -82,12 +82,12 @@ def fit_feedbacks(
         "nominal_counts": TrajectoryStore(nominal_url).counts(),
         "design": None if design is None else _policy_design(design).describe(),
     }
-    previous = load_record(directory, MANIFEST)
+    previous = load_record(out, MANIFEST)
     if previous is not None and previous["fit"] == fit:
         return previous
     names = feedback_names(M, m)
     feedbacks = [
-        _fit_window_feedback(role, store_url, clock, directory, names, M=M, m=m, learner=learner, seed=seed)
+        _fit_window_feedback(role, store_url, clock, out, names, M=M, m=m, learner=learner, seed=seed)
         for role, store_url, clock in (
             ("learned", train_url, False),
             ("clocked", train_url, True),
@@ -95,9 +95,9 @@ def fit_feedbacks(
         )
     ]
     if design is not None:
-        feedbacks += _fit_policies(train_url, directory, names, _policy_design(design), seed)
+        feedbacks += _fit_policies(train_url, out, names, _policy_design(design), seed)
     manifest = {"fit": fit, "feedbacks": feedbacks}
-    save_record(directory, MANIFEST, manifest)
+    save_record(out, MANIFEST, manifest)
     return manifest
 
 

@@ -121,15 +121,8 @@ def test_no_import_name_of_python_control():
 #: typer command's options are its signature), nor do the functions nested in it, which
 #: are measured on their own.
 MAX_FUNCTION_LINES = 60
-_AFTER_ISSUE_15 = "pending: split after the controller work (issue 15) lands"
 #: "path::qualified name" -> why it may be longer.
-LONG_FUNCTIONS = {
-    "benchmarks/deployable.py::main": _AFTER_ISSUE_15,
-    "closed_loop/controllers.py::simulate_controllers": _AFTER_ISSUE_15,
-    "flows/reproduce.py::_reproduce": _AFTER_ISSUE_15,
-    "flows/reproduce.py::write_report": _AFTER_ISSUE_15,
-    "tasks/baselines.py::run_chunk": _AFTER_ISSUE_15,
-}
+LONG_FUNCTIONS: dict[str, str] = {}
 
 
 def function_lengths(source: str) -> dict[str, int]:
