@@ -28,6 +28,7 @@ import threading
 import uuid
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import dask.array as da
 import fsspec
@@ -38,7 +39,8 @@ from fsspec.implementations.local import LocalFileSystem
 
 from optimal_control.campaign import CampaignSpec
 from optimal_control.relabel import applied_digest, relabel_rows
-from plants.sampling import draw_scenarios
+from plants.model import PlantModel
+from plants.sampling import ScenarioDraws, draw_scenarios
 from storage import schema
 
 # zarr warns that consolidated metadata is not in the v3 spec yet; xarray users
@@ -242,40 +244,21 @@ def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
 
 def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None) -> tuple[xr.Dataset, dict]:
     spec = spec.resolved()
-    plant = spec.plant
-    n, horizon = spec.n_scenarios, spec.horizon
+    plant, grid = spec.plant, spec.grid
+    n, horizon = spec.n_scenarios, grid.horizon
     relabel_variables = _relabel_variables(spec, applied)
     draws = draw_scenarios(
-        plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=tuple(spec.w_sigma)
+        plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=grid.w_sigma
     )
     chunks = min(chunk_size, n)
-
-    def lazy(shape, dtype, fill):
-        return da.full(shape, fill, dtype=dtype, chunks=(chunks,) + shape[1:])
-
     ds = xr.Dataset(
         {
-            "x": (("scenario", "time", "state"), lazy((n, horizon + 1, plant.n_x), "f8", np.nan)),
-            "u": (("scenario", "time", "input"), lazy((n, horizon + 1, plant.n_u), "f8", np.nan)),
-            "y": (("scenario", "time", "output"), lazy((n, horizon + 1, plant.n_y), "f8", np.nan)),
-            "x0": (("scenario", "state"), draws.x0),
-            "w": (("scenario", "param"), draws.w),
-            "w_redraws": ("scenario", draws.w_redraws),
-            "cost": ("scenario", lazy((n,), "f8", np.nan)),
-            "status": ("scenario", np.full(n, schema.PENDING, dtype=np.int8)),
-            "iterations": ("scenario", lazy((n,), "i4", 0)),
-            "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
-            "attempts": ("scenario", lazy((n,), "i1", 0)),
-            "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
-            # Written (1 byte a scenario, like status): a lazy -1 would read back as the
-            # array's fill value 0, a real start index.
-            "start": ("scenario", np.full(n, -1, dtype=np.int8)),
-            "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
+            **_scenario_variables(horizon, plant, chunks, draws),
             **relabel_variables,
         },
         coords={
             "scenario": np.arange(n, dtype=np.int64),
-            "time": np.arange(horizon + 1) * spec.dt,
+            "time": np.arange(horizon + 1) * grid.dt,
             "state": np.array(plant.state_names, dtype=object),
             "input": np.array(plant.input_names, dtype=object),
             "output": np.array(plant.output_names, dtype=object),
@@ -290,6 +273,42 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
             "chunk_size": chunks,
         },
     )
+    _describe(ds)
+    if relabel_variables:
+        _describe_relabel(ds, plant.name)
+    encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
+    return ds, encoding
+
+
+def _scenario_variables(horizon: int, plant: PlantModel, chunks: int, draws: ScenarioDraws) -> dict:
+    """The sampled (x0, w) of every scenario, and its results pending: lazy fill values
+    (the template writes their metadata only), except the two a lazy fill would misread."""
+    n = draws.x0.shape[0]
+
+    def lazy(shape, dtype, fill):
+        return da.full(shape, fill, dtype=dtype, chunks=(chunks,) + shape[1:])
+
+    return {
+        "x": (("scenario", "time", "state"), lazy((n, horizon + 1, plant.n_x), "f8", np.nan)),
+        "u": (("scenario", "time", "input"), lazy((n, horizon + 1, plant.n_u), "f8", np.nan)),
+        "y": (("scenario", "time", "output"), lazy((n, horizon + 1, plant.n_y), "f8", np.nan)),
+        "x0": (("scenario", "state"), draws.x0),
+        "w": (("scenario", "param"), draws.w),
+        "w_redraws": ("scenario", draws.w_redraws),
+        "cost": ("scenario", lazy((n,), "f8", np.nan)),
+        "status": ("scenario", np.full(n, schema.PENDING, dtype=np.int8)),
+        "iterations": ("scenario", lazy((n,), "i4", 0)),
+        "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
+        "attempts": ("scenario", lazy((n,), "i1", 0)),
+        "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
+        # Written (1 byte a scenario, like status): a lazy -1 would read back as the
+        # array's fill value 0, a real start index.
+        "start": ("scenario", np.full(n, -1, dtype=np.int8)),
+        "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
+    }
+
+
+def _describe(ds: xr.Dataset) -> None:
     ds["time"].attrs.update(long_name="time", units="model time units")
     ds["x"].attrs.update(long_name="optimal state trajectory")
     ds["u"].attrs.update(long_name="optimal input, held on [t_k, t_k+1); NaN at the last time")
@@ -311,28 +330,24 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
         long_name="max - min optimal cost over the starts that succeeded (0 with one start)"
     )
 
-    if relabel_variables:
-        ds.attrs["title"] = f"mpc-data-factory relabel campaign of {plant.name}"
-        ds["source_scenario"].attrs.update(
-            long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels"
-        )
-        ds["switch_time"].attrs.update(
-            long_name="step k from which the inputs are optimal; before it, the controller's"
-        )
-        ds["applied_u"].attrs.update(
-            long_name="inputs the controller applied in closed loop: fixed in the OCP before "
-            "switch_time, its first start after; NaN at the last time"
-        )
-        ds["start"].attrs.update(
-            long_name="start whose optimum was kept: 0 the controller's continuation (applied_u), "
-            "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed"
-        )
-        ds["x"].attrs.update(long_name="state trajectory: the controller's before switch_time, optimal after")
-        ds["u"].attrs.update(
-            long_name="input: the controller's before switch_time, optimal after; NaN at the last time"
-        )
-    encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
-    return ds, encoding
+
+def _describe_relabel(ds: xr.Dataset, plant_name: str) -> None:
+    """A relabel store's own variables, and what its trajectories hold instead of optima."""
+    ds.attrs["title"] = f"mpc-data-factory relabel campaign of {plant_name}"
+    ds["source_scenario"].attrs.update(
+        long_name="scenario of the relabel cloud (stream (seed, id) of x0, w) this row relabels"
+    )
+    ds["switch_time"].attrs.update(long_name="step k from which the inputs are optimal; before it, the controller's")
+    ds["applied_u"].attrs.update(
+        long_name="inputs the controller applied in closed loop: fixed in the OCP before "
+        "switch_time, its first start after; NaN at the last time"
+    )
+    ds["start"].attrs.update(
+        long_name="start whose optimum was kept: 0 the controller's continuation (applied_u), "
+        "i > 0 campaign_config.initial_guesses[i - 1]; -1 when rescued or failed"
+    )
+    ds["x"].attrs.update(long_name="state trajectory: the controller's before switch_time, optimal after")
+    ds["u"].attrs.update(long_name="input: the controller's before switch_time, optimal after; NaN at the last time")
 
 
 def _check_chunk_size(chunk_size) -> None:
@@ -402,6 +417,14 @@ def _mismatch_message(url: str, stored: dict, given: dict) -> str:
     )
 
 
+def stored_array(group: zarr.Group, name: str) -> zarr.Array:
+    """The array ``name`` of a store's group; a group of that name is damage, said so."""
+    member = group[name]
+    if not isinstance(member, zarr.Array):
+        raise StoreError(f"store: {name} in {group.store} is a group, not an array; {_DAMAGED_ADVICE}")
+    return member
+
+
 def normalize_url(url) -> str:
     """``file://`` URLs become plain paths: zarr's local store creates directories,
     fsspec's local filesystem does not."""
@@ -428,7 +451,7 @@ class TrajectoryStore:
             group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
         except (FileNotFoundError, zarr.errors.GroupNotFoundError) as error:
             raise FileNotFoundError(f"store: no campaign store at {self.url}") from error
-        attrs = dict(group.attrs)
+        attrs: dict[str, Any] = dict(group.attrs)  # JSON values, checked where they are read
         if "campaign_config" not in attrs:
             raise StoreError(
                 f"store: {self.url} is not a complete mpc-data-factory store "
@@ -553,7 +576,7 @@ class TrajectoryStore:
 
     def status(self) -> np.ndarray:
         group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
-        return np.asarray(group["status"][:])
+        return np.asarray(stored_array(group, "status")[:])
 
     @property
     def n_scenarios(self) -> int:
@@ -576,10 +599,10 @@ class TrajectoryStore:
         if self.spec.relabelling is None:
             return None
         group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
-        horizon = self.spec.resolved().horizon
+        horizon = self.spec.grid.horizon
         return (
-            np.asarray(group["applied_u"][start:stop])[:, :horizon],
-            np.asarray(group["switch_time"][start:stop]).astype(np.int64),
+            np.asarray(stored_array(group, "applied_u")[start:stop])[:, :horizon],
+            np.asarray(stored_array(group, "switch_time")[start:stop]).astype(np.int64),
         )
 
     def pending_chunks(self) -> list[int]:
@@ -603,7 +626,7 @@ class TrajectoryStore:
         this writer still holds the store's lease, and raises ``LeaseLost`` if not."""
         start, stop = self.chunk_bounds(chunk_index)
         n = stop - start
-        horizon = self.spec.resolved().horizon
+        horizon = self.spec.grid.horizon
         u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
         u_full[:, :horizon] = results.u
         if results.x.shape[:2] != (n, horizon + 1):
