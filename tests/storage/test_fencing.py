@@ -108,7 +108,10 @@ def _freeze_take_over_wake(url, env, storage_options, digest, tmp_path):
         log.close()
     line = err.strip()
     assert run.returncode == 2, (run.returncode, err)
-    assert "\n" not in line and "lost its lease" in line and f"pid {os.getpid()}" in line, line
+    # The frozen run's Dask workers are not stopped: one whose fence check fell between the
+    # lease's expiry and the take-over reports the expiry; otherwise the new holder is named.
+    named = f"pid {os.getpid()}" in line or "the lease has expired" in line
+    assert "\n" not in line and "lost its lease" in line and named, line
     print(
         f"woken, the run stopped in {stop_seconds:.1f} s (exit {run.returncode}); after the take-over "
         f"it changed {len(late)} files: {sorted(late)}"
