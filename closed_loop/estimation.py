@@ -628,19 +628,18 @@ class MapAnchor:
             kalman.sensitivity_rollout(k + 1)
 
     def trajectory(self, z0: np.ndarray, y: np.ndarray, u: np.ndarray):
-        """Weighted output residuals (k+1, n_y), their Jacobian in z_0 (k+1, n_y, n_z), z_k and dz_k/dz_0."""
+        """Weighted output residuals (k+1, n_y), their Jacobian in z_0 (k+1, n_y, n_z), z_k and dz_k/dz_0,
+        for k >= 1 (anchor steps are)."""
         kalman, n_z, count = self.kalman, z0.size, y.shape[0]
         sigma = kalman.settings.anchor_sigma_y
         before = np.concatenate([kalman.u_before[None], u])  # y_i is measured under u_(i-1)
-        after = np.concatenate([u, u[-1:] if u.shape[0] else kalman.u_before[None]])  # the last one is unused
+        after = np.concatenate([u, u[-1:]])  # the last one is unused
         # Buffers in _Evaluator's layout: row i of a result is column i of the CasADi matrix.
         states, sensitivities, outputs, output_sensitivities = kalman.sensitivity_rollout(count)(
             z0, np.eye(n_z), before, after
         )
         residuals = (y - outputs) / sigma
         jacobian = -output_sensitivities.reshape(count, n_z, -1).transpose(0, 2, 1) / sigma
-        if count == 1:
-            return residuals, jacobian, z0.copy(), np.eye(n_z)
         last = count - 2  # z_(i+1) is the i-th
         return residuals, jacobian, states[last].copy(), sensitivities[last * n_z : (last + 1) * n_z].T.copy()
 
