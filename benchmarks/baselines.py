@@ -48,7 +48,7 @@ def from_stores(directory: Path, n: int, M: int, m: int, learner: str, seed: int
     ideal, nominal, train = open_store("ideal"), open_store("nominal"), open_store("train")
     if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
         raise ValueError("nominal.zarr: its x0s are not the ideal validation campaign's")
-    both = np.isin(ideal["status"].values, schema.SOLVED_CODES) & np.isin(nominal["status"].values, schema.SOLVED_CODES)
+    both = schema.usable_in_both(ideal["status"].values, nominal["status"].values)
     keep = np.flatnonzero(both)[:n]
     horizon = ideal.sizes["time"] - 1
     plant = get_model(ideal.attrs["model"])

@@ -45,7 +45,7 @@ def _baseline_flow():
     from prefect.artifacts import create_progress_artifact, update_progress_artifact
     from prefect.futures import as_completed
 
-    from flows.generate import PROGRESS_KEY, solve_time_quantiles, task_runner_for, workers_report_here
+    from flows.generate import PROGRESS_KEY, task_runner_for, workers_report_here
     from storage.store import TrajectoryStore
     from tasks.prefect_tasks import solve_chunk_task
 
@@ -74,20 +74,20 @@ def _baseline_flow():
                     future.result()
                     done += 1
                     update_progress_artifact(artifact_id=progress_id, progress=100.0 * done / n_chunks)
-        return {"solve_time": solve_time_quantiles(store), "wall_time": time.perf_counter() - started}
+        return {"solve_time": store.solve_time_summary(), "wall_time": time.perf_counter() - started}
 
     return generate_per_chunk_tasks
 
 
 def _run(flow_fn, config) -> dict:
     import numpy as np
-    import zarr
+
+    from storage.store import TrajectoryStore
 
     started = time.perf_counter()
     summary = flow_fn(config)
     wall = time.perf_counter() - started
-    group = zarr.open_group(config.store, mode="r")
-    solve_times = np.asarray(group["solve_time"][:])
+    solve_times = np.asarray(TrajectoryStore(config.store).dataset()["solve_time"].values)
     assert np.isfinite(solve_times).all(), "a scenario was left unsolved"
     workers = config.n_workers
     ideal = float(solve_times.sum()) / workers

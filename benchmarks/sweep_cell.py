@@ -79,7 +79,7 @@ def _baseline_fit_on_store(ds, M, m, learner, seed, *, n_q=None, evaluate_splits
     spec = learner_spec(learner)
     scenarios = None
     if n_q is not None:
-        solved = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
+        solved = ds["scenario"].values[schema.solved_mask(ds["status"].values)]
         scenarios = solved[:n_q]
     train = derive_training_set(ds, M, m, targets=spec.target_kind, bins=bins, scenarios=scenarios)
     estimator, scores = _baseline_fit(
@@ -131,7 +131,7 @@ def baseline_cell(train_ds, ideal_ds, nominal_ds, *, M, m, learner, seed, n_q, w
     plant = get_model(ideal_ds.attrs["model"])
     learned, scores, n_samples = _baseline_fit_on_store(train_ds, M, m, learner, seed, n_q=n_q)
     nominal, _, _ = _baseline_fit_on_store(nominal_ds, M, m, learner, seed, evaluate_splits=False)
-    solved = np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)
+    solved = schema.solved_mask(ideal_ds["status"].values)
     ideal = ideal_ds.isel(scenario=np.flatnonzero(solved))
     x0, w = ideal["x0"].values, ideal["w"].values
     horizon = ideal.sizes["time"] - 1

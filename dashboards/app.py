@@ -25,6 +25,9 @@ import xarray as xr
 from dashboards import catalog
 from dashboards.views import CampaignView, ControllersView, ExplorerView, LearningView, TradeoffView
 from figures import data
+from storage.baselines import baselines_url, open_baselines
+from storage.integrity import cheap_damage
+from storage.results import open_results
 
 # A server has no display; pyplot (if Panel loads it) picks its backend at the first figure, after this.
 matplotlib.use("Agg")
@@ -176,7 +179,7 @@ class FactoryDashboard:
         name = self.baselines_selector.value
         if name:
             try:
-                baselines = data.open_baselines(catalog.join(self.root, name))
+                baselines = open_baselines(baselines_url(catalog.join(self.root, name)))
                 self.controllers.show(baselines, name)
             except (FileNotFoundError, ValueError, KeyError) as error:
                 self.controllers.say(f"**Cannot read {name}/baselines.zarr:** {error}")
@@ -244,7 +247,7 @@ class FactoryDashboard:
         self.message.object = ""
         self.views.visible = True
         self._ds = ds
-        self.campaign.warn(catalog.damage(catalog.join(self.root, self.selector.value)))
+        self.campaign.warn(cheap_damage(catalog.join(self.root, self.selector.value)))
         self._stale |= {"Campaign", "Trajectory explorer"}
         self._render_stale()
         return True
@@ -281,7 +284,7 @@ class FactoryDashboard:
 
     def _damage_lines(self) -> str:
         try:
-            found = catalog.damage(catalog.join(self.root, self.selector.value))
+            found = cheap_damage(catalog.join(self.root, self.selector.value))
         except Exception:  # noqa: BLE001 - the error above already says what is wrong
             return ""
         return "".join(f"\n- {line}" for line in found) if found else ""
@@ -313,7 +316,7 @@ class FactoryDashboard:
             return
         directory = catalog.join(self.root, name)
         try:
-            results = data.open_results(directory)
+            results = open_results(directory)
         except (FileNotFoundError, ValueError, KeyError) as error:
             self.learning.say(f"**Cannot read {name}:** {error}")
             self.tradeoff.say(f"**Cannot read {name}:** {error}")

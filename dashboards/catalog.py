@@ -16,12 +16,11 @@ import os
 import numpy as np
 import xarray as xr
 
+from storage import schema
 from storage.settings import STORE_ROOT_ENV
 
 DEFAULT_STORE_ROOT = "runs/"
 MAX_DEPTH = 3
-RESULTS_STORE = "sweep.zarr"
-BASELINES_STORE = "baselines.zarr"
 
 
 def store_root(root: str | None = None) -> str:
@@ -48,9 +47,9 @@ def _walk(root: str) -> tuple[list[str], list[str], list[str]]:
                 continue
             name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
             relative = f"{prefix}{name}"
-            if name == RESULTS_STORE:
+            if name == schema.RESULTS_STORE:
                 results.append(prefix.rstrip("/") or ".")
-            elif name == BASELINES_STORE:
+            elif name == schema.BASELINES_STORE:
                 baselines.append(prefix.rstrip("/") or ".")
             elif name.endswith(".zarr"):
                 stores.append(relative)
@@ -121,7 +120,6 @@ def store_problem(url: str) -> str | None:
     Reads its metadata only: not a complete store, damaged metadata, a schema newer than
     this version writes, a model this process does not have (never imported to find out)."""
     from plants.model import ModelNotAvailable
-    from storage import schema
     from storage.store import TrajectoryStore
 
     try:
@@ -138,51 +136,3 @@ def store_problem(url: str) -> str | None:
     except Exception as error:  # noqa: BLE001 - whatever it is, this store alone is not shown
         return " ".join(str(error).split()) or type(error).__name__
     return None
-
-
-#: Decoded bytes of trajectories (x, u, y) the damage check reads in full; above it, a sample of chunks.
-DAMAGE_CHECK_BYTES = 32 * 2**20
-DAMAGE_SAMPLE_CHUNKS = 8
-
-
-def damage(url: str) -> list[str]:
-    """What ``mpc-factory check`` would report as damage that cheap checks find, one line
-    each: chunks of the 1-D variables that do not decode (all read), chunks of x, u, y
-    that do not decode (all of them in a small store, a sample in a large one), and solved
-    scenarios whose cost is not finite.  ``check`` reads and re-simulates everything."""
-    import zarr
-
-    from storage import schema
-    from storage.store import TrajectoryStore
-
-    store = TrajectoryStore(url)
-    group = zarr.open_group(store.url, mode="r", storage_options=store.storage_options)
-    found: list[str] = []
-
-    def decodes(name: str, chunk: int) -> np.ndarray | None:
-        start, stop = store.chunk_bounds(chunk)
-        try:
-            return np.asarray(group[name][start:stop])
-        except Exception as error:  # noqa: BLE001 - a truncated or garbled chunk file
-            found.append(f"unreadable chunk: {name}, chunk {chunk} (scenarios {start}..{stop - 1}): {error}")
-            return None
-
-    columns = {}
-    for name in ("status", "cost", "x0", "w", "iterations", "solve_time"):
-        parts = [decodes(name, chunk) for chunk in range(store.n_chunks)]
-        if all(part is not None for part in parts):
-            columns[name] = np.concatenate(parts)
-    trajectories = [name for name in ("x", "u", "y") if name in group]
-    size = sum(group[name].nbytes for name in trajectories)
-    chunks = list(range(store.n_chunks))
-    if size > DAMAGE_CHECK_BYTES and len(chunks) > DAMAGE_SAMPLE_CHUNKS:
-        chunks = sorted({int(i) for i in np.linspace(0, len(chunks) - 1, DAMAGE_SAMPLE_CHUNKS)})
-    for name in trajectories:
-        for chunk in chunks:
-            decodes(name, chunk)
-    if "status" in columns and "cost" in columns:
-        solved = np.isin(columns["status"], schema.SOLVED_CODES)
-        bad = np.flatnonzero(solved & ~np.isfinite(columns["cost"]))
-        if bad.size:
-            found.append(f"non-finite solved data: cost of {bad.size} solved scenarios (first {int(bad[0])})")
-    return found

@@ -1,7 +1,7 @@
 """``mpc-factory dashboard``: serve the Panel dashboard over the stores and sweep results,
 or (``--export report.html``) write its views to one self-contained HTML file.
 
-Registered by ``flows/cli.py`` as ``app.command("dashboard")(dashboard)``. Panel is
+Registered by ``flows/cli/__init__.py`` as ``app.command("dashboard")(dashboard)``. Panel is
 imported only when the command runs, so the other commands start as fast as before.
 """
 

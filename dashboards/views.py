@@ -23,6 +23,7 @@ import xarray as xr
 from bokeh.layouts import column
 
 from figures import data, interactive, static
+from storage import schema
 
 # Figures scale with the window (their aspect kept), up to their drawn size.
 MPL = dict(dpi=90, tight=False, format="png", sizing_mode="scale_width", max_width=900)
@@ -107,7 +108,7 @@ class CampaignView(_View):
         )
 
     def warn(self, damage: list[str]) -> None:
-        """Damage the cheap checks found (:func:`dashboards.catalog.damage`); empty: none."""
+        """Damage the cheap checks found (:func:`storage.integrity.cheap_damage`); empty: none."""
         self.damage.object = (
             "**Warning: this store is damaged** (`mpc-factory check` reports it in full):\n\n"
             + "\n".join(f"- {line}" for line in damage)
@@ -127,7 +128,7 @@ class CampaignView(_View):
             f"horizon {ds.sizes['time'] - 1}, chunks of {ds.attrs.get('chunk_size')}"
         )
         self.say("")
-        solved = sum(counts.get(n, 0) for n in ("solved", "solved_on_fallback"))
+        solved = schema.solved_count(counts)
         self.progress.value = int(round(100 * data.solved_fraction(counts)))
         self.progress_label.object = (
             f"**{solved} / {sum(counts.values())} solved ({100 * data.solved_fraction(counts):.0f} %)**, "
@@ -279,7 +280,7 @@ class ExplorerView(_View):
             f"m = {m} samples at k = {ks[0]} ... {ks[-1]} (shaded violet, marked)."
         )
         self.snapshot.object = f"Static export: scenario {sid}, M = {M}, m = {m} (the served dashboard chooses them)."
-        if status not in ("solved", "solved_on_fallback"):
+        if status not in schema.SOLVED_MEANINGS:
             self.problem.object = f"Scenario {sid} is {status}: it has no trajectory to draw."
             self.plots.visible = False
             return

@@ -68,8 +68,7 @@ def status_counts(ds: xr.Dataset) -> dict[str, int]:
 def solved_fraction(counts: dict[str, int]) -> float:
     """(solved + solved_on_fallback) / all scenarios; 0 for an empty campaign."""
     total = sum(counts.values())
-    solved = sum(counts.get(name, 0) for name in ("solved", "solved_on_fallback"))
-    return solved / total if total else 0.0
+    return schema.solved_count(counts) / total if total else 0.0
 
 
 def chunk_progress(ds: xr.Dataset) -> tuple[int, int]:
@@ -82,7 +81,7 @@ def chunk_progress(ds: xr.Dataset) -> tuple[int, int]:
 
 
 def solved_mask(ds: xr.Dataset) -> np.ndarray:
-    return np.isin(np.asarray(ds["status"].values), schema.SOLVED_CODES)
+    return schema.solved_mask(ds["status"].values)
 
 
 def solved_scenarios(ds: xr.Dataset) -> np.ndarray:
@@ -108,10 +107,8 @@ def solve_time_ecdf(ds: xr.Dataset) -> tuple[np.ndarray, np.ndarray]:
 
 def solve_time_quantiles(ds: xr.Dataset, q: tuple[float, ...] = SOLVE_TIME_QUANTILES) -> dict[float, float]:
     """Quantiles of the solve times (NaN when nothing was attempted)."""
-    times = solve_times(ds)
-    if times.size == 0:
-        return {float(p): float("nan") for p in q}
-    return {float(p): float(v) for p, v in zip(q, np.quantile(times, q), strict=True)}
+    summary = schema.solve_time_summary(ds["status"].values, ds["solve_time"].values, q)
+    return {float(p): summary.get(f"q{round(p * 100):02d}", float("nan")) for p in q}
 
 
 def iterations(ds: xr.Dataset) -> np.ndarray:
@@ -242,13 +239,6 @@ CONTROLLER_LABELS = {
 }
 #: Scalars whose interval the sweep stores beside them (``<name>_low``, ``<name>_high``).
 INTERVAL_VARIABLES = ("recovered_advantage", "recovered_ratio_of_means")
-
-
-def open_results(results_dir) -> xr.Dataset:
-    """The sweep's results Dataset ``<results_dir>/sweep.zarr``, opened lazily."""
-    return xr.open_dataset(
-        str(Path(results_dir) / "sweep.zarr"), engine="zarr", zarr_format=3, chunks=None, cache=False
-    )
 
 
 def grid(results: xr.Dataset) -> dict[str, list]:
@@ -474,16 +464,6 @@ def controller_colour(name: str) -> str:
 
     digest = int(hashlib.sha1(str(name).encode()).hexdigest(), 16)
     return OTHER_COLOURS[digest % len(OTHER_COLOURS)]
-
-
-BASELINES_STORE = "baselines.zarr"
-
-
-def open_baselines(directory) -> xr.Dataset:
-    """``<directory>/baselines.zarr`` (storage.baselines), opened lazily."""
-    return xr.open_dataset(
-        str(Path(directory) / BASELINES_STORE), engine="zarr", zarr_format=3, chunks=None, cache=False
-    )
 
 
 def baselines_context(baselines: xr.Dataset) -> dict:

@@ -203,7 +203,7 @@ def _prepare_run(config: AggregateConfig) -> _Run:
     warmup = warmup_policy(config.warmup, train.attrs["model"])
     switch_times = switch_schedule(train.sizes["time"] - 1, config.switch_stride, config.first_switch)
     _check_cloud_seeds(config, train, ideal)
-    solved = np.isin(ideal["status"].values, schema.SOLVED_CODES)
+    solved = schema.solved_mask(ideal["status"].values)
     scenarios = ideal["scenario"].values[solved]
     j_replay = nominal_replay_costs(ideal, nominal, scenarios)
     return _Run(

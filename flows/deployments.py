@@ -20,6 +20,7 @@ from prefect.deployments.runner import RunnerDeployment
 from prefect.schedules import Cron
 
 from flows.aggregate import AggregateConfig, aggregate
+from flows.cli.options import DASK_ADDRESS, WORKERS
 from flows.config import GenerateConfig
 from flows.deploy_settings import DASK_ADDRESS_ENV, STORE_ROOT_ENV
 from flows.generate import generate
@@ -150,20 +151,14 @@ def serve_command(
             f"default: {DEFAULT_STORE_ROOT})."
         ),
     ] = None,
-    dask_address: Annotated[
-        str | None,
-        typer.Option(help=f"Dask scheduler for every run (env {DASK_ADDRESS_ENV}; default: a LocalCluster per run)."),
-    ] = None,
+    dask_address: Annotated[str | None, DASK_ADDRESS] = None,
     nightly_cron: Annotated[str, typer.Option(help="Cron schedule of generate-nightly.")] = DEFAULT_NIGHTLY_CRON,
     timezone: Annotated[str, typer.Option(help="Timezone of the nightly schedule (IANA name).")] = "UTC",
     nightly_config: Annotated[
         Path | None,
         typer.Option(help="JSON file of GenerateConfig fields for the nightly campaign (store may contain {date})."),
     ] = None,
-    workers: Annotated[
-        int | None,
-        typer.Option(min=1, help="LocalCluster workers in the deployments' defaults (default: one per core)."),
-    ] = None,
+    workers: Annotated[int | None, WORKERS] = None,
 ) -> None:
     """Register and serve the deployments of every flow (generate, generate-nightly, sweep,
     reproduce, aggregate) with the Prefect API at PREFECT_API_URL; runs execute in this process."""

@@ -44,8 +44,6 @@ from typing import Any
 import dask
 import distributed
 import distributed.utils
-import numpy as np
-import zarr
 from prefect import flow, get_run_logger
 from prefect.artifacts import (
     create_markdown_artifact,
@@ -59,7 +57,6 @@ from prefect_dask import DaskTaskRunner
 from flows.config import ClusterOptions, GenerateConfig
 from flows.runs import current_run_id, label_this_run, link_resumed
 from optimal_control.ocp import check_solver_options
-from storage import schema
 from storage.lease import StoreLease, held
 from storage.store import TrajectoryStore
 from tasks.prefect_tasks import ChunksFailed, solve_chunks_task
@@ -67,7 +64,6 @@ from tasks.solving import prepare_solver
 
 PROGRESS_KEY = "generate-progress"
 SUMMARY_KEY = "generate-summary"
-QUANTILES = (0.0, 0.1, 0.5, 0.9, 0.99, 1.0)
 
 # Callbacks of the process that runs the flow (the CLI's progress bar), called once
 # when the plan is known and once per finished chunk.  Not a flow parameter: Prefect
@@ -135,19 +131,6 @@ def workers_report_here() -> Iterator[None]:
         return
     with temporary_settings(updates={PREFECT_API_URL: str(context.client.api_url).rstrip("/")}):
         yield
-
-
-def solve_time_quantiles(store: TrajectoryStore) -> dict[str, float]:
-    """Quantiles, mean and sum of the wall seconds of every attempted scenario."""
-    group = zarr.open_group(store.url, mode="r", storage_options=store.storage_options)
-    status = np.asarray(group["status"][:])
-    times = np.asarray(group["solve_time"][:])[status != schema.PENDING]
-    times = times[np.isfinite(times)]
-    if times.size == 0:
-        return {}
-    result = {f"q{round(q * 100):02d}": float(np.quantile(times, q)) for q in QUANTILES}
-    result.update(mean=float(times.mean()), sum=float(times.sum()), n=int(times.size))
-    return result
 
 
 def _timing_lines(timings: dict) -> list[str]:
@@ -415,7 +398,7 @@ def _summary(
         "chunks_failed": sorted(failed),
         "scenarios_solved": int(sum(result["scenarios"] for result in solved)),
         "counts": store.counts(),
-        "solve_time": solve_time_quantiles(store),
+        "solve_time": store.solve_time_summary(),
         "task_wall_time": float(sum(result["wall_time"] for result in solved)),
         "timings": timings,
     }

@@ -13,6 +13,7 @@ deadline, the server's last log lines and what to do.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -22,6 +23,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 from flows.environment import STARTUP_TIMEOUT_ENV, InvalidSetting
@@ -229,3 +231,48 @@ class TemporaryServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+@contextlib.contextmanager
+def reporting_to_prefect(command: str, say, warn) -> Iterator[None]:
+    """Report the runs of ``command`` to PREFECT_API_URL, or to a temporary local server
+    started for it (in its own session, stopped with this process).  Runs that an earlier
+    command left Running when it died are reconciled first; ``say`` and ``warn`` print."""
+    from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
+
+    from flows.runs import reconcile_and_report
+
+    api_url = PREFECT_API_URL.value()
+    if api_url:
+        say(f"Prefect: reporting to {api_url}")
+        reconcile_and_report(command, say, warn)
+        yield
+        return
+    say(
+        f"Prefect: no PREFECT_API_URL, running on a temporary local server (runs recorded under {PREFECT_HOME.value()})"
+    )
+    server = TemporaryServer(dies_with_parent=True)
+    say(f"Starting temporary server on http://127.0.0.1:{server.port} (waiting up to {server.timeout:g} s)")
+    server.start()
+    say(f"temporary server answered in {server.startup_seconds:.1f} s")
+    try:
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            reconcile_and_report(command, say, warn)
+            yield
+    finally:
+        if server.running():
+            _drain_to(server)
+        server.stop()
+
+
+def _drain_to(server: TemporaryServer) -> None:
+    """The run's last logs and events go to the server before it stops: Prefect's senders
+    would otherwise retry a dead server for a minute at exit."""
+    try:
+        from prefect.events.worker import EventsWorker
+        from prefect.logging.handlers import APILogWorker
+
+        APILogWorker.drain_all(timeout=10)
+        EventsWorker.drain_all(timeout=10)
+    except Exception:  # noqa: BLE001 - logs are best effort, the stop is not
+        pass

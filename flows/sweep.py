@@ -24,6 +24,7 @@ from flows.generate import task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from learning.learners import LEARNERS
 from plants.model import get_model
+from storage import schema
 from storage.results import cell_key, load_cell, save_cell, write_results
 from storage.store import TrajectoryStore
 from storage.training import check_window_lengths
@@ -132,7 +133,7 @@ def _checked_against_stores(config: SweepConfig, train: TrajectoryStore) -> tupl
     train_horizon = train.spec.grid.horizon
     for M, m in itertools.product(config.M, config.m):
         check_window_lengths(M, m, min(horizon, train_horizon))
-    n_solved = train.counts()["solved"] + train.counts()["solved_on_fallback"]
+    n_solved = schema.solved_count(train.counts())
     for n_q in config.n_q or []:
         if n_q > n_solved:
             raise ValueError(f"n_q: must be <= {n_solved} (solved scenarios of {train.url}), got {n_q}")

@@ -9,8 +9,6 @@ import json
 import sys
 import time
 
-import numpy as np
-
 
 def main():
     from closed_loop.metrics import gap_to_ideal, recovered_advantage
@@ -23,7 +21,7 @@ def main():
     train = TrajectoryStore(f"{root}/train.zarr").load()
     ideal = TrajectoryStore(f"{root}/ideal.zarr").load()
     nominal = TrajectoryStore(f"{root}/nominal.zarr").load()
-    solved = np.isin(ideal["status"].values, schema.SOLVED_CODES)
+    solved = schema.solved_mask(ideal["status"].values)
     ids = ideal["scenario"].values[solved]
     j_star = ideal["cost"].values[solved]
     j_rep = nominal_replay_costs(ideal, nominal, ids)

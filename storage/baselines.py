@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from storage import schema
 from storage.results import load_record, save_record
 from storage.store import load_here
 
@@ -125,11 +126,17 @@ def assemble(records: list[dict]) -> xr.Dataset:
     return ds
 
 
+def baselines_url(directory) -> str:
+    """Where the baselines stage of ``directory`` keeps its Dataset."""
+    return str(Path(directory) / schema.BASELINES_STORE)
+
+
 def write_baselines(directory, records: list[dict]) -> str:
-    url = str(Path(directory) / "baselines.zarr")
+    url = baselines_url(directory)
     assemble(records).to_zarr(url, mode="w", zarr_format=3)
     return url
 
 
 def open_baselines(url) -> xr.Dataset:
+    """The baselines Dataset at ``url`` (:func:`baselines_url`), read into memory (it is small)."""
     return load_here(xr.open_zarr(str(url), zarr_format=3))

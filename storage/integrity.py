@@ -209,7 +209,7 @@ def _check_status(store: TrajectoryStore, data: dict[str, np.ndarray], report: I
 def _check_solved_data(data: dict[str, np.ndarray], report: IntegrityReport) -> np.ndarray:
     """Solved scenarios must hold finite data, no input after the horizon, and start at
     their x0; returns the solved scenarios with finite data (the ones the model checks take)."""
-    solved = np.isin(data["status"], schema.SOLVED_CODES)
+    solved = schema.solved_mask(data["status"])
     finite = (
         np.isfinite(data["x"]).all(axis=(1, 2))
         & np.isfinite(data["u"][:, :-1]).all(axis=(1, 2))
@@ -260,3 +260,47 @@ def _resimulated(plant: PlantModel, data: dict[str, np.ndarray], scenario: int, 
         state_error=float(np.max(np.abs(x_ref - stored_x)) / (1.0 + np.max(np.abs(stored_x)))),
         cost_error=abs(cost_ref - stored_cost) / (1.0 + abs(stored_cost)),
     )
+
+
+#: Decoded bytes of trajectories (x, u, y) the damage check reads in full; above it, a sample of chunks.
+DAMAGE_CHECK_BYTES = 32 * 2**20
+DAMAGE_SAMPLE_CHUNKS = 8
+
+
+def cheap_damage(url: str) -> list[str]:
+    """What ``mpc-factory check`` would report as damage that cheap checks find, one line
+    each: chunks of the 1-D variables that do not decode (all read), chunks of x, u, y
+    that do not decode (all of them in a small store, a sample in a large one), and solved
+    scenarios whose cost is not finite.  ``check`` reads and re-simulates everything."""
+    store = TrajectoryStore(url)
+    group = store.group()
+    found: list[str] = []
+
+    def decodes(name: str, chunk: int) -> np.ndarray | None:
+        start, stop = store.chunk_bounds(chunk)
+        try:
+            return np.asarray(stored_array(group, name)[start:stop])
+        except Exception as error:  # noqa: BLE001 - a truncated or garbled chunk file, a group in its place
+            found.append(f"unreadable chunk: {name}, chunk {chunk} (scenarios {start}..{stop - 1}): {error}")
+            return None
+
+    columns: dict[str, np.ndarray] = {}
+    for name in ("status", "cost", "x0", "w", "iterations", "solve_time"):
+        parts = [decodes(name, chunk) for chunk in range(store.n_chunks)]
+        decoded = [part for part in parts if part is not None]
+        if len(decoded) == len(parts):
+            columns[name] = np.concatenate(decoded)
+    trajectories = [name for name in ("x", "u", "y") if name in group]
+    size = sum(stored_array(group, name).nbytes for name in trajectories)
+    chunks = list(range(store.n_chunks))
+    if size > DAMAGE_CHECK_BYTES and len(chunks) > DAMAGE_SAMPLE_CHUNKS:
+        chunks = sorted({int(i) for i in np.linspace(0, len(chunks) - 1, DAMAGE_SAMPLE_CHUNKS)})
+    for name in trajectories:
+        for chunk in chunks:
+            decodes(name, chunk)
+    if "status" in columns and "cost" in columns:
+        solved = schema.solved_mask(columns["status"])
+        bad = np.flatnonzero(solved & ~np.isfinite(columns["cost"]))
+        if bad.size:
+            found.append(f"non-finite solved data: cost of {bad.size} solved scenarios (first {int(bad[0])})")
+    return found

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from storage import schema
+
 GRID_DIMS = ("M", "m", "n_q", "learner", "seed")
 SCALAR_VARIABLES = (
     "recovered_advantage",
@@ -108,7 +110,17 @@ def assemble(records: list[dict]) -> xr.Dataset:
     return ds
 
 
+def results_url(results_dir) -> str:
+    """Where the sweep's results Dataset of ``results_dir`` lives."""
+    return str(Path(results_dir) / schema.RESULTS_STORE)
+
+
+def open_results(results_dir) -> xr.Dataset:
+    """The sweep's results Dataset ``<results_dir>/sweep.zarr``, opened lazily."""
+    return xr.open_dataset(results_url(results_dir), engine="zarr", zarr_format=3, chunks=None, cache=False)
+
+
 def write_results(results_dir, records: list[dict]) -> str:
-    url = str(Path(results_dir) / "sweep.zarr")
+    url = results_url(results_dir)
     assemble(records).to_zarr(url, mode="w", zarr_format=3)
     return url

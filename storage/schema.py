@@ -1,4 +1,6 @@
-"""The store contract (DESIGN.md): names, dims, codes and attributes of a campaign."""
+"""The store contract, in one place: the names, dims, codes and attributes of a
+campaign store (docs/architecture.md, "The store contract"), which scenarios count as
+solved, and the file names of the result datasets beside the stores."""
 
 from __future__ import annotations
 
@@ -16,6 +18,46 @@ PENDING, SOLVED, SOLVED_ON_FALLBACK, FAILED = 0, 1, 2, 3
 STATUS_MEANINGS = ("pending", "solved", "solved_on_fallback", "failed")
 SOLVED_CODES = (SOLVED, SOLVED_ON_FALLBACK)
 STATUS_BY_OUTCOME = {"solved": SOLVED, "solved_on_fallback": SOLVED_ON_FALLBACK, "failed": FAILED}
+SOLVED_MEANINGS = tuple(STATUS_MEANINGS[code] for code in SOLVED_CODES)
+
+#: The sweep flow's results Dataset, ``<results>/sweep.zarr`` (storage.results).
+RESULTS_STORE = "sweep.zarr"
+#: The baselines flow's closed-loop Dataset, ``<out>/baselines.zarr`` (storage.baselines).
+BASELINES_STORE = "baselines.zarr"
+
+#: Quantiles of the solve time that summaries and the dashboard report.
+SOLVE_TIME_QUANTILES = (0.0, 0.1, 0.5, 0.9, 0.99, 1.0)
+
+
+def solved_mask(status) -> np.ndarray:
+    """Which scenarios hold an optimum (solved, or solved on the fallback solver)."""
+    return np.isin(np.asarray(status), SOLVED_CODES)
+
+
+def usable_in_both(ideal_status, nominal_status) -> np.ndarray:
+    """Scenarios of a validation cloud solved in both its ideal (true w) and its nominal
+    (w0) campaign: the only ones a comparison of the two may use."""
+    return solved_mask(ideal_status) & solved_mask(nominal_status)
+
+
+def solved_count(counts: dict[str, int]) -> int:
+    """Solved scenarios of a counts mapping (``TrajectoryStore.counts()``)."""
+    return sum(counts.get(name, 0) for name in SOLVED_MEANINGS)
+
+
+def solve_time_summary(status, solve_time, quantiles=SOLVE_TIME_QUANTILES) -> dict[str, float]:
+    """``q10``, ``q50``, ... (``q100`` the max), ``mean``, ``sum`` and ``n`` of the wall
+    seconds of every attempted scenario with a finite time; empty if there is none."""
+    times = np.asarray(solve_time, dtype=float)[np.asarray(status) != PENDING]
+    times = times[np.isfinite(times)]
+    if times.size == 0:
+        return {}
+    summary = {
+        f"q{round(q * 100):02d}": float(v) for q, v in zip(quantiles, np.quantile(times, quantiles), strict=True)
+    }
+    summary.update(mean=float(times.mean()), sum=float(times.sum()), n=int(times.size))
+    return summary
+
 
 # IPOPT's return statuses that a campaign records, as CF flags; anything else is "other".
 IPOPT_STATUSES = (

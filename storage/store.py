@@ -574,9 +574,18 @@ class TrajectoryStore:
         """The whole store in memory."""
         return load_here(self.dataset())
 
+    def group(self) -> zarr.Group:
+        """The store's zarr group, read-only: for readers that must see each chunk as
+        written (a damage scan), where xarray would hide a chunk that does not decode."""
+        return zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
+
     def status(self) -> np.ndarray:
-        group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
-        return np.asarray(stored_array(group, "status")[:])
+        return np.asarray(stored_array(self.group(), "status")[:])
+
+    def solve_time_summary(self) -> dict[str, float]:
+        """:func:`storage.schema.solve_time_summary` of the stored solve times."""
+        group = self.group()
+        return schema.solve_time_summary(stored_array(group, "status")[:], stored_array(group, "solve_time")[:])
 
     @property
     def n_scenarios(self) -> int:

@@ -100,7 +100,7 @@ def derive_training_set(
     check_window_lengths(M, m, horizon)
     if targets not in ("classes", "inputs"):
         raise ValueError(f"targets: must be 'classes' or 'inputs', got {targets!r}")
-    ids = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
+    ids = ds["scenario"].values[schema.solved_mask(ds["status"].values)]
     if scenarios is not None:
         ids = ids[np.isin(ids, np.asarray(scenarios))]
     class_bins = _class_bins(ds, bins) if targets == "classes" else None

@@ -133,7 +133,7 @@ def validation_costs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop cost of ``controller`` on the solved validation scenarios; returns
     (scenario ids, costs)."""
-    ideal = ideal_ds.isel(scenario=np.flatnonzero(np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)))
+    ideal = ideal_ds.isel(scenario=np.flatnonzero(schema.solved_mask(ideal_ds["status"].values)))
     config = _campaign_of(ideal_ds)
     run = simulate_closed_loop(
         get_model(ideal_ds.attrs["model"]),

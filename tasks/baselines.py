@@ -47,7 +47,7 @@ def usable_scenarios(ideal_url: str, nominal_url: str) -> list[int]:
     """Validation scenario ids solved in both the ideal and the nominal campaign."""
     ideal, nominal = TrajectoryStore(ideal_url), TrajectoryStore(nominal_url)
     ids = ideal.dataset()["scenario"].values
-    both = np.isin(ideal.status(), schema.SOLVED_CODES) & np.isin(nominal.status(), schema.SOLVED_CODES)
+    both = schema.usable_in_both(ideal.status(), nominal.status())
     return [int(s) for s in ids[both]]
 
 

@@ -46,7 +46,7 @@ class CellResult:
 
 def solved_ids(ds: xr.Dataset, limit: int | None = None) -> np.ndarray:
     """Ids of the solved scenarios of a store, the first ``limit`` (n_q) of them when given."""
-    ids = ds["scenario"].values[np.isin(ds["status"].values, schema.SOLVED_CODES)]
+    ids = ds["scenario"].values[schema.solved_mask(ds["status"].values)]
     if limit is not None:
         if limit > ids.size:
             raise ValueError(f"n_q: must be <= {ids.size} (solved scenarios in the store), got {limit}")
@@ -127,7 +127,7 @@ def evaluate_cell(
         train_ds, M, m, learner, seed, n_q=n_q, validation_ds=ideal_ds if scores == "held_out" else None
     )
     nominal, _ = fit_on_store(nominal_ds, M, m, learner, seed, evaluate_splits=False)
-    solved = np.isin(ideal_ds["status"].values, schema.SOLVED_CODES)
+    solved = schema.solved_mask(ideal_ds["status"].values)
     ideal = ideal_ds.isel(scenario=np.flatnonzero(solved))
     x0, w = ideal["x0"].values, ideal["w"].values
     horizon = ideal.sizes["time"] - 1
@@ -172,9 +172,7 @@ def nominal_replay_costs(ideal_ds: xr.Dataset, nominal_ds: xr.Dataset, scenarios
     ideal, nominal = ideal_ds.sel(scenario=ids), nominal_ds.sel(scenario=ids)
     if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
         raise ValueError("nominal store: its x0s are not the ideal validation campaign's")
-    usable = np.isin(ideal["status"].values, schema.SOLVED_CODES) & np.isin(
-        nominal["status"].values, schema.SOLVED_CODES
-    )
+    usable = schema.usable_in_both(ideal["status"].values, nominal["status"].values)
     costs = np.full(ids.size, np.nan)
     if not usable.any():
         return costs

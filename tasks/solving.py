@@ -119,7 +119,7 @@ def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None =
     return {
         "chunk": chunk_index,
         "scenarios": stop - start,
-        "solved": int(np.isin(results.status, schema.SOLVED_CODES).sum()),
+        "solved": int(schema.solved_mask(results.status).sum()),
         "solved_on_fallback": int(np.sum(results.status == schema.SOLVED_ON_FALLBACK)),
         "failed": int(np.sum(results.status == schema.FAILED)),
         "solve_times": [float(t) for t in results.solve_time],

@@ -12,6 +12,8 @@ from dashboards import catalog
 from dashboards.app import FactoryDashboard
 from dashboards.views import CampaignView, ExplorerView, LearningView, TradeoffView
 from figures import data, static
+from storage.baselines import baselines_url, open_baselines
+from storage.results import open_results
 from storage.settings import STORE_ROOT_ENV
 from tasks.solving import solve_chunk
 
@@ -146,7 +148,7 @@ def test_harvested_samples_are_the_papers_window_and_refuse_what_does_not_fit():
 
 def test_sweep_numbers_equal_the_cell_records(factory_root):
     root, records = factory_root
-    results = data.open_results(root / "results")
+    results = open_results(root / "results")
     assert data.grid(results)["M"] == list(GRID["M"]) and data.grid(results)["m"] == list(GRID["m"])
     assert data.controllers(results)[:3] == ["J_ideal", "J_nominal", "J_learned"]
     curve = data.curves(results, "recovered_advantage", GRID["n_q"], GRID["learner"])
@@ -297,7 +299,7 @@ def test_explorer_draws_the_chosen_scenario_window_and_samples(factory_root):
 
 def test_learning_view_follows_the_chosen_cell(factory_root):
     root, records = factory_root
-    results = data.open_results(root / "results")
+    results = open_results(root / "results")
     view = LearningView()
     view.show(results, data.load_records(root / "results"), "results")
     assert view.current_cell() == {"M": 2, "m": 6, "n_q": 12, "learner": "rf_classifier", "seed": 0}
@@ -317,7 +319,7 @@ def test_learning_view_follows_the_chosen_cell(factory_root):
 
 def test_tradeoff_view_draws_the_grid_and_the_cell(factory_root):
     root, records = factory_root
-    results = data.open_results(root / "results")
+    results = open_results(root / "results")
     view = TradeoffView()
     view.show(results, "results")
     assert view.variable.value == "recovered_ratio_of_means"
@@ -403,7 +405,7 @@ def test_controllers_view_shows_every_controller_of_the_baselines_dataset(baseli
     ds = xr.open_zarr(url).load()
     names = [str(n) for n in ds["controller"].values]
     view = ControllersView()
-    view.show(data.open_baselines(root / "baselines"), "baselines")
+    view.show(open_baselines(baselines_url(root / "baselines")), "baselines")
     costs = {n: ds["cost"].sel(controller=n).values for n in names}
     paper = next(n for n in names if n.startswith("paper's nominal"))
     expected = compare_controllers(costs, ds["J_ideal"].values, baselines=[REPLAY, paper])

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from flows.prefect_server import free_port
+from storage.baselines import baselines_url, open_baselines
 from tasks.solving import solve_chunk
 from tests.browser import launch_chromium, requires_chromium
 
@@ -247,9 +248,7 @@ def test_every_view_renders_and_follows_its_widgets(served, screenshots):
 
 
 def baselines_ds(root):
-    from figures import data
-
-    return data.open_baselines(root / "baselines").load()
+    return open_baselines(baselines_url(root / "baselines"))
 
 
 def stored_loop(root, scenario, controller="ideal replay", variable="y"):

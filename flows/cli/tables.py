@@ -1,0 +1,86 @@
+"""The tables the commands print at the end of a run."""
+
+from __future__ import annotations
+
+from rich.table import Table
+
+from flows.cli.session import console, say
+
+
+def print_table(title: str, columns: tuple[str, ...], rows: list[list[str]], report: str | None = None) -> None:
+    """A summary table, then where the report is."""
+    table = Table(*columns, title=title)
+    for row in rows:
+        table.add_row(*row)
+    console.print(table)
+    if report is not None:
+        say(f"report: {report}")
+
+
+def percent_ci(value: float, interval) -> str:
+    return f"{value:.1%} [{interval[0]:.1%}, {interval[1]:.1%}]"
+
+
+def print_generate_summary(summary: dict) -> None:
+    print_table(summary["store"], ("status", "scenarios"), [[name, str(n)] for name, n in summary["counts"].items()])
+    times = summary["solve_time"]
+    if times:
+        say(
+            f"solve time: median {times['q50']:.3g} s, p90 {times['q90']:.3g} s, "
+            f"max {times['q100']:.3g} s, sum {times['sum']:.3g} s over {times['n']}"
+        )
+    say(
+        f"{len(summary['chunks_solved'])} chunks solved in this run "
+        f"({summary['scenarios_solved']} scenarios), wall {summary['wall_time']:.1f} s"
+    )
+    say(f"open it with: xarray.open_zarr({summary['store']!r})")
+
+
+def print_reproduce_summary(summary: dict, config) -> None:
+    columns = (
+        "m",
+        "samples",
+        "ideal gain",
+        "learned gain",
+        "recovered (paper reading) [95 % CI]",
+        "ratio of means [95 % CI]",
+        "test acc. (by scenario)",
+    )
+    rows = [
+        [
+            str(row["m"]),
+            str(row["samples"]),
+            f"{row['gain_ideal']:.1%}",
+            f"{row['gain_learned']:.1%}",
+            percent_ci(row["recovered_advantage"], row["ci"]),
+            percent_ci(row["ratio_of_means"], row["ratio_ci"]),
+            "–" if row["test_accuracy"] != row["test_accuracy"] else f"{row['test_accuracy']:.1%}",
+        ]
+        for row in summary["rows"]
+    ]
+    title = f"Closed loop on the validation cloud, {config.model}, M = {config.with_plant_sizes().M}"
+    print_table(title, columns, rows, summary["report"])
+
+
+def print_aggregate_summary(summary: dict, config, stored_model: str) -> None:
+    columns = (
+        "round",
+        "relabel solves",
+        "mean J",
+        "gap to J* [95 % CI]",
+        "vs round 0",
+        "advantage over the nominal replay [95 % CI]",
+    )
+    rows = [
+        [
+            str(row["round"]),
+            str(row["relabel_solves"]),
+            f"{row['mean_cost']:.4f}",
+            percent_ci(row["gap"], row["gap_ci"]),
+            f"{row['gap_vs_round0']:.2f}",
+            percent_ci(row["advantage_over_replay"], row["advantage_ci"]),
+        ]
+        for row in summary["rounds"]
+    ]
+    title = f"Learned output feedback on the validation cloud, {stored_model}, M = {config.M}, m = {config.m}"
+    print_table(title, columns, rows, summary["report"])
