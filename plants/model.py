@@ -7,7 +7,9 @@ writing one module under ``plants/models/`` (or any importable module) that call
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import importlib.util
 import math
 import os
 import pkgutil
@@ -353,6 +355,7 @@ MODEL_PATHS_ENV = "MPC_FACTORY_MODEL_PATHS"
 
 _TRUSTED: set[str] = set()
 _IMPORTED: dict[str, PlantModel] = {}
+_SOURCES: dict[str, str] = {}  # a plant's name -> the module:attr it was first imported as
 
 
 class ModelNotAvailable(ValueError):
@@ -430,5 +433,32 @@ def get_model(name: str) -> PlantModel:
         if not isinstance(model, PlantModel):
             raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
         _IMPORTED[name] = register_model(model)
+        _SOURCES.setdefault(model.name, name)
         return model
     raise ModelNotAvailable(f"model: unknown model {name!r}; registered models are {available_models()}")
+
+
+def module_source(model_name: str) -> str | None:
+    """The ``module:attr`` the plant called ``model_name`` was imported as here, or None
+    (a registered plant, or one this process has not imported)."""
+    return _SOURCES.get(model_name)
+
+
+def module_file_sha256(source: str) -> str:
+    """SHA-256 of the file that defines ``module:attr`` (found, not executed: only its
+    parent packages, if any, are imported to locate it)."""
+    module_name = source.partition(":")[0]
+    module = sys.modules.get(module_name)
+    path = getattr(module, "__file__", None)
+    if path is None:
+        for directory in os.environ.get(MODEL_PATHS_ENV, "").split(os.pathsep):
+            if directory and directory not in sys.path:
+                sys.path.append(directory)
+        try:
+            spec = importlib.util.find_spec(module_name)
+        except (ImportError, ValueError) as error:
+            raise ModelNotAvailable(f"model_source: cannot find {source!r} ({type(error).__name__})") from None
+        path = spec.origin if spec is not None else None
+        if path is None or not Path(path).is_file():
+            raise ModelNotAvailable(f"model_source: cannot find the file of {source!r} on sys.path")
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

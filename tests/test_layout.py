@@ -41,7 +41,7 @@ MODULE_ORDER = {
         "simulation",
         "baselines",
     ],
-    "learning": ["learners", "export"],
+    "learning": ["learners", "sealed_directory", "safe_estimator", "controller_schema", "export"],
 }
 
 

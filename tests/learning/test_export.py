@@ -8,6 +8,7 @@ from sklearn.preprocessing import FunctionTransformer
 from closed_loop.simulation import simulate_closed_loop
 from learning.export import OutputFeedback, export_controller, load_controller
 from learning.learners import fit_controller
+from learning.sealed_directory import seal_directory
 from plants.labels import PAPER_BINS
 from plants.sampling import draw_scenarios
 
@@ -52,7 +53,8 @@ def test_foreign_types_are_refused(tmp_path, controller, function):
     """An estimator smuggling a function reference (here eval) is not loaded."""
     export_controller(controller, tmp_path / "ctl", output_names=["x2"], dt=0.02)
     skops.io.dump(FunctionTransformer(func=function), tmp_path / "ctl" / "model.skops")
-    with pytest.raises(ValueError, match="refuses to load types outside scikit-learn/numpy"):
+    seal_directory(tmp_path / "ctl")  # whoever swaps the file can rewrite the manifest too
+    with pytest.raises(ValueError, match="FunctionTransformer.*not types the exporter writes"):
         load_controller(tmp_path / "ctl")
 
 
