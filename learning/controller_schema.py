@@ -183,18 +183,21 @@ def check_against_plant(description: ControllerDescription, plant: PlantModel) -
     for name, own in (("input_lower", plant.input_lower), ("input_upper", plant.input_upper)):
         if list(getattr(description, name)) != [float(v) for v in own]:
             raise ControllerRefused(
-                f"{name}: must equal plant {plant.name!r}'s {list(own)}, got {getattr(description, name)}"
+                f"{name}: must equal {list(own)}, the bounds of plant {plant.name!r}; got {getattr(description, name)}"
             )
     if list(description.output_names) != list(plant.output_names):
         raise ControllerRefused(
-            f"output_names: must be plant {plant.name!r}'s {list(plant.output_names)}, got {description.output_names}"
+            f"output_names: must be {list(plant.output_names)}, the outputs of plant {plant.name!r}; "
+            f"got {description.output_names}"
         )
     windows = [("M", description.M)]
     if description.feature_map is not None:
         windows.append(("feature_map.M", description.feature_map.M))
     for name, value in windows:
         if value > plant.horizon:
-            raise ControllerRefused(f"{name}: must be in 0..{plant.horizon} (plant {plant.name!r}'s N), got {value}")
+            raise ControllerRefused(
+                f"{name}: must be in 0..{plant.horizon} (the horizon N of plant {plant.name!r}), got {value}"
+            )
 
 
 def expected_features(description: ControllerDescription, plant: PlantModel | None) -> int:

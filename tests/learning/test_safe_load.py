@@ -7,6 +7,7 @@ import io
 import json
 import os
 import zipfile
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -160,13 +161,25 @@ def _edited(exported_reactor, tmp_path, name, **fields):
 @pytest.mark.parametrize(
     ("name", "fields", "match"),
     [
-        ("wide", {"input_upper": [10.0], "bins": {"values": [0.049, 0.11, 5.0]}}, r"input_upper: must equal plant"),
+        (
+            "wide",
+            {"input_upper": [10.0], "bins": {"values": [0.049, 0.11, 5.0]}},
+            r"input_upper: must equal \[0.449\], the bounds of plant 'parallel_reactor'; got \[10.0\]",
+        ),
         ("nan", {"input_upper": [float("nan")]}, r"input_upper.0: Input should be a finite number"),
         ("huge_m", {"M": 1_000_000_000}, r"M: Input should be less than or equal to 10000"),
-        ("long_m", {"M": 300}, r"M: must be in 0..250 \(plant 'parallel_reactor''s N\)"),
-        ("other_plant", {"model": "van_der_pol"}, r"input_lower: must equal plant 'van_der_pol'"),
+        ("long_m", {"M": 300}, r"M: must be in 0..250 \(the horizon N of plant 'parallel_reactor'\), got 300"),
+        (
+            "other_plant",
+            {"model": "van_der_pol"},
+            r"input_lower: must equal \[-1.0\], the bounds of plant 'van_der_pol'",
+        ),
         ("features", {"M": 4}, r"n_features_in_ must be 5 \(what the feature map makes\), got 4"),
-        ("outputs", {"output_names": ["x1"]}, r"output_names: must be plant 'parallel_reactor''s \['x2'\]"),
+        (
+            "outputs",
+            {"output_names": ["x1"]},
+            r"output_names: must be \['x2'\], the outputs of plant 'parallel_reactor'",
+        ),
         ("bins", {"bins": {"values": [0.049, 0.11, 0.5]}}, r"bins: class values of input 0 must lie in"),
         ("string_m", {"M": "3"}, r"M: Input should be a valid integer"),
         ("learner", {"learner": "pickle"}, r"learner: .*must be one of"),
@@ -199,3 +212,49 @@ def test_the_exported_controller_loads_and_steps_inside_the_bounds(exported_reac
     reference = tiny_reactor_controller()
     windows = np.random.default_rng(4).uniform(0, 0.2, size=(50, 4))
     np.testing.assert_array_equal(controller(windows), reference(windows))
+
+
+def _export_estimator(estimator, tmp_path, name, **fields):
+    from learning.export import export_controller
+
+    return export_controller(
+        replace(tiny_reactor_controller(), estimator=estimator, **fields), tmp_path / name, output_names=["x2"], dt=0.02
+    )
+
+
+def test_a_tree_that_points_out_of_itself_is_refused_before_sklearn_walks_it(tmp_path):
+    forest = tiny_reactor_controller().estimator
+    state = forest.estimators_[1].tree_.__getstate__()
+    state["nodes"]["left_child"][0] = 10**6  # sklearn's apply would read past the node array
+    forest.estimators_[1].tree_.__setstate__(state)
+    one_line_refusal(
+        _export_estimator(forest, tmp_path, "oob"), "tree 1 has a node whose children or feature are out of range"
+    )
+
+
+def test_a_regressor_with_leaves_outside_the_bounds_is_refused(tmp_path):
+    from sklearn.ensemble import RandomForestRegressor
+
+    windows = np.random.default_rng(0).uniform(0, 0.2, size=(50, 4))
+    forest = RandomForestRegressor(n_estimators=2, max_leaf_nodes=4, random_state=0).fit(windows, 5 * windows[:, 0])
+    directory = _export_estimator(forest, tmp_path, "wide", learner="rf_regressor", target_kind="inputs", bins=None)
+    one_line_refusal(directory, r"tree 0 has leaf inputs outside \[\[0.049\], \[0.449\]\]")
+
+
+class _NotANumber:
+    """An estimator that answers NaN: what the load's checks exclude, here built by hand."""
+
+    n_features_in_ = 4
+
+    def predict(self, features):
+        return np.full(len(features), np.nan)
+
+
+def test_step_never_returns_a_non_finite_input_it_raises_instead():
+    from learning.controller_schema import InputOutOfBounds
+
+    controller = replace(
+        tiny_reactor_controller(), estimator=_NotANumber(), learner="rf_regressor", target_kind="inputs"
+    )
+    with pytest.raises(InputOutOfBounds, match=r"^step: input \[nan\] outside \[\[0.049\], \[0.449\]\]; not applied$"):
+        OutputFeedback(controller).step(0.1)
