@@ -12,6 +12,7 @@ checked at every step.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import fields
 from typing import Annotated, Any, Literal
@@ -126,13 +127,14 @@ class ControllerDescription(_Strict):
 def parse_description(data: bytes) -> ControllerDescription:
     """``controller.json``'s bytes, checked on their own, or a one-line ControllerRefused."""
     try:
-        import json
-
         raw = json.loads(data)
     except (ValueError, RecursionError) as error:
         raise ControllerRefused(f"controller.json: not JSON ({type(error).__name__})") from None
     if not isinstance(raw, dict):
         raise ControllerRefused("controller.json: must be a JSON object")
+    training = raw.get("training")
+    if "clock" not in raw and isinstance(training, dict) and training.get("clock") is True:
+        raw["clock"] = True  # format 2 wrote a clocked window's clock under training only
     try:
         description = ControllerDescription.model_validate(raw)
         if description.feature_map is not None:

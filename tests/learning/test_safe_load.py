@@ -258,3 +258,34 @@ def test_step_never_returns_a_non_finite_input_it_raises_instead():
     )
     with pytest.raises(InputOutOfBounds, match=r"^step: input \[nan\] outside \[\[0.049\], \[0.449\]\]; not applied$"):
         OutputFeedback(controller).step(0.1)
+
+
+def test_a_clocked_window_controller_steps_as_in_the_closed_loop_and_its_format_2_export_loads(reactor, tmp_path):
+    """The clock k is the last feature (WindowFeedback(clock=True)); format 2 recorded it
+    under ``training`` only, which a resealed format-2 directory still says."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    from closed_loop.controllers import WindowFeedback, simulate_controllers
+    from learning.export import export_controller
+    from plants.labels import PAPER_BINS
+    from plants.sampling import draw_scenarios
+
+    rng = np.random.default_rng(1)
+    features = np.c_[rng.uniform(0, 0.2, size=(300, 4)), rng.integers(0, 30, size=300)]
+    labels = PAPER_BINS.classify(np.where(features[:, 4] > 12, 0.449, 0.049))
+    forest = RandomForestClassifier(n_estimators=3, max_leaf_nodes=8, random_state=0).fit(features, labels)
+    controller = replace(tiny_reactor_controller(), estimator=forest)
+    directory = export_controller(controller, tmp_path / "ctl", output_names=["x2"], dt=0.02, training={"clock": True})
+    description = json.loads((directory / "controller.json").read_text())
+    del description["clock"]
+    (directory / "controller.json").write_text(json.dumps({**description, "format_version": 2}))
+    seal_directory(directory)
+    loaded = load_controller(directory)
+    assert loaded.clock
+    draws = draw_scenarios(reactor, 0, range(1))
+    batch = simulate_controllers(
+        reactor, [WindowFeedback("c", controller, 3, clock=True)], draws.x0, draws.w, horizon=25
+    )["c"]
+    runtime = OutputFeedback(loaded)
+    np.testing.assert_array_equal([runtime.step(y) for y in batch.y[0, :25]], batch.u[0])
+    assert len(np.unique(batch.u)) == 2  # the clock decides: both classes are applied
