@@ -46,6 +46,7 @@ from learning.controller_schema import (
     check_against_plant,
     check_estimator,
     checked_input,
+    expected_features,
     parse_description,
 )
 from learning.learners import FittedController
@@ -206,8 +207,6 @@ def _controller(description: ControllerDescription, estimator) -> ExportedContro
 
 def _probe(controller: ExportedController, description: ControllerDescription, plant) -> None:
     """One prediction at zero features: a model that cannot predict is refused at load."""
-    from learning.controller_schema import expected_features
-
     try:
         u = controller(np.zeros((1, expected_features(description, plant))))[0]
     except Exception as error:  # noqa: BLE001 - whatever the estimator raises, the load fails in one line
