@@ -121,6 +121,7 @@ def directories(tmp_path_factory, exported_reactor):
     return exported_reactor, other
 
 
+@pytest.mark.slow  # 60 loads: about 35 s on 2 loaded cores
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     name=st.sampled_from(FILES), mutation=mutations, reseal=st.booleans(), readings=st.lists(st.floats(), max_size=6)

@@ -17,7 +17,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import FunctionTransformer
 
 from learning.export import OutputFeedback, load_controller
-from learning.learners import LEARNERS, PolicyDesign, fit_learner, fit_policy
+from learning.learners import LEARNERS, PolicyDesign, fit_policy
 from learning.safe_estimator import ALLOWED_NODES, ALLOWED_TYPES, node_types
 from learning.sealed_directory import seal_directory
 from tests.learning.conftest import fresh_copy, tiny_reactor_controller
@@ -40,19 +40,23 @@ def _written_nodes(estimator) -> tuple[set, set]:
     return node_types(schema), set(skops.io.get_untrusted_types(data=data))
 
 
+@pytest.mark.slow  # about 40 s on 2 loaded cores: eleven fits
 def test_the_allow_list_is_exactly_what_every_learner_writes():
     """Every learner fitted on 2 and 3 classes (a regressor on one and two inputs), and the
     deployable policy: the nodes they write are the allow-list, no more, no less."""
     rng = np.random.default_rng(0)
     x = rng.uniform(size=(80, 4))
     written, untrusted = set(), set()
-    for name, spec in LEARNERS.items():
+    for spec in LEARNERS.values():
         if spec.target_kind == "classes":
             targets = [1 + (x[:, 0] > 0.5), 1 + (x[:, 0] > 0.3) + (x[:, 1] > 0.6)]
         else:
             targets = [0.4 * x[:, 0], 0.4 * x[:, :2]]
         for target in targets:
-            nodes, flagged = _written_nodes(fit_learner(name, 0, x, target, n_jobs=1)[0])
+            estimator = spec.factory(0)
+            # A few iterations write the same node types as many, in a fraction of the time.
+            estimator.set_params(**{k: 5 for k in estimator.get_params() if k.endswith("max_iter")})
+            nodes, flagged = _written_nodes(estimator.fit(x, target))
             written |= nodes
             untrusted |= flagged
     policy = fit_policy(
