@@ -19,6 +19,7 @@ import numpy as np
 from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
 from closed_loop.features import FeatureMap
 from closed_loop.feedback import output_noise
+from learning.controller_schema import FORMAT_VERSION as CONTROLLER_FORMAT
 from learning.export import export_controller, load_controller
 from learning.learners import PolicyDesign
 from plants.model import get_model
@@ -81,6 +82,8 @@ def fit_feedbacks(
         "nominal": nominal.attrs["campaign_config"],
         "nominal_counts": TrajectoryStore(nominal_url).counts(),
         "design": None if design is None else _policy_design(design).describe(),
+        # A fit exported in an older format would no longer load: it is refitted.
+        "export_format": CONTROLLER_FORMAT,
     }
     previous = load_record(out, MANIFEST)
     if previous is not None and previous["fit"] == fit:
