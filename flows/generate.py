@@ -38,7 +38,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import Any
 
 import dask
@@ -329,8 +329,16 @@ def _open_and_plan(config: GenerateConfig) -> tuple[TrajectoryStore, list[int], 
     return store, pending, startup
 
 
+#: Seconds between two updates of the progress artifact: one API call per finished chunk
+#: would load the Prefect server in proportion to the campaign, not to its duration.
+PROGRESS_INTERVAL = 1.0
+
+
 class _ChunkProgress:
-    """The run's progress artifact and listeners, following chunks as they finish."""
+    """The run's progress artifact and listeners, following chunks as they finish.
+
+    The listeners hear of every chunk; the artifact is updated at most once per
+    ``PROGRESS_INTERVAL`` seconds, and once more by :meth:`flush` at the end."""
 
     def __init__(self, store: TrajectoryStore, pending: list[int]):
         self.url, self.n_chunks = store.url, store.n_chunks
@@ -340,17 +348,26 @@ class _ChunkProgress:
             key=PROGRESS_KEY,
             description=f"Chunks of {self.url} written ({self.done} of {self.n_chunks} at start).",
         )
+        self.shown, self.updated = self.done, time.monotonic()
 
     def __call__(self, results: list[dict]) -> None:
         self.done += len(results)
         self.failures += sum(not result["ok"] for result in results)
+        if time.monotonic() - self.updated >= PROGRESS_INTERVAL:
+            self.flush()
+        for result in results:
+            _notify("chunk", result)
+
+    def flush(self) -> None:
+        """Show the chunks finished so far, if the artifact does not yet."""
+        if self.shown == self.done:
+            return
         update_progress_artifact(
             artifact_id=self.artifact,
             progress=100.0 * self.done / self.n_chunks,
             description=f"Chunks of {self.url} finished: {self.done} of {self.n_chunks} ({self.failures} failed).",
         )
-        for result in results:
-            _notify("chunk", result)
+        self.shown, self.updated = self.done, time.monotonic()
 
 
 def _solve_pending(
@@ -371,6 +388,11 @@ def _solve_pending(
             solved = solve_chunks_task(store.url, pending, config.storage_options, progress, fence=lease.fence())
     except ChunksFailed as error:
         solved, failed = error.solved, error.failed
+    except BaseException:
+        with suppress(Exception):  # the run's own error is the one to report
+            progress.flush()
+        raise
+    progress.flush()
     timings["chunks_done"] = time.perf_counter() - run_started
     timings["warmup"] = startup.warmup_seconds()
     return solved, failed, timings

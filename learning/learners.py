@@ -80,6 +80,38 @@ LEARNERS = {
 }
 
 
+#: Mixed into the seed of :func:`scenarios_within_budget`'s priorities, so they are not the
+#: stream of any other use of the same seed.
+SUBSAMPLE_STREAM = 24
+
+
+def scenarios_within_budget(
+    scenario_ids: np.ndarray, samples_per_scenario: np.ndarray, max_samples: int, seed: int
+) -> np.ndarray:
+    """The scenarios a fit keeps when their samples exceed ``max_samples``, in ``scenario_ids``' order.
+
+    The rule: every scenario ``i`` has the priority ``p_i``, the ``i``-th draw of
+    ``default_rng(SeedSequence([seed, SUBSAMPLE_STREAM])).random``; scenarios are taken
+    whole (a split by scenario stays one), lowest priority first, while their samples
+    fit.  A scenario's priority depends on ``seed`` and its id only, so the choice is the
+    same whatever the order, the chunking or the other scenarios of the store: a pure
+    function of (seed, scenario id), and an unbiased sample of the scenarios.  All
+    scenarios are kept when they fit.
+    """
+    ids = np.asarray(scenario_ids, dtype=np.int64)
+    counts = np.broadcast_to(np.asarray(samples_per_scenario, dtype=np.int64), ids.shape)
+    if isinstance(max_samples, bool) or not isinstance(max_samples, int | np.integer) or max_samples < 1:
+        raise ValueError(f"max_samples: must be an integer >= 1, got {max_samples!r}")
+    if ids.size and ids.min() < 0:
+        raise ValueError(f"scenario_ids: must be >= 0, got {int(ids.min())}")
+    if int(counts.sum()) <= max_samples:
+        return ids
+    priority = np.random.default_rng(np.random.SeedSequence([seed, SUBSAMPLE_STREAM])).random(int(ids.max()) + 1)
+    order = np.argsort(priority[ids], kind="stable")
+    fits = np.cumsum(counts[order]) <= max_samples
+    return ids[np.sort(order[fits])]
+
+
 def learner_spec(learner: str) -> LearnerSpec:
     try:
         return LEARNERS[learner]

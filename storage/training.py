@@ -15,7 +15,8 @@ to k_j, the relabel's optimum after) and the optimal input u*_k.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -28,6 +29,7 @@ from closed_loop.windows import (
     past_input_windows,
     window_feature_names,
 )
+from learning.learners import scenarios_within_budget
 from plants.labels import Bins
 from plants.model import get_model
 from storage import schema
@@ -236,4 +238,70 @@ def derive_training_sets(datasets, M: int, m: int, *, relabel_m: int | None = No
         target_kind=first.target_kind,
         bins=first.bins,
         store=np.concatenate([np.full(len(part), index, dtype=np.int32) for index, part in enumerate(parts)]),
+    )
+
+
+#: Scenarios read at once by :func:`training_set_blocks`: a block of the reactor's
+#: (N = 250) outputs and inputs is about 40 MB, its samples at (M, m) = (10, 200) 180 MB.
+SCENARIOS_PER_BLOCK = 10_000
+
+
+def training_set_blocks(
+    ds: xr.Dataset, M: int, m: int, *, scenarios_per_block: int = SCENARIOS_PER_BLOCK, **options
+) -> Iterator[TrainingSet]:
+    """:func:`derive_training_set` of ``ds``, a block of scenarios at a time, in scenario
+    order: their concatenation is the training set of the whole store, and memory holds
+    one block (``ds`` opened lazily, as :meth:`TrajectoryStore.dataset` does).  Blocks
+    without a solved scenario are skipped; ``options`` are :func:`derive_training_set`'s."""
+    if isinstance(scenarios_per_block, bool) or not isinstance(scenarios_per_block, int) or scenarios_per_block < 1:
+        raise ValueError(f"scenarios_per_block: must be an integer >= 1, got {scenarios_per_block!r}")
+    check_window_lengths(M, m, ds.sizes["time"] - 1)
+    for start in range(0, ds.sizes["scenario"], scenarios_per_block):
+        block = derive_training_set(ds.isel(scenario=slice(start, start + scenarios_per_block)), M, m, **options)
+        if len(block):
+            yield block
+
+
+def samples_per_scenario(ds: xr.Dataset, M: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ids of the solved scenarios, samples :func:`derive_training_set` takes from each),
+    from the status (and a relabel store's switch times) alone."""
+    check_window_lengths(M, m, ds.sizes["time"] - 1)
+    solved = np.isin(ds["status"].values, schema.SOLVED_CODES)
+    ids = ds["scenario"].values[solved]
+    if "switch_time" not in ds:
+        return ids, np.full(ids.shape, m, dtype=np.int64)
+    horizon = ds.sizes["time"] - 1
+    switch = ds["switch_time"].values[solved].astype(np.int64)
+    return ids, np.clip(np.minimum(switch + m, horizon) - np.maximum(switch, M), 0, None)
+
+
+def derive_training_set_within(
+    ds: xr.Dataset,
+    M: int,
+    m: int,
+    *,
+    max_samples: int,
+    seed: int = 0,
+    scenarios_per_block: int = SCENARIOS_PER_BLOCK,
+    **options,
+) -> TrainingSet:
+    """The training set of ``ds`` with at most ``max_samples`` samples, derived a block at
+    a time: every sample when they fit, else the samples of the scenarios that
+    :func:`learning.learners.scenarios_within_budget` keeps for ``seed`` (whole
+    scenarios, a pure function of (seed, scenario id)).  Memory holds one block and the
+    kept samples.  With the window features only (``feature_map`` None or the window)."""
+    if options.get("scenarios") is not None:
+        raise ValueError("scenarios: chosen here by the budget; subset ds instead")
+    ids, counts = samples_per_scenario(ds, M, m)
+    kept = scenarios_within_budget(ids, counts, max_samples, seed)
+    blocks = list(training_set_blocks(ds, M, m, scenarios_per_block=scenarios_per_block, scenarios=kept, **options))
+    if not blocks:
+        return derive_training_set(ds, M, m, scenarios=kept, **options)
+    first = blocks[0]
+    return replace(
+        first,
+        features=np.concatenate([block.features for block in blocks]),
+        targets=np.concatenate([block.targets for block in blocks]),
+        scenario=np.concatenate([block.scenario for block in blocks]),
+        k=np.concatenate([block.k for block in blocks]),
     )

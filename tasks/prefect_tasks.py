@@ -21,9 +21,12 @@ the same bytes, so the retry is safe.
 
 from __future__ import annotations
 
+import collections
 import errno
+import math
+import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import NoReturn
 
 from prefect import get_run_logger, task
@@ -115,13 +118,12 @@ def solve_chunks_task(
     cause.  ``fence`` (:class:`storage.lease.Fence`) travels with every chunk, and is
     checked here as chunks finish, so a run whose lease was taken over stops.
     """
-    from distributed import as_completed
     from prefect_dask import get_dask_client
 
     with get_dask_client() as client:
         dispatch = _ChunkDispatch(client, store_url, storage_options, fence)
-        finished = as_completed([dispatch.submit(chunk) for chunk in chunks], raise_errors=False)
-        for batch in finished.batches():
+        window = _SubmissionWindow(dispatch, chunks)
+        for batch in window.batches():
             done = []
             for future in batch:
                 chunk = dispatch.owners.pop(future.key)
@@ -131,10 +133,10 @@ def solve_chunks_task(
                 error = chunk_failure(future)
                 cause = hopeless(error)
                 if cause is not None:
-                    client.cancel(list(finished.futures))
+                    window.cancel()
                     _stop_run(store_url, chunk, error, cause, done, on_finished)
                 if dispatch.retries(chunk, error):
-                    finished.add(dispatch.submit(chunk))
+                    window.resubmit(chunk)
                 else:
                     done.append(dispatch.failed_one(chunk, error))
             if done and on_finished is not None:
@@ -143,11 +145,69 @@ def solve_chunks_task(
                 try:
                     fence.check("handing out its next chunk")
                 except Exception:
-                    client.cancel(list(finished.futures))
+                    window.cancel()
                     raise
+            window.refill()
     if dispatch.failed:
         raise ChunksFailed(dispatch.failed, dispatch.solved, dispatch.messages)
     return dispatch.solved
+
+
+#: Chunks in flight per worker: enough that a worker finding its next chunk never waits
+#: for this loop (the scheduler hands one out as soon as the worker is free), few enough
+#: that the scheduler, the client and the Prefect task hold a bounded number of futures
+#: whatever the campaign's size.
+IN_FLIGHT_PER_WORKER = 4
+#: The least chunks in flight, while a cluster has no worker yet (Slurm jobs queued).
+MIN_IN_FLIGHT = 8
+#: Seconds between two looks at the cluster's worker count (an adaptive cluster changes it).
+WORKER_COUNT_INTERVAL = 2.0
+
+
+class _SubmissionWindow:
+    """The chunks of a run, handed to Dask a window at a time, in the order given.
+
+    At most ``IN_FLIGHT_PER_WORKER`` times the cluster's workers (at least
+    ``MIN_IN_FLIGHT``) chunks are submitted and not yet finished; each batch of finished
+    chunks is refilled from the rest.  Retries go first, so a retried chunk does not wait
+    behind the whole campaign."""
+
+    def __init__(self, dispatch: _ChunkDispatch, chunks: list[int]):
+        from distributed import as_completed
+
+        self.dispatch = dispatch
+        self.waiting: collections.deque[int] = collections.deque(chunks)
+        self.finished = as_completed([], loop=dispatch.client.loop, raise_errors=False)
+        self._limit, self._looked = MIN_IN_FLIGHT, -math.inf
+        self.refill()
+
+    def limit(self) -> int:
+        now = time.monotonic()
+        if now - self._looked >= WORKER_COUNT_INTERVAL:
+            workers = len(self.dispatch.client.scheduler_info(n_workers=-1)["workers"])
+            self._limit, self._looked = max(MIN_IN_FLIGHT, IN_FLIGHT_PER_WORKER * workers), now
+        return self._limit
+
+    def refill(self) -> None:
+        room = self.limit() - self.finished.count()
+        while room > 0 and self.waiting:
+            self.finished.add(self.dispatch.submit(self.waiting.popleft()))
+            room -= 1
+
+    def resubmit(self, chunk: int) -> None:
+        self.waiting.appendleft(chunk)
+
+    def batches(self) -> Iterator[list]:
+        """Finished futures, a batch at a time, until nothing is in flight or waiting."""
+        while self.finished.count() or self.waiting:
+            if not self.finished.count():
+                self.refill()
+            yield self.finished.next_batch(block=True)
+
+    def cancel(self) -> None:
+        """Cancel what is in flight; what was never submitted never runs."""
+        self.waiting.clear()
+        self.dispatch.client.cancel(list(self.finished.futures))
 
 
 def chunk_failure(future) -> BaseException:

@@ -105,6 +105,25 @@ def solve_scenarios(
     )
 
 
+#: Store handles of the fenced runs this worker process wrote for, by (URL, lease token).
+_RUN_STORES: dict[tuple[str, str], TrajectoryStore] = {}
+
+
+def _store_of_run(store_url: str, storage_options: dict | None, fence) -> TrajectoryStore:
+    """The store's handle, opened once per worker process for a fenced run (the run holds
+    the store's lease, so the store cannot be replaced under it: the lease's token keys
+    the handle), anew for each unfenced chunk.  Opening costs milliseconds (two metadata
+    reads, the config's validation): as much as several tiny solves."""
+    if fence is None:
+        return TrajectoryStore(store_url, storage_options)
+    key = (store_url, fence.token)
+    if key not in _RUN_STORES:
+        while len(_RUN_STORES) >= 4:  # a long-lived worker serves many runs
+            _RUN_STORES.pop(next(iter(_RUN_STORES)))
+        _RUN_STORES[key] = TrajectoryStore(store_url, storage_options)
+    return _RUN_STORES[key]
+
+
 def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None = None, fence=None) -> dict:
     """Solve and write chunk ``chunk_index``; returns a small summary, never arrays.  A
     ``fence`` (:class:`storage.lease.Fence`) is checked before the solve and before each
@@ -112,7 +131,7 @@ def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None =
     started = time.perf_counter()
     if fence is not None:
         fence.check(f"solving chunk {chunk_index}")
-    store = TrajectoryStore(store_url, storage_options)
+    store = _store_of_run(store_url, storage_options, fence)
     start, stop = store.chunk_bounds(chunk_index)
     results = solve_scenarios(store.spec, np.arange(start, stop), store.relabel_inputs(start, stop))
     store.write_chunk(chunk_index, results, fence)
@@ -122,6 +141,6 @@ def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None =
         "solved": int(schema.solved_mask(results.status).sum()),
         "solved_on_fallback": int(np.sum(results.status == schema.SOLVED_ON_FALLBACK)),
         "failed": int(np.sum(results.status == schema.FAILED)),
-        "solve_times": [float(t) for t in results.solve_time],
+        "solve_time": float(np.nansum(results.solve_time)),
         "wall_time": time.perf_counter() - started,
     }
