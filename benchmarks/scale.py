@@ -87,14 +87,18 @@ def _arguments() -> argparse.Namespace:
     parser.add_argument("--chunk-size", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baseline", action="store_true", help="also run the former dispatch")
+    parser.add_argument("--baseline-up-to", type=int, default=10_000, help="largest n the former dispatch runs")
     parser.add_argument("--block", type=int, default=100_000, help="scenarios per derivation block")
     parser.add_argument("--max-samples", type=int, default=100_000, help="samples the fit keeps at most")
     parser.add_argument("--figure", default=None, help="write the log-log figure (PNG) here")
+    parser.add_argument(
+        "--chunk-parts", default="", help="comma-separated chunk sizes: time a worker's steps of one chunk at each"
+    )
     parser.add_argument("--smoke", action="store_true", help="tiny sizes: keeps the script runnable")
     args = parser.parse_args()
     if args.smoke:
         args.sizes, args.solve_up_to, args.chunk_size, args.block, args.max_samples = "40,200", 40, 8, 64, 300
-        args.baseline = True
+        args.baseline, args.chunk_parts = True, "4"
     args.n = sorted(int(float(value)) for value in args.sizes.split(","))
     return args
 
@@ -164,6 +168,32 @@ def store_costs(url: str, n: int, chunk_size: int) -> dict:
     _, info = _timed(lambda: TrajectoryStore(url).counts())
     _, open_zarr = _timed(xr.open_zarr, url)
     return {"create": create, "files": files, "plan": plan, "info": info, "open_zarr": open_zarr}
+
+
+def chunk_parts(root: str, chunk_size: int, chunks: int = 5) -> dict:
+    """Milliseconds of each step of a chunk as a worker runs it (tasks.solving.solve_chunk's
+    steps, one process, a fenced store): open the store, check the fence, solve, write."""
+    import numpy as np
+
+    from storage.lease import StoreLease
+    from storage.store import TrajectoryStore
+    from tasks.solving import prepare_solver, solve_scenarios
+
+    url = f"{root}/parts-{chunk_size}.zarr"
+    TrajectoryStore.create(url, _spec(chunks * chunk_size), chunk_size)
+    prepare_solver(_spec(chunk_size).to_json())
+    steps = {"open": 0.0, "fence": 0.0, "solve": 0.0, "write": 0.0, "solve_time": 0.0}
+    with StoreLease(url) as lease:
+        fence = lease.fence()
+        for chunk in range(chunks):
+            store, seconds = _timed(TrajectoryStore, url)
+            steps["open"] += seconds
+            steps["fence"] += _timed(fence.check)[1]
+            results, seconds = _timed(solve_scenarios, store.spec, np.arange(*store.chunk_bounds(chunk)))
+            steps["solve"] += seconds
+            steps["solve_time"] += float(results.solve_time.sum())
+            steps["write"] += _timed(store.write_chunk, chunk, results, fence)[1]
+    return {name: 1e3 * value / chunks for name, value in steps.items()}
 
 
 def _former_dispatch():
@@ -349,7 +379,9 @@ def measure(n: int, root: str, args: argparse.Namespace, flows: dict, solved: li
     url = f"{root}/n{n}.zarr"
     result = {"n": n, **store_costs(url, n, args.chunk_size)}
     if n <= args.solve_up_to:
-        if "former" in flows:  # the baseline first on its own store, so neither always runs on a warm cache
+        if (
+            "former" in flows and n <= args.baseline_up_to
+        ):  # the baseline first on its own store, so neither always runs on a warm cache
             TrajectoryStore.create(f"{root}/former-n{n}.zarr", _spec(n), args.chunk_size)
             former = generate_costs(flows["former"], f"{root}/former-n{n}.zarr", n, args)
             result.update(former_ms=former["overhead_ms"], former=former)
@@ -427,6 +459,14 @@ def main() -> None:
     with server, tempfile.TemporaryDirectory() as root:
         # Untimed: the process's first cluster starts the forkserver the later ones fork from.
         generate_costs(generate, _warm_store(root, args), args.chunk_size, args)
+        for size in [int(value) for value in args.chunk_parts.split(",") if value]:
+            parts = chunk_parts(root, size)
+            print(
+                f"a chunk of {size}, ms: open the store {parts['open']:.2f}, fence check {parts['fence']:.2f}, "
+                f"solve {parts['solve']:.2f} (of which the stored solve times {parts['solve_time']:.2f}), "
+                f"write {parts['write']:.2f}; load {os.getloadavg()[0]:.2f}",
+                flush=True,
+            )
         for n in args.n:
             results.append(measure(n, root, args, flows, solved))
             print(_detail(results[-1]), flush=True)

@@ -14,16 +14,18 @@ Where the time goes, and what hides it (``benchmarks/orchestration.py`` measures
 - the cluster starts in a background thread as soon as the flow knows there is work,
   and each worker builds the campaign's NLP (:func:`tasks.solving.prepare_solver`)
   while the flow writes the store's template and plans the chunks;
-- one Prefect task (:func:`tasks.prefect_tasks.solve_chunks_task`) submits every chunk
-  to the cluster as a plain Dask task: milliseconds per chunk instead of Prefect's
-  ~0.5 s per task run; each chunk is retried once on its own;
+- one Prefect task (:func:`tasks.prefect_tasks.solve_chunks_task`) submits the chunks
+  to the cluster as plain Dask tasks, a few per worker in flight at a time: milliseconds
+  per chunk instead of Prefect's ~0.5 s per task run, and a bounded number of futures
+  however large the campaign; each chunk is retried once on its own;
 - chunks are submitted largest first (the short last chunk goes last) and the local
   scheduler hands a worker its next chunk only when it is free, so the run ends with
   the workers finishing together rather than one waiting for the other's queue.
 
 Re-running on the same store resumes: a chunk is done once its ``status`` (written
 last) is, so only the chunks left pending are solved again.  A progress artifact
-follows the chunks as they finish; a markdown artifact sums the run up at the end.
+follows the chunks as they finish (at most one update a second); a markdown artifact
+sums the run up at the end.
 
 Run as a script (it starts a LocalCluster, hence the ``__main__`` guard)::
 

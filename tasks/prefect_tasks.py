@@ -7,7 +7,10 @@ Dask task (:func:`tasks.solving.solve_chunk`, found through
 states and events, settings shipped to the worker) costs about 0.5 s per task on a
 2-core machine, as long as several solves; a plain Dask task costs milliseconds, so the
 chunk can stay small for balance and resume while Prefect still records the run, its
-failures and a progress artifact that follows every chunk.
+failures and a progress artifact (updated at most once a second by the generate flow).
+The chunks go to Dask a window at a time (:class:`_SubmissionWindow`: a few per worker in
+flight), so the client, the scheduler and this task hold a bounded number of futures
+whatever the campaign's size.
 
 :func:`solve_chunk_task` (one Prefect task per chunk, run on a Dask worker) is the
 former dispatch, kept for a single chunk and as the baseline of
@@ -104,7 +107,8 @@ def solve_chunks_task(
     on_finished: Callable[[list[dict]], None] | None = None,
     fence=None,
 ) -> list[dict]:
-    """Solve and write ``chunks`` on the run's Dask cluster, in the order given.
+    """Solve and write ``chunks`` on the run's Dask cluster, handed out in the order given,
+    a window of a few per worker at a time.
 
     Calls ``on_finished(results)`` as chunks finish, with every chunk that finished
     since the last call (``ok`` False for a chunk that failed on every attempt), so a
