@@ -266,7 +266,7 @@ def samples_per_scenario(ds: xr.Dataset, M: int, m: int) -> tuple[np.ndarray, np
     """(ids of the solved scenarios, samples :func:`derive_training_set` takes from each),
     from the status (and a relabel store's switch times) alone."""
     check_window_lengths(M, m, ds.sizes["time"] - 1)
-    solved = np.isin(ds["status"].values, schema.SOLVED_CODES)
+    solved = schema.solved_mask(ds["status"].values)
     ids = ds["scenario"].values[solved]
     if "switch_time" not in ds:
         return ids, np.full(ids.shape, m, dtype=np.int64)

@@ -113,7 +113,7 @@ def solve_chunks_task(
     Calls ``on_finished(results)`` as chunks finish, with every chunk that finished
     since the last call (``ok`` False for a chunk that failed on every attempt), so a
     caller can follow every chunk without one API call per chunk when several finish
-    together.  Returns the summaries of the solved chunks; raises :class:`ChunksFailed`
+    together.  Returns each solved chunk's ``KEPT_PER_CHUNK``; raises :class:`ChunksFailed`
     after all chunks finished if any failed.
 
     A chunk that fails for a reason no retry can fix (:func:`hopeless`: a full disk, a
@@ -228,6 +228,10 @@ def _message(error: BaseException) -> str:
     return f"{type(error).__name__}: {error}"
 
 
+#: What the run keeps of each solved chunk's summary (the listeners get all of it).
+KEPT_PER_CHUNK = ("chunk", "scenarios", "wall_time")
+
+
 class _ChunkDispatch:
     """The chunks of one run on its Dask cluster: what was submitted, how often, and how
     each ended."""
@@ -258,7 +262,8 @@ class _ChunkDispatch:
 
     def solved_one(self, future) -> dict:
         summary = future.result()
-        self.solved.append(summary)
+        # What a run's summary reads, and no more: a run keeps one record per chunk.
+        self.solved.append({name: summary[name] for name in KEPT_PER_CHUNK})
         return {**summary, "ok": True}
 
     def retries(self, chunk: int, error: BaseException) -> bool:
