@@ -88,7 +88,7 @@ def _arguments() -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baseline", action="store_true", help="also run the former dispatch")
     parser.add_argument("--baseline-up-to", type=int, default=10_000, help="largest n the former dispatch runs")
-    parser.add_argument("--block", type=int, default=100_000, help="scenarios per derivation block")
+    parser.add_argument("--block", type=int, default=10_000, help="scenarios per derivation block")
     parser.add_argument("--max-samples", type=int, default=100_000, help="samples the fit keeps at most")
     parser.add_argument("--figure", default=None, help="write the log-log figure (PNG) here")
     parser.add_argument(

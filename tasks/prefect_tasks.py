@@ -157,7 +157,7 @@ def solve_chunks_task(
     return dispatch.solved
 
 
-#: Chunks in flight per worker: enough that a worker finding its next chunk never waits
+#: Chunks in flight per worker thread: enough that a worker finding its next chunk never waits
 #: for this loop (the scheduler hands one out as soon as the worker is free), few enough
 #: that the scheduler, the client and the Prefect task hold a bounded number of futures
 #: whatever the campaign's size.
@@ -171,7 +171,7 @@ WORKER_COUNT_INTERVAL = 2.0
 class _SubmissionWindow:
     """The chunks of a run, handed to Dask a window at a time, in the order given.
 
-    At most ``IN_FLIGHT_PER_WORKER`` times the cluster's workers (at least
+    At most ``IN_FLIGHT_PER_WORKER`` times the cluster's worker threads (at least
     ``MIN_IN_FLIGHT``) chunks are submitted and not yet finished; each batch of finished
     chunks is refilled from the rest.  Retries go first, so a retried chunk does not wait
     behind the whole campaign."""
@@ -188,8 +188,9 @@ class _SubmissionWindow:
     def limit(self) -> int:
         now = time.monotonic()
         if now - self._looked >= WORKER_COUNT_INTERVAL:
-            workers = len(self.dispatch.client.scheduler_info(n_workers=-1)["workers"])
-            self._limit, self._looked = max(MIN_IN_FLIGHT, IN_FLIGHT_PER_WORKER * workers), now
+            # Task slots, not workers: a worker of several threads takes as many chunks at once.
+            slots = sum(self.dispatch.client.nthreads().values())
+            self._limit, self._looked = max(MIN_IN_FLIGHT, IN_FLIGHT_PER_WORKER * slots), now
         return self._limit
 
     def refill(self) -> None:
