@@ -14,16 +14,18 @@ Where the time goes, and what hides it (``benchmarks/orchestration.py`` measures
 - the cluster starts in a background thread as soon as the flow knows there is work,
   and each worker builds the campaign's NLP (:func:`tasks.solving.prepare_solver`)
   while the flow writes the store's template and plans the chunks;
-- one Prefect task (:func:`tasks.prefect_tasks.solve_chunks_task`) submits every chunk
-  to the cluster as a plain Dask task: milliseconds per chunk instead of Prefect's
-  ~0.5 s per task run; each chunk is retried once on its own;
+- one Prefect task (:func:`tasks.prefect_tasks.solve_chunks_task`) submits the chunks
+  to the cluster as plain Dask tasks, a few per worker in flight at a time: milliseconds
+  per chunk instead of Prefect's ~0.5 s per task run, and a bounded number of futures
+  however large the campaign; each chunk is retried once on its own;
 - chunks are submitted largest first (the short last chunk goes last) and the local
   scheduler hands a worker its next chunk only when it is free, so the run ends with
   the workers finishing together rather than one waiting for the other's queue.
 
 Re-running on the same store resumes: a chunk is done once its ``status`` (written
 last) is, so only the chunks left pending are solved again.  A progress artifact
-follows the chunks as they finish; a markdown artifact sums the run up at the end.
+follows the chunks as they finish (at most one update a second); a markdown artifact
+sums the run up at the end.
 
 Run as a script (it starts a LocalCluster, hence the ``__main__`` guard)::
 
@@ -38,7 +40,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import Any
 
 import dask
@@ -329,8 +331,16 @@ def _open_and_plan(config: GenerateConfig) -> tuple[TrajectoryStore, list[int], 
     return store, pending, startup
 
 
+#: Seconds between two updates of the progress artifact: one API call per finished chunk
+#: would load the Prefect server in proportion to the campaign, not to its duration.
+PROGRESS_INTERVAL = 1.0
+
+
 class _ChunkProgress:
-    """The run's progress artifact and listeners, following chunks as they finish."""
+    """The run's progress artifact and listeners, following chunks as they finish.
+
+    The listeners hear of every chunk; the artifact is updated at most once per
+    ``PROGRESS_INTERVAL`` seconds, and once more by :meth:`flush` at the end."""
 
     def __init__(self, store: TrajectoryStore, pending: list[int]):
         self.url, self.n_chunks = store.url, store.n_chunks
@@ -340,17 +350,26 @@ class _ChunkProgress:
             key=PROGRESS_KEY,
             description=f"Chunks of {self.url} written ({self.done} of {self.n_chunks} at start).",
         )
+        self.shown, self.updated = self.done, time.monotonic()
 
     def __call__(self, results: list[dict]) -> None:
         self.done += len(results)
         self.failures += sum(not result["ok"] for result in results)
+        if time.monotonic() - self.updated >= PROGRESS_INTERVAL:
+            self.flush()
+        for result in results:
+            _notify("chunk", result)
+
+    def flush(self) -> None:
+        """Show the chunks finished so far, if the artifact does not yet."""
+        if self.shown == self.done:
+            return
         update_progress_artifact(
             artifact_id=self.artifact,
             progress=100.0 * self.done / self.n_chunks,
             description=f"Chunks of {self.url} finished: {self.done} of {self.n_chunks} ({self.failures} failed).",
         )
-        for result in results:
-            _notify("chunk", result)
+        self.shown, self.updated = self.done, time.monotonic()
 
 
 def _solve_pending(
@@ -371,6 +390,11 @@ def _solve_pending(
             solved = solve_chunks_task(store.url, pending, config.storage_options, progress, fence=lease.fence())
     except ChunksFailed as error:
         solved, failed = error.solved, error.failed
+    except BaseException:
+        with suppress(Exception):  # the run's own error is the one to report
+            progress.flush()
+        raise
+    progress.flush()
     timings["chunks_done"] = time.perf_counter() - run_started
     timings["warmup"] = startup.warmup_seconds()
     return solved, failed, timings
