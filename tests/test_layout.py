@@ -40,8 +40,9 @@ MODULE_ORDER = {
         "controllers",
         "simulation",
         "baselines",
+        "bounded_restart",
     ],
-    "learning": ["learners", "export"],
+    "learning": ["learners", "onnx_export", "native", "export"],
 }
 
 

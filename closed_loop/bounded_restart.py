@@ -1,0 +1,344 @@
+"""The deployable filter with a bounded cost per step, written as CasADi functions so that the
+same arithmetic runs in Python and as generated C (:mod:`learning.native`).
+
+The deployable controller's estimator (:class:`~closed_loop.estimation.MapAnchor`) restarts the
+EKF at its anchor steps from the maximum a posteriori (x_0, w) of every output so far, solved
+by SciPy's trust-region least squares in up to ``anchor_evaluations`` residual evaluations inside
+one control step: milliseconds at k = 160, and no C.  Here the same MAP problem (same residuals,
+same prior, same bounds) is solved by Levenberg-Marquardt with a fixed number of residual
+evaluations, **one per control step**: at an anchor step a the outputs y_0..y_a are frozen, the
+evaluations run at steps a .. a + n - 1 (each accepts or rejects the last step and proposes the
+next), and at step a + n the filter restarts from the best iterate rolled out to that step, with
+its posterior covariance, before it corrects with y_(a+n).  A step's worst cost is then one
+rollout of the outputs with their sensitivities, bounded by the horizon.
+
+Every number of a step comes out of one of the functions of :func:`restart_functions` (the EKF's
+predict and correct, the features, a chunk of the rollout, the Levenberg-Marquardt update, the
+restart); the code around them only copies, compares with 0 and tests finiteness, which Python
+and C do alike, so :class:`BoundedRestartFilter` and the generated C library give the same bits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from closed_loop.estimation import ExtendedKalmanFilter, KalmanSettings, MapAnchor, parameters_from
+from optimal_control.compiled import compiled_function
+from plants.discretization import output_function, rk4_step_function
+from plants.model import PlantModel
+
+
+@dataclass(frozen=True)
+class BoundedRestart:
+    """``evaluations``: residual evaluations per restart, one per control step (>= 2: the
+    start and one step); ``chunk``: steps per call of the rollout (a loop in C inside one
+    call); ``damping``: Levenberg-Marquardt's first damping, divided by 10 on an accepted step
+    and multiplied by 10 on a rejected one (within 1e-9 .. 1e9)."""
+
+    evaluations: int = 8
+    chunk: int = 10
+    damping: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name, least in (("evaluations", 2), ("chunk", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name}: must be an integer >= {least}, got {value!r}")
+        if not (np.isfinite(self.damping) and self.damping > 0):
+            raise ValueError(f"damping: must be finite and > 0, got {self.damping!r}")
+
+    def describe(self) -> dict:
+        return {"evaluations": int(self.evaluations), "chunk": int(self.chunk), "damping": float(self.damping)}
+
+
+def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> None:
+    """Each restart must end before the next anchor and before the last step."""
+    if kalman.kind != "ekf":
+        raise ValueError(f"kind: the bounded restart runs on the EKF only, got {kalman.kind!r}")
+    steps = list(kalman.anchor_steps)
+    ends = [a + restart.evaluations for a in steps]
+    for end, following in zip(ends, steps[1:], strict=False):
+        if end >= following:
+            raise ValueError(
+                f"evaluations: must be < the gap between anchor steps ({following - end + restart.evaluations}), "
+                f"got {restart.evaluations}"
+            )
+    if ends and ends[-1] > horizon - 1:
+        raise ValueError(
+            f"evaluations: the last anchor {steps[-1]} plus evaluations must be <= {horizon - 1}, "
+            f"got {restart.evaluations}"
+        )
+
+
+@dataclass(frozen=True)
+class RestartConstants:
+    """The numbers the functions close over, which the C library holds as data too."""
+
+    z_prior: np.ndarray
+    p_prior: np.ndarray
+    u_before: np.ndarray  # the input before t = 0: the middle of U
+    map_fixed: np.ndarray  # the MAP's prior mean (where the unknowns without spread stay)
+    map_lower: np.ndarray  # the MAP's bounds, equal to map_fixed where there is no spread
+    map_upper: np.ndarray
+    map_weights: np.ndarray  # the prior residuals' weights, MapAnchor's (0 where there is no spread)
+
+
+def restart_constants(model: PlantModel, kalman: KalmanSettings) -> RestartConstants:
+    ekf = _plain_filter(model, kalman)
+    anchor = MapAnchor(ekf)  # its bounds and prior (no anchor steps: nothing compiled)
+    fixed = np.concatenate([anchor.centre, anchor.theta_mean])
+    lower, upper = fixed.copy(), fixed.copy()
+    lower[anchor.free], upper[anchor.free] = anchor.lower, anchor.upper
+    spread = np.concatenate([anchor.width, anchor.theta_std])
+    pull = np.concatenate([np.full(model.n_x, math.sqrt(MapAnchor.PULL)), np.ones(model.n_w)])
+    weights = np.zeros(fixed.size)
+    weights[anchor.free] = pull[anchor.free] / spread[anchor.free]
+    return RestartConstants(ekf.z_prior, ekf.p_prior, ekf.u_before, fixed, lower, upper, weights)
+
+
+def _plain_filter(model: PlantModel, kalman: KalmanSettings) -> ExtendedKalmanFilter:
+    """The EKF of ``kalman`` without its restarts: its constants, Q, R and bounds."""
+    return ExtendedKalmanFilter(model, KalmanSettings(**{**kalman.describe(), "anchor_steps": ()}))
+
+
+def _clip(value, lower, upper):
+    return ca.fmin(ca.fmax(value, ca.DM(lower)), ca.DM(upper))
+
+
+def _symmetric(p):
+    return 0.5 * (p + p.T)
+
+
+def _ekf_functions(model: PlantModel, kalman: KalmanSettings, ekf: ExtendedKalmanFilter) -> list[ca.Function]:
+    step, output = rk4_step_function(model, ekf.dt, ekf.substeps), output_function(model)
+    n_z = model.n_x + model.n_w
+    z, p = ca.SX.sym("z", n_z), ca.SX.sym("p", n_z, n_z)
+    u, y = ca.SX.sym("u", model.n_u), ca.SX.sym("y", model.n_y)
+    x, theta = z[: model.n_x], z[model.n_x :]
+    w = parameters_from(theta, ca.DM(ekf.w0), kalman.parametrization)
+    z_next = ca.vertcat(step(x, u, w), theta)
+    a = ca.jacobian(z_next, z)
+    p_next = a @ p @ a.T + ca.DM(ekf.q)
+    predict = ca.Function(
+        "nat_ekf_predict",
+        [z, p, u],
+        [_clip(z_next, ekf.z_lower, ekf.z_upper), _symmetric(p_next), ca.sum1(z_next) + ca.sum1(ca.sum2(p_next))],
+    )
+    predicted = output(x, u, w)
+    h = ca.jacobian(predicted, z)
+    ph = p @ h.T
+    gain = ca.solve(h @ ph + ca.DM(ekf.r), ph.T).T
+    i_kh = ca.DM.eye(n_z) - gain @ h
+    z_new = z + gain @ (y - predicted)
+    p_new = i_kh @ p @ i_kh.T + gain @ ca.DM(ekf.r) @ gain.T  # Joseph form, as the EKF's
+    correct = ca.Function(
+        "nat_ekf_correct",
+        [z, p, u, y],
+        [_clip(z_new, ekf.z_lower, ekf.z_upper), _symmetric(p_new), ca.sum1(z_new) + ca.sum1(ca.sum2(p_new))],
+    )
+    k = ca.SX.sym("k")
+    features = ca.Function("nat_features", [z, k], [ca.vertcat(x, w / ca.DM(ekf.w0) - 1, k)])
+    return [predict, correct, features]
+
+
+def _chunk_function(model: PlantModel, kalman: KalmanSettings, ekf: ExtendedKalmanFilter, chunk: int) -> ca.Function:
+    """``(z_i, S_i, cost, g, H, y, before, after, masks) -> the same after `chunk` steps``: the
+    weighted residuals' squared norm, J'r and J'J accumulated where masks[0] is 1 (J the
+    residuals' Jacobian in z_0, S = dz_i/dz_0), z and S advanced where masks[1] is 1."""
+    step, output = rk4_step_function(model, ekf.dt, ekf.substeps), output_function(model)
+    n_z, sigma = model.n_x + model.n_w, kalman.anchor_sigma_y
+    z, s = ca.SX.sym("z", n_z), ca.SX.sym("s", n_z, n_z)
+    cost, g, hessian = ca.SX.sym("c"), ca.SX.sym("g", n_z), ca.SX.sym("h", n_z, n_z)
+    y, before, after = ca.SX.sym("y", model.n_y), ca.SX.sym("b", model.n_u), ca.SX.sym("a", model.n_u)
+    masks = ca.SX.sym("m", 2)
+    x, theta = z[: model.n_x], z[model.n_x :]
+    w = parameters_from(theta, ca.DM(ekf.w0), kalman.parametrization)
+    predicted = output(x, before, w)
+    residual = (y - predicted) / sigma
+    jacobian = -(ca.jacobian(predicted, z) @ s) / sigma
+    z_next = ca.vertcat(step(x, after, w), theta)
+    s_next = ca.jacobian(z_next, z) @ s
+    # if_else, not a product: a masked step's NaN (a held input past the data) must not leak.
+    one = ca.Function(
+        "nat_map_step",
+        [z, s, cost, g, hessian, y, before, after, masks],
+        [
+            ca.if_else(masks[1], z_next, z),
+            ca.if_else(masks[1], s_next, s),
+            ca.if_else(masks[0], cost + ca.sumsqr(residual), cost),
+            ca.if_else(masks[0], g + jacobian.T @ residual, g),
+            ca.if_else(masks[0], hessian + jacobian.T @ jacobian, hessian),
+        ],
+    )
+    roll = one.mapaccum("nat_map_roll", chunk, 5)
+    args = [ca.MX.sym(name, *one.size_in(i)) for i, name in enumerate(one.name_in())]
+    mapped = [ca.MX.sym(f"{name}s", one.size_in(i + 5)[0], chunk) for i, name in enumerate(one.name_in()[5:])]
+    out = roll(*args[:5], *mapped)
+    last = [o[:, -one.size_out(i)[1] :] for i, o in enumerate(out)]
+    return ca.Function("nat_map_chunk", [*args[:5], *mapped], last)
+
+
+def _map_functions(model: PlantModel, ekf: ExtendedKalmanFilter, constants: RestartConstants) -> list[ca.Function]:
+    n_z = model.n_x + model.n_w
+    free, weights = constants.map_lower < constants.map_upper, constants.map_weights
+    mask = ca.DM(free.astype(float))
+
+    def projected(hessian):
+        return ca.diag(mask) @ hessian @ ca.diag(mask) + ca.diag(1 - mask)
+
+    guess = ca.SX.sym("guess", n_z)
+    start = ca.Function("nat_map_start", [guess], [_clip(guess, constants.map_lower, constants.map_upper)])
+    best = [ca.SX.sym("zb", n_z), ca.SX.sym("cb"), ca.SX.sym("gb", n_z), ca.SX.sym("hb", n_z, n_z)]
+    candidate = [ca.SX.sym("zc", n_z), ca.SX.sym("cc"), ca.SX.sym("gc", n_z), ca.SX.sym("hc", n_z, n_z)]
+    damping, have = ca.SX.sym("damping"), ca.SX.sym("have")
+    distance = candidate[0] - ca.DM(constants.map_fixed)
+    with_prior = [
+        candidate[0],
+        candidate[1] + ca.sumsqr(ca.DM(weights) * distance),
+        candidate[2] + ca.DM(weights**2) * distance,
+        candidate[3] + ca.diag(ca.DM(weights**2)),
+    ]
+    accept = ca.logic_or(have == 0, with_prior[1] < best[1])
+    kept = [ca.if_else(accept, new, old) for new, old in zip(with_prior, best, strict=True)]
+    damping_next = ca.if_else(accept, ca.fmax(damping / 10, 1e-9), ca.fmin(damping * 10, 1e9))
+    hessian = projected(kept[3])
+    step = ca.solve(hessian + damping_next * ca.diag(ca.diag(hessian)), -(mask * kept[2]))
+    proposal = _clip(kept[0] + step, constants.map_lower, constants.map_upper)
+    update = ca.Function("nat_map_update", [*best, damping, *candidate, have], [*kept, damping_next, proposal])
+    z_k, s_k, information = ca.SX.sym("zk", n_z), ca.SX.sym("sk", n_z, n_z), ca.SX.sym("info", n_z, n_z)
+    covariance0 = ca.diag(mask) @ ca.solve(projected(information), ca.DM.eye(n_z)) @ ca.diag(mask)
+    p_k = s_k @ covariance0 @ s_k.T + ca.DM(ekf.q)
+    restart = ca.Function(
+        "nat_map_restart",
+        [z_k, s_k, information],
+        [_clip(z_k, ekf.z_lower, ekf.z_upper), _symmetric(p_k), ca.sum1(z_k) + ca.sum1(ca.sum2(p_k))],
+    )
+    return [start, update, restart]
+
+
+def restart_functions(
+    model: PlantModel, kalman: KalmanSettings, restart: BoundedRestart
+) -> tuple[dict[str, ca.Function], RestartConstants]:
+    """The step's functions by name (``nat_ekf_predict``, ``nat_ekf_correct``, ``nat_features``,
+    ``nat_map_chunk``, ``nat_map_start``, ``nat_map_update``, ``nat_map_restart``) and the
+    constants; see :class:`BoundedRestartFilter` for how a step calls them."""
+    ekf = _plain_filter(model, kalman)
+    constants = restart_constants(model, kalman)
+    functions = [
+        *_ekf_functions(model, kalman, ekf),
+        _chunk_function(model, kalman, ekf, restart.chunk),
+        *_map_functions(model, ekf, constants),
+    ]
+    return {f.name(): f for f in functions}, constants
+
+
+class BoundedRestartFilter:
+    """The filter of one scenario, step by step: :meth:`step` takes y_k and the input applied
+    at k - 1 (None at k = 0) and returns the policy's features (x_k, w / w0 - 1, k) of the
+    estimate.  Between restarts it is the EKF; see the module for the restarts.  Each number
+    comes from a function of :func:`restart_functions` (compiled, like the EKF's, unless
+    ``compile`` is False), so :mod:`learning.native`'s C library repeats it bit for bit."""
+
+    def __init__(
+        self,
+        model: PlantModel,
+        kalman: KalmanSettings,
+        restart: BoundedRestart | None = None,
+        *,
+        horizon: int | None = None,
+        compile: bool = True,
+    ):
+        self.model, self.kalman, self.restart = model, kalman, restart or BoundedRestart()
+        self.horizon = model.horizon if horizon is None else int(horizon)
+        check_schedule(kalman, self.restart, self.horizon)
+        functions, self.constants = restart_functions(model, kalman, self.restart)
+        self.functions = {name: compiled_function(f) if compile else f for name, f in functions.items()}
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the prior: the next :meth:`step` is k = 0."""
+        model, size = self.model, self.horizon + 1 + self.restart.chunk
+        self.k = 0
+        self.z, self.p = self.constants.z_prior.copy(), self.constants.p_prior.copy()
+        self.outputs, self.inputs = np.zeros((size, model.n_y)), np.zeros((size, model.n_u))
+        self.guess = self.constants.z_prior.copy()
+        self.anchor: int | None = None
+        self.best: list[np.ndarray] = []
+        self.candidate, self.damping = self.guess, np.full(1, float(self.restart.damping))
+
+    def _call(self, name: str, *arguments) -> list[np.ndarray]:
+        return [
+            np.asarray(r) for r in self.functions[name].call([ca.DM(np.asarray(a, dtype=float)) for a in arguments])
+        ]
+
+    def _accept(self, z: np.ndarray, p: np.ndarray, check: np.ndarray) -> None:
+        if np.isfinite(check).all():  # a step that overflowed keeps the previous estimate
+            self.z, self.p = z.reshape(-1), p
+
+    def _rollout(self, z0: np.ndarray, last_residual: int, cutoff: int) -> list[np.ndarray]:
+        """z_0 rolled out over the steps i < cutoff (held after), residuals of i <= last_residual."""
+        n_z, chunk = z0.size, self.restart.chunk
+        state = [z0, np.eye(n_z), np.zeros(1), np.zeros(n_z), np.zeros((n_z, n_z))]
+        steps = np.arange(self.outputs.shape[0])
+        # y_i is measured under u_(i-1) (the middle of U at i = 0); past the cutoff the last input is held.
+        before = self.inputs[np.clip(steps - 1, 0, cutoff - 1)]
+        before[0] = self.constants.u_before
+        after = self.inputs[np.minimum(steps, cutoff - 1)]
+        masks = np.stack([steps <= last_residual, steps < cutoff]).astype(float)
+        for start in range(0, max(last_residual + 1, cutoff), chunk):
+            columns = slice(start, start + chunk)
+            state = self._call(
+                "nat_map_chunk",
+                *state,
+                self.outputs[columns].T,
+                before[columns].T,
+                after[columns].T,
+                masks[:, columns],
+            )
+        return state
+
+    def _iterate(self) -> None:
+        assert self.anchor is not None
+        _, _, cost, gradient, hessian = self._rollout(self.candidate, self.anchor, self.anchor)
+        best = self.best or [np.zeros_like(self.z), np.zeros(1), np.zeros_like(self.z), np.zeros_like(self.p)]
+        damping = self.damping
+        *kept, damping, proposal = self._call(
+            "nat_map_update", *best, damping, self.candidate, cost, gradient, hessian, float(bool(self.best))
+        )
+        self.best, self.damping, self.candidate = kept, damping, proposal.reshape(-1)
+
+    def _restart_here(self) -> None:
+        z_best, cost, _, information = self.best
+        z_k, s_k, _, _, _ = self._rollout(z_best.reshape(-1), -1, self.k)
+        z, p, check = self._call("nat_map_restart", z_k, s_k, information)
+        if np.isfinite(check).all() and np.isfinite(cost).all():
+            self.z = z.reshape(-1)
+            if self.kalman.anchor_covariance == "posterior":
+                self.p = p
+            self.guess = z_best.reshape(-1)
+        self.anchor, self.best = None, []
+
+    def step(self, y, u_before) -> np.ndarray:
+        k = self.k
+        if k > self.horizon:
+            raise ValueError(f"step: the filter was built for a horizon of {self.horizon} steps; reset it")
+        before = self.constants.u_before
+        if k > 0:
+            before = np.asarray(u_before, dtype=float).reshape(self.model.n_u)
+            self.inputs[k - 1] = before
+            self._accept(*self._call("nat_ekf_predict", self.z, self.p, before))
+        if self.anchor is not None and k == self.anchor + self.restart.evaluations:
+            self._restart_here()
+        self._accept(*self._call("nat_ekf_correct", self.z, self.p, before, np.asarray(y, dtype=float)))
+        self.outputs[k] = np.asarray(y, dtype=float).reshape(self.model.n_y)
+        if k in self.kalman.anchor_steps:
+            self.anchor, self.best, self.damping = k, [], np.full(1, float(self.restart.damping))
+            self.candidate = self._call("nat_map_start", self.guess)[0].reshape(-1)
+        if self.anchor is not None and k < self.anchor + self.restart.evaluations:
+            self._iterate()
+        self.k += 1
+        return self._call("nat_features", self.z, float(k))[0].reshape(-1)

@@ -1,0 +1,519 @@
+"""The whole deployable controller as one self-contained C library: no Python at run time.
+
+:func:`export_native` writes, under a controller's directory,
+
+* ``native/controller.h``: the interface, ``mpc_init``, ``mpc_step(y) -> u``, ``mpc_reset``
+  (one controller per caller-provided block of ``mpc_controller_bytes()`` bytes);
+* ``native/controller_casadi.c`` / ``.h``: the estimator's functions, CasADi's code generation of
+  :func:`closed_loop.bounded_restart.restart_functions` (the EKF and its Levenberg-Marquardt
+  MAP restarts with one residual evaluation per step);
+* ``native/policy.c``: the forest as arrays of nodes (sklearn's float32 comparison kept exact:
+  each threshold is the largest float32 not above sklearn's double one);
+* ``native/controller.c``: the step, the same sequence of calls as
+  :class:`~closed_loop.bounded_restart.BoundedRestartFilter` and the policy's sum over trees;
+* ``native/libcontroller.so``: all of them built by gcc -O2;
+* ``native/native.json``: the settings, sizes and the SHA-256 of every file above, which
+  :class:`NativeController` checks before it loads the library (a changed file is refused).
+
+:class:`PythonRuntime` is the same controller in Python (the filter's CasADi functions, the
+forest through :class:`~learning.learners.ForestPredictor`): the C library's inputs equal its
+own bit for bit.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from sklearn.ensemble import RandomForestRegressor
+
+from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter
+from closed_loop.controllers import Controller, Knowledge
+from learning.learners import FittedController
+from learning.onnx_export import OnnxPolicy, checked_bytes, export_onnx
+from optimal_control.compiled import compiler
+from plants.model import PlantModel, get_model
+
+NATIVE_FORMAT = 1
+NATIVE_DIRECTORY = "native"
+LIBRARY = "libcontroller.so"
+C_FLAGS = ("-O2", "-shared", "-fPIC")
+SOURCES = ("controller.c", "controller_casadi.c", "policy.c")
+HEADERS = ("controller.h", "controller_casadi.h")
+ONNX_POLICY = "policy.onnx"
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _float32_at_most(threshold: np.ndarray) -> np.ndarray:
+    """The largest float32 <= each double: for a float32 x, x <= t exactly when x <= this."""
+    rounded = threshold.astype(np.float32)
+    above = rounded.astype(np.float64) > threshold
+    rounded[above] = np.nextafter(rounded[above], np.float32(-np.inf))
+    return rounded
+
+
+def forest_arrays(forest: RandomForestRegressor) -> dict[str, np.ndarray]:
+    """The trees of a fitted regressor as flat arrays: per tree its first internal node and
+    leaf; per internal node its feature, threshold and children (a child >= 0 is an internal
+    node of the same tree, a child < 0 the leaf -child - 1); per leaf its values."""
+    if not isinstance(forest, RandomForestRegressor):
+        raise ValueError(f"policy: the C export takes a RandomForestRegressor, got {type(forest).__name__}")
+    features, thresholds, left, right, values, roots, node_base, leaf_base = [], [], [], [], [], [], [], []
+    nodes = leaves = 0
+    for estimator in forest.estimators_:
+        tree = estimator.tree_
+        internal = tree.children_left >= 0
+        local = np.cumsum(internal) - 1  # internal node -> its index among the tree's internal nodes
+        leaf = np.cumsum(~internal) - 1
+        encode = np.where(internal, local, -leaf - 1)
+        node_base.append(nodes)
+        leaf_base.append(leaves)
+        roots.append(encode[0])
+        features.append(tree.feature[internal])
+        thresholds.append(_float32_at_most(tree.threshold[internal]))
+        left.append(encode[tree.children_left[internal]])
+        right.append(encode[tree.children_right[internal]])
+        values.append(tree.value[~internal, :, 0])
+        nodes, leaves = nodes + int(internal.sum()), leaves + int((~internal).sum())
+    return {
+        "roots": np.asarray(roots),
+        "node_base": np.asarray(node_base),
+        "leaf_base": np.asarray(leaf_base),
+        "feature": np.concatenate(features),
+        "threshold": np.concatenate(thresholds),
+        "left": np.concatenate(left),
+        "right": np.concatenate(right),
+        "value": np.concatenate(values).reshape(-1),
+        "n_features": np.asarray(forest.n_features_in_),
+    }
+
+
+def _c_array(c_type: str, name: str, values: np.ndarray, formatter) -> str:
+    body = ",".join(formatter(v) for v in np.asarray(values).reshape(-1))
+    return f"static const {c_type} {name}[{max(np.size(values), 1)}] = {{{body or '0'}}};\n"
+
+
+def _double(value) -> str:
+    return float(value).hex() if np.isfinite(value) else ("INFINITY" if value > 0 else "-INFINITY")
+
+
+def policy_source(controller: FittedController) -> str:
+    """``mpc_policy(features, u)``: the forest's mean over trees, clipped to U, as sklearn's."""
+    arrays = forest_arrays(controller.estimator)
+    index = (
+        "int16_t"
+        if max(int(np.abs(arrays[k]).max(initial=0)) for k in ("left", "right", "roots")) < 32767
+        else "int32_t"
+    )
+    n_u, trees = controller.input_lower.size, arrays["roots"].size
+    parts = [
+        "/* The policy: a random forest as arrays of nodes, generated by learning/native.py. */\n",
+        "#include <math.h>\n#include <stdint.h>\n\n",
+        f"#define TREES {trees}\n#define N_U {n_u}\n#define N_F {arrays['n_features']}\n",
+        _c_array(index, "roots", arrays["roots"], str),
+        _c_array("int32_t", "node_base", arrays["node_base"], str),
+        _c_array("int32_t", "leaf_base", arrays["leaf_base"], str),
+        _c_array("uint8_t", "feature", arrays["feature"], str),
+        _c_array("float", "threshold", arrays["threshold"], lambda v: f"{float(v).hex()}f"),
+        _c_array(index, "left", arrays["left"], str),
+        _c_array(index, "right", arrays["right"], str),
+        _c_array("double", "value", arrays["value"], _double),
+        _c_array("double", "u_lower", controller.input_lower, _double),
+        _c_array("double", "u_upper", controller.input_upper, _double),
+        _POLICY_FUNCTION,
+    ]
+    return "".join(parts)
+
+
+_POLICY_FUNCTION = """
+void mpc_policy(const double *features, double *u) {
+  float x[N_F];
+  double total[N_U] = {0};
+  int i, t, j;
+  for (i = 0; i < N_F; ++i) x[i] = (float)features[i]; /* sklearn's trees compare in float32 */
+  for (t = 0; t < TREES; ++t) {
+    const int32_t nb = node_base[t];
+    int32_t n = roots[t];
+    while (n >= 0) n = (x[feature[nb + n]] <= threshold[nb + n]) ? left[nb + n] : right[nb + n];
+    for (j = 0; j < N_U; ++j) total[j] += value[(leaf_base[t] - n - 1) * N_U + j];
+  }
+  for (j = 0; j < N_U; ++j) u[j] = fmin(fmax(total[j] / TREES, u_lower[j]), u_upper[j]);
+}
+"""
+
+_HEADER = """/* The deployable output feedback, generated by learning/native.py: no Python at run time.
+   One controller lives in a caller-provided block of mpc_controller_bytes() bytes (8-byte aligned). */
+#ifndef MPC_CONTROLLER_H
+#define MPC_CONTROLLER_H
+#ifdef __cplusplus
+extern "C" {
+#endif
+#define MPC_N_Y $n_y
+#define MPC_N_U $n_u
+#define MPC_HORIZON $horizon
+typedef struct mpc_controller mpc_controller;
+unsigned long mpc_controller_bytes(void);
+/* At the prior, k = 0.  Returns 0. */
+int mpc_init(mpc_controller *c);
+/* Forget the past: the next step is k = 0. */
+void mpc_reset(mpc_controller *c);
+/* Takes y_k (MPC_N_Y values), writes u_k (MPC_N_U values).  Returns 0, or 1 past the horizon. */
+int mpc_step(mpc_controller *c, const double *y, double *u);
+#ifdef __cplusplus
+}
+#endif
+#endif
+"""
+
+_CONTROLLER = """/* The step of the deployable controller, generated by learning/native.py: the calls of
+   closed_loop.bounded_restart.BoundedRestartFilter.step, in its order, then the policy. */
+#include <math.h>
+#include <string.h>
+#include "controller.h"
+#include "controller_casadi.h"
+
+#define N_Z $n_z
+#define N_F $n_f
+#define ROWS $rows
+#define CHUNK $chunk
+#define EVALUATIONS $evaluations
+#define ANCHORS $anchors
+#define POSTERIOR $posterior
+#define MAX_ARG $max_arg
+#define MAX_RES $max_res
+#define MAX_IW $max_iw
+#define MAX_W $max_w
+#define CALL(f) f(c->arg, c->res, c->iw, c->w, 0)
+
+void mpc_policy(const double *features, double *u);
+
+$constants
+struct mpc_controller {
+  int k, anchor, have;
+  double z[N_Z], p[N_Z * N_Z], guess[N_Z], u_prev[MPC_N_U];
+  double zb[N_Z], cb, gb[N_Z], hb[N_Z * N_Z], damping, candidate[N_Z];
+  double outputs[ROWS * MPC_N_Y], inputs[ROWS * MPC_N_U];
+  double before[ROWS * MPC_N_U], after[ROWS * MPC_N_U], masks[ROWS * 2];
+  double rz[N_Z], rs[N_Z * N_Z], rc, rg[N_Z], rh[N_Z * N_Z];
+  double tz[N_Z], tp[N_Z * N_Z], tcheck, tc, tg[N_Z], th[N_Z * N_Z];
+  const casadi_real *arg[MAX_ARG];
+  casadi_real *res[MAX_RES];
+  casadi_int iw[MAX_IW];
+  casadi_real w[MAX_W];
+};
+
+unsigned long mpc_controller_bytes(void) { return sizeof(struct mpc_controller); }
+
+void mpc_reset(mpc_controller *c) {
+  memset(c, 0, sizeof(*c));
+  memcpy(c->z, z_prior, sizeof(c->z));
+  memcpy(c->p, p_prior, sizeof(c->p));
+  memcpy(c->guess, z_prior, sizeof(c->guess));
+  c->anchor = -1;
+}
+
+int mpc_init(mpc_controller *c) { mpc_reset(c); return 0; }
+
+/* A result is taken where its check (the sum of its raw entries) is finite, as in Python. */
+static void accept(mpc_controller *c) {
+  if (isfinite(c->tcheck)) { memcpy(c->z, c->tz, sizeof(c->z)); memcpy(c->p, c->tp, sizeof(c->p)); }
+}
+
+static int held(int i, int cutoff) { return i < cutoff - 1 ? i : cutoff - 1; }
+
+static void rollout(mpc_controller *c, const double *z0, int last_residual, int cutoff) {
+  int i, j, start, count = last_residual + 1 > cutoff ? last_residual + 1 : cutoff;
+  for (i = 0; i < ROWS; ++i) {
+    for (j = 0; j < MPC_N_U; ++j) {
+      c->before[i * MPC_N_U + j] = i == 0 ? u_before[j] : c->inputs[held(i - 1 < 0 ? 0 : i - 1, cutoff) * MPC_N_U + j];
+      c->after[i * MPC_N_U + j] = c->inputs[held(i, cutoff) * MPC_N_U + j];
+    }
+    c->masks[2 * i] = i <= last_residual;
+    c->masks[2 * i + 1] = i < cutoff;
+  }
+  memcpy(c->rz, z0, sizeof(c->rz));
+  memset(c->rs, 0, sizeof(c->rs));
+  for (i = 0; i < N_Z; ++i) c->rs[i * N_Z + i] = 1;
+  c->rc = 0;
+  memset(c->rg, 0, sizeof(c->rg));
+  memset(c->rh, 0, sizeof(c->rh));
+  for (start = 0; start < count; start += CHUNK) {
+    c->arg[0] = c->rz; c->arg[1] = c->rs; c->arg[2] = &c->rc; c->arg[3] = c->rg; c->arg[4] = c->rh;
+    c->arg[5] = c->outputs + start * MPC_N_Y; c->arg[6] = c->before + start * MPC_N_U;
+    c->arg[7] = c->after + start * MPC_N_U; c->arg[8] = c->masks + 2 * start;
+    c->res[0] = c->tz; c->res[1] = c->tp; c->res[2] = &c->tc; c->res[3] = c->tg; c->res[4] = c->th;
+    CALL(nat_map_chunk);
+    memcpy(c->rz, c->tz, sizeof(c->rz)); memcpy(c->rs, c->tp, sizeof(c->rs)); c->rc = c->tc;
+    memcpy(c->rg, c->tg, sizeof(c->rg)); memcpy(c->rh, c->th, sizeof(c->rh));
+  }
+}
+
+static void iterate(mpc_controller *c) {
+  double have = c->have;
+  rollout(c, c->candidate, c->anchor, c->anchor);
+  c->arg[0] = c->zb; c->arg[1] = &c->cb; c->arg[2] = c->gb; c->arg[3] = c->hb; c->arg[4] = &c->damping;
+  c->arg[5] = c->candidate; c->arg[6] = &c->rc; c->arg[7] = c->rg; c->arg[8] = c->rh; c->arg[9] = &have;
+  c->res[0] = c->tz; c->res[1] = &c->tc; c->res[2] = c->tg; c->res[3] = c->th; c->res[4] = &c->tcheck;
+  c->res[5] = c->rz; /* the proposal; the rollout's buffers are free again */
+  CALL(nat_map_update);
+  memcpy(c->zb, c->tz, sizeof(c->zb)); c->cb = c->tc; memcpy(c->gb, c->tg, sizeof(c->gb));
+  memcpy(c->hb, c->th, sizeof(c->hb)); c->damping = c->tcheck; memcpy(c->candidate, c->rz, sizeof(c->candidate));
+  c->have = 1;
+}
+
+static void restart_here(mpc_controller *c) {
+  double zb[N_Z];
+  memcpy(zb, c->zb, sizeof(zb));
+  rollout(c, zb, -1, c->k);
+  c->arg[0] = c->rz; c->arg[1] = c->rs; c->arg[2] = c->hb;
+  c->res[0] = c->tz; c->res[1] = c->tp; c->res[2] = &c->tcheck;
+  CALL(nat_map_restart);
+  if (isfinite(c->tcheck) && isfinite(c->cb)) {
+    memcpy(c->z, c->tz, sizeof(c->z));
+    if (POSTERIOR) memcpy(c->p, c->tp, sizeof(c->p));
+    memcpy(c->guess, zb, sizeof(c->guess));
+  }
+  c->anchor = -1;
+  c->have = 0;
+}
+
+static int is_anchor(int k) {
+  int i;
+  for (i = 0; i < ANCHORS; ++i) if (anchor_steps[i] == k) return 1;
+  return 0;
+}
+
+int mpc_step(mpc_controller *c, const double *y, double *u) {
+  const int k = c->k;
+  const double *before = u_before;
+  double features[N_F], clock = k;
+  if (k > MPC_HORIZON) return 1;
+  if (k > 0) {
+    before = c->u_prev;
+    memcpy(c->inputs + (k - 1) * MPC_N_U, c->u_prev, sizeof(c->u_prev));
+    c->arg[0] = c->z; c->arg[1] = c->p; c->arg[2] = before;
+    c->res[0] = c->tz; c->res[1] = c->tp; c->res[2] = &c->tcheck;
+    CALL(nat_ekf_predict);
+    accept(c);
+  }
+  if (c->anchor >= 0 && k == c->anchor + EVALUATIONS) restart_here(c);
+  c->arg[0] = c->z; c->arg[1] = c->p; c->arg[2] = before; c->arg[3] = y;
+  c->res[0] = c->tz; c->res[1] = c->tp; c->res[2] = &c->tcheck;
+  CALL(nat_ekf_correct);
+  accept(c);
+  memcpy(c->outputs + k * MPC_N_Y, y, MPC_N_Y * sizeof(double));
+  if (is_anchor(k)) {
+    c->anchor = k; c->have = 0; c->damping = DAMPING;
+    memset(c->zb, 0, sizeof(c->zb)); c->cb = 0; memset(c->gb, 0, sizeof(c->gb)); memset(c->hb, 0, sizeof(c->hb));
+    c->arg[0] = c->guess; c->res[0] = c->candidate;
+    CALL(nat_map_start);
+  }
+  if (c->anchor >= 0 && k < c->anchor + EVALUATIONS) iterate(c);
+  c->arg[0] = c->z; c->arg[1] = &clock; c->res[0] = features;
+  CALL(nat_features);
+  mpc_policy(features, u);
+  memcpy(c->u_prev, u, sizeof(c->u_prev));
+  c->k = k + 1;
+  return 0;
+}
+"""
+
+
+def _constants_source(filter_: BoundedRestartFilter) -> str:
+    constants, kalman = filter_.constants, filter_.kalman
+    steps = np.asarray(kalman.anchor_steps or (-1,), dtype=int)
+    return "".join(
+        [
+            f"#define DAMPING {_double(filter_.restart.damping)}\n",
+            _c_array("double", "z_prior", constants.z_prior, _double),
+            _c_array("double", "p_prior", constants.p_prior.T, _double),  # column-major, as CasADi's
+            _c_array("double", "u_before", constants.u_before, _double),
+            _c_array("int", "anchor_steps", steps, str),
+        ]
+    )
+
+
+def _generate_casadi(functions: dict[str, ca.Function], directory: Path) -> dict[str, int]:
+    generator = ca.CodeGenerator("controller_casadi.c", {"with_header": True})
+    for function in functions.values():
+        generator.add(function)
+    generator.generate(str(directory) + "/")
+    return {
+        "max_arg": max(f.sz_arg() for f in functions.values()),
+        "max_res": max(f.sz_res() for f in functions.values()),
+        "max_iw": max(f.sz_iw() for f in functions.values()) or 1,
+        "max_w": max(f.sz_w() for f in functions.values()) or 1,
+    }
+
+
+def _substitute(template: str, values: dict) -> str:
+    for name, value in sorted(values.items(), key=lambda item: -len(item[0])):
+        template = template.replace(f"${name}", str(value))
+    return template
+
+
+def export_native(
+    controller: FittedController,
+    directory: str | Path,
+    restart: BoundedRestart | None = None,
+    *,
+    horizon: int | None = None,
+) -> dict:
+    """Write the C library of ``controller`` (an ``estimate+clock`` forest policy) under
+    ``directory/native/`` and build it with gcc; returns what ``native.json`` records."""
+    feature_map, model_name = controller.feature_map, controller.model_name
+    if feature_map is None or feature_map.name != "estimate+clock" or model_name is None:
+        raise ValueError("controller: the C export takes a policy of the estimate+clock feature map with its plant")
+    cc = compiler()
+    if cc is None:
+        raise ValueError("CC: the C export needs a C compiler (gcc or cc on PATH)")
+    model, restart = get_model(model_name), restart or BoundedRestart()
+    filter_ = BoundedRestartFilter(model, feature_map.kalman, restart, horizon=horizon, compile=False)
+    target = Path(directory) / NATIVE_DIRECTORY
+    target.mkdir(parents=True, exist_ok=True)
+    sizes = _generate_casadi(filter_.functions, target)
+    values = {
+        "n_y": model.n_y,
+        "n_u": model.n_u,
+        "n_z": model.n_x + model.n_w,
+        "n_f": model.n_x + model.n_w + 1,
+        "horizon": filter_.horizon,
+        "rows": filter_.outputs.shape[0],
+        "chunk": restart.chunk,
+        "evaluations": restart.evaluations,
+        "anchors": len(feature_map.kalman.anchor_steps),
+        "posterior": int(feature_map.kalman.anchor_covariance == "posterior"),
+        "constants": _constants_source(filter_),
+        **sizes,
+    }
+    (target / "controller.h").write_text(_substitute(_HEADER, values))
+    (target / "controller.c").write_text(_substitute(_CONTROLLER, values))
+    (target / "policy.c").write_text(policy_source(controller))
+    partial = target / f"{LIBRARY}.partial"
+    subprocess.run(
+        [cc, *C_FLAGS, *(str(target / name) for name in SOURCES), "-o", str(partial), "-lm"],
+        check=True,
+        capture_output=True,
+    )
+    partial.replace(target / LIBRARY)
+    export_onnx(controller, target / ONNX_POLICY)
+    files = [*HEADERS, *SOURCES, LIBRARY, ONNX_POLICY]
+    description = {
+        "format": NATIVE_FORMAT,
+        "model": model_name,
+        "kalman": feature_map.kalman.describe(),
+        "restart": restart.describe(),
+        "horizon": filter_.horizon,
+        "compiler": [Path(cc).name, *C_FLAGS],
+        "library_bytes": (target / LIBRARY).stat().st_size,
+        "files": {name: file_digest(target / name) for name in files},
+    }
+    (target / "native.json").write_text(json.dumps(description, indent=2))
+    return description
+
+
+def verified_files(directory: Path, description: dict, names) -> None:
+    """Refuse a directory whose files differ from the SHA-256 digests its description records."""
+    recorded = description.get("files", {})
+    for name in names:
+        checked_bytes(directory / name, recorded.get(name))
+
+
+def read_description(directory: str | Path) -> dict:
+    """``native.json`` of a controller directory, its format checked."""
+    description = json.loads((Path(directory) / NATIVE_DIRECTORY / "native.json").read_text())
+    if description.get("format") != NATIVE_FORMAT:
+        raise ValueError(f"format: expected {NATIVE_FORMAT}, got {description.get('format')!r}")
+    return description
+
+
+def load_onnx_policy(directory: str | Path, controller: FittedController) -> OnnxPolicy:
+    """The ONNX policy exported beside the C library, its digest checked."""
+    target = Path(directory) / NATIVE_DIRECTORY
+    digest = read_description(directory)["files"][ONNX_POLICY]
+    return OnnxPolicy(target / ONNX_POLICY, digest, controller.input_lower, controller.input_upper)
+
+
+class NativeController:
+    """The exported C library through ctypes, one scenario: ``step(y) -> u``, ``reset()``.
+    Every file's digest is checked against ``native.json`` before the library is loaded."""
+
+    def __init__(self, directory: str | Path):
+        target = Path(directory) / NATIVE_DIRECTORY
+        self.description = read_description(directory)
+        verified_files(target, self.description, [*HEADERS, *SOURCES, LIBRARY])
+        model = get_model(self.description["model"])
+        self.n_y, self.n_u = model.n_y, model.n_u
+        library = ctypes.CDLL(str(target / LIBRARY))
+        library.mpc_controller_bytes.restype = ctypes.c_ulong
+        library.mpc_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        library.mpc_reset.argtypes = [ctypes.c_void_p]
+        library.mpc_init.argtypes = [ctypes.c_void_p]
+        self._library = library
+        self._memory = (ctypes.c_double * (library.mpc_controller_bytes() // 8 + 1))()  # 8-byte aligned
+        self._y = np.zeros(self.n_y)
+        self._u = np.zeros(self.n_u)
+        library.mpc_init(ctypes.addressof(self._memory))
+
+    def reset(self) -> None:
+        self._library.mpc_reset(ctypes.addressof(self._memory))
+
+    def step(self, y) -> np.ndarray:
+        self._y[:] = np.asarray(y, dtype=float).reshape(self.n_y)
+        if self._library.mpc_step(ctypes.addressof(self._memory), self._y.ctypes.data, self._u.ctypes.data):
+            raise ValueError("step: past the horizon the library was built for; reset it")
+        return self._u.copy()
+
+
+class PythonRuntime:
+    """The same controller in Python: :class:`BoundedRestartFilter` and the fitted policy."""
+
+    def __init__(
+        self,
+        controller: FittedController,
+        restart: BoundedRestart | None = None,
+        *,
+        horizon: int | None = None,
+        policy=None,
+    ):
+        feature_map, model_name = controller.feature_map, controller.model_name
+        if feature_map is None or feature_map.name != "estimate+clock" or model_name is None:
+            raise ValueError("controller: needs a policy of the estimate+clock feature map with its plant")
+        self.filter = BoundedRestartFilter(get_model(model_name), feature_map.kalman, restart, horizon=horizon)
+        self.policy = controller if policy is None else policy
+        self.reset()
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self._u: np.ndarray | None = None
+
+    def step(self, y) -> np.ndarray:
+        features = self.filter.step(y, self._u)
+        self._u = np.asarray(self.policy(features[None]), dtype=float).reshape(-1)
+        return self._u.copy()
+
+
+class SteppedController(Controller):
+    """Runtimes of one scenario each (:class:`NativeController`, :class:`PythonRuntime`, ...)
+    as a closed-loop :class:`~closed_loop.controllers.Controller` of the batch: scenario j
+    is stepped by ``runtimes[j]`` on its own outputs only."""
+
+    def __init__(self, name: str, runtimes: list):
+        self.name, self.runtimes, self.knows = name, runtimes, Knowledge()
+
+    def start(self, model: PlantModel, horizon: int, batch: int) -> None:
+        if batch != len(self.runtimes):
+            raise ValueError(f"runtimes: need one per scenario ({batch}), got {len(self.runtimes)}")
+        for runtime in self.runtimes:
+            runtime.reset()
+
+    def act(self, observation) -> np.ndarray:
+        return np.stack([r.step(observation.y[j, -1]) for j, r in enumerate(self.runtimes)])

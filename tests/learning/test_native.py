@@ -1,0 +1,126 @@
+"""The C library of the whole controller against its Python runtime, on whole closed loops."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter
+from closed_loop.controllers import simulate_controllers
+from learning.native import LIBRARY, NATIVE_DIRECTORY, NativeController, PythonRuntime, SteppedController, export_native
+from learning.native import _float32_at_most as float32_at_most
+from optimal_control.compiled import compiler
+from plants.sampling import draw_scenarios
+from tests.learning.policies import HORIZON, KALMAN, synthetic_policy
+
+RESTART = BoundedRestart(evaluations=6)
+
+pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler")
+
+
+@pytest.fixture(scope="module")
+def exported(reactor, tmp_path_factory):
+    controller = synthetic_policy(reactor)
+    directory = tmp_path_factory.mktemp("controller")
+    description = export_native(controller, directory, RESTART, horizon=HORIZON)
+    return controller, directory, description
+
+
+@pytest.mark.slow  # the export builds the C library and the Python runtime compiles its own
+def test_c_library_steps_whole_closed_loops_as_the_python_runtime(reactor, exported):
+    controller, directory, description = exported
+    draws = draw_scenarios(reactor, 11, range(3))
+    batch = len(draws.x0)
+    runs = simulate_controllers(
+        reactor,
+        [
+            SteppedController("c", [NativeController(directory) for _ in range(batch)]),
+            SteppedController("python", [PythonRuntime(controller, RESTART, horizon=HORIZON) for _ in range(batch)]),
+        ],
+        draws.x0,
+        draws.w,
+        horizon=HORIZON,
+    )
+    u_c, u_python = runs["c"].u, runs["python"].u
+    assert np.unique(u_python).size > 20  # the policy reads every feature: a wrong estimate would show
+    np.testing.assert_allclose(u_c, u_python, rtol=0, atol=1e-9)
+    assert description["library_bytes"] == (directory / NATIVE_DIRECTORY / LIBRARY).stat().st_size > 0
+
+
+@pytest.mark.slow  # the export builds the C library and the Python runtime compiles its own
+def test_the_restarts_move_the_estimate_to_the_map(reactor, exported):
+    """Along a closed loop the restarts replace the filter's estimate (else the comparison above
+    would not test them): the MAP's x_0 lands nearer the true one than the prior's centre."""
+    controller, _, _ = exported
+    draws = draw_scenarios(reactor, 11, range(1))
+    runtime = PythonRuntime(controller, RESTART, horizon=HORIZON)
+    run = simulate_controllers(reactor, [SteppedController("python", [runtime])], draws.x0, draws.w, horizon=HORIZON)
+    assert run["python"].u.shape == (1, HORIZON, 1)
+    prior = runtime.filter.constants.z_prior[: reactor.n_x]
+    restarted = runtime.filter.guess[: reactor.n_x]
+    assert not np.array_equal(restarted, prior)
+    assert np.abs(restarted - draws.x0[0]).sum() < np.abs(prior - draws.x0[0]).sum()
+
+
+@pytest.mark.slow  # the export builds the C library and the Python runtime compiles its own
+def test_a_c_program_steps_the_library_without_python(reactor, exported, tmp_path):
+    """The header and the library are all a C program needs: it steps the controller on
+    given outputs and prints the inputs the ctypes runtime gives for the same outputs."""
+    _, directory, _ = exported
+    native = directory / NATIVE_DIRECTORY
+    program = tmp_path / "main.c"
+    program.write_text(
+        '#include <stdio.h>\n#include <stdlib.h>\n#include "controller.h"\n'
+        "int main(void) { double y, u; int k; mpc_controller *c = malloc(mpc_controller_bytes());\n"
+        "  mpc_init(c);\n"
+        '  for (k = 0; k < MPC_HORIZON; ++k) { y = 0.1 + 0.001 * k; mpc_step(c, &y, &u); printf("%a\\n", u); }\n'
+        "  return 0; }\n"
+    )
+    subprocess.run(
+        [compiler(), str(program), f"-I{native}", str(native / LIBRARY), "-o", str(tmp_path / "main"), "-lm"],
+        check=True,
+    )
+    printed = subprocess.run([str(tmp_path / "main")], check=True, capture_output=True, text=True).stdout.split()
+    runtime = NativeController(directory)
+    expected = [runtime.step([0.1 + 0.001 * k])[0] for k in range(HORIZON)]
+    assert [float.fromhex(v) for v in printed] == expected
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [LIBRARY, "controller.c", "policy.c", "policy.onnx"])
+def test_a_changed_file_is_refused(exported, tmp_path, name):
+    _, directory, _ = exported
+    copy = tmp_path / "copy"
+    shutil.copytree(directory, copy)
+    path = copy / NATIVE_DIRECTORY / name
+    content = bytearray(path.read_bytes())
+    content[len(content) // 2] ^= 0xFF
+    path.write_bytes(bytes(content))
+    if name == "policy.onnx":
+        from learning.native import load_onnx_policy
+
+        with pytest.raises(ValueError, match="policy.onnx: its SHA-256 differs"):
+            load_onnx_policy(copy, exported[0])
+    else:
+        with pytest.raises(ValueError, match=f"{name}: its SHA-256 differs"):
+            NativeController(copy)
+
+
+def test_float32_thresholds_keep_sklearns_comparison():
+    """For a float32 x, x <= t (a double) exactly when x <= the largest float32 <= t."""
+    rng = np.random.default_rng(3)
+    thresholds = rng.normal(size=2000)
+    x = thresholds.astype(np.float32)
+    x = np.concatenate([x, np.nextafter(x, np.float32(np.inf)), np.nextafter(x, np.float32(-np.inf))])
+    t = np.tile(thresholds, 3)
+    rounded = np.tile(float32_at_most(thresholds), 3)
+    np.testing.assert_array_equal(x.astype(np.float64) <= t, x <= rounded)
+    assert (rounded.astype(np.float64) <= t).all()
+
+
+def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
+    with pytest.raises(ValueError, match="evaluations: must be < the gap between anchor steps"):
+        BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=12), horizon=HORIZON)
+    with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
+        BoundedRestart(evaluations=1)
