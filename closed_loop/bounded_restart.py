@@ -56,22 +56,19 @@ class BoundedRestart:
 
 
 def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> None:
-    """Each restart must end before the next anchor and before the last step."""
+    """Each restart that starts within the horizon must end before the next anchor and by
+    the last step (anchors at or past the horizon never start, as with MapAnchor)."""
     if kalman.kind != "ekf":
         raise ValueError(f"kind: the bounded restart runs on the EKF only, got {kalman.kind!r}")
-    steps = list(kalman.anchor_steps)
-    ends = [a + restart.evaluations for a in steps]
-    for end, following in zip(ends, steps[1:], strict=False):
-        if end >= following:
+    steps = [a for a in kalman.anchor_steps if a < horizon]
+    for index, start in enumerate(steps):
+        following = steps[index + 1] if index + 1 < len(steps) else horizon
+        limit, before = following - start - 1, "next anchor" if following < horizon else "last step"
+        if restart.evaluations > limit:
             raise ValueError(
-                f"evaluations: must be < the gap between anchor steps ({following - end + restart.evaluations}), "
-                f"got {restart.evaluations}"
+                f"evaluations: the restart at step {start} must end by step {start + limit}, before the "
+                f"{before}: must be <= {limit}, got {restart.evaluations}"
             )
-    if ends and ends[-1] > horizon - 1:
-        raise ValueError(
-            f"evaluations: the last anchor {steps[-1]} plus evaluations must be <= {horizon - 1}, "
-            f"got {restart.evaluations}"
-        )
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,8 @@ from closed_loop.baselines import REPLAY, LearnedFeedback, run_baselines
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback, export_controller, load_controller
 from learning.learners import PolicyDesign
+from learning.native import NativeController, export_native
+from optimal_control.compiled import compiler
 from plants.model import get_model
 from storage.store import TrajectoryStore, load_here
 from tasks.baselines import usable_scenarios
@@ -22,11 +24,11 @@ from tasks.evaluation import fit_policy_on_store
 NAME = "deployable"
 
 
-def runtime_step_seconds(directory: str | Path, y: np.ndarray) -> np.ndarray:
+def runtime_step_seconds(directory: str | Path, y: np.ndarray, runtime=None) -> np.ndarray:
     """Wall seconds of each ``OutputFeedback.step`` of the exported controller in
-    ``directory`` fed the recorded outputs y (B, N, n_y), one scenario after the other:
-    (B, N)."""
-    runtime = OutputFeedback(load_controller(directory))
+    ``directory`` (or of ``runtime``'s ``step``) fed the recorded outputs y (B, N, n_y), one
+    scenario after the other: (B, N)."""
+    runtime = runtime or OutputFeedback(load_controller(directory))
     seconds = np.empty(y.shape[:2])
     for j in range(y.shape[0]):
         runtime.reset()
@@ -35,6 +37,19 @@ def runtime_step_seconds(directory: str | Path, y: np.ndarray) -> np.ndarray:
             runtime.step(y[j, k])
             seconds[j, k] = time.perf_counter() - started
     return seconds
+
+
+def native_step_seconds(directory: str | Path, y: np.ndarray) -> np.ndarray:
+    """The same for the C library under ``directory/native`` (through ctypes)."""
+    return runtime_step_seconds(directory, y, runtime=NativeController(directory))
+
+
+def export_native_beside(controller, directory: Path, horizon: int) -> dict:
+    """Issue 25: the C library and the ONNX policy under ``directory/native`` (learning.native),
+    with the bounded restart's defaults; what it records, or why it was not built."""
+    if compiler() is None:
+        return {"skipped": "no C compiler"}
+    return export_native(controller, directory, horizon=horizon)
 
 
 def build_deployable(
@@ -86,6 +101,12 @@ def build_deployable(
     low, high = np.percentile(advantage[indices].mean(axis=1), [2.5, 97.5])
     count = min(runtime_scenarios, len(j))
     seconds = runtime_step_seconds(directory, runs[NAME].y[:count, :horizon])
+    native = export_native_beside(controller, directory, horizon)
+    if "skipped" not in native:
+        # The C library runs the bounded restart, not SciPy's: its own closed loop's outputs would
+        # differ; timed here on the Python runtime's outputs, which it steps like any others.
+        native_seconds = native_step_seconds(directory, runs[NAME].y[:count, :horizon])
+        native["step_seconds"] = {"mean_s": float(native_seconds.mean()), "max_s": float(native_seconds.max())}
     return {
         "directory": str(directory),
         "design": design.describe(),
@@ -105,6 +126,7 @@ def build_deployable(
             "mean_s": float(seconds.mean()),
             "scenarios": count,
         },
+        "native": native,
     }
 
 
@@ -146,5 +168,19 @@ def deployable_markdown(summary: dict) -> list[str]:
         f"through `OutputFeedback.step`, one scenario at a time ({times['scenarios']} scenarios): median "
         f"{1e6 * times['median_s']:.0f} µs, p99 {1e6 * times['p99_s']:.0f} µs, mean {1e6 * times['mean_s']:.0f} µs.",
         "`--baselines` sets it beside both NMPCs.",
+        "",
+        *_native_markdown(summary.get("native") or {"skipped": "not built"}),
+    ]
+
+
+def _native_markdown(native: dict) -> list[str]:
+    if "skipped" in native:
+        return [f"The C library was not built: {native['skipped']}.", ""]
+    times, restart = native["step_seconds"], native["restart"]
+    return [
+        f"The same controller as one C library (`native/`, no Python at run time; its MAP restarts by "
+        f"Levenberg-Marquardt, {restart['evaluations']} residual evaluations spread one per step):",
+        f"{native['library_bytes']} bytes; per step through ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
+        f"worst {1e6 * times['max_s']:.0f} µs. The policy is also `native/policy.onnx`.",
         "",
     ]

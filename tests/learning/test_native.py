@@ -2,6 +2,7 @@
 
 import shutil
 import subprocess
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -120,7 +121,28 @@ def test_float32_thresholds_keep_sklearns_comparison():
 
 
 def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
-    with pytest.raises(ValueError, match="evaluations: must be < the gap between anchor steps"):
+    with pytest.raises(
+        ValueError,
+        match="evaluations: the restart at step 8 must end by step 19, before the next anchor: must be <= 11",
+    ):
         BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=12), horizon=HORIZON)
+    with pytest.raises(
+        ValueError, match="evaluations: the restart at step 20 must end by step 39, before the last step"
+    ):
+        BoundedRestartFilter(
+            reactor, replace(KALMAN, anchor_steps=(20,)), BoundedRestart(evaluations=20), horizon=HORIZON
+        )
+    BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2), horizon=8)  # anchors past the horizon: none
     with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
         BoundedRestart(evaluations=1)
+
+
+@pytest.mark.slow  # builds a library, runs four runtimes on three closed loops
+def test_the_benchmark_runs_in_its_smoke_mode():
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "native_step.py"
+    done = subprocess.run([sys.executable, str(script), "--smoke"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "C library" in done.stdout and "max |u_C - u_Python| = 0" in done.stdout

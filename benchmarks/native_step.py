@@ -1,0 +1,281 @@
+"""The deployable controller without Python: footprint, time per step and gap to J* of its C
+library (``learning.native``) beside the Python runtimes, for each policy family given.
+
+For each forest (trees x leaves), fitted on the training store as the deployable is, on the
+validation cloud (ideal and nominal stores): the C library's size, its mean and worst step timed
+inside C (a C program replays each closed loop's outputs, clock_gettime around mpc_step) and
+through ctypes, and its gap to J*, from closed loops stepped through the library; beside it, on
+the first family, today's Python runtime (``OutputFeedback``: the EKF restarted by SciPy's
+trust-region MAP) and the Python runtime of the bounded restart (the C library's own arithmetic:
+their inputs are compared), and the same filter with the ONNX policy (onnxruntime).
+
+    python benchmarks/native_step.py --train T --ideal I --nominal N [--families 50x5000,10x500]
+        [--evaluations 8] [--python-scenarios 5]
+    python benchmarks/native_step.py --smoke   # no store: a small synthetic policy, 3 loops of 40 steps
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from closed_loop.bounded_restart import BoundedRestart
+from closed_loop.controllers import OpenLoopReplay, PolicyFeedback, simulate_controllers
+from closed_loop.metrics import bootstrap_indices, gap_to_ideal
+from learning.export import OutputFeedback
+from learning.learners import DEPLOYABLE_KALMAN, PolicyDesign
+from learning.native import (
+    LIBRARY,
+    NATIVE_DIRECTORY,
+    NativeController,
+    PythonRuntime,
+    SteppedController,
+    export_native,
+    load_onnx_policy,
+)
+from optimal_control.compiled import compiler
+from plants.model import get_model
+
+TIMER = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "controller.h"
+/* argv: outputs file (B * steps * MPC_N_Y doubles), B, steps, nanoseconds file, inputs file */
+int main(int argc, char **argv) {
+  int b, k, j, batch = atoi(argv[2]), steps = atoi(argv[3]);
+  double *y = malloc(sizeof(double) * batch * steps * MPC_N_Y), *u = malloc(sizeof(double) * batch * steps * MPC_N_U);
+  double *ns = malloc(sizeof(double) * batch * steps);
+  mpc_controller *c = malloc(mpc_controller_bytes());
+  struct timespec t0, t1;
+  FILE *f = fopen(argv[1], "rb");
+  if (fread(y, sizeof(double), batch * steps * MPC_N_Y, f) != (size_t)(batch * steps * MPC_N_Y)) return 2;
+  fclose(f);
+  mpc_init(c);
+  for (b = 0; b < batch; ++b) {
+    mpc_reset(c);
+    for (k = 0; k < steps; ++k) {
+      j = b * steps + k;
+      clock_gettime(CLOCK_MONOTONIC, &t0);
+      mpc_step(c, y + j * MPC_N_Y, u + j * MPC_N_U);
+      clock_gettime(CLOCK_MONOTONIC, &t1);
+      ns[j] = (t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec);
+    }
+  }
+  f = fopen(argv[4], "wb"); fwrite(ns, sizeof(double), batch * steps, f); fclose(f);
+  f = fopen(argv[5], "wb"); fwrite(u, sizeof(double), batch * steps * MPC_N_U, f); fclose(f);
+  return 0;
+}
+"""
+
+
+def seconds_in_c(directory: Path, y: np.ndarray, scratch: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Each mpc_step's wall seconds (B, N), timed in C on the outputs y (B, N, n_y), and its inputs."""
+    native = directory / NATIVE_DIRECTORY
+    source, program = scratch / "timer.c", scratch / "timer"
+    source.write_text(TIMER)
+    cc = compiler() or "gcc"
+    subprocess.run(
+        [cc, "-O2", str(source), f"-I{native}", str(native / LIBRARY), "-o", str(program), "-lm"], check=True
+    )
+    y = np.ascontiguousarray(y, dtype=float)
+    y.tofile(scratch / "y.bin")
+    batch, steps = y.shape[:2]
+    subprocess.run(
+        [str(program), str(scratch / "y.bin"), str(batch), str(steps), str(scratch / "ns.bin"), str(scratch / "u.bin")],
+        check=True,
+    )
+    seconds = np.fromfile(scratch / "ns.bin").reshape(batch, steps) * 1e-9
+    return seconds, np.fromfile(scratch / "u.bin").reshape(batch, steps, -1)
+
+
+def timed_steps(runtime, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each ``runtime.step``'s wall seconds (B, N) on the outputs y (B, N, n_y), and its inputs."""
+    seconds, inputs = np.empty(y.shape[:2]), []
+    for j in range(y.shape[0]):
+        runtime.reset()
+        for k in range(y.shape[1]):
+            started = time.perf_counter()
+            inputs.append(runtime.step(y[j, k]))
+            seconds[j, k] = time.perf_counter() - started
+    return seconds, np.asarray(inputs).reshape(*y.shape[:2], -1)
+
+
+def closed_loops(model, controllers, cloud) -> dict:
+    return simulate_controllers(model, controllers, cloud["x0"], cloud["w"], horizon=cloud["horizon"])
+
+
+def gap_text(j: np.ndarray, j_star: np.ndarray) -> str:
+    gap = gap_to_ideal(j, j_star, indices=bootstrap_indices(j_star.size))
+    return f"{100 * gap.mean:.2f} % [{100 * gap.ci[0]:.2f}, {100 * gap.ci[1]:.2f}]"
+
+
+def time_text(seconds: np.ndarray) -> str:
+    return f"mean {1e6 * seconds.mean():.1f} µs, worst {1e6 * seconds.max():.0f} µs ({seconds.size} steps)"
+
+
+def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label: str) -> dict:
+    """Export, closed loops through the library, its times in C and through ctypes."""
+    directory = scratch / label
+    description = export_native(controller, directory, restart, horizon=cloud["horizon"])
+    batch = cloud["x0"].shape[0]
+    runs = closed_loops(
+        cloud["model"], [SteppedController("c", [NativeController(directory) for _ in range(batch)])], cloud
+    )
+    y = runs["c"].y[:, : cloud["horizon"]]
+    in_c, u_replayed = seconds_in_c(directory, y, scratch)
+    through_ctypes, _ = timed_steps(NativeController(directory), y)
+    assert np.array_equal(u_replayed, runs["c"].u), "the C replay must give the closed loop's inputs"
+    return {
+        "label": label,
+        "bytes": description["library_bytes"],
+        "policy_source_bytes": (directory / NATIVE_DIRECTORY / "policy.c").stat().st_size,
+        "gap": gap_text(runs["c"].cost, cloud["j_star"]),
+        "in_c": in_c,
+        "ctypes": through_ctypes,
+        "u": runs["c"].u,
+        "directory": directory,
+    }
+
+
+def python_rows(controller, cloud, restart: BoundedRestart, native: dict, count: int) -> list[str]:
+    """Today's runtime and the bounded restart's in Python, and the ONNX policy, beside the C library."""
+    model, batch, lines = cloud["model"], cloud["x0"].shape[0], []
+    onnx = load_onnx_policy(native["directory"], controller)
+    runs = closed_loops(
+        model,
+        [
+            PolicyFeedback("trf", controller, controller.feature_map),
+            SteppedController(
+                "bounded", [PythonRuntime(controller, restart, horizon=cloud["horizon"]) for _ in range(batch)]
+            ),
+            SteppedController(
+                "onnx",
+                [PythonRuntime(controller, restart, horizon=cloud["horizon"], policy=onnx) for _ in range(batch)],
+            ),
+        ]
+        + ([OpenLoopReplay("replay", cloud["replay"])] if cloud["replay"] is not None else []),
+        cloud,
+    )
+    y = runs["trf"].y[:count, : cloud["horizon"]]
+    trf_seconds, _ = timed_steps(OutputFeedback(controller), y)
+    bounded_seconds, _ = timed_steps(PythonRuntime(controller, restart, horizon=cloud["horizon"]), y)
+    difference = np.abs(runs["bounded"].u - native["u"]).max()
+    onnx_difference = np.abs(runs["onnx"].u - runs["bounded"].u).max()
+    lines.append(
+        f"  Python, today's (SciPy trust-region MAP): gap {gap_text(runs['trf'].cost, cloud['j_star'])}; "
+        f"OutputFeedback.step {time_text(trf_seconds)}"
+    )
+    lines.append(
+        f"  Python, bounded restart: gap {gap_text(runs['bounded'].cost, cloud['j_star'])}; "
+        f"step {time_text(bounded_seconds)}; max |u_C - u_Python| = {difference:.3g}"
+    )
+    lines.append(
+        f"  ONNX policy on the bounded filter: gap {gap_text(runs['onnx'].cost, cloud['j_star'])}; "
+        f"max |u_ONNX - u_Python| = {onnx_difference:.3g}"
+    )
+    if "replay" in runs:
+        lines.append(f"  nominal open-loop replay: gap {gap_text(runs['replay'].cost, cloud['j_star'])}")
+    return lines
+
+
+def store_cloud(ideal_url: str, nominal_url: str, limit: int | None) -> dict:
+    from storage.store import TrajectoryStore, load_here
+    from tasks.baselines import usable_scenarios
+
+    scenarios = usable_scenarios(ideal_url, nominal_url)[:limit]
+    ideal = load_here(TrajectoryStore(ideal_url).dataset()).sel(scenario=scenarios)
+    nominal = load_here(TrajectoryStore(nominal_url).dataset()).sel(scenario=scenarios)
+    horizon = ideal.sizes["time"] - 1
+    return {
+        "model": get_model(ideal.attrs["model"]),
+        "x0": ideal["x0"].values,
+        "w": ideal["w"].values,
+        "j_star": ideal["cost"].values,
+        "replay": nominal["u"].values[:, :horizon],
+        "horizon": horizon,
+    }
+
+
+def smoke_cloud() -> tuple[dict, object]:
+    """3 reactor loops of 40 steps and the tests' synthetic policy; 'J*' is a constant input's cost."""
+    from plants.sampling import draw_scenarios
+    from tests.learning.policies import HORIZON, synthetic_policy
+
+    model = get_model("parallel_reactor")
+    draws = draw_scenarios(model, 11, range(3))
+    middle = 0.5 * (np.asarray(model.input_lower) + np.asarray(model.input_upper))
+    replay = np.broadcast_to(middle, (3, HORIZON, model.n_u)).copy()
+    cloud = {"model": model, "x0": draws.x0, "w": draws.w, "replay": None, "horizon": HORIZON}
+    constant = simulate_controllers(model, [OpenLoopReplay("constant", replay)], draws.x0, draws.w, horizon=HORIZON)
+    cloud["j_star"] = constant["constant"].cost
+    return cloud, synthetic_policy(model)
+
+
+def fitted(train_url: str, trees: int, leaves: int):
+    from storage.store import TrajectoryStore, load_here
+    from tasks.evaluation import fit_policy_on_store
+
+    train = load_here(TrajectoryStore(train_url).dataset())
+    controller, _ = fit_policy_on_store(train, PolicyDesign(kalman=DEPLOYABLE_KALMAN, trees=trees, leaves=leaves), 0)
+    return controller
+
+
+def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str, python_count: int) -> None:
+    row = native_row(controller, cloud, restart, scratch, label)
+    print(
+        f"{label}, {restart.evaluations} evaluations per restart: C library {row['bytes']} bytes "
+        f"(policy.c {row['policy_source_bytes']} bytes of source); gap {row['gap']}; "
+        f"step in C {time_text(row['in_c'])}; through ctypes {time_text(row['ctypes'])}",
+        flush=True,
+    )
+    if python_count:
+        for line in python_rows(controller, cloud, restart, row, python_count):
+            print(line, flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--train")
+    parser.add_argument("--ideal")
+    parser.add_argument("--nominal")
+    parser.add_argument("--families", default="50x5000", help="forests trees x leaves, comma-separated")
+    parser.add_argument("--evaluations", default="8", help="residual evaluations per restart, comma-separated")
+    parser.add_argument("--scenarios", type=int, default=None, help="the first usable validation scenarios only")
+    parser.add_argument("--python-scenarios", type=int, default=5, help="timed through the Python runtimes (0: none)")
+    parser.add_argument("--smoke", action="store_true")
+    args = parser.parse_args()
+    evaluations = [int(e) for e in args.evaluations.split(",")]
+    with tempfile.TemporaryDirectory() as scratch:
+        if args.smoke:
+            cloud, controller = smoke_cloud()
+            report(controller, cloud, BoundedRestart(evaluations=6), Path(scratch), "smoke 5x300", 1)
+            return
+        if not (args.train and args.ideal and args.nominal):
+            parser.error("--train, --ideal and --nominal: all three stores are needed (or --smoke)")
+        cloud = store_cloud(args.ideal, args.nominal, args.scenarios)
+        for index, family in enumerate(args.families.split(",")):
+            trees, leaves = (int(v) for v in family.split("x"))
+            controller = fitted(args.train, trees, leaves)
+            for count in evaluations:
+                first = index == 0 and count == evaluations[0]
+                report(
+                    controller,
+                    cloud,
+                    BoundedRestart(evaluations=count),
+                    Path(scratch),
+                    f"forest {family}",
+                    args.python_scenarios if first else 0,
+                )
+
+
+if __name__ == "__main__":
+    main()
