@@ -53,9 +53,9 @@ TIMER = r"""
 int main(int argc, char **argv) {
   int b, k, j, batch = atoi(argv[2]), steps = atoi(argv[3]);
   double *y = malloc(sizeof(double) * batch * steps * MPC_N_Y), *u = malloc(sizeof(double) * batch * steps * MPC_N_U);
-  double *ns = malloc(sizeof(double) * batch * steps);
+  double *ns = malloc(sizeof(double) * batch * steps * 2);
   mpc_controller *c = malloc(mpc_controller_bytes());
-  struct timespec t0, t1;
+  struct timespec t0, t1, c0, c1;
   FILE *f = fopen(argv[1], "rb");
   if (fread(y, sizeof(double), batch * steps * MPC_N_Y, f) != (size_t)(batch * steps * MPC_N_Y)) return 2;
   fclose(f);
@@ -65,20 +65,24 @@ int main(int argc, char **argv) {
     for (k = 0; k < steps; ++k) {
       j = b * steps + k;
       clock_gettime(CLOCK_MONOTONIC, &t0);
+      clock_gettime(CLOCK_THREAD_CPUTIME_ID, &c0);
       mpc_step(c, y + j * MPC_N_Y, u + j * MPC_N_U);
+      clock_gettime(CLOCK_THREAD_CPUTIME_ID, &c1);
       clock_gettime(CLOCK_MONOTONIC, &t1);
       ns[j] = (t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec);
+      ns[batch * steps + j] = (c1.tv_sec - c0.tv_sec) * 1e9 + (c1.tv_nsec - c0.tv_nsec);
     }
   }
-  f = fopen(argv[4], "wb"); fwrite(ns, sizeof(double), batch * steps, f); fclose(f);
+  f = fopen(argv[4], "wb"); fwrite(ns, sizeof(double), batch * steps * 2, f); fclose(f);
   f = fopen(argv[5], "wb"); fwrite(u, sizeof(double), batch * steps * MPC_N_U, f); fclose(f);
   return 0;
 }
 """
 
 
-def seconds_in_c(directory: Path, y: np.ndarray, scratch: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Each mpc_step's wall seconds (B, N), timed in C on the outputs y (B, N, n_y), and its inputs."""
+def seconds_in_c(directory: Path, y: np.ndarray, scratch: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each mpc_step's wall and thread CPU seconds (B, N) (the CPU time is what a loaded machine's
+    other jobs do not add), timed in C on the outputs y (B, N, n_y), and its inputs."""
     native = directory / NATIVE_DIRECTORY
     source, program = scratch / "timer.c", scratch / "timer"
     source.write_text(TIMER)
@@ -93,8 +97,8 @@ def seconds_in_c(directory: Path, y: np.ndarray, scratch: Path) -> tuple[np.ndar
         [str(program), str(scratch / "y.bin"), str(batch), str(steps), str(scratch / "ns.bin"), str(scratch / "u.bin")],
         check=True,
     )
-    seconds = np.fromfile(scratch / "ns.bin").reshape(batch, steps) * 1e-9
-    return seconds, np.fromfile(scratch / "u.bin").reshape(batch, steps, -1)
+    wall, cpu = np.fromfile(scratch / "ns.bin").reshape(2, batch, steps) * 1e-9
+    return wall, cpu, np.fromfile(scratch / "u.bin").reshape(batch, steps, -1)
 
 
 def timed_steps(runtime, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -131,7 +135,7 @@ def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label:
         cloud["model"], [SteppedController("c", [NativeController(directory) for _ in range(batch)])], cloud
     )
     y = runs["c"].y[:, : cloud["horizon"]]
-    in_c, u_replayed = seconds_in_c(directory, y, scratch)
+    in_c, cpu_in_c, u_replayed = seconds_in_c(directory, y, scratch)
     through_ctypes, _ = timed_steps(NativeController(directory), y)
     assert np.array_equal(u_replayed, runs["c"].u), "the C replay must give the closed loop's inputs"
     return {
@@ -140,6 +144,7 @@ def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label:
         "policy_source_bytes": (directory / NATIVE_DIRECTORY / "policy.c").stat().st_size,
         "gap": gap_text(runs["c"].cost, cloud["j_star"]),
         "in_c": in_c,
+        "cpu_in_c": cpu_in_c,
         "ctypes": through_ctypes,
         "u": runs["c"].u,
         "directory": directory,
@@ -234,7 +239,8 @@ def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str
     print(
         f"{label}, {restart.evaluations} evaluations per restart: C library {row['bytes']} bytes "
         f"(policy.c {row['policy_source_bytes']} bytes of source); gap {row['gap']}; "
-        f"step in C {time_text(row['in_c'])}; through ctypes {time_text(row['ctypes'])}",
+        f"step in C {time_text(row['in_c'])}, CPU {time_text(row['cpu_in_c'])}; "
+        f"through ctypes {time_text(row['ctypes'])}",
         flush=True,
     )
     if python_count:

@@ -6,11 +6,14 @@ EKF at its anchor steps from the maximum a posteriori (x_0, w) of every output s
 by SciPy's trust-region least squares in up to ``anchor_evaluations`` residual evaluations inside
 one control step: milliseconds at k = 160, and no C.  Here the same MAP problem (same residuals,
 same prior, same bounds) is solved by Levenberg-Marquardt with a fixed number of residual
-evaluations, **one per control step**: at an anchor step a the outputs y_0..y_a are frozen, the
-evaluations run at steps a .. a + n - 1 (each accepts or rejects the last step and proposes the
-next), and at step a + n the filter restarts from the best iterate rolled out to that step, with
-its posterior covariance, before it corrects with y_(a+n).  A step's worst cost is then one
-rollout of the outputs with their sensitivities, bounded by the horizon.
+evaluations, **spread over control steps**: at an anchor step a the outputs y_0..y_a are frozen,
+the evaluations run from step a on, as many per step as fit in a budget of rollout chunks (at
+least one; each accepts or rejects the last step and proposes the next), and at the step after
+the last one the filter restarts from the best iterate rolled out to that step, corrected by one
+Gauss-Newton step on the outputs since a (linearized through the sensitivity, no second rollout),
+with its posterior covariance, before it corrects with that step's output.  A step's worst cost
+is then one rollout of the outputs with their sensitivities (or the budget), bounded by the
+horizon.
 
 Every number of a step comes out of one of the functions of :func:`restart_functions` (the EKF's
 predict and correct, the features, a chunk of the rollout, the Levenberg-Marquardt update, the
@@ -34,17 +37,20 @@ from plants.model import PlantModel
 
 @dataclass(frozen=True)
 class BoundedRestart:
-    """``evaluations``: residual evaluations per restart, one per control step (>= 2: the
-    start and one step); ``chunk``: steps per call of the rollout (a loop in C inside one
-    call); ``damping``: Levenberg-Marquardt's first damping, divided by 10 on an accepted step
-    and multiplied by 10 on a rejected one (within 1e-9 .. 1e9)."""
+    """``evaluations``: residual evaluations per restart (>= 2: the start and one step);
+    ``chunk``: steps per call of the rollout (a loop in C inside one call); ``budget``: rollout
+    chunks per control step, as many evaluations per step as fit in it (at least one), so an
+    early restart (a short rollout) takes few steps; ``damping``: Levenberg-Marquardt's first
+    damping, divided by 10 on an accepted step and multiplied by 10 on a rejected one (within
+    1e-9 .. 1e9)."""
 
     evaluations: int = 8
     chunk: int = 10
+    budget: int = 12
     damping: float = 1e-3
 
     def __post_init__(self) -> None:
-        for name, least in (("evaluations", 2), ("chunk", 1)):
+        for name, least in (("evaluations", 2), ("chunk", 1), ("budget", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise ValueError(f"{name}: must be an integer >= {least}, got {value!r}")
@@ -52,7 +58,21 @@ class BoundedRestart:
             raise ValueError(f"damping: must be finite and > 0, got {self.damping!r}")
 
     def describe(self) -> dict:
-        return {"evaluations": int(self.evaluations), "chunk": int(self.chunk), "damping": float(self.damping)}
+        return {
+            "evaluations": int(self.evaluations),
+            "chunk": int(self.chunk),
+            "budget": int(self.budget),
+            "damping": float(self.damping),
+        }
+
+    def per_step(self, anchor: int) -> int:
+        """Evaluations per control step of the restart at ``anchor`` (integer arithmetic, as in C)."""
+        return max(1, self.budget // ((anchor + 1 + self.chunk - 1) // self.chunk))
+
+    def restart_step(self, anchor: int) -> int:
+        """The step at which the restart at ``anchor`` replaces the filter's estimate."""
+        per = self.per_step(anchor)
+        return anchor + (self.evaluations + per - 1) // per
 
 
 def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> None:
@@ -63,11 +83,12 @@ def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int
     steps = [a for a in kalman.anchor_steps if a < horizon]
     for index, start in enumerate(steps):
         following = steps[index + 1] if index + 1 < len(steps) else horizon
-        limit, before = following - start - 1, "next anchor" if following < horizon else "last step"
-        if restart.evaluations > limit:
+        last, before = following - 1, "next anchor" if following < horizon else "last step"
+        if restart.restart_step(start) > last:
             raise ValueError(
-                f"evaluations: the restart at step {start} must end by step {start + limit}, before the "
-                f"{before}: must be <= {limit}, got {restart.evaluations}"
+                f"evaluations: the restart at step {start} must end by step {last}, before the {before}; "
+                f"{restart.evaluations} evaluations, {restart.per_step(start)} per step, end at step "
+                f"{restart.restart_step(start)}"
             )
 
 
@@ -206,13 +227,19 @@ def _map_functions(model: PlantModel, ekf: ExtendedKalmanFilter, constants: Rest
     step = ca.solve(hessian + damping_next * ca.diag(ca.diag(hessian)), -(mask * kept[2]))
     proposal = _clip(kept[0] + step, constants.map_lower, constants.map_upper)
     update = ca.Function("nat_map_update", [*best, damping, *candidate, have], [*kept, damping_next, proposal])
-    z_k, s_k, information = ca.SX.sym("zk", n_z), ca.SX.sym("sk", n_z, n_z), ca.SX.sym("info", n_z, n_z)
-    covariance0 = ca.diag(mask) @ ca.solve(projected(information), ca.DM.eye(n_z)) @ ca.diag(mask)
+    z_k, s_k, z_0 = ca.SX.sym("zk", n_z), ca.SX.sym("sk", n_z, n_z), ca.SX.sym("z0", n_z)
+    gradient, information = ca.SX.sym("g", n_z), ca.SX.sym("info", n_z, n_z)
+    # One Gauss-Newton step on every output before k (those since the anchor too), linearized
+    # through S_k = dz_k/dz_0: no second rollout.
+    hessian = projected(information + ca.diag(ca.DM(weights**2)))
+    total_gradient = mask * (gradient + ca.DM(weights**2) * (z_0 - ca.DM(constants.map_fixed)))
+    covariance0 = ca.diag(mask) @ ca.solve(hessian, ca.DM.eye(n_z)) @ ca.diag(mask)
+    z_new = z_k - s_k @ (covariance0 @ total_gradient)
     p_k = s_k @ covariance0 @ s_k.T + ca.DM(ekf.q)
     restart = ca.Function(
         "nat_map_restart",
-        [z_k, s_k, information],
-        [_clip(z_k, ekf.z_lower, ekf.z_upper), _symmetric(p_k), ca.sum1(z_k) + ca.sum1(ca.sum2(p_k))],
+        [z_k, s_k, z_0, gradient, information],
+        [_clip(z_new, ekf.z_lower, ekf.z_upper), _symmetric(p_k), ca.sum1(z_new) + ca.sum1(ca.sum2(p_k))],
     )
     return [start, update, restart]
 
@@ -266,6 +293,7 @@ class BoundedRestartFilter:
         self.anchor: int | None = None
         self.best: list[np.ndarray] = []
         self.candidate, self.damping = self.guess, np.full(1, float(self.restart.damping))
+        self.done = 0
 
     def _call(self, name: str, *arguments) -> list[np.ndarray]:
         return [
@@ -309,14 +337,14 @@ class BoundedRestartFilter:
         self.best, self.damping, self.candidate = kept, damping, proposal.reshape(-1)
 
     def _restart_here(self) -> None:
-        z_best, cost, _, information = self.best
-        z_k, s_k, _, _, _ = self._rollout(z_best.reshape(-1), -1, self.k)
-        z, p, check = self._call("nat_map_restart", z_k, s_k, information)
+        z_best, cost = self.best[0].reshape(-1), self.best[1]
+        z_k, s_k, _, gradient, information = self._rollout(z_best, self.k - 1, self.k)
+        z, p, check = self._call("nat_map_restart", z_k, s_k, z_best, gradient, information)
         if np.isfinite(check).all() and np.isfinite(cost).all():
             self.z = z.reshape(-1)
             if self.kalman.anchor_covariance == "posterior":
                 self.p = p
-            self.guess = z_best.reshape(-1)
+            self.guess = z_best
         self.anchor, self.best = None, []
 
     def step(self, y, u_before) -> np.ndarray:
@@ -328,14 +356,16 @@ class BoundedRestartFilter:
             before = np.asarray(u_before, dtype=float).reshape(self.model.n_u)
             self.inputs[k - 1] = before
             self._accept(*self._call("nat_ekf_predict", self.z, self.p, before))
-        if self.anchor is not None and k == self.anchor + self.restart.evaluations:
+        if self.anchor is not None and k == self.restart.restart_step(self.anchor):
             self._restart_here()
         self._accept(*self._call("nat_ekf_correct", self.z, self.p, before, np.asarray(y, dtype=float)))
         self.outputs[k] = np.asarray(y, dtype=float).reshape(self.model.n_y)
         if k in self.kalman.anchor_steps:
             self.anchor, self.best, self.damping = k, [], np.full(1, float(self.restart.damping))
-            self.candidate = self._call("nat_map_start", self.guess)[0].reshape(-1)
-        if self.anchor is not None and k < self.anchor + self.restart.evaluations:
-            self._iterate()
+            self.candidate, self.done = self._call("nat_map_start", self.guess)[0].reshape(-1), 0
+        if self.anchor is not None:
+            for _ in range(min(self.restart.per_step(self.anchor), self.restart.evaluations - self.done)):
+                self._iterate()
+                self.done += 1
         self.k += 1
         return self._call("nat_features", self.z, float(k))[0].reshape(-1)

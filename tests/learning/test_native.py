@@ -123,16 +123,17 @@ def test_float32_thresholds_keep_sklearns_comparison():
 def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
     with pytest.raises(
         ValueError,
-        match="evaluations: the restart at step 8 must end by step 19, before the next anchor: must be <= 11",
+        match="evaluations: the restart at step 8 must end by step 19, before the next anchor; 12 evaluations, 1 per",
     ):
-        BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=12), horizon=HORIZON)
+        BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=12, budget=1), horizon=HORIZON)
     with pytest.raises(
         ValueError, match="evaluations: the restart at step 20 must end by step 39, before the last step"
     ):
         BoundedRestartFilter(
-            reactor, replace(KALMAN, anchor_steps=(20,)), BoundedRestart(evaluations=20), horizon=HORIZON
+            reactor, replace(KALMAN, anchor_steps=(20,)), BoundedRestart(evaluations=20, budget=1), horizon=HORIZON
         )
-    BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2), horizon=8)  # anchors past the horizon: none
+    # Anchors past the horizon never start: nothing to refuse.
+    BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2, budget=1), horizon=8)
     with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
         BoundedRestart(evaluations=1)
 
