@@ -128,7 +128,7 @@ def time_text(seconds: np.ndarray) -> str:
 
 def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label: str) -> dict:
     """Export, closed loops through the library, its times in C and through ctypes."""
-    directory = scratch / label
+    directory = scratch / f"{label} {restart.evaluations}"  # a fresh directory per library
     description = export_native(controller, directory, restart, horizon=cloud["horizon"])
     batch = cloud["x0"].shape[0]
     runs = closed_loops(

@@ -26,6 +26,7 @@ import ctypes
 import hashlib
 import json
 import subprocess
+import tempfile
 from pathlib import Path
 
 import casadi as ca
@@ -463,10 +464,17 @@ class NativeController:
     def __init__(self, directory: str | Path):
         target = Path(directory) / NATIVE_DIRECTORY
         self.description = read_description(directory)
-        verified_files(target, self.description, [*HEADERS, *SOURCES, LIBRARY])
+        verified_files(target, self.description, [*HEADERS, *SOURCES])
+        # The library is loaded from a private copy named by its digest, made from the very bytes
+        # checked: the dynamic loader hands back an already loaded library of the same path, so a
+        # re-exported directory would otherwise run the old one.
+        content = checked_bytes(target / LIBRARY, self.description["files"].get(LIBRARY))
+        self._copy = tempfile.TemporaryDirectory(prefix="mpc-native-")
+        private = Path(self._copy.name) / f"controller-{self.description['files'][LIBRARY][:16]}.so"
+        private.write_bytes(content)
         model = get_model(self.description["model"])
         self.n_y, self.n_u = model.n_y, model.n_u
-        library = ctypes.CDLL(str(target / LIBRARY))
+        library = ctypes.CDLL(str(private))
         library.mpc_controller_bytes.restype = ctypes.c_ulong
         library.mpc_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
         library.mpc_reset.argtypes = [ctypes.c_void_p]

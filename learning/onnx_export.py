@@ -41,6 +41,7 @@ def export_onnx(controller: FittedController, path: str | Path) -> str:
     model = to_onnx(
         forest,
         initial_types=[("features", _float_tensor(forest.n_features_in_))],
+        final_types=[("variable", _float_tensor(forest.n_outputs_))],  # (B, n_u), several inputs too
         target_opset={"": 17, "ai.onnx.ml": 3},
     )
     path = Path(path)

@@ -147,3 +147,19 @@ def test_the_benchmark_runs_in_its_smoke_mode():
     done = subprocess.run([sys.executable, str(script), "--smoke"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "C library" in done.stdout and "max |u_C - u_Python| = 0" in done.stdout
+
+
+@pytest.mark.slow  # a second export
+def test_a_library_exported_again_into_the_same_directory_is_the_one_loaded(reactor, exported, tmp_path):
+    """The dynamic loader keeps a loaded library by its path: the runtime must load the new file."""
+    _, directory, _ = exported
+    copy = tmp_path / "copy"
+    shutil.copytree(directory, copy)
+    outputs = [[0.1 + 0.001 * k] for k in range(HORIZON)]
+    old = NativeController(copy)
+    before = [old.step(y)[0] for y in outputs]
+    other = synthetic_policy(reactor, seed=1)
+    export_native(other, copy, RESTART, horizon=HORIZON)
+    new, python = NativeController(copy), PythonRuntime(other, RESTART, horizon=HORIZON)
+    after = [new.step(y)[0] for y in outputs]
+    assert after == [python.step(y)[0] for y in outputs] and after != before
