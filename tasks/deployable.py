@@ -44,12 +44,17 @@ def native_step_seconds(directory: str | Path, y: np.ndarray) -> np.ndarray:
     return runtime_step_seconds(directory, y, runtime=NativeController(directory))
 
 
-def export_native_beside(controller, directory: Path, horizon: int) -> dict:
+def export_native_beside(controller, directory: Path, horizon: int, y: np.ndarray) -> dict:
     """Issue 25: the C library and the ONNX policy under ``directory/native`` (learning.native),
-    with the bounded restart's defaults; what it records, or why it was not built."""
+    with the bounded restart's defaults, its steps timed on the outputs y (B, N, n_y); what
+    ``native.json`` records and the times, or why it was not built."""
     if compiler() is None:
         return {"skipped": "no C compiler"}
-    return export_native(controller, directory, horizon=horizon)
+    native = export_native(controller, directory, horizon=horizon)
+    # The C library runs the bounded restart, not SciPy's, so its own closed loop's outputs would
+    # differ; it is timed on the Python runtime's outputs, which it steps like any others.
+    seconds = native_step_seconds(directory, y)
+    return {**native, "step_seconds": {"mean_s": float(seconds.mean()), "max_s": float(seconds.max())}}
 
 
 def build_deployable(
@@ -101,12 +106,6 @@ def build_deployable(
     low, high = np.percentile(advantage[indices].mean(axis=1), [2.5, 97.5])
     count = min(runtime_scenarios, len(j))
     seconds = runtime_step_seconds(directory, runs[NAME].y[:count, :horizon])
-    native = export_native_beside(controller, directory, horizon)
-    if "skipped" not in native:
-        # The C library runs the bounded restart, not SciPy's: its own closed loop's outputs would
-        # differ; timed here on the Python runtime's outputs, which it steps like any others.
-        native_seconds = native_step_seconds(directory, runs[NAME].y[:count, :horizon])
-        native["step_seconds"] = {"mean_s": float(native_seconds.mean()), "max_s": float(native_seconds.max())}
     return {
         "directory": str(directory),
         "design": design.describe(),
@@ -126,7 +125,7 @@ def build_deployable(
             "mean_s": float(seconds.mean()),
             "scenarios": count,
         },
-        "native": native,
+        "native": export_native_beside(controller, directory, horizon, runs[NAME].y[:count, :horizon]),
     }
 
 
