@@ -40,8 +40,17 @@ MODULE_ORDER = {
         "controllers",
         "simulation",
         "baselines",
+        "bounded_restart",
     ],
-    "learning": ["learners", "sealed_directory", "safe_estimator", "controller_schema", "export"],
+    "learning": [
+        "learners",
+        "sealed_directory",
+        "safe_estimator",
+        "controller_schema",
+        "onnx_export",
+        "native",
+        "export",
+    ],
 }
 
 
