@@ -64,10 +64,26 @@ class SlurmOptions(BaseModel):
     )
     scheduler_host: str | None = Field(
         None,
-        description="Address the jobs reach this machine's Dask scheduler on; empty: the one Dask picks "
-        "(this host's name). 127.0.0.1 only when the jobs run on this machine.",
+        description="Address the jobs reach this machine's Dask scheduler on, and the only one it listens "
+        "on; empty: this machine's address towards slurmctld. 127.0.0.1 only when the jobs run on this machine.",
+    )
+    interface: str | None = Field(
+        None,
+        description="Network interface (e.g. ib0) the Dask scheduler and workers listen on; empty: the "
+        "scheduler listens on scheduler_host only, each worker on its own address towards the scheduler.",
+    )
+    start_timeout: Annotated[int, Field(ge=10, le=7 * 24 * 3600)] = Field(
+        600,
+        description="Seconds the run waits for its first job's worker (10 s to 7 days); past it the run "
+        "stops, naming the jobs' Slurm state and reason (PENDING (Resources), ...).",
     )
     log_directory: str | None = Field(None, description="Directory of the jobs' stdout / stderr; empty: here.")
+    certificate_directory: str | None = Field(
+        None,
+        description="Directory the jobs can read (a shared filesystem) where the run's temporary TLS key and "
+        "certificate are written for the workers (mode 0600, removed at the end); empty: log_directory, "
+        "else the working directory.",
+    )
     python: str | None = Field(None, description="Python of the workers; empty: the one running the flow.")
     worker_lifetime: str | None = Field(
         None,

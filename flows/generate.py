@@ -100,7 +100,7 @@ def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
     if config.cluster is not None:
         from flows import slurm
 
-        slurm.require_slurm()
+        slurm.require_slurm(config.cluster)
         return DaskTaskRunner(
             cluster_class=slurm.CLUSTER_CLASS,
             cluster_kwargs=slurm.cluster_kwargs(config.cluster),
@@ -219,6 +219,7 @@ class ClusterStartup:
     def __init__(self, config: ClusterOptions, spec_json: str):
         self._runner = task_runner_for(config)
         self._local = not config.dask_address and config.cluster is None
+        self._slurm = config.cluster
         if self._local:
             # Forked workers start with the forkserver's environment, as old as the
             # forkserver; give them this process's, as spawned ones would get (a model
@@ -235,6 +236,10 @@ class ClusterStartup:
         self._runner.__enter__()
         with dask.config.set(local_cluster_settings() if self._local else {}):
             client = self._runner.client  # creates the cluster (or connects) on first use
+        if self._slurm is not None:  # jobs that never start would leave the run waiting forever
+            from flows.slurm import wait_for_first_worker
+
+            wait_for_first_worker(client, self._slurm, self._runner.cluster_kwargs["job_name"])
         workers = client.scheduler_info(n_workers=-1)["workers"]
         self._warmups = [
             client.submit(
@@ -416,6 +421,10 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     # Options the solvers refuse would fail every scenario on every retry: asked now.
     campaign = config.campaign
     check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
+    if config.cluster is not None:  # Slurm that cannot take a job is refused before the lease and the store
+        from flows.slurm import require_slurm
+
+        require_slurm(config.cluster)
     label_this_run()
     lease, taken_here = _take_lease(config)
     resumes = (lease.previous or {}).get("run")

@@ -351,6 +351,10 @@ TRUSTED_MODELS_ENV = "MPC_FACTORY_TRUSTED_MODELS"
 #: was fixed before the user's module was found) looks there too.
 MODEL_PATHS_ENV = "MPC_FACTORY_MODEL_PATHS"
 
+#: This package: a ValueError raised in its own code while a user's module is imported
+#: is a plant refusing itself (PlantModel's checks), anything else the module's own error.
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
 _TRUSTED: set[str] = set()
 _IMPORTED: dict[str, PlantModel] = {}
 
@@ -390,6 +394,25 @@ def _remember_import_root(module, module_name: str) -> None:
         os.environ[MODEL_PATHS_ENV] = os.pathsep.join([*known, root])
 
 
+def _refused_by_plant_checks(error: BaseException) -> bool:
+    """Whether ``error`` was raised by this package's own checks of a plant (a
+    PlantModel, its sizes or its bins refusing themselves), not by the user's code."""
+    frame = error.__traceback__
+    while frame is not None and frame.tb_next is not None:
+        frame = frame.tb_next
+    return frame is not None and Path(frame.tb_frame.f_code.co_filename).resolve().parent == _PACKAGE_DIR
+
+
+def _import_failure(name: str, module_name: str, error: Exception) -> str:
+    """One line naming the module and what its import raised (a CasADi message has newlines)."""
+    message = " ".join(str(error).split())
+    if isinstance(error, ValueError) and _refused_by_plant_checks(error):
+        return f"model: {name!r} is refused: {message}"
+    if isinstance(error, ImportError | AttributeError):
+        return f"model: cannot load {name!r} ({type(error).__name__}: {message})"
+    return f"model: importing module {module_name!r} (for {name!r}) raised {type(error).__name__}: {message}"
+
+
 def is_registered(name: str) -> bool:
     """Whether ``name`` resolves without importing anything new."""
     _load_builtin_models()
@@ -423,10 +446,8 @@ def get_model(name: str) -> PlantModel:
             module = importlib.import_module(module_name)
             _remember_import_root(module, module_name)
             model = getattr(module, attr)
-        except (ImportError, AttributeError) as error:
-            raise ModelNotAvailable(f"model: cannot load {name!r} ({type(error).__name__}: {error})") from None
-        except ValueError as error:  # the module's PlantModel refused itself (see __post_init__)
-            raise ModelNotAvailable(f"model: {name!r} is refused: {error}") from None
+        except Exception as error:  # a user's module may raise anything at import
+            raise ModelNotAvailable(_import_failure(name, module_name, error)) from None
         if not isinstance(model, PlantModel):
             raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
         _IMPORTED[name] = register_model(model)

@@ -615,19 +615,32 @@ class TrajectoryStore:
         )
 
     def pending_chunks(self) -> list[int]:
-        """Chunks with at least one pending scenario: the work left to resume."""
+        """Chunks with at least one pending scenario, or failed before any attempt (see
+        :meth:`mark_not_attempted`): the work left to resume."""
         status = self.status()
-        return [
-            index
-            for index in range(self.n_chunks)
-            if np.any(status[slice(*self.chunk_bounds(index))] == schema.PENDING)
-        ]
+        group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
+        unsolved = (status == schema.PENDING) | (
+            (status == schema.FAILED) & (np.asarray(stored_array(group, "attempts")[:]) == 0)
+        )
+        return [index for index in range(self.n_chunks) if np.any(unsolved[slice(*self.chunk_bounds(index))])]
 
     def counts(self) -> dict[str, int]:
         status = self.status()
         return {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
 
     # -- writing -------------------------------------------------------------------
+
+    def mark_not_attempted(self, chunk_index: int, fence=None) -> None:
+        """Record that chunk ``chunk_index`` failed before any solve (its OCP could not be
+        built): ``attempts`` 0, then ``status`` failed; the data keep the template's NaN.
+        It counts as failed, and a resume solves it again (:meth:`pending_chunks`)."""
+        start, stop = self.chunk_bounds(chunk_index)
+        region = {"scenario": slice(start, stop)}
+        for name, code in (("attempts", 0), ("status", schema.FAILED)):
+            if fence is not None:
+                fence.check(f"marking chunk {chunk_index} failed")
+            mark = xr.Dataset({name: ("scenario", np.full(stop - start, code, dtype="i1"))})
+            mark.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
 
     def write_chunk(self, chunk_index: int, results: ChunkResults, fence=None) -> None:
         """Write one chunk's results: data first, ``status`` last (the commit mark).  With a

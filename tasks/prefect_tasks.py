@@ -30,7 +30,7 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from tasks import baselines
-from tasks.solving import solve_chunk
+from tasks.solving import PlantBuildFailed, solve_chunk
 from tasks.sweeping import run_cell
 
 #: Times a chunk is submitted in one run before it counts as failed: once, then one
@@ -54,6 +54,11 @@ class RunStopped(RuntimeError):
     store, a model this process lacks); the run stopped at once, the rest is kept."""
 
 
+class PlantFailed(RunStopped):
+    """The run stopped because the plant's code fails on the workers (its module cannot
+    be imported there, or its OCP cannot be built): the user's code to fix, not a retry."""
+
+
 #: OSError codes no retry fixes, with what the one line tells the user to do.
 _HOPELESS_ERRNO = {
     errno.ENOSPC: "no space left on the store's filesystem: free space there",
@@ -70,7 +75,7 @@ def hopeless(error: BaseException) -> str | None:
     from plants.model import ModelNotAvailable
     from storage.lease import LeaseLost
 
-    if isinstance(error, LeaseLost | ModelNotAvailable):
+    if isinstance(error, LeaseLost | ModelNotAvailable | PlantBuildFailed):
         return " ".join(str(error).split())
     if isinstance(error, OSError) and error.errno in _HOPELESS_ERRNO:
         where = f" ({error.filename})" if error.filename else ""
@@ -235,7 +240,18 @@ def _stop_run(
         on_finished([*done, {"chunk": chunk, "ok": False, "message": _message(error)}])
     if isinstance(error, LeaseLost):
         raise error
-    raise RunStopped(f"chunk {chunk} of {store_url}: {cause}") from None
+    stopped = PlantFailed if _plant_failure(error) else RunStopped
+    raise stopped(f"chunk {chunk} of {store_url}: {cause}") from None
+
+
+def _plant_failure(error: BaseException | None) -> bool:
+    from plants.model import ModelNotAvailable
+
+    while error is not None:
+        if isinstance(error, ModelNotAvailable | PlantBuildFailed):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
 
 
 @task(

@@ -10,6 +10,7 @@ while the flow is still writing the store's template.
 from __future__ import annotations
 
 import json
+import socket
 import time
 from functools import lru_cache
 
@@ -17,9 +18,15 @@ import numpy as np
 
 from optimal_control.campaign import STORED, CampaignSpec
 from optimal_control.ocp import OcpSolver
+from plants.model import ModelNotAvailable
 from plants.sampling import draw_scenarios
 from storage import schema
 from storage.store import ChunkResults, TrajectoryStore
+
+
+class PlantBuildFailed(RuntimeError):
+    """The campaign's OCP cannot be built in this worker process: the plant's CasADi code
+    fails there.  Every chunk would fail the same way, so the run stops at the first."""
 
 
 @lru_cache(maxsize=4)
@@ -65,6 +72,25 @@ def prepare_solver(spec_json: str) -> float:
     solver = _solver_for(_solver_key(CampaignSpec.model_validate(campaign)))
     solver.prepare()  # code generation, compile or cache load: what the first solve would do
     return time.perf_counter() - started
+
+
+def built_solver(spec: CampaignSpec) -> OcpSolver:
+    """This process's solver for ``spec``, built now; a plant whose OCP cannot be built
+    raises :class:`PlantBuildFailed` with the plant's own message on one line.  A full
+    disk (OSError) or a model this process cannot import (ModelNotAvailable) raises as
+    itself, named by its own path."""
+    try:
+        solver = _solver_for(_solver_key(spec.resolved()))
+        solver.prepare()
+    except (OSError, MemoryError, ModelNotAvailable):
+        raise
+    except Exception as error:  # the plant's code: CasADi raises RuntimeError, a user's code anything
+        message = " ".join(str(error).split())  # CasADi's messages span lines
+        raise PlantBuildFailed(
+            f"model {spec.model!r}: its OCP cannot be built on {socket.gethostname()} "
+            f"({type(error).__name__}: {message}); fix the plant's code, then rerun to resume"
+        ) from None
+    return solver
 
 
 def solve_scenarios(
@@ -114,6 +140,11 @@ def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None =
         fence.check(f"solving chunk {chunk_index}")
     store = TrajectoryStore(store_url, storage_options)
     start, stop = store.chunk_bounds(chunk_index)
+    try:
+        built_solver(store.spec)
+    except (PlantBuildFailed, ModelNotAvailable):
+        store.mark_not_attempted(chunk_index, fence)  # counts as failed, not pending; a resume retries it
+        raise
     results = solve_scenarios(store.spec, np.arange(start, stop), store.relabel_inputs(start, stop))
     store.write_chunk(chunk_index, results, fence)
     return {

@@ -132,7 +132,20 @@ def jobs(env: dict) -> dict[str, str]:
 
 
 def cancel_all(env: dict, timeout: float = 30.0) -> None:
+    if subprocess.run(["scontrol", "ping"], env=env, capture_output=True).returncode != 0:
+        return  # the controller was stopped (a test of that): no job can be left to cancel
     subprocess.run(["scancel", "--user", "root"], env=env, capture_output=True)
     deadline = time.monotonic() + timeout
     while jobs(env) and time.monotonic() < deadline:
         time.sleep(0.5)
+
+
+def stop_controller(env: dict, timeout: float = 30.0) -> None:
+    """Stop the slurmctld of ``single_node_slurm``'s ``env`` (munged and slurmd stay up)."""
+    pid = int((Path(env["SLURM_CONF"]).parent / "slurmctld.pid").read_text())
+    os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    while psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"slurmctld {pid} did not stop in {timeout} s")
+        time.sleep(0.1)
