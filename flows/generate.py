@@ -220,6 +220,7 @@ class ClusterStartup:
         self._runner = task_runner_for(config)
         self._local = not config.dask_address and config.cluster is None
         self._slurm = config.cluster
+        self._tls_settings: dask.config.set | None = None
         if self._local:
             # Forked workers start with the forkserver's environment, as old as the
             # forkserver; give them this process's, as spawned ones would get (a model
@@ -236,9 +237,13 @@ class ClusterStartup:
         self._runner.__enter__()
         with dask.config.set(local_cluster_settings() if self._local else {}):
             client = self._runner.client  # creates the cluster (or connects) on first use
-        if self._slurm is not None:  # jobs that never start would leave the run waiting forever
-            from flows.slurm import wait_for_first_worker
+        if self._slurm is not None:
+            from flows.slurm import client_tls_settings, wait_for_first_worker
 
+            # The run's certificate for the clients made from the scheduler's address alone
+            # (prefect_dask.get_dask_client in the chunks' task), until close().
+            self._tls_settings = dask.config.set(client_tls_settings(client.security))
+            # Jobs that never start would leave the run waiting forever.
             wait_for_first_worker(client, self._slurm, self._runner.cluster_kwargs["job_name"])
         workers = client.scheduler_info(n_workers=-1)["workers"]
         self._warmups = [
@@ -282,6 +287,8 @@ class ClusterStartup:
             for future in self._warmups:
                 future.release()
             self._runner.__exit__(None, None, None)
+            if self._tls_settings is not None:
+                self._tls_settings.__exit__(None, None, None)
 
 
 def largest_first(store: TrajectoryStore, chunks: list[int]) -> list[int]:

@@ -267,5 +267,8 @@ def test_the_cluster_speaks_tls_only_on_one_address(slurm_here, tmp_path):
             Client("tcp://" + address.removeprefix("tls://"), timeout="5s").close()
         here = _listening(psutil.Process()) - before
         workers = set().union(*(_listening(psutil.Process(pid)) for pid in worker_pids))
+        keys = list((tmp_path / "jobs").glob(".dask-jobqueue.worker.key.*"))
+        assert len(keys) == 1 and keys[0].stat().st_mode & 0o777 == 0o600, keys
+    assert not list((tmp_path / "jobs").glob(".dask-jobqueue.worker.*")), "the run's key was left behind"
     assert here and not here & {"0.0.0.0", "::"}, here
     assert workers and not workers & {"0.0.0.0", "::"}, workers
