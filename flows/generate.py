@@ -289,6 +289,10 @@ class ClusterStartup:
             self._runner.__exit__(None, None, None)
             if self._tls_settings is not None:
                 self._tls_settings.__exit__(None, None, None)
+            if self._slurm is not None:
+                from flows.slurm import remove_credentials
+
+                remove_credentials(self._runner.cluster_kwargs)
 
 
 def largest_first(store: TrajectoryStore, chunks: list[int]) -> list[int]:

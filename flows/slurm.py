@@ -18,6 +18,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Iterator
@@ -185,12 +186,24 @@ def cluster_kwargs(options: SlurmOptions) -> dict:
         "interface": options.interface,
         "log_directory": options.log_directory,
         "security": True,  # dask-jobqueue: Security.temporary(), the workers' copy in shared_temp_directory
-        "shared_temp_directory": options.certificate_directory or options.log_directory or ".",
+        "shared_temp_directory": _credentials_directory(options),
     }
     if options.python:
         kwargs["python"] = options.python
-    os.makedirs(kwargs["shared_temp_directory"], exist_ok=True)  # the jobs' log directory may not exist yet
     return kwargs
+
+
+def _credentials_directory(options: SlurmOptions) -> str:
+    """A directory of this run's own (mode 0700) under ``certificate_directory``, for the
+    workers' copy of the run's key: :func:`remove_credentials` deletes it with the cluster."""
+    base = options.certificate_directory or options.log_directory or "."
+    os.makedirs(base, exist_ok=True)  # the jobs' log directory may not exist yet
+    return tempfile.mkdtemp(prefix=".mpc-factory-tls-", dir=base)
+
+
+def remove_credentials(kwargs: dict) -> None:
+    """Delete the workers' copy of the run's key (:func:`cluster_kwargs`'s directory)."""
+    shutil.rmtree(kwargs["shared_temp_directory"], ignore_errors=True)
 
 
 def adapt_kwargs(options: SlurmOptions) -> dict:
@@ -239,11 +252,14 @@ def slurm_cluster(options: SlurmOptions) -> Iterator[str]:
     from distributed import Client
 
     kwargs = cluster_kwargs(options)
-    with SLURMCluster(**kwargs) as cluster, dask.config.set(client_tls_settings(cluster.security)):
-        cluster.adapt(**adapt_kwargs(options))
-        with Client(cluster) as client:
-            wait_for_first_worker(client, options, kwargs["job_name"])
-        yield cluster.scheduler_address
+    try:
+        with SLURMCluster(**kwargs) as cluster, dask.config.set(client_tls_settings(cluster.security)):
+            cluster.adapt(**adapt_kwargs(options))
+            with Client(cluster) as client:
+                wait_for_first_worker(client, options, kwargs["job_name"])
+            yield cluster.scheduler_address
+    finally:
+        remove_credentials(kwargs)
 
 
 def client_tls_settings(security) -> dict:

@@ -363,6 +363,10 @@ class ModelNotAvailable(ValueError):
     """The named model is not registered, or is ``module:attr`` code nobody trusted."""
 
 
+class ModelImportFailed(ModelNotAvailable):
+    """A trusted ``module:attr`` model's module could not be imported, or raised, here."""
+
+
 def trusted_models() -> set[str]:
     """``module:attr`` names that may be imported: those trusted here and the allow-list."""
     allowed = os.environ.get(TRUSTED_MODELS_ENV, "")
@@ -447,7 +451,7 @@ def get_model(name: str) -> PlantModel:
             _remember_import_root(module, module_name)
             model = getattr(module, attr)
         except Exception as error:  # a user's module may raise anything at import
-            raise ModelNotAvailable(_import_failure(name, module_name, error)) from None
+            raise ModelImportFailed(_import_failure(name, module_name, error)) from None
         if not isinstance(model, PlantModel):
             raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
         _IMPORTED[name] = register_model(model)

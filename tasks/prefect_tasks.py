@@ -245,11 +245,14 @@ def _stop_run(
 
 
 def _plant_failure(error: BaseException | None) -> bool:
+    """Whether ``error`` (or what caused it) is the plant's code failing on the worker."""
     from plants.model import ModelNotAvailable
 
-    while error is not None:
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
         if isinstance(error, ModelNotAvailable | PlantBuildFailed):
             return True
+        seen.add(id(error))
         error = error.__cause__ or error.__context__
     return False
 

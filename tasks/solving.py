@@ -18,7 +18,7 @@ import numpy as np
 
 from optimal_control.campaign import STORED, CampaignSpec
 from optimal_control.ocp import OcpSolver
-from plants.model import ModelNotAvailable
+from plants.model import ModelImportFailed, ModelNotAvailable
 from plants.sampling import draw_scenarios
 from storage import schema
 from storage.store import ChunkResults, TrajectoryStore
@@ -142,7 +142,7 @@ def solve_chunk(store_url: str, chunk_index: int, storage_options: dict | None =
     start, stop = store.chunk_bounds(chunk_index)
     try:
         built_solver(store.spec)
-    except (PlantBuildFailed, ModelNotAvailable):
+    except (PlantBuildFailed, ModelImportFailed):  # not an untrusted or unknown model: nothing written then
         store.mark_not_attempted(chunk_index, fence)  # counts as failed, not pending; a resume retries it
         raise
     results = solve_scenarios(store.spec, np.arange(start, stop), store.relabel_inputs(start, stop))

@@ -37,12 +37,16 @@ def _refused_types() -> tuple[type[BaseException], ...]:
     from pydantic import ValidationError
 
     from flows.environment import InvalidSetting
+    from flows.slurm import SlurmUnavailable
     from optimal_control.ocp import SolverOptionError
     from plants.model import ModelNotAvailable
     from storage.store import StoreConfigMismatch, StoreError
+    from tasks.prefect_tasks import PlantFailed
 
     return (
         ValidationError,
+        SlurmUnavailable,  # Slurm here cannot take the run's jobs: nothing was created
+        PlantFailed,  # the user's plant code fails on the workers: theirs to fix
         SolverOptionError,
         StoreError,
         StoreConfigMismatch,
@@ -57,9 +61,8 @@ def _refused_types() -> tuple[type[BaseException], ...]:
 def _explained_types() -> tuple[type[BaseException], ...]:
     """Failures whose message already says what happened and what to do."""
     from flows.prefect_server import ServerDidNotStart
-    from flows.slurm import SlurmUnavailable
 
-    return (ServerDidNotStart, SlurmUnavailable)
+    return (ServerDidNotStart,)
 
 
 def error_line(command: str, error: BaseException) -> tuple[str, int]:

@@ -117,7 +117,9 @@ def _generate_with_progress(cfg) -> dict:
 
     from flows.generate import generate as generate_flow
     from flows.generate import listening
+    from flows.slurm import SlurmUnavailable
     from storage.store import StoreConfigMismatch, StoreError
+    from tasks.prefect_tasks import PlantFailed
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console, transient=False) as progress:
@@ -134,8 +136,8 @@ def _generate_with_progress(cfg) -> dict:
         try:
             with listening(on_event):
                 return generate_flow(cfg)
-        except (StoreConfigMismatch, StoreError, ValidationError):
-            raise
+        except (StoreConfigMismatch, StoreError, ValidationError, SlurmUnavailable, PlantFailed):
+            raise  # refused input, or the plant's code: user_errors' one line, exit 2, no resume advice
         except Exception as error:  # failed chunks: the rest is written, a re-run resumes
             if invocation().debug:
                 raise

@@ -82,8 +82,9 @@ def show_if_asked(cfg, show_config: bool) -> None:
 
 
 def check_cluster(cfg) -> None:
-    """A Slurm cluster that cannot take jobs is refused before anything starts."""
+    """A Slurm cluster that cannot take jobs (its commands, slurmctld, the partition) is
+    refused before anything starts."""
     if cfg.cluster is not None:
         from flows.slurm import require_slurm
 
-        require_slurm()
+        require_slurm(cfg.cluster)

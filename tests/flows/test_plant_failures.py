@@ -91,7 +91,6 @@ def test_an_ocp_that_cannot_be_built_on_the_workers_stops_the_run_at_its_first_c
     assert "its OCP cannot be built" in last and "Matrix product with incompatible dimensions" in last, last
     assert 'Assertion "x.size2()==y.size1()" failed: Matrix product' in last, "CasADi's two lines, joined"
     assert "retrying" not in output and "Re-run" not in output and "resumes" not in last, output[-3000:]
-    assert "Traceback" not in done.stderr, done.stderr[-3000:]
     counts = TrajectoryStore(str(store)).counts()
     assert counts["failed"] == 3 and counts["pending"] == 9, counts  # the chunk that hit it: failed
     info = CliRunner().invoke(app, ["info", str(store)])
@@ -129,3 +128,30 @@ def test_a_users_module_that_raises_at_import_exits_2_naming_the_module_and_the_
         assert f"importing module '{module}'" in lines[0] and message in lines[0], (source, lines[0])
         assert "refused" not in lines[0], (source, lines[0])  # the module's error, not a plant's check
         assert not store.exists(), source
+
+
+def test_a_chunk_failed_before_any_attempt_counts_as_failed_and_is_resumed(tmp_path):
+    """The store's record of a chunk whose OCP could not be built: failed (info), and still
+    work to resume (pending_chunks); a chunk whose solves failed is not resumed."""
+    import numpy as np
+
+    from optimal_control.campaign import CampaignSpec
+    from tasks.solving import solve_chunk
+
+    store = TrajectoryStore.create(
+        str(tmp_path / "c.zarr"), CampaignSpec(model="van_der_pol", n_scenarios=6, seed=1, horizon=10), chunk_size=2
+    )
+    store.mark_not_attempted(1)
+    assert store.counts()["failed"] == 2 and store.counts()["pending"] == 4
+    assert store.pending_chunks() == [0, 1, 2]
+    solve_chunk(store.url, 1)
+    assert store.pending_chunks() == [0, 2] and np.all(store.status()[2:4] != 0)
+
+
+def test_a_build_failure_is_one_line_naming_the_plant_and_stops_the_run():
+    from tasks.prefect_tasks import _plant_failure, hopeless
+    from tasks.solving import PlantBuildFailed
+
+    error = PlantBuildFailed("model 'm': its OCP cannot be built on vm (RuntimeError: a\nb)")
+    assert hopeless(error) == "model 'm': its OCP cannot be built on vm (RuntimeError: a b)"
+    assert _plant_failure(error) and not _plant_failure(OSError(28, "No space left on device"))

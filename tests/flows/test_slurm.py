@@ -129,7 +129,7 @@ def test_generate_on_slurm_jobs_survives_a_cancelled_job(slurm, prefect_server, 
     (tmp_path / "figures.json").write_text(json.dumps(figures))
 
 
-def test_the_job_script_follows_the_cluster_section():
+def test_the_job_script_follows_the_cluster_section(tmp_path):
     """Cores, memory, walltime, partition, account and extra directives reach sbatch; each
     job runs one single-threaded worker process per core."""
     from dask_jobqueue import SLURMCluster
@@ -147,6 +147,7 @@ def test_the_job_script_follows_the_cluster_section():
         job_directives=["--qos=normal"],
         worker_lifetime="140m",
         scheduler_host="127.0.0.1",
+        certificate_directory=str(tmp_path),
     )
     with SLURMCluster(**cluster_kwargs(options)) as cluster:
         script = cluster.job_script()
@@ -189,7 +190,19 @@ def test_a_stopped_slurm_controller_is_refused_in_one_line_before_anything_is_cr
         assert "\n" not in message and "controller does not answer" in message and "DOWN" in message, message
         with pytest.raises(SlurmUnavailable, match="controller does not answer"):
             generate(config)
+        result = _cli_generate(tmp_path, _slurm_config(tmp_path / "c.zarr"))
+        assert result.exit_code == 2 and result.output.strip() == message, result.output
     assert not list(tmp_path.glob("c.zarr*")), "the store (or its lease) was created"
+
+
+def _cli_generate(tmp_path, fields: dict):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    path = tmp_path / "campaign.yaml"
+    path.write_text(yaml.safe_dump(fields))
+    return CliRunner().invoke(app, ["generate", "--config", str(path), "--cluster", "slurm"])
 
 
 def test_a_partition_slurm_lacks_is_refused_naming_it(slurm_here, prefect_server, tmp_path):
@@ -201,6 +214,8 @@ def test_a_partition_slurm_lacks_is_refused_naming_it(slurm_here, prefect_server
     with pytest.raises(SlurmUnavailable) as refused:
         generate(config)
     assert str(refused.value) == "cluster.partition: Slurm has no partition 'gpu-nope'; its partitions: debug"
+    result = _cli_generate(tmp_path, _slurm_config(tmp_path / "c.zarr", partition="gpu-nope"))
+    assert result.exit_code == 2 and result.output.strip() == str(refused.value), result.output
     assert not list(tmp_path.glob("c.zarr*"))
 
 
@@ -267,8 +282,9 @@ def test_the_cluster_speaks_tls_only_on_one_address(slurm_here, tmp_path):
             Client("tcp://" + address.removeprefix("tls://"), timeout="5s").close()
         here = _listening(psutil.Process()) - before
         workers = set().union(*(_listening(psutil.Process(pid)) for pid in worker_pids))
-        keys = list((tmp_path / "jobs").glob(".dask-jobqueue.worker.key.*"))
+        keys = list((tmp_path / "jobs").glob(".mpc-factory-tls-*/.dask-jobqueue.worker.key.*"))
         assert len(keys) == 1 and keys[0].stat().st_mode & 0o777 == 0o600, keys
-    assert not list((tmp_path / "jobs").glob(".dask-jobqueue.worker.*")), "the run's key was left behind"
+        assert keys[0].parent.stat().st_mode & 0o777 == 0o700
+    assert not list((tmp_path / "jobs").glob(".mpc-factory-tls-*")), "the run's key was left behind"
     assert here and not here & {"0.0.0.0", "::"}, here
     assert workers and not workers & {"0.0.0.0", "::"}, workers
