@@ -185,20 +185,45 @@ def cluster_kwargs(options: SlurmOptions) -> dict:
         "scheduler_options": scheduler,
         "interface": options.interface,
         "log_directory": options.log_directory,
-        "security": True,  # dask-jobqueue: Security.temporary(), the workers' copy in shared_temp_directory
-        "shared_temp_directory": _credentials_directory(options),
     }
+    kwargs["security"], kwargs["shared_temp_directory"] = run_security(options)
     if options.python:
         kwargs["python"] = options.python
     return kwargs
 
 
-def _credentials_directory(options: SlurmOptions) -> str:
-    """A directory of this run's own (mode 0700) under ``certificate_directory``, for the
-    workers' copy of the run's key: :func:`remove_credentials` deletes it with the cluster."""
+def run_security(options: SlurmOptions):
+    """The run's TLS: a self-signed key and certificate made now (``Security.temporary()``),
+    held in memory for the scheduler and this process's clients; the workers' copy written
+    (mode 0600) into a directory of the run's own (mode 0700) under
+    ``certificate_directory``, which :func:`remove_credentials` deletes with the cluster.
+    Returns (the Security, that directory)."""
+    from distributed.security import Security
+
+    made = Security.temporary()
     base = options.certificate_directory or options.log_directory or "."
     os.makedirs(base, exist_ok=True)  # the jobs' log directory may not exist yet
-    return tempfile.mkdtemp(prefix=".mpc-factory-tls-", dir=base)
+    directory = tempfile.mkdtemp(prefix=".mpc-factory-tls-", dir=base)
+    files = {}
+    for name, text in (
+        ("ca.pem", made.tls_ca_file),
+        ("cert.pem", made.tls_worker_cert),
+        ("key.pem", made.tls_worker_key),
+    ):
+        files[name] = os.path.join(directory, name)
+        with open(os.open(files[name], os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "w") as handle:
+            handle.write(text)
+    security = Security(
+        require_encryption=True,
+        tls_ca_file=files["ca.pem"],
+        tls_worker_cert=files["cert.pem"],
+        tls_worker_key=files["key.pem"],
+        tls_scheduler_cert=made.tls_scheduler_cert,
+        tls_scheduler_key=made.tls_scheduler_key,
+        tls_client_cert=made.tls_client_cert,
+        tls_client_key=made.tls_client_key,
+    )
+    return security, directory
 
 
 def remove_credentials(kwargs: dict) -> None:

@@ -92,9 +92,10 @@ def test_an_ocp_that_cannot_be_built_on_the_workers_stops_the_run_at_its_first_c
     assert 'Assertion "x.size2()==y.size1()" failed: Matrix product' in last, "CasADi's two lines, joined"
     assert "retrying" not in output and "Re-run" not in output and "resumes" not in last, output[-3000:]
     counts = TrajectoryStore(str(store)).counts()
-    assert counts["failed"] == 3 and counts["pending"] == 9, counts  # the chunk that hit it: failed
+    # The chunk that hit it is failed (and one a worker had started before the run stopped).
+    assert counts["failed"] in (3, 6) and counts["failed"] + counts["pending"] == 12, counts
     info = CliRunner().invoke(app, ["info", str(store)])
-    assert info.exit_code == 0 and "'failed': 3" in info.output, info.output
+    assert info.exit_code == 0 and f"'failed': {counts['failed']}" in info.output, info.output
 
     # The plant fixed, the same command resumes: the failed chunk is solved again.
     (user_modules / "broken_tanks.py").write_text(BROKEN_ON_WORKERS.replace("BROKEN = True", "BROKEN = False"))

@@ -282,7 +282,7 @@ def test_the_cluster_speaks_tls_only_on_one_address(slurm_here, tmp_path):
             Client("tcp://" + address.removeprefix("tls://"), timeout="5s").close()
         here = _listening(psutil.Process()) - before
         workers = set().union(*(_listening(psutil.Process(pid)) for pid in worker_pids))
-        keys = list((tmp_path / "jobs").glob(".mpc-factory-tls-*/.dask-jobqueue.worker.key.*"))
+        keys = list((tmp_path / "jobs").glob(".mpc-factory-tls-*/key.pem"))
         assert len(keys) == 1 and keys[0].stat().st_mode & 0o777 == 0o600, keys
         assert keys[0].parent.stat().st_mode & 0o777 == 0o700
     assert not list((tmp_path / "jobs").glob(".mpc-factory-tls-*")), "the run's key was left behind"
