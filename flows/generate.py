@@ -102,7 +102,7 @@ def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
     if config.cluster is not None:
         from flows import slurm
 
-        slurm.require_slurm()
+        slurm.require_slurm(config.cluster)
         return DaskTaskRunner(
             cluster_class=slurm.CLUSTER_CLASS,
             cluster_kwargs=slurm.cluster_kwargs(config.cluster),
@@ -221,6 +221,8 @@ class ClusterStartup:
     def __init__(self, config: ClusterOptions, spec_json: str):
         self._runner = task_runner_for(config)
         self._local = not config.dask_address and config.cluster is None
+        self._slurm = config.cluster
+        self._tls_settings: dask.config.set | None = None
         if self._local:
             # Forked workers start with the forkserver's environment, as old as the
             # forkserver; give them this process's, as spawned ones would get (a model
@@ -237,6 +239,14 @@ class ClusterStartup:
         self._runner.__enter__()
         with dask.config.set(local_cluster_settings() if self._local else {}):
             client = self._runner.client  # creates the cluster (or connects) on first use
+        if self._slurm is not None:
+            from flows.slurm import client_tls_settings, wait_for_first_worker
+
+            # The run's certificate for the clients made from the scheduler's address alone
+            # (prefect_dask.get_dask_client in the chunks' task), until close().
+            self._tls_settings = dask.config.set(client_tls_settings(client.security))
+            # Jobs that never start would leave the run waiting forever.
+            wait_for_first_worker(client, self._slurm, self._runner.cluster_kwargs["job_name"])
         workers = client.scheduler_info(n_workers=-1)["workers"]
         self._warmups = [
             client.submit(
@@ -279,6 +289,12 @@ class ClusterStartup:
             for future in self._warmups:
                 future.release()
             self._runner.__exit__(None, None, None)
+            if self._tls_settings is not None:
+                self._tls_settings.__exit__(None, None, None)
+            if self._slurm is not None:
+                from flows.slurm import remove_credentials
+
+                remove_credentials(self._runner.cluster_kwargs)
 
 
 def largest_first(store: TrajectoryStore, chunks: list[int]) -> list[int]:
@@ -440,6 +456,10 @@ def generate(config: GenerateConfig) -> dict[str, Any]:
     # Options the solvers refuse would fail every scenario on every retry: asked now.
     campaign = config.campaign
     check_solver_options(campaign.nlp_solver, campaign.ipopt_options, campaign.fatrop_options)
+    if config.cluster is not None:  # Slurm that cannot take a job is refused before the lease and the store
+        from flows.slurm import require_slurm
+
+        require_slurm(config.cluster)
     label_this_run()
     lease, taken_here = _take_lease(config)
     resumes = (lease.previous or {}).get("run")

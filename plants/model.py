@@ -353,6 +353,10 @@ TRUSTED_MODELS_ENV = "MPC_FACTORY_TRUSTED_MODELS"
 #: was fixed before the user's module was found) looks there too.
 MODEL_PATHS_ENV = "MPC_FACTORY_MODEL_PATHS"
 
+#: This package: a ValueError raised in its own code while a user's module is imported
+#: is a plant refusing itself (PlantModel's checks), anything else the module's own error.
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
 _TRUSTED: set[str] = set()
 _IMPORTED: dict[str, PlantModel] = {}
 _SOURCES: dict[str, str] = {}  # a plant's name -> the module:attr it was first imported as
@@ -360,6 +364,10 @@ _SOURCES: dict[str, str] = {}  # a plant's name -> the module:attr it was first 
 
 class ModelNotAvailable(ValueError):
     """The named model is not registered, or is ``module:attr`` code nobody trusted."""
+
+
+class ModelImportFailed(ModelNotAvailable):
+    """A trusted ``module:attr`` model's module could not be imported, or raised, here."""
 
 
 def trusted_models() -> set[str]:
@@ -391,6 +399,25 @@ def _remember_import_root(module, module_name: str) -> None:
     known = [item for item in os.environ.get(MODEL_PATHS_ENV, "").split(os.pathsep) if item]
     if root not in known:
         os.environ[MODEL_PATHS_ENV] = os.pathsep.join([*known, root])
+
+
+def _refused_by_plant_checks(error: BaseException) -> bool:
+    """Whether ``error`` was raised by this package's own checks of a plant (a
+    PlantModel, its sizes or its bins refusing themselves), not by the user's code."""
+    frame = error.__traceback__
+    while frame is not None and frame.tb_next is not None:
+        frame = frame.tb_next
+    return frame is not None and Path(frame.tb_frame.f_code.co_filename).resolve().parent == _PACKAGE_DIR
+
+
+def _import_failure(name: str, module_name: str, error: Exception) -> str:
+    """One line naming the module and what its import raised (a CasADi message has newlines)."""
+    message = " ".join(str(error).split())
+    if isinstance(error, ValueError) and _refused_by_plant_checks(error):
+        return f"model: {name!r} is refused: {message}"
+    if isinstance(error, ImportError | AttributeError):
+        return f"model: cannot load {name!r} ({type(error).__name__}: {message})"
+    return f"model: importing module {module_name!r} (for {name!r}) raised {type(error).__name__}: {message}"
 
 
 def is_registered(name: str) -> bool:
@@ -426,10 +453,8 @@ def get_model(name: str) -> PlantModel:
             module = importlib.import_module(module_name)
             _remember_import_root(module, module_name)
             model = getattr(module, attr)
-        except (ImportError, AttributeError) as error:
-            raise ModelNotAvailable(f"model: cannot load {name!r} ({type(error).__name__}: {error})") from None
-        except ValueError as error:  # the module's PlantModel refused itself (see __post_init__)
-            raise ModelNotAvailable(f"model: {name!r} is refused: {error}") from None
+        except Exception as error:  # a user's module may raise anything at import
+            raise ModelImportFailed(_import_failure(name, module_name, error)) from None
         if not isinstance(model, PlantModel):
             raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
         _IMPORTED[name] = register_model(model)
