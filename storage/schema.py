@@ -14,6 +14,25 @@ import numpy as np
 #    schema 2's for the same config.
 SCHEMA_VERSION = 3
 
+# Store layouts: how the numbers sit in files (schema_version says what the numbers mean,
+# so a layout change leaves it alone and a store of either layout resumes).
+# 1 (no ``store_layout`` attribute): one file per chunk and variable; creation writes the
+#   plan (x0, w, w_redraws, start) and status = pending for every scenario.
+# 2: one zarr shard per work unit (a chunk of the API) and variable, inner chunks of at
+#   most READ_CHUNK_MAX scenarios for reading (250 scenarios of a reactor trajectory x are
+#   1.5 MB, near zarr's usual chunk size; smaller chunks cost xr.open_zarr a dask graph
+#   of n / chunk blocks); creation writes metadata only (x0, w and
+#   w_redraws are written by the unit that solves them, absent scenarios read as fill
+#   values); the work-unit index WORK_UNIT_INDEX is each unit's commit mark.
+STORE_LAYOUT = 2
+READ_CHUNK_MAX = 256
+WORK_UNIT_INDEX = "work_unit_counts"
+#: The index's columns: scenarios of a finished work unit by outcome; all zero = not done.
+INDEX_OUTCOMES = ("solved", "solved_on_fallback", "failed")
+#: The ``scenario`` coordinate is the one per-scenario array creation writes (an index
+#: xarray needs): in chunks this long, a handful of files even at 10^7 scenarios.
+COORDINATE_CHUNK = 1_000_000
+
 PENDING, SOLVED, SOLVED_ON_FALLBACK, FAILED = 0, 1, 2, 3
 STATUS_MEANINGS = ("pending", "solved", "solved_on_fallback", "failed")
 SOLVED_CODES = (SOLVED, SOLVED_ON_FALLBACK)
@@ -108,6 +127,13 @@ RESULT_VARIABLES = (
     "start",
     "start_cost_spread",
 )
+
+
+def read_chunk_scenarios(unit_size: int) -> int:
+    """Scenarios per inner (read) chunk of a shard of ``unit_size``: the largest divisor of
+    the unit within READ_CHUNK_MAX (zarr needs the shard to be a whole number of chunks)."""
+    return max(d for d in range(1, min(unit_size, READ_CHUNK_MAX) + 1) if unit_size % d == 0)
+
 
 PACKAGES_RECORDED = ("mpc-data-factory", "casadi", "numpy", "xarray", "zarr")
 

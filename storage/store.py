@@ -1,10 +1,15 @@
 """The trajectory store: one campaign = one zarr v3 store = one xarray Dataset.
 
-Template first, then regions: :meth:`TrajectoryStore.create` writes all metadata,
-the coordinates, the scenario plan (x0, w) and a ``pending`` status for every
-scenario; solve tasks then write only ``region={"scenario": slice(a, b)}`` aligned
-to chunks, result variables first and ``status`` last, so a chunk reads as done
-only once all of its data is in.
+Template first, then regions: :meth:`TrajectoryStore.create` writes the metadata and
+the coordinates only (every per-scenario array reads as its fill value: ``status``
+pending, x0 and w NaN), whatever the number of scenarios.  A chunk of the API is a work
+unit and one zarr shard of every per-scenario variable: its solve task writes
+``region={"scenario": slice(a, b)}`` of exactly that shard (results with their x0, w,
+drawn again from (seed, id)), ``status`` next and its entry of the work-unit index last,
+so a unit counts as done only once all of its data is in, and no two writers ever
+write one object.  Planning lists the index's objects, one per finished unit.  Stores
+of layout 1 (schema 3 and before: plan written at creation, one file per chunk) open,
+read and resume as they were written (see ``storage/schema.py``).
 
 Creation is all or nothing, so a creation cut off (a full disk, a killed process, two
 creators at once) leaves either nothing or a store the same command finishes: on local
@@ -243,18 +248,21 @@ def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
 
 
 def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None) -> tuple[xr.Dataset, dict]:
+    """The store's Dataset (lazy: writing it writes metadata, the coordinates and a relabel
+    store's own rows only) and its encoding: one shard per work unit of ``chunk_size``."""
     spec = spec.resolved()
     plant, grid = spec.plant, spec.grid
     n, horizon = spec.n_scenarios, grid.horizon
     relabel_variables = _relabel_variables(spec, applied)
-    draws = draw_scenarios(
-        plant, spec.seed, spec.draw_ids(np.arange(n)), nominal_w=spec.nominal_w, w_sigma=grid.w_sigma
-    )
-    chunks = min(chunk_size, n)
+    unit = min(chunk_size, n)
+    read_chunk = schema.read_chunk_scenarios(unit)
+    n_units = -(-n // unit)
+    index = da.zeros((n_units, len(schema.INDEX_OUTCOMES)), dtype="i4", chunks=-1)
     ds = xr.Dataset(
         {
-            **_scenario_variables(horizon, plant, chunks, draws),
+            **_scenario_variables(n, horizon, plant, unit),
             **relabel_variables,
+            schema.WORK_UNIT_INDEX: (("work_unit", "outcome"), index),
         },
         coords={
             "scenario": np.arange(n, dtype=np.int64),
@@ -263,47 +271,67 @@ def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = 
             "input": np.array(plant.input_names, dtype=object),
             "output": np.array(plant.output_names, dtype=object),
             "param": np.array(plant.param_names, dtype=object),
+            "outcome": np.array(schema.INDEX_OUTCOMES, dtype=object),
         },
         attrs={
             "title": f"mpc-data-factory campaign of {plant.name}",
             "model": plant.name,
             "schema_version": schema.SCHEMA_VERSION,
+            "store_layout": schema.STORE_LAYOUT,
             "campaign_config": spec.to_json(),
             "written_by": json.dumps(schema.writer_versions(), sort_keys=True),
-            "chunk_size": chunks,
+            "chunk_size": unit,
+            "read_chunk_size": read_chunk,
         },
     )
     _describe(ds)
     if relabel_variables:
         _describe_relabel(ds, plant.name)
-    encoding = {name: {"chunks": (chunks,) + ds[name].shape[1:]} for name in ds.data_vars}
-    return ds, encoding
+    return ds, _encoding(ds, unit, read_chunk)
 
 
-def _scenario_variables(horizon: int, plant: PlantModel, chunks: int, draws: ScenarioDraws) -> dict:
-    """The sampled (x0, w) of every scenario, and its results pending: lazy fill values
-    (the template writes their metadata only), except the two a lazy fill would misread."""
-    n = draws.x0.shape[0]
+def _encoding(ds: xr.Dataset, unit: int, read_chunk: int) -> dict:
+    """Every per-scenario variable in shards of one work unit, read in inner chunks of
+    ``read_chunk``; the index one object per unit (its writer's own, so no two writers
+    share one); fill values that read as "not written yet"."""
+    encoding: dict[str, dict] = {
+        str(name): {"chunks": (read_chunk, *variable.shape[1:]), "shards": (unit, *variable.shape[1:])}
+        for name, variable in ds.data_vars.items()
+        if variable.dims[0] == "scenario"
+    }
+    encoding[schema.WORK_UNIT_INDEX] = {"chunks": (1, len(schema.INDEX_OUTCOMES))}
+    # A written start or w_redraws is >= 0: -1 says "not solved / not drawn yet".
+    encoding["start"]["fill_value"] = -1
+    encoding["w_redraws"]["fill_value"] = -1
+    encoding["scenario"] = {"chunks": (min(ds.sizes["scenario"], schema.COORDINATE_CHUNK),)}
+    return encoding
+
+
+def _scenario_variables(n: int, horizon: int, plant: PlantModel, unit: int) -> dict:
+    """Every per-scenario variable as a lazy fill value: the template writes their metadata
+    only.  The plan (x0, w, w_redraws) is a pure function of (seed, scenario id), written
+    by the work unit that solves it."""
+    # Lazy blocks of whole work units (xarray refuses blocks that split a shard), as few
+    # as that allows: the graph is never computed, but building it is not free at 10^7.
+    block = unit * max(1, schema.COORDINATE_CHUNK // unit)
 
     def lazy(shape, dtype, fill):
-        return da.full(shape, fill, dtype=dtype, chunks=(chunks,) + shape[1:])
+        return da.full(shape, fill, dtype=dtype, chunks=(block,) + shape[1:])
 
     return {
         "x": (("scenario", "time", "state"), lazy((n, horizon + 1, plant.n_x), "f8", np.nan)),
         "u": (("scenario", "time", "input"), lazy((n, horizon + 1, plant.n_u), "f8", np.nan)),
         "y": (("scenario", "time", "output"), lazy((n, horizon + 1, plant.n_y), "f8", np.nan)),
-        "x0": (("scenario", "state"), draws.x0),
-        "w": (("scenario", "param"), draws.w),
-        "w_redraws": ("scenario", draws.w_redraws),
+        "x0": (("scenario", "state"), lazy((n, plant.n_x), "f8", np.nan)),
+        "w": (("scenario", "param"), lazy((n, plant.n_w), "f8", np.nan)),
+        "w_redraws": ("scenario", lazy((n,), "i4", -1)),
         "cost": ("scenario", lazy((n,), "f8", np.nan)),
-        "status": ("scenario", np.full(n, schema.PENDING, dtype=np.int8)),
+        "status": ("scenario", lazy((n,), "i1", schema.PENDING)),
         "iterations": ("scenario", lazy((n,), "i4", 0)),
         "solve_time": ("scenario", lazy((n,), "f8", np.nan)),
         "attempts": ("scenario", lazy((n,), "i1", 0)),
         "ipopt_status": ("scenario", lazy((n,), "i1", 0)),
-        # Written (1 byte a scenario, like status): a lazy -1 would read back as the
-        # array's fill value 0, a real start index.
-        "start": ("scenario", np.full(n, -1, dtype=np.int8)),
+        "start": ("scenario", lazy((n,), "i1", -1)),
         "start_cost_spread": ("scenario", lazy((n,), "f8", np.nan)),
     }
 
@@ -313,15 +341,20 @@ def _describe(ds: xr.Dataset) -> None:
     ds["x"].attrs.update(long_name="optimal state trajectory")
     ds["u"].attrs.update(long_name="optimal input, held on [t_k, t_k+1); NaN at the last time")
     ds["y"].attrs.update(long_name="measured output along the optimal trajectory")
-    ds["x0"].attrs.update(long_name="sampled initial state")
+    ds["x0"].attrs.update(long_name="sampled initial state (NaN until its work unit is written)")
     ds["w"].attrs.update(long_name="sampled (true) parameters")
-    ds["w_redraws"].attrs.update(long_name="redraws of w until every w_i > 0 (normal truncated to w > 0)")
+    ds["w_redraws"].attrs.update(
+        long_name="redraws of w until every w_i > 0 (normal truncated to w > 0); -1 until written"
+    )
     ds["cost"].attrs.update(long_name="optimal cost J* of the re-simulated optimal inputs")
     ds["status"].attrs.update(schema.status_attrs())
     ds["iterations"].attrs.update(long_name="NLP solver iterations over all attempts")
     ds["solve_time"].attrs.update(long_name="wall seconds over all attempts", units="s")
     ds["attempts"].attrs.update(long_name="NLP solves over all starts and rescue attempts")
     ds["ipopt_status"].attrs.update(schema.ipopt_status_attrs())
+    ds[schema.WORK_UNIT_INDEX].attrs.update(
+        long_name="scenarios of each finished work unit by outcome, its commit mark (all zero: not done)"
+    )
     ds["start"].attrs.update(
         long_name="index in campaign_config.initial_guesses of the start whose optimum was "
         "kept (lowest cost); -1 when a rescue attempt solved it or it failed"
@@ -461,10 +494,12 @@ class TrajectoryStore:
         try:
             self.spec = CampaignSpec.from_stored_json(attrs["campaign_config"])
             self.chunk_size = int(attrs["chunk_size"])
+            #: 1: a schema <= 3 store's layout (no attribute); 2: shards and an index (schema.py).
+            self.layout = int(attrs.get("store_layout", 1))
         except (ValueError, KeyError, TypeError) as error:
             summary = str(error).splitlines()[0] if str(error) else type(error).__name__
             raise StoreError(
-                f"store: {self.url} is damaged: the campaign_config or chunk_size attribute in "
+                f"store: {self.url} is damaged: the campaign_config, chunk_size or store_layout attribute in "
                 f"{where} does not parse ({summary}); {_DAMAGED_ADVICE}"
             ) from None
         # The contract's core (DESIGN.md), not every result variable: a store of an older
@@ -523,6 +558,12 @@ class TrajectoryStore:
             return None
         store = cls(url, storage_options)
         version = store.attrs.get("schema_version")
+        if store.layout not in (1, schema.STORE_LAYOUT):
+            raise StoreConfigMismatch(
+                f"store_layout: store {store.url} has layout {store.layout}, this version writes "
+                f"layouts 1 and {schema.STORE_LAYOUT}; nothing was written. Resume it with the "
+                "version that wrote it or start a new store URL."
+            )
         if version != schema.SCHEMA_VERSION:
             raise StoreConfigMismatch(
                 f"schema_version: store {store.url} was written with schema {version}, this "
@@ -614,54 +655,115 @@ class TrajectoryStore:
             np.asarray(stored_array(group, "switch_time")[start:stop]).astype(np.int64),
         )
 
+    @property
+    def read_chunk_size(self) -> int:
+        """Scenarios per stored (inner) chunk: what a reader decodes at least."""
+        return int(self.attrs.get("read_chunk_size", self.chunk_size))
+
+    def scenario_draws(self, start: int, stop: int) -> ScenarioDraws:
+        """The plan (x0, w, redraws) of scenarios [start, stop): a pure function of the
+        campaign's seed and the scenario ids, computed, never read."""
+        spec = self.spec.resolved()
+        ids = spec.draw_ids(np.arange(start, stop))
+        return draw_scenarios(spec.plant, spec.seed, ids, nominal_w=spec.nominal_w, w_sigma=spec.grid.w_sigma)
+
+    def done_chunks(self) -> set[int]:
+        """Chunks (work units) whose commit mark is written.  Layout 2: one listing of the
+        index's objects (one per finished unit), reading no scenario's data."""
+        if self.layout == 1:
+            return set(range(self.n_chunks)) - set(self.pending_chunks())
+        fs, path = fsspec.core.url_to_fs(self.url, **(self.storage_options or {}))
+        # The index's chunk keys are zarr's default "c/<unit>/0", one chunk per unit.
+        prefix = f"{path.rstrip('/')}/{schema.WORK_UNIT_INDEX}/c/"
+        try:
+            found = fs.find(prefix)
+        except FileNotFoundError:
+            return set()
+        return {int(name[len(prefix) :].split("/")[0]) for name in found}
+
     def pending_chunks(self) -> list[int]:
         """Chunks with at least one pending scenario: the work left to resume."""
-        status = self.status()
-        return [
-            index
-            for index in range(self.n_chunks)
-            if np.any(status[slice(*self.chunk_bounds(index))] == schema.PENDING)
-        ]
+        if self.layout == 1:
+            status = self.status()
+            return [
+                index
+                for index in range(self.n_chunks)
+                if np.any(status[slice(*self.chunk_bounds(index))] == schema.PENDING)
+            ]
+        done = self.done_chunks()
+        return [index for index in range(self.n_chunks) if index not in done]
 
     def counts(self) -> dict[str, int]:
-        status = self.status()
-        return {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
+        """Scenarios by status; layout 2 reads the index of the finished units only."""
+        if self.layout == 1:
+            status = self.status()
+            return {meaning: int(np.sum(status == code)) for code, meaning in enumerate(schema.STATUS_MEANINGS)}
+        done = np.array(sorted(self.done_chunks()), dtype=np.int64)
+        totals = np.zeros(len(schema.INDEX_OUTCOMES), dtype=np.int64)
+        if done.size:
+            group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
+            index = stored_array(group, schema.WORK_UNIT_INDEX)
+            totals = np.asarray(index.get_orthogonal_selection((done, slice(None)))).sum(axis=0)
+        by_outcome = dict(zip(schema.INDEX_OUTCOMES, (int(total) for total in totals), strict=True))
+        return {"pending": self.n_scenarios - int(totals.sum()), **by_outcome}
 
     # -- writing -------------------------------------------------------------------
 
     def write_chunk(self, chunk_index: int, results: ChunkResults, fence=None) -> None:
-        """Write one chunk's results: data first, ``status`` last (the commit mark).  With a
-        ``fence`` (:class:`storage.lease.Fence`), each of the two writes first checks that
-        this writer still holds the store's lease, and raises ``LeaseLost`` if not."""
+        """Write one chunk's results: data first, ``status`` next, then (layout 2) the
+        unit's index entry, the commit mark planning reads.  Each write covers whole
+        shards of this chunk only, so writers of different chunks never share an object.
+        With a ``fence`` (:class:`storage.lease.Fence`), each write first checks that this
+        writer still holds the store's lease, and raises ``LeaseLost`` if not."""
         start, stop = self.chunk_bounds(chunk_index)
         n = stop - start
         horizon = self.spec.grid.horizon
-        u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
-        u_full[:, :horizon] = results.u
         if results.x.shape[:2] != (n, horizon + 1):
             raise ValueError(
                 f"results: chunk {chunk_index} holds {n} scenarios of {horizon + 1} times, "
                 f"got x of shape {results.x.shape}"
             )
         region = {"scenario": slice(start, stop)}
-        data = xr.Dataset(
-            {
-                "x": (("scenario", "time", "state"), results.x),
-                "u": (("scenario", "time", "input"), u_full),
-                "y": (("scenario", "time", "output"), results.y),
-                "cost": ("scenario", np.asarray(results.cost, dtype="f8")),
-                "iterations": ("scenario", np.asarray(results.iterations, dtype="i4")),
-                "solve_time": ("scenario", np.asarray(results.solve_time, dtype="f8")),
-                "attempts": ("scenario", np.asarray(results.attempts, dtype="i1")),
-                "ipopt_status": ("scenario", np.asarray(results.ipopt_status, dtype="i1")),
-                "start": ("scenario", np.asarray(results.start, dtype="i1")),
-                "start_cost_spread": ("scenario", np.asarray(results.start_cost_spread, dtype="f8")),
-            }
-        )
+        data = _results_dataset(results, horizon)
+        if self.layout != 1:  # layout 1 wrote the plan at creation
+            draws = self.scenario_draws(start, stop)
+            data["x0"] = (("scenario", "state"), draws.x0)
+            data["w"] = (("scenario", "param"), draws.w)
+            data["w_redraws"] = ("scenario", draws.w_redraws)
         if fence is not None:
             fence.check(f"writing chunk {chunk_index}")
         data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
         if fence is not None:
             fence.check(f"marking chunk {chunk_index} done")
-        status = xr.Dataset({"status": ("scenario", np.asarray(results.status, dtype="i1"))})
-        status.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
+        status = np.asarray(results.status, dtype="i1")
+        xr.Dataset({"status": ("scenario", status)}).to_zarr(
+            self.url, region=region, storage_options=self.storage_options, zarr_format=3
+        )
+        if self.layout == 1 or np.any(status == schema.PENDING):
+            return  # a unit with a pending scenario stays to do
+        if fence is not None:
+            fence.check(f"committing chunk {chunk_index}")
+        group = zarr.open_group(self.url, mode="r+", storage_options=self.storage_options)
+        codes = (schema.SOLVED, schema.SOLVED_ON_FALLBACK, schema.FAILED)
+        stored_array(group, schema.WORK_UNIT_INDEX)[chunk_index] = [int(np.sum(status == code)) for code in codes]
+
+
+def _results_dataset(results: ChunkResults, horizon: int) -> xr.Dataset:
+    """A chunk's results as the store's variables (``u`` padded with NaN at the last time)."""
+    n = results.x.shape[0]
+    u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
+    u_full[:, :horizon] = results.u
+    return xr.Dataset(
+        {
+            "x": (("scenario", "time", "state"), results.x),
+            "u": (("scenario", "time", "input"), u_full),
+            "y": (("scenario", "time", "output"), results.y),
+            "cost": ("scenario", np.asarray(results.cost, dtype="f8")),
+            "iterations": ("scenario", np.asarray(results.iterations, dtype="i4")),
+            "solve_time": ("scenario", np.asarray(results.solve_time, dtype="f8")),
+            "attempts": ("scenario", np.asarray(results.attempts, dtype="i1")),
+            "ipopt_status": ("scenario", np.asarray(results.ipopt_status, dtype="i1")),
+            "start": ("scenario", np.asarray(results.start, dtype="i1")),
+            "start_cost_spread": ("scenario", np.asarray(results.start_cost_spread, dtype="f8")),
+        }
+    )

@@ -9,12 +9,26 @@ import pytest
 
 from flows.prefect_server import free_port
 from optimal_control.campaign import CampaignSpec
+from storage import schema
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 
 SMALL = dict(model="van_der_pol", n_scenarios=10, seed=4, horizon=20)
 #: moto_server accepts any credentials; s3fs needs some.
 CREDENTIALS = {"key": "testing", "secret": "testing"}
+
+
+#: What the chunking itself decides, beside the arrays' chunk and shard shapes: these
+#: attributes and the work-unit index (one row per unit).
+CHUNKING_ATTRS = ("chunk_size", "read_chunk_size")
+
+
+def without_chunking(dataset):
+    """A store's Dataset less what its chunking decides: the stores of one campaign under
+    any chunking are identical this way."""
+    dataset = dataset.drop_vars([schema.WORK_UNIT_INDEX, "outcome"], errors="ignore")
+    dataset.attrs = {name: value for name, value in dataset.attrs.items() if name not in CHUNKING_ATTRS}
+    return dataset
 
 
 def tree_digest(path) -> str:

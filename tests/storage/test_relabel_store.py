@@ -14,7 +14,7 @@ from plants.sampling import draw_scenarios
 from storage.store import StoreConfigMismatch, TrajectoryStore
 from storage.training import derive_training_set, derive_training_sets
 from tasks.solving import solve_chunk
-from tests.storage.conftest import SMALL, tree_digest
+from tests.storage.conftest import SMALL, tree_digest, without_chunking
 
 SWITCH_TIMES = [4, 9, 15]
 CLOUD = CampaignSpec(**{**SMALL, "seed": 1234, "n_scenarios": 4}).resolved()
@@ -78,9 +78,8 @@ def test_a_relabel_store_passes_through_the_visited_states_and_says_what_it_rela
 
 def test_a_relabel_store_does_not_depend_on_its_chunking(relabel_store, closed_loop, tmp_path):
     other = _solved(str(tmp_path / "other.zarr"), _relabel(closed_loop.u), closed_loop.u, chunk_size=2)
-    a = relabel_store.dataset().drop_vars("solve_time").load()
-    b = other.dataset().drop_vars("solve_time").load()
-    a.attrs.pop("chunk_size"), b.attrs.pop("chunk_size")
+    a = without_chunking(relabel_store.dataset().drop_vars("solve_time")).load()
+    b = without_chunking(other.dataset().drop_vars("solve_time")).load()
     xr.testing.assert_identical(a, b)
 
 

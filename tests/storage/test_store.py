@@ -44,6 +44,11 @@ def test_written_chunks_round_trip_identically(tmp_path, small_spec):
         "start_cost_spread",
     ):
         expected[name].values[4:8] = getattr(results, name)
+    # The unit's plan, drawn again from (seed, id), and its index entry, the commit mark.
+    draws = store.scenario_draws(4, 8)
+    expected["x0"].values[4:8], expected["w"].values[4:8] = draws.x0, draws.w
+    expected["w_redraws"].values[4:8] = draws.w_redraws
+    expected[schema.WORK_UNIT_INDEX].values[1] = [np.sum(results.status == code) for code in (1, 2, 3)]
     assert_identical(store.dataset().load(), expected)
     assert store.pending_chunks() == [0, 2]
     assert store.counts()["pending"] == 6
