@@ -190,11 +190,14 @@ def _check_status(store: TrajectoryStore, data: dict[str, np.ndarray], report: I
         )
     pending = status == schema.PENDING
     written = np.isfinite(data["x"]).any(axis=(1, 2)) | np.isfinite(data["cost"])
+    committed = _committed_chunks(store, status, report)
     for chunk in range(store.n_chunks):
         part = slice(*store.chunk_bounds(chunk))
+        if chunk in committed:
+            continue
         if pending[part].all() and not written[part].any():
             report.pending_chunks.append(chunk)
-        elif pending[part].any():
+        else:
             report.partial_chunks.append(chunk)
     if report.pending_chunks:
         report.note("pending chunks", f"{_ids(report.pending_chunks)}: a resume solves them")
@@ -202,8 +205,30 @@ def _check_status(store: TrajectoryStore, data: dict[str, np.ndarray], report: I
         report.note(
             "partially written chunks",
             f"{_ids(report.partial_chunks)}: data without its "
-            "status mark (an interrupted write); a resume solves them again",
+            "commit mark (status, or the work-unit index: an interrupted write); a resume solves them again",
         )
+
+
+def _committed_chunks(store: TrajectoryStore, status: np.ndarray, report: IntegrityReport) -> set[int]:
+    """Chunks whose commit mark is in: layout 1's status without a pending scenario; layout
+    2's index entry, which must agree with the chunk's status counts."""
+    if store.layout == 1:
+        return {c for c in range(store.n_chunks) if not np.any(status[slice(*store.chunk_bounds(c))] == schema.PENDING)}
+    committed = store.done_chunks()
+    group = zarr.open_group(store.url, mode="r", storage_options=store.storage_options)
+    index = np.asarray(stored_array(group, schema.WORK_UNIT_INDEX)[...])
+    codes = (schema.SOLVED, schema.SOLVED_ON_FALLBACK, schema.FAILED)
+    disagree = [
+        chunk
+        for chunk in sorted(committed)
+        if index[chunk].tolist() != [int(np.sum(status[slice(*store.chunk_bounds(chunk))] == c)) for c in codes]
+    ]
+    if disagree:
+        report.error(
+            "work-unit index",
+            f"the index's counts of chunks {_ids(disagree)} differ from their status (a tampered or torn write)",
+        )
+    return committed
 
 
 def _check_solved_data(data: dict[str, np.ndarray], report: IntegrityReport) -> np.ndarray:

@@ -94,11 +94,18 @@ def test_a_status_flipped_to_solved_without_data_is_found(tmp_path, small_spec):
     assert any(f.what == "pending chunks" and f.severity == "note" for f in report.findings)
 
 
-def test_a_chunk_written_without_its_status_is_partial_not_an_error(copy_of):
-    group = zarr.open_group(str(copy_of), mode="r+")
-    group["status"][8:10] = schema.PENDING  # the data went in, the commit mark did not
+def test_a_chunk_written_without_its_commit_mark_is_partial_not_an_error(copy_of):
+    # The data and status went in, the work-unit index entry (the commit mark) did not.
+    shutil.rmtree(copy_of / schema.WORK_UNIT_INDEX / "c" / "2")
     report = check_store(str(copy_of), sample=4)
     assert report.ok and report.partial_chunks == [2] and report.pending_chunks == []
+
+
+def test_a_status_that_disagrees_with_its_commit_mark_is_found(copy_of):
+    group = zarr.open_group(str(copy_of), mode="r+")
+    group["status"][8:10] = schema.PENDING  # the index still says chunk 2 is done
+    errors = {f.what: f.detail for f in check_store(str(copy_of), sample=4).findings if f.severity == "error"}
+    assert set(errors) == {"work-unit index"} and "chunks 2 " in errors["work-unit index"]
 
 
 def test_stored_inputs_outside_the_bounds_and_tampered_states_are_found(copy_of, solved_store):
