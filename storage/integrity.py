@@ -215,8 +215,7 @@ def _committed_chunks(store: TrajectoryStore, status: np.ndarray, report: Integr
     if store.layout == 1:
         return {c for c in range(store.n_chunks) if not np.any(status[slice(*store.chunk_bounds(c))] == schema.PENDING)}
     committed = store.done_chunks()
-    group = zarr.open_group(store.url, mode="r", storage_options=store.storage_options)
-    index = np.asarray(stored_array(group, schema.WORK_UNIT_INDEX)[...])
+    index = np.asarray(stored_array(store.group(), schema.WORK_UNIT_INDEX)[...])
     codes = (schema.SOLVED, schema.SOLVED_ON_FALLBACK, schema.FAILED)
     disagree = [
         chunk

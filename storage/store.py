@@ -701,8 +701,7 @@ class TrajectoryStore:
         done = np.array(sorted(self.done_chunks()), dtype=np.int64)
         totals = np.zeros(len(schema.INDEX_OUTCOMES), dtype=np.int64)
         if done.size:
-            group = zarr.open_group(self.url, mode="r", storage_options=self.storage_options)
-            index = stored_array(group, schema.WORK_UNIT_INDEX)
+            index = stored_array(self.group(), schema.WORK_UNIT_INDEX)
             totals = np.asarray(index.get_orthogonal_selection((done, slice(None)))).sum(axis=0)
         by_outcome = dict(zip(schema.INDEX_OUTCOMES, (int(total) for total in totals), strict=True))
         return {"pending": self.n_scenarios - int(totals.sum()), **by_outcome}

@@ -1,4 +1,5 @@
-"""Commands on one store, in this process: ``models``, ``info``, ``check``, ``solve-local``."""
+"""Commands on one store, in this process: ``models``, ``info``, ``check``, ``migrate``,
+``solve-local``."""
 
 from __future__ import annotations
 
@@ -49,6 +50,23 @@ def info(store: Annotated[str, STORE_ARGUMENT]) -> None:
     console.print_json(handle.attrs["campaign_config"])
     if not is_registered(handle.spec.model):
         say(f"model {handle.spec.model!r} is not loaded here (a store never imports code); the data reads without it")
+    console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios")
+    console.print(handle.counts())
+
+
+@app.command()
+@user_errors
+def migrate(
+    source: Annotated[str, typer.Argument(help="Store of layout 1 (schema 3 and before); only read.")],
+    target: Annotated[str, typer.Argument(help="New store path or URL; resumed if a migration to it was cut off.")],
+) -> None:
+    """Copy a store of the former layout (one file per chunk) into layout 2 (one shard per chunk)."""
+    from storage.lease import StoreLease, refuse_if_held
+    from storage.migrate import migrate_store
+
+    refuse_if_held(source)  # a run writing the source would race the copy
+    with StoreLease(target) as lease:
+        handle = migrate_store(source, target, fence=lease.fence())
     console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios")
     console.print(handle.counts())
 

@@ -1,5 +1,6 @@
 """Store layouts: a schema-3 store (layout 1, written by the version before layout 2) opens,
-reads and resumes as it was written; a layout-2 store of 10^6 scenarios is metadata only."""
+reads and resumes as it was written, and ``mpc-factory migrate`` copies it into layout 2;
+a layout-2 store of 10^6 scenarios is metadata only."""
 
 import json
 import os
@@ -9,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from typer.testing import CliRunner
 
+from flows.cli import app
 from optimal_control.campaign import CampaignSpec
 from storage import schema
 from storage.integrity import check_store
@@ -71,3 +74,33 @@ def test_creating_a_million_scenario_store_writes_no_per_scenario_chunk(tmp_path
     assert {name.split("/")[0] for name in data} <= set(coordinates), data
     assert store.counts() == {"pending": 1_000_000, "solved": 0, "solved_on_fallback": 0, "failed": 0}
     assert store.pending_chunks() == list(range(1_000))
+
+
+def test_migrate_copies_a_schema_3_store_into_layout_2_and_the_copy_resumes(tmp_path):
+    source, target = tmp_path / "schema3.zarr", tmp_path / "layout2.zarr"
+    shutil.copytree(SCHEMA_3_STORE, source)
+    before = _files(source)
+    result = CliRunner().invoke(app, ["migrate", str(source), str(target)], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert _files(source) == before  # the source is only read
+    migrated = TrajectoryStore(str(target))
+    assert migrated.layout == schema.STORE_LAYOUT and migrated.chunk_size == 2
+    assert migrated.pending_chunks() == [1] and migrated.counts() == TrajectoryStore(str(source)).counts()
+    old, new = (xr.open_zarr(str(url)).load() for url in (source, target))
+    done = np.r_[0:2, 4:6]
+    for name in (*schema.RESULT_VARIABLES, "status", "x0", "w", "w_redraws"):
+        np.testing.assert_array_equal(new[name].values[done], old[name].values[done], err_msg=name)
+    assert "pending': 2" in result.output
+    again = CliRunner().invoke(app, ["migrate", str(source), str(target)])  # nothing left to copy
+    assert again.exit_code == 0 and TrajectoryStore(str(target)).pending_chunks() == [1]
+    solve_chunk(str(target), 1)
+    report = check_store(str(target), sample=2)
+    assert report.ok and report.counts["pending"] == 0, report.findings
+
+
+def test_migrate_refuses_a_store_that_is_already_layout_2(tmp_path, small_spec):
+    url = str(tmp_path / "new.zarr")
+    TrajectoryStore.create(url, small_spec, chunk_size=4)
+    result = CliRunner().invoke(app, ["migrate", url, str(tmp_path / "other.zarr")], env={"COLUMNS": "300"})
+    assert result.exit_code != 0 and "source: " in result.output and "only layout 1 is migrated" in result.output
+    assert not (tmp_path / "other.zarr").exists()
