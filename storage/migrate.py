@@ -11,6 +11,8 @@ refused, since its trajectories would not belong to the target's scenarios.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from storage import schema
@@ -29,7 +31,9 @@ def _cloud_applied(source: TrajectoryStore) -> np.ndarray | None:
 
 def _chunk_results(source: TrajectoryStore, start: int, stop: int) -> ChunkResults:
     group, horizon = source.group(), source.spec.grid.horizon
-    rows = {name: np.asarray(stored_array(group, name)[start:stop]) for name in (*schema.RESULT_VARIABLES, "status")}
+    rows: dict[str, Any] = {
+        name: np.asarray(stored_array(group, name)[start:stop]) for name in (*schema.RESULT_VARIABLES, "status")
+    }
     rows["u"] = rows["u"][:, :horizon]
     return ChunkResults(**rows)
 

@@ -220,6 +220,9 @@ class ChunkResults:
     ipopt_status: np.ndarray
     start: np.ndarray  # index of the winning initial guess, -1 when rescued or failed
     start_cost_spread: np.ndarray  # max - min cost over the starts that succeeded
+    #: The scenarios' plan as the solver drew it (``plants.sampling.ScenarioDraws``);
+    #: None: :meth:`TrajectoryStore.write_chunk` draws it again from (seed, id).
+    draws: ScenarioDraws | None = None
 
 
 def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
@@ -725,7 +728,9 @@ class TrajectoryStore:
         region = {"scenario": slice(start, stop)}
         data = _results_dataset(results, horizon)
         if self.layout != 1:  # layout 1 wrote the plan at creation
-            draws = self.scenario_draws(start, stop)
+            draws = results.draws if results.draws is not None else self.scenario_draws(start, stop)
+            if not np.array_equal(draws.scenario, self.spec.draw_ids(np.arange(start, stop))):
+                raise ValueError(f"results.draws: drawn for other scenarios than chunk {chunk_index}'s")
             data["x0"] = (("scenario", "state"), draws.x0)
             data["w"] = (("scenario", "param"), draws.w)
             data["w_redraws"] = ("scenario", draws.w_redraws)

@@ -102,6 +102,7 @@ def solve_scenarios(
         ipopt_status=np.array([schema.ipopt_status_code(s.return_status) for s in solutions], dtype=np.int8),
         start=np.array([s.start for s in solutions], dtype=np.int8),
         start_cost_spread=np.array([s.start_cost_spread for s in solutions]),
+        draws=draws,  # the store writes them with the results: drawn once per scenario
     )
 
 

@@ -36,7 +36,8 @@ def solved():
 
 
 def _rows(results: ChunkResults, start: int, stop: int) -> ChunkResults:
-    return ChunkResults(**{field.name: getattr(results, field.name)[start:stop] for field in fields(results)})
+    """Rows [start, stop) of the results, without the plan (the store draws it again)."""
+    return ChunkResults(**{f.name: getattr(results, f.name)[start:stop] for f in fields(results) if f.name != "draws"})
 
 
 def _write(url: str, results: ChunkResults, chunk_size: int, order, writers: int = 1) -> TrajectoryStore:
@@ -167,7 +168,7 @@ def test_a_writer_killed_at_any_point_loses_at_most_one_chunk_and_resumes_to_the
     store holds whole committed chunks, at most one more chunk in part, and writing the
     pending chunks gives the store written in order."""
     url, results_path = str(tmp_path / "killed.zarr"), str(tmp_path / "results.npz")
-    np.savez(results_path, **{field.name: getattr(solved, field.name) for field in fields(solved)})
+    np.savez(results_path, **{f.name: getattr(solved, f.name) for f in fields(solved) if f.name != "draws"})
     store = TrajectoryStore.create(url, SPEC, chunk_size=1)
     writer = subprocess.Popen(
         [sys.executable, "-c", WRITER, url, results_path, *map(str, KILL_ORDER)], stdout=subprocess.PIPE, text=True
