@@ -19,13 +19,14 @@ SCHEMA_VERSION = 3
 # 1 (no ``store_layout`` attribute): one file per chunk and variable; creation writes the
 #   plan (x0, w, w_redraws, start) and status = pending for every scenario.
 # 2: one zarr shard per work unit (a chunk of the API) and variable, inner chunks of at
-#   most READ_CHUNK_MAX scenarios for reading (250 scenarios of a reactor trajectory x are
-#   1.5 MB, near zarr's usual chunk size; smaller chunks cost xr.open_zarr a dask graph
-#   of n / chunk blocks); creation writes metadata only (x0, w and
+#   most READ_CHUNK_MAX scenarios for reading (a writer pays for every inner chunk: one
+#   unit of 1000 scenarios and 14 variables wrote 1.1x as long as unsharded in one inner
+#   chunk, 3.1x in four, 3.4x in twenty, interleaved, on a loaded machine; a reader of one
+#   scenario decodes up to 1024, 6 MB of reactor trajectories x); creation writes metadata only (x0, w and
 #   w_redraws are written by the unit that solves them, absent scenarios read as fill
 #   values); the work-unit index WORK_UNIT_INDEX is each unit's commit mark.
 STORE_LAYOUT = 2
-READ_CHUNK_MAX = 256
+READ_CHUNK_MAX = 1024
 WORK_UNIT_INDEX = "work_unit_counts"
 #: The index's columns: scenarios of a finished work unit by outcome; all zero = not done.
 INDEX_OUTCOMES = ("solved", "solved_on_fallback", "failed")

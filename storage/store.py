@@ -4,8 +4,8 @@ Template first, then regions: :meth:`TrajectoryStore.create` writes the metadata
 the coordinates only (every per-scenario array reads as its fill value: ``status``
 pending, x0 and w NaN), whatever the number of scenarios.  A chunk of the API is a work
 unit and one zarr shard of every per-scenario variable: its solve task writes
-``region={"scenario": slice(a, b)}`` of exactly that shard (results with their x0, w,
-drawn again from (seed, id)), ``status`` next and its entry of the work-unit index last,
+``region={"scenario": slice(a, b)}`` of exactly that shard (results with their plan x0,
+w, a pure function of (seed, id)), ``status`` next and its entry of the work-unit index last,
 so a unit counts as done only once all of its data is in, and no two writers ever
 write one object.  Planning lists the index's objects, one per finished unit.  Stores
 of layout 1 (schema 3 and before: plan written at creation, one file per chunk) open,
@@ -302,7 +302,11 @@ def _encoding(ds: xr.Dataset, unit: int, read_chunk: int) -> dict:
         for name, variable in ds.data_vars.items()
         if variable.dims[0] == "scenario"
     }
-    encoding[schema.WORK_UNIT_INDEX] = {"chunks": (1, len(schema.INDEX_OUTCOMES))}
+    # Keys "c.<unit>.0", all in one folder: planning lists one folder, not one per unit.
+    encoding[schema.WORK_UNIT_INDEX] = {
+        "chunks": (1, len(schema.INDEX_OUTCOMES)),
+        "chunk_key_encoding": {"name": "default", "separator": "."},
+    }
     # A written start or w_redraws is >= 0: -1 says "not solved / not drawn yet".
     encoding["start"]["fill_value"] = -1
     encoding["w_redraws"]["fill_value"] = -1
@@ -676,13 +680,11 @@ class TrajectoryStore:
         if self.layout == 1:
             return set(range(self.n_chunks)) - set(self.pending_chunks())
         fs, path = fsspec.core.url_to_fs(self.url, **(self.storage_options or {}))
-        # The index's chunk keys are zarr's default "c/<unit>/0", one chunk per unit.
-        prefix = f"{path.rstrip('/')}/{schema.WORK_UNIT_INDEX}/c/"
-        try:
-            found = fs.find(prefix)
-        except FileNotFoundError:
-            return set()
-        return {int(name[len(prefix) :].split("/")[0]) for name in found}
+        # The index's chunk keys are "c.<unit>.0" beside its zarr.json: one flat listing.
+        folder = f"{path.rstrip('/')}/{schema.WORK_UNIT_INDEX}"
+        fs.invalidate_cache(folder)  # s3fs caches listings: other writers commit meanwhile
+        names = (name.rstrip("/").rsplit("/", 1)[-1] for name in fs.ls(folder, detail=False))
+        return {int(name.split(".")[1]) for name in names if name.startswith("c.")}
 
     def pending_chunks(self) -> list[int]:
         """Chunks with at least one pending scenario: the work left to resume."""

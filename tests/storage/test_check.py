@@ -96,7 +96,7 @@ def test_a_status_flipped_to_solved_without_data_is_found(tmp_path, small_spec):
 
 def test_a_chunk_written_without_its_commit_mark_is_partial_not_an_error(copy_of):
     # The data and status went in, the work-unit index entry (the commit mark) did not.
-    shutil.rmtree(copy_of / schema.WORK_UNIT_INDEX / "c" / "2")
+    (copy_of / schema.WORK_UNIT_INDEX / "c.2.0").unlink()
     report = check_store(str(copy_of), sample=4)
     assert report.ok and report.partial_chunks == [2] and report.pending_chunks == []
 

@@ -69,8 +69,10 @@ def _late_writes(before: dict, after: dict) -> set[str]:
     write goes file by file, and a process frozen inside it finishes it when woken): that
     chunk's data, or its status mark after its data.  Never metadata, never a second chunk."""
     changed = {key for key in set(before) | set(after) if before.get(key) != after.get(key)}
-    chunks = {key.rsplit("/c/", 1)[1].split("/")[0] for key in changed if "/c/" in key}
-    assert all("/c/" in key for key in changed), f"metadata changed: {sorted(changed)}"
+    # Chunk keys: "x/c/<chunk>/0/0", or the work-unit index's "work_unit_counts/c.<chunk>.0".
+    within = [key.split("/", 1)[1] for key in changed]
+    assert all(name.startswith(("c/", "c.")) for name in within), f"metadata changed: {sorted(changed)}"
+    chunks = {name[2:].split("/")[0].split(".")[0] for name in within}
     assert len(chunks) <= 1, f"more than one chunk written after the take-over: {sorted(changed)}"
     return changed
 

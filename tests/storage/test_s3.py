@@ -18,6 +18,7 @@ def test_a_campaign_round_trips_through_s3(bucket, tmp_path):
     assert store.pending_chunks() == [0, 1]
     solve_chunk(url, 0, storage_options=bucket)
     assert store.pending_chunks() == [1]  # resume state lives in the bucket
+    assert store.counts()["pending"] == 3 and store.done_chunks() == {0}  # one listing of the index
     solve_chunk(url, 1, storage_options=bucket)
     remote = xr.open_zarr(url, storage_options=bucket)
     # The same campaign on local disk is the same data.
