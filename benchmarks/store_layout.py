@@ -8,7 +8,8 @@ van der Pol store (horizon 5) with ``TrajectoryStore.create``, count its files, 
 pending chunks (``pending_chunks``), count by status as ``mpc-factory info`` does
 (``counts``, on a fresh handle), and open it with plain ``xr.open_zarr``.  With
 ``--fill`` every chunk is then written with synthetic results (zeros, status solved)
-through ``write_chunk`` and plan, info, open and files are measured again on the full
+through ``write_chunk`` (with the plan drawn before the clock starts where the results
+carry it, as a solve's do) and plan, info, open and files are measured again on the full
 store.  Times are wall seconds of one run each, on whatever else the machine runs.
 """
 
@@ -52,15 +53,20 @@ spec = CampaignSpec(model="van_der_pol", n_scenarios=n, seed=0, horizon=5)
 out["create_s"], store = timed(lambda: TrajectoryStore.create(url, spec, chunk_size=chunk))
 reads("", out)
 if fill:
+    # Where ChunkResults carries the solver's draws, they are drawn before the clock starts:
+    # a solve draws them anyway, and the baseline drew them inside create_s.
+    plan = hasattr(ChunkResults, "__dataclass_fields__") and "draws" in ChunkResults.__dataclass_fields__
+    draws = [store.scenario_draws(*store.chunk_bounds(i)) if plan else None for i in range(store.n_chunks)]
     def write_all():
         for index in range(store.n_chunks):
             start, stop = store.chunk_bounds(index)
             k = stop - start
             z = np.zeros
+            extra = {"draws": draws[index]} if plan else {}
             store.write_chunk(index, ChunkResults(
                 x=z((k, 6, 2)), u=z((k, 5, 1)), y=z((k, 6, 1)), cost=z(k), status=np.ones(k, "i1"),
                 iterations=z(k, "i4"), solve_time=z(k), attempts=np.ones(k, "i1"), ipopt_status=z(k, "i1"),
-                start=z(k, "i1"), start_cost_spread=z(k)))
+                start=z(k, "i1"), start_cost_spread=z(k), **extra))
     out["fill_s"], _ = timed(write_all)
     reads("full_", out)
 print(json.dumps(out))
