@@ -23,3 +23,9 @@ PREFECT_PORT = 4200
 
 #: Dask scheduler port.
 DASK_SCHEDULER_PORT = 8786
+
+#: Cron schedule of the ``generate-nightly`` deployment (02:00 in its timezone).
+DEFAULT_NIGHTLY_CRON = "0 2 * * *"
+
+#: Root of the deployments' default stores when neither ``--store-root`` nor the environment sets one.
+DEFAULT_STORE_ROOT = "runs"

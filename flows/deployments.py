@@ -8,29 +8,21 @@ scheduler service), goes into every default so runs fan out to that cluster.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-import typer
 from prefect import serve
 from prefect.deployments.runner import RunnerDeployment
 from prefect.schedules import Cron
 
 from flows.aggregate import AggregateConfig, aggregate
-from flows.cli.options import DASK_ADDRESS, WORKERS
 from flows.config import GenerateConfig
-from flows.deploy_settings import DASK_ADDRESS_ENV, STORE_ROOT_ENV
+from flows.deploy_settings import DASK_ADDRESS_ENV, DEFAULT_NIGHTLY_CRON, DEFAULT_STORE_ROOT, STORE_ROOT_ENV
 from flows.generate import generate
 from flows.nightly import generate_nightly
 from flows.reproduce import ReproduceConfig, reproduce
-from flows.runs import reconcile_and_report
 from flows.sweep import sweep
-
-DEFAULT_NIGHTLY_CRON = "0 2 * * *"
-DEFAULT_STORE_ROOT = "runs"
 
 
 def _join(root: str, name: str) -> str:
@@ -143,34 +135,12 @@ def _sigterm_as_ctrl_c(signum, frame) -> None:
         raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
 
-def serve_command(
-    store_root: Annotated[
-        str | None,
-        typer.Option(
-            help=f"Root under which the deployments' default stores live (env {STORE_ROOT_ENV}; "
-            f"default: {DEFAULT_STORE_ROOT})."
-        ),
-    ] = None,
-    dask_address: Annotated[str | None, DASK_ADDRESS] = None,
-    nightly_cron: Annotated[str, typer.Option(help="Cron schedule of generate-nightly.")] = DEFAULT_NIGHTLY_CRON,
-    timezone: Annotated[str, typer.Option(help="Timezone of the nightly schedule (IANA name).")] = "UTC",
-    nightly_config: Annotated[
-        Path | None,
-        typer.Option(help="JSON file of GenerateConfig fields for the nightly campaign (store may contain {date})."),
-    ] = None,
-    workers: Annotated[int | None, WORKERS] = None,
-) -> None:
-    """Register and serve the deployments of every flow (generate, generate-nightly, sweep,
-    reproduce, aggregate) with the Prefect API at PREFECT_API_URL; runs execute in this process."""
-    overrides = json.loads(nightly_config.read_text()) if nightly_config else None
+def serve_until_stopped(nightly_overrides: dict[str, Any] | None = None, **kwargs) -> None:
+    """``mpc-factory serve``: SIGTERM stops it as Ctrl-C does, runs a dead serve left
+    Running are reconciled first, then every deployment is served."""
+    from flows.runs import reconcile_and_report
+
     signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
     # Runs that a serve before this one executed and left Running when it died.
     reconcile_and_report(f"`mpc-factory serve` (pid {os.getpid()})", print, print)
-    serve_deployments(
-        store_root=store_root,
-        dask_address=dask_address,
-        nightly_cron=nightly_cron,
-        timezone=timezone,
-        nightly_overrides=overrides,
-        workers=workers,
-    )
+    serve_deployments(nightly_overrides=nightly_overrides, **kwargs)
