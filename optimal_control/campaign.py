@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator, model_validator
 
-from plants.model import ModelNotAvailable, PlantModel, get_model, trust_model
+from plants.model import MODEL_HELP, ModelNotAvailable, PlantModel, get_model, trust_model
 
 #: Validation context of a config read from a store: its model name is data, not a
 #: request to import code (see :meth:`CampaignSpec.from_stored_json`).
@@ -88,7 +88,7 @@ class CampaignSpec(BaseModel):
     # "not a finite number", before any range check could word it confusingly.
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    model: str = Field("parallel_reactor", description="Registered plant model name.")
+    model: str = Field("parallel_reactor", description=MODEL_HELP)
     n_scenarios: Annotated[int, Field(ge=1, le=10_000_000)] = Field(
         48, description="Number of sampled (x0, w) scenarios, each one NLP solve."
     )

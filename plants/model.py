@@ -351,6 +351,9 @@ TRUSTED_MODELS_ENV = "MPC_FACTORY_TRUSTED_MODELS"
 #: was fixed before the user's module was found) looks there too.
 MODEL_PATHS_ENV = "MPC_FACTORY_MODEL_PATHS"
 
+#: What a ``model`` field or ``--model`` flag takes, said once for every config and command.
+MODEL_HELP = "Plant: a registered name (mpc-factory models) or your own module:attr (imported because you name it)."
+
 _TRUSTED: set[str] = set()
 _IMPORTED: dict[str, PlantModel] = {}
 

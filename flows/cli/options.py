@@ -31,3 +31,21 @@ CLUSTER = typer.Option(
     "walltime, partition, account; docs/operations.md); local: a temporary LocalCluster.",
     show_default="the config's, else local",
 )
+
+#: A plant of the user's own for the commands that read what exists (models, info, check).
+OWN_PLANT = typer.Option(
+    "--model",
+    help="Your own plant, module:attr: imported because you name it (a store is data and never chooses code "
+    "to run); registered plants need no flag.",
+    show_default=False,
+)
+
+
+def load_own_plant(name: str | None):
+    """The plant ``--model`` names (trusted: the user named it), or None without the flag."""
+    if name is None:
+        return None
+    from plants.model import get_model, trust_model
+
+    trust_model(name)
+    return get_model(name)

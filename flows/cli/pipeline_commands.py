@@ -15,6 +15,7 @@ from flows.cli.options import CLUSTER, DASK_ADDRESS, WORKERS, ClusterKind
 from flows.cli.session import app
 from flows.cli.signals import resumable
 from flows.cli.tables import print_aggregate_summary, print_reproduce_summary
+from plants.model import MODEL_HELP
 
 
 class Scale(StrEnum):
@@ -36,12 +37,7 @@ def reproduce(
     out: Annotated[Path, typer.Option(help="Output directory: stores, results, report.md, controllers.")] = Path(
         "runs/reproduce"
     ),
-    model: Annotated[
-        str,
-        typer.Option(
-            help="Plant: a registered name (mpc-factory models) or your own module:attr (imported because you name it)."
-        ),
-    ] = "parallel_reactor",
+    model: Annotated[str, typer.Option(help=MODEL_HELP)] = "parallel_reactor",
     workers: Annotated[int | None, WORKERS] = None,
     dask_address: Annotated[str | None, DASK_ADDRESS] = None,
     n_q: Annotated[

@@ -8,22 +8,31 @@ from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from rich.table import Column, Table
 
 from flows.cli.errors import user_errors
 from flows.cli.layering import SHOW_CONFIG, config_option, layered_config, require, show_if_asked
+from flows.cli.options import OWN_PLANT, load_own_plant
 from flows.cli.session import app, console, say
+from plants.model import MODEL_HELP
 
 STORE_ARGUMENT = typer.Argument(help="Store path or fsspec URL.")
 
 
 @app.command()
-def models() -> None:
-    """List the registered plant models."""
+@user_errors
+def models(
+    model: Annotated[list[str] | None, OWN_PLANT] = None,
+) -> None:
+    """List the registered plant models, and your own named with --model (repeatable)."""
     from plants.model import available_models, get_model
 
-    table = Table("name", "states", "inputs", "outputs", "parameters", "N", "dt")
-    for name in available_models():
+    registered = available_models()
+    own = [name for name in model or () if name not in registered]
+    for name in own:
+        load_own_plant(name)
+    table = Table(Column("name", no_wrap=True), "states", "inputs", "outputs", "parameters", "N", "dt")
+    for name in [*registered, *own]:
         plant = get_model(name)
         table.add_row(
             name,
@@ -39,7 +48,7 @@ def models() -> None:
 
 @app.command()
 @user_errors
-def info(store: Annotated[str, STORE_ARGUMENT]) -> None:
+def info(store: Annotated[str, STORE_ARGUMENT], model: Annotated[str | None, OWN_PLANT] = None) -> None:
     """Show a store's campaign config and its pending / solved / failed counts."""
     from plants.model import is_registered
     from storage.store import TrajectoryStore
@@ -47,9 +56,13 @@ def info(store: Annotated[str, STORE_ARGUMENT]) -> None:
     handle = TrajectoryStore(store)
     # The config as stored: reading it needs no model, and imports no code it names.
     console.print_json(handle.attrs["campaign_config"])
-    if not is_registered(handle.spec.model):
-        say(f"model {handle.spec.model!r} is not loaded here (a store never imports code); the data reads without it")
-    console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios")
+    stored = handle.spec.model
+    load_own_plant(model)
+    if model is not None and model != stored:
+        say(f"--model {model!r} is not this store's plant ({stored!r}); the store's plant is not loaded")
+    elif not is_registered(stored):
+        say(f"model {stored!r} is not loaded here (a store never imports code; --model {stored} loads it)")
+    console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios each")
     console.print(handle.counts())
 
 
@@ -62,12 +75,14 @@ def check(
         float, typer.Option(min=0.0, help="Largest relative state / cost error of the re-simulation.")
     ] = 1e-3,
     seed: Annotated[int, typer.Option(help="Seed of the re-simulated sample.")] = 0,
+    model: Annotated[str | None, OWN_PLANT] = None,
 ) -> None:
     """Integrity report of a store: config and schema, pending or partly written chunks,
     NaN / inf in solved scenarios, input bounds, and solved scenarios re-simulated from
     their stored inputs with an independent integrator. Exit code 1 if anything is wrong."""
     from storage.integrity import check_store
 
+    load_own_plant(model)  # trusted, so the model checks run on the store that names it
     report = check_store(store, sample=sample, seed=seed, tolerance=tolerance)
     config = json.loads(report.campaign_config)
     say(
@@ -107,7 +122,7 @@ def solve_local(
     ] = None,
     n_scenarios: Annotated[int, typer.Option(help="Number of scenarios.")] = 48,
     seed: Annotated[int, typer.Option(help="Campaign seed.")] = 0,
-    model: Annotated[str, typer.Option(help="Registered model name.")] = "parallel_reactor",
+    model: Annotated[str, typer.Option(help=MODEL_HELP)] = "parallel_reactor",
     nominal_w: Annotated[bool, typer.Option(help="Fix w at its nominal value.")] = False,
     horizon: Annotated[int | None, typer.Option(help="Horizon N (model default if unset).")] = None,
     chunk_size: Annotated[int, typer.Option(help="Scenarios per chunk.")] = 8,
