@@ -93,6 +93,12 @@ def _notify(event: str, payload: dict) -> None:
             pass
 
 
+def stage_started(name: str, total: int | None = None) -> None:
+    """Tell this process's listeners that a stage without chunk events of its own began
+    (reproduce's sweep, deployable, baselines, report): ``"stage"`` with ``{"name", "total"}``."""
+    _notify("stage", {"name": name, "total": total})
+
+
 def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
     """The Dask task runner ``config`` asks for: its scheduler, Slurm jobs, or a temporary LocalCluster."""
     if config.dask_address:

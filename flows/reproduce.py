@@ -35,7 +35,7 @@ from pydantic import ConfigDict, Field, field_validator
 from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
 from flows.config import ClusterOptions, GenerateConfig
-from flows.generate import generate, local_cluster_settings
+from flows.generate import generate, local_cluster_settings, stage_started
 from flows.runs import label_this_run
 from flows.sweep import SweepConfig, sweep
 from plants.model import get_model, trust_model
@@ -345,9 +345,11 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     stores = _campaigns(config, timings)
     started = time.perf_counter()
+    stage_started(f"sweep over m = {config.m_values}")
     results = _paper_sweep(config, stores, out, scale["seeds"])
     timings["sweep"] = time.perf_counter() - started
     started = time.perf_counter()
+    stage_started("deployable controller")
     deployable = build_deployable(
         stores["train"], stores["ideal"], stores["nominal"], out / "controllers" / DEPLOYABLE, seed=min(scale["seeds"])
     )
@@ -355,8 +357,10 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()
+        stage_started("every controller on the validation cloud (baselines)")
         baselines_url = _every_controller(config, stores, out, scale)
         timings["baselines"] = time.perf_counter() - started
+    stage_started("report and dashboard export")
     path = write_report(
         out,
         config,

@@ -8,12 +8,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from flows.cli.errors import one_line, user_errors
 from flows.cli.layering import SHOW_CONFIG, check_cluster, config_option, layered_config, require, show_if_asked
 from flows.cli.options import CLUSTER, DASK_ADDRESS, WORKERS, ClusterKind
-from flows.cli.session import app, console, invocation, say, say_error
+from flows.cli.progress import stage_progress
+from flows.cli.session import app, invocation, say, say_error
 from flows.cli.signals import resumable
 from flows.cli.tables import print_generate_summary
 
@@ -119,18 +119,7 @@ def _generate_with_progress(cfg) -> dict:
     from flows.generate import listening
     from storage.store import StoreConfigMismatch, StoreError
 
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=False) as progress:
-        bar = progress.add_task("planning", total=None)
-
-        def on_event(event: str, payload: dict) -> None:
-            if event == "planned":
-                progress.update(
-                    bar, total=len(payload["pending"]), completed=0, description=f"chunks of {payload['store']}"
-                )
-            elif event == "chunk":
-                progress.advance(bar)
-
+    with stage_progress() as on_event:
         try:
             with listening(on_event):
                 return generate_flow(cfg)

@@ -12,6 +12,7 @@ from flows.cli.errors import user_errors
 from flows.cli.generate_command import with_prefect
 from flows.cli.layering import SHOW_CONFIG, check_cluster, config_option, layered_config, show_if_asked
 from flows.cli.options import CLUSTER, DASK_ADDRESS, WORKERS, ClusterKind
+from flows.cli.progress import stage_progress
 from flows.cli.session import app
 from flows.cli.signals import resumable
 from flows.cli.tables import print_aggregate_summary, print_reproduce_summary
@@ -66,6 +67,7 @@ def reproduce(
 
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
+    from flows.generate import listening
     from flows.reproduce import ReproduceConfig
     from flows.reproduce import reproduce as reproduce_flow
 
@@ -76,7 +78,7 @@ def reproduce(
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
     with resumable("reproduce", lambda: f"run the same command to resume (stores under {out}/stores)"):
-        with with_prefect("reproduce"):
+        with with_prefect("reproduce"), stage_progress() as on_event, listening(on_event):
             summary = reproduce_flow(cfg)
     print_reproduce_summary(summary, cfg)
 

@@ -17,8 +17,8 @@ def print_table(title: str, columns: tuple[str, ...], rows: list[list[str]], rep
         say(f"report: {report}")
 
 
-def percent_ci(value: float, interval) -> str:
-    return f"{value:.1%} [{interval[0]:.1%}, {interval[1]:.1%}]"
+def percent_ci(value: float, interval, sep: str = " ") -> str:
+    return f"{value:.1%}{sep}[{interval[0]:.1%}, {interval[1]:.1%}]"
 
 
 def print_generate_summary(summary: dict) -> None:
@@ -37,14 +37,15 @@ def print_generate_summary(summary: dict) -> None:
 
 
 def print_reproduce_summary(summary: dict, config) -> None:
+    # Short headers, the intervals on a line of their own: readable at 80 columns.
     columns = (
         "m",
         "samples",
         "ideal gain",
         "learned gain",
-        "recovered (paper reading) [95 % CI]",
-        "ratio of means [95 % CI]",
-        "test acc. (by scenario)",
+        "recovered\n(paper)\n[95 % CI]",
+        "ratio of\nmeans\n[95 % CI]",
+        "test acc.\n(by\nscenario)",
     )
     rows = [
         [
@@ -52,14 +53,28 @@ def print_reproduce_summary(summary: dict, config) -> None:
             str(row["samples"]),
             f"{row['gain_ideal']:.1%}",
             f"{row['gain_learned']:.1%}",
-            percent_ci(row["recovered_advantage"], row["ci"]),
-            percent_ci(row["ratio_of_means"], row["ratio_ci"]),
+            percent_ci(row["recovered_advantage"], row["ci"], "\n"),
+            percent_ci(row["ratio_of_means"], row["ratio_ci"], "\n"),
             "–" if row["test_accuracy"] != row["test_accuracy"] else f"{row['test_accuracy']:.1%}",
         ]
         for row in summary["rows"]
     ]
     title = f"Closed loop on the validation cloud, {config.model}, M = {config.with_plant_sizes().M}"
-    print_table(title, columns, rows, summary["report"])
+    print_table(title, columns, rows)
+    if summary.get("deployable"):
+        say(deployable_line(summary["deployable"]))
+    say(f"report: {summary['report']}")
+
+
+def deployable_line(deployable: dict) -> str:
+    """The deployable controller (what a user ships) in one line, beside the paper's table."""
+    step = deployable["step_seconds"]
+    return (
+        f"deployable controller ({deployable['directory']}): gap to J* "
+        f"{percent_ci(deployable['gap'], deployable['gap_ci'])} against the nominal replay's "
+        f"{percent_ci(deployable['replay_gap'], deployable['replay_gap_ci'])} on {deployable['scenarios']} "
+        f"scenarios; step median {step['median_s'] * 1e6:.0f} µs, p99 {step['p99_s'] * 1e6:.0f} µs"
+    )
 
 
 def print_aggregate_summary(summary: dict, config, stored_model: str) -> None:
