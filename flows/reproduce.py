@@ -175,6 +175,12 @@ def _controllers_section(baselines_url: str, figures: Path, names: dict) -> list
     ]
 
 
+def _title(config: ReproduceConfig, paper: bool) -> str:
+    if paper:
+        return f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})"
+    return f"# Alamir's heuristic on {config.model} ({config.scale} scale; the paper's figures are for its reactor)"
+
+
 def write_report(
     out: Path,
     config: ReproduceConfig,
@@ -206,12 +212,13 @@ def write_report(
         )
     learners = sorted({str(record["cell"]["learner"]) for record in results["records"]})
     rows = report.comparison_rows(results_ds)
-    table = report.comparison_markdown(rows, paper=config.model == "parallel_reactor")
+    paper = config.model == "parallel_reactor"
+    table = "\n".join([report.comparison_markdown(rows, paper=paper), "", *report.comparison_notes(rows)])
     baselines = _replay_section(stores, results_ds) if stores else []
     controllers = _controllers_section(baselines_url, figures, names) if baselines_url else []
     text = "\n".join(
         [
-            f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
+            _title(config, paper),
             "",
             f"Training campaign: {train.sizes['scenario']} scenarios; validation cloud: "
             f"{results_ds.sizes['validation_scenario']} scenarios; M = {config.M}; learner "

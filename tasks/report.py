@@ -77,24 +77,42 @@ def _share(value: float) -> str:
 
 def comparison_markdown(rows: list[dict], paper: bool = True) -> str:
     """The table; ``paper``: with the paper's recovered advantage beside each m (its
-    reactor only).  A regressor's accuracies (none) show as a dash."""
+    reactor only; another plant's table has no such column).  A regressor's accuracies
+    (none) show as a dash."""
     lines = [
-        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | paper | "
-        "ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
-        "|---:|---:|---:|---:|---|---:|---:|---:|---|---:|",
+        "| m | samples | ideal gain | learned gain | recovered (paper reading) [95 % CI] | "
+        + ("paper | " if paper else "")
+        + "ratio of means [95 % CI] | median per scenario | test acc. by scenario / by sample | beats J* |",
+        "|---:|---:|---:|---:|---|" + ("---:|" if paper else "") + "---:|---:|---|---:|",
     ]
     for row in rows:
-        published = PAPER_RECOVERED.get(row["m"]) if paper else None
+        published = PAPER_RECOVERED.get(row["m"])
+        paper_cell = ("" if published is None else f"{published:.0%}") + " | " if paper else ""
         lines.append(
             f"| {row['m']} | {row['samples']} | {row['gain_ideal']:.1%} | {row['gain_learned']:.1%} | "
             f"{row['recovered_advantage']:.1%} [{row['ci'][0]:.1%}, {row['ci'][1]:.1%}] | "
-            f"{'' if published is None else f'{published:.0%}'} | {row['ratio_of_means']:.1%} "
+            f"{paper_cell}{row['ratio_of_means']:.1%} "
             f"[{row['ratio_ci'][0]:.1%}, {row['ratio_ci'][1]:.1%}] | "
             f"{row['median_per_scenario']:.1%} | {_share(row['test_accuracy'])} / "
             f"{_share(row['test_accuracy_by_sample'])} | "
             f"{row['beats']} |"
         )
     return "\n".join(lines)
+
+
+def comparison_notes(rows: list[dict]) -> list[str]:
+    """One line for each figure of the table that would surprise without it."""
+    notes = [
+        "Each m's ideal and learned gains are measured against that m's own nominal controller, so the ideal "
+        "gain changes with m; the replay section below measures against one baseline, the nominal replay."
+    ]
+    for row in rows:
+        if row["test_accuracy"] == 1.0 and abs(row["gain_learned"]) < 5e-4:  # shown as 0.0 %
+            notes.append(
+                f"m = {row['m']}: 100 % test accuracy with a 0.0 % gain: the learner predicts what the nominal "
+                "controller does at every sample (a constant learner), so its closed loop is the nominal one."
+            )
+    return notes
 
 
 def baselines_markdown(results: xr.Dataset, j_replay: np.ndarray) -> str:

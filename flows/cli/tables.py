@@ -61,6 +61,10 @@ def print_reproduce_summary(summary: dict, config) -> None:
     ]
     title = f"Closed loop on the validation cloud, {config.model}, M = {config.with_plant_sizes().M}"
     print_table(title, columns, rows)
+    from tasks.report import comparison_notes  # the run is over: its imports are loaded
+
+    for note in comparison_notes(summary["rows"]):
+        say(note)
     if summary.get("deployable"):
         say(deployable_line(summary["deployable"]))
     say(f"report: {summary['report']}")
