@@ -191,8 +191,8 @@ class GenerateConfig(ClusterOptions, CampaignSpec):
     chunk_size: Annotated[int, Field(ge=1, le=1_000_000)] = Field(
         8,
         description=(
-            "Scenarios per chunk: one chunk is one Prefect task, one zarr write and the "
-            "unit of retry and resume. Must match the store's when resuming."
+            "Scenarios per chunk: one zarr write and the unit of retry and resume (every chunk "
+            "runs under one Prefect task, one Dask task each). Must match the store's when resuming."
         ),
     )
     storage_options: dict[str, Any] | None = Field(
@@ -210,3 +210,13 @@ class GenerateConfig(ClusterOptions, CampaignSpec):
     def campaign(self) -> CampaignSpec:
         """The content of the campaign alone: what the store records."""
         return CampaignSpec(**self.model_dump(exclude=set(EXECUTION_FIELDS)))
+
+
+def describe_chunks(n_scenarios: int, chunk_size: int) -> str:
+    """``2 chunks (8 scenarios each, the last 4)`` for 12 scenarios in chunks of 8."""
+    n_chunks = -(-n_scenarios // chunk_size)
+    if n_chunks == 1:
+        return f"1 chunk of {n_scenarios} scenarios"
+    last = n_scenarios - (n_chunks - 1) * chunk_size
+    each = f"{chunk_size} scenarios each" + (f", the last {last}" if last != chunk_size else "")
+    return f"{n_chunks} chunks ({each})"

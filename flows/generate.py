@@ -54,7 +54,7 @@ from prefect.context import FlowRunContext
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
-from flows.config import ClusterOptions, GenerateConfig
+from flows.config import ClusterOptions, GenerateConfig, describe_chunks
 from flows.runs import current_run_id, label_this_run, link_resumed
 from optimal_control.ocp import check_solver_options
 from storage.lease import StoreLease, held
@@ -158,7 +158,7 @@ def _summary_markdown(summary: dict) -> str:
         f"# Campaign `{summary['model']}` — {summary['n_scenarios']} scenarios",
         "",
         f"Store: `{summary['store']}`  ",
-        f"Chunks: {summary['n_chunks']} of {summary['chunk_size']} scenarios; "
+        f"Chunks: {describe_chunks(summary['n_scenarios'], summary['chunk_size'])}; "
         f"{len(summary['chunks_solved'])} solved in this run, "
         f"{len(summary['chunks_failed'])} failed, "
         f"{summary['n_chunks'] - len(summary['chunks_pending'])} were already done.  ",

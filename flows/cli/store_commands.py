@@ -62,7 +62,9 @@ def info(store: Annotated[str, STORE_ARGUMENT], model: Annotated[str | None, OWN
         say(f"--model {model!r} is not this store's plant ({stored!r}); the store's plant is not loaded")
     elif not is_registered(stored):
         say(f"model {stored!r} is not loaded here (a store never imports code; --model {stored} loads it)")
-    console.print(f"chunks: {handle.n_chunks} of {handle.chunk_size} scenarios each")
+    from flows.config import describe_chunks
+
+    say(f"chunks: {describe_chunks(handle.n_scenarios, handle.chunk_size)}")
     console.print(handle.counts())
 
 

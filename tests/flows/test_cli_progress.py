@@ -23,3 +23,11 @@ def test_plain_progress_prints_at_a_bounded_rate(capsys, monkeypatch):
     assert lines[0] == "train.zarr: started, 100 chunks"
     assert lines[1].startswith("train.zarr: 100/100 chunks (1 failed)")
     assert lines[2:] == ["sweep over m = [4, 8]: started"]
+
+
+def test_chunk_counts_name_the_scenarios_right():
+    from flows.config import describe_chunks
+
+    assert describe_chunks(12, 8) == "2 chunks (8 scenarios each, the last 4)"
+    assert describe_chunks(16, 8) == "2 chunks (8 scenarios each)"
+    assert describe_chunks(3, 8) == "1 chunk of 3 scenarios"
