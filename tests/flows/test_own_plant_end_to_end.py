@@ -1,0 +1,85 @@
+"""Issue 27: a plant of the user's own, written outside the repo and named ``module:attr``,
+run through ``mpc-factory reproduce``; its exported deployable controller loaded and
+stepped in a fresh process, as a user would."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from tests.flows.test_cli_own_plant import own_plant  # noqa: F401 - the fixture
+
+STEP_BY_HAND = """
+import json, sys
+import numpy as np
+{register}
+from learning.export import OutputFeedback, load_controller
+
+controller = load_controller(sys.argv[1]{trust})
+runtime = OutputFeedback(controller)
+u = [runtime.step(np.zeros(len(controller.output_names))).tolist() for _ in range(5)]
+print(json.dumps(u))
+"""
+
+
+def _without_trust() -> dict:
+    import os
+
+    from plants.model import MODEL_PATHS_ENV, TRUSTED_MODELS_ENV
+
+    return {k: v for k, v in os.environ.items() if k not in (TRUSTED_MODELS_ENV, MODEL_PATHS_ENV)}
+
+
+def _step_in_a_fresh_process(directory, plant_code, register: str = "", trust: str = "") -> list:
+    code = textwrap.dedent(STEP_BY_HAND).format(register=register, trust=trust)
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(directory)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=plant_code,
+        # Nothing trusted beforehand: only what this process names.
+        env={**_without_trust(), "PYTHONPATH": str(plant_code)},
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture
+def reproduced(own_plant, tmp_path, prefect_server):  # noqa: F811 - the fixture imported above
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    out = tmp_path / "repro"
+    sizes = tmp_path / "sizes.yaml"
+    sizes.write_text("horizon: 20\nM: 2\nm_values: [4, 8]\n")
+    args = ["reproduce", "--model", own_plant, "--out", str(out), "--config", str(sizes)]
+    args += ["--n-q", "8", "--n-v", "4", "--workers", "2"]
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "deployable controller (" in result.output
+    return out / "controllers" / "deployable", tmp_path / "plant_code"
+
+
+@pytest.mark.slow
+def test_a_module_attr_plant_reproduces_and_its_controller_steps_in_a_fresh_process(reproduced):
+    directory, plant_code = reproduced
+    report = (directory.parents[1] / "report.md").read_text()
+    assert report.startswith("# Alamir's heuristic on own_oscillator:PLANT")
+    # Today's API: the plant must be registered by hand before loading (issue 27, point 1).
+    register = "import own_oscillator\nfrom plants.model import register_model\nregister_model(own_oscillator.PLANT)"
+    applied = _step_in_a_fresh_process(directory, plant_code, register=register)
+    assert len(applied) == 5 and all(len(u) == 1 for u in applied)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="needs the loader helper's load_controller(dir, trust_plant=...)")
+def test_the_controller_loads_when_the_caller_names_its_plant(reproduced):
+    directory, plant_code = reproduced
+    applied = _step_in_a_fresh_process(directory, plant_code, trust=', trust_plant="own_oscillator:PLANT"')
+    assert len(applied) == 5
