@@ -62,7 +62,7 @@ def reproduced(own_plant, tmp_path, prefect_server):  # noqa: F811 - the fixture
     args += ["--n-q", "8", "--n-v", "4", "--workers", "2"]
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
-    assert "deployable controller (" in result.output
+    assert "deployable controller (" in " ".join(result.output.split())  # rich wraps at 80 columns
     return out / "controllers" / "deployable", tmp_path / "plant_code"
 
 
