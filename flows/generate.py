@@ -56,7 +56,7 @@ from prefect.context import FlowRunContext
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
-from flows.config import ClusterOptions, GenerateConfig
+from flows.config import ClusterOptions, GenerateConfig, describe_chunks
 from flows.runs import current_run_id, label_this_run, link_resumed
 from optimal_control.ocp import check_solver_options
 from storage.lease import StoreLease, held
@@ -93,6 +93,12 @@ def _notify(event: str, payload: dict) -> None:
             callback(event, payload)
         except Exception:  # a broken progress bar must not fail the campaign
             pass
+
+
+def stage_started(name: str, total: int | None = None) -> None:
+    """Tell this process's listeners that a stage without chunk events of its own began
+    (reproduce's sweep, deployable, baselines, report): ``"stage"`` with ``{"name", "total"}``."""
+    _notify("stage", {"name": name, "total": total})
 
 
 def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:
@@ -154,7 +160,7 @@ def _summary_markdown(summary: dict) -> str:
         f"# Campaign `{summary['model']}` — {summary['n_scenarios']} scenarios",
         "",
         f"Store: `{summary['store']}`  ",
-        f"Chunks: {summary['n_chunks']} of {summary['chunk_size']} scenarios; "
+        f"Chunks: {describe_chunks(summary['n_scenarios'], summary['chunk_size'])}; "
         f"{len(summary['chunks_solved'])} solved in this run, "
         f"{len(summary['chunks_failed'])} failed, "
         f"{summary['n_chunks'] - len(summary['chunks_pending'])} were already done.  ",

@@ -35,7 +35,7 @@ from pydantic import ConfigDict, Field, field_validator
 from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
 from flows.config import ClusterOptions, GenerateConfig
-from flows.generate import generate, local_cluster_settings
+from flows.generate import generate, local_cluster_settings, stage_started
 from flows.runs import label_this_run
 from flows.sweep import SweepConfig, sweep
 from plants.model import get_model, trust_model
@@ -175,6 +175,12 @@ def _controllers_section(baselines_url: str, figures: Path, names: dict) -> list
     ]
 
 
+def _title(config: ReproduceConfig, paper: bool) -> str:
+    if paper:
+        return f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})"
+    return f"# Alamir's heuristic on {config.model} ({config.scale} scale; the paper's figures are for its reactor)"
+
+
 def write_report(
     out: Path,
     config: ReproduceConfig,
@@ -206,12 +212,13 @@ def write_report(
         )
     learners = sorted({str(record["cell"]["learner"]) for record in results["records"]})
     rows = report.comparison_rows(results_ds)
-    table = report.comparison_markdown(rows, paper=config.model == "parallel_reactor")
+    paper = config.model == "parallel_reactor"
+    table = "\n".join([report.comparison_markdown(rows, paper=paper), "", *report.comparison_notes(rows)])
     baselines = _replay_section(stores, results_ds) if stores else []
     controllers = _controllers_section(baselines_url, figures, names) if baselines_url else []
     text = "\n".join(
         [
-            f"# Reproduction of Alamir's section IV ({config.scale} scale, model {config.model})",
+            _title(config, paper),
             "",
             f"Training campaign: {train.sizes['scenario']} scenarios; validation cloud: "
             f"{results_ds.sizes['validation_scenario']} scenarios; M = {config.M}; learner "
@@ -345,9 +352,11 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     stores = _campaigns(config, timings)
     started = time.perf_counter()
+    stage_started(f"sweep over m = {config.m_values}")
     results = _paper_sweep(config, stores, out, scale["seeds"])
     timings["sweep"] = time.perf_counter() - started
     started = time.perf_counter()
+    stage_started("deployable controller")
     deployable = build_deployable(
         stores["train"], stores["ideal"], stores["nominal"], out / "controllers" / DEPLOYABLE, seed=min(scale["seeds"])
     )
@@ -355,8 +364,10 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()
+        stage_started("every controller on the validation cloud (baselines)")
         baselines_url = _every_controller(config, stores, out, scale)
         timings["baselines"] = time.perf_counter() - started
+    stage_started("report and dashboard export")
     path = write_report(
         out,
         config,

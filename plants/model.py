@@ -357,6 +357,9 @@ MODEL_PATHS_ENV = "MPC_FACTORY_MODEL_PATHS"
 #: is a plant refusing itself (PlantModel's checks), anything else the module's own error.
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
+#: What a ``model`` field or ``--model`` flag takes, said once for every config and command.
+MODEL_HELP = "Plant: a registered name (mpc-factory models) or your own module:attr (imported because you name it)."
+
 _TRUSTED: set[str] = set()
 _IMPORTED: dict[str, PlantModel] = {}
 _SOURCES: dict[str, str] = {}  # a plant's name -> the module:attr it was first imported as
