@@ -78,15 +78,22 @@ def _beats(j: np.ndarray, j_star: np.ndarray, tolerance: float) -> int:
     return int(np.sum(j < j_star - tolerance * np.abs(j_star)))
 
 
+def relative_gaps(j, j_star) -> np.ndarray:
+    """Per-scenario gaps to the ideal, (J_j - J*_j) / |J*_j|."""
+    j_star = _costs("J*", j_star)
+    j = _costs("J", j, j_star.size)
+    if np.any(j_star == 0):
+        raise ValueError("J*: a zero ideal cost makes the relative gap undefined")
+    return (j - j_star) / np.abs(j_star)
+
+
 def gap_to_ideal(j, j_star, *, indices: np.ndarray | None = None, tolerance: float = TIE_TOLERANCE) -> GapToIdeal:
     j_star = _costs("J*", j_star)
     j = _costs("J", j, j_star.size)
     if tolerance < 0:
         raise ValueError(f"tolerance: must be >= 0, got {tolerance}")
-    if np.any(j_star == 0):
-        raise ValueError("J*: a zero ideal cost makes the relative gap undefined")
     scale = np.abs(j_star)
-    gap = (j - j_star) / scale
+    gap = relative_gaps(j, j_star)
     indices = bootstrap_indices(j.size) if indices is None else indices
     return GapToIdeal(
         mean=float(gap.mean()),

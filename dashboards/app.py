@@ -23,7 +23,14 @@ import panel as pn
 import xarray as xr
 
 from dashboards import catalog
-from dashboards.views import CampaignView, ControllersView, ExplorerView, LearningView, TradeoffView
+from dashboards.views import (
+    CampaignView,
+    CertificateView,
+    ControllersView,
+    ExplorerView,
+    LearningView,
+    TradeoffView,
+)
 from figures import data
 from storage.baselines import baselines_url, open_baselines
 from storage.integrity import cheap_damage
@@ -81,6 +88,7 @@ class FactoryDashboard:
         self.learning = LearningView(static_export)
         self.tradeoff = TradeoffView(static_export)
         self.controllers = ControllersView(static_export)
+        self.certificates = CertificateView(static_export)
         self.title = self.campaign.title  # the campaign's heading, as before
         self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.unusable = pn.pane.Markdown("", sizing_mode="stretch_width")  # stores it cannot show, and why
@@ -116,7 +124,9 @@ class FactoryDashboard:
         # A served session renders a tab when it is opened; the export renders them all.
         self.tabs = pn.Tabs(
             pn.Column(self.message, self.views, name="Campaign", sizing_mode="stretch_width"),
-            pn.Column(self.controllers.layout, name="Controllers", sizing_mode="stretch_width"),
+            pn.Column(
+                self.controllers.layout, self.certificates.layout, name="Controllers", sizing_mode="stretch_width"
+            ),
             pn.Column(self.explorer.layout, name="Trajectory explorer", sizing_mode="stretch_width"),
             pn.Column(self.results_message, self.learning.layout, name="Learning", sizing_mode="stretch_width"),
             pn.Column(self.tradeoff.layout, name="Trade-off", sizing_mode="stretch_width"),
@@ -175,7 +185,19 @@ class FactoryDashboard:
         elif name == "Controllers":
             self._render_controllers()
 
+    def _render_certificates(self) -> None:
+        """Every certify run's certificate under the root, below the controllers."""
+        documents = {}
+        for name in catalog.list_certificates(self.root):
+            try:
+                documents[name] = catalog.read_certificate(catalog.join(self.root, name))
+            except (OSError, ValueError) as error:
+                self.certificates.say(f"**Cannot read {name}/certificate.json:** {error}")
+                return
+        self.certificates.show(documents)
+
     def _render_controllers(self) -> None:
+        self._render_certificates()
         name = self.baselines_selector.value
         if name:
             try:

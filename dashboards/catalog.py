@@ -11,6 +11,7 @@ whose chunk files may number millions. The root is ``$MPC_FACTORY_STORE_ROOT``
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 
 import numpy as np
@@ -30,12 +31,12 @@ def store_root(root: str | None = None) -> str:
     return os.environ.get(STORE_ROOT_ENV) or DEFAULT_STORE_ROOT
 
 
-def _walk(root: str) -> tuple[list[str], list[str], list[str]]:
+def _walk(root: str) -> tuple[list[str], list[str], list[str], list[str]]:
     from fsspec.core import url_to_fs
 
     fs, base = url_to_fs(str(root))
     base = base.rstrip("/")
-    stores, results, baselines = [], [], []
+    stores, results, baselines, certificates = [], [], [], []
 
     def visit(path: str, prefix: str, depth: int) -> None:
         try:
@@ -43,9 +44,11 @@ def _walk(root: str) -> tuple[list[str], list[str], list[str]]:
         except (FileNotFoundError, NotADirectoryError, PermissionError):
             return
         for entry in sorted(entries, key=lambda e: e["name"]):
-            if entry.get("type") != "directory":
-                continue
             name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
+            if entry.get("type") != "directory":
+                if name == schema.CERTIFICATE:
+                    certificates.append(prefix.rstrip("/") or ".")
+                continue
             relative = f"{prefix}{name}"
             if name == schema.RESULTS_STORE:
                 results.append(prefix.rstrip("/") or ".")
@@ -57,12 +60,12 @@ def _walk(root: str) -> tuple[list[str], list[str], list[str]]:
                 visit(entry["name"], relative + "/", depth + 1)
 
     visit(base, "", 1)
-    return sorted(stores), sorted(results), sorted(baselines)
+    return sorted(stores), sorted(results), sorted(baselines), sorted(certificates)
 
 
 def listing(root: str) -> tuple[list[str], list[str], list[str]]:
     """Campaign stores, sweep results and baselines directories under ``root``, in one walk."""
-    return _walk(root)
+    return _walk(root)[:3]
 
 
 def list_stores(root: str) -> list[str]:
@@ -79,6 +82,19 @@ def list_results(root: str) -> list[str]:
 def list_baselines(root: str) -> list[str]:
     """Directories under ``root`` holding a baselines stage's ``baselines.zarr``."""
     return _walk(root)[2]
+
+
+def list_certificates(root: str) -> list[str]:
+    """Directories under ``root`` holding a certify run's ``certificate.json``."""
+    return _walk(root)[3]
+
+
+def read_certificate(url: str) -> dict:
+    """The ``certificate.json`` of the certify run at ``url``."""
+    import fsspec
+
+    with fsspec.open(join(url, schema.CERTIFICATE), "r") as file:
+        return json.load(file)
 
 
 def join(root: str, name: str) -> str:

@@ -24,6 +24,7 @@ from bokeh.layouts import column
 
 from figures import data, interactive, static
 from storage import schema
+from tasks.certify import certificate_markdown
 
 # Figures scale with the window (their aspect kept), up to their drawn size.
 MPL = dict(dpi=90, tight=False, format="png", sizing_mode="scale_width", max_width=900)
@@ -662,3 +663,21 @@ class ControllersView(_View):
 
 def controller_costs_mean(results: xr.Dataset, cell: dict) -> float:
     return float(np.nanmean(data.controller_costs(results, cell)["J_ideal"]))
+
+
+class CertificateView(_View):
+    """The certificates of the certify runs under the root (``certificate.json``): each
+    controller's statement, failures and the smallest gap its scenarios certify."""
+
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.body = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Certificates")
+
+    def show(self, documents: dict[str, dict]) -> None:
+        """``documents``: certificate.json's content by the run's directory under the root."""
+        self.say("")
+        self.body.object = "\n\n".join(
+            f"`{name}/certificate.json`\n\n" + certificate_markdown(document).replace("# ", "### ", 1)
+            for name, document in documents.items()
+        )

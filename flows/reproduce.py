@@ -247,7 +247,7 @@ def write_report(
 
 
 @contextmanager
-def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
+def shared_cluster(config: ClusterOptions) -> Iterator[str]:
     """The given scheduler, or one LocalCluster shared by every subflow of the run
     (starting worker processes costs seconds; four subflows should pay it once)."""
     if config.dask_address:
@@ -282,7 +282,7 @@ def _cluster_address(config: ReproduceConfig) -> Iterator[str]:
 def reproduce(config: ReproduceConfig) -> dict[str, Any]:
     label_this_run()
     config = config.with_plant_sizes()
-    with _cluster_address(config) as address:
+    with shared_cluster(config) as address:
         return _reproduce(config.model_copy(update={"dask_address": address, "workers": None, "cluster": None}))
 
 

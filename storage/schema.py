@@ -24,6 +24,8 @@ SOLVED_MEANINGS = tuple(STATUS_MEANINGS[code] for code in SOLVED_CODES)
 RESULTS_STORE = "sweep.zarr"
 #: The baselines flow's closed-loop Dataset, ``<out>/baselines.zarr`` (storage.baselines).
 BASELINES_STORE = "baselines.zarr"
+#: What a certify run writes (flows/certify.py), beside its certificate.md.
+CERTIFICATE = "certificate.json"
 
 #: Quantiles of the solve time that summaries and the dashboard report.
 SOLVE_TIME_QUANTILES = (0.0, 0.1, 0.5, 0.9, 0.99, 1.0)

@@ -168,13 +168,25 @@ def learned_feedback(entry: dict, controller) -> LearnedFeedback:
 
 
 @lru_cache(maxsize=8)
-def _feedback(path: str, digest: str):
+def cached_feedback(path: str, digest: str):
     return load_controller(path)
 
 
 @lru_cache(maxsize=2)
-def _machinery(model_name: str, horizon: int, settings: NmpcSettings, dt: float, substeps: int):
+def cached_machinery(model_name: str, horizon: int, settings: NmpcSettings, dt: float, substeps: int):
     return nmpc_machinery(get_model(model_name), horizon, settings, dt=dt, substeps=substeps)
+
+
+def paired_scenarios(ideal_url: str, nominal_url: str, scenarios: list[int]):
+    """The ``scenarios`` of the ideal and the nominal store (checked to share their x0s),
+    their plant and (horizon, dt, substeps)."""
+    ideal = loaded_store(ideal_url).sel(scenario=list(scenarios))
+    nominal = loaded_store(nominal_url).sel(scenario=list(scenarios))
+    if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
+        raise ValueError("nominal store: its x0s are not the ideal validation campaign's")
+    config = json.loads(ideal.attrs["campaign_config"])
+    grid = (ideal.sizes["time"] - 1, float(config["dt"]), int(config["substeps"]))
+    return ideal, nominal, get_model(ideal.attrs["model"]), grid
 
 
 def run_chunk(
@@ -190,22 +202,16 @@ def run_chunk(
     """Every controller on the validation ``scenarios``; writes the chunk's record under
     ``directory`` (storage.baselines) and returns a summary, no arrays."""
     started = time.perf_counter()
-    ideal = loaded_store(ideal_url).sel(scenario=list(scenarios))
-    nominal = loaded_store(nominal_url).sel(scenario=list(scenarios))
-    if not np.array_equal(ideal["x0"].values, nominal["x0"].values):
-        raise ValueError("nominal store: its x0s are not the ideal validation campaign's")
-    plant = get_model(ideal.attrs["model"])
-    config = json.loads(ideal.attrs["campaign_config"])
-    horizon, dt, substeps = ideal.sizes["time"] - 1, float(config["dt"]), int(config["substeps"])
+    ideal, nominal, plant, (horizon, dt, substeps) = paired_scenarios(ideal_url, nominal_url, scenarios)
     settings = dict(settings)
     noise_sigma, noise_seed = float(settings.pop("output_noise", 0.0)), int(settings.pop("noise_seed", 0))
     noise = output_noise(noise_sigma, noise_seed, scenarios, horizon, plant.n_y) if noise_sigma > 0 else None
     nmpc = NmpcSettings(**settings)
     build_started = time.perf_counter()
-    machinery = _machinery(plant.name, horizon, nmpc, dt, substeps)
+    machinery = cached_machinery(plant.name, horizon, nmpc, dt, substeps)
     build_seconds = time.perf_counter() - build_started
     digest = json.dumps(manifest["fit"], sort_keys=True)
-    feedbacks = [learned_feedback(entry, _feedback(entry["path"], digest)) for entry in manifest["feedbacks"]]
+    feedbacks = [learned_feedback(entry, cached_feedback(entry["path"], digest)) for entry in manifest["feedbacks"]]
     run = run_baselines(
         plant,
         ideal["x0"].values,

@@ -29,7 +29,7 @@ from typing import NoReturn
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from tasks import baselines
+from tasks import baselines, certify
 from tasks.solving import solve_chunk
 from tasks.sweeping import run_cell
 
@@ -297,21 +297,31 @@ def fit_feedbacks_task(
     )
 
 
-def _baseline_chunk_run_name() -> str:
-    from prefect.runtime import task_run
+def _chunk_run_name(stage: str) -> Callable[[], str]:
+    """A chunk task's run name: the stage and its first and last scenario."""
 
-    scenarios = task_run.parameters["scenarios"]
-    return f"baselines-{scenarios[0]}-{scenarios[-1]}"
+    def name() -> str:
+        from prefect.runtime import task_run
+
+        scenarios = task_run.parameters["scenarios"]
+        return f"{stage}-{scenarios[0]}-{scenarios[-1]}"
+
+    return name
 
 
-@task(
-    name="baseline-chunk",
-    task_run_name=_baseline_chunk_run_name,
-    retries=1,
-    retry_delay_seconds=2,
-    cache_policy=NO_CACHE,  # finished chunks are recorded on disk
-    persist_result=False,
-)
+def _chunk_task(name: str, stage: str):
+    """A closed-loop chunk's task: retried once, its record on disk is its result."""
+    return task(
+        name=name,
+        task_run_name=_chunk_run_name(stage),
+        retries=1,
+        retry_delay_seconds=2,
+        cache_policy=NO_CACHE,  # finished chunks are recorded on disk
+        persist_result=False,
+    )
+
+
+@_chunk_task("baseline-chunk", "baselines")
 def baseline_chunk_task(
     ideal_url: str,
     nominal_url: str,
@@ -324,3 +334,11 @@ def baseline_chunk_task(
 ) -> dict:
     """Every controller on one chunk of validation scenarios; writes its record."""
     return baselines.run_chunk(ideal_url, nominal_url, scenarios, manifest, settings, directory, key, context)
+
+
+@_chunk_task("certify-chunk", "certify")
+def certify_chunk_task(scenarios: list[int], job: dict) -> dict:
+    """The certified controller, the replay (and the CE NMPC) on one chunk (``job``: the
+    other arguments of :func:`tasks.certify.run_chunk`); writes its record."""
+    certify.run_chunk(scenarios=scenarios, **job)
+    return {"key": job["key"], "scenarios": len(scenarios)}

@@ -40,6 +40,7 @@ MODULE_ORDER = {
         "controllers",
         "simulation",
         "baselines",
+        "certification",
     ],
     "learning": ["learners", "export"],
 }
