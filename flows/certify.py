@@ -79,7 +79,7 @@ class CertifyConfig(ClusterOptions):
     @classmethod
     def _is_exported(cls, directory: str) -> str:
         if not (Path(directory) / "controller.json").is_file():
-            raise ValueError(f"must be an exported controller's directory (with controller.json), got {directory!r}")
+            raise ValueError("must be an exported controller's directory (with controller.json)")
         return directory
 
     @model_validator(mode="after")

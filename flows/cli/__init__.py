@@ -10,11 +10,19 @@ from __future__ import annotations
 
 import sys
 
-from flows.cli import generate_command, pipeline_commands, store_commands
+from flows.cli import certify_command, generate_command, pipeline_commands, store_commands
 from flows.cli.errors import validation_line
 from flows.cli.session import DEBUG_ENV, app
 
-__all__ = ["DEBUG_ENV", "app", "generate_command", "pipeline_commands", "store_commands", "validation_line"]
+__all__ = [
+    "DEBUG_ENV",
+    "app",
+    "certify_command",
+    "generate_command",
+    "pipeline_commands",
+    "store_commands",
+    "validation_line",
+]
 
 
 def _register_service_commands() -> None:

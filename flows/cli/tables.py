@@ -84,3 +84,20 @@ def print_aggregate_summary(summary: dict, config, stored_model: str) -> None:
     ]
     title = f"Learned output feedback on the validation cloud, {stored_model}, M = {config.M}, m = {config.m}"
     print_table(title, columns, rows, summary["report"])
+
+
+def print_certify_summary(summary: dict) -> None:
+    columns = ("controller", "scenarios", "failures (bounds)", "certified", "smallest eps", "smallest gap", "mean gap")
+    rows = [
+        [
+            c["controller"],
+            str(c["n_scenarios"]),
+            f"{c['failures']} ({c['bound_violations']})",
+            "yes" if c["certified"] else "no",
+            f"{c['risk_bound']:.4f}",
+            "none" if c["smallest_certified_gap"] is None else f"{c['smallest_certified_gap']:.2%}",
+            "–" if c["mean_gap"] is None else f"{c['mean_gap']:.2%}",
+        ]
+        for c in summary["controllers"]
+    ]
+    print_table(summary["statement"], columns, rows, summary["certificate"])

@@ -484,3 +484,41 @@ def test_the_switching_times_are_where_the_input_class_changes(van_der_pol):
     time = np.arange(6) * 0.1
     u = np.array([[-1.0], [-1.0], [0.0], [1.0], [1.0], [np.nan]])
     np.testing.assert_allclose(data.switching_times(time, u, van_der_pol), [0.2, 0.3])
+
+
+def test_the_controllers_tab_shows_every_certificate_under_the_root(tmp_path):
+    import json
+
+    from tasks.certify import controller_certificates
+
+    record = {
+        "controllers": ["exported controller (deployable)", "nominal replay"],
+        "scenario": [1, 0],
+        "J_ideal": [2.0, 1.0],
+        "cost": {"exported controller (deployable)": [2.1, 1.0], "nominal replay": [3.0, 1.5]},
+        "bounds_held": {"exported controller (deployable)": [True, True], "nominal replay": [True, False]},
+        "mean_step_seconds": {"exported controller (deployable)": 3e-4, "nominal replay": 1e-6},
+    }
+    certificates = controller_certificates([record], epsilon=0.5, delta=0.25, gap=0.1)
+    assert [c["failures"] for c in certificates] == [0, 2] and certificates[1]["bound_violations"] == 1
+    document = {
+        "controller": {"directory": "/x/deployable", "sha256": "ab" * 32},
+        "plant": "van_der_pol",
+        "n_scenarios": 2,
+        "sampling_law": {"seed": 4_000_001, "horizon": 20},
+        "statement": "with confidence 1 - 0.25, P(gap <= 0.1 and bounds held) >= 1 - 0.5",
+        "allowed_failures": 0,
+        "epsilon": 0.5,
+        "delta": 0.25,
+        "gap": 0.1,
+        "controllers": certificates,
+    }
+    (tmp_path / "runs" / "cert").mkdir(parents=True)
+    (tmp_path / "runs" / "cert" / "certificate.json").write_text(json.dumps(document))
+    assert catalog.list_certificates(str(tmp_path)) == ["runs/cert"]
+    board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
+    board.tabs.active = 1  # Controllers
+    shown = board.certificates.body.object
+    assert "`runs/cert/certificate.json`" in shown
+    assert "| exported controller (deployable) | 2 | 0 (0) | yes |" in shown
+    assert "| nominal replay | 2 | 2 (1) | no |" in shown
