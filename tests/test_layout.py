@@ -41,6 +41,7 @@ MODULE_ORDER = {
         "simulation",
         "baselines",
         "bounded_restart",
+        "certification",
     ],
     "learning": [
         "learners",

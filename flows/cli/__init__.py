@@ -10,13 +10,14 @@ The temporary Prefect server's lifecycle is flows.prefect_server's."""
 from __future__ import annotations
 
 from dashboards.cli import dashboard
-from flows.cli import generate_command, pipeline_commands, service_commands, store_commands
+from flows.cli import certify_command, generate_command, pipeline_commands, service_commands, store_commands
 from flows.cli.errors import validation_line
 from flows.cli.session import DEBUG_ENV, app
 
 __all__ = [
     "DEBUG_ENV",
     "app",
+    "certify_command",
     "generate_command",
     "pipeline_commands",
     "service_commands",
