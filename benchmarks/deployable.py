@@ -14,6 +14,7 @@ same run (the ratio).
     python benchmarks/deployable.py --train runs/reproduce/stores/train.zarr \\
         --ideal runs/reproduce/stores/ideal.zarr --nominal runs/reproduce/stores/nominal.zarr \\
         [--output-noise 0.005] [--no-nmpc] [--n-train 500] [--out runs/deployable]
+    python benchmarks/deployable.py --smoke   # tiny van der Pol stores made here (M 2, m 6)
 """
 
 from __future__ import annotations
@@ -57,9 +58,10 @@ def _truncated_store(url: str, n: int | None, directory: Path) -> str:
 
 def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--train", required=True)
-    parser.add_argument("--ideal", required=True)
-    parser.add_argument("--nominal", required=True)
+    parser.add_argument("--train")
+    parser.add_argument("--ideal")
+    parser.add_argument("--nominal")
+    parser.add_argument("--smoke", action="store_true", help="tiny van der Pol stores made here (M 2, m 6)")
     parser.add_argument("--n-train", type=int, default=None, help="first n training scenarios (default: all)")
     parser.add_argument("--n-scenarios", type=int, default=None, help="first n validation scenarios")
     parser.add_argument("--output-noise", type=float, default=0.0, help="sigma_y of the measurement noise")
@@ -70,7 +72,10 @@ def _arguments() -> argparse.Namespace:
     parser.add_argument("--runtime-scenarios", type=int, default=10)
     parser.add_argument("--out", default=None, help="directory of the fitted controllers (default: temporary)")
     parser.add_argument("--json", default=None, help="write the rows as JSON here")
-    return parser.parse_args()
+    args = parser.parse_args()
+    if not args.smoke and None in (args.train, args.ideal, args.nominal):
+        parser.error("--train, --ideal and --nominal are needed unless --smoke")
+    return args
 
 
 def _closed_loops(args: argparse.Namespace, manifest: dict, settings: NmpcSettings):
@@ -167,6 +172,18 @@ def main() -> None:
     args = _arguments()
     out = Path(args.out or tempfile.mkdtemp(prefix="deployable-"))
     out.mkdir(parents=True, exist_ok=True)
+    window = (10, 200)  # the paper's (M, m)
+    if args.smoke:
+        from benchmarks.sweep_cell import make_smoke_stores
+
+        stores = make_smoke_stores(out)
+        args.train, args.ideal, args.nominal, args.every, window = (
+            stores["train"],
+            stores["ideal"],
+            stores["nominal"],
+            5,
+            (2, 6),
+        )
     train_url = _truncated_store(args.train, args.n_train, out)
     # The CE NMPC's estimator assumes the noise there is (at least its default 1e-3); the
     # deployable filter's MAP restarts weigh the outputs the same way.
@@ -174,7 +191,14 @@ def main() -> None:
     design = {"kalman": {"sigma_y": args.kalman_sigma_y, "anchor_sigma_y": settings.sigma_y}}
     started = time.perf_counter()
     manifest = fit_feedbacks(
-        train_url, args.nominal, str(out / "controllers"), M=10, m=200, learner="rf_classifier", seed=0, design=design
+        train_url,
+        args.nominal,
+        str(out / "controllers"),
+        M=window[0],
+        m=window[1],
+        learner="rf_classifier",
+        seed=0,
+        design=design,
     )
     print(f"fitted in {time.perf_counter() - started:.1f} s: {[f['name'] for f in manifest['feedbacks']]}")
     results, j_star, horizon = _closed_loops(args, manifest, settings)

@@ -5,6 +5,7 @@ quantities walked step by step in Python through the EKF's two compiled step fun
 prints both times per evaluation, the ratio, and the largest difference between the two.
 
     python benchmarks/map_anchor.py [--k 20,40,80,160] [--repeats 50]
+    python benchmarks/map_anchor.py --smoke   # k = 3, 5, two repeats: keeps this runnable
 """
 
 from __future__ import annotations
@@ -56,7 +57,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--k", default="20,40,80,160", help="restart steps to time")
     parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--smoke", action="store_true", help="k = 3, 5 and two repeats")
     args = parser.parse_args()
+    if args.smoke:
+        args.k, args.repeats = "3,5", 2
     model = get_model("parallel_reactor")
     draws = draw_scenarios(model, 11, range(1))
     u = np.random.default_rng(0).uniform(model.input_lower[0], model.input_upper[0], (1, model.horizon, 1))
@@ -67,6 +71,7 @@ def main() -> None:
     z0 = kalman.z_prior.copy()
     print("| k | compiled rollout | step by step | ratio | largest difference |")
     print("|---|---|---|---|---|")
+    largest = 0.0
     for k in (int(v) for v in args.k.split(",")):
         outputs, inputs = y[0, : k + 1], u[0, :k]
         if k + 1 not in kalman._rollouts:
@@ -79,10 +84,12 @@ def main() -> None:
                 anchor.trajectory(z0, outputs, inputs), stepwise_trajectory(anchor, z0, outputs, inputs), strict=True
             )
         )
+        largest = max(largest, difference)
         print(
             f"| {k} | {1e3 * candidate:.3f} ms | {1e3 * baseline:.3f} ms | {baseline / candidate:.1f}x "
             f"| {difference:.1e} (relative) |"
         )
+    print(f"largest relative difference, compiled rollout against step by step: {largest:.1e}")
 
 
 if __name__ == "__main__":

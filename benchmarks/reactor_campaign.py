@@ -1,6 +1,7 @@
 """Solve time and success rate of the reactor over paper-distributed scenarios.
 
     python benchmarks/reactor_campaign.py --n-scenarios 50 --seed 0
+    python benchmarks/reactor_campaign.py --smoke   # 3 scenarios, horizon 30: keeps this runnable
 
 Prints the median / quantiles of the solve time, the success rate, how many needed
 the fallback, and the compiled-vs-virtual-machine speed ratio on the first scenarios
@@ -24,11 +25,15 @@ def main() -> None:
     parser.add_argument("--n-scenarios", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--compare", type=int, default=5, help="scenarios for the compiled/VM ratio")
+    parser.add_argument("--smoke", action="store_true", help="3 scenarios, horizon 30, one compared")
     args = parser.parse_args()
+    horizon = None
+    if args.smoke:
+        args.n_scenarios, args.compare, horizon = 3, 1, 30
 
     reactor = get_model("parallel_reactor")
     draws = draw_scenarios(reactor, args.seed, range(args.n_scenarios))
-    solver = OcpSolver(reactor)
+    solver = OcpSolver(reactor, horizon=horizon)
     started = time.perf_counter()
     solver.solve(draws.x0[0], draws.w[0])  # builds and compiles (or loads) the NLP
     print(f"first solve incl. build/compile: {time.perf_counter() - started:.1f} s")
@@ -46,7 +51,7 @@ def main() -> None:
     print(f"iterations: median {np.median([s.iterations for s in solutions]):.0f}")
 
     if args.compare:
-        virtual = OcpSolver(reactor, compile=False)
+        virtual = OcpSolver(reactor, horizon=horizon, compile=False)
         pairs = [
             (solver.solve(x0, w).solve_time, virtual.solve(x0, w).solve_time)
             for x0, w in zip(draws.x0[: args.compare], draws.w[: args.compare], strict=True)

@@ -9,6 +9,7 @@ every flow command starts when no PREFECT_API_URL is set (flows.prefect_server).
   start before.
 
     python benchmarks/server_start.py --repeats 3
+    python benchmarks/server_start.py --smoke   # one repeat: keeps this runnable
 """
 
 from __future__ import annotations
@@ -29,7 +30,10 @@ def start_seconds(home: Path, env: dict[str, str]) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--smoke", action="store_true", help="one repeat")
     args = parser.parse_args()
+    if args.smoke:
+        args.repeats = 1
     rows: dict[str, list[float]] = {"cold": [], "warm, no bytecode": [], "warm": []}
     for _ in range(args.repeats):
         with tempfile.TemporaryDirectory() as work:

@@ -3,21 +3,9 @@
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from hypothesis.extra.numpy import arrays
 
 from closed_loop.metrics import closed_loop_metrics, gap_to_ideal, recovered_advantage
-
-
-@st.composite
-def cost_sets(draw):
-    """(J*, J_base, J) for n scenarios: negative costs like the reactor's, the baseline and
-    the controller no better than J* by more than a few per cent."""
-    n = draw(st.integers(min_value=2, max_value=30))
-    unit = st.floats(min_value=0.0, max_value=0.3, allow_nan=False)
-    j_star = draw(arrays(np.float64, n, elements=st.floats(min_value=-50.0, max_value=-1.0)))
-    base_gap = draw(arrays(np.float64, n, elements=unit))
-    gap = draw(arrays(np.float64, n, elements=unit))
-    return j_star, j_star * (1 - base_gap), j_star * (1 - gap)
+from tests.strategies import cost_sets
 
 
 @settings(max_examples=40, deadline=None)

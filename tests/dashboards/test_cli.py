@@ -120,16 +120,25 @@ def test_dashboard_serves_on_its_port_and_refuses_websockets_of_other_origins(tm
     assert str(tmp_path) in log_path.read_text()
 
 
-def test_the_dashboard_page_is_the_app(monkeypatch, tmp_path):
-    """What one browser session gets is the campaign app over the given store root."""
+def test_the_dashboard_page_is_the_app(monkeypatch, half_solved):
+    """What one browser session gets is the campaign app over the given store root: its
+    campaign selector lists the root's store and the page shows that campaign; the server
+    binds loopback with its own origins."""
     import panel as pn
 
+    root, _store = half_solved
     calls = []
     monkeypatch.setattr(pn, "serve", lambda panels, **kwargs: calls.append((panels, kwargs)))
-    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(tmp_path)])
+    result = CliRunner().invoke(scratch_app(), ["dashboard", "--store-root", str(root), "--port", "5123"])
     assert result.exit_code == 0, result.output
     ((panels, kwargs),) = calls
-    assert isinstance(panels(), pn.viewable.Viewable)
+    page = panels()
+    (campaign,) = [select for select in page.select(pn.widgets.Select) if select.name == "Campaign"]
+    assert campaign.options == ["vdp_half.zarr"] and campaign.value == "vdp_half.zarr"
+    headings = [pane.object for pane in page.select(pn.pane.Markdown) if isinstance(pane.object, str)]
+    assert any("Campaign vdp_half" in text for text in headings), headings
+    assert (kwargs["address"], kwargs["port"]) == ("127.0.0.1", 5123)
+    assert set(kwargs["websocket_origin"]) == set(cli.own_origins("127.0.0.1", 5123))
 
 
 def test_importing_the_command_does_not_import_panel():

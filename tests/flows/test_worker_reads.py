@@ -7,6 +7,7 @@ chunk on one worker that way, the other sitting in ``load``.
 """
 
 import distributed
+import xarray as xr
 from prefect import flow, task
 
 from flows.config import ClusterOptions
@@ -21,11 +22,18 @@ def _prefixes(dask_scheduler) -> list[str]:
 
 @task
 def read_on_a_worker(url: str) -> dict:
-    loaded = {
+    """The project's two reads, then, as the control, a plain lazy load: the scheduler's
+    task prefixes after each (a read through the cluster adds its graph's prefixes)."""
+    client = distributed.get_client()
+    before = client.run_on_scheduler(_prefixes)
+    sizes = {
         "sweep cell": int(_loaded_at(url, "worker-reads")["cost"].size),
         "store": int(TrajectoryStore(url).load()["cost"].size),
     }
-    return {"sizes": loaded, "prefixes": distributed.get_client().run_on_scheduler(_prefixes)}
+    after_ours = client.run_on_scheduler(_prefixes)
+    xr.open_zarr(url, zarr_format=3)["cost"].load()
+    after_plain = client.run_on_scheduler(_prefixes)
+    return {"sizes": sizes, "before": before, "after ours": after_ours, "after plain": after_plain}
 
 
 @flow
@@ -37,4 +45,6 @@ def reads(url: str) -> dict:
 def test_a_dask_task_reads_a_store_without_the_cluster(prefect_server, validation_stores):
     result = reads(validation_stores["ideal"])
     assert result["sizes"] == {"sweep cell": 8, "store": 8}
-    assert not [prefix for prefix in result["prefixes"] if "open_dataset" in prefix], result["prefixes"]
+    assert result["after ours"] == result["before"], "the project's reads sent tasks to the cluster"
+    # The control: the check sees a read that does go through the cluster.
+    assert set(result["after plain"]) > set(result["after ours"]), result

@@ -105,10 +105,22 @@ def test_unknown_initial_guess_is_rejected(van_der_pol):
 
 
 def test_fallback_rescues_a_failed_primary(van_der_pol):
-    """max_iter 6 stops the primary; the fallback doubles the budget and restarts."""
-    solver = OcpSolver(van_der_pol, horizon=10, ipopt_options={"max_iter": 6}, nlp_solver="ipopt")
-    outcomes = {solver.solve(np.array([a, 0.0]), np.array([1.0])).outcome for a in (0.2, 0.6, 1.0)}
-    assert outcomes & {"solved_on_fallback"}, outcomes
+    """max_iter 6 stops the primary from x0 = (1, 0) (IPOPT needs 12 iterations there
+    with its default budget); the fallback, twice the budget from ``u`` at the upper
+    bound, finds the very optimum the unhurried solver finds, and the solution says so."""
+    x0, w = np.array([1.0, 0.0]), np.array([1.0])
+    hurried = OcpSolver(van_der_pol, horizon=10, ipopt_options={"max_iter": 6}, nlp_solver="ipopt")
+    unhurried = OcpSolver(van_der_pol, horizon=10, nlp_solver="ipopt").solve(x0, w)
+    rescued = hurried.solve(x0, w)
+    assert unhurried.outcome == "solved" and unhurried.iterations > 6
+    assert rescued.outcome == "solved_on_fallback" and rescued.succeeded
+    assert rescued.messages == ["primary[mid]: Maximum_Iterations_Exceeded", "fallback[upper]: Solve_Succeeded"]
+    assert rescued.attempts == 2 and rescued.start == -1
+    assert rescued.cost == pytest.approx(unhurried.cost, rel=1e-8)
+    np.testing.assert_allclose(rescued.u, unhurried.u, atol=1e-4)  # the cost is flat near its optimum
+    assert np.all(np.isfinite(rescued.x)) and np.all(np.isfinite(rescued.y))
+    easy = hurried.solve(np.array([0.2, 0.0]), w)  # 6 iterations are enough here: no rescue
+    assert easy.outcome == "solved" and easy.attempts == 1 and easy.start == 0
 
 
 def test_bad_horizon_is_rejected(van_der_pol):

@@ -5,9 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from plants.sampling import draw_scenario, draw_scenarios
-
-seeds = st.integers(min_value=0, max_value=2**32 - 1)
-ids = st.integers(min_value=0, max_value=10**6)
+from tests.strategies import scenario_ids as ids
+from tests.strategies import seeds
 
 
 @settings(max_examples=30, deadline=None)

@@ -76,3 +76,23 @@ def bucket(s3_endpoint):
     fs = s3fs.S3FileSystem(client_kwargs={"endpoint_url": s3_endpoint}, **CREDENTIALS)
     fs.mkdir("campaigns")
     return {"client_kwargs": {"endpoint_url": s3_endpoint}, **CREDENTIALS}
+
+
+class StoreLocation:
+    """Where a test's stores live: a local directory or a bucket of the local S3 server."""
+
+    def __init__(self, kind: str, root: str, storage_options: dict | None):
+        self.kind, self.root, self.storage_options = kind, root, storage_options
+
+    def url(self, name: str) -> str:
+        return f"{self.root}/{name}.zarr"
+
+
+@pytest.fixture(params=["local", "s3"])
+def location(request, tmp_path):
+    """One suite over every place a store may live (as xarray's ZarrBase runs one suite
+    over several stores): local disk, then the moto S3 server."""
+    if request.param == "local":
+        return StoreLocation("local", str(tmp_path), None)
+    bucket = request.getfixturevalue("bucket")
+    return StoreLocation("s3", f"s3://campaigns/{request.node.name.replace('[', '-').rstrip(']')}", bucket)

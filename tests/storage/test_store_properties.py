@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import zarr
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from optimal_control.campaign import CampaignSpec
 from storage.store import ChunkResults, TrajectoryStore
 from tasks.solving import solve_scenarios
+from tests.strategies import chunkings_and_orders
 
 N_SCENARIOS = 6
 SPEC = CampaignSpec(model="van_der_pol", n_scenarios=N_SCENARIOS, seed=11, horizon=8)
@@ -67,15 +67,8 @@ def in_order(solved, tmp_path_factory):
     return _contents(url)
 
 
-@st.composite
-def chunkings_and_orders(draw):
-    chunk_size = draw(st.integers(1, N_SCENARIOS + 2))  # beyond n: one chunk of every scenario
-    n_chunks = -(-N_SCENARIOS // chunk_size)
-    return chunk_size, draw(st.permutations(range(n_chunks)))
-
-
 @settings(max_examples=10, deadline=None)
-@given(case=chunkings_and_orders())
+@given(case=chunkings_and_orders(N_SCENARIOS))
 def test_chunks_written_in_any_order_give_the_store_written_in_order(solved, in_order, case):
     chunk_size, order = case
     with tempfile.TemporaryDirectory() as directory:

@@ -6,23 +6,16 @@ import tempfile
 import numpy as np
 import xarray as xr
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from storage import schema
 from storage.training import derive_training_set
+from tests.strategies import windows_and_chunks
 
 HORIZON = 20  # SMALL's
 
 
-@st.composite
-def windows_and_chunks(draw):
-    M = draw(st.integers(min_value=0, max_value=HORIZON - 1))
-    m = draw(st.integers(min_value=1, max_value=HORIZON - M))
-    return M, m, draw(st.integers(1, 10)), draw(st.integers(1, HORIZON + 1))
-
-
 @settings(max_examples=12, deadline=None)
-@given(case=windows_and_chunks())
+@given(case=windows_and_chunks(HORIZON))
 def test_any_chunking_and_any_window_give_the_direct_slice(solved_store, case):
     M, m, scenario_chunk, time_chunk = case
     ds = xr.open_zarr(solved_store.url).load()

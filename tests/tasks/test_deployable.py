@@ -1,0 +1,65 @@
+"""tasks/deployable.py on the small plant's campaigns: the exported controller is the one
+scored, and the summary's numbers agree with each other and with the report's words."""
+
+import numpy as np
+import pytest
+
+from learning.export import OutputFeedback, load_controller
+from learning.learners import PolicyDesign
+from plants.model import get_model
+from tasks.baselines import usable_scenarios
+from tasks.deployable import build_deployable, deployable_markdown, runtime_step_seconds
+
+
+@pytest.fixture(scope="module")
+def deployable(validation_stores, tmp_path_factory):
+    directory = tmp_path_factory.mktemp("deployable") / "deployable"
+    stores = validation_stores
+    design = PolicyDesign(trees=5, leaves=50)
+    summary = build_deployable(stores["train"], stores["ideal"], stores["nominal"], directory, design=design)
+    return summary, directory, stores
+
+
+def test_the_summary_scores_every_usable_validation_scenario(deployable):
+    summary, directory, stores = deployable
+    assert summary["scenarios"] == len(usable_scenarios(stores["ideal"], stores["nominal"])) > 0
+    assert summary["directory"] == str(directory)
+    assert summary["design"]["trees"] == 5 and summary["samples"] > 0
+    for mean, (low, high) in (
+        (summary["gap"], summary["gap_ci"]),
+        (summary["replay_gap"], summary["replay_gap_ci"]),
+        (summary["replay_minus_J"], summary["replay_minus_J_ci"]),
+    ):
+        assert low <= mean <= high
+    assert summary["step_seconds"]["scenarios"] == min(5, summary["scenarios"])
+
+
+def test_the_exported_controller_steps_within_the_input_bounds(deployable):
+    _summary, directory, _stores = deployable
+    plant = get_model("van_der_pol")
+    runtime = OutputFeedback(load_controller(directory))
+    runtime.reset()
+    inputs = np.array([runtime.step(np.zeros(plant.n_y)) for _ in range(4)])
+    lower, upper = np.asarray(plant.input_lower), np.asarray(plant.input_upper)
+    assert np.all(inputs >= lower - 1e-12) and np.all(inputs <= upper + 1e-12)
+    seconds = runtime_step_seconds(directory, np.zeros((2, 3, plant.n_y)))
+    assert seconds.shape == (2, 3) and np.all(seconds > 0)
+
+
+def test_the_report_section_states_the_summary(deployable):
+    summary, _directory, _stores = deployable
+    text = "\n".join(deployable_markdown(summary))
+    assert f"| deployable output feedback | {summary['mean_J']:.3f} |" in text
+    assert f"On {summary['scenarios']} validation scenarios it " in text
+    low, high = summary["replay_minus_J_ci"]
+    verdict = "beats" if low > 0 else ("loses to" if high < 0 else "does not beat, at 95 %,")
+    assert f"it {verdict} the nominal replay" in text
+
+
+@pytest.mark.parametrize(
+    ("interval", "verdict"),
+    [((0.1, 0.3), "beats"), ((-0.3, -0.1), "loses to"), ((-0.1, 0.1), "does not beat, at 95 %,")],
+)
+def test_the_verdict_follows_the_interval(deployable, interval, verdict):
+    summary = {**deployable[0], "replay_minus_J_ci": list(interval)}
+    assert f"it {verdict} the nominal replay" in "\n".join(deployable_markdown(summary))
