@@ -76,11 +76,6 @@ def list_results(root: str) -> list[str]:
     return _walk(root)[1]
 
 
-def list_baselines(root: str) -> list[str]:
-    """Directories under ``root`` holding a baselines stage's ``baselines.zarr``."""
-    return _walk(root)[2]
-
-
 def join(root: str, name: str) -> str:
     return str(root).rstrip("/") if name in ("", ".") else str(root).rstrip("/") + "/" + name
 

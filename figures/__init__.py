@@ -1,7 +1,7 @@
-"""Figures shared by the reproduce report and the dashboard: one plotting module.
+"""The figures of the reproduce report and the dashboard, in one package.
 
-``figures.data`` computes the numbers from stores and sweep results (lazily: it reads
-what it draws), ``figures.static`` draws matplotlib figures (the report's PNGs and the
-dashboard's static panes), ``figures.interactive`` draws Bokeh figures (hover, zoom,
-selection) for the dashboard. Imports ``storage/`` and ``plants/`` only.
+``figures.data`` computes the numbers behind each figure from a campaign Dataset or the
+sweep's results (reading only what it returns), ``figures.static`` draws them as matplotlib ``Figure``
+objects (the reports' PNGs, the dashboard's static panes) and ``figures.interactive`` as
+Bokeh figures (hover, zoom, selection) for the dashboard. Imports ``storage/`` only.
 """

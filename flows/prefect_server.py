@@ -214,9 +214,6 @@ class TemporaryServer:
     def running(self) -> bool:
         return self._process is not None and self._process.poll() is None
 
-    def last_log_lines(self, n: int = LOG_LINES) -> str:
-        return _last_lines(self._log, n) if self._log is not None else ""
-
     def stop(self, timeout: float | None = None) -> None:
         """SIGTERM the server's process group, SIGKILL it after ``timeout`` s."""
         if self._process is not None and self._process.returncode is None:

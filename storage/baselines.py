@@ -33,7 +33,7 @@ import xarray as xr
 
 from storage import schema
 from storage.results import load_record, save_record
-from storage.store import load_here
+from storage.store import consolidating_quietly, load_here
 
 PER_SCENARIO = ("cost", "left_validity", "failed_solves", "failed_estimates")
 #: Closed-loop trajectories of a record: variable -> the coordinate of its last axis.
@@ -133,7 +133,8 @@ def baselines_url(directory) -> str:
 
 def write_baselines(directory, records: list[dict]) -> str:
     url = baselines_url(directory)
-    assemble(records).to_zarr(url, mode="w", zarr_format=3)
+    with consolidating_quietly():
+        assemble(records).to_zarr(url, mode="w", zarr_format=3)
     return url
 
 

@@ -19,6 +19,7 @@ import numpy as np
 import xarray as xr
 
 from storage import schema
+from storage.store import consolidating_quietly
 
 GRID_DIMS = ("M", "m", "n_q", "learner", "seed")
 SCALAR_VARIABLES = (
@@ -122,5 +123,6 @@ def open_results(results_dir) -> xr.Dataset:
 
 def write_results(results_dir, records: list[dict]) -> str:
     url = results_url(results_dir)
-    assemble(records).to_zarr(url, mode="w", zarr_format=3)
+    with consolidating_quietly():
+        assemble(records).to_zarr(url, mode="w", zarr_format=3)
     return url

@@ -17,6 +17,7 @@ metadata counts as not created yet.  Any fsspec URL works (``s3://bucket/key`` w
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import math
@@ -27,6 +28,7 @@ import tempfile
 import threading
 import uuid
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,9 +45,15 @@ from plants.model import PlantModel
 from plants.sampling import ScenarioDraws, draw_scenarios
 from storage import schema
 
-# zarr warns that consolidated metadata is not in the v3 spec yet; xarray users
-# still get faster opens from it, and the store stays readable without it.
-warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
+
+@contextlib.contextmanager
+def consolidating_quietly() -> Iterator[None]:
+    """Around a write that consolidates metadata: zarr warns that consolidated metadata is
+    not in the v3 spec yet; xarray users still get faster opens from it, and the store
+    stays readable without it.  Only these writes are silenced, not the process."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
+        yield
 
 
 class StoreConfigMismatch(ValueError):
@@ -357,7 +365,8 @@ def _check_chunk_size(chunk_size) -> None:
 
 
 def _write_template(where: str, ds: xr.Dataset, encoding: dict) -> None:
-    ds.to_zarr(where, mode="w-", compute=False, zarr_format=3, encoding=encoding)
+    with consolidating_quietly():
+        ds.to_zarr(where, mode="w-", compute=False, zarr_format=3, encoding=encoding)
 
 
 def _create_local(path: str, ds: xr.Dataset, encoding: dict) -> None:
@@ -467,7 +476,7 @@ class TrajectoryStore:
                 f"store: {self.url} is damaged: the campaign_config or chunk_size attribute in "
                 f"{where} does not parse ({summary}); {_DAMAGED_ADVICE}"
             ) from None
-        # The contract's core (DESIGN.md), not every result variable: a store of an older
+        # The contract's core (docs/architecture.md, the store contract), not every result variable: a store of an older
         # schema lacks newer ones, and stays readable.
         missing = [name for name in ("x", "u", "y", "x0", "w", "cost", "status") if name not in group]
         if missing:
@@ -660,8 +669,10 @@ class TrajectoryStore:
         )
         if fence is not None:
             fence.check(f"writing chunk {chunk_index}")
-        data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
+        with consolidating_quietly():
+            data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
         if fence is not None:
             fence.check(f"marking chunk {chunk_index} done")
         status = xr.Dataset({"status": ("scenario", np.asarray(results.status, dtype="i1"))})
-        status.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
+        with consolidating_quietly():
+            status.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
