@@ -396,4 +396,3 @@ class StoreLease:
 
     def __exit__(self, *exc) -> None:
         self.release()
-
