@@ -79,11 +79,6 @@ def list_results(root: str) -> list[str]:
     return _walk(root)[1]
 
 
-def list_baselines(root: str) -> list[str]:
-    """Directories under ``root`` holding a baselines stage's ``baselines.zarr``."""
-    return _walk(root)[2]
-
-
 def list_certificates(root: str) -> list[str]:
     """Directories under ``root`` holding a certify run's ``certificate.json``."""
     return _walk(root)[3]

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import zarr
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from optimal_control.campaign import CampaignSpec
 from storage import schema
 from storage.store import ChunkResults, TrajectoryStore
 from tasks.solving import solve_scenarios
 from tests.storage.conftest import CHUNKING_ATTRS
+from tests.strategies import chunkings_orders_and_writers
 
 N_SCENARIOS = 6
 SPEC = CampaignSpec(model="van_der_pol", n_scenarios=N_SCENARIOS, seed=11, horizon=8)
@@ -83,15 +83,8 @@ def in_order(solved, tmp_path_factory):
     return _contents(url)
 
 
-@st.composite
-def chunkings_and_orders(draw):
-    chunk_size = draw(st.integers(1, N_SCENARIOS + 2))  # beyond n: one chunk of every scenario
-    n_chunks = -(-N_SCENARIOS // chunk_size)
-    return chunk_size, draw(st.permutations(range(n_chunks))), draw(st.integers(1, 4))
-
-
 @settings(max_examples=10, deadline=None)
-@given(case=chunkings_and_orders())
+@given(case=chunkings_orders_and_writers(N_SCENARIOS))
 def test_chunks_written_by_many_writers_in_any_order_give_the_store_written_in_order(solved, in_order, case):
     chunk_size, order, writers = case
     with tempfile.TemporaryDirectory() as directory:
