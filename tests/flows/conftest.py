@@ -10,6 +10,7 @@ import xarray as xr
 
 from flows.prefect_server import PROGRAMS as BIN
 from flows.prefect_server import TemporaryServer, free_port, stop_process_group
+from tests.storage.conftest import without_chunking
 
 #: A campaign that solves in milliseconds per scenario: 24 scenarios, 3 chunks of 8.
 SMALL = dict(model="van_der_pol", n_scenarios=24, seed=7, horizon=20)
@@ -83,10 +84,9 @@ def dask_cluster(tmp_path):
 
 def comparable(url) -> xr.Dataset:
     """A store's dataset without what legitimately differs between executions:
-    wall times (``solve_time``) and the chunking attribute."""
-    ds = xr.open_zarr(str(url), zarr_format=3).drop_vars("solve_time").load()
-    ds.attrs.pop("chunk_size")
-    return ds
+    wall times (``solve_time``) and what the chunking decides (its attributes and the
+    per-work-unit arrays)."""
+    return without_chunking(xr.open_zarr(str(url), zarr_format=3).drop_vars("solve_time").load())
 
 
 @pytest.fixture(scope="session")

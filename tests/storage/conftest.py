@@ -19,14 +19,14 @@ CREDENTIALS = {"key": "testing", "secret": "testing"}
 
 
 #: What the chunking itself decides, beside the arrays' chunk and shard shapes: these
-#: attributes and the work-unit index (one row per unit).
+#: attributes and the per-work-unit arrays (one row per unit).
 CHUNKING_ATTRS = ("chunk_size", "read_chunk_size")
 
 
 def without_chunking(dataset):
     """A store's Dataset less what its chunking decides: the stores of one campaign under
     any chunking are identical this way."""
-    dataset = dataset.drop_vars([schema.WORK_UNIT_INDEX, "outcome"], errors="ignore")
+    dataset = dataset.drop_vars([schema.WORK_UNIT_INDEX, schema.UNATTEMPTED_MARKS, "outcome"], errors="ignore")
     dataset.attrs = {name: value for name, value in dataset.attrs.items() if name not in CHUNKING_ATTRS}
     return dataset
 
