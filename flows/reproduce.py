@@ -34,6 +34,7 @@ from pydantic import ConfigDict, Field, field_validator
 
 from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
+from flows.certify_config import TRAIN_SEED, VALIDATION_SEED
 from flows.config import ClusterOptions, GenerateConfig
 from flows.generate import generate, local_cluster_settings, stage_started
 from flows.runs import label_this_run
@@ -54,7 +55,6 @@ SCALES: dict[str, dict[str, Any]] = {
     "paper": {"seeds": [0, 1, 2], "chunk_size": 10},
 }
 CONFUSION_M = (10, 100, 200)
-TRAIN_SEED, VALIDATION_SEED = 1, 1_000_001
 
 
 class ReproduceConfig(ClusterOptions):

@@ -17,7 +17,7 @@ from flows.cli.tables import print_certify_summary
 
 
 def _field_help(name: str) -> str:
-    from flows.certify import CertifyConfig
+    from flows.certify_config import CertifyConfig
 
     return CertifyConfig.model_fields[name].description or ""
 
@@ -57,8 +57,8 @@ def certify(
     Fresh scenarios' J* are solved as resumable campaigns (OUT/stores); the controller, the CE output NMPC
     and the nominal replay run on them; OUT/certificate.json and .md say what each one certifies.
     """
-    from flows.certify import CertifyConfig
     from flows.certify import certify as certify_flow
+    from flows.certify_config import CertifyConfig
 
     cfg = CertifyConfig(**layered_config(ctx, config))
     show_if_asked(cfg, show_config)
