@@ -3,6 +3,7 @@ then the file, then only the flags actually given (a flag left out never overrid
 file, as solve-local's defaults once did: 48 reactor scenarios instead of the file's 3)."""
 
 import json
+from pathlib import Path
 
 import pytest
 import typer.main
@@ -32,7 +33,23 @@ CASES = {
         ["--m", "50", "--rounds", "1"],
         {"train_store": "{tmp}/t.zarr", "ideal_store": "{tmp}/i.zarr", "M": 5, "m": 50, "rounds": 1, "seeds": [0]},
     ),
+    "certify": (
+        {"epsilon": 0.1, "delta": 0.01, "gap": 0.2, "out": "{tmp}/cert"},
+        ["--gap", "0.3"],
+        {"controller": "{tmp}/controller", "epsilon": 0.1, "delta": 0.01, "gap": 0.3, "out": "{tmp}/cert"},
+    ),
 }
+#: The positional arguments a command needs beside its config (certify's CONTROLLER_DIR).
+ARGUMENTS = {"certify": ["{tmp}/controller"]}
+
+
+def _arguments(command: str, tmp) -> list[str]:
+    """``command``'s positional arguments, made to exist (a controller directory has its controller.json)."""
+    arguments = [_filled(argument, tmp) for argument in ARGUMENTS.get(command, [])]
+    for argument in arguments:
+        Path(argument).mkdir(parents=True, exist_ok=True)
+        (Path(argument) / "controller.json").write_text("{}")
+    return arguments
 
 
 def _commands_taking_config() -> set[str]:
@@ -58,7 +75,8 @@ def test_the_file_then_only_the_flags_given(command, form, tmp_path):
     )
     path = tmp_path / f"config.{form}"
     path.write_text(yaml.safe_dump(file_fields) if form == "yaml" else json.dumps(file_fields))
-    result = CliRunner().invoke(app, [command, "--config", str(path), *flags, "--show-config"])
+    arguments = _arguments(command, tmp_path)
+    result = CliRunner().invoke(app, [command, *arguments, "--config", str(path), *flags, "--show-config"])
     assert result.exit_code == 0, result.output
     shown = json.loads(result.stdout)
     assert {name: shown[name] for name in expected} == expected
@@ -68,7 +86,8 @@ def test_the_file_then_only_the_flags_given(command, form, tmp_path):
 def test_an_unknown_field_in_the_file_is_refused_by_name(command, tmp_path):
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump({**_filled(CASES[command][0], tmp_path), "n_sceanrios": 3}))
-    result = CliRunner().invoke(app, [command, "--config", str(path), "--show-config"])
+    arguments = _arguments(command, tmp_path)
+    result = CliRunner().invoke(app, [command, *arguments, "--config", str(path), "--show-config"])
     assert result.exit_code == 2, result.output
     assert "n_sceanrios" in result.output
 
