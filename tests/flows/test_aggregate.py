@@ -10,6 +10,7 @@ import xarray as xr
 import zarr
 
 from optimal_control.campaign import CampaignSpec
+from storage import schema
 from storage.store import TrajectoryStore
 from tasks.solving import solve_chunk
 from tests.flows.conftest import comparable
@@ -88,12 +89,14 @@ def test_an_interrupted_round_resumes_to_the_same_results(reference, stores, tmp
     out, _ = reference
     resumed = tmp_path / "resumed"
     _run(stores, resumed)
-    # A run killed in round 2: two of its three chunks not committed (status pending, the
-    # data half-written), no results yet.
+    # A run killed in round 2: two of its three chunks not committed (no commit mark in the
+    # work-unit index, status pending, the data half-written), no results yet.
     round2 = resumed / "stores" / "seed0" / "round2.zarr"
     group = zarr.open_group(str(round2), mode="r+")
     group["status"][:8] = 0
     group["x"][:8] = np.nan
+    for unit in (0, 1):
+        (round2 / schema.WORK_UNIT_INDEX / f"c.{unit}.0").unlink()
     round1_before = tree_digest(resumed / "stores" / "seed0" / "round1.zarr")
     (resumed / "aggregate.zarr").rename(resumed / "stale.zarr")
     _run(stores, resumed)
