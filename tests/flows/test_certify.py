@@ -11,7 +11,8 @@ from pydantic import ValidationError
 
 from closed_loop.baselines import REPLAY
 from closed_loop.certification import samples_needed, scores
-from flows.certify import CERTIFY_SEED, CertifyConfig, certify
+from flows.certify import certify
+from flows.certify_config import CERTIFY_SEED, CertifyConfig
 from plants.model import get_model
 from storage.store import TrajectoryStore
 from tasks.baselines import fit_feedbacks
