@@ -34,9 +34,9 @@ def _without_trust() -> dict:
     return {k: v for k, v in os.environ.items() if k not in (TRUSTED_MODELS_ENV, MODEL_PATHS_ENV)}
 
 
-def _step_in_a_fresh_process(directory, plant_code, register: str = "", trust: str = "") -> list:
+def _run_in_a_fresh_process(directory, plant_code, register: str = "", trust: str = ""):
     code = textwrap.dedent(STEP_BY_HAND).format(register=register, trust=trust)
-    done = subprocess.run(
+    return subprocess.run(
         [sys.executable, "-c", code, str(directory)],
         capture_output=True,
         text=True,
@@ -45,6 +45,10 @@ def _step_in_a_fresh_process(directory, plant_code, register: str = "", trust: s
         # Nothing trusted beforehand: only what this process names.
         env={**_without_trust(), "PYTHONPATH": str(plant_code)},
     )
+
+
+def _step_in_a_fresh_process(directory, plant_code, register: str = "", trust: str = "") -> list:
+    done = _run_in_a_fresh_process(directory, plant_code, register=register, trust=trust)
     assert done.returncode == 0, done.stderr[-2000:]
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -71,10 +75,12 @@ def test_a_module_attr_plant_reproduces_and_its_controller_steps_in_a_fresh_proc
     directory, plant_code = reproduced
     report = (directory.parents[1] / "report.md").read_text()
     assert report.startswith("# Alamir's heuristic on own_oscillator:PLANT")
-    # Today's API: the plant must be registered by hand before loading (issue 27, point 1).
+    # Registering the plant by hand is not naming it: the loader refuses, in one line that says how.
     register = "import own_oscillator\nfrom plants.model import register_model\nregister_model(own_oscillator.PLANT)"
-    applied = _step_in_a_fresh_process(directory, plant_code, register=register)
-    assert len(applied) == 5 and all(len(u) == 1 for u in applied)
+    refused = _run_in_a_fresh_process(directory, plant_code, register=register)
+    assert refused.returncode != 0
+    last = refused.stderr.strip().splitlines()[-1]
+    assert "ControllerRefused" in last and "trust_plant='own_oscillator:PLANT'" in last, last
 
 
 @pytest.mark.slow
