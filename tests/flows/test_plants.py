@@ -80,7 +80,7 @@ def test_reproduce_the_cstr_by_name_end_to_end(prefect_server, tmp_path):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     report = (out / "report.md").read_text()
     plant = get_model("cstr")
-    assert "model cstr" in report and "RandomForestRegressor" in report
+    assert report.startswith("# Alamir's heuristic on cstr") and "RandomForestRegressor" in report
     for m in plant.study_sizes.m_values:
         assert f"\n| {m} | " in report
     assert "confusion_matrices" not in report  # a regressor has none
@@ -133,7 +133,7 @@ def test_a_users_plant_in_one_file_runs_through_generate_reproduce_and_the_dashb
     plant = get_model(name)
     assert [row["m"] for row in result["rows"]] == list(plant.study_sizes.m_values)
     report = (out / "report.md").read_text()
-    assert f"model {name}" in report and "RandomForestRegressor" in report
+    assert report.startswith(f"# Alamir's heuristic on {name}") and "RandomForestRegressor" in report
     controller = load_controller(out / "controllers" / f"m{max(plant.study_sizes.m_values)}")
     assert controller.M == plant.study_sizes.M and controller.input_upper.tolist() == [1.0, 1.0]
 
