@@ -272,7 +272,10 @@ def generate_costs(flow_function, url: str, n: int, args: argparse.Namespace) ->
     }
 
 
-FILLED = ("x", "u", "y", "cost", "status", "iterations", "solve_time", "attempts", "ipopt_status", "start")
+# The plan (x0, w, w_redraws) is copied with the results: a sharded store writes it with a
+# unit's results, not at creation, and the copied trajectories start at their source's x0.
+FILLED = ("x0", "w", "w_redraws", "x", "u", "y", "cost", "status", "iterations", "solve_time", "attempts")
+FILLED += ("ipopt_status", "start")
 
 
 def fill_synthetic(url: str, source: str, block: int) -> float:

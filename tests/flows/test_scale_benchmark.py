@@ -11,11 +11,6 @@ import pytest
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known bug after the sharded store's merge: scale.py's synthetic fill leaves x0 NaN, so its "
-    "check step's Radau re-simulation raises (open in issue 24's note)",
-)
 def test_scale_benchmark_smoke(prefect_server, tmp_path):
     figure = tmp_path / "scale.png"
     result = subprocess.run(
