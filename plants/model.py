@@ -460,8 +460,10 @@ def get_model(name: str) -> PlantModel:
             raise ModelImportFailed(_import_failure(name, module_name, error)) from None
         if not isinstance(model, PlantModel):
             raise ModelNotAvailable(f"model: {name!r} is a {type(model).__name__}, not a PlantModel")
+        already_registered = _REGISTRY.get(model.name) is model  # a module re-exporting a built-in plant
         _IMPORTED[name] = register_model(model)
-        _SOURCES.setdefault(model.name, name)
+        if not already_registered:
+            _SOURCES.setdefault(model.name, name)
         return model
     raise ModelNotAvailable(f"model: unknown model {name!r}; registered models are {available_models()}")
 

@@ -396,3 +396,17 @@ class StoreLease:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def refuse_if_held(url: str, storage_options: dict | None = None) -> None:
+    """Raise :class:`StoreBusy` if a live lease is on ``url`` (a check before reading a
+    store that a run may be writing; the run itself takes the lease, which is what
+    guarantees one writer)."""
+    probe = StoreLease(url, storage_options, ttl=DEFAULT_TTL)
+    current = probe.read()
+    if current is not None and current.get("expires", 0) > time.time() and not _owner_died(current):
+        raise StoreBusy(
+            f"store: {probe.url} is in use by {describe(current)}; nothing was written. "
+            "Wait for that run, or stop it; a lease whose owner died is taken over "
+            f"after it expires ({probe.path_url})."
+        )

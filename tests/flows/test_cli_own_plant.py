@@ -37,6 +37,7 @@ def own_plant(tmp_path, monkeypatch):
     monkeypatch.setenv(MODEL_PATHS_ENV, "")
     monkeypatch.setattr(plants.model, "_REGISTRY", dict(plants.model._REGISTRY))
     monkeypatch.setattr(plants.model, "_IMPORTED", {})
+    monkeypatch.setattr(plants.model, "_SOURCES", {})
     monkeypatch.setattr(plants.model, "_TRUSTED", set())
     return OWN
 

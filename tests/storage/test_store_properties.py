@@ -53,14 +53,17 @@ def _write(url: str, results: ChunkResults, chunk_size: int, order, writers: int
 
 def _contents(url: str) -> dict:
     """Every array of the store with what a reader gets from it, and the group's attributes;
-    the work-unit index (one row per chunk: chunking) as its totals by outcome."""
+    the per-work-unit arrays (one row per chunk: chunking) as their totals."""
     group = zarr.open_group(url, mode="r")
+    per_unit = (schema.WORK_UNIT_INDEX, schema.UNATTEMPTED_MARKS)
     arrays = {
         name: (array.dtype, array.shape, array.fill_value, dict(array.attrs), array[...])
         for name, array in group.arrays()
-        if name != schema.WORK_UNIT_INDEX
+        if name not in per_unit
     }
     totals = np.asarray(group[schema.WORK_UNIT_INDEX][...]).sum(axis=0)
+    if schema.UNATTEMPTED_MARKS in group:
+        totals = np.append(totals, np.asarray(group[schema.UNATTEMPTED_MARKS][...]).sum())
     attrs = {name: value for name, value in group.attrs.items() if name not in CHUNKING_ATTRS}
     return {"arrays": arrays, "attrs": attrs, "index_totals": totals}
 
