@@ -129,7 +129,7 @@ def test_a_config_naming_the_model_trusts_it_for_this_process_and_its_workers(tm
     config = GenerateConfig(model=name, n_scenarios=2, seed=0, horizon=12, store=str(tmp_path / "s.zarr"))
     assert marker.exists(), "the user named the model: it is imported and checked"
     assert config.campaign.plant.name == "van_der_pol"
-    assert model_registry.module_source("van_der_pol") is None, "a module re-exporting a built-in plant is not its source"
+    assert model_registry.module_source("van_der_pol") is None, "re-exporting a built-in plant is not its source"
     # Worker processes started after this (a LocalCluster) inherit the permission.
     import os
 
