@@ -35,12 +35,10 @@ import uuid
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import dask.array as da
 import fsspec
 import numpy as np
-import xarray as xr
 import zarr
 from fsspec.implementations.local import LocalFileSystem
 
@@ -49,6 +47,9 @@ from optimal_control.relabel import applied_digest, relabel_rows
 from plants.model import PlantModel
 from plants.sampling import ScenarioDraws, draw_scenarios
 from storage import schema
+
+if TYPE_CHECKING:
+    import xarray as xr
 
 
 @contextlib.contextmanager
@@ -261,6 +262,9 @@ def _relabel_variables(spec: CampaignSpec, applied: np.ndarray | None) -> dict:
 def _template(spec: CampaignSpec, chunk_size: int, applied: np.ndarray | None = None) -> tuple[xr.Dataset, dict]:
     """The store's Dataset (lazy: writing it writes metadata, the coordinates and a relabel
     store's own rows only) and its encoding: one shard per work unit of ``chunk_size``."""
+    import dask.array as da
+    import xarray as xr
+
     spec = spec.resolved()
     plant, grid = spec.plant, spec.grid
     n, horizon = spec.n_scenarios, grid.horizon
@@ -329,6 +333,8 @@ def _scenario_variables(n: int, horizon: int, plant: PlantModel, unit: int) -> d
     """Every per-scenario variable as a lazy fill value: the template writes their metadata
     only.  The plan (x0, w, w_redraws) is a pure function of (seed, scenario id), written
     by the work unit that solves it."""
+    import dask.array as da
+
     # Lazy blocks of whole work units (xarray refuses blocks that split a shard), as few
     # as that allows: the graph is never computed, but building it is not free at 10^7.
     block = unit * max(1, schema.COORDINATE_CHUNK // unit)
@@ -631,6 +637,8 @@ class TrajectoryStore:
     # -- reading -------------------------------------------------------------------
 
     def dataset(self) -> xr.Dataset:
+        import xarray as xr
+
         return xr.open_zarr(self.url, storage_options=self.storage_options, zarr_format=3)
 
     def load(self) -> xr.Dataset:
@@ -745,6 +753,8 @@ class TrajectoryStore:
         built): ``attempts`` 0, then ``status`` failed, then (layout 2) the unit's mark; the
         data keep their fill values.  It counts as failed, and a resume solves it again
         (:meth:`pending_chunks`): layout 2 writes no index entry, the commit mark."""
+        import xarray as xr
+
         start, stop = self.chunk_bounds(chunk_index)
         region = {"scenario": slice(start, stop)}
         for name, code in (("attempts", 0), ("status", schema.FAILED)):
@@ -763,6 +773,8 @@ class TrajectoryStore:
         shards of this chunk only, so writers of different chunks never share an object.
         With a ``fence`` (:class:`storage.lease.Fence`), each write first checks that this
         writer still holds the store's lease, and raises ``LeaseLost`` if not."""
+        import xarray as xr
+
         start, stop = self.chunk_bounds(chunk_index)
         n = stop - start
         horizon = self.spec.grid.horizon
@@ -802,6 +814,8 @@ class TrajectoryStore:
 
 def _results_dataset(results: ChunkResults, horizon: int) -> xr.Dataset:
     """A chunk's results as the store's variables (``u`` padded with NaN at the last time)."""
+    import xarray as xr
+
     n = results.x.shape[0]
     u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
     u_full[:, :horizon] = results.u

@@ -44,7 +44,8 @@ def test_info_and_check_of_a_store_load_no_heavy_package(tmp_path):
 
     url = str(tmp_path / "empty.zarr")
     TrajectoryStore.open_or_create(url, CampaignSpec(model="parallel_reactor", n_scenarios=4, seed=0), 2)
-    # dask itself (not distributed) comes with storage.store's lazy dask arrays.
+    # info reads the store's attributes and index with zarr alone; check reads the data
+    # lazily, with xarray (and dask's lazy arrays, not distributed).
+    assert _loaded_after(_invoking("info", url), (*HEAVY, "xarray")) == []
     store_heavy = tuple(name for name in HEAVY if name != "dask")
-    assert _loaded_after(_invoking("info", url), store_heavy) == []
     assert _loaded_after(_invoking("check", url, "--sample", "0"), store_heavy) == []
