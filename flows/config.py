@@ -15,17 +15,19 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from flows.forms import engineer_form
 from optimal_control.campaign import CampaignSpec
 
 EXECUTION_FIELDS = ("store", "chunk_size", "workers", "dask_address", "cluster", "storage_options")
 
 
-def _schema_defaults(schema: dict[str, Any]) -> None:
+def _generate_form(schema: dict[str, Any]) -> None:
     # Fields with a default_factory show no default in JSON schema; write their values so
     # the Prefect form shows every default.
     for name, field in CampaignSpec.model_fields.items():
         if field.default_factory is not None and name in schema["properties"]:
             schema["properties"][name].setdefault("default", field.default_factory())
+    engineer_form(schema)
 
 
 def available_cores() -> int:
@@ -48,7 +50,7 @@ class SlurmOptions(BaseModel):
     on another worker, and a new job is submitted in its place.
     """
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra=engineer_form)
 
     kind: Literal["slurm"] = Field("slurm", description="The cluster kind: slurm.")
     jobs: Annotated[int, Field(ge=1, le=10_000)] = Field(2, description="Slurm jobs kept running for the run.")
@@ -119,7 +121,7 @@ class ClusterOptions(BaseModel):
     """Which Dask cluster runs a flow's tasks: a temporary LocalCluster or a scheduler."""
 
     # Every flow config derives from this: NaN and +-inf are refused in all of them.
-    model_config = ConfigDict(allow_inf_nan=False)
+    model_config = ConfigDict(allow_inf_nan=False, json_schema_extra=engineer_form)
 
     workers: Annotated[int, Field(ge=1, le=4096)] | None = Field(
         None,
@@ -194,7 +196,7 @@ class ClusterOptions(BaseModel):
 class GenerateConfig(ClusterOptions, CampaignSpec):
     """A campaign of deterministic OCP solves and where and how to run it."""
 
-    model_config = ConfigDict(json_schema_extra=_schema_defaults)
+    model_config = ConfigDict(json_schema_extra=_generate_form)
 
     store: str = Field(
         "runs/campaign.zarr",
@@ -207,8 +209,8 @@ class GenerateConfig(ClusterOptions, CampaignSpec):
     chunk_size: Annotated[int, Field(ge=1, le=1_000_000)] = Field(
         8,
         description=(
-            "Scenarios per chunk: one zarr write and the unit of retry and resume (every chunk "
-            "runs under one Prefect task, one Dask task each). Must match the store's when resuming."
+            "Scenarios per chunk: one Dask task and one shard of the store, the unit of retry and "
+            "resume (the chunks all run under one Prefect task). Must match the store's when resuming."
         ),
     )
     storage_options: dict[str, Any] | None = Field(

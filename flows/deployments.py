@@ -19,6 +19,7 @@ from prefect.schedules import Cron
 from flows.aggregate import AggregateConfig, aggregate
 from flows.config import GenerateConfig
 from flows.deploy_settings import DASK_ADDRESS_ENV, DEFAULT_NIGHTLY_CRON, DEFAULT_STORE_ROOT, STORE_ROOT_ENV
+from flows.forms import parameters_for_form
 from flows.generate import generate
 from flows.nightly import generate_nightly
 from flows.reproduce import ReproduceConfig, reproduce
@@ -34,14 +35,15 @@ def default_parameters(
 ) -> dict[str, dict[str, Any]]:
     """Each deployment's default parameters (what the UI's form starts from)."""
     cluster = {"dask_address": dask_address} if dask_address else {"workers": workers}
+    cluster = {key: value for key, value in cluster.items() if value is not None}
     return {
         "generate": {
-            "config": GenerateConfig(store=_join(store_root, "campaign.zarr"), **cluster).model_dump(mode="json")
+            "config": parameters_for_form(GenerateConfig(store=_join(store_root, "campaign.zarr"), **cluster))
         },
         "generate-nightly": {
-            "config": GenerateConfig(
-                store=_join(store_root, "nightly/{date}.zarr"), n_scenarios=200, **cluster
-            ).model_dump(mode="json")
+            "config": parameters_for_form(
+                GenerateConfig(store=_join(store_root, "nightly/{date}.zarr"), n_scenarios=200, **cluster)
+            )
         },
         "sweep": {
             "config": {
@@ -52,15 +54,17 @@ def default_parameters(
                 **cluster,
             }
         },
-        "reproduce": {"config": ReproduceConfig(out=_join(store_root, "reproduce"), **cluster).model_dump(mode="json")},
+        "reproduce": {"config": parameters_for_form(ReproduceConfig(out=_join(store_root, "reproduce"), **cluster))},
         "aggregate": {
-            "config": AggregateConfig(
-                train_store=_join(store_root, "reproduce/stores/train.zarr"),
-                ideal_store=_join(store_root, "reproduce/stores/ideal.zarr"),
-                nominal_store=_join(store_root, "reproduce/stores/nominal.zarr"),
-                out=_join(store_root, "aggregate"),
-                **cluster,
-            ).model_dump(mode="json")
+            "config": parameters_for_form(
+                AggregateConfig(
+                    train_store=_join(store_root, "reproduce/stores/train.zarr"),
+                    ideal_store=_join(store_root, "reproduce/stores/ideal.zarr"),
+                    nominal_store=_join(store_root, "reproduce/stores/nominal.zarr"),
+                    out=_join(store_root, "aggregate"),
+                    **cluster,
+                )
+            )
         },
     }
 
@@ -78,7 +82,7 @@ def build_deployments(
     defaults = default_parameters(store_root, dask_address, None if dask_address else workers)
     if nightly_overrides:
         merged = {**defaults["generate-nightly"]["config"], **nightly_overrides}
-        defaults["generate-nightly"]["config"] = GenerateConfig(**merged).model_dump(mode="json")
+        defaults["generate-nightly"]["config"] = parameters_for_form(GenerateConfig(**merged))
     return [
         generate.to_deployment(
             name="generate",

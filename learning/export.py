@@ -82,11 +82,13 @@ def export_controller(
     warmup: str = "pad",
     training: dict | None = None,
     measurement_policy: str = "hold",
+    seal: bool = True,
 ) -> Path:
     """Write ``controller`` to ``directory`` (model.skops, controller.json, manifest.json).
 
     ``measurement_policy``: what :class:`OutputFeedback` does with a bad reading, ``hold``
-    (the last input, counted) or ``raise`` (:class:`MeasurementError`)."""
+    (the last input, counted) or ``raise`` (:class:`MeasurementError`).  ``seal=False``
+    leaves the manifest to a caller that adds files of its own, then seals once."""
     if measurement_policy not in MEASUREMENT_POLICIES:
         raise ValueError(
             f"measurement_policy: must be one of {', '.join(MEASUREMENT_POLICIES)}, got {measurement_policy!r}"
@@ -96,7 +98,8 @@ def export_controller(
     skops.io.dump(controller.estimator, directory / "model.skops")
     description = _description(controller, output_names, dt, warmup, training or {}, measurement_policy)
     (directory / "controller.json").write_text(json.dumps(description, indent=2))
-    seal_directory(directory)  # last: it covers every file written above (and by any exporter before it)
+    if seal:
+        seal_directory(directory)  # last: it covers every file written above (and by any exporter before it)
     return directory
 
 

@@ -45,18 +45,40 @@ def native_step_seconds(directory: str | Path, y: np.ndarray) -> np.ndarray:
     return runtime_step_seconds(directory, y, runtime=NativeController(directory))
 
 
-def export_native_beside(controller, directory: Path, horizon: int, y: np.ndarray) -> dict:
+def export_native_beside(controller, directory: Path, horizon: int) -> dict:
     """Issue 25: the C library and the ONNX policy under ``directory/native`` (learning.native),
-    with the bounded restart's defaults, its steps timed on the outputs y (B, N, n_y); what
-    ``native.json`` records and the times, or why it was not built."""
+    with the bounded restart's defaults; what ``native.json`` records, or why it was not
+    built.  The caller seals the directory after it (load_controller refuses unlisted files)."""
     if compiler() is None:
         return {"skipped": "no C compiler"}
-    native = export_native(controller, directory, horizon=horizon)
-    seal_directory(directory)  # the manifest covers native/ too: load_controller refuses unlisted files
-    # The C library runs the bounded restart, not SciPy's, so its own closed loop's outputs would
-    # differ; it is timed on the Python runtime's outputs, which it steps like any others.
+    return export_native(controller, directory, horizon=horizon)
+
+
+def timed_native(native: dict, directory: Path, y: np.ndarray) -> dict:
+    """``native`` with the C library's steps timed on the outputs y (B, N, n_y).  The library
+    runs the bounded restart, not SciPy's, so its own closed loop's outputs would differ; it
+    is timed on the Python runtime's outputs, which it steps like any others."""
+    if "skipped" in native:
+        return native
     seconds = native_step_seconds(directory, y)
     return {**native, "step_seconds": {"mean_s": float(seconds.mean()), "max_s": float(seconds.max())}}
+
+
+def _export(controller, directory: Path, train, training: dict, horizon: int) -> dict:
+    """The controller, its C library and ONNX policy into ``directory``, sealed once over
+    all of them; what ``native.json`` records."""
+    export_controller(
+        controller,
+        directory,
+        output_names=[str(v) for v in train["output"].values],
+        dt=float(train["time"].values[1]),
+        warmup="none",
+        training=training,
+        seal=False,
+    )
+    native = export_native_beside(controller, directory, horizon=horizon)
+    seal_directory(directory)
+    return native
 
 
 def build_deployable(
@@ -78,14 +100,8 @@ def build_deployable(
     controller, samples = fit_policy_on_store(train, design, seed)
     fit_seconds = time.perf_counter() - started
     directory = Path(directory)
-    export_controller(
-        controller,
-        directory,
-        output_names=[str(v) for v in train["output"].values],
-        dt=float(train["time"].values[1]),
-        warmup="none",
-        training={"store": train_url, "design": design.describe(), "samples": samples},
-    )
+    training = {"store": train_url, "design": design.describe(), "samples": samples}
+    native = _export(controller, directory, train, training, horizon=TrajectoryStore(ideal_url).spec.grid.horizon)
     scenarios = usable_scenarios(ideal_url, nominal_url)
     ideal = load_here(TrajectoryStore(ideal_url).dataset()).sel(scenario=scenarios)
     nominal = load_here(TrajectoryStore(nominal_url).dataset()).sel(scenario=scenarios)
@@ -127,7 +143,7 @@ def build_deployable(
             "mean_s": float(seconds.mean()),
             "scenarios": count,
         },
-        "native": export_native_beside(controller, directory, horizon, runs[NAME].y[:count, :horizon]),
+        "native": timed_native(native, directory, runs[NAME].y[:count, :horizon]),
     }
 
 

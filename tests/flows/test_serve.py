@@ -17,6 +17,46 @@ def test_every_flow_is_deployed_with_a_form(served):
     assert generate.parameters["config"]["store"].startswith(str(served[0]))
 
 
+def _form_fields(schema: dict):
+    """(config, field name, field schema) of every field of every config in a form."""
+    for config, definition in schema.get("definitions", {}).items():
+        for name, field in definition.get("properties", {}).items():
+            yield config, name, field
+
+
+def test_every_form_speaks_to_a_control_engineer(served):
+    """The forms as the UI receives them from the API: titles of the table (not pydantic's
+    capitalised names), no 'T | None' toggle but for the Slurm section, the plant a choice,
+    and every deployment's defaults valid against its own form (the server checks runs
+    against it)."""
+    from prefect.utilities.schema_tools.validation import validate
+
+    from flows.forms import FORM_TITLES
+    from plants.model import available_models
+
+    _, deployments, _ = served
+    for deployment_name, deployment in deployments.items():
+        schema = deployment.parameter_openapi_schema
+        for config, name, field in _form_fields(schema):
+            where = f"{deployment_name}: {config}.{name}"
+            assert field.get("title") == FORM_TITLES[name], where
+            if "anyOf" in field:
+                assert any("$ref" in branch for branch in field["anyOf"]), where
+        models = [field for _, name, field in _form_fields(schema) if name == "model"]
+        for field in models:
+            assert set(available_models()) <= set(field["enum"]), deployment_name
+            assert field["default"] in field["enum"], deployment_name
+        validate(deployment.parameters, schema, raise_on_error=True)
+    generate = deployments["generate/generate"].parameter_openapi_schema["definitions"]["GenerateConfig"]
+    assert generate["properties"]["horizon"] == {
+        "title": "Horizon N (steps)",
+        "type": "integer",
+        "minimum": 1,
+        "maximum": 100_000,
+        "description": generate["properties"]["horizon"]["description"],
+    }
+
+
 def test_the_nightly_schedule_is_readable_from_the_api(served):
     _, deployments, _ = served
     schedules = deployments["generate-nightly/generate-nightly"].schedules

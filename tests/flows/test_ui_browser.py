@@ -98,14 +98,18 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
             page.get_by_role("menuitem", name="Custom run").click()
             page.wait_for_url(re.compile(rf"/deployments/deployment/{deployment.id}/run"))
 
-            model = page.get_by_label("Model (Optional)")
-            expect(model).to_have_value(deployment.parameters["config"]["model"], timeout=30_000)
-            model.fill(CUSTOM["model"])
-            page.get_by_label("N Scenarios (Optional)").fill(str(CUSTOM["n_scenarios"]))
-            horizon = _field(page, "Horizon (Optional)")  # default None: pick the int branch
-            horizon.get_by_role("tab", name="int", exact=True).click()
+            # The plant is a choice of the server's plants; an optional int is a plain
+            # number box (empty: the plant's default), with no "int | None" toggle.
+            plant = page.get_by_label("Plant (Optional)")
+            expect(plant).to_contain_text(deployment.parameters["config"]["model"], timeout=30_000)
+            plant.click()
+            page.get_by_role("option", name=CUSTOM["model"], exact=True).click()
+            expect(plant).to_contain_text(CUSTOM["model"])
+            page.get_by_label("Scenarios (one NLP solve each) (Optional)").fill(str(CUSTOM["n_scenarios"]))
+            horizon = _field(page, "Horizon N (steps) (Optional)")
+            expect(horizon.get_by_role("tab")).to_have_count(0)
             horizon.get_by_role("spinbutton").fill(str(CUSTOM["horizon"]))
-            page.get_by_label("Store (Optional)").fill(str(store))
+            page.get_by_label("Store (path or URL) (Optional)").fill(str(store))
             _shot(page, "form")
 
             page.get_by_role("button", name="Submit").click()
