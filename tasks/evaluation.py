@@ -104,6 +104,7 @@ def fit_on_store(
         evaluate_splits=evaluate_splits,
         validation=validation,
     )
+    controller.model_name = ds.attrs["model"]  # an exported controller names its plant
     return controller, len(train)
 
 

@@ -56,6 +56,7 @@ def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp
     assert np.all(stores["nominal"]["w"].values == 1.0)  # van der Pol's nominal mu
     # The exported controller runs on "a plant": the runtime equals the batch closed loop.
     controller = load_controller(out / "controllers" / "m8")
+    assert controller.model_name == "van_der_pol"  # it names its plant, checked against it on load
     plant = get_model("van_der_pol")
     ideal = stores["ideal"].load()
     batch = simulate_closed_loop(plant, controller, ideal["x0"].values[:1], ideal["w"].values[:1], M=2, horizon=20)
