@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -477,6 +477,19 @@ class PolicyDesign:
     def feature_map(self) -> FeatureMap:
         """What the policy reads on line."""
         return FeatureMap("estimate+clock", M=0, kalman=self.kalman)
+
+    def fitted_to(self, horizon: int) -> PolicyDesign:
+        """This design for a plant of ``horizon`` steps: the filter's MAP restarts that the
+        loop never reaches (steps >= horizon; the reactor's 80 and 160 on a 60-step plant)
+        are dropped, so that the exported controller and its report state the restarts
+        that run.  The remaining ones are the reactor's steps, not rescaled: a restart
+        schedule is chosen on a selection cloud, which no other plant has had."""
+        if horizon < 1:
+            raise ValueError(f"horizon: must be >= 1, got {horizon}")
+        reached = tuple(step for step in self.kalman.anchor_steps if step < horizon)
+        if reached == self.kalman.anchor_steps:
+            return self
+        return replace(self, kalman=replace(self.kalman, anchor_steps=reached))
 
     def describe(self) -> dict:
         return {

@@ -141,6 +141,7 @@ def _fit_policies(train_url: str, directory: Path, names: dict, design: PolicyDe
     """The deployable policy and its oracle: one forest, exported with either feature map."""
     started = time.perf_counter()
     train = loaded_store(train_url)
+    design = design.fitted_to(train.sizes["time"] - 1)
     controller, n_samples = fit_policy_on_store(train, design, seed)
     seconds = time.perf_counter() - started
     entries = []

@@ -94,19 +94,19 @@ def build_deployable(
     """Fit the deployable controller on ``train_url``, export it to ``directory`` and
     score it on the validation cloud (ideal and nominal stores): a plain dict for the
     report.  ``design``: :class:`~learning.learners.PolicyDesign`'s defaults if None."""
-    design = design or PolicyDesign()
+    horizon = TrajectoryStore(ideal_url).spec.grid.horizon
+    design = (design or PolicyDesign()).fitted_to(horizon)
     started = time.perf_counter()
     train = load_here(TrajectoryStore(train_url).dataset())
     controller, samples = fit_policy_on_store(train, design, seed)
     fit_seconds = time.perf_counter() - started
     directory = Path(directory)
     training = {"store": train_url, "design": design.describe(), "samples": samples}
-    native = _export(controller, directory, train, training, horizon=TrajectoryStore(ideal_url).spec.grid.horizon)
+    native = _export(controller, directory, train, training, horizon=horizon)
     scenarios = usable_scenarios(ideal_url, nominal_url)
     ideal = load_here(TrajectoryStore(ideal_url).dataset()).sel(scenario=scenarios)
     nominal = load_here(TrajectoryStore(nominal_url).dataset()).sel(scenario=scenarios)
     plant = get_model(ideal.attrs["model"])
-    horizon = ideal.sizes["time"] - 1
     runs = run_baselines(
         plant,
         ideal["x0"].values,

@@ -195,3 +195,17 @@ def test_the_other_classifiers_learn_a_separable_law_and_round_trip_through_expo
     assert accuracy > 0.9, accuracy  # the law is two thresholds on the features
     export_controller(controller, tmp_path / learner, output_names=["y"], dt=0.1)
     np.testing.assert_array_equal(load_controller(tmp_path / learner)(features[2000:]), controller(features[2000:]))
+
+
+def test_a_policy_design_keeps_only_the_map_restarts_a_plants_horizon_reaches():
+    from learning.learners import PolicyDesign
+
+    design = PolicyDesign()
+    assert design.kalman.anchor_steps == (20, 40, 80, 160)
+    assert design.fitted_to(250) is design  # the reactor: every restart runs
+    short = design.fitted_to(60)
+    assert short.kalman.anchor_steps == (20, 40) and short.trees == design.trees
+    assert short.feature_map.kalman.anchor_steps == (20, 40)
+    assert design.fitted_to(20).kalman.anchor_steps == ()  # k runs 0..19: step 20 is never reached
+    with pytest.raises(ValueError, match="horizon: must be >= 1"):
+        design.fitted_to(0)
