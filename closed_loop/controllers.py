@@ -75,6 +75,8 @@ class Observation:
 class Controller(ABC):
     name: str
     knows: Knowledge
+    #: Whether its inputs depend on the readings y (what a lost reading can disturb).
+    reads_outputs: bool = True
     #: Seconds per scenario of the last act() call, (B,), when the controller timed its
     #: scenarios one by one (NMPC); otherwise the loop divides the call's time by B.
     last_scenario_seconds: np.ndarray | None = None
@@ -88,6 +90,8 @@ class Controller(ABC):
 
 
 class OpenLoopReplay(Controller):
+    reads_outputs = False
+
     def __init__(self, name: str, inputs: np.ndarray, knows: Knowledge = Knowledge(x0=True)):
         self.name, self.knows = name, knows
         self.inputs = np.asarray(inputs, dtype=float)
@@ -144,6 +148,7 @@ class PolicyFeedback(Controller):
     def __init__(self, name: str, policy: Feedback, feature_map: FeatureMap):
         self.name, self.policy, self.feature_map = name, policy, feature_map
         self.knows = Knowledge(state=True, w=True) if feature_map.needs_state_and_w else Knowledge()
+        self.reads_outputs = not feature_map.needs_state_and_w
 
     def start(self, model, horizon, batch):
         self.model, self.batch = model, batch
@@ -241,6 +246,8 @@ class _RecedingPlan(Controller):
 class ShrinkingHorizonNmpc(_RecedingPlan):
     """Nominal NMPC with the measured state: w0, re-solved every K steps."""
 
+    reads_outputs = False
+
     def __init__(self, solvers: HorizonSolvers, every: int = 1, name: str | None = None, **kwargs):
         super().__init__(name or f"nominal NMPC (state, K={every})", solvers, every, Knowledge(state=True), **kwargs)
         self.w0 = np.asarray(solvers.model.w_nominal, dtype=float)
@@ -292,6 +299,7 @@ class ControllerResult:
     cost: np.ndarray  # (B,)
     left_validity: np.ndarray  # (B,)
     step_seconds: np.ndarray = field(repr=False)  # (N, B): wall seconds per scenario and step
+    held_steps: np.ndarray | None = None  # (B,): steps whose reading was lost and the input held
 
     def step_time(self) -> dict:
         """Median and 99th percentile of the wall time per control step and scenario."""
@@ -324,6 +332,50 @@ def _timed_act(controller: Controller, observation: Observation, single: int, n_
     return inputs, own if own is not None else elapsed / single
 
 
+class _HeldReadings:
+    """The hold policy for lost readings (a non-finite y_k, a sensor's dropout: what
+    :func:`closed_loop.simulation.measurement_faults` injects as NaN), the batch form of
+    ``learning.export.OutputFeedback``'s ``hold``: a controller that reads outputs applies
+    its last input again (before any, the middle of the bounds), and the lost reading is
+    never seen: the history holds the last good reading in its place.  The first reading
+    of a loop is taken good (its fault is dropped): a loop starts on a checked sensor,
+    and no controller has a reading to hold yet."""
+
+    def __init__(self, controllers: Sequence[Controller], single: int, horizon: int):
+        self.reads = np.repeat([c.reads_outputs for c in controllers], single)
+        self.held = np.zeros((self.reads.size, horizon + 1), dtype=bool)
+
+    def read(self, y: np.ndarray, exact: np.ndarray, k: int) -> None:
+        """Replace the lost readings of y[:, k] (y: (batch, N+1, n_y)) in place."""
+        lost = ~np.isfinite(y[:, k]).all(axis=1)
+        if k == 0:
+            y[lost, 0] = exact[lost]
+            return
+        y[lost, k] = y[lost, k - 1]
+        self.held[:, k] = lost & self.reads
+
+    def inputs(self, u_k: np.ndarray, previous_u: np.ndarray, k: int) -> np.ndarray:
+        return np.where(self.held[:, k, None], previous_u, u_k)
+
+
+def _act_all(controllers, parts, k: int, x, y, u, x0, w, seconds) -> np.ndarray:
+    """Every controller's inputs at step k (batch, n_u), each seeing its part of the batch;
+    its seconds per scenario go to ``seconds[index, k]``."""
+    u_k = np.empty((x.shape[0], u.shape[2]))
+    for index, (controller, part) in enumerate(zip(controllers, parts, strict=True)):
+        knows = controller.knows
+        observation = Observation(
+            k=k,
+            y=y[part, : k + 1],
+            u=u[part, :k],
+            x0=x0 if (knows.x0 or knows.state) else None,
+            x=x[part, k].copy() if knows.state else None,
+            w=w if knows.w else None,
+        )
+        u_k[part], seconds[index, k] = _timed_act(controller, observation, x0.shape[0], u.shape[2])
+    return u_k
+
+
 def simulate_controllers(
     model: PlantModel,
     controllers: Sequence[Controller],
@@ -334,12 +386,17 @@ def simulate_controllers(
     dt: float | None = None,
     substeps: int | None = None,
     output_noise: np.ndarray | None = None,
+    hold_lost_readings: bool = False,
 ) -> dict[str, ControllerResult]:
     """Every controller on the same batch (x0, w), one plant call per step for all.
 
     ``output_noise`` (B, N+1, n_y): added to each measurement y_k the controllers see
-    (:func:`closed_loop.feedback.output_noise` draws it per scenario); the results' ``y``
-    are the measurements as seen, the costs the plant's own."""
+    (:func:`closed_loop.feedback.output_noise` draws it per scenario; with
+    :func:`closed_loop.simulation.measurement_faults`, NaN where a reading is lost); the
+    results' ``y`` are the measurements as seen, the costs the plant's own.  With
+    ``hold_lost_readings``, a lost reading follows :class:`_HeldReadings`' policy (the
+    results count the held steps); without it, it reaches the controllers as NaN (a
+    runtime such as ``OutputFeedback`` applies its own policy)."""
     x0, w = batch_of_scenarios(model, x0, w)
     horizon = model.horizon if horizon is None else int(horizon)
     output_noise = _checked_noise(output_noise, x0.shape[0], horizon, model.n_y)
@@ -364,34 +421,31 @@ def simulate_controllers(
     seconds = np.zeros((count, horizon, single))
     x[:, 0] = np.tile(x0, (count, 1))
     previous_u = np.broadcast_to(0.5 * (lower + upper), (batch, model.n_u))
+    readings = _HeldReadings(controllers, single, horizon) if hold_lost_readings else None
 
     def measure(k: int) -> None:
-        y[:, k] = plant.measure(x[:, k], previous_u, w_all)
+        exact = plant.measure(x[:, k], previous_u, w_all)
+        y[:, k] = exact
         if output_noise is not None:
             y[:, k] += np.tile(output_noise[:, k], (count, 1))
+        if readings is not None:
+            readings.read(y, exact, k)
 
     for k in range(horizon):
         measure(k)
-        u_k = np.empty((batch, model.n_u))
-        for index, (controller, part) in enumerate(zip(controllers, parts, strict=True)):
-            knows = controller.knows
-            observation = Observation(
-                k=k,
-                y=y[part, : k + 1],
-                u=u[part, :k],
-                x0=x0 if (knows.x0 or knows.state) else None,
-                x=x[part, k].copy() if knows.state else None,
-                w=w if knows.w else None,
-            )
-            u_k[part], seconds[index, k] = _timed_act(controller, observation, single, model.n_u)
-        u[:, k] = np.clip(u_k, lower, upper)
+        u[:, k] = np.clip(_act_all(controllers, parts, k, x, y, u, x0, w, seconds), lower, upper)
+        if readings is not None:
+            u[:, k] = readings.inputs(u[:, k], previous_u, k)
         x[:, k + 1] = plant.step(x[:, k], u[:, k], w_all)
         cost += plant.stage_cost(x[:, k + 1], u[:, k], w_all)
         previous_u = u[:, k]
     measure(horizon)
     left = np.any((x < model.lower_state_bounds) | (x > model.upper_state_bounds) | ~np.isfinite(x), axis=(1, 2))
+    held = None if readings is None else readings.held[:, :horizon].sum(axis=1)  # y_N drives no input
     return {
-        c.name: ControllerResult(c.name, c.knows, x[p], u[p], y[p], cost[p], left[p], seconds[i])
+        c.name: ControllerResult(
+            c.name, c.knows, x[p], u[p], y[p], cost[p], left[p], seconds[i], None if held is None else held[p]
+        )
         for i, (c, p) in enumerate(zip(controllers, parts, strict=True))
     }
 

@@ -69,3 +69,38 @@ def test_an_exported_controller_under_dropouts_stays_in_bounds_and_states_its_co
     lost = np.isnan(measurement_faults(faults, 0, range(4), 30, 1)[:, :30, 0])
     assert sum(r.bad_readings for r in runtimes) == np.count_nonzero(lost) > 0  # every dropout held, counted
     assert not np.array_equal(faulty.cost, clean.cost)  # a spike is a finite reading: it reaches the window
+
+
+def test_every_batch_controller_under_dropouts_holds_its_input_and_never_sees_a_lost_reading(reactor):
+    """The batch loop's hold policy: a controller that reads outputs applies its last input
+    where the reading is lost and sees the last good reading instead; one that reads no
+    output (a replay) is untouched; the first reading is taken good."""
+    from closed_loop.controllers import OpenLoopReplay, WindowFeedback, simulate_controllers
+
+    draws = draw_scenarios(reactor, 0, range(3))
+    horizon = 40
+    replayed = np.full((3, horizon, 1), 0.2)
+    lower, upper = float(reactor.input_lower[0]), float(reactor.input_upper[0])
+
+    def feedback(features):  # a reading-driven input: any NaN reaching it would show in u
+        return np.clip(lower + 5.0 * features[:, :1], lower, upper)
+
+    controllers = lambda: [OpenLoopReplay("replay", replayed), WindowFeedback("window", feedback, 1)]  # noqa: E731
+    faults = measurement_faults(MeasurementFaults(dropout_rate=0.3), 7, range(3), horizon, reactor.n_y)
+    clean = simulate_controllers(reactor, controllers(), draws.x0, draws.w, horizon=horizon)
+    held = simulate_controllers(
+        reactor, controllers(), draws.x0, draws.w, horizon=horizon, output_noise=faults, hold_lost_readings=True
+    )
+    lost = np.isnan(faults[:, :, 0])
+    lost[:, 0] = False  # the first reading is taken good
+    window = held["window"]
+    assert np.isfinite(window.y).all() and np.isfinite(window.u).all() and np.isfinite(window.cost).all()
+    steps = np.nonzero(lost[:, 1:horizon])
+    rows, ks = steps[0], steps[1] + 1
+    np.testing.assert_array_equal(window.u[rows, ks], window.u[rows, ks - 1])  # the input held
+    np.testing.assert_array_equal(window.y[rows, ks], window.y[rows, ks - 1])  # the lost reading never seen
+    np.testing.assert_array_equal(window.held_steps, lost[:, :horizon].sum(axis=1))
+    assert window.held_steps.sum() > 0 and not np.array_equal(window.cost, clean["window"].cost)
+    np.testing.assert_array_equal(held["replay"].u, clean["replay"].u)
+    np.testing.assert_array_equal(held["replay"].cost, clean["replay"].cost)
+    assert held["replay"].held_steps.sum() == 0
