@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
 from closed_loop.controllers import (
     CertaintyEquivalenceNmpc,
+    Controller,
     ControllerResult,
     HorizonSolvers,
     Knowledge,
@@ -62,6 +64,13 @@ class NmpcSettings:
             raise ValueError(f"sigma_y: must be > 0, got {self.sigma_y!r}")
         if self.mode not in HorizonSolvers.MODES:
             raise ValueError(f"mode: must be one of {', '.join(HorizonSolvers.MODES)}; got {self.mode!r}")
+
+    @classmethod
+    def among(cls, settings: dict) -> NmpcSettings:
+        """The NMPCs' settings among a baselines stage's, which also hold the loop's own
+        (its measurement noise and dropouts)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{key: value for key, value in settings.items() if key in names})
 
     def nmpc_names(self) -> tuple[str, str]:
         """Names of the nominal state NMPC and the CE output NMPC."""
@@ -139,6 +148,8 @@ def run_baselines(
     machinery: NmpcMachinery | None = None,
     output_noise: np.ndarray | None = None,
     with_nmpc: bool = True,
+    output_feedback_only: bool = False,
+    hold_lost_readings: bool = False,
 ) -> BaselineRun:
     """Every controller on the batch (x0, w) over ``horizon`` steps.
 
@@ -148,18 +159,26 @@ def run_baselines(
     settings, dt, substeps), to reuse them across batches.  ``output_noise`` (B, N+1,
     n_y): measurement noise every controller sees (``closed_loop.feedback.output_noise``).
     Without ``with_nmpc`` the NMPCs (minutes per scenario batch: they solve on line) are
-    left out and nothing is built for them.
+    left out and nothing is built for them.  ``output_feedback_only``: only the
+    controllers whose inputs depend on the readings (what faulty readings can change;
+    not the replays, the state NMPC or the oracle).  ``hold_lost_readings``: a lost
+    (non-finite) reading is held (``simulate_controllers``).
     """
     replays = [
         OpenLoopReplay(IDEAL_REPLAY, ideal_inputs, Knowledge(x0=True, w=True)),
         OpenLoopReplay(REPLAY, nominal_inputs, Knowledge(x0=True)),
     ]
     learned = [f.controller() for f in feedbacks]
+    loop_options: dict[str, Any] = {
+        "horizon": horizon,
+        "dt": dt,
+        "substeps": substeps,
+        "output_noise": output_noise,
+        "hold_lost_readings": hold_lost_readings,
+    }
     if not with_nmpc:
-        loop = simulate_controllers(
-            model, [*replays, *learned], x0, w, horizon=horizon, dt=dt, substeps=substeps, output_noise=output_noise
-        )
-        return BaselineRun(loop, {}, {})
+        chosen: list[Controller] = [c for c in [*replays, *learned] if c.reads_outputs or not output_feedback_only]
+        return BaselineRun(simulate_controllers(model, chosen, x0, w, **loop_options), {}, {})
     machinery = machinery or nmpc_machinery(model, horizon, settings, dt=dt, substeps=substeps)
     if machinery.solvers.horizon != horizon or machinery.estimator.horizon != horizon:
         raise ValueError(f"machinery: built for horizon {machinery.solvers.horizon}, not {horizon}")
@@ -168,18 +187,14 @@ def run_baselines(
     output_nmpc = CertaintyEquivalenceNmpc(
         machinery.solvers, machinery.estimator, every=settings.every, name=output_name
     )
-    results = simulate_controllers(
-        model,
-        [*replays, state_nmpc, output_nmpc, *learned],
-        x0,
-        w,
-        horizon=horizon,
-        dt=dt,
-        substeps=substeps,
-        output_noise=output_noise,
-    )
+    every: list[Controller] = [*replays, state_nmpc, output_nmpc, *learned]
+    chosen = [c for c in every if c.reads_outputs or not output_feedback_only]
+    results = simulate_controllers(model, chosen, x0, w, **loop_options)
+    nmpcs = [c for c in (state_nmpc, output_nmpc) if c in chosen]
     return BaselineRun(
         results=results,
-        failed_solves={c.name: c.failed_solves_by_scenario.copy() for c in (state_nmpc, output_nmpc)},
-        failed_estimates={output_nmpc.name: output_nmpc.failed_estimates_by_scenario.copy()},
+        failed_solves={c.name: c.failed_solves_by_scenario.copy() for c in nmpcs},
+        failed_estimates={output_nmpc.name: output_nmpc.failed_estimates_by_scenario.copy()}
+        if output_nmpc in chosen
+        else {},
     )

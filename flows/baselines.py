@@ -77,7 +77,16 @@ class BaselinesConfig(ClusterOptions):
     output_noise: float = Field(
         0.0, ge=0, description="Measurement noise (std, output units) every controller sees; 0: exact outputs."
     )
-    noise_seed: int = Field(0, ge=0, description="Seed of the measurement noise (scenario i: stream (seed, i)).")
+    noise_seed: int = Field(
+        0, ge=0, description="Seed of the measurement noise and dropouts (scenario i: stream (seed, i))."
+    )
+    dropout_rate: float = Field(
+        0.0,
+        ge=0,
+        le=0.5,
+        description="Also run every controller that reads outputs with each reading lost at this rate "
+        "(held: the last input applied again, the last good reading seen); 0: not run.",
+    )
     chunk_size: int = Field(10, ge=1, le=100_000, description="Validation scenarios per task.")
     n_scenarios: int | None = Field(
         None, ge=1, description="Only the first n usable validation scenarios (store order); empty: all."
@@ -129,8 +138,10 @@ def _validation_chunks(config: BaselinesConfig) -> list[list[int]]:
 
 def _closed_loop_settings(config: BaselinesConfig) -> dict[str, Any]:
     settings: dict[str, Any] = {"every": config.every, "sigma_y": config.sigma_y, "mode": config.mode}
-    if config.output_noise > 0:
+    if config.output_noise > 0 or config.dropout_rate > 0:
         settings |= {"output_noise": config.output_noise, "noise_seed": config.noise_seed}
+    if config.dropout_rate > 0:  # absent at 0, so that the records of a run without dropouts keep their keys
+        settings["dropout_rate"] = config.dropout_rate
     return settings
 
 

@@ -45,6 +45,7 @@ FORM_TITLES: dict[str, str] = {
     "n_v": "Validation scenarios n_v",
     "baselines": "Also run every baseline controller",
     "baselines_every": "Baselines' NMPC re-solve period K (steps)",
+    "dropout_rate": "Baselines under dropouts: rate of lost readings",
     "train_store": "Training store (sampled w)",
     "ideal_store": "Ideal store (true w: J*)",
     "nominal_store": "Nominal store (w = w0)",

@@ -88,6 +88,13 @@ class ReproduceConfig(ClusterOptions):
         "minutes per worker).",
     )
     baselines_every: int = Field(10, ge=1, description="K: steps between the baselines' NMPC re-solves.")
+    dropout_rate: float = Field(
+        0.0,
+        ge=0,
+        le=0.5,
+        description="With the baselines: also every controller that reads outputs with each reading lost at "
+        "this rate (held), one more table in the report; 0: not run.",
+    )
 
     @field_validator("model")
     @classmethod
@@ -338,6 +345,7 @@ def _every_controller(config: ReproduceConfig, stores: dict, out: Path, scale: d
             m=max(config.m_values),
             seed=min(scale["seeds"]),
             every=config.baselines_every,
+            dropout_rate=config.dropout_rate,
             chunk_size=scale["chunk_size"],
             dask_address=config.dask_address,
         )

@@ -14,8 +14,13 @@ into ``<directory>/baselines.zarr``, one xarray Dataset:
 | ``failed_estimates`` | (controller, validation_scenario) | estimates that failed (0 for the others) |
 | ``knows`` | (controller) | what the controller knows beyond its outputs |
 | ``x``, ``u``, ``y`` | (controller, validation_scenario, time, state / input / output) | the closed loop |
+| ``cost_under_dropout`` | (controller, validation_scenario) | J, readings lost at ``dropout_rate`` and held |
+| ``held_steps`` | (controller, validation_scenario) | steps whose reading was lost and the input held |
 
 ``u`` is the applied input, held on [t_k, t_k+1), NaN at the last time (as in a campaign store).
+The two dropout variables and the ``dropout_rate`` attribute exist where the stage ran with
+one; a controller that reads no output (a replay, the state NMPC) is not run again: NaN cost,
+0 held steps.
 
 The trajectories are what the closed loops computed anyway; a chunk recorded before they
 were kept (no ``x`` in its record) counts as not recorded (:func:`has_trajectories`), so a
@@ -118,12 +123,39 @@ def assemble(records: list[dict]) -> xr.Dataset:
             data[variable] = (("controller", "validation_scenario", "time", dim), values)
             coords[dim] = np.asarray(records[0]["names"][dim], dtype=object)
         coords["time"] = time
+    dropout = _under_dropout(records, names, order)
+    data |= dropout.pop("data")
     ds = xr.Dataset(data, coords=coords)
+    ds.attrs |= dropout
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
     ds["step_seconds"].attrs["long_name"] = (
         "wall seconds of the control step; a batched controller's call divided by its chunk's scenarios"
     )
     return ds
+
+
+def _under_dropout(records: list[dict], names: list[str], order: np.ndarray) -> dict:
+    """The records' runs under dropouts (``run_chunk``'s ``under_dropout``): the two
+    variables and the ``dropout_rate`` attribute, or nothing where none ran."""
+    if not any("under_dropout" in r for r in records):
+        return {"data": {}}
+    runs: list[dict] = [r.get("under_dropout") or {} for r in records]
+    if len({run.get("rate") for run in runs}) != 1:
+        raise ValueError("records: chunks ran under different dropout rates")
+
+    def stacked(variable: str, missing: float) -> np.ndarray:
+        rows = []
+        for run, record in zip(runs, records, strict=True):
+            absent = [missing] * len(record["scenario"])
+            rows.append(np.stack([np.asarray(run[variable].get(name, absent), dtype=np.float64) for name in names]))
+        return np.concatenate(rows, axis=1)[:, order]
+
+    dims = ("controller", "validation_scenario")
+    data = {
+        "cost_under_dropout": (dims, stacked("cost", np.nan)),
+        "held_steps": (dims, stacked("held_steps", 0).astype(np.int64)),
+    }
+    return {"data": data, "dropout_rate": float(runs[0]["rate"])}
 
 
 def baselines_url(directory) -> str:

@@ -19,6 +19,7 @@ import numpy as np
 from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
 from closed_loop.features import FeatureMap
 from closed_loop.feedback import output_noise
+from closed_loop.simulation import MeasurementFaults, measurement_faults
 from learning.controller_schema import FORMAT_VERSION as CONTROLLER_FORMAT
 from learning.export import export_controller, load_controller
 from learning.learners import PolicyDesign
@@ -209,6 +210,7 @@ def run_chunk(
     ideal, nominal, plant, (horizon, dt, substeps) = paired_scenarios(ideal_url, nominal_url, scenarios)
     settings = dict(settings)
     noise_sigma, noise_seed = float(settings.pop("output_noise", 0.0)), int(settings.pop("noise_seed", 0))
+    dropout_rate = float(settings.pop("dropout_rate", 0.0))
     noise = output_noise(noise_sigma, noise_seed, scenarios, horizon, plant.n_y) if noise_sigma > 0 else None
     nmpc = NmpcSettings(**settings)
     build_started = time.perf_counter()
@@ -216,21 +218,21 @@ def run_chunk(
     build_seconds = time.perf_counter() - build_started
     digest = json.dumps(manifest["fit"], sort_keys=True)
     feedbacks = [learned_feedback(entry, cached_feedback(entry["path"], digest)) for entry in manifest["feedbacks"]]
-    run = run_baselines(
-        plant,
-        ideal["x0"].values,
-        ideal["w"].values,
-        ideal["u"].values[:, :horizon],
-        nominal["u"].values[:, :horizon],
-        feedbacks,
-        nmpc,
-        horizon=horizon,
-        dt=dt,
-        substeps=substeps,
-        machinery=machinery,
-        output_noise=noise,
+    # run_baselines' arguments: the closed loops of every controller on these scenarios.
+    loops = (
+        (
+            plant,
+            ideal["x0"].values,
+            ideal["w"].values,
+            ideal["u"].values[:, :horizon],
+            nominal["u"].values[:, :horizon],
+        ),
+        {"feedbacks": feedbacks, "settings": nmpc, "horizon": horizon, "dt": dt, "substeps": substeps},
     )
+    run = run_baselines(*loops[0], **loops[1], machinery=machinery, output_noise=noise)
     record = _chunk_record(run, ideal, scenarios, context)
+    if dropout_rate > 0:
+        record["under_dropout"] = _under_dropout(loops, machinery, dropout_rate, noise_seed, scenarios, noise)
     record |= {"build_seconds": build_seconds, "seconds": time.perf_counter() - started}
     save_chunk(directory, key, record)
     return {
@@ -240,6 +242,26 @@ def run_chunk(
         "build_seconds": build_seconds,
         "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
         "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values())),
+    }
+
+
+def _under_dropout(loops: tuple, machinery, rate: float, seed: int, scenarios: list[int], noise) -> dict:
+    """The controllers that read outputs again, each reading lost at ``rate`` (the faults
+    of (seed, scenario id), on top of the noise) and held: their costs and held steps."""
+    plant, horizon = loops[0][0], loops[1]["horizon"]
+    faults = measurement_faults(MeasurementFaults(dropout_rate=rate), seed, scenarios, horizon, plant.n_y)
+    run = run_baselines(
+        *loops[0],
+        **loops[1],
+        machinery=machinery,
+        output_noise=faults if noise is None else faults + noise,
+        output_feedback_only=True,
+        hold_lost_readings=True,
+    )
+    return {
+        "rate": rate,
+        "cost": {n: r.cost.tolist() for n, r in run.results.items()},
+        "held_steps": {n: r.held_steps.tolist() for n, r in run.results.items() if r.held_steps is not None},
     }
 
 

@@ -13,7 +13,13 @@ import numpy as np
 import xarray as xr
 
 from closed_loop.baselines import REPLAY, NmpcSettings
-from closed_loop.metrics import compare_controllers, comparison_table, recovered_advantage
+from closed_loop.metrics import (
+    bootstrap_indices,
+    compare_controllers,
+    comparison_table,
+    gap_to_ideal,
+    recovered_advantage,
+)
 from figures import data, static
 from figures.static import PAPER_RECOVERED
 
@@ -150,7 +156,7 @@ def controllers_markdown(baselines: xr.Dataset) -> str:
     recovered over the nominal replay [95 % CI], time per control step; then the NMPCs'
     failed solves and estimates."""
     comparisons, j_star, knows, step_times = controller_comparisons(baselines)
-    settings = NmpcSettings(**json.loads(baselines.attrs["context"])["settings"])
+    settings = NmpcSettings.among(json.loads(baselines.attrs["context"])["settings"])
     state, output = settings.nmpc_names()
     total = baselines[["failed_solves", "failed_estimates"]].sum("validation_scenario")
     solves = ", ".join(f"{name} {int(total['failed_solves'].sel(controller=name))}" for name in (state, output))
@@ -164,8 +170,44 @@ def controllers_markdown(baselines: xr.Dataset) -> str:
             f"(used anyway): {estimates} of {attempts}.",
             "",
             *learned_verdict(baselines, comparisons, output, step_times),
+            *dropout_markdown(baselines),
         ]
     )
+
+
+def dropout_markdown(baselines: xr.Dataset) -> list[str]:
+    """Every controller that reads outputs, run again with readings lost at the stage's
+    ``dropout_rate`` (storage.baselines): its gap to J* beside its gap on exact readings."""
+    if "cost_under_dropout" not in baselines:
+        return []
+    rate = float(baselines.attrs["dropout_rate"])
+    j_star = baselines["J_ideal"].values
+    indices = bootstrap_indices(j_star.size)
+    steps = j_star.size * baselines.sizes["step"]
+    lines = [
+        "",
+        f"### Every controller with {rate:.0%} of its readings lost",
+        "",
+        f"Each reading is lost with probability {rate:g}, independently (scenario i's losses drawn from "
+        "(seed, i)); where one is lost, a controller that reads outputs applies its last input again and "
+        "sees the last good reading in its place; the first reading of each loop is good. The replays, the "
+        "state NMPC and the oracle read no output: unchanged, not listed.",
+        "",
+        "| controller | readings lost (held) | mean J | gap to J* [95 % CI] | on exact readings | change |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in baselines["controller"].values:
+        faulty = baselines["cost_under_dropout"].sel(controller=name).values
+        if np.isnan(faulty).all():
+            continue
+        gap = gap_to_ideal(faulty, j_star, indices=indices)
+        exact = gap_to_ideal(baselines["cost"].sel(controller=name).values, j_star, indices=indices)
+        held = int(baselines["held_steps"].sel(controller=name).sum())
+        lines.append(
+            f"| {name} | {held} of {steps} | {faulty.mean():.3f} | {gap.mean:.2%} [{gap.ci[0]:.2%}, "
+            f"{gap.ci[1]:.2%}] | {exact.mean:.2%} | {gap.mean - exact.mean:+.2%} |"
+        )
+    return lines
 
 
 def learned_verdict(baselines: xr.Dataset, comparisons: dict, output_nmpc: str, step_times: dict) -> list[str]:

@@ -57,6 +57,15 @@ def reproduce(
         ),
     ] = False,
     baselines_every: Annotated[int, typer.Option(min=1, help="K: steps between the baselines' NMPC re-solves.")] = 10,
+    dropout_rate: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=0.5,
+            help="With --baselines: also every controller that reads outputs with each reading lost at this "
+            "rate (held: the last input again), one more table in the report; 0: not run.",
+        ),
+    ] = 0.0,
     cluster: Annotated[ClusterKind | None, CLUSTER] = None,
     config: Annotated[
         Path | None, config_option("reproduce config (scale, out, model, horizon, M, m_values, n_q, n_v, ...)")

@@ -10,7 +10,7 @@ from flows.baselines import BaselinesConfig, baselines
 from storage.baselines import open_baselines
 from tasks.baselines import feedback_names
 
-CELL = dict(M=2, m=8, every=5)
+CELL = dict(M=2, m=8, every=5, dropout_rate=0.2)
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +55,29 @@ def test_chunking_and_workers_change_no_result(two_chunkings):
     assert whole["chunks"] == 1
     chunked, single = open_baselines(three["results"]), open_baselines(whole["results"])
     xr.testing.assert_identical(chunked.drop_vars("step_seconds"), single.drop_vars("step_seconds"))
+
+
+def test_every_controller_that_reads_outputs_is_run_again_under_dropouts(two_chunkings):
+    from tasks.report import controllers_markdown
+
+    _, summary = two_chunkings[3]
+    ds = open_baselines(summary["results"])
+    names = feedback_names(2, 8)
+    assert ds.attrs["dropout_rate"] == 0.2
+    readers = ["CE output NMPC (K=5)", names["learned"], names["clocked"], names["paper_nominal"], names["deployable"]]
+    for name in readers:
+        assert np.isfinite(ds["cost_under_dropout"].sel(controller=name).values).all(), name
+    for name in (IDEAL_REPLAY, REPLAY, "nominal NMPC (state, K=5)", names["oracle"]):
+        assert np.isnan(ds["cost_under_dropout"].sel(controller=name).values).all(), name
+        assert int(ds["held_steps"].sel(controller=name).sum()) == 0, name
+    held = ds["held_steps"].sel(controller=readers)
+    assert (held == held.isel(controller=0)).all()  # one sensor: the same readings lost for all
+    assert 10 <= int(held.isel(controller=0).sum()) <= 60  # 8 scenarios x 19 readings at 20 %
+    assert (ds["cost_under_dropout"].sel(controller=readers) != ds["cost"].sel(controller=readers)).any()
+    section = controllers_markdown(ds).split("### Every controller with 20% of its readings lost")[1]
+    for name in readers:
+        assert f"\n| {name} | {int(held.sel(controller=name).sum())} of 160 | " in section, name
+    assert names["oracle"] not in section
 
 
 def test_a_rerun_reuses_every_recorded_chunk(two_chunkings):
