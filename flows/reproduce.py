@@ -30,7 +30,7 @@ import xarray as xr
 from distributed import LocalCluster
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
-from pydantic import ConfigDict, Field, field_validator
+from pydantic import ConfigDict, Field, field_validator, model_validator
 
 from flows.baselines import BaselinesConfig
 from flows.baselines import baselines as baselines_flow
@@ -103,6 +103,15 @@ class ReproduceConfig(ClusterOptions):
         trust_model(name)
         get_model(name)
         return name
+
+    @model_validator(mode="after")
+    def _dropouts_need_the_baselines(self) -> ReproduceConfig:
+        if self.dropout_rate > 0 and not self.baselines:
+            raise ValueError(
+                f"dropout_rate: {self.dropout_rate:g} runs the baselines' controllers under dropouts; "
+                "add --baselines (baselines: true), or leave it 0"
+            )
+        return self
 
     def with_plant_sizes(self) -> ReproduceConfig:
         """This config with the plant's sizes where it leaves them empty."""

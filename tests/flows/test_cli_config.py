@@ -147,3 +147,16 @@ def test_a_slurm_cluster_with_a_dask_address_is_refused(tmp_path):
     result = CliRunner().invoke(app, ["generate", "--config", str(path), "--dask-address", "tcp://h:8786"])
     assert result.exit_code == 2, result.output
     assert "cluster: a Slurm cluster starts its own scheduler" in " ".join(result.output.split())
+
+
+def test_a_dropout_rate_without_the_baselines_is_refused_in_one_line(tmp_path):
+    result = CliRunner().invoke(
+        app, ["reproduce", "--out", str(tmp_path / "out"), "--dropout-rate", "0.1", "--show-config"]
+    )
+    assert result.exit_code == 2, result.output
+    assert "dropout_rate: 0.1 runs the baselines' controllers under dropouts; add --baselines" in result.output
+    shown = CliRunner().invoke(
+        app, ["reproduce", "--out", str(tmp_path / "out"), "--baselines", "--dropout-rate", "0.1", "--show-config"]
+    )
+    assert shown.exit_code == 0, shown.output
+    assert json.loads(shown.stdout)["dropout_rate"] == 0.1
