@@ -27,6 +27,7 @@ from dashboards.views import (
     CampaignView,
     CertificateView,
     ControllersView,
+    DeployableView,
     ExplorerView,
     LearningView,
     TradeoffView,
@@ -89,6 +90,7 @@ class FactoryDashboard:
         self.tradeoff = TradeoffView(static_export)
         self.controllers = ControllersView(static_export)
         self.certificates = CertificateView(static_export)
+        self.deployables = DeployableView(static_export)
         self.title = self.campaign.title  # the campaign's heading, as before
         self.message = pn.pane.Markdown("", sizing_mode="stretch_width")
         self.unusable = pn.pane.Markdown("", sizing_mode="stretch_width")  # stores it cannot show, and why
@@ -125,7 +127,11 @@ class FactoryDashboard:
         self.tabs = pn.Tabs(
             pn.Column(self.message, self.views, name="Campaign", sizing_mode="stretch_width"),
             pn.Column(
-                self.controllers.layout, self.certificates.layout, name="Controllers", sizing_mode="stretch_width"
+                self.deployables.layout,
+                self.controllers.layout,
+                self.certificates.layout,
+                name="Controllers",
+                sizing_mode="stretch_width",
             ),
             pn.Column(self.explorer.layout, name="Trajectory explorer", sizing_mode="stretch_width"),
             pn.Column(self.results_message, self.learning.layout, name="Learning", sizing_mode="stretch_width"),
@@ -196,7 +202,19 @@ class FactoryDashboard:
                 return
         self.certificates.show(documents)
 
+    def _render_deployables(self) -> None:
+        """Every reproduce run's deployable controller under the root, above the rest."""
+        summaries = {}
+        for name in catalog.list_deployables(self.root):
+            try:
+                summaries[name] = catalog.read_deployable(catalog.join(self.root, name))
+            except (OSError, ValueError) as error:
+                self.deployables.say(f"**Cannot read {name}/deployable.json:** {error}")
+                return
+        self.deployables.show(summaries)
+
     def _render_controllers(self) -> None:
+        self._render_deployables()
         self._render_certificates()
         name = self.baselines_selector.value
         if name:

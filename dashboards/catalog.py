@@ -31,12 +31,12 @@ def store_root(root: str | None = None) -> str:
     return os.environ.get(STORE_ROOT_ENV) or DEFAULT_STORE_ROOT
 
 
-def _walk(root: str) -> tuple[list[str], list[str], list[str], list[str]]:
+def _walk(root: str) -> tuple[list[str], list[str], list[str], list[str], list[str]]:
     from fsspec.core import url_to_fs
 
     fs, base = url_to_fs(str(root))
     base = base.rstrip("/")
-    stores, results, baselines, certificates = [], [], [], []
+    stores, results, baselines, certificates, deployables = [], [], [], [], []
 
     def visit(path: str, prefix: str, depth: int) -> None:
         try:
@@ -48,6 +48,8 @@ def _walk(root: str) -> tuple[list[str], list[str], list[str], list[str]]:
             if entry.get("type") != "directory":
                 if name == schema.CERTIFICATE:
                     certificates.append(prefix.rstrip("/") or ".")
+                elif name == schema.DEPLOYABLE_SUMMARY:
+                    deployables.append(prefix.rstrip("/") or ".")
                 continue
             relative = f"{prefix}{name}"
             if name == schema.RESULTS_STORE:
@@ -60,7 +62,7 @@ def _walk(root: str) -> tuple[list[str], list[str], list[str], list[str]]:
                 visit(entry["name"], relative + "/", depth + 1)
 
     visit(base, "", 1)
-    return sorted(stores), sorted(results), sorted(baselines), sorted(certificates)
+    return sorted(stores), sorted(results), sorted(baselines), sorted(certificates), sorted(deployables)
 
 
 def listing(root: str) -> tuple[list[str], list[str], list[str]]:
@@ -84,11 +86,25 @@ def list_certificates(root: str) -> list[str]:
     return _walk(root)[3]
 
 
+def list_deployables(root: str) -> list[str]:
+    """Directories under ``root`` holding a reproduce run's ``deployable.json``."""
+    return _walk(root)[4]
+
+
 def read_certificate(url: str) -> dict:
     """The ``certificate.json`` of the certify run at ``url``."""
+    return _read_json(join(url, schema.CERTIFICATE))
+
+
+def read_deployable(url: str) -> dict:
+    """The deployable controller's summary (``deployable.json``) of the reproduce run at ``url``."""
+    return _read_json(join(url, schema.DEPLOYABLE_SUMMARY))
+
+
+def _read_json(url: str) -> dict:
     import fsspec
 
-    with fsspec.open(join(url, schema.CERTIFICATE), "r") as file:
+    with fsspec.open(url, "r") as file:
         return json.load(file)
 
 

@@ -6,7 +6,10 @@
   scatter): x, u, y with the observation window M and the m harvested samples;
 * :class:`LearningView` — one sweep cell: confusion matrices, accuracy against m;
 * :class:`TradeoffView` — the sweep grid: curves and heat map with intervals,
-  per-scenario costs of every controller, gaps to J*.
+  per-scenario costs of every controller, gaps to J*;
+* :class:`ControllersView`, :class:`DeployableView`, :class:`CertificateView` — every
+  controller of the baselines stage, the deployable controller of each reproduce run,
+  each certify run's certificate.
 
 Numbers and figures come from :mod:`figures`; a view only holds widgets and panes.
 With ``static=True`` (the HTML export) the widgets are hidden and a line says what
@@ -25,6 +28,7 @@ from bokeh.layouts import column
 from figures import data, interactive, static
 from storage import schema
 from tasks.certify import certificate_markdown
+from tasks.deployable import deployable_markdown
 
 # Figures scale with the window (their aspect kept), up to their drawn size.
 MPL = dict(dpi=90, tight=False, format="png", sizing_mode="scale_width", max_width=900)
@@ -181,6 +185,17 @@ class CampaignView(_View):
 # --------------------------------------------------------------------------- explorer
 
 
+def _window_defaults(plant, horizon: int) -> tuple[int, int]:
+    """The (M, m) the explorer opens on: the plant's own study sizes (its M, its largest
+    swept m that fits the horizon), else a quarter and a half of the horizon."""
+    sizes = getattr(plant, "study_sizes", None)
+    if sizes is not None and sizes.M < horizon:
+        fitting = [m for m in sizes.m_values if sizes.M + m <= horizon]
+        return sizes.M, max(fitting) if fitting else max(1, horizon - sizes.M)
+    M = min(10, horizon // 4)
+    return M, max(1, min(horizon - M, horizon // 2))
+
+
 class ExplorerView(_View):
     def __init__(self, static_export: bool = False):
         super().__init__(static_export)
@@ -220,7 +235,7 @@ class ExplorerView(_View):
         ids = ds["scenario"].values
         columns = interactive.scatter_columns(ds)
         x, y = interactive.default_scatter_axes(ds)
-        M = min(10, horizon // 4)
+        M, m = _window_defaults(data.plant_of(ds.attrs.get("model")), horizon)
         self._busy = True
         try:
             self.scenario.start, self.scenario.end = int(ids[0]), int(ids[-1])
@@ -228,7 +243,7 @@ class ExplorerView(_View):
             self.M.end = horizon - 1
             self.M.value = M
             self.m.end = horizon
-            self.m.value = max(1, min(horizon - M, horizon // 2))
+            self.m.value = m
             self.x_axis.options, self.y_axis.options = columns, columns
             self.x_axis.value, self.y_axis.value = x, y
         finally:
@@ -680,4 +695,23 @@ class CertificateView(_View):
         self.body.object = "\n\n".join(
             f"`{name}/certificate.json`\n\n" + certificate_markdown(document).replace("# ", "### ", 1)
             for name, document in documents.items()
+        )
+
+
+class DeployableView(_View):
+    """The deployable output feedback of each reproduce run under the root
+    (``deployable.json``): its gap to J* and to the replay, its step times, its C library;
+    shown whether or not the baselines stage ran."""
+
+    def __init__(self, static_export: bool = False):
+        super().__init__(static_export)
+        self.body = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self.layout = pn.Column(self.message, self.body, sizing_mode="stretch_width", name="Deployable controller")
+
+    def show(self, summaries: dict[str, dict]) -> None:
+        """``summaries``: deployable.json's content by the run's directory under the root."""
+        self.say("")
+        self.body.object = "\n\n".join(
+            f"`{name}/deployable.json`\n\n" + "\n".join(deployable_markdown(summary)).replace("## ", "### ", 1)
+            for name, summary in summaries.items()
         )

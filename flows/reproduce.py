@@ -18,6 +18,7 @@ one figure of all of them (issue 8).
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Iterator
@@ -40,6 +41,7 @@ from flows.generate import generate, local_cluster_settings, stage_started
 from flows.runs import label_this_run
 from flows.sweep import SweepConfig, sweep
 from plants.model import get_model, trust_model
+from storage import schema
 from storage.baselines import open_baselines
 from storage.store import TrajectoryStore, load_here
 from tasks import report
@@ -378,6 +380,7 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
         stores["train"], stores["ideal"], stores["nominal"], out / "controllers" / DEPLOYABLE, seed=min(scale["seeds"])
     )
     timings["deployable"] = time.perf_counter() - started
+    (out / schema.DEPLOYABLE_SUMMARY).write_text(json.dumps(deployable, indent=2))  # for the dashboard
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()

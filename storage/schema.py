@@ -50,6 +50,9 @@ RESULTS_STORE = "sweep.zarr"
 BASELINES_STORE = "baselines.zarr"
 #: What a certify run writes (flows/certify.py), beside its certificate.md.
 CERTIFICATE = "certificate.json"
+#: The deployable controller's summary beside a reproduce run's report: its gaps, step
+#: times and C library (the exported directory itself is sealed: nothing is added to it).
+DEPLOYABLE_SUMMARY = "deployable.json"
 
 #: Quantiles of the solve time that summaries and the dashboard report.
 SOLVE_TIME_QUANTILES = (0.0, 0.1, 0.5, 0.9, 0.99, 1.0)

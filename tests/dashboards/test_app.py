@@ -272,7 +272,8 @@ def test_explorer_draws_the_chosen_scenario_window_and_samples(factory_root):
     ds = data.with_small_loaded(catalog.open_campaign(str(root / "stores" / "train.zarr")))
     view = ExplorerView()
     view.show(ds, "stores/train.zarr")
-    assert view.scenario.value == 0 and (view.M.value, view.m.value) == (5, 10)
+    # van der Pol's own M = 4 and its largest swept m (7, 14, ...) that fits a 20-step horizon
+    assert view.scenario.value == 0 and (view.M.value, view.m.value) == (4, 14)
     y = _source(view.plots.object, "trajectory_y")
     np.testing.assert_array_equal(y["position"], ds["y"].values[0, :, 0])
 
@@ -522,3 +523,34 @@ def test_the_controllers_tab_shows_every_certificate_under_the_root(tmp_path):
     assert "`runs/cert/certificate.json`" in shown
     assert "| exported controller (deployable) | 2 | 0 (0) | yes |" in shown
     assert "| nominal replay | 2 | 2 (1) | no |" in shown
+
+
+def test_the_controllers_tab_shows_each_runs_deployable_controller_without_baselines(tmp_path):
+    """A reproduce run without --baselines has no baselines.zarr; its deployable controller
+    (deployable.json beside the report) is still shown, in the served app and the export."""
+    import json
+
+    summary = {
+        "directory": "/x/controllers/deployable",
+        "design": {"kalman": {"kind": "ekf", "sigma_y": 0.05, "anchor_steps": [20, 40], "anchor_sigma_y": 1e-3}},
+        "samples": 480,
+        "scenarios": 6,
+        "mean_J": 1.234,
+        "gap": 0.031,
+        "gap_ci": [0.02, 0.045],
+        "replay_gap": 0.12,
+        "replay_gap_ci": [0.08, 0.16],
+        "replay_minus_J": 0.1,
+        "replay_minus_J_ci": [0.05, 0.15],
+        "step_seconds": {"median_s": 3e-4, "p99_s": 9e-4, "mean_s": 3.5e-4, "scenarios": 5},
+        "native": {"skipped": "no C compiler"},
+    }
+    (tmp_path / "runs" / "own").mkdir(parents=True)
+    (tmp_path / "runs" / "own" / "deployable.json").write_text(json.dumps(summary))
+    assert catalog.list_deployables(str(tmp_path)) == ["runs/own"]
+    board = FactoryDashboard(str(tmp_path), refresh_period_ms=0)
+    board.tabs.active = 1  # Controllers
+    shown = board.deployables.body.object
+    assert "`runs/own/deployable.json`" in shown and "### The deployable output feedback" in shown
+    assert "| deployable output feedback | 1.234 | 3.10 % [2.00, 4.50] |" in shown
+    assert "at steps 20, 40" in shown and "it beats the nominal replay" in shown

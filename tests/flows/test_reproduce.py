@@ -1,5 +1,7 @@
 """The main job end to end on the small plant: campaigns, sweep, report, exported controllers."""
 
+import json
+
 import numpy as np
 import pytest
 import xarray as xr
@@ -65,6 +67,8 @@ def test_reproduce_writes_the_report_figures_and_controllers(prefect_server, tmp
     # The deployable controller: exported beside the paper's, in the report, among every controller,
     # and its exported runtime gives the inputs of the baselines stage's closed loop.
     assert "## The deployable output feedback" in report
+    assert json.loads((out / "deployable.json").read_text())["directory"] == str(out / "controllers" / "deployable")
+    assert "The deployable output feedback" in (out / "report.html").read_text()  # in the exported dashboard
     assert summary["deployable"]["directory"] == str(out / "controllers" / "deployable")
     deployable = load_controller(out / "controllers" / "deployable")
     assert deployable.feature_map.name == "estimate+clock" and deployable.model_name == "van_der_pol"
