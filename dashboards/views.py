@@ -458,7 +458,7 @@ class TradeoffView(_View):
         n_q, learner = self.grid_widgets["n_q"].value, self.grid_widgets["learner"].value
         curve = data.curves(self.results, self.variable.value, n_q, learner)
         self.curves.object = interactive.tradeoff_curves(curve, self.variable.value)
-        self.heat.object = interactive.heat_map(curve, self.variable.value)
+        self.heat.object = interactive.heat_map_figure(curve, self.variable.value)
 
     def current_cell(self) -> dict:
         cell = {dim: w.value for dim, w in self.cell.items()}
@@ -491,7 +491,7 @@ class TradeoffView(_View):
             ["controller", "mean J", "mean gap to J*", "median gap", "on-line time per step"], rows
         )
         scenarios = np.asarray(self.results["validation_scenario"].values)
-        self.costs.object = interactive.controller_costs(costs, scenarios)
+        self.costs.object = interactive.controller_costs_figure(costs, scenarios)
         self.gaps.object = _laid_out(static.gap_distributions(costs))
 
 
@@ -649,7 +649,7 @@ class ControllersView(_View):
         loop = data.closed_loop(self.baselines, sid)
         from closed_loop.baselines import IDEAL_REPLAY
 
-        plot, source = interactive.scenario_gaps(self._gaps, self._ids, sid)
+        plot, source = interactive.scenario_gaps_figure(self._gaps, self._ids, sid)
         if not self.static:
             source.selected.on_change("indices", self._on_tap)
         self.scenario_source = source

@@ -354,7 +354,7 @@ def tradeoff_curves(curve: dict, variable: str):
     return plot
 
 
-def heat_map(curve: dict, variable: str):
+def heat_map_figure(curve: dict, variable: str):
     """The (M, m) grid of ``variable``, each cell's value and interval on hover and as text."""
     ms = [str(int(v)) for v in curve["m"]]
     Ms = [str(int(v)) for v in curve["M"]]
@@ -430,7 +430,7 @@ def _cell_text(value, low, high, percent: bool) -> str:
     return f"{value:.3g}{interval}"
 
 
-def controller_costs(costs: dict[str, np.ndarray], scenarios: np.ndarray):
+def controller_costs_figure(costs: dict[str, np.ndarray], scenarios: np.ndarray):
     """Per validation scenario, the closed-loop cost of every controller."""
     plot = figure(
         height=320,
@@ -528,7 +528,7 @@ def controllers_gap_time(rows: list[dict]):
     return plot
 
 
-def scenario_gaps(gaps: dict[str, np.ndarray], scenarios: np.ndarray, selected: int | None = None):
+def scenario_gaps_figure(gaps: dict[str, np.ndarray], scenarios: np.ndarray, selected: int | None = None):
     """Gap to J* per validation scenario and controller; a tap on a point chooses its
     scenario. Returns the figure and its source ``scenario_gaps`` (one row per point)."""
     names = list(gaps)

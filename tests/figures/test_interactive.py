@@ -31,7 +31,7 @@ def test_the_scatter_draws_every_scenario_with_its_status():
 def test_the_controller_figures_draw():
     scenarios = np.array([3, 5, 8])
     costs = {"ideal replay": np.array([1.0, 2.0, 3.0]), "learned": np.array([1.1, 2.2, 3.1])}
-    assert _renders(interactive.controller_costs(costs, scenarios))["doc"]["roots"]
-    plot, source = interactive.scenario_gaps({"learned": np.array([0.1, 0.1, 0.03])}, scenarios, selected=5)
+    assert _renders(interactive.controller_costs_figure(costs, scenarios))["doc"]["roots"]
+    plot, source = interactive.scenario_gaps_figure({"learned": np.array([0.1, 0.1, 0.03])}, scenarios, selected=5)
     assert sorted(set(source.data["scenario"])) == [3, 5, 8]
     assert _renders(plot)["doc"]["roots"]
