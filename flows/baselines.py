@@ -69,6 +69,11 @@ class BaselinesConfig(ClusterOptions):
     kalman_sigma_y: float = Field(
         0.05, gt=0, description="Output noise (std) the deployable controller's Kalman filter assumes."
     )
+    deployable_classes: bool = Field(
+        False,
+        description="Snap the deployable controller's inputs to the plant's input classes, per input "
+        "(its bang-bang values); off: it regresses u.",
+    )
     anchor_steps: list[int] = Field(
         [20, 40, 80, 160],
         description="Steps at which the deployable controller's filter restarts from the maximum a posteriori "
@@ -106,6 +111,11 @@ def deployable_filter(config: BaselinesConfig) -> dict:
         "anchor_steps": tuple(config.anchor_steps),
         "anchor_sigma_y": config.sigma_y,
     }
+
+
+def _deployable_design(config: BaselinesConfig) -> dict:
+    """The fields of the deployable controller's PolicyDesign (its filter's; classes when asked)."""
+    return {"kalman": deployable_filter(config), **({"classes": True} if config.deployable_classes else {})}
 
 
 def _store_context(url: str) -> dict:
@@ -157,7 +167,7 @@ def _fit_feedbacks(runner, config: BaselinesConfig) -> dict:
             "m": config.m,
             "learner": config.learner,
             "seed": config.seed,
-            "design": {"kalman": deployable_filter(config)} if config.deployable else None,
+            "design": _deployable_design(config) if config.deployable else None,
         },
     ).result()
 

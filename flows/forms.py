@@ -46,6 +46,7 @@ FORM_TITLES: dict[str, str] = {
     "baselines": "Also run every baseline controller",
     "baselines_every": "Baselines' NMPC re-solve period K (steps)",
     "dropout_rate": "Baselines under dropouts: rate of lost readings",
+    "deployable_classes": "Deployable controller snaps u to the plant's classes",
     "train_store": "Training store (sampled w)",
     "ideal_store": "Ideal store (true w: J*)",
     "nominal_store": "Nominal store (w = w0)",

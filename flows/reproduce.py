@@ -40,6 +40,7 @@ from flows.config import ClusterOptions, GenerateConfig
 from flows.generate import generate, local_cluster_settings, stage_started
 from flows.runs import label_this_run
 from flows.sweep import SweepConfig, sweep
+from learning.learners import PolicyDesign
 from plants.model import get_model, trust_model
 from storage import schema
 from storage.baselines import open_baselines
@@ -96,6 +97,11 @@ class ReproduceConfig(ClusterOptions):
         le=0.5,
         description="With the baselines: also every controller that reads outputs with each reading lost at "
         "this rate (held), one more table in the report; 0: not run.",
+    )
+    deployable_classes: bool = Field(
+        False,
+        description="Snap the deployable controller's inputs to the plant's input classes, per input (its "
+        "bang-bang values); off: it regresses u, the design chosen on the reactor's selection cloud.",
     )
 
     @field_validator("model")
@@ -357,6 +363,7 @@ def _every_controller(config: ReproduceConfig, stores: dict, out: Path, scale: d
             seed=min(scale["seeds"]),
             every=config.baselines_every,
             dropout_rate=config.dropout_rate,
+            deployable_classes=config.deployable_classes,
             chunk_size=scale["chunk_size"],
             dask_address=config.dask_address,
         )
@@ -377,7 +384,12 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     started = time.perf_counter()
     stage_started("deployable controller")
     deployable = build_deployable(
-        stores["train"], stores["ideal"], stores["nominal"], out / "controllers" / DEPLOYABLE, seed=min(scale["seeds"])
+        stores["train"],
+        stores["ideal"],
+        stores["nominal"],
+        out / "controllers" / DEPLOYABLE,
+        design=PolicyDesign(classes=config.deployable_classes),
+        seed=min(scale["seeds"]),
     )
     timings["deployable"] = time.perf_counter() - started
     (out / schema.DEPLOYABLE_SUMMARY).write_text(json.dumps(deployable, indent=2))  # for the dashboard

@@ -173,6 +173,8 @@ class FittedController:
         prediction = self.predict(np.asarray(windows, dtype=float))
         if self.target_kind != "classes":
             u = np.asarray(prediction, dtype=float).reshape(len(windows), -1)
+            if self.bins is not None:  # a regressor of u snapped to the plant's classes (PolicyDesign.classes)
+                u = self.bins.inputs(self.bins.label(u))
         elif self.bins is None:
             raise ValueError("bins: a classifier's controller needs the InputBins that define its classes")
         else:
@@ -455,13 +457,17 @@ class PolicyDesign:
 
     ``kalman``: the filter (chosen on a selection cloud, see docs/deployable.md);
     ``trees`` / ``leaves`` / ``min_samples_leaf``: the forest; ``stride``: every
-    stride-th step of each training trajectory is a sample."""
+    stride-th step of each training trajectory is a sample.  ``classes``: the regressed
+    inputs snapped to the plant's input classes, per input, by its own thresholds (a
+    bang-bang plant's inputs are then its class values); off by default, the design
+    chosen on the selection cloud regresses."""
 
     kalman: KalmanSettings = DEPLOYABLE_KALMAN
     trees: int = 50
     leaves: int = 5000
     min_samples_leaf: int = 2
     stride: int = 2
+    classes: bool = False
 
     def __post_init__(self) -> None:
         for name in ("trees", "leaves", "min_samples_leaf", "stride"):
@@ -472,6 +478,8 @@ class PolicyDesign:
                 or value < (2 if name == "leaves" else 1)
             ):
                 raise ValueError(f"{name}: must be an integer >= {2 if name == 'leaves' else 1}, got {value!r}")
+        if not isinstance(self.classes, bool):
+            raise ValueError(f"classes: must be true or false, got {self.classes!r}")
 
     @property
     def feature_map(self) -> FeatureMap:
@@ -498,6 +506,7 @@ class PolicyDesign:
             "leaves": self.leaves,
             "min_samples_leaf": self.min_samples_leaf,
             "stride": self.stride,
+            **({"classes": True} if self.classes else {}),  # absent when off: earlier designs read the same
         }
 
 
@@ -511,9 +520,13 @@ def fit_policy(
     input_upper,
     seed: int = 0,
     n_jobs: int | None = None,
+    bins: Bins | None = None,
 ) -> FittedController:
     """A forest regressor of the inputs (n_samples, n_u) on state+w+clock ``features``,
-    returned as the controller that reads ``design.feature_map`` (the estimate) on line."""
+    returned as the controller that reads ``design.feature_map`` (the estimate) on line;
+    with ``design.classes``, its inputs snapped to ``bins`` (the plant's classes)."""
+    if design.classes and bins is None:
+        raise ValueError(f"classes: plant {model_name!r} declares no input classes (input_bins) to snap to")
     forest = RandomForestRegressor(
         n_estimators=design.trees,
         max_leaf_nodes=design.leaves,
@@ -529,7 +542,7 @@ def fit_policy(
         learner="rf_policy",
         target_kind="inputs",
         M=0,
-        bins=None,
+        bins=bins if design.classes else None,
         input_lower=np.asarray(input_lower, dtype=float),
         input_upper=np.asarray(input_upper, dtype=float),
         feature_map=design.feature_map,

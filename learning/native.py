@@ -386,6 +386,8 @@ def export_native(
     feature_map, model_name = controller.feature_map, controller.model_name
     if feature_map is None or feature_map.name != "estimate+clock" or model_name is None:
         raise ValueError("controller: the C export takes a policy of the estimate+clock feature map with its plant")
+    if controller.bins is not None:
+        raise ValueError("controller: the C export does not snap inputs to classes (a PolicyDesign with classes)")
     cc = compiler()
     if cc is None:
         raise ValueError("CC: the C export needs a C compiler (gcc or cc on PATH)")

@@ -51,6 +51,8 @@ def export_native_beside(controller, directory: Path, horizon: int) -> dict:
     built.  The caller seals the directory after it (load_controller refuses unlisted files)."""
     if compiler() is None:
         return {"skipped": "no C compiler"}
+    if controller.bins is not None:
+        return {"skipped": "its inputs snap to the plant's classes, which the C export does not do yet"}
     return export_native(controller, directory, horizon=horizon)
 
 

@@ -215,5 +215,6 @@ def fit_policy_on_store(
         input_lower=plant.input_lower,
         input_upper=plant.input_upper,
         seed=seed,
+        bins=plant.input_bins,
     )
     return controller, int(taken.sum())

@@ -66,6 +66,14 @@ def reproduce(
             "rate (held: the last input again), one more table in the report; 0: not run.",
         ),
     ] = 0.0,
+    deployable_classes: Annotated[
+        bool,
+        typer.Option(
+            "--deployable-classes/--deployable-regresses",
+            help="Snap the deployable controller's inputs to the plant's input classes, per input (its "
+            "bang-bang values), or regress u (the default, the design chosen on the reactor).",
+        ),
+    ] = False,
     cluster: Annotated[ClusterKind | None, CLUSTER] = None,
     config: Annotated[
         Path | None, config_option("reproduce config (scale, out, model, horizon, M, m_values, n_q, n_v, ...)")

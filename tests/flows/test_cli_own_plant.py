@@ -35,6 +35,7 @@ def own_plant(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(source))
     monkeypatch.setenv(TRUSTED_MODELS_ENV, "")
     monkeypatch.setenv(MODEL_PATHS_ENV, "")
+    plants.model.available_models()  # the built-in plants loaded first: the copy holds them
     monkeypatch.setattr(plants.model, "_REGISTRY", dict(plants.model._REGISTRY))
     monkeypatch.setattr(plants.model, "_IMPORTED", {})
     monkeypatch.setattr(plants.model, "_SOURCES", {})

@@ -1,7 +1,8 @@
 """Issue 27 point 5: a bang-bang plant with two inputs and per-input classes, written
-outside the repo and named ``module:attr``, through ``mpc-factory reproduce``: the sweep's
-per-input classifier, the deployable controller, the exported dashboard, and both
-exported controllers loaded and stepped in a fresh process."""
+outside the repo and named ``module:attr``, through ``mpc-factory reproduce
+--deployable-classes``: the sweep's per-input classifier, the deployable controller
+snapped to the classes, the exported dashboard, and both exported controllers loaded and
+stepped in a fresh process."""
 
 from __future__ import annotations
 
@@ -58,6 +59,7 @@ def reproduced(tmp_path, monkeypatch, prefect_server):
     monkeypatch.syspath_prepend(str(source))
     monkeypatch.setenv(TRUSTED_MODELS_ENV, "")
     monkeypatch.setenv(MODEL_PATHS_ENV, "")
+    plants.model.available_models()  # the built-in plants loaded first: the copy holds them
     monkeypatch.setattr(plants.model, "_REGISTRY", dict(plants.model._REGISTRY))
     monkeypatch.setattr(plants.model, "_IMPORTED", {})
     monkeypatch.setattr(plants.model, "_SOURCES", {})
@@ -66,7 +68,7 @@ def reproduced(tmp_path, monkeypatch, prefect_server):
     sizes = tmp_path / "sizes.yaml"
     sizes.write_text("horizon: 20\nM: 2\nm_values: [4, 8]\n")
     args = ["reproduce", "--model", BANG_BANG, "--out", str(out), "--config", str(sizes)]
-    args += ["--n-q", "8", "--n-v", "4", "--workers", "2"]
+    args += ["--n-q", "8", "--n-v", "4", "--workers", "2", "--deployable-classes"]
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
     return out, source
@@ -98,6 +100,7 @@ def test_a_two_input_bang_bang_plant_runs_through_everything(reproduced):
     # The per-input classifier applies one of each input's class values at every step.
     for u in stepped[str(window)]:
         assert len(u) == 2 and u[0] in VALUES[0] and u[1] in VALUES[1], u
-    # The deployable policy regresses u within the bounds (it does not snap to the classes).
+    # --deployable-classes: the deployable policy's regressed inputs snapped to each input's classes.
     for u in stepped[str(deployable)]:
-        assert 5.0 <= u[0] <= 100.0 and -8.5 <= u[1] <= 0.0, u
+        assert len(u) == 2 and u[0] in VALUES[0] and u[1] in VALUES[1], u
+    assert "The C library was not built: its inputs snap to the plant's classes" in report

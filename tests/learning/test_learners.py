@@ -209,3 +209,26 @@ def test_a_policy_design_keeps_only_the_map_restarts_a_plants_horizon_reaches():
     assert design.fitted_to(20).kalman.anchor_steps == ()  # k runs 0..19: step 20 is never reached
     with pytest.raises(ValueError, match="horizon: must be >= 1"):
         design.fitted_to(0)
+
+
+def test_a_policy_design_with_classes_snaps_each_input_to_the_plants_classes():
+    from learning.learners import PolicyDesign, fit_policy
+    from plants.labels import InputBins, PerInputBins
+
+    rng = np.random.default_rng(0)
+    features = rng.uniform(0, 1, size=(200, 3))
+    inputs = np.column_stack([5 + 95 * features[:, 0], -8.5 * features[:, 1]])
+    bins = PerInputBins((InputBins((52.5,), (5.0, 100.0)), InputBins((-4.25,), (-8.5, 0.0))))
+    bounds = {"input_lower": (5.0, -8.5), "input_upper": (100.0, 0.0)}
+    design = PolicyDesign(trees=5, leaves=20)
+    regressing = fit_policy(features, inputs, design=design, model_name="cstr", bins=bins, **bounds)
+    snapping = fit_policy(
+        features, inputs, design=PolicyDesign(trees=5, leaves=20, classes=True), model_name="cstr", bins=bins, **bounds
+    )
+    regressed, snapped = regressing(features), snapping(features)
+    assert regressing.bins is None and len(np.unique(regressed[:, 0])) > 2
+    assert set(np.unique(snapped[:, 0])) <= {5.0, 100.0} and set(np.unique(snapped[:, 1])) <= {-8.5, 0.0}
+    np.testing.assert_array_equal(snapped, bins.inputs(bins.label(regressed)))  # the same forest, snapped
+    assert PolicyDesign(classes=True).describe()["classes"] is True and "classes" not in design.describe()
+    with pytest.raises(ValueError, match="classes: plant 'cstr' declares no input classes"):
+        fit_policy(features, inputs, design=PolicyDesign(classes=True), model_name="cstr", **bounds)
