@@ -119,6 +119,10 @@ def engineer_form(schema: dict[str, Any]) -> None:
             prop["title"] = FORM_TITLES[name]
         if name == "model" and prop.get("type") == "string":
             prop["enum"] = plant_choices()
+            prop["description"] = (
+                "Plant: one this server runs, a registered one (mpc-factory models) or a module:attr plant "
+                "listed in MPC_FACTORY_TRUSTED_MODELS where the flows are served."
+            )
         properties[name] = prop
 
 

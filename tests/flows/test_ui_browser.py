@@ -100,7 +100,7 @@ def test_a_custom_run_started_from_the_ui_form_completes(served, prefect_server)
 
             # The plant is a choice of the server's plants; an optional int is a plain
             # number box (empty: the plant's default), with no "int | None" toggle.
-            plant = page.get_by_label("Plant (Optional)")
+            plant = page.get_by_role("button", name="Select Plant")
             expect(plant).to_contain_text(deployment.parameters["config"]["model"], timeout=30_000)
             plant.click()
             page.get_by_role("option", name=CUSTOM["model"], exact=True).click()

@@ -82,12 +82,15 @@ def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(victim, p
                 assert time.monotonic() < deadline, "no chunk written in 120 s"
                 time.sleep(0.005)
             # The victim: a worker holding a chunk right now (executing or next in its queue).
-            holding = {
-                address: [key for key in keys if str(key).startswith("solve-chunk-")]
-                for address, keys in client.processing().items()
-            }
-            victim_address = next((address for address, keys in holding.items() if keys), None)
-            assert victim_address is not None, "the kill came too late: no chunk in flight"
+            # Between two windows of submissions no worker may hold one for a moment: look again.
+            victim_address = None
+            while victim_address is None:
+                assert not run.done(), "the kill came too late: the campaign finished"
+                holding = {
+                    address: [key for key in keys if str(key).startswith("solve-chunk-")]
+                    for address, keys in client.processing().items()
+                }
+                victim_address = next((address for address, keys in holding.items() if keys), None)
             written_at_kill = _written(path)
             os.kill(pids[victim_address], signal.SIGKILL)
             if victim == "worker and its nanny":

@@ -25,7 +25,7 @@ def solved():
 
 
 def _rows(results: ChunkResults, start: int, stop: int) -> ChunkResults:
-    return ChunkResults(**{field.name: getattr(results, field.name)[start:stop] for field in fields(results)})
+    return ChunkResults(**{f.name: getattr(results, f.name)[start:stop] for f in fields(results) if f.name != "draws"})
 
 
 def _written(url: str, results: ChunkResults, storage_options) -> TrajectoryStore:
