@@ -120,13 +120,18 @@ def main() -> None:
     print("checkout".ljust(12), "n".rjust(9), *(name.rjust(12) for name in COLUMNS))
     for n in sizes:
         runs = [("baseline", args.baseline_checkout)] if args.baseline_checkout and n in baseline_sizes else []
+        measured = {}
         for label, checkout in [*runs, ("this", here)]:
-            result = measure(checkout, n, args.chunk_size, args.fill)
+            result = measured[label] = measure(checkout, n, args.chunk_size, args.fill)
             cells = [result.get(name, "") for name in COLUMNS]
             shown = [f"{c:.3f}" if isinstance(c, float) else str(c) for c in cells]
             print(label.ljust(12), str(n).rjust(9), *(cell.rjust(12) for cell in shown), flush=True)
             if args.smoke:
                 print(json.dumps(result))
+        if "baseline" in measured and args.fill:
+            this, baseline = measured["this"]["fill_s"], measured["baseline"]["fill_s"]
+            ratio = this / baseline
+            print(f"n = {n}: writing every chunk, this / baseline = {ratio:.3f} ({this:.2f} s / {baseline:.2f} s)")
 
 
 if __name__ == "__main__":

@@ -773,8 +773,6 @@ class TrajectoryStore:
         shards of this chunk only, so writers of different chunks never share an object.
         With a ``fence`` (:class:`storage.lease.Fence`), each write first checks that this
         writer still holds the store's lease, and raises ``LeaseLost`` if not."""
-        import xarray as xr
-
         start, stop = self.chunk_bounds(chunk_index)
         n = stop - start
         horizon = self.spec.grid.horizon
@@ -783,53 +781,48 @@ class TrajectoryStore:
                 f"results: chunk {chunk_index} holds {n} scenarios of {horizon + 1} times, "
                 f"got x of shape {results.x.shape}"
             )
-        region = {"scenario": slice(start, stop)}
-        data = _results_dataset(results, horizon)
+        data = _results_variables(results, horizon)
         if self.layout != 1:  # layout 1 wrote the plan at creation
             draws = results.draws if results.draws is not None else self.scenario_draws(start, stop)
             if not np.array_equal(draws.scenario, self.spec.draw_ids(np.arange(start, stop))):
                 raise ValueError(f"results.draws: drawn for other scenarios than chunk {chunk_index}'s")
-            data["x0"] = (("scenario", "state"), draws.x0)
-            data["w"] = (("scenario", "param"), draws.w)
-            data["w_redraws"] = ("scenario", draws.w_redraws)
+            data |= {"x0": draws.x0, "w": draws.w, "w_redraws": draws.w_redraws}
+        status = np.asarray(results.status, dtype="i1")
+        # Straight into the arrays, each write one whole shard of this unit: the bytes xarray's
+        # region write gave, without its per-call store opening and encoding
+        # (benchmarks/store_layout.py --fill --baseline-checkout: the two side by side).
+        group = zarr.open_group(self.url, mode="r+", storage_options=self.storage_options, zarr_format=3)
+        rows = slice(start, stop)
         if fence is not None:
             fence.check(f"writing chunk {chunk_index}")
-        with consolidating_quietly():
-            data.to_zarr(self.url, region=region, storage_options=self.storage_options, zarr_format=3)
+        for name, values in data.items():
+            array = stored_array(group, name)
+            array[rows] = np.asarray(values, dtype=array.dtype)
         if fence is not None:
             fence.check(f"marking chunk {chunk_index} done")
-        status = np.asarray(results.status, dtype="i1")
-        with consolidating_quietly():
-            xr.Dataset({"status": ("scenario", status)}).to_zarr(
-                self.url, region=region, storage_options=self.storage_options, zarr_format=3
-            )
+        stored_array(group, "status")[rows] = status
         if self.layout == 1 or np.any(status == schema.PENDING):
             return  # a unit with a pending scenario stays to do
         if fence is not None:
             fence.check(f"committing chunk {chunk_index}")
-        group = zarr.open_group(self.url, mode="r+", storage_options=self.storage_options)
         codes = (schema.SOLVED, schema.SOLVED_ON_FALLBACK, schema.FAILED)
         stored_array(group, schema.WORK_UNIT_INDEX)[chunk_index] = [int(np.sum(status == code)) for code in codes]
 
 
-def _results_dataset(results: ChunkResults, horizon: int) -> xr.Dataset:
+def _results_variables(results: ChunkResults, horizon: int) -> dict[str, np.ndarray]:
     """A chunk's results as the store's variables (``u`` padded with NaN at the last time)."""
-    import xarray as xr
-
     n = results.x.shape[0]
     u_full = np.full((n, horizon + 1, results.u.shape[2]), np.nan)
     u_full[:, :horizon] = results.u
-    return xr.Dataset(
-        {
-            "x": (("scenario", "time", "state"), results.x),
-            "u": (("scenario", "time", "input"), u_full),
-            "y": (("scenario", "time", "output"), results.y),
-            "cost": ("scenario", np.asarray(results.cost, dtype="f8")),
-            "iterations": ("scenario", np.asarray(results.iterations, dtype="i4")),
-            "solve_time": ("scenario", np.asarray(results.solve_time, dtype="f8")),
-            "attempts": ("scenario", np.asarray(results.attempts, dtype="i1")),
-            "ipopt_status": ("scenario", np.asarray(results.ipopt_status, dtype="i1")),
-            "start": ("scenario", np.asarray(results.start, dtype="i1")),
-            "start_cost_spread": ("scenario", np.asarray(results.start_cost_spread, dtype="f8")),
-        }
-    )
+    return {
+        "x": np.asarray(results.x, dtype="f8"),
+        "u": u_full,
+        "y": np.asarray(results.y, dtype="f8"),
+        "cost": np.asarray(results.cost, dtype="f8"),
+        "iterations": np.asarray(results.iterations, dtype="i4"),
+        "solve_time": np.asarray(results.solve_time, dtype="f8"),
+        "attempts": np.asarray(results.attempts, dtype="i1"),
+        "ipopt_status": np.asarray(results.ipopt_status, dtype="i1"),
+        "start": np.asarray(results.start, dtype="i1"),
+        "start_cost_spread": np.asarray(results.start_cost_spread, dtype="f8"),
+    }
