@@ -334,12 +334,12 @@ def _timed_act(controller: Controller, observation: Observation, single: int, n_
 
 class _HeldReadings:
     """The hold policy for lost readings (a non-finite y_k, a sensor's dropout: what
-    :func:`closed_loop.simulation.measurement_faults` injects as NaN), the batch form of
-    ``learning.export.OutputFeedback``'s ``hold``: a controller that reads outputs applies
-    its last input again (before any, the middle of the bounds), and the lost reading is
-    never seen: the history holds the last good reading in its place.  The first reading
-    of a loop is taken good (its fault is dropped): a loop starts on a checked sensor,
-    and no controller has a reading to hold yet."""
+    :func:`closed_loop.simulation.measurement_faults` injects as NaN) in the batch loop: a
+    controller that reads outputs applies its last input again, as
+    ``learning.export.OutputFeedback``'s ``hold`` does, and never sees the lost reading:
+    the history holds the last good reading in its place (the runtime instead leaves the
+    reading out of its window).  The first reading of a loop is taken good (its fault is
+    dropped): a loop starts on a checked sensor, and no controller has a reading to hold."""
 
     def __init__(self, controllers: Sequence[Controller], single: int, horizon: int):
         self.reads = np.repeat([c.reads_outputs for c in controllers], single)
