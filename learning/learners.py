@@ -174,7 +174,8 @@ class FittedController:
         if self.target_kind != "classes":
             u = np.asarray(prediction, dtype=float).reshape(len(windows), -1)
             if self.bins is not None:  # a regressor of u snapped to the plant's classes (PolicyDesign.classes)
-                u = self.bins.inputs(self.bins.label(u))
+                finite = np.isfinite(u).all(axis=1, keepdims=True)  # a non-finite u stays so: the runtime refuses it
+                u = np.where(finite, self.bins.inputs(self.bins.label(np.where(finite, u, 0.0))), u)
         elif self.bins is None:
             raise ValueError("bins: a classifier's controller needs the InputBins that define its classes")
         else:

@@ -64,7 +64,10 @@ def test_prefect_form_has_a_default_and_a_description_for_every_field():
     assert list(form)[: len(CampaignSpec.model_fields)] == list(CampaignSpec.model_fields)
     for name, field in form.items():
         assert field.get("description"), name
-        assert "default" in field, name
+        # An empty default (None) shows as an empty field, not as null (flows/forms.py).
+        empty = GenerateConfig.model_fields[name].default is None
+        assert ("default" in field) != empty or "anyOf" in field, name
+    assert "default" not in form["horizon"] and form["horizon"]["type"] == "integer"
     assert form["chunk_size"]["default"] == 8 and form["chunk_size"]["minimum"] == 1
 
 

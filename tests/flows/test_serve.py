@@ -29,11 +29,28 @@ def test_every_form_speaks_to_a_control_engineer(served):
     capitalised names), no 'T | None' toggle but for the Slurm section, the plant a choice,
     and every deployment's defaults valid against its own form (the server checks runs
     against it)."""
+    import json
+    import subprocess
+    import sys
+
     from prefect.utilities.schema_tools.validation import validate
 
     from flows.forms import FORM_TITLES
-    from plants.model import available_models
 
+    # The plants a fresh process registers (this one may hold plants earlier tests registered).
+    listed = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import json; from plants.model import available_models; print(json.dumps(available_models()))",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    builtin = set(json.loads(listed.stdout.strip().splitlines()[-1]))
+    assert {"parallel_reactor", "cstr", "van_der_pol"} <= builtin
     _, deployments, _ = served
     for deployment_name, deployment in deployments.items():
         schema = deployment.parameter_openapi_schema
@@ -44,7 +61,7 @@ def test_every_form_speaks_to_a_control_engineer(served):
                 assert any("$ref" in branch for branch in field["anyOf"]), where
         models = [field for _, name, field in _form_fields(schema) if name == "model"]
         for field in models:
-            assert set(available_models()) <= set(field["enum"]), deployment_name
+            assert builtin <= set(field["enum"]), deployment_name
             assert field["default"] in field["enum"], deployment_name
         validate(deployment.parameters, schema, raise_on_error=True)
     generate = deployments["generate/generate"].parameter_openapi_schema["definitions"]["GenerateConfig"]
