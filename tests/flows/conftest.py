@@ -184,3 +184,19 @@ def served(prefect_server, tmp_path_factory):
                 _SERVING.remove(process)
             stop_process_group(process, signal.SIGINT, timeout=30)
     assert process.returncode is not None
+
+
+@pytest.fixture
+def isolated_plants(monkeypatch):
+    """Nothing trusted or imported beforehand, and whatever a test registers, imports or
+    trusts undone after it (the built-in plants loaded first, so the copy holds them)."""
+    import plants.model
+    from plants.model import MODEL_PATHS_ENV, TRUSTED_MODELS_ENV
+
+    monkeypatch.setenv(TRUSTED_MODELS_ENV, "")
+    monkeypatch.setenv(MODEL_PATHS_ENV, "")
+    plants.model.available_models()
+    monkeypatch.setattr(plants.model, "_REGISTRY", dict(plants.model._REGISTRY))
+    monkeypatch.setattr(plants.model, "_IMPORTED", {})
+    monkeypatch.setattr(plants.model, "_SOURCES", {})
+    monkeypatch.setattr(plants.model, "_TRUSTED", set())

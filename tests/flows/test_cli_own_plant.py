@@ -10,13 +10,13 @@ from typer.testing import CliRunner
 
 import plants.model
 from flows.cli import app
-from plants.model import MODEL_PATHS_ENV, TRUSTED_MODELS_ENV
+from plants.model import TRUSTED_MODELS_ENV
 
 OWN = "own_oscillator:PLANT"
 
 
 @pytest.fixture
-def own_plant(tmp_path, monkeypatch):
+def own_plant(tmp_path, monkeypatch, isolated_plants):
     """A module outside the repo defining a plant (the Van der Pol oscillator renamed),
     importable from its directory; the registry and the trust list restored afterwards."""
     source = tmp_path / "plant_code"
@@ -33,13 +33,6 @@ def own_plant(tmp_path, monkeypatch):
         )
     )
     monkeypatch.syspath_prepend(str(source))
-    monkeypatch.setenv(TRUSTED_MODELS_ENV, "")
-    monkeypatch.setenv(MODEL_PATHS_ENV, "")
-    plants.model.available_models()  # the built-in plants loaded first: the copy holds them
-    monkeypatch.setattr(plants.model, "_REGISTRY", dict(plants.model._REGISTRY))
-    monkeypatch.setattr(plants.model, "_IMPORTED", {})
-    monkeypatch.setattr(plants.model, "_SOURCES", {})
-    monkeypatch.setattr(plants.model, "_TRUSTED", set())
     return OWN
 
 

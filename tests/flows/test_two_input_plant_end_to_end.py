@@ -14,7 +14,6 @@ import textwrap
 import pytest
 from typer.testing import CliRunner
 
-import plants.model
 from flows.cli import app
 from plants.model import MODEL_PATHS_ENV, TRUSTED_MODELS_ENV
 
@@ -52,18 +51,11 @@ print(json.dumps(stepped))
 
 
 @pytest.fixture
-def reproduced(tmp_path, monkeypatch, prefect_server):
+def reproduced(tmp_path, monkeypatch, prefect_server, isolated_plants):
     source = tmp_path / "plant_code"
     source.mkdir()
     (source / "two_pumps.py").write_text(textwrap.dedent(PLANT_MODULE))
     monkeypatch.syspath_prepend(str(source))
-    monkeypatch.setenv(TRUSTED_MODELS_ENV, "")
-    monkeypatch.setenv(MODEL_PATHS_ENV, "")
-    plants.model.available_models()  # the built-in plants loaded first: the copy holds them
-    monkeypatch.setattr(plants.model, "_REGISTRY", dict(plants.model._REGISTRY))
-    monkeypatch.setattr(plants.model, "_IMPORTED", {})
-    monkeypatch.setattr(plants.model, "_SOURCES", {})
-    monkeypatch.setattr(plants.model, "_TRUSTED", set())
     out = tmp_path / "repro"
     sizes = tmp_path / "sizes.yaml"
     sizes.write_text("horizon: 20\nM: 2\nm_values: [4, 8]\n")
