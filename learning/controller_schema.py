@@ -5,9 +5,10 @@ classes, estimator type, a regressor's leaves inside the bounds).
 
 Every refusal is one ``ValueError`` line naming the field and what is allowed.  What
 passes gives :func:`checked_input` its guarantee: a classifier's inputs are class values
-inside the bounds, a forest regressor's are averages of leaf values inside the bounds,
-so an input outside the plant's bounds (or not finite) cannot be returned; it is still
-checked at every step.
+inside the bounds, a forest regressor's are averages of leaf values inside the bounds
+(up to the rounding of a leaf's own average, :data:`LEAF_ROUNDING`; the runtime clips the
+forest's mean to U, as sklearn's sums round), so an input outside the plant's bounds (or
+not finite) cannot be returned; it is still checked at every step.
 """
 
 from __future__ import annotations
@@ -254,14 +255,21 @@ def _check_classes(description: ControllerDescription, estimator) -> None:
         )
 
 
+#: How far outside U, as a fraction of U's width, a leaf value may lie: a leaf is the mean of
+#: training inputs inside U, and a mean of many inputs on a bound rounds a few ulps past it
+#: (0.44900000000000007 for 0.449).  Anything farther is not rounding.
+LEAF_ROUNDING = 1e-9
+
+
 def _check_leaves(forest, lower: np.ndarray, upper: np.ndarray, n_u: int) -> None:
+    slack = LEAF_ROUNDING * (upper - lower)
     outputs = getattr(forest, "n_outputs_", None)
     if outputs != n_u:
         raise ControllerRefused(f"model.skops: a regressor of {n_u} inputs must have n_outputs_ = {n_u}, got {outputs}")
     for index, tree in enumerate(forest.estimators_):
         leaves = tree.tree_.children_left == -1
         values = np.asarray(tree.tree_.value)[leaves, :, 0]  # (leaves, n_u)
-        if np.any(values < lower) or np.any(values > upper):
+        if np.any(values < lower - slack) or np.any(values > upper + slack):
             raise ControllerRefused(f"model.skops: tree {index} has leaf inputs outside [{lower}, {upper}]")
 
 

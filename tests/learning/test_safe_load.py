@@ -245,6 +245,38 @@ def test_a_regressor_with_leaves_outside_the_bounds_is_refused(tmp_path):
     one_line_refusal(directory, r"tree 0 has leaf inputs outside \[\[0.049\], \[0.449\]\]")
 
 
+def _forest_with_leaves_on_the_bounds(offset: float):
+    """A regressor whose first leaf lies ``offset`` past U's upper bound, its second as far
+    below the lower: a mean of training inputs on a bound rounds a few ulps past it."""
+    from sklearn.ensemble import RandomForestRegressor
+
+    windows = np.random.default_rng(0).uniform(0, 0.2, size=(50, 4))
+    inputs = np.where(windows[:, 0] > 0.1, 0.449, 0.049)
+    forest = RandomForestRegressor(n_estimators=2, max_leaf_nodes=4, random_state=0).fit(windows, inputs)
+    tree = forest.estimators_[0].tree_
+    state = tree.__getstate__()
+    leaves = np.flatnonzero(state["nodes"]["left_child"] == -1)
+    state["values"][leaves[0]] = 0.449 + offset
+    state["values"][leaves[1]] = 0.049 - offset
+    tree.__setstate__(state)
+    return forest
+
+
+def test_a_regressor_whose_leaves_round_past_the_bounds_loads_and_steps_inside_them(tmp_path):
+    """reproduce --scale quick's forest had leaves at 0.44900000000000007: the mean of inputs
+    on the bound, rounded.  That is not a tampered forest: it loads, and its inputs stay in U."""
+    forest = _forest_with_leaves_on_the_bounds(np.spacing(0.449))
+    directory = _export_estimator(forest, tmp_path, "rounded", learner="rf_regressor", target_kind="inputs", bins=None)
+    feedback = OutputFeedback(load_controller(directory))
+    inputs = np.array([feedback.step(value) for value in np.linspace(0.0, 0.2, 30)])
+    assert np.all((inputs >= 0.049) & (inputs <= 0.449))
+    far = _forest_with_leaves_on_the_bounds(1e-6)
+    one_line_refusal(
+        _export_estimator(far, tmp_path, "far", learner="rf_regressor", target_kind="inputs", bins=None),
+        r"tree 0 has leaf inputs outside",
+    )
+
+
 class _NotANumber:
     """An estimator that answers NaN: what the load's checks exclude, here built by hand."""
 
