@@ -1,7 +1,10 @@
 """The committed template of the store contract (storage/template.py): the store the code
-creates agrees with it field by field, and the comparison names what differs."""
+creates agrees with it field by field, the comparison names what differs, and
+docs/architecture.md's store table lists the template's variables, coordinates and
+attributes."""
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -9,6 +12,10 @@ import pytest
 
 from storage import schema, template
 from storage.store import ROOT_METADATA
+
+ROOT = Path(__file__).resolve().parents[2]
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+CONTRACT_SECTION = "## The store contract"
 
 
 @pytest.fixture(scope="module")
@@ -98,3 +105,74 @@ def test_writing_the_template_again_gives_the_same_bytes(tmp_path):
     assert sorted(path.relative_to(tmp_path / "campaign.zarr") for path in written) == committed
     for relative in committed:
         assert (tmp_path / "campaign.zarr" / relative).read_bytes() == (template.TEMPLATE / relative).read_bytes()
+
+
+# -- docs/architecture.md ---------------------------------------------------------------
+
+
+def contract_section() -> list[str]:
+    """The lines of docs/architecture.md's section on the store contract."""
+    lines = ARCHITECTURE.read_text().splitlines()
+    start = lines.index(CONTRACT_SECTION)
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return lines[start + 1 : end]
+
+
+def documented_variables(section: list[str]) -> dict[str, tuple[str, ...]]:
+    """Variable -> dims of the section's first table (a row may name several variables)."""
+    start = next(i for i, line in enumerate(section) if line.startswith("|"))
+    rows = []
+    for line in section[start + 2 :]:  # past the header and its separator
+        if not line.startswith("|"):
+            break
+        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+    return {
+        name: tuple(dim.strip() for dim in dims.strip("()").split(","))
+        for names, dims, *_ in rows
+        for name in re.findall(r"`([^`]+)`", names)
+    }
+
+
+def documented_names(section: list[str], label: str) -> set[str]:
+    """The code-formatted names of the sentence that begins with ``label`` in the section's
+    paragraph that begins with "Coordinates", parenthesised remarks left out."""
+    paragraphs = [" ".join(paragraph.split("\n")) for paragraph in "\n".join(section).split("\n\n")]
+    paragraph = next(paragraph for paragraph in paragraphs if paragraph.startswith("Coordinates"))
+    text = paragraph[paragraph.index(label) + len(label) :]
+    sentence = re.split(r"\.(\s|$)", text, maxsplit=1)[0]
+    return set(re.findall(r"`([^`]+)`", re.sub(r"\([^)]*\)", "", sentence)))
+
+
+def template_members() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]]]:
+    """(data variables, coordinates) of the template, each name -> its dims."""
+    arrays = {
+        name: tuple(document["dimension_names"])
+        for name, document in template.contract(template.TEMPLATE).items()
+        if name != template.ROOT_NAME
+    }
+    coordinates = {name: dims for name, dims in arrays.items() if dims == (name,)}
+    return {name: dims for name, dims in arrays.items() if name not in coordinates}, coordinates
+
+
+def test_the_architecture_store_table_lists_the_templates_variables_and_dims():
+    variables, _ = template_members()
+    documented = documented_variables(contract_section())
+    assert documented == variables, (
+        f"{ARCHITECTURE.name}, {CONTRACT_SECTION[3:]!r}: the table's variables and dims must be the "
+        f"template's ({template.TEMPLATE}); missing {sorted(set(variables) - set(documented))}, "
+        f"not in the store {sorted(set(documented) - set(variables))}, other dims "
+        f"{sorted(name for name in set(variables) & set(documented) if variables[name] != documented[name])}"
+    )
+
+
+def test_the_architecture_store_section_lists_the_templates_coordinates_and_attributes():
+    section = contract_section()
+    _, coordinates = template_members()
+    attributes = template.contract(template.TEMPLATE)[template.ROOT_NAME]["attributes"]
+    for label, expected in (("Coordinates", set(coordinates)), ("Attributes:", set(attributes))):
+        documented = documented_names(section, label)
+        assert documented == expected, (
+            f"{ARCHITECTURE.name}, {CONTRACT_SECTION[3:]!r}: {label!r} must list the template's names "
+            f"({template.TEMPLATE}); missing {sorted(expected - documented)}, not in the store "
+            f"{sorted(documented - expected)}"
+        )
