@@ -21,7 +21,7 @@ from pydantic import ConfigDict, Field, model_validator
 
 from closed_loop.estimation import KalmanSettings
 from flows.config import ClusterOptions
-from flows.generate import task_runner_for, workers_report_here
+from flows.generate import stage_started, task_runner_for, unit_finished, workers_report_here
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
 from plants.model import get_model
@@ -174,6 +174,7 @@ def _fit_feedbacks(runner, config: BaselinesConfig) -> dict:
 
 def _run_chunks(runner, config: BaselinesConfig, todo: list[tuple[str, list[int]]], manifest, context, settings):
     """One task per chunk left to record; their summaries as they finish."""
+    stage_started("every controller on the validation cloud (baselines)", total=len(todo))
     futures = [
         runner.submit(
             baseline_chunk_task,
@@ -190,7 +191,11 @@ def _run_chunks(runner, config: BaselinesConfig, todo: list[tuple[str, list[int]
         )
         for key, chunk in todo
     ]
-    return [future.result() for future in as_completed(futures)]
+    summaries = []
+    for future in as_completed(futures):
+        summaries.append(future.result())
+        unit_finished()
+    return summaries
 
 
 @flow(

@@ -95,10 +95,17 @@ def _notify(event: str, payload: dict) -> None:
             pass
 
 
-def stage_started(name: str, total: int | None = None) -> None:
+def stage_started(name: str, total: int | None = None, unit: str = "chunks") -> None:
     """Tell this process's listeners that a stage without chunk events of its own began
-    (reproduce's sweep, deployable, baselines, report): ``"stage"`` with ``{"name", "total"}``."""
-    _notify("stage", {"name": name, "total": total})
+    (the sweep's cells, the deployable controller, the baselines' and the certificate's
+    closed loops, the report): ``"stage"`` with ``{"name", "total", "unit"}``; a stage with
+    a ``total`` counts its units by :func:`unit_finished`."""
+    _notify("stage", {"name": name, "total": total, "unit": unit})
+
+
+def unit_finished() -> None:
+    """One unit of the stage last started finished (a sweep cell, a closed-loop chunk)."""
+    _notify("chunk", {"ok": True})
 
 
 def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:

@@ -378,7 +378,6 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     stores = _campaigns(config, timings)
     started = time.perf_counter()
-    stage_started(f"sweep over m = {config.m_values}")
     results = _paper_sweep(config, stores, out, scale["seeds"])
     timings["sweep"] = time.perf_counter() - started
     started = time.perf_counter()
@@ -396,7 +395,6 @@ def _reproduce(config: ReproduceConfig) -> dict[str, Any]:
     baselines_url = None
     if config.baselines:
         started = time.perf_counter()
-        stage_started("every controller on the validation cloud (baselines)")
         baselines_url = _every_controller(config, stores, out, scale)
         timings["baselines"] = time.perf_counter() - started
     stage_started("report and dashboard export")

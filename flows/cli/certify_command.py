@@ -11,6 +11,7 @@ from flows.cli.errors import user_errors
 from flows.cli.generate_command import with_prefect
 from flows.cli.layering import SHOW_CONFIG, check_cluster, config_option, layered_config, show_if_asked
 from flows.cli.options import CLUSTER, DASK_ADDRESS, WORKERS, ClusterKind
+from flows.cli.progress import live_progress
 from flows.cli.session import app
 from flows.cli.signals import resumable
 from flows.cli.tables import print_certify_summary
@@ -64,6 +65,6 @@ def certify(
     show_if_asked(cfg, show_config)
     check_cluster(cfg)
     with resumable("certify", lambda: f"run the same command to resume (stores and records under {cfg.out})"):
-        with with_prefect("certify"):
+        with with_prefect("certify"), live_progress():
             summary = certify_flow(cfg)
     print_certify_summary(summary)

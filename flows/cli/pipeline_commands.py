@@ -12,7 +12,7 @@ from flows.cli.errors import user_errors
 from flows.cli.generate_command import with_prefect
 from flows.cli.layering import SHOW_CONFIG, check_cluster, config_option, layered_config, show_if_asked
 from flows.cli.options import CLUSTER, DASK_ADDRESS, WORKERS, ClusterKind
-from flows.cli.progress import stage_progress
+from flows.cli.progress import live_progress
 from flows.cli.session import app
 from flows.cli.signals import resumable
 from flows.cli.tables import print_aggregate_summary, print_reproduce_summary
@@ -84,7 +84,6 @@ def reproduce(
 
     Without PREFECT_API_URL it runs on Prefect's temporary local server.
     """
-    from flows.generate import listening
     from flows.reproduce import ReproduceConfig
     from flows.reproduce import reproduce as reproduce_flow
 
@@ -95,7 +94,7 @@ def reproduce(
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: {out} is a file; give a directory (created if missing)")
     with resumable("reproduce", lambda: f"run the same command to resume (stores under {out}/stores)"):
-        with with_prefect("reproduce"), stage_progress() as on_event, listening(on_event):
+        with with_prefect("reproduce"), live_progress():
             summary = reproduce_flow(cfg)
     print_reproduce_summary(summary, cfg)
 
@@ -172,7 +171,7 @@ def aggregate(
 
     cfg, stored_model = _aggregate_config(ctx, config, show_config)
     resume = f"run the same command to resume (relabel stores under {Path(cfg.out)}/stores)"
-    with resumable("aggregate", lambda: resume), with_prefect("aggregate"):
+    with resumable("aggregate", lambda: resume), with_prefect("aggregate"), live_progress():
         summary = aggregate_flow(cfg)
     print_aggregate_summary(summary, cfg, stored_model)
 

@@ -38,24 +38,24 @@ class StageProgress:
     def __init__(self, progress: Progress | None) -> None:
         self.progress = progress
         self.bar = None
-        self.name, self.total, self.done, self.failed = "", 0, 0, 0
+        self.name, self.total, self.done, self.failed, self.unit = "", 0, 0, 0, "chunks"
         self.started = self.last_line = time.monotonic()
 
     def __call__(self, event: str, payload: dict) -> None:
         if event == "planned":
-            self._open(payload["store"].rstrip("/").rsplit("/", 1)[-1], len(payload["pending"]))
+            self._open(payload["store"].rstrip("/").rsplit("/", 1)[-1], len(payload["pending"]), "chunks")
         elif event == "stage":
-            self._open(payload["name"], payload.get("total"))
+            self._open(payload["name"], payload.get("total"), payload.get("unit", "chunks"))
         elif event == "chunk":
             self.done += 1
             self.failed += not payload.get("ok", True)
             self._show(final=self.done == self.total)
 
-    def _open(self, name: str, total: int | None) -> None:
-        self.name, self.total, self.done, self.failed = name, total or 0, 0, 0
+    def _open(self, name: str, total: int | None, unit: str) -> None:
+        self.name, self.total, self.done, self.failed, self.unit = name, total or 0, 0, 0, unit
         self.started = self.last_line = time.monotonic()
         if self.progress is None:
-            say(f"{name}: started" + (f", {total} chunks" if total else ""))
+            say(f"{name}: started" + (f", {total} {unit}" if total else ""))
             return
         if self.bar is not None:
             self.progress.stop_task(self.bar)
@@ -68,14 +68,14 @@ class StageProgress:
         now = time.monotonic()
         if final or now - self.last_line >= PLAIN_LINE_EVERY_S:
             self.last_line = now
-            say(plain_line(self.name, self.done, self.failed, self.total, now - self.started))
+            say(plain_line(self.name, self.done, self.failed, self.total, now - self.started, self.unit))
 
 
-def plain_line(name: str, done: int, failed: int, total: int, elapsed: float) -> str:
+def plain_line(name: str, done: int, failed: int, total: int, elapsed: float, unit: str = "chunks") -> str:
     """``name: 3/8 chunks (1 failed), 0.40/s, ETA 12 s`` (the ETA once the rate is known)."""
     rate = done / elapsed if elapsed > 0 else 0.0
     eta = f", ETA {(total - done) / rate:.0f} s" if rate > 0 and total > done else ""
-    return f"{name}: {done}/{total} chunks ({failed} failed), {rate:.2f}/s{eta}"
+    return f"{name}: {done}/{total} {unit} ({failed} failed), {rate:.2f}/s{eta}"
 
 
 @contextmanager
@@ -95,3 +95,13 @@ def stage_progress():
     )
     with Progress(*columns, console=console, transient=False) as progress:
         yield StageProgress(progress)
+
+
+@contextmanager
+def live_progress():
+    """Every stage of the flows this process runs, shown as it goes (reproduce, certify,
+    aggregate: their campaigns' chunks and their own stages' units)."""
+    from flows.generate import listening  # Prefect: only once a flow runs
+
+    with stage_progress() as on_event, listening(on_event):
+        yield

@@ -18,11 +18,16 @@ def test_plain_progress_prints_at_a_bounded_rate(capsys, monkeypatch):
     stages("planned", {"pending": list(range(100)), "n_chunks": 100, "store": "memory://runs/train.zarr"})
     for chunk in range(100):
         stages("chunk", {"chunk": chunk, "ok": chunk != 7})
-    stages("stage", {"name": "sweep over m = [4, 8]", "total": None})
+    stages("stage", {"name": "deployable controller", "total": None})
+    stages("stage", {"name": "sweep cells", "total": 2, "unit": "cells"})
+    stages("chunk", {"ok": True})
+    stages("chunk", {"ok": True})
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "train.zarr: started, 100 chunks"
     assert lines[1].startswith("train.zarr: 100/100 chunks (1 failed)")
-    assert lines[2:] == ["sweep over m = [4, 8]: started"]
+    assert lines[2:4] == ["deployable controller: started", "sweep cells: started, 2 cells"]
+    assert lines[4].startswith("sweep cells: 2/2 cells (0 failed)")
+    assert len(lines) == 5
 
 
 def test_chunk_counts_name_the_scenarios_right():

@@ -5,6 +5,7 @@ stepped in a fresh process, as a user would."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -67,6 +68,8 @@ def reproduced(own_plant, tmp_path, prefect_server):  # noqa: F811 - the fixture
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
     assert "deployable controller (" in " ".join(result.output.split())  # rich wraps at 80 columns
+    # Live progress of the stages with units of their own, as the campaigns' chunks.
+    assert re.search(r"^sweep cells: (\d+)/\1 cells \(0 failed\)", result.output, re.MULTILINE), result.output
     return out / "controllers" / "deployable", tmp_path / "plant_code"
 
 
