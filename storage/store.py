@@ -33,7 +33,7 @@ import tempfile
 import threading
 import uuid
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -421,24 +421,33 @@ def _write_template(where: str, ds: xr.Dataset, encoding: dict) -> None:
         ds.to_zarr(where, mode="w-", compute=False, zarr_format=3, encoding=encoding)
 
 
-def _create_local(path: str, ds: xr.Dataset, encoding: dict) -> None:
-    """The template under a temporary name beside ``path``, then one rename: a creation
-    cut off leaves no store (its temporary directory goes too, unless the process was
-    killed), and of two creators one rename wins while the other finds the store."""
+def renamed_into_place(path: str, write: Callable[[str], object]) -> None:
+    """``write(temporary)`` fills a directory beside ``path``, then one rename puts it at
+    ``path``: a write cut off leaves nothing there (its temporary directory goes too, unless
+    the process was killed), and of two writers one rename wins while the other gets
+    FileExistsError."""
     path = os.path.abspath(path)
     parent = os.path.dirname(path)
     os.makedirs(parent, exist_ok=True)
     building = os.path.join(parent, f".{os.path.basename(path)}.creating-{uuid.uuid4().hex[:12]}")
     try:
-        _write_template(building, ds, encoding)
+        write(building)
         try:
             os.rename(building, path)  # atomic; replaces an empty directory, never a full one
         except OSError as error:
             if error.errno in (errno.ENOTEMPTY, errno.EEXIST):
-                raise FileExistsError(f"store: {path} already holds a store; nothing was written") from None
+                raise FileExistsError(f"{path}: already exists; nothing was written") from None
             raise
     finally:
         shutil.rmtree(building, ignore_errors=True)
+
+
+def _create_local(path: str, ds: xr.Dataset, encoding: dict) -> None:
+    """The template, whole or not at all (:func:`renamed_into_place`)."""
+    try:
+        renamed_into_place(path, lambda where: _write_template(where, ds, encoding))
+    except FileExistsError:
+        raise FileExistsError(f"store: {os.path.abspath(path)} already holds a store; nothing was written") from None
 
 
 def _create_remote(fs, path: str, ds: xr.Dataset, encoding: dict) -> None:
