@@ -3,7 +3,7 @@
 One task fits the window feedbacks (learned, learned + clock k, the paper's nominal
 learner; exported under ``<out>/controllers/``), then one task per chunk of validation
 scenarios runs all controllers on them in one closed loop (tasks.baselines); the NMPCs
-solve their NLPs on line.  Each chunk's record lands under ``<out>/chunks/``, recorded
+solve their NLPs on line.  Each chunk's Dataset lands under ``<out>/chunks/``, recorded
 chunks are reused, and ``<out>/baselines.zarr`` is rebuilt from all of them.  A chunk's
 costs are a function of its scenarios only, so the Dataset's costs do not depend on the
 chunk size or the workers; the time per step of a batched controller does.
@@ -25,7 +25,7 @@ from flows.generate import task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
 from plants.model import get_model
-from storage.baselines import chunk_key, has_trajectories, load_chunk, write_baselines
+from storage.baselines import chunk_key, chunk_recorded, open_chunk, write_baselines
 from storage.store import TrajectoryStore
 from storage.training import check_window_lengths
 from tasks.baselines import usable_scenarios
@@ -217,10 +217,8 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
             "nominal": _store_context(config.nominal_store),
         }
         keys = [chunk_key(context, chunk) for chunk in chunks]
-        # A record from before the closed loops were kept is computed again (same costs).
-        todo = [
-            (key, chunk) for key, chunk in zip(keys, chunks, strict=True) if not has_trajectories(load_chunk(out, key))
-        ]
+        # A chunk recorded in an older layout (a JSON record) is computed again (same costs).
+        todo = [(key, chunk) for key, chunk in zip(keys, chunks, strict=True) if not chunk_recorded(out, key)]
         n_scenarios = sum(len(chunk) for chunk in chunks)
         get_run_logger().info(
             "%d scenarios in %d chunks, %d already recorded", n_scenarios, len(chunks), len(chunks) - len(todo)
@@ -228,7 +226,7 @@ def baselines(config: BaselinesConfig) -> dict[str, Any]:
         closed_loop_started = time.perf_counter()
         summaries = _run_chunks(runner, config, todo, manifest, context, settings)
         timings["closed loops"] = time.perf_counter() - closed_loop_started
-    url = write_baselines(out, [load_chunk(out, key) for key in keys])
+    url = write_baselines(out, [open_chunk(out, key) for key in keys])
     timings["total"] = time.perf_counter() - started
     return {
         "results": url,

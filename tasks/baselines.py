@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from closed_loop.baselines import LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
+from closed_loop.baselines import BaselineRun, LearnedFeedback, NmpcSettings, nmpc_machinery, run_baselines
 from closed_loop.features import FeatureMap
 from closed_loop.feedback import output_noise
 from closed_loop.simulation import MeasurementFaults, measurement_faults
@@ -25,7 +25,7 @@ from learning.export import export_controller, load_controller
 from learning.learners import PolicyDesign
 from plants.model import get_model
 from storage import schema
-from storage.baselines import save_chunk
+from storage.baselines import chunk_dataset, save_chunk_dataset
 from storage.results import load_record, save_record
 from storage.store import TrajectoryStore
 from tasks.evaluation import fit_on_store, fit_policy_on_store
@@ -204,7 +204,7 @@ def run_chunk(
     key: str,
     context: dict,
 ) -> dict:
-    """Every controller on the validation ``scenarios``; writes the chunk's record under
+    """Every controller on the validation ``scenarios``; writes the chunk's Dataset under
     ``directory`` (storage.baselines) and returns a summary, no arrays."""
     started = time.perf_counter()
     ideal, nominal, plant, (horizon, dt, substeps) = paired_scenarios(ideal_url, nominal_url, scenarios)
@@ -230,27 +230,26 @@ def run_chunk(
         {"feedbacks": feedbacks, "settings": nmpc, "horizon": horizon, "dt": dt, "substeps": substeps},
     )
     run = run_baselines(*loops[0], **loops[1], machinery=machinery, output_noise=noise)
-    record = _chunk_record(run, ideal, scenarios, context)
+    dropout = None
     if dropout_rate > 0:
-        record["under_dropout"] = _under_dropout(loops, machinery, dropout_rate, noise_seed, scenarios, noise)
-    record |= {"build_seconds": build_seconds, "seconds": time.perf_counter() - started}
-    save_chunk(directory, key, record)
+        dropout = (dropout_rate, _under_dropout(loops, machinery, dropout_rate, noise_seed, scenarios, noise))
+    save_chunk_dataset(directory, key, chunk_dataset(run, ideal, context, dropout))
     return {
         "key": key,
         "scenarios": len(scenarios),
-        "seconds": record["seconds"],
+        "seconds": time.perf_counter() - started,
         "build_seconds": build_seconds,
-        "failed_solves": int(sum(sum(v) for v in record["failed_solves"].values())),
-        "failed_estimates": int(sum(sum(v) for v in record["failed_estimates"].values())),
+        "failed_solves": int(sum(v.sum() for v in run.failed_solves.values())),
+        "failed_estimates": int(sum(v.sum() for v in run.failed_estimates.values())),
     }
 
 
-def _under_dropout(loops: tuple, machinery, rate: float, seed: int, scenarios: list[int], noise) -> dict:
+def _under_dropout(loops: tuple, machinery, rate: float, seed: int, scenarios: list[int], noise) -> BaselineRun:
     """The controllers that read outputs again, each reading lost at ``rate`` (the faults
-    of (seed, scenario id), on top of the noise) and held: their costs and held steps."""
+    of (seed, scenario id), on top of the noise) and held."""
     plant, horizon = loops[0][0], loops[1]["horizon"]
     faults = measurement_faults(MeasurementFaults(dropout_rate=rate), seed, scenarios, horizon, plant.n_y)
-    run = run_baselines(
+    return run_baselines(
         *loops[0],
         **loops[1],
         machinery=machinery,
@@ -258,39 +257,3 @@ def _under_dropout(loops: tuple, machinery, rate: float, seed: int, scenarios: l
         output_feedback_only=True,
         hold_lost_readings=True,
     )
-    return {
-        "rate": rate,
-        "cost": {n: r.cost.tolist() for n, r in run.results.items()},
-        "held_steps": {n: r.held_steps.tolist() for n, r in run.results.items() if r.held_steps is not None},
-    }
-
-
-def _chunk_record(run, ideal, scenarios: list[int], context: dict) -> dict:
-    """A chunk's record (storage.baselines): every controller's costs, failures, step times
-    and closed loops on the chunk's scenarios."""
-    names = list(run.results)
-    zeros = [0] * len(scenarios)
-    return {
-        "context": context,
-        "scenario": [int(s) for s in scenarios],
-        "J_ideal": ideal["cost"].values.tolist(),
-        "controllers": names,
-        "knows": run.knows(),
-        "cost": {n: r.cost.tolist() for n, r in run.results.items()},
-        "left_validity": {n: r.left_validity.tolist() for n, r in run.results.items()},
-        "failed_solves": {n: run.failed_solves[n].tolist() if n in run.failed_solves else zeros for n in names},
-        "failed_estimates": {
-            n: run.failed_estimates[n].tolist() if n in run.failed_estimates else zeros for n in names
-        },
-        "step_seconds": {n: r.step_seconds.tolist() for n, r in run.results.items()},
-        # The closed loops themselves: cheap beside the solves, and what the dashboard draws.
-        "time": ideal["time"].values.tolist(),
-        "names": {
-            "state": [str(v) for v in ideal["state"].values],
-            "input": [str(v) for v in ideal["input"].values],
-            "output": [str(v) for v in ideal["output"].values],
-        },
-        "x": {n: r.x.tolist() for n, r in run.results.items()},
-        "u": {n: r.u.tolist() for n, r in run.results.items()},
-        "y": {n: r.y.tolist() for n, r in run.results.items()},
-    }

@@ -66,7 +66,7 @@ BASELINES_SETTINGS = {"every": 10, "sigma_y": 1e-3, "mode": "per_horizon", "comp
 def make_baselines(root):
     """``<root>/baselines``, as the baselines flow writes it (its tasks' functions, in this
     process): every controller on the 8 validation scenarios in two chunks."""
-    from storage.baselines import chunk_key, load_chunk, write_baselines
+    from storage.baselines import chunk_key, open_chunk, write_baselines
     from tasks.baselines import fit_feedbacks, run_chunk, usable_scenarios
 
     stores = {name: str(root / "stores" / f"{name}.zarr") for name in ("train", "ideal", "nominal")}
@@ -82,7 +82,7 @@ def make_baselines(root):
         key = chunk_key(context, chunk)
         run_chunk(stores["ideal"], stores["nominal"], chunk, manifest, BASELINES_SETTINGS, str(out), key, context)
         keys.append(key)
-    return write_baselines(out, [load_chunk(out, key) for key in keys])
+    return write_baselines(out, [open_chunk(out, key) for key in keys])
 
 
 @pytest.fixture(scope="session")
