@@ -77,29 +77,34 @@ def load_cell(results_dir, key: str) -> dict | None:
 
 
 def assemble(records: list[dict]) -> xr.Dataset:
-    """The Dataset of ``records`` (each with the GRID_DIMS, scalars and per-scenario costs)."""
+    """The Dataset of ``records`` (each with the GRID_DIMS, scalars and per-scenario costs):
+    a table of cells unstacked onto the grid, NaN where a cell has no record."""
     if not records:
         raise ValueError("records: nothing to assemble")
-    axes = {dim: sorted({r["cell"][dim] for r in records}) for dim in GRID_DIMS}
     scenarios = np.asarray(records[0]["scenario"], dtype=np.int64)
-    shape = tuple(len(axes[d]) for d in GRID_DIMS)
-    scalars = {name: np.full(shape, np.nan) for name in SCALAR_VARIABLES}
-    per_scenario = {name: np.full(shape + (scenarios.size,), np.nan) for name in PER_SCENARIO_VARIABLES}
-    for record in records:
-        if not np.array_equal(record["scenario"], scenarios):
-            raise ValueError("records: cells were evaluated on different validation scenarios")
-        index = tuple(axes[d].index(record["cell"][d]) for d in GRID_DIMS)
-        for name in SCALAR_VARIABLES:
-            scalars[name][index] = record["metrics"].get(name, np.nan)
-        for name in PER_SCENARIO_VARIABLES:
-            per_scenario[name][index] = record[name]
-    coords = {dim: np.asarray(values, dtype=object if dim == "learner" else None) for dim, values in axes.items()}
-    coords["validation_scenario"] = scenarios
-    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {
-        name: (GRID_DIMS, values) for name, values in scalars.items()
-    }
-    data.update({name: (GRID_DIMS + ("validation_scenario",), values) for name, values in per_scenario.items()})
-    ds = xr.Dataset(data, coords=coords)
+    if any(not np.array_equal(record["scenario"], scenarios) for record in records):
+        raise ValueError("records: cells were evaluated on different validation scenarios")
+    if len({tuple(record["cell"][dim] for dim in GRID_DIMS) for record in records}) != len(records):
+        raise ValueError("records: a cell is recorded more than once")
+    cells = xr.Dataset(
+        {
+            name: ("cell", np.asarray([record["metrics"].get(name, np.nan) for record in records], dtype=float))
+            for name in SCALAR_VARIABLES
+        }
+        | {
+            name: (("cell", "validation_scenario"), np.asarray([record[name] for record in records], dtype=float))
+            for name in PER_SCENARIO_VARIABLES
+        },
+        coords={
+            dim: (
+                "cell",
+                np.asarray([record["cell"][dim] for record in records], dtype=object if dim == "learner" else None),
+            )
+            for dim in GRID_DIMS
+        }
+        | {"validation_scenario": scenarios},
+    )
+    ds = cells.set_index(cell=list(GRID_DIMS)).unstack("cell").transpose(*GRID_DIMS, ...)
     ds.attrs["context"] = json.dumps(records[0]["context"], sort_keys=True)
     ds["recovered_advantage"].attrs["long_name"] = "mean(gain_learned) / mean(gain_ideal), the paper's reading"
     ds["recovered_ratio_of_means"].attrs["long_name"] = "(mean J_nom - mean J_ML) / (mean J_nom - mean J*)"
