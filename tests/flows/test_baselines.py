@@ -1,6 +1,10 @@
 """The baselines flow on a real Dask LocalCluster: every controller on the validation
 cloud, whose results do not depend on how the scenarios were chunked or on the workers."""
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import xarray as xr
@@ -85,6 +89,20 @@ def test_a_rerun_reuses_every_recorded_chunk(two_chunkings):
     again = baselines(config)
     assert again["computed"] == 0 and again["reused"] == 3
     xr.testing.assert_identical(open_baselines(again["results"]), open_baselines(first["results"]))
+
+
+def test_a_chunk_recorded_in_the_older_json_layout_is_computed_again(two_chunkings):
+    config, first = two_chunkings[3]
+    before = open_baselines(first["results"])
+    chunks = Path(config.out) / "chunks"
+    recorded = sorted(chunks.glob("*.zarr"))[0]
+    shutil.rmtree(recorded)
+    (chunks / f"{recorded.stem}.json").write_text(json.dumps({"scenario": [0], "cost": {}}))
+    again = baselines(config)
+    assert again["computed"] == 1 and again["reused"] == 2
+    xr.testing.assert_identical(
+        open_baselines(again["results"]).drop_vars("step_seconds"), before.drop_vars("step_seconds")
+    )
 
 
 def test_bad_cell_is_refused_before_any_work(prefect_server, validation_stores, tmp_path):
