@@ -18,8 +18,10 @@ STARTUP_TIMEOUT_ENV = "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"
 DEFAULT_STARTUP_TIMEOUT = "120"
 
 DEFAULTS = {
-    # No telemetry: there may be no network, and a run must not wait for one.
+    # No telemetry, the server's nor the client's: there may be no network, a run must not
+    # wait for one, and nothing leaves the machine unless its user asks.
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    "DO_NOT_TRACK": "1",
     # Dask's per-worker INFO lines would bury the progress bar.
     "DASK_LOGGING__DISTRIBUTED": "warning",
     STARTUP_TIMEOUT_ENV: DEFAULT_STARTUP_TIMEOUT,
