@@ -6,14 +6,20 @@ EKF at its anchor steps from the maximum a posteriori (x_0, w) of every output s
 by SciPy's trust-region least squares in up to ``anchor_evaluations`` residual evaluations inside
 one control step: milliseconds at k = 160, and no C.  Here the same MAP problem (same residuals,
 same prior, same bounds) is solved by Levenberg-Marquardt with a fixed number of residual
-evaluations, **spread over control steps**: at an anchor step a the outputs y_0..y_a are frozen,
-the evaluations run from step a on, as many per step as fit in a budget of rollout chunks (at
-least one; each accepts or rejects the last step and proposes the next), and at the step after
-the last one the filter restarts from the best iterate rolled out to that step, corrected by one
-Gauss-Newton step on the outputs since a (linearized through the sensitivity, no second rollout),
-with its posterior covariance, before it corrects with that step's output.  A step's worst cost
-is then one rollout of the outputs with their sensitivities (or the budget), bounded by the
-horizon.
+evaluations, **spread over control steps at a bounded cost per step**: at an anchor step a the
+outputs y_0..y_a are frozen and each control step from a on makes at most ``budget`` calls of
+the rollout's chunk (``chunk`` steps with their sensitivities), whatever a: an evaluation's
+rollout of y_0..y_a stops where the budget runs out and resumes at the next step, and at its
+end the Levenberg-Marquardt update accepts or rejects it and proposes the next iterate.  The
+restart's correction needs the best iterate rolled out to the restart step k; the rollout of
+the best iterate to a is kept (the candidate's, when the update accepts it), and from the step
+after the evaluations it is resumed from a over the steps since, at most ``budget`` chunks a
+step, gaining on the one new step each step brings; at the first step k it reaches, the filter
+restarts from it, corrected by one Gauss-Newton step on the outputs y_0..y_(k-1) (linearized
+through the sensitivity S_k), with its posterior covariance, before it corrects with y_k.  The
+arithmetic is that of one rollout of the best iterate to k (a masked step leaves the rollout's
+state as it is, so the split changes no bit); only the schedule is new
+(:meth:`BoundedRestart.restart_step`, :meth:`BoundedRestart.chunks_at`).
 
 Every number of a step comes out of one of the functions of :func:`restart_functions` (the EKF's
 predict and correct, the features, a chunk of the rollout, the Levenberg-Marquardt update, the
@@ -24,7 +30,7 @@ and C do alike, so :class:`BoundedRestartFilter` and the generated C library giv
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -39,10 +45,10 @@ from plants.model import PlantModel
 class BoundedRestart:
     """``evaluations``: residual evaluations per restart (>= 2: the start and one step);
     ``chunk``: steps per call of the rollout (a loop in C inside one call); ``budget``: rollout
-    chunks per control step, as many evaluations per step as fit in it (at least one), so an
-    early restart (a short rollout) takes few steps; ``damping``: Levenberg-Marquardt's first
-    damping, divided by 10 on an accepted step and multiplied by 10 on a rejected one (within
-    1e-9 .. 1e9)."""
+    chunks per control step, the bound on a step's cost whatever the anchor (an evaluation's
+    rollout resumes at the next step where the budget ran out); ``damping``: Levenberg-Marquardt's
+    first damping, divided by 10 on an accepted step and multiplied by 10 on a rejected one
+    (within 1e-9 .. 1e9)."""
 
     evaluations: int = 8
     chunk: int = 10
@@ -65,14 +71,37 @@ class BoundedRestart:
             "damping": float(self.damping),
         }
 
-    def per_step(self, anchor: int) -> int:
-        """Evaluations per control step of the restart at ``anchor`` (integer arithmetic, as in C)."""
-        return max(1, self.budget // ((anchor + 1 + self.chunk - 1) // self.chunk))
+    # The schedule, in integer arithmetic as in C (learning/native.py's template).
+    def evaluation_chunks(self, anchor: int) -> int:
+        """Chunk calls of one evaluation: the rollout of the outputs y_0..y_anchor."""
+        return (anchor + 1 + self.chunk - 1) // self.chunk
 
-    def restart_step(self, anchor: int) -> int:
-        """The step at which the restart at ``anchor`` replaces the filter's estimate."""
-        per = self.per_step(anchor)
-        return anchor + (self.evaluations + per - 1) // per
+    def evaluation_steps(self, anchor: int) -> int:
+        """Control steps of the evaluations, from the anchor on, ``budget`` chunk calls each."""
+        return (self.evaluations * self.evaluation_chunks(anchor) + self.budget - 1) // self.budget
+
+    def restart_step(self, anchor: int) -> int | None:
+        """The step at which the restart at ``anchor`` replaces the filter's estimate: the first
+        at which the correction's rollout, which starts the step after the evaluations and gains
+        up to budget * chunk steps per step on the one new step, has reached it (None: never, at
+        budget * chunk = 1)."""
+        first = anchor + self.evaluation_steps(anchor)
+        behind, reach = first - anchor, self.budget * self.chunk
+        if behind <= reach:
+            return first
+        if reach < 2:
+            return None
+        return first + (behind - reach + reach - 2) // (reach - 1)  # ceil((behind - reach) / (reach - 1))
+
+    def chunks_at(self, anchor: int, step: int) -> int:
+        """Chunk calls the restart at ``anchor`` makes at control ``step`` (at most ``budget``)."""
+        first, end = anchor + self.evaluation_steps(anchor), self.restart_step(anchor)
+        if anchor <= step < first:
+            return min(self.budget, self.evaluations * self.evaluation_chunks(anchor) - (step - anchor) * self.budget)
+        if step < first or (end is not None and step > end):
+            return 0
+        behind = first - anchor - (step - first) * (self.budget * self.chunk - 1)
+        return min(self.budget, (behind + self.chunk - 1) // self.chunk)
 
 
 def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> None:
@@ -84,12 +113,26 @@ def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int
     for index, start in enumerate(steps):
         following = steps[index + 1] if index + 1 < len(steps) else horizon
         last, before = following - 1, "next anchor" if following < horizon else "last step"
-        if restart.restart_step(start) > last:
+        end = restart.restart_step(start)
+        if end is None or end > last:
+            least = _least_budget(restart, start, last)
+            allowed = f"budget >= {least}" if least is not None else "no budget"
+            ends = "never end" if end is None else f"end at step {end}"
             raise ValueError(
-                f"evaluations: the restart at step {start} must end by step {last}, before the {before}; "
-                f"{restart.evaluations} evaluations, {restart.per_step(start)} per step, end at step "
-                f"{restart.restart_step(start)}"
+                f"budget: the restart at step {start} must end by step {last}, before the {before}, and "
+                f"{restart.evaluations} evaluations of {restart.evaluation_chunks(start)} chunks at "
+                f"{restart.budget} chunks per step {ends}; {allowed} ends it in time"
             )
+
+
+def _least_budget(restart: BoundedRestart, anchor: int, last: int) -> int | None:
+    """The smallest budget whose restart at ``anchor`` ends by ``last`` (None: none does)."""
+    most = restart.evaluations * restart.evaluation_chunks(anchor)  # one step of evaluations
+    for budget in range(restart.budget, most + 1):
+        end = replace(restart, budget=budget).restart_step(anchor)
+        if end is not None and end <= last:
+            return budget
+    return None
 
 
 @dataclass(frozen=True)
@@ -226,11 +269,12 @@ def _map_functions(model: PlantModel, ekf: ExtendedKalmanFilter, constants: Rest
     hessian = projected(kept[3])
     step = ca.solve(hessian + damping_next * ca.diag(ca.diag(hessian)), -(mask * kept[2]))
     proposal = _clip(kept[0] + step, constants.map_lower, constants.map_upper)
-    update = ca.Function("nat_map_update", [*best, damping, *candidate, have], [*kept, damping_next, proposal])
+    # `accepted` tells the caller to keep the candidate's rollout too: the correction resumes it.
+    update = ca.Function("nat_map_update", [*best, damping, *candidate, have], [*kept, damping_next, proposal, accept])
     z_k, s_k, z_0 = ca.SX.sym("zk", n_z), ca.SX.sym("sk", n_z, n_z), ca.SX.sym("z0", n_z)
     gradient, information = ca.SX.sym("g", n_z), ca.SX.sym("info", n_z, n_z)
     # One Gauss-Newton step on every output before k (those since the anchor too), linearized
-    # through S_k = dz_k/dz_0: no second rollout.
+    # through S_k = dz_k/dz_0 of the best iterate's rollout, resumed from the anchor to k.
     hessian = projected(information + ca.diag(ca.DM(weights**2)))
     total_gradient = mask * (gradient + ca.DM(weights**2) * (z_0 - ca.DM(constants.map_fixed)))
     covariance0 = ca.diag(mask) @ ca.solve(hessian, ca.DM.eye(n_z)) @ ca.diag(mask)
@@ -288,12 +332,18 @@ class BoundedRestartFilter:
         model, size = self.model, self.horizon + 1 + self.restart.chunk
         self.k = 0
         self.z, self.p = self.constants.z_prior.copy(), self.constants.p_prior.copy()
+        # Row i: y_i, u_i and u_(i-1), the input y_i is measured under (the middle of U at i = 0).
         self.outputs, self.inputs = np.zeros((size, model.n_y)), np.zeros((size, model.n_u))
+        self.before = np.zeros((size, model.n_u))
+        self.before[0] = self.constants.u_before
         self.guess = self.constants.z_prior.copy()
         self.anchor: int | None = None
         self.best: list[np.ndarray] = []
         self.candidate, self.damping = self.guess, np.full(1, float(self.restart.damping))
-        self.done = 0
+        self.rollout: list[np.ndarray] = []  # the evaluation's, resumed across steps
+        self.best_rollout: list[np.ndarray] = []  # the best iterate's, then resumed by the correction
+        self.chunks = 0  # the evaluations' chunk calls so far
+        self.reached = 0  # the step the correction's rollout has reached
 
     def _call(self, name: str, *arguments) -> list[np.ndarray]:
         return [
@@ -304,48 +354,72 @@ class BoundedRestartFilter:
         if np.isfinite(check).all():  # a step that overflowed keeps the previous estimate
             self.z, self.p = z.reshape(-1), p
 
-    def _rollout(self, z0: np.ndarray, last_residual: int, cutoff: int) -> list[np.ndarray]:
-        """z_0 rolled out over the steps i < cutoff (held after), residuals of i <= last_residual."""
-        n_z, chunk = z0.size, self.restart.chunk
-        state = [z0, np.eye(n_z), np.zeros(1), np.zeros(n_z), np.zeros((n_z, n_z))]
-        steps = np.arange(self.outputs.shape[0])
-        # y_i is measured under u_(i-1) (the middle of U at i = 0); past the cutoff the last input is held.
-        before = self.inputs[np.clip(steps - 1, 0, cutoff - 1)]
-        before[0] = self.constants.u_before
-        after = self.inputs[np.minimum(steps, cutoff - 1)]
-        masks = np.stack([steps <= last_residual, steps < cutoff]).astype(float)
-        for start in range(0, max(last_residual + 1, cutoff), chunk):
-            columns = slice(start, start + chunk)
-            state = self._call(
-                "nat_map_chunk",
-                *state,
-                self.outputs[columns].T,
-                before[columns].T,
-                after[columns].T,
-                masks[:, columns],
-            )
-        return state
+    def _fresh_rollout(self, z0: np.ndarray) -> list[np.ndarray]:
+        n_z = z0.size
+        return [z0, np.eye(n_z), np.zeros(1), np.zeros(n_z), np.zeros((n_z, n_z))]
 
-    def _iterate(self) -> None:
+    def _chunk(self, state: list[np.ndarray], start: int, residuals: range, cutoff: int) -> list[np.ndarray]:
+        """``state`` rolled over the chunk of steps from ``start``: the residuals of the steps in
+        ``residuals`` added, z advanced over the steps before ``cutoff`` (the others left as they are)."""
+        steps, columns = np.arange(start, start + self.restart.chunk), slice(start, start + self.restart.chunk)
+        masks = np.stack([(steps >= residuals.start) & (steps < residuals.stop), steps < cutoff]).astype(float)
+        data = (self.outputs[columns].T, self.before[columns].T, self.inputs[columns].T, masks)
+        return self._call("nat_map_chunk", *state, *data)
+
+    def _evaluate(self) -> None:
+        """This step's share of the evaluations: up to ``budget`` chunk calls, each rollout of
+        y_0..y_anchor resumed where the last step stopped, an update at each rollout's end."""
         assert self.anchor is not None
-        _, _, cost, gradient, hessian = self._rollout(self.candidate, self.anchor, self.anchor)
+        per, chunk = self.restart.evaluation_chunks(self.anchor), self.restart.chunk
+        for _ in range(min(self.restart.budget, self.restart.evaluations * per - self.chunks)):
+            position = self.chunks % per
+            self.rollout = self._chunk(self.rollout, position * chunk, range(self.anchor + 1), self.anchor)
+            self.chunks += 1
+            if position == per - 1:
+                self._update()
+
+    def _update(self) -> None:
+        _, _, cost, gradient, hessian = self.rollout
         best = self.best or [np.zeros_like(self.z), np.zeros(1), np.zeros_like(self.z), np.zeros_like(self.p)]
-        damping = self.damping
-        *kept, damping, proposal = self._call(
-            "nat_map_update", *best, damping, self.candidate, cost, gradient, hessian, float(bool(self.best))
+        *kept, damping, proposal, accepted = self._call(
+            "nat_map_update", *best, self.damping, self.candidate, cost, gradient, hessian, float(bool(self.best))
         )
+        if accepted.item() != 0:
+            self.best_rollout = self.rollout
         self.best, self.damping, self.candidate = kept, damping, proposal.reshape(-1)
+        self.rollout = self._fresh_rollout(self.candidate)
+
+    def _correct_towards(self, k: int) -> None:
+        """Up to ``budget`` chunk calls of the best iterate's rollout, from the step it has
+        reached towards k (its residuals since the anchor), then the restart once it is at k."""
+        assert self.anchor is not None
+        for _ in range(self.restart.budget):
+            if self.reached == k:
+                break
+            self.best_rollout = self._chunk(self.best_rollout, self.reached, range(self.anchor + 1, k), k)
+            self.reached = min(k, self.reached + self.restart.chunk)
+        if self.reached == k:
+            self._restart_here()
 
     def _restart_here(self) -> None:
         z_best, cost = self.best[0].reshape(-1), self.best[1]
-        z_k, s_k, _, gradient, information = self._rollout(z_best, self.k - 1, self.k)
+        z_k, s_k, _, gradient, information = self.best_rollout
         z, p, check = self._call("nat_map_restart", z_k, s_k, z_best, gradient, information)
         if np.isfinite(check).all() and np.isfinite(cost).all():
             self.z = z.reshape(-1)
             if self.kalman.anchor_covariance == "posterior":
                 self.p = p
             self.guess = z_best
-        self.anchor, self.best = None, []
+        self.anchor, self.best, self.rollout, self.best_rollout = None, [], [], []
+
+    def _begin(self, anchor: int) -> None:
+        self.anchor, self.best, self.damping = anchor, [], np.full(1, float(self.restart.damping))
+        self.candidate = self._call("nat_map_start", self.guess)[0].reshape(-1)
+        self.rollout, self.best_rollout, self.chunks, self.reached = self._fresh_rollout(self.candidate), [], 0, anchor
+
+    def _evaluations_done(self) -> bool:
+        assert self.anchor is not None
+        return self.chunks == self.restart.evaluations * self.restart.evaluation_chunks(self.anchor)
 
     def step(self, y, u_before) -> np.ndarray:
         k = self.k
@@ -354,18 +428,15 @@ class BoundedRestartFilter:
         before = self.constants.u_before
         if k > 0:
             before = np.asarray(u_before, dtype=float).reshape(self.model.n_u)
-            self.inputs[k - 1] = before
+            self.inputs[k - 1], self.before[k] = before, before
             self._accept(*self._call("nat_ekf_predict", self.z, self.p, before))
-        if self.anchor is not None and k == self.restart.restart_step(self.anchor):
-            self._restart_here()
+        if self.anchor is not None and self._evaluations_done():
+            self._correct_towards(k)
         self._accept(*self._call("nat_ekf_correct", self.z, self.p, before, np.asarray(y, dtype=float)))
         self.outputs[k] = np.asarray(y, dtype=float).reshape(self.model.n_y)
         if k in self.kalman.anchor_steps:
-            self.anchor, self.best, self.damping = k, [], np.full(1, float(self.restart.damping))
-            self.candidate, self.done = self._call("nat_map_start", self.guess)[0].reshape(-1), 0
-        if self.anchor is not None:
-            for _ in range(min(self.restart.per_step(self.anchor), self.restart.evaluations - self.done)):
-                self._iterate()
-                self.done += 1
+            self._begin(k)
+        if self.anchor is not None and not self._evaluations_done():
+            self._evaluate()
         self.k += 1
         return self._call("nat_features", self.z, float(k))[0].reshape(-1)

@@ -16,6 +16,8 @@ from plants.sampling import draw_scenarios
 from tests.learning.policies import HORIZON, KALMAN, synthetic_policy
 
 RESTART = BoundedRestart(evaluations=6)
+# Evaluations of 3 (at 8) and 7 chunks (at 20) at 2 chunks per step, the last correction over two steps.
+STRAINED = BoundedRestart(evaluations=3, chunk=3, budget=2)
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler")
 
@@ -47,6 +49,22 @@ def test_c_library_steps_whole_closed_loops_as_the_python_runtime(reactor, expor
     assert np.unique(u_python).size > 20  # the policy reads every feature: a wrong estimate would show
     np.testing.assert_allclose(u_c, u_python, rtol=0, atol=1e-9)
     assert description["library_bytes"] == (directory / NATIVE_DIRECTORY / LIBRARY).stat().st_size > 0
+
+
+@pytest.mark.slow  # a second export
+def test_c_library_resumes_split_rollouts_as_the_python_runtime(reactor, tmp_path):
+    """Evaluations straddling steps and a correction over two steps (STRAINED): same inputs."""
+    controller = synthetic_policy(reactor)
+    export_native(controller, tmp_path, STRAINED, horizon=HORIZON)
+    draws = draw_scenarios(reactor, 11, range(2))
+    runtimes = {
+        "c": [NativeController(tmp_path) for _ in draws.x0],
+        "python": [PythonRuntime(controller, STRAINED, horizon=HORIZON) for _ in draws.x0],
+    }
+    controllers = [SteppedController(name, each) for name, each in runtimes.items()]
+    runs = simulate_controllers(reactor, controllers, draws.x0, draws.w, horizon=HORIZON)
+    assert np.array_equal(runs["c"].u, runs["python"].u)
+    assert not np.array_equal(runtimes["python"][0].filter.guess, runtimes["python"][0].filter.constants.z_prior)
 
 
 @pytest.mark.slow  # the export builds the C library and the Python runtime compiles its own
@@ -123,12 +141,11 @@ def test_float32_thresholds_keep_sklearns_comparison():
 def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
     with pytest.raises(
         ValueError,
-        match="evaluations: the restart at step 8 must end by step 19, before the next anchor; 12 evaluations, 1 per",
+        match="budget: the restart at step 8 must end by step 19, before the next anchor, and 12 evaluations "
+        "of 1 chunks at 1 chunks per step end at step 21; budget >= 2 ends it in time",
     ):
         BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=12, budget=1), horizon=HORIZON)
-    with pytest.raises(
-        ValueError, match="evaluations: the restart at step 20 must end by step 39, before the last step"
-    ):
+    with pytest.raises(ValueError, match="budget: the restart at step 20 must end by step 39, before the last step"):
         BoundedRestartFilter(
             reactor, replace(KALMAN, anchor_steps=(20,)), BoundedRestart(evaluations=20, budget=1), horizon=HORIZON
         )
@@ -136,6 +153,51 @@ def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
     BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2, budget=1), horizon=8)
     with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
         BoundedRestart(evaluations=1)
+
+
+def test_a_budget_no_correction_can_catch_up_with_is_refused(reactor):
+    """At one chunk of one step per control step the correction gains nothing on the new step;
+    an anchor one step before the last leaves no step to restart at, whatever the budget."""
+    with pytest.raises(ValueError, match="9 chunks at 1 chunks per step never end; budget >= 3 ends it in time"):
+        BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2, chunk=1, budget=1), horizon=HORIZON)
+    with pytest.raises(ValueError, match="before the last step, .* no budget ends it in time"):
+        BoundedRestartFilter(reactor, replace(KALMAN, anchor_steps=(39,)), RESTART, horizon=HORIZON)
+
+
+class CountedCalls:
+    def __init__(self, function):
+        self.function, self.calls = function, 0
+
+    def call(self, arguments):
+        self.calls += 1
+        return self.function.call(arguments)
+
+
+@pytest.mark.parametrize("restart", [RESTART, STRAINED], ids=["default", "strained"])
+def test_no_control_step_makes_more_chunk_calls_than_the_budget(reactor, restart):
+    """Over a closed loop with restarts, each step's chunk calls are the schedule's, at most
+    the budget, and each restart replaces the estimate at the schedule's step."""
+    controller = synthetic_policy(reactor)
+    runtime = PythonRuntime(controller, restart, horizon=HORIZON)
+    counted = runtime.filter.functions["nat_map_chunk"] = CountedCalls(runtime.filter.functions["nat_map_chunk"])
+    restarts, calls, step = [], [], runtime.step
+    restart_here = runtime.filter._restart_here
+    runtime.filter._restart_here = lambda: (restarts.append(runtime.filter.k), restart_here())[-1]
+
+    def counted_step(y):
+        before = counted.calls
+        u = step(y)
+        calls.append(counted.calls - before)
+        return u
+
+    runtime.step = counted_step
+    draws = draw_scenarios(reactor, 11, range(1))
+    simulate_controllers(reactor, [SteppedController("python", [runtime])], draws.x0, draws.w, horizon=HORIZON)
+    expected = [sum(restart.chunks_at(a, k) for a in KALMAN.anchor_steps) for k in range(HORIZON)]
+    assert calls == expected and max(calls) <= restart.budget
+    assert restarts == [restart.restart_step(a) for a in KALMAN.anchor_steps]
+    if restart is STRAINED:  # an evaluation straddles steps and the correction takes two
+        assert restart.chunks_at(20, restart.restart_step(20) - 1) > 0
 
 
 @pytest.mark.slow  # builds a library, runs four runtimes on three closed loops
