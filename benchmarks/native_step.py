@@ -10,7 +10,7 @@ trust-region MAP) and the Python runtime of the bounded restart (the C library's
 their inputs are compared), and the same filter with the ONNX policy (onnxruntime).
 
     python benchmarks/native_step.py --train T --ideal I --nominal N [--families 50x5000,10x500]
-        [--evaluations 8] [--python-scenarios 5]
+        [--evaluations 8,15] [--budgets 12,6] [--scenarios 40] [--python-scenarios 5]
     python benchmarks/native_step.py --smoke   # no store: a small synthetic policy, 3 loops of 40 steps
 """
 
@@ -123,12 +123,15 @@ def gap_text(j: np.ndarray, j_star: np.ndarray) -> str:
 
 
 def time_text(seconds: np.ndarray) -> str:
-    return f"mean {1e6 * seconds.mean():.1f} µs, worst {1e6 * seconds.max():.0f} µs ({seconds.size} steps)"
+    return (
+        f"mean {1e6 * seconds.mean():.1f} µs, median {1e6 * np.median(seconds):.1f} µs, "
+        f"worst {1e6 * seconds.max():.0f} µs ({seconds.size} steps)"
+    )
 
 
 def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label: str) -> dict:
     """Export, closed loops through the library, its times in C and through ctypes."""
-    directory = scratch / f"{label} {restart.evaluations}"  # a fresh directory per library
+    directory = scratch / f"{label} {restart.evaluations} {restart.budget}"  # a fresh directory per library
     description = export_native(controller, directory, restart, horizon=cloud["horizon"])
     batch = cloud["x0"].shape[0]
     runs = closed_loops(
@@ -237,7 +240,8 @@ def fitted(train_url: str, trees: int, leaves: int):
 def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str, python_count: int) -> None:
     row = native_row(controller, cloud, restart, scratch, label)
     print(
-        f"{label}, {restart.evaluations} evaluations per restart: C library {row['bytes']} bytes "
+        f"{label}, {restart.evaluations} evaluations per restart, budget {restart.budget} chunks of "
+        f"{restart.chunk} steps: C library {row['bytes']} bytes "
         f"(policy.c {row['policy_source_bytes']} bytes of source); gap {row['gap']}; "
         f"step in C {time_text(row['in_c'])}, CPU {time_text(row['cpu_in_c'])}; "
         f"through ctypes {time_text(row['ctypes'])}",
@@ -255,11 +259,15 @@ def main() -> None:
     parser.add_argument("--nominal")
     parser.add_argument("--families", default="50x5000", help="forests trees x leaves, comma-separated")
     parser.add_argument("--evaluations", default="8", help="residual evaluations per restart, comma-separated")
+    parser.add_argument(
+        "--budgets", default=str(BoundedRestart().budget), help="rollout chunks per control step, comma-separated"
+    )
     parser.add_argument("--scenarios", type=int, default=None, help="the first usable validation scenarios only")
     parser.add_argument("--python-scenarios", type=int, default=5, help="timed through the Python runtimes (0: none)")
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
     evaluations = [int(e) for e in args.evaluations.split(",")]
+    budgets = [int(b) for b in args.budgets.split(",")]
     with tempfile.TemporaryDirectory() as scratch:
         if args.smoke:
             cloud, controller = smoke_cloud()
@@ -272,15 +280,16 @@ def main() -> None:
             trees, leaves = (int(v) for v in family.split("x"))
             controller = fitted(args.train, trees, leaves)
             for count in evaluations:
-                first = index == 0 and count == evaluations[0]
-                report(
-                    controller,
-                    cloud,
-                    BoundedRestart(evaluations=count),
-                    Path(scratch),
-                    f"forest {family}",
-                    args.python_scenarios if first else 0,
-                )
+                for budget in budgets:
+                    first = index == 0 and count == evaluations[0] and budget == budgets[0]
+                    report(
+                        controller,
+                        cloud,
+                        BoundedRestart(evaluations=count, budget=budget),
+                        Path(scratch),
+                        f"forest {family}",
+                        args.python_scenarios if first else 0,
+                    )
 
 
 if __name__ == "__main__":
