@@ -46,13 +46,14 @@ class BoundedRestart:
     """``evaluations``: residual evaluations per restart (>= 2: the start and one step);
     ``chunk``: steps per call of the rollout (a loop in C inside one call); ``budget``: rollout
     chunks per control step, the bound on a step's cost whatever the anchor (an evaluation's
-    rollout resumes at the next step where the budget ran out); ``damping``: Levenberg-Marquardt's
-    first damping, divided by 10 on an accepted step and multiplied by 10 on a rejected one
-    (within 1e-9 .. 1e9)."""
+    rollout resumes at the next step where the budget ran out; 6 chunks of 10 steps keep the
+    worst step of the reactor's C library near 0.4 ms of loaded CPU, docs/deployable.md);
+    ``damping``: Levenberg-Marquardt's first damping, divided by 10 on an accepted step and
+    multiplied by 10 on a rejected one (within 1e-9 .. 1e9)."""
 
     evaluations: int = 8
     chunk: int = 10
-    budget: int = 12
+    budget: int = 6
     damping: float = 1e-3
 
     def __post_init__(self) -> None:

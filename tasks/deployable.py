@@ -199,7 +199,7 @@ def _native_markdown(native: dict) -> list[str]:
     return [
         f"The same controller as one C library (`native/`, no Python at run time; its MAP restarts by "
         f"Levenberg-Marquardt, {restart['evaluations']} residual evaluations spread over steps, at most "
-        f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step, or one evaluation):",
+        f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step):",
         f"{native['library_bytes']} bytes; per step through ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
         f"worst {1e6 * times['max_s']:.0f} µs. The policy is also `native/policy.onnx`.",
         "",
