@@ -22,6 +22,7 @@ metadata counts as not created yet.  Any fsspec URL works (``s3://bucket/key`` w
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import errno
 import json
@@ -41,6 +42,7 @@ import fsspec
 import numpy as np
 import zarr
 from fsspec.implementations.local import LocalFileSystem
+from zarr.core.sync import sync
 
 from optimal_control.campaign import CampaignSpec
 from optimal_control.relabel import applied_digest, relabel_rows
@@ -547,6 +549,8 @@ class TrajectoryStore:
                 f"store: {self.url} is damaged: {where} lists no {', '.join(missing)} array; {_DAMAGED_ADVICE}"
             )
         self.attrs = attrs
+        self._writable: dict[str, zarr.Array] = {}
+        self._writable_group: zarr.Group | None = None
 
     # -- creation ------------------------------------------------------------------
 
@@ -797,25 +801,49 @@ class TrajectoryStore:
                 raise ValueError(f"results.draws: drawn for other scenarios than chunk {chunk_index}'s")
             data |= {"x0": draws.x0, "w": draws.w, "w_redraws": draws.w_redraws}
         status = np.asarray(results.status, dtype="i1")
-        # Straight into the arrays, each write one whole shard of this unit: the bytes xarray's
-        # region write gave, without its per-call store opening and encoding
-        # (benchmarks/store_layout.py --fill --baseline-checkout: the two side by side).
-        group = zarr.open_group(self.url, mode="r+", storage_options=self.storage_options, zarr_format=3)
         rows = slice(start, stop)
         if fence is not None:
             fence.check(f"writing chunk {chunk_index}")
-        for name, values in data.items():
-            array = stored_array(group, name)
-            array[rows] = np.asarray(values, dtype=array.dtype)
+        # Straight into the arrays, each write whole shards of this unit: the bytes xarray's region
+        # write gave, without its per-call store opening and encoding, and all of them at once.
+        _write_together([(self._array_to_write(name), values) for name, values in data.items()], rows)
         if fence is not None:
             fence.check(f"marking chunk {chunk_index} done")
-        stored_array(group, "status")[rows] = status
+        _write_together([(self._array_to_write("status"), status)], rows)
         if self.layout == 1 or np.any(status == schema.PENDING):
             return  # a unit with a pending scenario stays to do
         if fence is not None:
             fence.check(f"committing chunk {chunk_index}")
         codes = (schema.SOLVED, schema.SOLVED_ON_FALLBACK, schema.FAILED)
-        stored_array(group, schema.WORK_UNIT_INDEX)[chunk_index] = [int(np.sum(status == code)) for code in codes]
+        counts = np.asarray([[int(np.sum(status == code)) for code in codes]])
+        _write_together([(self._array_to_write(schema.WORK_UNIT_INDEX), counts)], slice(chunk_index, chunk_index + 1))
+
+    def _array_to_write(self, name: str) -> zarr.Array:
+        """The array ``name``, opened for writing once per handle: a worker keeps its handle
+        for every chunk of a fenced run, and opening the group and its arrays for each chunk
+        cost as much as the chunk's writes (its metadata does not change after creation)."""
+        if name not in self._writable:
+            if self._writable_group is None:
+                self._writable_group = zarr.open_group(
+                    self.url, mode="r+", storage_options=self.storage_options, zarr_format=3
+                )
+            self._writable[name] = stored_array(self._writable_group, name)
+        return self._writable[name]
+
+
+def _write_together(writes: list[tuple[zarr.Array, np.ndarray]], rows: slice) -> None:
+    """Each ``(array, values)`` written at ``rows``, concurrently, in one call of zarr's event
+    loop: one ``array[rows] = values`` after the other waited for the loop once each, the
+    largest share of a small chunk's write (benchmarks/store_layout.py --fill).  Every write
+    has ended when this returns, so what the caller writes next (the commit marks) follows
+    all of them."""
+
+    async def write_all() -> None:
+        await asyncio.gather(
+            *(array.async_array.setitem(rows, np.asarray(values, dtype=array.dtype)) for array, values in writes)
+        )
+
+    sync(write_all())
 
 
 def _results_variables(results: ChunkResults, horizon: int) -> dict[str, np.ndarray]:
