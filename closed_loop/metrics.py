@@ -24,6 +24,11 @@ differences are consistent with each other.
 nominal replay and J*), built from the same functions, bootstrap and tie tolerance as
 the reports' :func:`compare_controllers`; docs/metrics.md says where the sweep's former
 definitions differed.
+
+The every-controller table is taken from the comparisons in one place,
+:func:`controller_rows` (plain dicts); the report renders them
+(:func:`controller_rows_markdown`) and so does the dashboard (dashboards.views), so the
+two cannot show different figures.
 """
 
 from __future__ import annotations
@@ -314,13 +319,107 @@ def step_time_summary(seconds) -> dict:
     return {"median_s": float(np.median(flat)), "p99_s": float(np.percentile(flat, 99)), "mean_s": float(flat.mean())}
 
 
-def _seconds(value: float) -> str:
-    if not np.isfinite(value):
-        return "-"
+def seconds_text(value: float | None, missing: str = "-") -> str:
+    """A wall time in the unit that keeps three significant digits readable; ``missing``
+    where none was recorded (None or not finite)."""
+    if value is None or not np.isfinite(value):
+        return missing
     for unit, factor in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6)):
         if value >= factor:
             return f"{value / factor:.3g} {unit}"
     return f"{value * 1e9:.3g} ns"
+
+
+def _advantage_row(advantage: RecoveredAdvantage | None) -> dict | None:
+    if advantage is None:
+        return None
+    return {
+        "baseline": advantage.baseline,
+        "value": advantage.ratio_of_means,
+        "low": advantage.ci[0],
+        "high": advantage.ci[1],
+        "median": advantage.median_per_scenario,
+    }
+
+
+def controller_rows(
+    comparisons: Mapping[str, ControllerComparison],
+    *,
+    headline: str | None = None,
+    paper_nominal: str | None = None,
+    knows: Mapping[str, str] | None = None,
+    step_times: Mapping[str, Mapping[str, float]] | None = None,
+) -> list[dict]:
+    """The every-controller table as plain rows, one per controller: the only place its
+    numbers are taken from the comparisons, so the report (:func:`controller_rows_markdown`)
+    and the dashboard render the same figures.  Each row: ``controller``, ``knows``,
+    ``mean_J``; the gap to J* (``gap``, ``gap_low``, ``gap_high``, ``gap_median``,
+    ``ties``, ``beats_ideal``, ``n`` scenarios, tie ``tolerance``); the advantage
+    recovered over ``headline`` and over ``paper_nominal`` (``vs_headline``,
+    ``vs_paper``: ``baseline``, ``value`` the ratio of means, ``low``, ``high``,
+    ``median`` per scenario; None where the controller is that baseline or it is not
+    given); the time per step (``median_s``, ``p99_s``, ``mean_s``; None when not
+    timed); the paper's readings (``paper_readings``, :class:`PaperReading` as dicts)."""
+    knows, step_times = knows or {}, step_times or {}
+    rows = []
+    for name, c in comparisons.items():
+        t = step_times.get(name)
+        rows.append(
+            {
+                "controller": name,
+                "knows": knows.get(name, "?"),
+                "mean_J": c.mean_cost,
+                "gap": c.gap.mean,
+                "gap_low": c.gap.ci[0],
+                "gap_high": c.gap.ci[1],
+                "gap_median": c.gap.median,
+                "ties": c.gap.ties,
+                "beats_ideal": c.gap.beats_ideal,
+                "n": c.gap.n_scenarios,
+                "tolerance": c.gap.tolerance,
+                "vs_headline": _advantage_row(c.advantages.get(headline)) if headline else None,
+                "vs_paper": _advantage_row(c.advantages.get(paper_nominal)) if paper_nominal else None,
+                "median_s": t["median_s"] if t else None,
+                "p99_s": t["p99_s"] if t else None,
+                "mean_s": t.get("mean_s") if t else None,
+                "paper_readings": [asdict(reading) for reading in c.paper.values()],
+            }
+        )
+    return rows
+
+
+def _markdown_row(row: dict) -> str:
+    a = row["vs_headline"]
+    advantage = f"{a['value']:.1%} [{a['low']:.1%}, {a['high']:.1%}]" if a else "(baseline)"
+    median = f"{a['median']:.1%}" if a else "-"
+    timed = row["median_s"] is not None
+    timing = " / ".join(seconds_text(row[key]) for key in ("median_s", "p99_s", "mean_s")) if timed else "-"
+    return (
+        f"| {row['controller']} | {row['knows']} | {row['mean_J']:.3f} | {row['gap']:.2%} "
+        f"[{row['gap_low']:.2%}, {row['gap_high']:.2%}] | {row['ties']} / {row['beats_ideal']} | {advantage} | "
+        f"{median} | {timing} |"
+    )
+
+
+def controller_rows_markdown(rows: Sequence[dict], *, j_star_mean: float, headline: str) -> str:
+    """The report's Markdown of :func:`controller_rows` (``headline``: the baseline their
+    ``vs_headline`` is over): what each controller knows, mean cost, gap to J* [95 % CI],
+    ties, recovered advantage over ``headline`` [95 % CI] and its per-scenario median,
+    time per control step (median / p99 / mean); then the paper's readings, flagged."""
+    lines = [
+        f"| controller | knows | mean J | gap to J* [95 % CI] | ties / beats J* | "
+        f"advantage recovered over {headline} [95 % CI] | median per scenario | step time median / p99 / mean |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| ideal (J*) | x0, w | {j_star_mean:.3f} | 0 | - | 1 | - | - |",
+        *(_markdown_row(row) for row in rows),
+        "",
+        f"Ties with J*: |J - J*| <= {rows[0]['tolerance']:g} |J*|; n = {rows[0]['n']} scenarios; intervals: "
+        "paired percentile bootstrap over scenarios.",
+    ]
+    for row in rows:
+        for reading in row["paper_readings"]:
+            lines.append(f"- {row['controller']}: {PaperReading(**reading).text()}")
+    return "\n".join(lines)
 
 
 def comparison_table(
@@ -331,37 +430,7 @@ def comparison_table(
     knows: Mapping[str, str] | None = None,
     step_times: Mapping[str, Mapping[str, float]] | None = None,
 ) -> str:
-    """One Markdown table: what each controller knows, mean cost, gap to J* [95 % CI],
-    ties, recovered advantage over ``headline`` [95 % CI] and its per-scenario median,
-    time per control step (median / p99 / mean); then the paper's readings, flagged."""
-    knows, step_times = knows or {}, step_times or {}
+    """:func:`controller_rows_markdown` of the :func:`controller_rows` of ``comparisons``."""
     j_star = _costs("J*", j_star)
-    tolerance = next(iter(comparisons.values())).gap.tolerance
-    lines = [
-        f"| controller | knows | mean J | gap to J* [95 % CI] | ties / beats J* | "
-        f"advantage recovered over {headline} [95 % CI] | median per scenario | step time median / p99 / mean |",
-        "|---|---|---|---|---|---|---|---|",
-        f"| ideal (J*) | x0, w | {j_star.mean():.3f} | 0 | - | 1 | - | - |",
-    ]
-    for name, c in comparisons.items():
-        a = c.advantages.get(headline)
-        advantage = f"{a.ratio_of_means:.1%} [{a.ci[0]:.1%}, {a.ci[1]:.1%}]" if a else "(baseline)"
-        median = f"{a.median_per_scenario:.1%}" if a else "-"
-        t = step_times.get(name)
-        timing = (
-            f"{_seconds(t['median_s'])} / {_seconds(t['p99_s'])} / {_seconds(t.get('mean_s', np.nan))}" if t else "-"
-        )
-        lines.append(
-            f"| {name} | {knows.get(name, '?')} | {c.mean_cost:.3f} | {c.gap.mean:.2%} "
-            f"[{c.gap.ci[0]:.2%}, {c.gap.ci[1]:.2%}] | {c.gap.ties} / {c.gap.beats_ideal} | {advantage} | "
-            f"{median} | {timing} |"
-        )
-    lines.append("")
-    lines.append(
-        f"Ties with J*: |J - J*| <= {tolerance:g} |J*|; n = {j_star.size} scenarios; intervals: "
-        "paired percentile bootstrap over scenarios."
-    )
-    for name, c in comparisons.items():
-        for reading in c.paper.values():
-            lines.append(f"- {name}: {reading.text()}")
-    return "\n".join(lines)
+    rows = controller_rows(comparisons, headline=headline, knows=knows, step_times=step_times)
+    return controller_rows_markdown(rows, j_star_mean=float(j_star.mean()), headline=headline)

@@ -7,6 +7,8 @@ from closed_loop.metrics import (
     closed_loop_metrics,
     compare_controllers,
     comparison_table,
+    controller_rows,
+    controller_rows_markdown,
     gap_to_ideal,
     paper_reading,
     recovered_advantage,
@@ -86,6 +88,25 @@ def test_compare_controllers_builds_one_table_with_every_baseline():
     assert "| learned | outputs only |" in table and "20 µs / 100 µs / 30 µs" in table
     assert "(baseline)" in table.splitlines()[3]  # the replay row
     assert "CAUTION" in table  # the 'nominal' costs are all near zero
+
+
+def test_the_report_table_is_its_rows_rendered():
+    rng = np.random.default_rng(4)
+    j_star = -40 + rng.normal(0, 2, 20)
+    costs = {"replay": j_star + 4 + rng.normal(0, 1, 20), "learned": j_star + 2 + rng.normal(0, 1, 20)}
+    result = compare_controllers(costs, j_star, baselines=["replay"], n_bootstrap=200)
+    steps = {"learned": {"median_s": 2e-5, "p99_s": 1e-4, "mean_s": 3e-5}}
+    rows = controller_rows(result, headline="replay", knows={"learned": "outputs only"}, step_times=steps)
+    learned = rows[1]
+    assert learned["gap"] == result["learned"].gap.mean and learned["ties"] == result["learned"].gap.ties
+    assert learned["vs_headline"]["value"] == result["learned"].advantages["replay"].ratio_of_means
+    assert rows[0]["vs_headline"] is None and rows[0]["median_s"] is None and learned["vs_paper"] is None
+    table = comparison_table(result, j_star, headline="replay", knows={"learned": "outputs only"}, step_times=steps)
+    assert controller_rows_markdown(rows, j_star_mean=float(j_star.mean()), headline="replay") == table
+    # The renderer formats the rows, nothing else: an edited row is what it shows.
+    learned.update(gap=0.1234, gap_low=0.1, gap_high=0.2)
+    edited = controller_rows_markdown(rows, j_star_mean=float(j_star.mean()), headline="replay")
+    assert "| 12.34% [10.00%, 20.00%] |" in edited.splitlines()[4]
 
 
 def test_bad_costs_are_rejected_naming_the_field():
