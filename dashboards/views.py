@@ -25,6 +25,7 @@ import panel as pn
 import xarray as xr
 from bokeh.layouts import column
 
+from closed_loop.metrics import seconds_text
 from figures import data, interactive, static
 from storage import schema
 from tasks.certify import certificate_markdown
@@ -510,18 +511,10 @@ def _advantage_text(advantage: dict | None) -> str:
     return _interval_pct(advantage["value"], advantage["low"], advantage["high"])
 
 
-def _seconds(value) -> str:
-    if value is None or not np.isfinite(value):
-        return "not recorded"
-    for unit, factor in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6)):
-        if value >= factor:
-            return f"{value / factor:.3g} {unit}"
-    return f"{value * 1e9:.3g} ns"
-
-
 def controllers_table(rows: list[dict], j_star_mean: float | None = None, *, replay: bool = True) -> str:
-    """The Controllers view's table: percentages, intervals named in the header; without
-    a ``replay`` (a sweep cell) its column says so."""
+    """The Controllers view's table of closed_loop.metrics.controller_rows (coloured by
+    figures.data): percentages, intervals named in the header; without a ``replay`` (a
+    sweep cell) its column says so."""
     header = [
         "controller",
         "knows",
@@ -542,9 +535,11 @@ def controllers_table(rows: list[dict], j_star_mean: float | None = None, *, rep
                 r["knows"],
                 f"{r['mean_J']:.4g}",
                 _interval_pct(r["gap"], r["gap_low"], r["gap_high"]),
-                _advantage_text(r["vs_replay"]) if replay else "not run",
+                _advantage_text(r["vs_headline"]) if replay else "not run",
                 _advantage_text(r["vs_paper"]),
-                f"{_seconds(r['median_s'])} / {_seconds(r['p99_s'])}" if r["median_s"] is not None else "not recorded",
+                " / ".join(seconds_text(r[key], missing="not recorded") for key in ("median_s", "p99_s"))
+                if r["median_s"] is not None
+                else "not recorded",
             ]
         )
     return _table(header, lines)

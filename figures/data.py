@@ -501,55 +501,40 @@ def controller_comparisons(baselines: xr.Dataset) -> tuple[dict, np.ndarray, dic
     return comparisons, j_star, knows, step_times
 
 
-def _advantage(comparison, baseline: str | None) -> dict | None:
-    a = comparison.advantages.get(baseline) if baseline else None
-    return None if a is None else {"value": a.ratio_of_means, "low": a.ci[0], "high": a.ci[1]}
+def _coloured(rows: list[dict]) -> list[dict]:
+    return [{**row, "colour": controller_colour(row["controller"])} for row in rows]
 
 
-def controller_rows(comparisons: dict, knows: dict, step_times: dict, baselines: tuple[str | None, str | None]):
-    """One row per controller: what it knows, mean J, mean gap to J* with its bootstrap
-    95 % interval, the advantage recovered over the replay and over the paper's nominal
-    (``baselines``; None where the controller is that baseline, or it is absent), on-line
-    time per step (median, p99; None when not recorded), its colour."""
-    replay, paper = baselines
-    rows = []
-    for name, c in comparisons.items():
-        t = step_times.get(name)
-        rows.append(
-            {
-                "controller": name,
-                "knows": knows.get(name, "?"),
-                "mean_J": c.mean_cost,
-                "gap": c.gap.mean,
-                "gap_low": c.gap.ci[0],
-                "gap_high": c.gap.ci[1],
-                "vs_replay": _advantage(c, replay),
-                "vs_paper": _advantage(c, paper),
-                "median_s": t["median_s"] if t else None,
-                "p99_s": t["p99_s"] if t else None,
-                "colour": controller_colour(name),
-                "n": c.gap.n_scenarios,
-            }
-        )
-    return rows
+def comparison_rows(comparisons: dict, knows: dict, step_times: dict) -> list[dict]:
+    """closed_loop.metrics.controller_rows of the baselines stage's comparisons (over the
+    nominal replay and the paper's nominal learner, where present), each with its colour:
+    the rows the report's table, the dashboard's table and both gap-against-time figures
+    show."""
+    from closed_loop.baselines import REPLAY
+    from closed_loop.metrics import controller_rows
+
+    paper = paper_nominal_names(comparisons)
+    rows = controller_rows(
+        comparisons,
+        headline=REPLAY if REPLAY in comparisons else None,
+        paper_nominal=paper[0] if paper else None,
+        knows=knows,
+        step_times=step_times,
+    )
+    return _coloured(rows)
 
 
 def baselines_rows(baselines: xr.Dataset) -> list[dict]:
-    """:func:`controller_rows` of every controller the baselines Dataset holds."""
-    from closed_loop.baselines import REPLAY
-
+    """:func:`comparison_rows` of every controller the baselines Dataset holds."""
     comparisons, _j_star, knows, step_times = controller_comparisons(baselines)
-    paper = paper_nominal_names(comparisons)
-    return controller_rows(
-        comparisons, knows, step_times, (REPLAY if REPLAY in comparisons else None, paper[0] if paper else None)
-    )
+    return comparison_rows(comparisons, knows, step_times)
 
 
 def sweep_rows(results: xr.Dataset, cell: dict) -> tuple[list[dict], int]:
-    """:func:`controller_rows` of one sweep cell's controllers (no replay, no timing
-    unless the sweep timed them), on the scenarios where every cost is finite; and how
-    many scenarios were left out."""
-    from closed_loop.metrics import compare_controllers
+    """closed_loop.metrics.controller_rows of one sweep cell's controllers, coloured (no
+    replay, no timing unless the sweep timed them), on the scenarios where every cost is
+    finite; and how many scenarios were left out."""
+    from closed_loop.metrics import compare_controllers, controller_rows
 
     costs = controller_costs(results, cell)
     j_star = costs.pop("J_ideal")
@@ -560,7 +545,8 @@ def sweep_rows(results: xr.Dataset, cell: dict) -> tuple[list[dict], int]:
     steps = step_times(results, cell)
     timed = {controller_label(f"J_{k}"): {"median_s": v, "p99_s": float("nan")} for k, v in steps.items()}
     knows = {label: "outputs only" for label in labelled}
-    return controller_rows(comparisons, knows, timed, (None, paper)), int((~finite).sum())
+    rows = controller_rows(comparisons, paper_nominal=paper, knows=knows, step_times=timed)
+    return _coloured(rows), int((~finite).sum())
 
 
 def scenario_gaps(baselines: xr.Dataset) -> dict[str, np.ndarray]:

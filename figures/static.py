@@ -351,7 +351,7 @@ def gap_against_time(rows: list[dict], statistic: str = "median") -> Figure:
     """Mean gap to J* (bootstrap 95 % interval, vertical) against the on-line wall time
     per control step (``statistic``'s marker, ``median`` or ``mean``, line to the p99;
     log axis), one colour per controller, legend outside the axes (rows:
-    figures.data.controller_rows, with ``mean_s`` for the mean).  The mean is the
+    closed_loop.metrics.controller_rows as figures.data colours them).  The mean is the
     honest marker for an NMPC that re-solves every K steps: its median step only reads
     the plan."""
     key = f"{statistic}_s"

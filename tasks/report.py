@@ -17,6 +17,7 @@ from closed_loop.metrics import (
     bootstrap_indices,
     compare_controllers,
     comparison_table,
+    controller_rows_markdown,
     gap_to_ideal,
     recovered_advantage,
 )
@@ -152,9 +153,9 @@ def controller_comparisons(baselines: xr.Dataset) -> tuple[dict, np.ndarray, dic
 
 
 def controllers_markdown(baselines: xr.Dataset) -> str:
-    """One table of every controller: what it knows, mean gap to J* [95 % CI], advantage
-    recovered over the nominal replay [95 % CI], time per control step; then the NMPCs'
-    failed solves and estimates."""
+    """One table of every controller (the rows the dashboard's Controllers view shows):
+    what it knows, mean gap to J* [95 % CI], advantage recovered over the nominal replay
+    [95 % CI], time per control step; then the NMPCs' failed solves and estimates."""
     comparisons, j_star, knows, step_times = controller_comparisons(baselines)
     settings = NmpcSettings.among(json.loads(baselines.attrs["context"])["settings"])
     state, output = settings.nmpc_names()
@@ -164,7 +165,9 @@ def controllers_markdown(baselines: xr.Dataset) -> str:
     attempts = j_star.size * -(-baselines.sizes["step"] // settings.every)  # one estimate per re-solve
     return "\n".join(
         [
-            comparison_table(comparisons, j_star, headline=REPLAY, knows=knows, step_times=step_times),
+            controller_rows_markdown(
+                data.comparison_rows(comparisons, knows, step_times), j_star_mean=float(j_star.mean()), headline=REPLAY
+            ),
             "",
             f"Failed NMPC solves (the previous plan kept): {solves}; estimates IPOPT did not call converged "
             f"(used anyway): {estimates} of {attempts}.",

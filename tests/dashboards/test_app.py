@@ -438,6 +438,32 @@ def test_controllers_view_shows_every_controller_of_the_baselines_dataset(baseli
     np.testing.assert_allclose(ds["cost"].sel(controller=IDEAL_REPLAY).values, ds["J_ideal"].values, rtol=1e-12)
 
 
+def test_the_report_and_the_controllers_view_render_the_same_rows():
+    from closed_loop.baselines import REPLAY
+    from closed_loop.metrics import compare_controllers, controller_rows_markdown
+    from dashboards.views import controllers_table
+
+    rng = np.random.default_rng(5)
+    j_star = -30 + rng.normal(0, 1, 15)
+    paper = "paper's nominal learner (M=2, m=6)"
+    costs = {
+        REPLAY: j_star + 3,
+        paper: j_star + 5 + rng.normal(0, 1, 15),
+        "learned": j_star + 1 + rng.uniform(0, 1, 15),
+    }
+    comparisons = compare_controllers(costs, j_star, baselines=[REPLAY, paper], n_bootstrap=200)
+    rows = data.comparison_rows(comparisons, {}, {"learned": {"median_s": 4e-5, "p99_s": 2e-4, "mean_s": 5e-5}})
+    rows[2].update(gap=0.4321, gap_low=0.4, gap_high=0.5)  # whatever a row says, both tables show
+    report = controller_rows_markdown(rows, j_star_mean=float(j_star.mean()), headline=REPLAY).splitlines()
+    view = controllers_table(rows).splitlines()
+    for i, row in enumerate(rows):
+        assert f"| {row['gap']:.2%} [{row['gap_low']:.2%}, {row['gap_high']:.2%}] |" in report[3 + i]
+        low, high = 100 * row["gap_low"], 100 * row["gap_high"]
+        assert f"| {100 * row['gap']:.1f} % [{low:.1f}, {high:.1f}] |" in view[2 + i]
+    assert "| 43.21% [40.00%, 50.00%] |" in report[5] and "| 43.2 % [40.0, 50.0] |" in view[4]
+    assert "40 µs / 200 µs / 50 µs" in report[5] and "40 µs / 200 µs |" in view[4]
+
+
 def test_a_controller_added_later_appears_with_its_own_colour(baselines_root):
     from dashboards.views import ControllersView
 
