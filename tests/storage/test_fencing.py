@@ -24,10 +24,14 @@ from flows.prefect_server import PROGRAMS as BIN
 from storage.lease import LeaseLost, StoreLease, lease_url
 from tests.storage.conftest import CREDENTIALS
 
+S3_SCENARIOS = 60
 TTL = "5"  # seconds: short, so the frozen run's lease expires quickly; long enough for a loaded machine
 
 
-def _command(url):
+def _command(url, n_scenarios: int = 400):
+    """A campaign long enough to be frozen mid-run: 400 scenarios on disk; on S3, where each
+    chunk's write is a few dozen requests to moto, 60 are (the finishing run then writes 30
+    chunks rather than 200, and the test takes a minute rather than three)."""
     return [
         str(BIN / "mpc-factory"),
         "solve-local",
@@ -36,7 +40,7 @@ def _command(url):
         "--model",
         "van_der_pol",
         "--n-scenarios",
-        "400",
+        str(n_scenarios),
         "--seed",
         "4",
         "--horizon",
@@ -77,9 +81,9 @@ def _late_writes(before: dict, after: dict) -> set[str]:
     return changed
 
 
-def _freeze_take_over_wake(url, env, storage_options, digest, tmp_path):
+def _freeze_take_over_wake(url, env, storage_options, digest, tmp_path, n_scenarios: int = 400):
     log = open(tmp_path / "frozen.log", "w+")
-    run = subprocess.Popen(_command(url), env=env, stdout=log, stderr=subprocess.PIPE, text=True)
+    run = subprocess.Popen(_command(url, n_scenarios), env=env, stdout=log, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 240
         while _written(url, storage_options) < 6:
@@ -121,8 +125,8 @@ def _freeze_take_over_wake(url, env, storage_options, digest, tmp_path):
     return at_take_over
 
 
-def _finish_and_compare(url, env, storage_options, solved_store):
-    done = subprocess.run(_command(url), env=env, capture_output=True, text=True, timeout=600)
+def _finish_and_compare(url, env, storage_options, solved_store, n_scenarios: int = 400):
+    done = subprocess.run(_command(url, n_scenarios), env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     ours = xr.open_zarr(url, storage_options=storage_options).load()
     reference = xr.open_zarr(solved_store.url).load()
@@ -160,10 +164,10 @@ def test_the_same_on_s3(tmp_path, bucket, s3_endpoint, solved_store):
         prefix = "campaigns/fenced.zarr/"
         return {key[len(prefix) :]: hashlib.sha256(fs.cat_file(key)).hexdigest() for key in sorted(fs.find(prefix))}
 
-    _freeze_take_over_wake(url, env, bucket, digest, tmp_path)
+    _freeze_take_over_wake(url, env, bucket, digest, tmp_path, S3_SCENARIOS)
     fs.invalidate_cache()
     assert not fs.exists("campaigns/fenced.zarr.lease")
-    _finish_and_compare(url, env, bucket, solved_store)
+    _finish_and_compare(url, env, bucket, solved_store, S3_SCENARIOS)
 
 
 def test_the_fence_refuses_a_lease_that_is_not_ours_and_names_the_new_owner(tmp_path):
