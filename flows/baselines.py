@@ -16,12 +16,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from prefect import flow, get_run_logger
-from prefect.futures import as_completed
 from pydantic import ConfigDict, Field, model_validator
 
 from closed_loop.estimation import KalmanSettings
 from flows.config import ClusterOptions
-from flows.generate import stage_started, task_runner_for, unit_finished, workers_report_here
+from flows.generate import counted_as_finished, task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
 from plants.model import get_model
@@ -174,7 +173,6 @@ def _fit_feedbacks(runner, config: BaselinesConfig) -> dict:
 
 def _run_chunks(runner, config: BaselinesConfig, todo: list[tuple[str, list[int]]], manifest, context, settings):
     """One task per chunk left to record; their summaries as they finish."""
-    stage_started("every controller on the validation cloud (baselines)", total=len(todo))
     futures = [
         runner.submit(
             baseline_chunk_task,
@@ -191,11 +189,8 @@ def _run_chunks(runner, config: BaselinesConfig, todo: list[tuple[str, list[int]
         )
         for key, chunk in todo
     ]
-    summaries = []
-    for future in as_completed(futures):
-        summaries.append(future.result())
-        unit_finished()
-    return summaries
+    stage = "every controller on the validation cloud (baselines)"
+    return [future.result() for future in counted_as_finished(futures, stage)]
 
 
 @flow(

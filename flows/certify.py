@@ -19,13 +19,12 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger
-from prefect.futures import as_completed
 
 from closed_loop.baselines import NmpcSettings
 from closed_loop.certification import allowed_failures, samples_needed, statement
 from flows.certify_config import USED_SEEDS, CertifyConfig, training_spec
 from flows.config import GenerateConfig
-from flows.generate import generate, stage_started, task_runner_for, unit_finished, workers_report_here
+from flows.generate import counted_as_finished, generate, task_runner_for, workers_report_here
 from flows.reproduce import shared_cluster
 from flows.runs import label_this_run
 from plants.model import get_model
@@ -92,7 +91,6 @@ def _closed_loops(config: CertifyConfig, stores: dict, digest: str, address: str
     ]
     todo = [(key, part, on) for key, part, on in chunks if load_chunk(config.out, key) is None]
     runner = task_runner_for(config.model_copy(update={"dask_address": address, "workers": None, "cluster": None}))
-    stage_started("closed loops of every controller", total=len(todo))
     with runner, workers_report_here():
         futures = [
             runner.submit(
@@ -112,9 +110,8 @@ def _closed_loops(config: CertifyConfig, stores: dict, digest: str, address: str
             )
             for key, part, on in todo
         ]
-        for future in as_completed(futures):
-            future.result()
-            unit_finished()
+        for _ in counted_as_finished(futures, "closed loops of every controller"):
+            pass
     return [load_chunk(config.out, key) for key, _, _ in chunks], len(todo)
 
 

@@ -53,6 +53,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 from prefect.context import FlowRunContext
+from prefect.futures import as_completed
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
@@ -99,13 +100,20 @@ def stage_started(name: str, total: int | None = None, unit: str = "chunks") -> 
     """Tell this process's listeners that a stage without chunk events of its own began
     (the sweep's cells, the deployable controller, the baselines' and the certificate's
     closed loops, the report): ``"stage"`` with ``{"name", "total", "unit"}``; a stage with
-    a ``total`` counts its units by :func:`unit_finished`."""
+    a ``total`` counts its units as they finish (:func:`counted_as_finished`)."""
     _notify("stage", {"name": name, "total": total, "unit": unit})
 
 
-def unit_finished() -> None:
-    """One unit of the stage last started finished (a sweep cell, a closed-loop chunk)."""
-    _notify("chunk", {"ok": True})
+def counted_as_finished(futures, stage: str, unit: str = "chunks") -> Iterator:
+    """Each of ``futures`` as it finishes, its result taken (an error raises), counted as one
+    unit of the stage ``stage`` for this process's listeners (the sweep's cells, the
+    baselines' and the certificate's closed-loop chunks)."""
+    futures = list(futures)
+    stage_started(stage, total=len(futures), unit=unit)
+    for future in as_completed(futures):
+        future.result()
+        yield future
+        _notify("chunk", {"ok": True})
 
 
 def task_runner_for(config: ClusterOptions) -> DaskTaskRunner:

@@ -16,11 +16,10 @@ from typing import Annotated, Any, Literal
 
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_table_artifact
-from prefect.futures import as_completed
 from pydantic import ConfigDict, Field
 
 from flows.config import ClusterOptions
-from flows.generate import stage_started, task_runner_for, unit_finished, workers_report_here
+from flows.generate import counted_as_finished, task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from learning.learners import LEARNERS
 from plants.model import get_model
@@ -144,7 +143,6 @@ def _compute_cells(config: SweepConfig, train_url: str, context: dict, todo: lis
     """One task per cell of ``todo``, each record saved as it lands; the NLP solves the
     cells made (which must be 0)."""
     solves = 0
-    stage_started("sweep cells", total=len(todo), unit="cells")
     with task_runner_for(config) as runner, workers_report_here():
         futures = {
             runner.submit(
@@ -161,11 +159,10 @@ def _compute_cells(config: SweepConfig, train_url: str, context: dict, todo: lis
             ): key
             for key, cell in todo
         }
-        for future in as_completed(list(futures)):
+        for future in counted_as_finished(futures, "sweep cells", unit="cells"):
             record = future.result()
             save_cell(config.results, futures[future], record)
             solves += record["metrics"]["solves_during_cell"]
-            unit_finished()
     return solves
 
 
