@@ -643,20 +643,25 @@ class MapAnchor:
         last = count - 2  # z_(i+1) is the i-th
         return residuals, jacobian, states[last].copy(), sensitivities[last * n_z : (last + 1) * n_z].T.copy()
 
-    def solve(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray):
-        """(z_0, z_k, covariance of z_k) for one scenario, or None where the solve failed."""
+    def problem(self, y: np.ndarray, u: np.ndarray):
+        """The MAP problem on y (k+1, n_y), u (k, n_u) in the free coordinates v of z_0:
+        ``(evaluate, z_of)``, ``evaluate(v) -> (residuals, Jacobian)`` (the weighted outputs'
+        and the prior's; the objective is half their squared norm) and ``z_of(v) -> z_0``."""
         n_x, free = self.kalman.model.n_x, self.free
         z_fixed = np.concatenate([self.centre, self.theta_mean])
         spread = np.concatenate([self.width, self.theta_std])[free]
         weights = np.concatenate([np.full(n_x, np.sqrt(self.PULL)), np.ones(free.size - n_x)])[free] / spread
         cache: dict = {}
 
+        def z_of(v):
+            z0 = z_fixed.copy()
+            z0[free] = v
+            return z0
+
         def evaluate(v):
             key = v.tobytes()
             if key not in cache:
-                z0 = z_fixed.copy()
-                z0[free] = v
-                residuals, jacobian, _, _ = self.trajectory(z0, y, u)
+                residuals, jacobian, _, _ = self.trajectory(z_of(v), y, u)
                 prior = weights * (v - z_fixed[free])
                 cache.clear()
                 cache[key] = (
@@ -665,6 +670,17 @@ class MapAnchor:
                 )
             return cache[key]
 
+        return evaluate, z_of
+
+    def cost(self, z0: np.ndarray, y: np.ndarray, u: np.ndarray) -> float:
+        """The MAP objective (half the squared residuals) at z_0 (the box and bounds not checked)."""
+        evaluate, _ = self.problem(y, u)
+        return 0.5 * float(np.sum(evaluate(np.asarray(z0, dtype=float)[self.free])[0] ** 2))
+
+    def solve(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray):
+        """(z_0, z_k, covariance of z_k) for one scenario, or None where the solve failed."""
+        free = self.free
+        evaluate, z_of = self.problem(y, u)
         start = np.clip(guess[free], self.lower, self.upper)
         result = least_squares(
             lambda v: evaluate(v)[0],
@@ -677,8 +693,7 @@ class MapAnchor:
         )
         if result.status < 0 or not np.all(np.isfinite(result.x)):
             return None
-        z0 = z_fixed.copy()
-        z0[free] = result.x
+        z0 = z_of(result.x)
         _, _, z_k, sensitivity = self.trajectory(z0, y, u)
         if not np.all(np.isfinite(z_k)):
             return None

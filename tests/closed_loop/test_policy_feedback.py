@@ -150,6 +150,23 @@ def test_the_map_residual_jacobian_is_the_derivative_of_its_residuals(van_der_po
     np.testing.assert_allclose(z_k[:2], x_k[0, -1], rtol=1e-10)
 
 
+def test_the_map_cost_at_the_truth_is_the_prior_s_on_exact_outputs(van_der_pol, excited_van_der_pol):
+    """MapAnchor.cost, what scripts/tail_diagnosis.py compares at the estimate and at the truth:
+    on noise-free outputs the truth fits them exactly, so its cost is the prior's term alone,
+    and the solve lands at or below it."""
+    draws, u, x, y = excited_van_der_pol
+    kalman = kalman_filter(van_der_pol, ANCHORED)
+    kalman.start(1)
+    anchor = MapAnchor(kalman)
+    truth = np.concatenate([draws.x0[0], np.log(draws.w[0] / van_der_pol.w_nominal)])
+    prior = 0.5 * np.sum(((truth[2:] - anchor.theta_mean) / anchor.theta_std) ** 2)
+    pull = 0.5 * MapAnchor.PULL * np.sum(((truth[:2] - anchor.centre) / anchor.width) ** 2)
+    np.testing.assert_allclose(anchor.cost(truth, y[0, :41], u[0, :40]), prior + pull, rtol=1e-6, atol=1e-9)
+    solved = anchor.solve(y[0, :41], u[0, :40], kalman.z_prior)
+    assert solved is not None
+    assert anchor.cost(solved[0], y[0, :41], u[0, :40]) <= prior + pull + 1e-9
+
+
 def test_an_anchored_filter_gives_each_scenario_the_same_estimate_in_any_batch(van_der_pol, excited_van_der_pol):
     draws, u, x, y = excited_van_der_pol
     together = kalman_filter(van_der_pol, ANCHORED).run(y[:, :41], u[:, :40])
