@@ -444,9 +444,12 @@ def _fit_scored_on_held_out(
 
 
 # The filter of docs/deployable.md, chosen on the selection cloud: an EKF that trusts its prior
-# (sigma_y 0.05) restarted from the full-information MAP estimate at steps 20, 40, 80 and 160,
-# which trusts the outputs as the CE NMPC's estimator does (1e-3 for exact outputs).
-DEPLOYABLE_KALMAN = KalmanSettings(sigma_y=0.05, anchor_steps=(20, 40, 80, 160), anchor_sigma_y=1e-3)
+# (sigma_y 0.05) restarted from the full-information MAP estimate at steps 15, 20, 30, 40, 60, 80
+# and 160, which trusts exact outputs to 3e-4 (the tail's round, issue 25: the MAP of every output
+# so far is found, but the prior pulls the w that the early outputs leave free towards w0; a
+# third of the CE NMPC's 1e-3 weakens that pull).  With measurement noise, anchor_sigma_y is the
+# sensor's std instead (benchmarks/deployable.py, flows/baselines.py).
+DEPLOYABLE_KALMAN = KalmanSettings(sigma_y=0.05, anchor_steps=(15, 20, 30, 40, 60, 80, 160), anchor_sigma_y=3e-4)
 
 
 @dataclass(frozen=True)

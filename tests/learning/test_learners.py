@@ -201,12 +201,13 @@ def test_a_policy_design_keeps_only_the_map_restarts_a_plants_horizon_reaches():
     from learning.learners import PolicyDesign
 
     design = PolicyDesign()
-    assert design.kalman.anchor_steps == (20, 40, 80, 160)
+    assert design.kalman.anchor_steps == (15, 20, 30, 40, 60, 80, 160)
     assert design.fitted_to(250) is design  # the reactor: every restart runs
     short = design.fitted_to(60)
-    assert short.kalman.anchor_steps == (20, 40) and short.trees == design.trees
-    assert short.feature_map.kalman.anchor_steps == (20, 40)
-    assert design.fitted_to(20).kalman.anchor_steps == ()  # k runs 0..19: step 20 is never reached
+    assert short.kalman.anchor_steps == (15, 20, 30, 40) and short.trees == design.trees
+    assert short.feature_map.kalman.anchor_steps == (15, 20, 30, 40)
+    assert design.fitted_to(20).kalman.anchor_steps == (15,)  # k runs 0..19: step 20 is never reached
+    assert design.fitted_to(15).kalman.anchor_steps == ()
     with pytest.raises(ValueError, match="horizon: must be >= 1"):
         design.fitted_to(0)
 
