@@ -34,6 +34,7 @@ from closed_loop.baselines import REPLAY, NmpcSettings, run_baselines
 from closed_loop.feedback import output_noise
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import load_controller
+from learning.learners import deployable_anchor_sigma
 from plants.model import get_model
 from storage.store import TrajectoryStore, load_here
 from tasks.baselines import fit_feedbacks, learned_feedback, usable_scenarios
@@ -186,9 +187,9 @@ def main() -> None:
         )
     train_url = _truncated_store(args.train, args.n_train, out)
     # The CE NMPC's estimator assumes the noise there is (at least its default 1e-3); the
-    # deployable filter's MAP restarts weigh the outputs the same way.
+    # deployable filter's MAP restarts trust exact outputs more (deployable_anchor_sigma).
     settings = NmpcSettings(every=args.every, sigma_y=max(1e-3, args.output_noise))
-    design = {"kalman": {"sigma_y": args.kalman_sigma_y, "anchor_sigma_y": settings.sigma_y}}
+    design = {"kalman": {"sigma_y": args.kalman_sigma_y, "anchor_sigma_y": deployable_anchor_sigma(args.output_noise)}}
     started = time.perf_counter()
     manifest = fit_feedbacks(
         train_url,

@@ -23,6 +23,7 @@ from flows.config import ClusterOptions
 from flows.generate import counted_as_finished, task_runner_for, workers_report_here
 from flows.runs import label_this_run
 from flows.sweep import LearnerName
+from learning.learners import DEPLOYABLE_KALMAN, deployable_anchor_sigma
 from plants.model import get_model
 from storage.baselines import chunk_key, chunk_recorded, open_chunk, write_baselines
 from storage.store import TrajectoryStore
@@ -74,9 +75,15 @@ class BaselinesConfig(ClusterOptions):
         "(its bang-bang values); off: it regresses u.",
     )
     anchor_steps: list[int] = Field(
-        [20, 40, 80, 160],
+        list(DEPLOYABLE_KALMAN.anchor_steps),
         description="Steps at which the deployable controller's filter restarts from the maximum a posteriori "
-        "estimate of every output so far (weighted by sigma_y, as the CE NMPC's estimator); empty: never.",
+        "estimate of every output so far; empty: never.",
+    )
+    anchor_sigma_y: float | None = Field(
+        None,
+        gt=0,
+        description="Output noise (std) the deployable controller's MAP restarts assume; empty: the design's "
+        f"{DEPLOYABLE_KALMAN.anchor_sigma_y:g} on exact outputs, output_noise otherwise.",
     )
     output_noise: float = Field(
         0.0, ge=0, description="Measurement noise (std, output units) every controller sees; 0: exact outputs."
@@ -103,12 +110,13 @@ class BaselinesConfig(ClusterOptions):
 
 
 def deployable_filter(config: BaselinesConfig) -> dict:
-    """The deployable controller's filter settings: its MAP restarts weigh the outputs as
-    the CE NMPC's estimator does."""
+    """The deployable controller's filter settings (its MAP restarts' trust in the outputs:
+    :func:`~learning.learners.deployable_anchor_sigma` unless the config names one)."""
+    anchor_sigma_y = config.anchor_sigma_y or deployable_anchor_sigma(config.output_noise)
     return {
         "sigma_y": config.kalman_sigma_y,
         "anchor_steps": tuple(config.anchor_steps),
-        "anchor_sigma_y": config.sigma_y,
+        "anchor_sigma_y": anchor_sigma_y,
     }
 
 

@@ -452,6 +452,15 @@ def _fit_scored_on_held_out(
 DEPLOYABLE_KALMAN = KalmanSettings(sigma_y=0.05, anchor_steps=(15, 20, 30, 40, 60, 80, 160), anchor_sigma_y=3e-4)
 
 
+def deployable_anchor_sigma(output_noise: float) -> float:
+    """How much the deployable filter's MAP restarts trust the outputs: the design's 3e-4 on
+    exact outputs, the sensor's std with noise (a σ below the noise is what loses there,
+    docs/deployable.md)."""
+    if not (np.isfinite(output_noise) and output_noise >= 0):
+        raise ValueError(f"output_noise: must be finite and >= 0, got {output_noise!r}")
+    return float(output_noise) if output_noise > 0 else DEPLOYABLE_KALMAN.anchor_sigma_y
+
+
 @dataclass(frozen=True)
 class PolicyDesign:
     """The deployable output feedback: a forest policy of (x, w, k), fitted on the stored

@@ -111,3 +111,21 @@ def test_bad_cell_is_refused_before_any_work(prefect_server, validation_stores, 
         BaselinesConfig(**stores, out=str(tmp_path), every=0)
     with pytest.raises(ValueError, match=r"M \+ m: must be <= N = 20"):
         baselines(BaselinesConfig(**stores, out=str(tmp_path), M=2, m=40))
+
+
+def test_the_deployable_filter_trusts_exact_outputs_as_designed_and_a_noisy_sensor_as_its_noise():
+    """The baselines stage runs the deployable controller as tasks.deployable exports it: the
+    design's restarts, the design's 3e-4 on exact outputs, the sensor's std with noise."""
+    from flows.baselines import deployable_filter
+    from learning.learners import DEPLOYABLE_KALMAN
+
+    stores = {"train_store": "t.zarr", "ideal_store": "i.zarr", "nominal_store": "n.zarr", "out": "o"}
+    exact = deployable_filter(BaselinesConfig(**stores))
+    assert exact["anchor_steps"] == DEPLOYABLE_KALMAN.anchor_steps
+    assert exact["anchor_sigma_y"] == DEPLOYABLE_KALMAN.anchor_sigma_y
+    assert deployable_filter(BaselinesConfig(**stores, output_noise=0.005))["anchor_sigma_y"] == 0.005
+    assert (
+        deployable_filter(BaselinesConfig(**stores, output_noise=0.005, anchor_sigma_y=0.01))["anchor_sigma_y"] == 0.01
+    )
+    with pytest.raises(ValueError, match="anchor_sigma_y"):
+        BaselinesConfig(**stores, anchor_sigma_y=0.0)

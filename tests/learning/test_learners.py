@@ -233,3 +233,12 @@ def test_a_policy_design_with_classes_snaps_each_input_to_the_plants_classes():
     assert PolicyDesign(classes=True).describe()["classes"] is True and "classes" not in design.describe()
     with pytest.raises(ValueError, match="classes: plant 'cstr' declares no input classes"):
         fit_policy(features, inputs, design=PolicyDesign(classes=True), model_name="cstr", **bounds)
+
+
+def test_the_deployable_restarts_trust_exact_outputs_to_the_design_and_noisy_ones_to_their_noise():
+    from learning.learners import DEPLOYABLE_KALMAN, deployable_anchor_sigma
+
+    assert deployable_anchor_sigma(0.0) == DEPLOYABLE_KALMAN.anchor_sigma_y == 3e-4
+    assert deployable_anchor_sigma(0.005) == 0.005
+    with pytest.raises(ValueError, match=r"output_noise: must be finite and >= 0"):
+        deployable_anchor_sigma(-1.0)
