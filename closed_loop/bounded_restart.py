@@ -43,50 +43,73 @@ from plants.model import PlantModel
 
 @dataclass(frozen=True)
 class BoundedRestart:
-    """``evaluations``: residual evaluations per restart (>= 2: the start and one step);
+    """``evaluations``: residual evaluations per restart (>= 2: the start and one step), one
+    count for all, or one per restart in the anchors' order, the last repeated (the first
+    restart starts from the prior, far from the MAP, and its rollouts are the shortest; the
+    later ones start from the last restart's solution);
     ``chunk``: steps per call of the rollout (a loop in C inside one call); ``budget``: rollout
     chunks per control step, the bound on a step's cost whatever the anchor (an evaluation's
     rollout resumes at the next step where the budget ran out; 6 chunks of 10 steps keep the
     worst step of the reactor's C library near 0.4 ms of loaded CPU, docs/deployable.md);
-    ``damping``: Levenberg-Marquardt's first damping, divided by 10 on an accepted step and
-    multiplied by 10 on a rejected one (within 1e-9 .. 1e9)."""
+    ``damping``: Levenberg-Marquardt's first damping (of the Hessian's diagonal, Marquardt's
+    scaling), then Nielsen's update: times max(1/3, 1 - (2 rho - 1)^3) on an accepted step of
+    gain ratio rho, times nu on a rejected one, nu doubling per rejection in a row (within 1e-9 ..
+    1e9); an unknown on a bound that the gradient pushes out of stays there for the step."""
 
-    evaluations: int = 8
+    evaluations: int | tuple[int, ...] = 8
     chunk: int = 10
     budget: int = 6
-    damping: float = 1e-3
+    damping: float = 1e-2
 
     def __post_init__(self) -> None:
-        for name, least in (("evaluations", 2), ("chunk", 1), ("budget", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                raise ValueError(f"{name}: must be an integer >= {least}, got {value!r}")
+        counts = self.evaluations if isinstance(self.evaluations, (tuple, list)) else (self.evaluations,)
+        if not counts:
+            raise ValueError("evaluations: must be an integer >= 2 or a non-empty tuple of them, got ()")
+        for name, values, least in (
+            ("evaluations", counts, 2),
+            ("chunk", (self.chunk,), 1),
+            ("budget", (self.budget,), 1),
+        ):
+            for value in values:
+                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                    raise ValueError(f"{name}: must be an integer >= {least}, got {value!r}")
+        counts = tuple(int(v) for v in counts)
+        object.__setattr__(self, "evaluations", counts[0] if len(counts) == 1 else counts)
         if not (np.isfinite(self.damping) and self.damping > 0):
             raise ValueError(f"damping: must be finite and > 0, got {self.damping!r}")
 
     def describe(self) -> dict:
         return {
-            "evaluations": int(self.evaluations),
+            "evaluations": self.evaluations if isinstance(self.evaluations, int) else list(self.evaluations),
             "chunk": int(self.chunk),
             "budget": int(self.budget),
             "damping": float(self.damping),
         }
+
+    def counts(self, restarts: int) -> tuple[int, ...]:
+        """The evaluations of each of ``restarts`` restarts."""
+        counts = (self.evaluations,) if isinstance(self.evaluations, int) else self.evaluations
+        return tuple(counts[min(i, len(counts) - 1)] for i in range(restarts))
+
+    def count(self, order: int) -> int:
+        """The evaluations of the restart ``order`` (0: the first)."""
+        return self.counts(order + 1)[-1]
 
     # The schedule, in integer arithmetic as in C (learning/native.py's template).
     def evaluation_chunks(self, anchor: int) -> int:
         """Chunk calls of one evaluation: the rollout of the outputs y_0..y_anchor."""
         return (anchor + 1 + self.chunk - 1) // self.chunk
 
-    def evaluation_steps(self, anchor: int) -> int:
+    def evaluation_steps(self, anchor: int, order: int = 0) -> int:
         """Control steps of the evaluations, from the anchor on, ``budget`` chunk calls each."""
-        return (self.evaluations * self.evaluation_chunks(anchor) + self.budget - 1) // self.budget
+        return (self.count(order) * self.evaluation_chunks(anchor) + self.budget - 1) // self.budget
 
-    def restart_step(self, anchor: int) -> int | None:
+    def restart_step(self, anchor: int, order: int = 0) -> int | None:
         """The step at which the restart at ``anchor`` replaces the filter's estimate: the first
         at which the correction's rollout, which starts the step after the evaluations and gains
         up to budget * chunk steps per step on the one new step, has reached it (None: never, at
         budget * chunk = 1)."""
-        first = anchor + self.evaluation_steps(anchor)
+        first = anchor + self.evaluation_steps(anchor, order)
         behind, reach = first - anchor, self.budget * self.chunk
         if behind <= reach:
             return first
@@ -94,11 +117,12 @@ class BoundedRestart:
             return None
         return first + (behind - reach + reach - 2) // (reach - 1)  # ceil((behind - reach) / (reach - 1))
 
-    def chunks_at(self, anchor: int, step: int) -> int:
+    def chunks_at(self, anchor: int, step: int, order: int = 0) -> int:
         """Chunk calls the restart at ``anchor`` makes at control ``step`` (at most ``budget``)."""
-        first, end = anchor + self.evaluation_steps(anchor), self.restart_step(anchor)
+        first, end = anchor + self.evaluation_steps(anchor, order), self.restart_step(anchor, order)
         if anchor <= step < first:
-            return min(self.budget, self.evaluations * self.evaluation_chunks(anchor) - (step - anchor) * self.budget)
+            total = self.count(order) * self.evaluation_chunks(anchor)
+            return min(self.budget, total - (step - anchor) * self.budget)
         if step < first or (end is not None and step > end):
             return 0
         behind = first - anchor - (step - first) * (self.budget * self.chunk - 1)
@@ -114,23 +138,23 @@ def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int
     for index, start in enumerate(steps):
         following = steps[index + 1] if index + 1 < len(steps) else horizon
         last, before = following - 1, "next anchor" if following < horizon else "last step"
-        end = restart.restart_step(start)
+        end = restart.restart_step(start, index)  # the anchors are sorted: index is the restart's order
         if end is None or end > last:
-            least = _least_budget(restart, start, last)
+            least = _least_budget(restart, start, last, index)
             allowed = f"budget >= {least}" if least is not None else "no budget"
             ends = "never end" if end is None else f"end at step {end}"
             raise ValueError(
                 f"budget: the restart at step {start} must end by step {last}, before the {before}, and "
-                f"{restart.evaluations} evaluations of {restart.evaluation_chunks(start)} chunks at "
+                f"{restart.count(index)} evaluations of {restart.evaluation_chunks(start)} chunks at "
                 f"{restart.budget} chunks per step {ends}; {allowed} ends it in time"
             )
 
 
-def _least_budget(restart: BoundedRestart, anchor: int, last: int) -> int | None:
+def _least_budget(restart: BoundedRestart, anchor: int, last: int, order: int) -> int | None:
     """The smallest budget whose restart at ``anchor`` ends by ``last`` (None: none does)."""
-    most = restart.evaluations * restart.evaluation_chunks(anchor)  # one step of evaluations
+    most = restart.count(order) * restart.evaluation_chunks(anchor)  # one step of evaluations
     for budget in range(restart.budget, most + 1):
-        end = replace(restart, budget=budget).restart_step(anchor)
+        end = replace(restart, budget=budget).restart_step(anchor, order)
         if end is not None and end <= last:
             return budget
     return None
@@ -256,7 +280,7 @@ def _map_functions(model: PlantModel, ekf: ExtendedKalmanFilter, constants: Rest
     start = ca.Function("nat_map_start", [guess], [_clip(guess, constants.map_lower, constants.map_upper)])
     best = [ca.SX.sym("zb", n_z), ca.SX.sym("cb"), ca.SX.sym("gb", n_z), ca.SX.sym("hb", n_z, n_z)]
     candidate = [ca.SX.sym("zc", n_z), ca.SX.sym("cc"), ca.SX.sym("gc", n_z), ca.SX.sym("hc", n_z, n_z)]
-    damping, have = ca.SX.sym("damping"), ca.SX.sym("have")
+    damping, nu, predicted, have = ca.SX.sym("damping"), ca.SX.sym("nu"), ca.SX.sym("pred"), ca.SX.sym("have")
     distance = candidate[0] - ca.DM(constants.map_fixed)
     with_prior = [
         candidate[0],
@@ -266,12 +290,30 @@ def _map_functions(model: PlantModel, ekf: ExtendedKalmanFilter, constants: Rest
     ]
     accept = ca.logic_or(have == 0, with_prior[1] < best[1])
     kept = [ca.if_else(accept, new, old) for new, old in zip(with_prior, best, strict=True)]
-    damping_next = ca.if_else(accept, ca.fmax(damping / 10, 1e-9), ca.fmin(damping * 10, 1e9))
-    hessian = projected(kept[3])
-    step = ca.solve(hessian + damping_next * ca.diag(ca.diag(hessian)), -(mask * kept[2]))
-    proposal = _clip(kept[0] + step, constants.map_lower, constants.map_upper)
+    # Nielsen's update: the damping follows the gain ratio of the actual to the predicted decrease
+    # (at most 1: the factor is then its least, 1/3), and grows by nu, doubled, per rejection.
+    ratio = ca.fmin(ca.if_else(predicted > 0, (best[1] - with_prior[1]) / predicted, 0), 1)
+    shrunk = ca.if_else(have == 0, damping, ca.fmax(damping * ca.fmax(1.0 / 3, 1 - (2 * ratio - 1) ** 3), 1e-9))
+    damping_next = ca.if_else(accept, shrunk, ca.fmin(damping * nu, 1e9))
+    nu_next = ca.if_else(accept, 2, ca.fmin(2 * nu, 1e9))
+    z, gradient = kept[0], kept[2]
+    # A bound is active where the iterate is on it and the gradient pushes out: that unknown stays.
+    active = ca.logic_or(
+        ca.logic_and(z <= ca.DM(constants.map_lower), gradient > 0),
+        ca.logic_and(z >= ca.DM(constants.map_upper), gradient < 0),
+    )
+    moving = mask * (1 - active)
+    hessian = ca.diag(moving) @ kept[3] @ ca.diag(moving) + ca.diag(1 - moving)
+    step = ca.solve(hessian + damping_next * ca.diag(ca.diag(hessian)), -(moving * gradient))
+    proposal = _clip(z + step, constants.map_lower, constants.map_upper)
+    taken = proposal - z  # the clipped step, whose decrease the model predicts
+    predicted_next = -(2 * ca.dot(gradient, taken) + ca.bilin(kept[3], taken, taken))
     # `accepted` tells the caller to keep the candidate's rollout too: the correction resumes it.
-    update = ca.Function("nat_map_update", [*best, damping, *candidate, have], [*kept, damping_next, proposal, accept])
+    update = ca.Function(
+        "nat_map_update",
+        [*best, damping, nu, predicted, *candidate, have],
+        [*kept, damping_next, nu_next, proposal, predicted_next, accept],
+    )
     z_k, s_k, z_0 = ca.SX.sym("zk", n_z), ca.SX.sym("sk", n_z, n_z), ca.SX.sym("z0", n_z)
     gradient, information = ca.SX.sym("g", n_z), ca.SX.sym("info", n_z, n_z)
     # One Gauss-Newton step on every output before k (those since the anchor too), linearized
@@ -339,8 +381,10 @@ class BoundedRestartFilter:
         self.before[0] = self.constants.u_before
         self.guess = self.constants.z_prior.copy()
         self.anchor: int | None = None
+        self.order = 0  # the restart's position among the anchors
         self.best: list[np.ndarray] = []
-        self.candidate, self.damping = self.guess, np.full(1, float(self.restart.damping))
+        self.candidate = self.guess
+        self.damping, self.nu, self.predicted = np.full(1, float(self.restart.damping)), np.full(1, 2.0), np.zeros(1)
         self.rollout: list[np.ndarray] = []  # the evaluation's, resumed across steps
         self.best_rollout: list[np.ndarray] = []  # the best iterate's, then resumed by the correction
         self.chunks = 0  # the evaluations' chunk calls so far
@@ -372,7 +416,7 @@ class BoundedRestartFilter:
         y_0..y_anchor resumed where the last step stopped, an update at each rollout's end."""
         assert self.anchor is not None
         per, chunk = self.restart.evaluation_chunks(self.anchor), self.restart.chunk
-        for _ in range(min(self.restart.budget, self.restart.evaluations * per - self.chunks)):
+        for _ in range(min(self.restart.budget, self.restart.count(self.order) * per - self.chunks)):
             position = self.chunks % per
             self.rollout = self._chunk(self.rollout, position * chunk, range(self.anchor + 1), self.anchor)
             self.chunks += 1
@@ -382,12 +426,14 @@ class BoundedRestartFilter:
     def _update(self) -> None:
         _, _, cost, gradient, hessian = self.rollout
         best = self.best or [np.zeros_like(self.z), np.zeros(1), np.zeros_like(self.z), np.zeros_like(self.p)]
-        *kept, damping, proposal, accepted = self._call(
-            "nat_map_update", *best, self.damping, self.candidate, cost, gradient, hessian, float(bool(self.best))
+        state = (self.damping, self.nu, self.predicted)
+        *kept, damping, nu, proposal, predicted, accepted = self._call(
+            "nat_map_update", *best, *state, self.candidate, cost, gradient, hessian, float(bool(self.best))
         )
         if accepted.item() != 0:
             self.best_rollout = self.rollout
-        self.best, self.damping, self.candidate = kept, damping, proposal.reshape(-1)
+        self.best, self.candidate = kept, proposal.reshape(-1)
+        self.damping, self.nu, self.predicted = damping, nu, predicted
         self.rollout = self._fresh_rollout(self.candidate)
 
     def _correct_towards(self, k: int) -> None:
@@ -414,13 +460,15 @@ class BoundedRestartFilter:
         self.anchor, self.best, self.rollout, self.best_rollout = None, [], [], []
 
     def _begin(self, anchor: int) -> None:
+        self.order = self.kalman.anchor_steps.index(anchor)
         self.anchor, self.best, self.damping = anchor, [], np.full(1, float(self.restart.damping))
+        self.nu, self.predicted = np.full(1, 2.0), np.zeros(1)
         self.candidate = self._call("nat_map_start", self.guess)[0].reshape(-1)
         self.rollout, self.best_rollout, self.chunks, self.reached = self._fresh_rollout(self.candidate), [], 0, anchor
 
     def _evaluations_done(self) -> bool:
         assert self.anchor is not None
-        return self.chunks == self.restart.evaluations * self.restart.evaluation_chunks(self.anchor)
+        return self.chunks == self.restart.count(self.order) * self.restart.evaluation_chunks(self.anchor)
 
     def step(self, y, u_before) -> np.ndarray:
         k = self.k

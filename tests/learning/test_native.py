@@ -16,8 +16,9 @@ from plants.sampling import draw_scenarios
 from tests.learning.policies import HORIZON, KALMAN, synthetic_policy
 
 RESTART = BoundedRestart(evaluations=6)
-# Evaluations of 3 (at 8) and 7 chunks (at 20) at 2 chunks per step, the last correction over two steps.
-STRAINED = BoundedRestart(evaluations=3, chunk=3, budget=2)
+# 3 evaluations of 3 chunks (at 8), then 2 of 7 chunks (at 20) at 2 chunks per step, the last
+# correction over two steps.
+STRAINED = BoundedRestart(evaluations=(3, 2), chunk=3, budget=2)
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler")
 
@@ -193,11 +194,16 @@ def test_no_control_step_makes_more_chunk_calls_than_the_budget(reactor, restart
     runtime.step = counted_step
     draws = draw_scenarios(reactor, 11, range(1))
     simulate_controllers(reactor, [SteppedController("python", [runtime])], draws.x0, draws.w, horizon=HORIZON)
-    expected = [sum(restart.chunks_at(a, k) for a in KALMAN.anchor_steps) for k in range(HORIZON)]
+    anchors = list(enumerate(KALMAN.anchor_steps))
+    expected = [sum(restart.chunks_at(a, k, order) for order, a in anchors) for k in range(HORIZON)]
     assert calls == expected and max(calls) <= restart.budget
-    assert restarts == [restart.restart_step(a) for a in KALMAN.anchor_steps]
+    assert restarts == [restart.restart_step(a, order) for order, a in anchors]
     if restart is STRAINED:  # an evaluation straddles steps and the correction takes two
-        assert restart.chunks_at(20, restart.restart_step(20) - 1) > 0
+        assert restart.chunks_at(20, restart.restart_step(20, 1) - 1, 1) > 0
+        # each restart makes its own count of evaluations: 3 of 3 chunks at 8, 2 of 7 at 20
+        assert [restart.evaluation_steps(8, 0), restart.evaluation_steps(20, 1)] == [5, 7]
+        assert sum(restart.chunks_at(8, k, 0) for k in range(8, 13)) == 3 * 3
+        assert sum(restart.chunks_at(20, k, 1) for k in range(20, 27)) == 2 * 7
 
 
 @pytest.mark.slow  # builds a library, runs four runtimes on three closed loops
