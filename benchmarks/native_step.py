@@ -10,7 +10,12 @@ trust-region MAP) and the Python runtime of the bounded restart (the C library's
 their inputs are compared), and the same filter with the ONNX policy (onnxruntime).
 
     python benchmarks/native_step.py --train T --ideal I --nominal N [--families 50x5000,10x500]
-        [--evaluations 8,15] [--budgets 12,6] [--scenarios 40] [--python-scenarios 5]
+        [--evaluations 8,15,30/10] [--budgets 12,6] [--scenarios 40] [--python-scenarios 5] [--scipy-gap]
+
+An evaluation count written a/b/... is one per restart, in the anchors' order, the last repeated.
+A schedule that ``check_schedule`` refuses (a restart that cannot end in time) is printed as such.
+Each configuration also prints one markdown row: family, bytes, evaluations, budget, the steps
+the restarts land at, gap, CPU mean / median / worst per step in C, and worst / median.
     python benchmarks/native_step.py --smoke   # no store: a small synthetic policy, 3 loops of 40 steps
 """
 
@@ -27,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from closed_loop.bounded_restart import BoundedRestart
+from closed_loop.bounded_restart import BoundedRestart, check_schedule
 from closed_loop.controllers import OpenLoopReplay, PolicyFeedback, simulate_controllers
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback
@@ -228,16 +233,44 @@ def smoke_cloud() -> tuple[dict, object]:
     return cloud, synthetic_policy(model)
 
 
-def fitted(train_url: str, trees: int, leaves: int):
+def fitted(train_url: str, trees: int, leaves: int, horizon: int):
     from storage.store import TrajectoryStore, load_here
     from tasks.evaluation import fit_policy_on_store
 
     train = load_here(TrajectoryStore(train_url).dataset())
-    controller, _ = fit_policy_on_store(train, PolicyDesign(kalman=DEPLOYABLE_KALMAN, trees=trees, leaves=leaves), 0)
+    design = PolicyDesign(kalman=DEPLOYABLE_KALMAN, trees=trees, leaves=leaves).fitted_to(horizon)
+    controller, _ = fit_policy_on_store(train, design, 0)
     return controller
 
 
+def scipy_gap(controller, cloud) -> str:
+    """The Python runtime's gap (OutputFeedback's filter: the EKF restarted by SciPy's MAP)."""
+    runs = closed_loops(cloud["model"], [PolicyFeedback("trf", controller, controller.feature_map)], cloud)
+    return gap_text(runs["trf"].cost, cloud["j_star"])
+
+
+def plan_text(restart: BoundedRestart) -> str:
+    counts = restart.evaluations
+    return str(counts) if isinstance(counts, int) else "/".join(map(str, counts))
+
+
+def markdown_row(controller, row: dict, restart: BoundedRestart, label: str) -> str:
+    kalman, cpu = controller.feature_map.kalman, row["cpu_in_c"]
+    lands = [restart.restart_step(a, order) for order, a in enumerate(kalman.anchor_steps)]
+    median = np.median(cpu)
+    return (
+        f"| {label} | {row['bytes']} | {plan_text(restart)} | {restart.budget} | {', '.join(map(str, lands))} | "
+        f"{row['gap']} | {1e6 * cpu.mean():.1f} / {1e6 * median:.1f} / {1e6 * cpu.max():.0f} µs | "
+        f"{cpu.max() / median:.1f} |"
+    )
+
+
 def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str, python_count: int) -> None:
+    try:
+        check_schedule(controller.feature_map.kalman, restart, cloud["horizon"])
+    except ValueError as refused:
+        print(f"| {label} | | {plan_text(restart)} | {restart.budget} | refused: {refused} |", flush=True)
+        return
     row = native_row(controller, cloud, restart, scratch, label)
     print(
         f"{label}, {restart.evaluations} evaluations per restart, budget {restart.budget} chunks of "
@@ -247,6 +280,7 @@ def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str
         f"through ctypes {time_text(row['ctypes'])}",
         flush=True,
     )
+    print(markdown_row(controller, row, restart, label), flush=True)
     if python_count:
         for line in python_rows(controller, cloud, restart, row, python_count):
             print(line, flush=True)
@@ -264,9 +298,10 @@ def main() -> None:
     )
     parser.add_argument("--scenarios", type=int, default=None, help="the first usable validation scenarios only")
     parser.add_argument("--python-scenarios", type=int, default=5, help="timed through the Python runtimes (0: none)")
+    parser.add_argument("--scipy-gap", action="store_true", help="the SciPy-MAP Python runtime's gap, per family")
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
-    evaluations = [int(e) for e in args.evaluations.split(",")]
+    evaluations = [tuple(int(v) for v in e.split("/")) for e in args.evaluations.split(",")]
     budgets = [int(b) for b in args.budgets.split(",")]
     with tempfile.TemporaryDirectory() as scratch:
         if args.smoke:
@@ -278,7 +313,9 @@ def main() -> None:
         cloud = store_cloud(args.ideal, args.nominal, args.scenarios)
         for index, family in enumerate(args.families.split(",")):
             trees, leaves = (int(v) for v in family.split("x"))
-            controller = fitted(args.train, trees, leaves)
+            controller = fitted(args.train, trees, leaves, cloud["horizon"])
+            if args.scipy_gap:
+                print(f"forest {family}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
             for count in evaluations:
                 for budget in budgets:
                     first = index == 0 and count == evaluations[0] and budget == budgets[0]

@@ -231,3 +231,42 @@ def test_a_library_exported_again_into_the_same_directory_is_the_one_loaded(reac
     new, python = NativeController(copy), PythonRuntime(other, RESTART, horizon=HORIZON)
     after = [new.step(y)[0] for y in outputs]
     assert after == [python.step(y)[0] for y in outputs] and after != before
+
+
+def _map_cost(anchor, y, u, z0) -> float:
+    """MapAnchor's objective at z0 as a sum of squares (SciPy's cost is half of it)."""
+    n_x, free = anchor.kalman.model.n_x, anchor.free
+    fixed = np.concatenate([anchor.centre, anchor.theta_mean])
+    spread = np.concatenate([anchor.width, anchor.theta_std])[free]
+    weights = np.concatenate([np.full(n_x, np.sqrt(anchor.PULL)), np.ones(free.size - n_x)])[free] / spread
+    residuals, prior = anchor.trajectory(z0, y, u)[0].ravel(), weights * (z0[free] - fixed[free])
+    return float(residuals @ residuals + prior @ prior)
+
+
+@pytest.mark.slow  # compiles the filter's functions and SciPy's rollout
+def test_the_bounded_restart_reaches_scipys_map_from_the_prior(reactor):
+    """Issue 25's diagnosis, on three loops under a varying input: from the prior, at the anchor
+    20 (the first restart, the hardest), the Levenberg-Marquardt of the C library reaches the
+    cost of SciPy's trust-region solve (30 evaluations each) to 1 %."""
+    from closed_loop.controllers import OpenLoopReplay
+    from closed_loop.estimation import ExtendedKalmanFilter, MapAnchor
+
+    draws, anchor_step = draw_scenarios(reactor, 11, range(3)), 20
+    low, high = np.asarray(reactor.input_lower), np.asarray(reactor.input_upper)
+    wave = low + (high - low) * (0.5 + 0.4 * np.sin(np.arange(HORIZON) / 4))[:, None]
+    inputs = np.broadcast_to(wave, (3, HORIZON, reactor.n_u)).copy()
+    run = simulate_controllers(reactor, [OpenLoopReplay("wave", inputs)], draws.x0, draws.w, horizon=HORIZON)["wave"]
+    anchor = MapAnchor(ExtendedKalmanFilter(reactor, replace(KALMAN, anchor_steps=(anchor_step,))))
+    restart = BoundedRestart(evaluations=30, budget=1000)
+    bounded = BoundedRestartFilter(reactor, KALMAN, restart, horizon=HORIZON)
+    for j in range(3):
+        y, u = run.y[j, : anchor_step + 1], run.u[j, :anchor_step]
+        scipy = _map_cost(anchor, y, u, anchor.solve(y, u, anchor.kalman.z_prior)[0])
+        bounded.reset()
+        bounded.outputs[: anchor_step + 1], bounded.inputs[:anchor_step], bounded.before[1 : anchor_step + 1] = y, u, u
+        bounded._begin(anchor_step)
+        while not bounded._evaluations_done():
+            bounded._evaluate()
+        reached = float(bounded.best[1].item())
+        assert reached <= 1.01 * scipy
+        assert reached == pytest.approx(_map_cost(anchor, y, u, bounded.best[0].reshape(-1)), rel=1e-9)
