@@ -15,7 +15,8 @@ their inputs are compared), and the same filter with the ONNX policy (onnxruntim
 An evaluation count written a/b/... is one per restart, in the anchors' order, the last repeated.
 A schedule that ``check_schedule`` refuses (a restart that cannot end in time) is printed as such.
 Each configuration also prints one markdown row: family, bytes, evaluations, budget, the steps
-the restarts land at, gap, CPU mean / median / worst per step in C, and worst / median.
+the restarts land at, gap, CPU mean / median / p99.9 / worst per step in C, worst / median, and
+the slowest step's median over the loops / median (the schedule's worst without one-off noise).
     python benchmarks/native_step.py --smoke   # no store: a small synthetic policy, 3 loops of 40 steps
 """
 
@@ -257,11 +258,11 @@ def plan_text(restart: BoundedRestart) -> str:
 def markdown_row(controller, row: dict, restart: BoundedRestart, label: str) -> str:
     kalman, cpu = controller.feature_map.kalman, row["cpu_in_c"]
     lands = [restart.restart_step(a, order) for order, a in enumerate(kalman.anchor_steps)]
-    median = np.median(cpu)
+    median, typical = np.median(cpu), np.median(cpu, axis=0).max()  # the slowest step k's median over loops
     return (
         f"| {label} | {row['bytes']} | {plan_text(restart)} | {restart.budget} | {', '.join(map(str, lands))} | "
-        f"{row['gap']} | {1e6 * cpu.mean():.1f} / {1e6 * median:.1f} / {1e6 * cpu.max():.0f} µs | "
-        f"{cpu.max() / median:.1f} |"
+        f"{row['gap']} | {1e6 * cpu.mean():.1f} / {1e6 * median:.1f} / {1e6 * np.quantile(cpu, 0.999):.0f} / "
+        f"{1e6 * cpu.max():.0f} µs | {cpu.max() / median:.1f} | {typical / median:.1f} |"
     )
 
 

@@ -150,6 +150,23 @@ def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int
             )
 
 
+def fitted_restart(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> BoundedRestart:
+    """``restart`` with its budget raised to the least at which every restart of ``kalman`` within
+    ``horizon`` ends in time (the default's budget on a plant whose anchors are closer to each
+    other or to the last step than the reactor's); unchanged where it already fits, refused as by
+    :func:`check_schedule` where no budget does."""
+    steps, budget = [a for a in kalman.anchor_steps if a < horizon], restart.budget
+    for index, start in enumerate(steps):
+        last = (steps[index + 1] if index + 1 < len(steps) else horizon) - 1
+        least = _least_budget(replace(restart, budget=budget), start, last, index)
+        if least is None:
+            break
+        budget = least
+    fitted = replace(restart, budget=budget)
+    check_schedule(kalman, fitted, horizon)
+    return fitted
+
+
 def _least_budget(restart: BoundedRestart, anchor: int, last: int, order: int) -> int | None:
     """The smallest budget whose restart at ``anchor`` ends by ``last`` (None: none does)."""
     most = restart.count(order) * restart.evaluation_chunks(anchor)  # one step of evaluations
@@ -363,8 +380,9 @@ class BoundedRestartFilter:
         horizon: int | None = None,
         compile: bool = True,
     ):
-        self.model, self.kalman, self.restart = model, kalman, restart or BoundedRestart()
+        self.model, self.kalman = model, kalman
         self.horizon = model.horizon if horizon is None else int(horizon)
+        self.restart = restart or fitted_restart(kalman, BoundedRestart(), self.horizon)
         check_schedule(kalman, self.restart, self.horizon)
         functions, self.constants = restart_functions(model, kalman, self.restart)
         self.functions = {name: compiled_function(f) if compile else f for name, f in functions.items()}

@@ -414,8 +414,9 @@ def export_native(
     cc = compiler()
     if cc is None:
         raise ValueError("CC: the C export needs a C compiler (gcc or cc on PATH)")
-    model, restart = get_model(model_name), restart or BoundedRestart()
+    model = get_model(model_name)
     filter_ = BoundedRestartFilter(model, feature_map.kalman, restart, horizon=horizon, compile=False)
+    restart = filter_.restart  # the default's fitted to the plant's anchors and horizon where None
     target = Path(directory) / NATIVE_DIRECTORY
     target.mkdir(parents=True, exist_ok=True)
     sizes = _generate_casadi(filter_.functions, target)

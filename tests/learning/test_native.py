@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter
+from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter, fitted_restart
 from closed_loop.controllers import simulate_controllers
 from learning.native import LIBRARY, NATIVE_DIRECTORY, NativeController, PythonRuntime, SteppedController, export_native
 from learning.native import _float32_at_most as float32_at_most
@@ -152,6 +152,11 @@ def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
         )
     # Anchors past the horizon never start: nothing to refuse.
     BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2, budget=1), horizon=8)
+    # The default is fitted instead: its budget raised to the least that ends every restart in time.
+    assert fitted_restart(KALMAN, BoundedRestart(evaluations=12, budget=1), HORIZON).budget == 2
+    assert fitted_restart(KALMAN, BoundedRestart(evaluations=12, budget=3), HORIZON).budget == 3
+    fitted = BoundedRestartFilter(reactor, KALMAN, horizon=HORIZON).restart
+    assert fitted == fitted_restart(KALMAN, BoundedRestart(), HORIZON)
     with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
         BoundedRestart(evaluations=1)
 
