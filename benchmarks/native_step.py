@@ -234,12 +234,15 @@ def smoke_cloud() -> tuple[dict, object]:
     return cloud, synthetic_policy(model)
 
 
-def fitted(train_url: str, trees: int, leaves: int, horizon: int):
+def fitted(train_url: str, trees: int, leaves: int, horizon: int, anchors: tuple[int, ...] | None = None):
+    from dataclasses import replace
+
     from storage.store import TrajectoryStore, load_here
     from tasks.evaluation import fit_policy_on_store
 
     train = load_here(TrajectoryStore(train_url).dataset())
-    design = PolicyDesign(kalman=DEPLOYABLE_KALMAN, trees=trees, leaves=leaves).fitted_to(horizon)
+    kalman = DEPLOYABLE_KALMAN if anchors is None else replace(DEPLOYABLE_KALMAN, anchor_steps=anchors)
+    design = PolicyDesign(kalman=kalman, trees=trees, leaves=leaves).fitted_to(horizon)
     controller, _ = fit_policy_on_store(train, design, 0)
     return controller
 
@@ -293,13 +296,14 @@ def main() -> None:
     parser.add_argument("--ideal")
     parser.add_argument("--nominal")
     parser.add_argument("--families", default="50x5000", help="forests trees x leaves, comma-separated")
-    parser.add_argument("--evaluations", default="8", help="residual evaluations per restart, comma-separated")
+    parser.add_argument("--evaluations", default="12/8", help="residual evaluations per restart, comma-separated")
     parser.add_argument(
         "--budgets", default=str(BoundedRestart().budget), help="rollout chunks per control step, comma-separated"
     )
     parser.add_argument("--scenarios", type=int, default=None, help="the first usable validation scenarios only")
     parser.add_argument("--python-scenarios", type=int, default=5, help="timed through the Python runtimes (0: none)")
     parser.add_argument("--scipy-gap", action="store_true", help="the SciPy-MAP Python runtime's gap, per family")
+    parser.add_argument("--anchors", help="the MAP restarts' steps, a/b/... (the deployable's by default)")
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
     evaluations = [tuple(int(v) for v in e.split("/")) for e in args.evaluations.split(",")]
@@ -314,7 +318,8 @@ def main() -> None:
         cloud = store_cloud(args.ideal, args.nominal, args.scenarios)
         for index, family in enumerate(args.families.split(",")):
             trees, leaves = (int(v) for v in family.split("x"))
-            controller = fitted(args.train, trees, leaves, cloud["horizon"])
+            anchors = None if args.anchors is None else tuple(int(a) for a in args.anchors.split("/"))
+            controller = fitted(args.train, trees, leaves, cloud["horizon"], anchors)
             if args.scipy_gap:
                 print(f"forest {family}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
             for count in evaluations:

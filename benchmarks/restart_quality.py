@@ -10,7 +10,7 @@ cost any solver found there, that of 60 more evaluations from SciPy's solution i
 anchor: the share of scenarios within 1 % of it, the median and the worst ratio.
 
     python benchmarks/restart_quality.py --train T --ideal I [--scenarios 30]
-        [--scipy 8,15,30] [--bounded 8,15,30]
+        [--scipy 8,15,30] [--bounded 8,15,30,12/8]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from plants.model import get_model
 class Bounded:
     """The bounded restart's solve alone: the filter's functions on frozen outputs."""
 
-    def __init__(self, model, kalman, evaluations: int, horizon: int):
+    def __init__(self, model, kalman, evaluations: int | tuple[int, ...], horizon: int):
         restart = BoundedRestart(evaluations=evaluations, budget=10_000)
         self.filter = BoundedRestartFilter(model, kalman, restart, horizon=horizon)
 
@@ -153,8 +153,9 @@ def main() -> None:
     kalman = DEPLOYABLE_KALMAN
     anchor = MapAnchor(ExtendedKalmanFilter(model, kalman))
     solvers: dict = {f"SciPy trf, {n} evaluations": Scipy(anchor, int(n)) for n in args.scipy.split(",")}
-    for n in args.bounded.split(","):
-        solvers[f"bounded LM, {n} evaluations"] = Bounded(model, kalman, int(n), horizon)
+    for n in args.bounded.split(","):  # a/b/...: one count per restart, the last repeated
+        counts = tuple(int(v) for v in n.split("/"))
+        solvers[f"bounded LM, {n} evaluations"] = Bounded(model, kalman, counts, horizon)
     steps = [a for a in kalman.anchor_steps if a < horizon]
     print(f"{y.shape[0]} scenarios; per anchor {steps}: share within 1 % of the least cost / median / worst ratio")
     for name, r in ratios(model, horizon, y, u, solvers).items():

@@ -49,16 +49,19 @@ class BoundedRestart:
     later ones start from the last restart's solution);
     ``chunk``: steps per call of the rollout (a loop in C inside one call); ``budget``: rollout
     chunks per control step, the bound on a step's cost whatever the anchor (an evaluation's
-    rollout resumes at the next step where the budget ran out; 6 chunks of 10 steps keep the
-    worst step of the reactor's C library near 0.4 ms of loaded CPU, docs/deployable.md);
+    rollout resumes at the next step where the budget ran out).  The defaults were chosen on the
+    reactor's selection cloud (docs/deployable.md): 12 evaluations for the first restart, from the
+    prior, 8 for the later ones, at 2 chunks of 10 steps per step, where more than half of the
+    reactor's steps carry 2 chunks (worst step about 2x the median, ~0.15 ms of loaded CPU);
+    :func:`fitted_restart` raises the budget on a plant whose restarts would not end in time;
     ``damping``: Levenberg-Marquardt's first damping (of the Hessian's diagonal, Marquardt's
     scaling), then Nielsen's update: times max(1/3, 1 - (2 rho - 1)^3) on an accepted step of
     gain ratio rho, times nu on a rejected one, nu doubling per rejection in a row (within 1e-9 ..
     1e9); an unknown on a bound that the gradient pushes out of stays there for the step."""
 
-    evaluations: int | tuple[int, ...] = 8
+    evaluations: int | tuple[int, ...] = (12, 8)
     chunk: int = 10
-    budget: int = 6
+    budget: int = 2
     damping: float = 1e-2
 
     def __post_init__(self) -> None:

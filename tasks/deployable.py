@@ -196,9 +196,11 @@ def _native_markdown(native: dict) -> list[str]:
     if "skipped" in native:
         return [f"The C library was not built: {native['skipped']}.", ""]
     times, restart = native["step_seconds"], native["restart"]
+    counts = restart["evaluations"]
+    evaluations = " then ".join(map(str, counts)) if isinstance(counts, list) else str(counts)
     return [
         f"The same controller as one C library (`native/`, no Python at run time; its MAP restarts by "
-        f"Levenberg-Marquardt, {restart['evaluations']} residual evaluations spread over steps, at most "
+        f"Levenberg-Marquardt, {evaluations} residual evaluations spread over steps, at most "
         f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step):",
         f"{native['library_bytes']} bytes; per step through ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
         f"worst {1e6 * times['max_s']:.0f} µs. The policy is also `native/policy.onnx`.",
