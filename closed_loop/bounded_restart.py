@@ -5,8 +5,9 @@ The deployable controller's estimator (:class:`~closed_loop.estimation.MapAnchor
 EKF at its anchor steps from the maximum a posteriori (x_0, w) of every output so far, solved
 by SciPy's trust-region least squares in up to ``anchor_evaluations`` residual evaluations inside
 one control step: milliseconds at k = 160, and no C.  Here the same MAP problem (same residuals,
-same prior, same bounds) is solved by Levenberg-Marquardt with a fixed number of residual
-evaluations, **spread over control steps at a bounded cost per step**: at an anchor step a the
+same prior, same bounds) is solved by Levenberg-Marquardt (Nielsen's damping update, bounds
+held where active) with a fixed number of residual evaluations per restart, **spread over
+control steps at a bounded cost per step**: at an anchor step a the
 outputs y_0..y_a are frozen and each control step from a on makes at most ``budget`` calls of
 the rollout's chunk (``chunk`` steps with their sensitivities), whatever a: an evaluation's
 rollout of y_0..y_a stops where the budget runs out and resumes at the next step, and at its
