@@ -303,6 +303,7 @@ def main() -> None:
     parser.add_argument("--scenarios", type=int, default=None, help="the first usable validation scenarios only")
     parser.add_argument("--python-scenarios", type=int, default=5, help="timed through the Python runtimes (0: none)")
     parser.add_argument("--scipy-gap", action="store_true", help="the SciPy-MAP Python runtime's gap, per family")
+    parser.add_argument("--scipy-only", action="store_true", help="with --scipy-gap: no C library rows")
     parser.add_argument("--anchors", help="the MAP restarts' steps, a/b/... (the deployable's by default)")
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
@@ -322,6 +323,8 @@ def main() -> None:
             controller = fitted(args.train, trees, leaves, cloud["horizon"], anchors)
             if args.scipy_gap:
                 print(f"forest {family}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
+            if args.scipy_only:
+                continue
             for count in evaluations:
                 for budget in budgets:
                     first = index == 0 and count == evaluations[0] and budget == budgets[0]
