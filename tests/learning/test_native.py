@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter
+from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter, fitted_restart
 from closed_loop.controllers import simulate_controllers
 from learning.native import LIBRARY, NATIVE_DIRECTORY, NativeController, PythonRuntime, SteppedController, export_native
 from learning.native import _float32_at_most as float32_at_most
@@ -16,8 +16,9 @@ from plants.sampling import draw_scenarios
 from tests.learning.policies import HORIZON, KALMAN, synthetic_policy
 
 RESTART = BoundedRestart(evaluations=6)
-# Evaluations of 3 (at 8) and 7 chunks (at 20) at 2 chunks per step, the last correction over two steps.
-STRAINED = BoundedRestart(evaluations=3, chunk=3, budget=2)
+# 3 evaluations of 3 chunks (at 8), then 2 of 7 chunks (at 20) at 2 chunks per step, the last
+# correction over two steps.
+STRAINED = BoundedRestart(evaluations=(3, 2), chunk=3, budget=2)
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler")
 
@@ -151,6 +152,11 @@ def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
         )
     # Anchors past the horizon never start: nothing to refuse.
     BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2, budget=1), horizon=8)
+    # The default is fitted instead: its budget raised to the least that ends every restart in time.
+    assert fitted_restart(KALMAN, BoundedRestart(evaluations=12, budget=1), HORIZON).budget == 2
+    assert fitted_restart(KALMAN, BoundedRestart(evaluations=12, budget=3), HORIZON).budget == 3
+    fitted = BoundedRestartFilter(reactor, KALMAN, horizon=HORIZON).restart
+    assert fitted == fitted_restart(KALMAN, BoundedRestart(), HORIZON)
     with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
         BoundedRestart(evaluations=1)
 
@@ -193,11 +199,16 @@ def test_no_control_step_makes_more_chunk_calls_than_the_budget(reactor, restart
     runtime.step = counted_step
     draws = draw_scenarios(reactor, 11, range(1))
     simulate_controllers(reactor, [SteppedController("python", [runtime])], draws.x0, draws.w, horizon=HORIZON)
-    expected = [sum(restart.chunks_at(a, k) for a in KALMAN.anchor_steps) for k in range(HORIZON)]
+    anchors = list(enumerate(KALMAN.anchor_steps))
+    expected = [sum(restart.chunks_at(a, k, order) for order, a in anchors) for k in range(HORIZON)]
     assert calls == expected and max(calls) <= restart.budget
-    assert restarts == [restart.restart_step(a) for a in KALMAN.anchor_steps]
+    assert restarts == [restart.restart_step(a, order) for order, a in anchors]
     if restart is STRAINED:  # an evaluation straddles steps and the correction takes two
-        assert restart.chunks_at(20, restart.restart_step(20) - 1) > 0
+        assert restart.chunks_at(20, restart.restart_step(20, 1) - 1, 1) > 0
+        # each restart makes its own count of evaluations: 3 of 3 chunks at 8, 2 of 7 at 20
+        assert [restart.evaluation_steps(8, 0), restart.evaluation_steps(20, 1)] == [5, 7]
+        assert sum(restart.chunks_at(8, k, 0) for k in range(8, 13)) == 3 * 3
+        assert sum(restart.chunks_at(20, k, 1) for k in range(20, 27)) == 2 * 7
 
 
 @pytest.mark.slow  # builds a library, runs four runtimes on three closed loops
@@ -225,3 +236,42 @@ def test_a_library_exported_again_into_the_same_directory_is_the_one_loaded(reac
     new, python = NativeController(copy), PythonRuntime(other, RESTART, horizon=HORIZON)
     after = [new.step(y)[0] for y in outputs]
     assert after == [python.step(y)[0] for y in outputs] and after != before
+
+
+def _map_cost(anchor, y, u, z0) -> float:
+    """MapAnchor's objective at z0 as a sum of squares (SciPy's cost is half of it)."""
+    n_x, free = anchor.kalman.model.n_x, anchor.free
+    fixed = np.concatenate([anchor.centre, anchor.theta_mean])
+    spread = np.concatenate([anchor.width, anchor.theta_std])[free]
+    weights = np.concatenate([np.full(n_x, np.sqrt(anchor.PULL)), np.ones(free.size - n_x)])[free] / spread
+    residuals, prior = anchor.trajectory(z0, y, u)[0].ravel(), weights * (z0[free] - fixed[free])
+    return float(residuals @ residuals + prior @ prior)
+
+
+@pytest.mark.slow  # compiles the filter's functions and SciPy's rollout
+def test_the_bounded_restart_reaches_scipys_map_from_the_prior(reactor):
+    """Issue 25's diagnosis, on three loops under a varying input: from the prior, at the anchor
+    20 (the first restart, the hardest), the Levenberg-Marquardt of the C library reaches the
+    cost of SciPy's trust-region solve (30 evaluations each) to 1 %."""
+    from closed_loop.controllers import OpenLoopReplay
+    from closed_loop.estimation import ExtendedKalmanFilter, MapAnchor
+
+    draws, anchor_step = draw_scenarios(reactor, 11, range(3)), 20
+    low, high = np.asarray(reactor.input_lower), np.asarray(reactor.input_upper)
+    wave = low + (high - low) * (0.5 + 0.4 * np.sin(np.arange(HORIZON) / 4))[:, None]
+    inputs = np.broadcast_to(wave, (3, HORIZON, reactor.n_u)).copy()
+    run = simulate_controllers(reactor, [OpenLoopReplay("wave", inputs)], draws.x0, draws.w, horizon=HORIZON)["wave"]
+    anchor = MapAnchor(ExtendedKalmanFilter(reactor, replace(KALMAN, anchor_steps=(anchor_step,))))
+    restart = BoundedRestart(evaluations=30, budget=1000)
+    bounded = BoundedRestartFilter(reactor, KALMAN, restart, horizon=HORIZON)
+    for j in range(3):
+        y, u = run.y[j, : anchor_step + 1], run.u[j, :anchor_step]
+        scipy = _map_cost(anchor, y, u, anchor.solve(y, u, anchor.kalman.z_prior)[0])
+        bounded.reset()
+        bounded.outputs[: anchor_step + 1], bounded.inputs[:anchor_step], bounded.before[1 : anchor_step + 1] = y, u, u
+        bounded._begin(anchor_step)
+        while not bounded._evaluations_done():
+            bounded._evaluate()
+        reached = float(bounded.best[1].item())
+        assert reached <= 1.01 * scipy
+        assert reached == pytest.approx(_map_cost(anchor, y, u, bounded.best[0].reshape(-1)), rel=1e-9)
