@@ -190,6 +190,12 @@ def served(prefect_server, tmp_path_factory):
 def isolated_plants(monkeypatch):
     """Nothing trusted or imported beforehand, and whatever a test registers, imports or
     trusts undone after it (the built-in plants loaded first, so the copy holds them)."""
+    isolate_plants(monkeypatch)
+
+
+def isolate_plants(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`isolated_plants` for any scope: undone when ``monkeypatch`` is (a module-scoped
+    fixture passes its ``pytest.MonkeyPatch.context()``)."""
     import plants.model
     from plants.model import MODEL_PATHS_ENV, TRUSTED_MODELS_ENV
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import textwrap
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -19,7 +20,13 @@ OWN = "own_oscillator:PLANT"
 def own_plant(tmp_path, monkeypatch, isolated_plants):
     """A module outside the repo defining a plant (the Van der Pol oscillator renamed),
     importable from its directory; the registry and the trust list restored afterwards."""
-    source = tmp_path / "plant_code"
+    monkeypatch.syspath_prepend(str(write_own_plant(tmp_path)))
+    return OWN
+
+
+def write_own_plant(directory) -> Path:
+    """``directory/plant_code/own_oscillator.py``, the module that defines OWN; returns its directory."""
+    source = directory / "plant_code"
     source.mkdir()
     (source / "own_oscillator.py").write_text(
         textwrap.dedent(
@@ -32,8 +39,7 @@ def own_plant(tmp_path, monkeypatch, isolated_plants):
             """
         )
     )
-    monkeypatch.syspath_prepend(str(source))
-    return OWN
+    return source
 
 
 def _run(*args: str):

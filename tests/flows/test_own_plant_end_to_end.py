@@ -12,7 +12,8 @@ import textwrap
 
 import pytest
 
-from tests.flows.test_cli_own_plant import own_plant  # noqa: F401 - the fixture
+from tests.flows.conftest import isolate_plants
+from tests.flows.test_cli_own_plant import OWN, write_own_plant
 
 STEP_BY_HAND = """
 import json, sys
@@ -54,23 +55,30 @@ def _step_in_a_fresh_process(directory, plant_code, register: str = "", trust: s
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-@pytest.fixture
-def reproduced(own_plant, tmp_path, prefect_server):  # noqa: F811 - the fixture imported above
+@pytest.fixture(scope="module")
+def reproduced(prefect_server, tmp_path_factory):
+    """One reproduce of the user's plant for both tests of this module (each reads what it
+    wrote, in fresh processes); the plant's registry and trust isolation last the module."""
     from typer.testing import CliRunner
 
     from flows.cli import app
 
-    out = tmp_path / "repro"
-    sizes = tmp_path / "sizes.yaml"
-    sizes.write_text("horizon: 20\nM: 2\nm_values: [4, 8]\n")
-    args = ["reproduce", "--model", own_plant, "--out", str(out), "--config", str(sizes)]
-    args += ["--n-q", "8", "--n-v", "4", "--workers", "2"]
-    result = CliRunner().invoke(app, args, catch_exceptions=False)
-    assert result.exit_code == 0, result.output
-    assert "deployable controller (" in " ".join(result.output.split())  # rich wraps at 80 columns
-    # Live progress of the stages with units of their own, as the campaigns' chunks.
-    assert re.search(r"^sweep cells: (\d+)/\1 cells \(0 failed\)", result.output, re.MULTILINE), result.output
-    return out / "controllers" / "deployable", tmp_path / "plant_code"
+    tmp_path = tmp_path_factory.mktemp("own-plant")
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        isolate_plants(monkeypatch)
+        plant_code = write_own_plant(tmp_path)
+        monkeypatch.syspath_prepend(str(plant_code))
+        out = tmp_path / "repro"
+        sizes = tmp_path / "sizes.yaml"
+        sizes.write_text("horizon: 20\nM: 2\nm_values: [4, 8]\n")
+        args = ["reproduce", "--model", OWN, "--out", str(out), "--config", str(sizes)]
+        args += ["--n-q", "8", "--n-v", "4", "--workers", "2"]
+        result = CliRunner().invoke(app, args, catch_exceptions=False)
+        assert result.exit_code == 0, result.output
+        assert "deployable controller (" in " ".join(result.output.split())  # rich wraps at 80 columns
+        # Live progress of the stages with units of their own, as the campaigns' chunks.
+        assert re.search(r"^sweep cells: (\d+)/\1 cells \(0 failed\)", result.output, re.MULTILINE), result.output
+        yield out / "controllers" / "deployable", plant_code
 
 
 @pytest.mark.slow
