@@ -72,11 +72,13 @@ RACER = """
 import json, sys, time
 from optimal_control.campaign import CampaignSpec
 from storage.store import TrajectoryStore
-base, t0, pairs = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
-spec = CampaignSpec(**json.loads(sys.argv[4]))
+base, pairs = sys.argv[1], int(sys.argv[2])
+spec = CampaignSpec(**json.loads(sys.argv[3]))
 outcomes = []
 for i in range(pairs):
-    while time.time() < t0 + 1.5 * i:
+    print("ready", flush=True)
+    t0 = float(sys.stdin.readline())  # the pair's instant, the same for both racers
+    while time.time() < t0:
         time.sleep(0.001)
     try:
         TrajectoryStore.open_or_create(f"{base}/race-{i}.zarr", spec, 4)
@@ -86,14 +88,17 @@ for i in range(pairs):
 print(json.dumps(outcomes))
 """
 
+#: From the moment both racers are ready to the pair's start: time for both to wake.
+LEAD_S = 0.5
+
 
 def test_twelve_racing_pairs_of_creators_both_get_the_one_store(tmp_path):
     pairs = 12
     spec = CampaignSpec(**SMALL)
-    t0 = time.time() + 20  # both racers have imported everything by then, on a loaded machine
     racers = [
         subprocess.Popen(
-            [sys.executable, "-c", RACER, str(tmp_path), str(t0), str(pairs), json.dumps(SMALL)],
+            [sys.executable, "-c", RACER, str(tmp_path), str(pairs), json.dumps(SMALL)],
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -101,6 +106,15 @@ def test_twelve_racing_pairs_of_creators_both_get_the_one_store(tmp_path):
         )
         for _ in range(2)
     ]
+    # Each pair starts at one instant set once both racers are ready (imports done, the
+    # previous pair's creation finished): no fixed wait for a loaded machine's imports.
+    for _ in range(pairs):
+        for racer in racers:
+            assert racer.stdout.readline().strip() == "ready", racer.communicate(timeout=60)[1][-3000:]
+        t0 = time.time() + LEAD_S
+        for racer in racers:
+            racer.stdin.write(f"{t0!r}\n")
+            racer.stdin.flush()
     results = [json.loads(racer.communicate(timeout=300)[0]) for racer in racers]
     assert all(outcome == "ok" for outcomes in results for outcome in outcomes), results
     reference = tmp_path / "reference.zarr"
