@@ -71,6 +71,7 @@ def small_disk(tmp_path):
 SLOW_FIXTURES = frozenset(
     {
         "prefect_server",
+        "migrated_prefect_home",
         "reference_run",
         "served",
         "dask_cluster",

@@ -4,6 +4,7 @@ processes it left, its store's progress, the environment of a temporary Prefect 
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -87,9 +88,12 @@ def written(store) -> int:
     return 0 if status is None else int(np.sum(status != 0))
 
 
-def temporary_server_environment(home) -> dict:
+def temporary_server_environment(home, template=None) -> dict:
     """This environment without PREFECT_API_URL (the command starts its temporary server),
-    with its own PREFECT_HOME."""
+    with its own PREFECT_HOME; ``template``: a PREFECT_HOME copied there first (the
+    ``migrated_prefect_home`` fixture's: database created and migrated, no runs)."""
+    if template is not None:
+        shutil.copytree(template, home)
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false", COLUMNS="300")
     return env

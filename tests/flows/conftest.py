@@ -32,6 +32,18 @@ def prefect_server(tmp_path_factory):
         yield server.api_url
 
 
+@pytest.fixture(scope="session")
+def migrated_prefect_home(tmp_path_factory):
+    """A PREFECT_HOME whose database one ``prefect server start`` created and migrated, with
+    no runs: a command's temporary server started on a copy of it answers in a warm start's
+    time (6 s at load 2 here) instead of a fresh home's (19 s), for the tests whose subject
+    is not the first start (tests/flows/test_first_run.py keeps fresh homes)."""
+    home = tmp_path_factory.mktemp("migrated-prefect-home")
+    with TemporaryServer(home, env={"PREFECT_SERVER_ANALYTICS_ENABLED": "false"}):
+        pass
+    return home
+
+
 @pytest.fixture
 def dask_cluster(tmp_path):
     """``dask scheduler`` + two ``dask worker --nthreads 1`` on 127.0.0.1, as processes."""

@@ -4,6 +4,7 @@ a ``dask scheduler`` with two ``dask worker`` processes, resume after a kill, th
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -359,10 +360,11 @@ def test_cli_rejects_bad_values_naming_the_field(tmp_path):
     assert not (tmp_path / "s.zarr").exists()
 
 
-def test_cli_generate_on_the_embedded_server(reference_run, tmp_path):
+def test_cli_generate_on_the_embedded_server(reference_run, migrated_prefect_home, tmp_path):
     """No PREFECT_API_URL: the CLI runs on Prefect's temporary local server and its
     default LocalCluster; same store as the flow run."""
     url, _, _ = reference_run
+    shutil.copytree(migrated_prefect_home, tmp_path / "prefect-home")
     path = tmp_path / "cli.zarr"
     config_file = tmp_path / "campaign.yaml"
     config_file.write_text("model: van_der_pol\nhorizon: 20\nchunk_size: 6\n")

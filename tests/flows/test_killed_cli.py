@@ -39,9 +39,9 @@ def _command(store):
     ]
 
 
-def test_sigkilled_generate_leaves_no_server_behind_and_resumes(tmp_path):
+def test_sigkilled_generate_leaves_no_server_behind_and_resumes(tmp_path, migrated_prefect_home):
     store, home, log_path = tmp_path / "k.zarr", tmp_path / "prefect-home", tmp_path / "cli.log"
-    env = temporary_server_environment(home)
+    env = temporary_server_environment(home, migrated_prefect_home)
     with open(log_path, "w") as log:
         process = subprocess.Popen(
             _command(store), env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True

@@ -19,9 +19,9 @@ from tests.processes import temporary_server_environment, written
     "how, code",
     [("SIGINT to the pipeline's group (Ctrl-C)", 130), ("SIGTERM to generate, its reader SIGKILLed", 143)],
 )
-def test_a_signal_stops_generate_whose_output_goes_through_a_dying_pipe(how, code, tmp_path):
+def test_a_signal_stops_generate_whose_output_goes_through_a_dying_pipe(how, code, tmp_path, migrated_prefect_home):
     store, home = tmp_path / "c.zarr", tmp_path / "prefect-home"
-    env = temporary_server_environment(home)
+    env = temporary_server_environment(home, migrated_prefect_home)
     default_sigint = dict(preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     with open(tmp_path / "tee.log", "w") as teed:
         reader = subprocess.Popen(

@@ -48,9 +48,9 @@ def _flow_run_states(home) -> list[str]:
 
 
 @pytest.mark.parametrize("how", ["SIGINT to the process group (Ctrl-C)", "SIGTERM to the process"])
-def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_path):
+def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_path, migrated_prefect_home):
     store, home = tmp_path / "c.zarr", tmp_path / "prefect-home"
-    env = temporary_server_environment(home)
+    env = temporary_server_environment(home, migrated_prefect_home)
     log_path = tmp_path / "cli.log"
     with open(log_path, "w") as log:
         # As from a terminal: SIGINT at its default. A child inherits an ignored SIGINT
