@@ -6,6 +6,7 @@ said why); a read-only store is refused naming it."""
 import errno
 import os
 import subprocess
+import threading
 
 import numpy as np
 import pytest
@@ -47,13 +48,13 @@ def _generate(url, env):
     )
 
 
-def test_a_disk_that_fills_mid_run_stops_generate_at_once_naming_the_cause(small_disk, tmp_path):
+def test_a_disk_that_fills_mid_run_stops_generate_at_once_naming_the_cause(small_disk, tmp_path, migrated_prefect_home):
     url = small_disk / "c.zarr"
     TrajectoryStore.create(str(url), CampaignSpec(**CAMPAIGN), chunk_size=2)
     stat = os.statvfs(small_disk)
     with open(small_disk / "ballast", "wb") as handle:  # room for the lease and its renewals only
         handle.write(b"\0" * (stat.f_bavail * stat.f_frsize - 16 * 1024))
-    done = _generate(url, temporary_server_environment(tmp_path / "home"))
+    done = _generate(url, temporary_server_environment(tmp_path / "home", migrated_prefect_home))
     output = done.stdout + done.stderr
     last = done.stderr.strip().splitlines()[-1]
     assert done.returncode == 1, output[-3000:]
@@ -82,21 +83,32 @@ def test_a_read_only_store_is_named_as_such_and_not_retried(small_disk, tmp_path
     assert "temporary server" not in done.stdout, "refused before Prefect starts"
 
 
+#: What the cancelled task below waits for: set once it is cancelled, so its thread ends at
+#: once (a ``time.sleep(30)`` held the cluster's close for its 30 s).
+RELEASE = threading.Event()
+
+
+def _wait_for_release() -> None:
+    RELEASE.wait(30)
+
+
 def test_a_chunk_task_that_ends_without_an_error_is_a_failure_a_retry_may_fix():
     """A future the scheduler cancelled (its worker was killed) has no exception: the
     dispatch retries it instead of failing the run on ``None``."""
-    import time
-
     from distributed import Client, LocalCluster
 
+    RELEASE.clear()
     with (
         LocalCluster(n_workers=1, processes=False, threads_per_worker=1, dashboard_address=None) as cluster,
         Client(cluster) as client,
     ):
-        future = client.submit(time.sleep, 30, pure=False)
-        future.cancel()
-        assert future.exception() is None  # what the dispatch is given
-        error = chunk_failure(future)
+        future = client.submit(_wait_for_release, pure=False)  # in this process: the same RELEASE
+        try:
+            future.cancel()
+            assert future.exception() is None  # what the dispatch is given
+            error = chunk_failure(future)
+        finally:
+            RELEASE.set()
     assert "cancelled" in str(error)
     assert hopeless(error) is None
 
