@@ -17,11 +17,14 @@ from flows.prefect_server import PROGRAMS as BIN
 from tests.processes import temporary_server_environment, written
 
 STOP_WITHIN_S = 30.0  # measured 2 s on a loaded 2-core machine; generous for CI
+N_SCENARIOS = 300
 
 
 def _command(store):
-    # Long enough (~25 s even with a warm compile cache, fatrop's solves being fast) that a signal sent
-    # once 4 chunks are written lands mid-run even on a loaded machine.
+    # Long enough that a signal sent once 4 scenarios are written lands mid-run even on a loaded
+    # machine: ~11 s of solving (26 scenarios/s on 2 workers at load 3 here), where the stop took
+    # 2.4 s and wrote 4 more scenarios. (600 scenarios, from e742515, answered a failure whose real
+    # cause was an inherited, ignored SIGINT (3c0f98a); the resume solved all of them again.)
     return [
         str(BIN / "mpc-factory"),
         "generate",
@@ -30,7 +33,7 @@ def _command(store):
         "--model",
         "van_der_pol",
         "--n-scenarios",
-        "600",
+        str(N_SCENARIOS),
         "--seed",
         "1",
         "--horizon",
@@ -98,10 +101,10 @@ def test_a_signal_stops_generate_within_seconds_and_the_run_resumes(how, tmp_pat
     assert "Traceback" not in output.split("generate interrupted")[-1]
     assert _flow_run_states(home) == ["CRASHED"]
     pending_after_stop = int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0))
-    assert 0 < pending_after_stop < 600
+    assert 0 < pending_after_stop < N_SCENARIOS
 
     resumed = subprocess.run(_command(store), env=env, capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert int(np.sum(zarr.open_group(str(store), mode="r")["status"][:] == 0)) == 0
     assert sorted(_flow_run_states(home)) == ["COMPLETED", "CRASHED"]
-    print(json.dumps({"how": how, "stop_seconds": round(stop_seconds, 1)}))
+    print(json.dumps({"how": how, "stop_seconds": round(stop_seconds, 1), "pending_after_stop": pending_after_stop}))
