@@ -386,21 +386,24 @@ def _inline_stylesheets(doc) -> None:
     from panel.io.resources import CDN_DIST, DIST_DIR
 
     inlined: dict[str, InlineStyleSheet] = {}
-    for model in list(doc.models):
-        sheets = getattr(model, "stylesheets", None)
-        if not sheets:
-            continue
-        replaced = []
-        for sheet in sheets:
-            if isinstance(sheet, ImportedStyleSheet) and sheet.url.startswith(CDN_DIST):
-                local = Path(DIST_DIR) / sheet.url[len(CDN_DIST) :].split("?", 1)[0]
-                if not local.is_file():
-                    raise FileNotFoundError(f"export: Panel's stylesheet {local} is missing; reinstall panel")
-                if sheet.url not in inlined:
-                    inlined[sheet.url] = InlineStyleSheet(css=local.read_text(encoding="utf-8"))
-                sheet = inlined[sheet.url]
-            replaced.append(sheet)
-        model.stylesheets = replaced
+    # Frozen: each assignment would otherwise recompute the document's whole model graph
+    # (22 of the export's 31 s on a reproduce's output); the graph is recomputed once, after.
+    with doc.models.freeze():
+        for model in list(doc.models):
+            sheets = getattr(model, "stylesheets", None)
+            if not sheets:
+                continue
+            replaced = []
+            for sheet in sheets:
+                if isinstance(sheet, ImportedStyleSheet) and sheet.url.startswith(CDN_DIST):
+                    local = Path(DIST_DIR) / sheet.url[len(CDN_DIST) :].split("?", 1)[0]
+                    if not local.is_file():
+                        raise FileNotFoundError(f"export: Panel's stylesheet {local} is missing; reinstall panel")
+                    if sheet.url not in inlined:
+                        inlined[sheet.url] = InlineStyleSheet(css=local.read_text(encoding="utf-8"))
+                    sheet = inlined[sheet.url]
+                replaced.append(sheet)
+            model.stylesheets = replaced
 
 
 def export_html(
