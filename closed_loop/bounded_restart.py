@@ -54,7 +54,8 @@ class BoundedRestart:
     reactor's selection cloud (docs/deployable.md): 12 evaluations for the first restart, from the
     prior, 8 for the later ones, at 2 chunks of 10 steps per step, where more than half of the
     reactor's steps carry 2 chunks (worst step about 2x the median, ~0.15 ms of loaded CPU);
-    :func:`fitted_restart` raises the budget on a plant whose restarts would not end in time;
+    :func:`fitted_schedule` keeps, of a design's restarts, those this budget ends in time (the
+    deployable's 15, 20, 30, 40, 60, 80, 160 become 15, 30, 60, 160 on the reactor);
     ``damping``: Levenberg-Marquardt's first damping (of the Hessian's diagonal, Marquardt's
     scaling), then Nielsen's update: times max(1/3, 1 - (2 rho - 1)^3) on an accepted step of
     gain ratio rho, times nu on a rejected one, nu doubling per rejection in a row (within 1e-9 ..
@@ -154,20 +155,24 @@ def check_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int
             )
 
 
-def fitted_restart(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> BoundedRestart:
-    """``restart`` with its budget raised to the least at which every restart of ``kalman`` within
-    ``horizon`` ends in time (the default's budget on a plant whose anchors are closer to each
-    other or to the last step than the reactor's); unchanged where it already fits, refused as by
-    :func:`check_schedule` where no budget does."""
-    steps, budget = [a for a in kalman.anchor_steps if a < horizon], restart.budget
-    for index, start in enumerate(steps):
-        last = (steps[index + 1] if index + 1 < len(steps) else horizon) - 1
-        least = _least_budget(replace(restart, budget=budget), start, last, index)
-        if least is None:
-            break
-        budget = least
-    fitted = replace(restart, budget=budget)
-    check_schedule(kalman, fitted, horizon)
+def fitted_schedule(kalman: KalmanSettings, restart: BoundedRestart, horizon: int) -> KalmanSettings:
+    """``kalman`` with only the restarts that ``restart`` ends in time within ``horizon``: in
+    order, an anchor that comes while the last kept restart still runs, or whose own restart
+    would not end by the last step, is skipped, so the budget, the bound on a step's cost, is
+    kept whatever the design's anchors (a budget raised to fit them all would make every
+    restart step dearer: 6 chunks for the deployable's anchors on the reactor)."""
+    kept: list[int] = []
+    end = -1
+    for anchor in (a for a in kalman.anchor_steps if a < horizon):
+        if anchor <= end:
+            continue
+        finish = restart.restart_step(anchor, len(kept))
+        if finish is None or finish > horizon - 1:
+            continue
+        kept.append(anchor)
+        end = finish
+    fitted = replace(kalman, anchor_steps=tuple(kept))
+    check_schedule(fitted, restart, horizon)
     return fitted
 
 
@@ -384,11 +389,14 @@ class BoundedRestartFilter:
         horizon: int | None = None,
         compile: bool = True,
     ):
-        self.model, self.kalman = model, kalman
+        self.model = model
         self.horizon = model.horizon if horizon is None else int(horizon)
-        self.restart = restart or fitted_restart(kalman, BoundedRestart(), self.horizon)
-        check_schedule(kalman, self.restart, self.horizon)
-        functions, self.constants = restart_functions(model, kalman, self.restart)
+        if restart is None:  # the default schedule, with the design's restarts it ends in time
+            self.restart, self.kalman = BoundedRestart(), fitted_schedule(kalman, BoundedRestart(), self.horizon)
+        else:
+            self.restart, self.kalman = restart, kalman
+        check_schedule(self.kalman, self.restart, self.horizon)
+        functions, self.constants = restart_functions(model, self.kalman, self.restart)
         self.functions = {name: compiled_function(f) if compile else f for name, f in functions.items()}
         self.reset()
 

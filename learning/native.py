@@ -416,7 +416,7 @@ def export_native(
         raise ValueError("CC: the C export needs a C compiler (gcc or cc on PATH)")
     model = get_model(model_name)
     filter_ = BoundedRestartFilter(model, feature_map.kalman, restart, horizon=horizon, compile=False)
-    restart = filter_.restart  # the default's fitted to the plant's anchors and horizon where None
+    restart, kalman = filter_.restart, filter_.kalman  # where None, the design's restarts the default ends in time
     target = Path(directory) / NATIVE_DIRECTORY
     target.mkdir(parents=True, exist_ok=True)
     sizes = _generate_casadi(filter_.functions, target)
@@ -429,8 +429,8 @@ def export_native(
         "rows": filter_.outputs.shape[0],
         "chunk": restart.chunk,
         "budget": restart.budget,
-        "anchors": len(feature_map.kalman.anchor_steps),
-        "posterior": int(feature_map.kalman.anchor_covariance == "posterior"),
+        "anchors": len(kalman.anchor_steps),
+        "posterior": int(kalman.anchor_covariance == "posterior"),
         "constants": _constants_source(filter_),
         **sizes,
     }
@@ -449,7 +449,8 @@ def export_native(
     description = {
         "format": NATIVE_FORMAT,
         "model": model_name,
-        "kalman": feature_map.kalman.describe(),
+        "kalman": kalman.describe(),
+        "design_anchor_steps": list(feature_map.kalman.anchor_steps),
         "restart": restart.describe(),
         "horizon": filter_.horizon,
         "compiler": [Path(cc).name, *C_FLAGS],

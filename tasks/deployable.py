@@ -192,6 +192,10 @@ def deployable_markdown(summary: dict) -> list[str]:
     ]
 
 
+def _steps_text(steps: list[int]) -> str:
+    return ", ".join(map(str, steps)) if steps else "none"
+
+
 def _native_markdown(native: dict) -> list[str]:
     if "skipped" in native:
         return [f"The C library was not built: {native['skipped']}.", ""]
@@ -201,7 +205,8 @@ def _native_markdown(native: dict) -> list[str]:
     return [
         f"The same controller as one C library (`native/`, no Python at run time; its MAP restarts by "
         f"Levenberg-Marquardt, {evaluations} residual evaluations spread over steps, at most "
-        f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step):",
+        f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step, at the restart steps "
+        f"{_steps_text(native['kalman']['anchor_steps'])} the budget ends in time):",
         f"{native['library_bytes']} bytes; per step through ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
         f"worst {1e6 * times['max_s']:.0f} µs. The policy is also `native/policy.onnx`.",
         "",

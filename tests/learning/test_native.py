@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter, fitted_restart
+from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter, fitted_schedule
 from closed_loop.controllers import simulate_controllers
 from learning.native import LIBRARY, NATIVE_DIRECTORY, NativeController, PythonRuntime, SteppedController, export_native
 from learning.native import _float32_at_most as float32_at_most
@@ -152,13 +152,27 @@ def test_a_restart_longer_than_the_gap_between_anchors_is_refused(reactor):
         )
     # Anchors past the horizon never start: nothing to refuse.
     BoundedRestartFilter(reactor, KALMAN, BoundedRestart(evaluations=2, budget=1), horizon=8)
-    # The default is fitted instead: its budget raised to the least that ends every restart in time.
-    assert fitted_restart(KALMAN, BoundedRestart(evaluations=12, budget=1), HORIZON).budget == 2
-    assert fitted_restart(KALMAN, BoundedRestart(evaluations=12, budget=3), HORIZON).budget == 3
-    fitted = BoundedRestartFilter(reactor, KALMAN, horizon=HORIZON).restart
-    assert fitted == fitted_restart(KALMAN, BoundedRestart(), HORIZON)
+    # The default is fitted instead: it keeps its budget and the restarts that budget ends in time.
+    assert fitted_schedule(KALMAN, BoundedRestart(evaluations=12, budget=2), HORIZON) == KALMAN
+    # At 1 chunk a step the restart at 8 ends at 21, past the anchor at 20, which is skipped.
+    assert fitted_schedule(KALMAN, BoundedRestart(evaluations=12, budget=1), HORIZON).anchor_steps == (8,)
+    default = BoundedRestartFilter(reactor, KALMAN, horizon=HORIZON)
+    assert default.restart == BoundedRestart()
+    assert default.kalman == fitted_schedule(KALMAN, BoundedRestart(), HORIZON)
     with pytest.raises(ValueError, match="evaluations: must be an integer >= 2"):
         BoundedRestart(evaluations=1)
+
+
+def test_the_default_schedule_keeps_the_deployable_restarts_it_ends_in_time_on_the_reactor():
+    """The deployable's restarts (15, 20, 30, 40, 60, 80, 160) at the default's 2 chunks a step:
+    each kept restart ends before the next kept anchor and the horizon's last step."""
+    from learning.learners import DEPLOYABLE_KALMAN
+
+    fitted = fitted_schedule(DEPLOYABLE_KALMAN, BoundedRestart(), 250)
+    assert fitted.anchor_steps == (15, 30, 60, 160)
+    ends = [BoundedRestart().restart_step(a, i) for i, a in enumerate(fitted.anchor_steps)]
+    assert all(end < following for end, following in zip(ends, [*fitted.anchor_steps[1:], 250], strict=True))
+    assert fitted_schedule(DEPLOYABLE_KALMAN, BoundedRestart(budget=6), 250) == DEPLOYABLE_KALMAN
 
 
 def test_a_budget_no_correction_can_catch_up_with_is_refused(reactor):
