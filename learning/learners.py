@@ -452,6 +452,12 @@ def _fit_scored_on_held_out(
 DEPLOYABLE_KALMAN = KalmanSettings(sigma_y=0.05, anchor_steps=(15, 20, 30, 40, 60, 80, 160), anchor_sigma_y=3e-4)
 
 
+#: The C library's forest (learning.native: trees, leaves), chosen on the selection cloud for footprint as well
+#: as gap (docs/deployable.md, the policy family): 3 trees of at most 3 000 leaves make a 374 kB
+#: library where the Python runtime's 50 x 5 000 make 4.47 MB, 0.1 point behind it in Python.
+NATIVE_TREES, NATIVE_LEAVES = 3, 3000
+
+
 def deployable_anchor_sigma(output_noise: float) -> float:
     """How much the deployable filter's MAP restarts trust the outputs: the design's 3e-4 on
     exact outputs, the sensor's std with noise (a σ below the noise is what loses there,

@@ -455,10 +455,16 @@ def export_native(
         "horizon": filter_.horizon,
         "compiler": [Path(cc).name, *C_FLAGS],
         "library_bytes": (target / LIBRARY).stat().st_size,
+        "forest": _forest_size(controller),
         "files": {name: file_digest(target / name) for name in files},
     }
     (target / "native.json").write_text(json.dumps(description, indent=2))
     return description
+
+
+def _forest_size(controller: FittedController) -> dict:
+    trees = getattr(controller.estimator, "estimators_", [])
+    return {"trees": len(trees), "leaves": int(sum(tree.get_n_leaves() for tree in trees))}
 
 
 def verified_files(directory: Path, description: dict, names) -> None:

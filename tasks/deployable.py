@@ -6,6 +6,7 @@ runtime, one scenario at a time, as a plant would call it."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ import numpy as np
 from closed_loop.baselines import REPLAY, LearnedFeedback, run_baselines
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback, export_controller, load_controller
-from learning.learners import PolicyDesign
+from learning.learners import NATIVE_LEAVES, NATIVE_TREES, PolicyDesign
 from learning.native import NativeController, export_native
 from learning.sealed_directory import seal_directory
 from optimal_control.compiled import compiler
@@ -66,9 +67,10 @@ def timed_native(native: dict, directory: Path, y: np.ndarray) -> dict:
     return {**native, "step_seconds": {"mean_s": float(seconds.mean()), "max_s": float(seconds.max())}}
 
 
-def _export(controller, directory: Path, train, training: dict, horizon: int) -> dict:
-    """The controller, its C library and ONNX policy into ``directory``, sealed once over
-    all of them; what ``native.json`` records."""
+def _export(controller, native_controller, directory: Path, train, training: dict, horizon: int) -> dict:
+    """The controller, the C library and ONNX policy of ``native_controller`` (the same design
+    with the footprint's forest, NATIVE_TREES x NATIVE_LEAVES) into ``directory``, sealed once over all of
+    them; what ``native.json`` records."""
     export_controller(
         controller,
         directory,
@@ -78,7 +80,7 @@ def _export(controller, directory: Path, train, training: dict, horizon: int) ->
         training=training,
         seal=False,
     )
-    native = export_native_beside(controller, directory, horizon=horizon)
+    native = export_native_beside(native_controller, directory, horizon=horizon)
     seal_directory(directory)
     return native
 
@@ -102,9 +104,10 @@ def build_deployable(
     train = load_here(TrajectoryStore(train_url).dataset())
     controller, samples = fit_policy_on_store(train, design, seed)
     fit_seconds = time.perf_counter() - started
+    native_controller, _ = fit_policy_on_store(train, replace(design, trees=NATIVE_TREES, leaves=NATIVE_LEAVES), seed)
     directory = Path(directory)
     training = {"store": train_url, "design": design.describe(), "samples": samples}
-    native = _export(controller, directory, train, training, horizon=horizon)
+    native = _export(controller, native_controller, directory, train, training, horizon=horizon)
     scenarios = usable_scenarios(ideal_url, nominal_url)
     ideal = load_here(TrajectoryStore(ideal_url).dataset()).sel(scenario=scenarios)
     nominal = load_here(TrajectoryStore(nominal_url).dataset()).sel(scenario=scenarios)
@@ -192,6 +195,12 @@ def deployable_markdown(summary: dict) -> list[str]:
     ]
 
 
+def _forest_text(forest: dict | None) -> str:
+    if not forest:
+        return "the Python runtime's"
+    return f"{forest['trees']} trees of {forest['leaves']} leaves in all"
+
+
 def _steps_text(steps: list[int]) -> str:
     return ", ".join(map(str, steps)) if steps else "none"
 
@@ -203,11 +212,13 @@ def _native_markdown(native: dict) -> list[str]:
     counts = restart["evaluations"]
     evaluations = " then ".join(map(str, counts)) if isinstance(counts, list) else str(counts)
     return [
-        f"The same controller as one C library (`native/`, no Python at run time; its MAP restarts by "
+        f"The controller as one C library (`native/`, no Python at run time; a forest chosen for footprint, its "
+        f"MAP restarts by "
         f"Levenberg-Marquardt, {evaluations} residual evaluations spread over steps, at most "
         f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step, at the restart steps "
         f"{_steps_text(native['kalman']['anchor_steps'])} the budget ends in time):",
-        f"{native['library_bytes']} bytes; per step through ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
+        f"its forest {_forest_text(native.get('forest'))}; {native['library_bytes']} bytes; per step through "
+        f"ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
         f"worst {1e6 * times['max_s']:.0f} µs. The policy is also `native/policy.onnx`.",
         "",
     ]

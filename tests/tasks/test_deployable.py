@@ -63,3 +63,23 @@ def test_the_report_section_states_the_summary(deployable):
 def test_the_verdict_follows_the_interval(deployable, interval, verdict):
     summary = {**deployable[0], "replay_minus_J_ci": list(interval)}
     assert f"it {verdict} the nominal replay" in "\n".join(deployable_markdown(summary))
+
+
+def test_the_c_library_carries_the_footprints_forest_and_the_python_runtime_the_designs(deployable):
+    """The C library is built from the same design and samples with NATIVE_TREES trees of at
+    most NATIVE_LEAVES leaves; the skops model keeps the design's forest; the report says so."""
+    import json
+
+    from learning.learners import NATIVE_LEAVES, NATIVE_TREES
+
+    summary, directory, _stores = deployable
+    native = summary["native"]
+    if "skipped" in native:
+        pytest.skip(native["skipped"])
+    recorded = json.loads((directory / "native" / "native.json").read_text())
+    assert recorded["forest"] == native["forest"]
+    assert native["forest"]["trees"] == NATIVE_TREES
+    assert 0 < native["forest"]["leaves"] <= NATIVE_TREES * NATIVE_LEAVES
+    assert len(load_controller(directory).estimator.estimators_) == 5  # the design's
+    text = "\n".join(deployable_markdown(summary))
+    assert f"its forest {NATIVE_TREES} trees of {native['forest']['leaves']} leaves in all" in text
