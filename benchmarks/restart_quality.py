@@ -11,12 +11,14 @@ anchor: the share of scenarios within 1 % of it, the median and the worst ratio.
 
     python benchmarks/restart_quality.py --train T --ideal I [--scenarios 30]
         [--scipy 8,15,30] [--bounded 8,15,30,12/8]
+    python benchmarks/restart_quality.py --smoke   # tiny van der Pol stores made here (horizon 20)
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -143,12 +145,31 @@ def ratios(model, horizon, y, u, solvers: dict) -> dict[str, np.ndarray]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--train", required=True)
-    parser.add_argument("--ideal", required=True)
+    parser.add_argument("--train")
+    parser.add_argument("--ideal")
     parser.add_argument("--scenarios", type=int, default=30)
     parser.add_argument("--scipy", default="30,8,15")
     parser.add_argument("--bounded", default="8,15,30")
+    parser.add_argument("--smoke", action="store_true", help="tiny van der Pol stores made here, 3 scenarios")
     args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        if args.smoke:
+            from benchmarks.sweep_cell import make_smoke_stores
+
+            stores = make_smoke_stores(Path(scratch))
+            args.train, args.ideal, args.scenarios, args.scipy, args.bounded = (
+                stores["train"],
+                stores["ideal"],
+                3,
+                "30,8",
+                "8",
+            )
+        elif None in (args.train, args.ideal):
+            parser.error("--train and --ideal are needed unless --smoke")
+        compare(args)
+
+
+def compare(args: argparse.Namespace) -> None:
     model, horizon, y, u = loops(args.train, args.ideal, args.scenarios)
     kalman = DEPLOYABLE_KALMAN
     anchor = MapAnchor(ExtendedKalmanFilter(model, kalman))

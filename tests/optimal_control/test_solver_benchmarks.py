@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
         ("map_anchor.py", "largest relative difference, compiled rollout against step by step:", ["| 5 |"]),
         ("deployable.py", "CE output NMPC mean step time / deployable's (same run):", ["OutputFeedback.step of"]),
         ("server_start.py", "warm: median", ["cold: median", "warm, no bytecode: median"]),
+        ("restart_quality.py", "| bounded LM, 8 evaluations |", ["3 scenarios; per anchor [15]"]),
     ],
 )
 def test_benchmark_smoke(script, last_words, also_printed):
