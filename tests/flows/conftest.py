@@ -30,6 +30,18 @@ def prefect_server(tmp_path_factory):
     server = TemporaryServer(home, services=True, ui=True, log_path=home / "server.log", stop_timeout=20)
     with server, temporary_settings(updates={PREFECT_API_URL: server.api_url}):
         yield server.api_url
+        _drain_prefect_services()
+
+
+def _drain_prefect_services() -> None:
+    """Send what this process still buffers for the API (logs, events) while the server is up:
+    drained at exit instead, they went to a stopped server ("All connection attempts failed")
+    or, the API URL unset by then, started Prefect's ephemeral server, a second one."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for service in (APILogWorker, EventsWorker):
+        service.drain_all(timeout=10)
 
 
 @pytest.fixture(scope="session")
