@@ -22,7 +22,6 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -61,44 +60,14 @@ class Scipy:
         return scipy_solve(self.anchor, y, u, guess, self.evaluations)
 
 
-def weights_of(anchor: MapAnchor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    n_x, free = anchor.kalman.model.n_x, anchor.free
-    fixed = np.concatenate([anchor.centre, anchor.theta_mean])
-    spread = np.concatenate([anchor.width, anchor.theta_std])[free]
-    weights = np.concatenate([np.full(n_x, np.sqrt(anchor.PULL)), np.ones(free.size - n_x)])[free] / spread
-    return fixed, free, weights
-
-
 def map_cost(anchor: MapAnchor, y: np.ndarray, u: np.ndarray, z0: np.ndarray) -> float:
-    fixed, free, weights = weights_of(anchor)
-    residuals = anchor.trajectory(z0, y, u)[0].ravel()
-    prior = weights * (z0[free] - fixed[free])
-    return float(residuals @ residuals + prior @ prior)
+    """MapAnchor's objective at z0 as a sum of squares (its ``cost`` is half of it)."""
+    return 2 * anchor.cost(z0, y, u)
 
 
 def scipy_solve(anchor: MapAnchor, y, u, guess, evaluations: int) -> tuple[np.ndarray, float]:
-    """MapAnchor.solve's call of least_squares (same residuals, bounds, scaling and start)."""
-    fixed, free, weights = weights_of(anchor)
-
-    def evaluate(v):
-        z0 = fixed.copy()
-        z0[free] = v
-        residuals, jacobian, _, _ = anchor.trajectory(z0, y, u)
-        stacked = np.concatenate([residuals.ravel(), weights * (v - fixed[free])])
-        full = np.concatenate([jacobian.reshape(-1, free.size)[:, free], np.diag(weights)])
-        return np.nan_to_num(stacked, nan=1e6, posinf=1e6, neginf=-1e6), np.nan_to_num(full)
-
-    result = least_squares(
-        lambda v: evaluate(v)[0],
-        np.clip(guess[free], anchor.lower, anchor.upper),
-        jac=lambda v: evaluate(v)[1],
-        bounds=(anchor.lower, anchor.upper),
-        method="trf",
-        x_scale="jac",
-        max_nfev=evaluations,
-    )
-    z0 = fixed.copy()
-    z0[free] = result.x
+    """MapAnchor.solve's least squares in ``evaluations`` evaluations: its solution and cost (sum of squares)."""
+    z0, result = anchor.fit(y, u, guess, evaluations)
     return z0, 2 * float(result.cost)
 
 

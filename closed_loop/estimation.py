@@ -677,23 +677,28 @@ class MapAnchor:
         evaluate, _ = self.problem(y, u)
         return 0.5 * float(np.sum(evaluate(np.asarray(z0, dtype=float)[self.free])[0] ** 2))
 
-    def solve(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray):
-        """(z_0, z_k, covariance of z_k) for one scenario, or None where the solve failed."""
-        free = self.free
+    def fit(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray, evaluations: int | None = None):
+        """SciPy's trust-region solve of the MAP problem from ``guess`` (clipped to the bounds)
+        in at most ``evaluations`` residual evaluations (the settings' by default): (z_0,
+        SciPy's result, whose ``cost`` is the objective, half the squared residuals)."""
         evaluate, z_of = self.problem(y, u)
-        start = np.clip(guess[free], self.lower, self.upper)
         result = least_squares(
             lambda v: evaluate(v)[0],
-            start,
+            np.clip(guess[self.free], self.lower, self.upper),
             jac=lambda v: evaluate(v)[1],
             bounds=(self.lower, self.upper),
             method="trf",
             x_scale="jac",
-            max_nfev=self.kalman.settings.anchor_evaluations,
+            max_nfev=self.kalman.settings.anchor_evaluations if evaluations is None else evaluations,
         )
+        return z_of(result.x), result
+
+    def solve(self, y: np.ndarray, u: np.ndarray, guess: np.ndarray):
+        """(z_0, z_k, covariance of z_k) for one scenario, or None where the solve failed."""
+        free = self.free
+        z0, result = self.fit(y, u, guess)
         if result.status < 0 or not np.all(np.isfinite(result.x)):
             return None
-        z0 = z_of(result.x)
         _, _, z_k, sensitivity = self.trajectory(z0, y, u)
         if not np.all(np.isfinite(z_k)):
             return None

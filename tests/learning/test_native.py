@@ -254,12 +254,7 @@ def test_a_library_exported_again_into_the_same_directory_is_the_one_loaded(reac
 
 def _map_cost(anchor, y, u, z0) -> float:
     """MapAnchor's objective at z0 as a sum of squares (SciPy's cost is half of it)."""
-    n_x, free = anchor.kalman.model.n_x, anchor.free
-    fixed = np.concatenate([anchor.centre, anchor.theta_mean])
-    spread = np.concatenate([anchor.width, anchor.theta_std])[free]
-    weights = np.concatenate([np.full(n_x, np.sqrt(anchor.PULL)), np.ones(free.size - n_x)])[free] / spread
-    residuals, prior = anchor.trajectory(z0, y, u)[0].ravel(), weights * (z0[free] - fixed[free])
-    return float(residuals @ residuals + prior @ prior)
+    return 2 * anchor.cost(z0, y, u)
 
 
 @pytest.mark.slow  # compiles the filter's functions and SciPy's rollout
