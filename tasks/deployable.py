@@ -21,7 +21,7 @@ from optimal_control.compiled import compiler
 from plants.model import get_model
 from storage.store import TrajectoryStore, load_here
 from tasks.baselines import usable_scenarios
-from tasks.evaluation import fit_policy_on_store
+from tasks.evaluation import fit_policies_on_store
 
 NAME = "deployable"
 
@@ -102,9 +102,9 @@ def build_deployable(
     design = (design or PolicyDesign()).fitted_to(horizon)
     started = time.perf_counter()
     train = load_here(TrajectoryStore(train_url).dataset())
-    controller, samples = fit_policy_on_store(train, design, seed)
+    footprint = replace(design, trees=NATIVE_TREES, leaves=NATIVE_LEAVES)  # the C library's forest
+    (controller, native_controller), samples = fit_policies_on_store(train, [design, footprint], seed)
     fit_seconds = time.perf_counter() - started
-    native_controller, _ = fit_policy_on_store(train, replace(design, trees=NATIVE_TREES, leaves=NATIVE_LEAVES), seed)
     directory = Path(directory)
     training = {"store": train_url, "design": design.describe(), "samples": samples}
     native = _export(controller, native_controller, directory, train, training, horizon=horizon)
@@ -196,9 +196,9 @@ def deployable_markdown(summary: dict) -> list[str]:
 
 
 def _forest_text(forest: dict | None) -> str:
-    if not forest:
+    if not forest:  # a summary written before the C library had a forest of its own
         return "the Python runtime's"
-    return f"{forest['trees']} trees of {forest['leaves']} leaves in all"
+    return f"{forest['trees']} trees of {forest['leaves']} leaves in all, chosen for footprint"
 
 
 def _steps_text(steps: list[int]) -> str:
@@ -212,8 +212,7 @@ def _native_markdown(native: dict) -> list[str]:
     counts = restart["evaluations"]
     evaluations = " then ".join(map(str, counts)) if isinstance(counts, list) else str(counts)
     return [
-        f"The controller as one C library (`native/`, no Python at run time; a forest chosen for footprint, its "
-        f"MAP restarts by "
+        f"The controller as one C library (`native/`, no Python at run time; its MAP restarts by "
         f"Levenberg-Marquardt, {evaluations} residual evaluations spread over steps, at most "
         f"{restart['budget']} rollout chunks of {restart['chunk']} steps per step, at the restart steps "
         f"{_steps_text(native['kalman']['anchor_steps'])} the budget ends in time):",

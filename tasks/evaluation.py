@@ -200,21 +200,35 @@ def fit_policy_on_store(
     """The deployable controller (:class:`learning.learners.PolicyDesign`) fitted on the
     first ``n_q`` solved scenarios of ``ds``: samples (x_k, w, k) -> u*_k at every
     ``design.stride``-th step of each stored optimal trajectory."""
+    (controller,), samples = fit_policies_on_store(ds, [design], seed, n_q=n_q)
+    return controller, samples
+
+
+def fit_policies_on_store(
+    ds: xr.Dataset, designs: list[PolicyDesign], seed: int, *, n_q: int | None = None
+) -> tuple[list[FittedController], int]:
+    """:func:`fit_policy_on_store` for each of ``designs`` (forests of one stride) on samples
+    derived once from ``ds``."""
+    if len({design.stride for design in designs}) != 1:
+        raise ValueError(f"designs: must share one stride, got {[design.stride for design in designs]}")
     plant = get_model(ds.attrs["model"])
     horizon = ds.sizes["time"] - 1
     scenarios = None if n_q is None else solved_ids(ds, n_q)
     train = derive_training_set(
         ds, 0, horizon, targets="inputs", scenarios=scenarios, feature_map=FeatureMap("state+w+clock")
     )
-    taken = train.k % design.stride == 0
-    controller = fit_policy(
-        train.features[taken],
-        train.targets[taken],
-        design=design,
-        model_name=ds.attrs["model"],
-        input_lower=plant.input_lower,
-        input_upper=plant.input_upper,
-        seed=seed,
-        bins=plant.input_bins,
-    )
-    return controller, int(taken.sum())
+    taken = train.k % designs[0].stride == 0
+    controllers = [
+        fit_policy(
+            train.features[taken],
+            train.targets[taken],
+            design=design,
+            model_name=ds.attrs["model"],
+            input_lower=plant.input_lower,
+            input_upper=plant.input_upper,
+            seed=seed,
+            bins=plant.input_bins,
+        )
+        for design in designs
+    ]
+    return controllers, int(taken.sum())
