@@ -13,7 +13,9 @@ their inputs are compared), and the same filter with the ONNX policy (onnxruntim
         [--evaluations 8,15,30/10] [--budgets 12,6] [--scenarios 40] [--python-scenarios 5] [--scipy-gap]
 
 An evaluation count written a/b/... is one per restart, in the anchors' order, the last repeated.
-A schedule that ``check_schedule`` refuses (a restart that cannot end in time) is printed as such.
+Without ``--anchors`` each schedule keeps the deployable's restarts it ends in time, as the
+export does (``fitted_schedule``); with it, a schedule that ``check_schedule`` refuses (a restart
+that cannot end before the next anchor) is printed as such.
 Each configuration also prints one markdown row: family, bytes, evaluations, budget, the steps
 the restarts land at, gap, CPU mean / median / p99.9 / worst per step in C, worst / median, and
 the slowest step's median over the loops / median (the schedule's worst without one-off noise).
@@ -27,13 +29,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from closed_loop.bounded_restart import BoundedRestart, check_schedule
+from closed_loop.bounded_restart import BoundedRestart, check_schedule, fitted_schedule
 from closed_loop.controllers import OpenLoopReplay, PolicyFeedback, simulate_controllers
 from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback
@@ -235,8 +238,6 @@ def smoke_cloud() -> tuple[dict, object]:
 
 
 def fitted(train_url: str, trees: int, leaves: int, horizon: int, anchors: tuple[int, ...] | None = None):
-    from dataclasses import replace
-
     from storage.store import TrajectoryStore, load_here
     from tasks.evaluation import fit_policy_on_store
 
@@ -267,6 +268,12 @@ def markdown_row(controller, row: dict, restart: BoundedRestart, label: str) -> 
         f"{row['gap']} | {1e6 * cpu.mean():.1f} / {1e6 * median:.1f} / {1e6 * np.quantile(cpu, 0.999):.0f} / "
         f"{1e6 * cpu.max():.0f} µs | {cpu.max() / median:.1f} | {typical / median:.1f} |"
     )
+
+
+def as_exported(controller, restart: BoundedRestart, horizon: int):
+    """``controller`` with the restarts the export keeps at ``restart``'s schedule."""
+    kalman = fitted_schedule(controller.feature_map.kalman, restart, horizon)
+    return replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
 
 
 def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str, python_count: int) -> None:
@@ -304,7 +311,9 @@ def main() -> None:
     parser.add_argument("--python-scenarios", type=int, default=5, help="timed through the Python runtimes (0: none)")
     parser.add_argument("--scipy-gap", action="store_true", help="the SciPy-MAP Python runtime's gap, per family")
     parser.add_argument("--scipy-only", action="store_true", help="with --scipy-gap: no C library rows")
-    parser.add_argument("--anchors", help="the MAP restarts' steps, a/b/... (the deployable's by default)")
+    parser.add_argument(
+        "--anchors", help="the MAP restarts' steps, a/b/... (default: the deployable's the schedule ends in time)"
+    )
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
     evaluations = [tuple(int(v) for v in e.split("/")) for e in args.evaluations.split(",")]
@@ -328,10 +337,11 @@ def main() -> None:
             for count in evaluations:
                 for budget in budgets:
                     first = index == 0 and count == evaluations[0] and budget == budgets[0]
+                    restart = BoundedRestart(evaluations=count, budget=budget)
                     report(
-                        controller,
+                        controller if anchors is not None else as_exported(controller, restart, cloud["horizon"]),
                         cloud,
-                        BoundedRestart(evaluations=count, budget=budget),
+                        restart,
                         Path(scratch),
                         f"forest {family}",
                         args.python_scenarios if first else 0,
