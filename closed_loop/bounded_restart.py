@@ -392,7 +392,8 @@ class BoundedRestartFilter:
         self.model = model
         self.horizon = model.horizon if horizon is None else int(horizon)
         if restart is None:  # the default schedule, with the design's restarts it ends in time
-            self.restart, self.kalman = BoundedRestart(), fitted_schedule(kalman, BoundedRestart(), self.horizon)
+            self.restart = BoundedRestart()
+            self.kalman = fitted_schedule(kalman, self.restart, self.horizon)
         else:
             self.restart, self.kalman = restart, kalman
         check_schedule(self.kalman, self.restart, self.horizon)

@@ -35,8 +35,8 @@ def prefect_server(tmp_path_factory):
 
 def _drain_prefect_services() -> None:
     """Send what this process still buffers for the API (logs, events) while the server is up:
-    drained at exit instead, they went to a stopped server ("All connection attempts failed")
-    or, the API URL unset by then, started Prefect's ephemeral server, a second one."""
+    drained at exit instead, they went to a stopped server ("All connection attempts failed").
+    (A "Stopping temporary server" line at the suite's end comes from elsewhere: not found.)"""
     from prefect.events.worker import EventsWorker
     from prefect.logging.handlers import APILogWorker
 
