@@ -11,21 +11,24 @@ their inputs are compared), and the same filter with the ONNX policy (onnxruntim
 
     python benchmarks/native_step.py --train T --ideal I --nominal N [--families 50x5000,10x500]
         [--evaluations 8,15,30/10] [--budgets 12,6] [--scenarios 40] [--python-scenarios 5] [--scipy-gap]
+        [--anchors 20/40/80/160,15/30/60/160] [--anchor-sigmas 1e-3,3e-4] [--repeats 5]
 
 An evaluation count written a/b/... is one per restart, in the anchors' order, the last repeated.
 Without ``--anchors`` each schedule keeps the deployable's restarts it ends in time, as the
 export does (``fitted_schedule``); with it, a schedule that ``check_schedule`` refuses (a restart
-that cannot end before the next anchor) is printed as such.
+that cannot end before the next anchor) is printed as such.  The forest is fitted once per family:
+the policy does not depend on the filter, whose restarts and MAP σ each row may change.
 Each configuration also prints one markdown row: family, bytes, evaluations, budget, the steps
 the restarts land at, gap, CPU mean / median / p99.9 / worst per step in C, worst / median, and
-the slowest step's median over the loops / median (the schedule's worst without one-off noise).
+the slowest step's median over the loops / median (the schedule's worst without one-off noise), and
+the median / worst of each step's least CPU time over ``--repeats`` runs from the same state, with
+their ratio (the step's own work: on a shared machine one interrupt is 10x a 2 µs step).
     python benchmarks/native_step.py --smoke   # no store: a small synthetic policy, 3 loops of 40 steps
 """
 
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import tempfile
 import time
@@ -42,7 +45,6 @@ from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback
 from learning.learners import DEPLOYABLE_KALMAN, PolicyDesign
 from learning.native import (
-    LIBRARY,
     NATIVE_DIRECTORY,
     NativeController,
     PythonRuntime,
@@ -50,76 +52,21 @@ from learning.native import (
     export_native,
     load_onnx_policy,
 )
-from optimal_control.compiled import compiler
+from learning.native_timing import time_steps_in_c
 from plants.model import get_model
 
-TIMER = r"""
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-#include "controller.h"
-/* argv: outputs file (B * steps * MPC_N_Y doubles), B, steps, nanoseconds file, inputs file */
-int main(int argc, char **argv) {
-  int b, k, j, batch = atoi(argv[2]), steps = atoi(argv[3]);
-  double *y = malloc(sizeof(double) * batch * steps * MPC_N_Y), *u = malloc(sizeof(double) * batch * steps * MPC_N_U);
-  double *ns = malloc(sizeof(double) * batch * steps * 2);
-  mpc_controller *c = malloc(mpc_controller_bytes());
-  struct timespec t0, t1, c0, c1;
-  FILE *f = fopen(argv[1], "rb");
-  if (fread(y, sizeof(double), batch * steps * MPC_N_Y, f) != (size_t)(batch * steps * MPC_N_Y)) return 2;
-  fclose(f);
-  mpc_init(c);
-  for (b = 0; b < batch; ++b) {
-    mpc_reset(c);
-    for (k = 0; k < steps; ++k) {
-      j = b * steps + k;
-      clock_gettime(CLOCK_MONOTONIC, &t0);
-      clock_gettime(CLOCK_THREAD_CPUTIME_ID, &c0);
-      mpc_step(c, y + j * MPC_N_Y, u + j * MPC_N_U);
-      clock_gettime(CLOCK_THREAD_CPUTIME_ID, &c1);
-      clock_gettime(CLOCK_MONOTONIC, &t1);
-      ns[j] = (t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec);
-      ns[batch * steps + j] = (c1.tv_sec - c0.tv_sec) * 1e9 + (c1.tv_nsec - c0.tv_nsec);
-    }
-  }
-  f = fopen(argv[4], "wb"); fwrite(ns, sizeof(double), batch * steps * 2, f); fclose(f);
-  f = fopen(argv[5], "wb"); fwrite(u, sizeof(double), batch * steps * MPC_N_U, f); fclose(f);
-  return 0;
-}
-"""
 
-
-def seconds_in_c(directory: Path, y: np.ndarray, scratch: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each mpc_step's wall and thread CPU seconds (B, N) (the CPU time is what a loaded machine's
-    other jobs do not add), timed in C on the outputs y (B, N, n_y), and its inputs."""
-    native = directory / NATIVE_DIRECTORY
-    source, program = scratch / "timer.c", scratch / "timer"
-    source.write_text(TIMER)
-    cc = compiler() or "gcc"
-    subprocess.run(
-        [cc, "-O2", str(source), f"-I{native}", str(native / LIBRARY), "-o", str(program), "-lm"], check=True
-    )
-    y = np.ascontiguousarray(y, dtype=float)
-    y.tofile(scratch / "y.bin")
-    batch, steps = y.shape[:2]
-    subprocess.run(
-        [str(program), str(scratch / "y.bin"), str(batch), str(steps), str(scratch / "ns.bin"), str(scratch / "u.bin")],
-        check=True,
-    )
-    wall, cpu = np.fromfile(scratch / "ns.bin").reshape(2, batch, steps) * 1e-9
-    return wall, cpu, np.fromfile(scratch / "u.bin").reshape(batch, steps, -1)
-
-
-def timed_steps(runtime, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each ``runtime.step``'s wall seconds (B, N) on the outputs y (B, N, n_y), and its inputs."""
-    seconds, inputs = np.empty(y.shape[:2]), []
+def timed_steps(runtime, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each ``runtime.step``'s wall and thread CPU seconds (B, N) on the outputs y (B, N, n_y), and its inputs."""
+    seconds, cpu, inputs = np.empty(y.shape[:2]), np.empty(y.shape[:2]), []
     for j in range(y.shape[0]):
         runtime.reset()
         for k in range(y.shape[1]):
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.thread_time()
             inputs.append(runtime.step(y[j, k]))
+            cpu[j, k] = time.thread_time() - started_cpu
             seconds[j, k] = time.perf_counter() - started
-    return seconds, np.asarray(inputs).reshape(*y.shape[:2], -1)
+    return seconds, cpu, np.asarray(inputs).reshape(*y.shape[:2], -1)
 
 
 def closed_loops(model, controllers, cloud) -> dict:
@@ -138,7 +85,7 @@ def time_text(seconds: np.ndarray) -> str:
     )
 
 
-def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label: str) -> dict:
+def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label: str, repeats: int = 1) -> dict:
     """Export, closed loops through the library, its times in C and through ctypes."""
     directory = scratch / f"{label} {restart.evaluations} {restart.budget}"  # a fresh directory per library
     description = export_native(controller, directory, restart, horizon=cloud["horizon"])
@@ -147,8 +94,9 @@ def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label:
         cloud["model"], [SteppedController("c", [NativeController(directory) for _ in range(batch)])], cloud
     )
     y = runs["c"].y[:, : cloud["horizon"]]
-    in_c, cpu_in_c, u_replayed = seconds_in_c(directory, y, scratch)
-    through_ctypes, _ = timed_steps(NativeController(directory), y)
+    times = time_steps_in_c(directory, y, repeats)
+    in_c, cpu_in_c, least_cpu, u_replayed = times.wall, times.cpu, times.least_cpu, times.u
+    through_ctypes, _, _ = timed_steps(NativeController(directory), y)
     assert np.array_equal(u_replayed, runs["c"].u), "the C replay must give the closed loop's inputs"
     return {
         "label": label,
@@ -157,6 +105,8 @@ def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label:
         "gap": gap_text(runs["c"].cost, cloud["j_star"]),
         "in_c": in_c,
         "cpu_in_c": cpu_in_c,
+        "least_cpu": least_cpu,
+        "repeats": repeats,
         "ctypes": through_ctypes,
         "u": runs["c"].u,
         "directory": directory,
@@ -183,17 +133,19 @@ def python_rows(controller, cloud, restart: BoundedRestart, native: dict, count:
         cloud,
     )
     y = runs["trf"].y[:count, : cloud["horizon"]]
-    trf_seconds, _ = timed_steps(OutputFeedback(controller), y)
-    bounded_seconds, _ = timed_steps(PythonRuntime(controller, restart, horizon=cloud["horizon"]), y)
+    trf_seconds, trf_cpu, _ = timed_steps(OutputFeedback(controller), y)
+    bounded_seconds, bounded_cpu, _ = timed_steps(PythonRuntime(controller, restart, horizon=cloud["horizon"]), y)
     difference = np.abs(runs["bounded"].u - native["u"]).max()
     onnx_difference = np.abs(runs["onnx"].u - runs["bounded"].u).max()
     lines.append(
         f"  Python, today's (SciPy trust-region MAP): gap {gap_text(runs['trf'].cost, cloud['j_star'])}; "
-        f"OutputFeedback.step {time_text(trf_seconds)}"
+        f"OutputFeedback.step {time_text(trf_seconds)}; CPU {time_text(trf_cpu)}, worst / median "
+        f"{trf_cpu.max() / np.median(trf_cpu):.1f}"
     )
     lines.append(
         f"  Python, bounded restart: gap {gap_text(runs['bounded'].cost, cloud['j_star'])}; "
-        f"step {time_text(bounded_seconds)}; max |u_C - u_Python| = {difference:.3g}"
+        f"step {time_text(bounded_seconds)}; CPU {time_text(bounded_cpu)}, worst / median "
+        f"{bounded_cpu.max() / np.median(bounded_cpu):.1f}; max |u_C - u_Python| = {difference:.3g}"
     )
     lines.append(
         f"  ONNX policy on the bounded filter: gap {gap_text(runs['onnx'].cost, cloud['j_star'])}; "
@@ -237,15 +189,25 @@ def smoke_cloud() -> tuple[dict, object]:
     return cloud, synthetic_policy(model)
 
 
-def fitted(train_url: str, trees: int, leaves: int, horizon: int, anchors: tuple[int, ...] | None = None):
+def fitted(train_url: str, trees: int, leaves: int, horizon: int):
+    """The deployable design's forest on the training store (its policy does not depend on the filter)."""
     from storage.store import TrajectoryStore, load_here
     from tasks.evaluation import fit_policy_on_store
 
     train = load_here(TrajectoryStore(train_url).dataset())
-    kalman = DEPLOYABLE_KALMAN if anchors is None else replace(DEPLOYABLE_KALMAN, anchor_steps=anchors)
-    design = PolicyDesign(kalman=kalman, trees=trees, leaves=leaves).fitted_to(horizon)
+    design = PolicyDesign(kalman=DEPLOYABLE_KALMAN, trees=trees, leaves=leaves).fitted_to(horizon)
     controller, _ = fit_policy_on_store(train, design, 0)
     return controller
+
+
+def with_filter(controller, horizon: int, anchors: tuple[int, ...] | None, sigma: float | None):
+    """``controller`` read through the deployable filter with other MAP restarts or another MAP σ."""
+    kalman = controller.feature_map.kalman
+    if anchors is not None:
+        kalman = replace(kalman, anchor_steps=tuple(a for a in anchors if a < horizon))
+    if sigma is not None:
+        kalman = replace(kalman, anchor_sigma_y=sigma)
+    return replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
 
 
 def scipy_gap(controller, cloud) -> str:
@@ -260,13 +222,14 @@ def plan_text(restart: BoundedRestart) -> str:
 
 
 def markdown_row(controller, row: dict, restart: BoundedRestart, label: str) -> str:
-    kalman, cpu = controller.feature_map.kalman, row["cpu_in_c"]
+    kalman, cpu, least = controller.feature_map.kalman, row["cpu_in_c"], row["least_cpu"]
     lands = [restart.restart_step(a, order) for order, a in enumerate(kalman.anchor_steps)]
     median, typical = np.median(cpu), np.median(cpu, axis=0).max()  # the slowest step k's median over loops
     return (
         f"| {label} | {row['bytes']} | {plan_text(restart)} | {restart.budget} | {', '.join(map(str, lands))} | "
         f"{row['gap']} | {1e6 * cpu.mean():.1f} / {1e6 * median:.1f} / {1e6 * np.quantile(cpu, 0.999):.0f} / "
-        f"{1e6 * cpu.max():.0f} µs | {cpu.max() / median:.1f} | {typical / median:.1f} |"
+        f"{1e6 * cpu.max():.0f} µs | {cpu.max() / median:.1f} | {typical / median:.1f} | "
+        f"{1e6 * np.median(least):.1f} / {1e6 * least.max():.0f} µs, {least.max() / np.median(least):.1f} |"
     )
 
 
@@ -276,13 +239,15 @@ def as_exported(controller, restart: BoundedRestart, horizon: int):
     return replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
 
 
-def report(controller, cloud, restart: BoundedRestart, scratch: Path, label: str, python_count: int) -> None:
+def report(
+    controller, cloud, restart: BoundedRestart, scratch: Path, label: str, python_count: int, repeats: int = 1
+) -> None:
     try:
         check_schedule(controller.feature_map.kalman, restart, cloud["horizon"])
     except ValueError as refused:
         print(f"| {label} | | {plan_text(restart)} | {restart.budget} | refused: {refused} |", flush=True)
         return
-    row = native_row(controller, cloud, restart, scratch, label)
+    row = native_row(controller, cloud, restart, scratch, label, repeats)
     print(
         f"{label}, {restart.evaluations} evaluations per restart, budget {restart.budget} chunks of "
         f"{restart.chunk} steps: C library {row['bytes']} bytes "
@@ -312,40 +277,64 @@ def main() -> None:
     parser.add_argument("--scipy-gap", action="store_true", help="the SciPy-MAP Python runtime's gap, per family")
     parser.add_argument("--scipy-only", action="store_true", help="with --scipy-gap: no C library rows")
     parser.add_argument(
-        "--anchors", help="the MAP restarts' steps, a/b/... (default: the deployable's the schedule ends in time)"
+        "--anchors",
+        help="the MAP restarts' steps a/b/..., sets comma-separated (default: the deployable's kept in time)",
+    )
+    parser.add_argument(
+        "--anchor-sigmas", help="the MAP restarts' trust in the outputs, comma-separated (default: the design's)"
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="runs of each step from the same state in the C timer; the least is the step's own work (1: none)",
     )
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats: must be an integer >= 1, got {args.repeats}")
     evaluations = [tuple(int(v) for v in e.split("/")) for e in args.evaluations.split(",")]
     budgets = [int(b) for b in args.budgets.split(",")]
     with tempfile.TemporaryDirectory() as scratch:
         if args.smoke:
             cloud, controller = smoke_cloud()
-            report(controller, cloud, BoundedRestart(evaluations=6), Path(scratch), "smoke 5x300", 1)
+            report(controller, cloud, BoundedRestart(evaluations=6), Path(scratch), "smoke 5x300", 1, args.repeats)
             return
         if not (args.train and args.ideal and args.nominal):
             parser.error("--train, --ideal and --nominal: all three stores are needed (or --smoke)")
         cloud = store_cloud(args.ideal, args.nominal, args.scenarios)
+        filters = [
+            (None if a is None else tuple(int(v) for v in a.split("/")), sigma)
+            for a in (args.anchors.split(",") if args.anchors else [None])
+            for sigma in ([float(v) for v in args.anchor_sigmas.split(",")] if args.anchor_sigmas else [None])
+        ]
         for index, family in enumerate(args.families.split(",")):
             trees, leaves = (int(v) for v in family.split("x"))
-            anchors = None if args.anchors is None else tuple(int(a) for a in args.anchors.split("/"))
-            controller = fitted(args.train, trees, leaves, cloud["horizon"], anchors)
-            if args.scipy_gap:
-                print(f"forest {family}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
-            if args.scipy_only:
-                continue
-            for count in evaluations:
-                for budget in budgets:
-                    first = index == 0 and count == evaluations[0] and budget == budgets[0]
-                    restart = BoundedRestart(evaluations=count, budget=budget)
-                    report(
-                        controller if anchors is not None else as_exported(controller, restart, cloud["horizon"]),
-                        cloud,
-                        restart,
-                        Path(scratch),
-                        f"forest {family}",
-                        args.python_scenarios if first else 0,
-                    )
+            forest = fitted(args.train, trees, leaves, cloud["horizon"])
+            for anchors, sigma in filters:
+                controller = with_filter(forest, cloud["horizon"], anchors, sigma)
+                label = f"forest {family}" + (
+                    ""
+                    if anchors is None and sigma is None
+                    else f", MAP σ {controller.feature_map.kalman.anchor_sigma_y:g}"
+                )
+                if args.scipy_gap:
+                    print(f"{label}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
+                if args.scipy_only:
+                    continue
+                for count in evaluations:
+                    for budget in budgets:
+                        first = index == 0 and count == evaluations[0] and budget == budgets[0]
+                        restart = BoundedRestart(evaluations=count, budget=budget)
+                        report(
+                            controller if anchors is not None else as_exported(controller, restart, cloud["horizon"]),
+                            cloud,
+                            restart,
+                            Path(scratch),
+                            label,
+                            args.python_scenarios if first and (anchors, sigma) == filters[0] else 0,
+                            args.repeats,
+                        )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,8 @@
 
 :class:`PythonRuntime` is the same controller in Python (the filter's CasADi functions, the
 forest through :class:`~learning.learners.ForestPredictor`): the C library's inputs equal its
-own bit for bit.
+own bit for bit.  :func:`bounded_runtime` is an exported directory's in Python, with its own
+forest, at a bounded cost per step.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import hashlib
 import json
 import subprocess
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import casadi as ca
@@ -553,6 +555,32 @@ class PythonRuntime:
         features = self.filter.step(y, self._u)
         self._u = np.asarray(self.policy(features[None]), dtype=float).reshape(-1)
         return self._u.copy()
+
+
+def bounded_runtime(directory: str | Path, *, trust_plant: str | None = None) -> PythonRuntime:
+    """The exported controller in ``directory`` stepped in Python at a bounded cost per step:
+    its MAP restarts run as its C library's do (``native/native.json``: the restarts kept, the
+    evaluations, the budget, the horizon), its policy is its own forest (``model.skops``).
+    ``OutputFeedback`` instead solves each restart by SciPy to convergence within one step,
+    milliseconds at a late restart; this runtime trades that for a bounded worst step
+    (docs/deployable.md).  ``trust_plant``: as for ``load_controller``."""
+    from learning.controller_schema import FeatureMapField
+    from learning.export import load_controller
+    from learning.sealed_directory import read_sealed_directory
+
+    controller = load_controller(directory, trust_plant=trust_plant)
+    files = read_sealed_directory(directory)
+    recorded = files.get(f"{NATIVE_DIRECTORY}/native.json")
+    if recorded is None:
+        raise ValueError(f"{NATIVE_DIRECTORY}/native.json: missing; the controller was exported without its C library")
+    description = json.loads(recorded)
+    if description.get("format") != NATIVE_FORMAT:
+        raise ValueError(f"format: expected {NATIVE_FORMAT}, got {description.get('format')!r}")
+    kalman = FeatureMapField(name="estimate+clock", M=0, kalman=description["kalman"]).settings()
+    restart = BoundedRestart(**description["restart"])
+    assert controller.feature_map is not None  # load_controller refused a policy without one
+    kept = replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
+    return PythonRuntime(kept, restart, horizon=int(description["horizon"]))
 
 
 class SteppedController(Controller):

@@ -16,6 +16,7 @@ from closed_loop.metrics import bootstrap_indices, gap_to_ideal
 from learning.export import OutputFeedback, export_controller, load_controller
 from learning.learners import NATIVE_LEAVES, NATIVE_TREES, PolicyDesign
 from learning.native import NativeController, export_native
+from learning.native_timing import time_steps_in_c
 from learning.sealed_directory import seal_directory
 from optimal_control.compiled import compiler
 from plants.model import get_model
@@ -24,6 +25,7 @@ from tasks.baselines import usable_scenarios
 from tasks.evaluation import fit_policies_on_store
 
 NAME = "deployable"
+STEP_REPEATS = 5  # runs of each C step from the same state, the least timed
 
 
 def runtime_step_seconds(directory: str | Path, y: np.ndarray, runtime=None) -> np.ndarray:
@@ -58,13 +60,16 @@ def export_native_beside(controller, directory: Path, horizon: int) -> dict:
 
 
 def timed_native(native: dict, directory: Path, y: np.ndarray) -> dict:
-    """``native`` with the C library's steps timed on the outputs y (B, N, n_y).  The library
-    runs the bounded restart, not SciPy's, so its own closed loop's outputs would differ; it
-    is timed on the Python runtime's outputs, which it steps like any others."""
+    """``native`` with the C library's steps timed on the outputs y (B, N, n_y): through ctypes
+    (wall), and in C (``learning.native_timing``: CPU, each step's least of STEP_REPEATS runs
+    from the same state, the bound a dedicated target sees).  The library runs the bounded
+    restart, not SciPy's, so its own closed loop's outputs would differ; it is timed on the
+    Python runtime's outputs, which it steps like any others."""
     if "skipped" in native:
         return native
     seconds = native_step_seconds(directory, y)
-    return {**native, "step_seconds": {"mean_s": float(seconds.mean()), "max_s": float(seconds.max())}}
+    in_c = time_steps_in_c(directory, y, STEP_REPEATS).summary()
+    return {**native, "step_seconds": {"mean_s": float(seconds.mean()), "max_s": float(seconds.max()), **in_c}}
 
 
 def _export(controller, native_controller, directory: Path, train, training: dict, horizon: int) -> dict:
@@ -218,6 +223,17 @@ def _native_markdown(native: dict) -> list[str]:
         f"{_steps_text(native['kalman']['anchor_steps'])} the budget ends in time):",
         f"its forest {_forest_text(native.get('forest'))}; {native['library_bytes']} bytes; per step through "
         f"ctypes, mean {1e6 * times['mean_s']:.1f} µs, "
-        f"worst {1e6 * times['max_s']:.0f} µs. The policy is also `native/policy.onnx`.",
+        f"worst {1e6 * times['max_s']:.0f} µs{_in_c_text(times)}. The policy is also `native/policy.onnx`.",
         "",
     ]
+
+
+def _in_c_text(times: dict) -> str:
+    if "least_cpu_max_s" not in times:  # a summary written before the steps were timed in C
+        return ""
+    median, worst = times["least_cpu_median_s"], times["least_cpu_max_s"]
+    return (
+        f"; in C, each step's least CPU time of {times['repeats']} runs from the same state: median "
+        f"{1e6 * median:.1f} µs, worst {1e6 * worst:.0f} µs ({worst / median:.1f}x the median; the first "
+        f"runs' worst {1e6 * times['cpu_max_s']:.0f} µs, interrupts included)"
+    )

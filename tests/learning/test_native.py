@@ -107,6 +107,32 @@ def test_a_c_program_steps_the_library_without_python(reactor, exported, tmp_pat
     assert [float.fromhex(v) for v in printed] == expected
 
 
+@pytest.mark.slow  # a timer program built against the library
+def test_steps_timed_in_c_from_a_restored_state_give_the_closed_loops_inputs(reactor, exported):
+    """Each step run three times from its saved state: the inputs are the closed loop's (the
+    state is all in the caller's block, so a replay changes nothing), the least CPU time of
+    the runs is no more than the first's, and restart steps cost more than plain ones."""
+    from learning.native_timing import time_steps_in_c
+
+    controller, directory, _ = exported
+    draws = draw_scenarios(reactor, 11, range(2))
+    runs = simulate_controllers(
+        reactor,
+        [SteppedController("c", [NativeController(directory) for _ in draws.x0])],
+        draws.x0,
+        draws.w,
+        horizon=HORIZON,
+    )
+    times = time_steps_in_c(directory, runs["c"].y[:, :HORIZON], repeats=3)
+    assert np.array_equal(times.u, runs["c"].u)
+    assert np.all(times.least_cpu <= times.cpu) and np.all(times.least_cpu > 0)
+    restart = times.least_cpu[:, KALMAN.anchor_steps[0]]
+    assert np.all(restart > 2 * np.median(times.least_cpu))
+    assert times.summary()["repeats"] == 3
+    with pytest.raises(ValueError, match="repeats: must be an integer >= 1, got 0"):
+        time_steps_in_c(directory, runs["c"].y[:, :HORIZON], repeats=0)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [LIBRARY, "controller.c", "policy.c", "policy.onnx"])
 def test_a_changed_file_is_refused(exported, tmp_path, name):
@@ -123,8 +149,12 @@ def test_a_changed_file_is_refused(exported, tmp_path, name):
         with pytest.raises(ValueError, match="policy.onnx: its SHA-256 differs"):
             load_onnx_policy(copy, exported[0])
     else:
+        from learning.native_timing import time_steps_in_c
+
         with pytest.raises(ValueError, match=f"{name}: its SHA-256 differs"):
             NativeController(copy)
+        with pytest.raises(ValueError, match=f"{name}: its SHA-256 differs"):  # nor timed
+            time_steps_in_c(copy, np.zeros((1, HORIZON, 1)))
 
 
 def test_float32_thresholds_keep_sklearns_comparison():

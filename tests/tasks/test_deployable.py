@@ -1,11 +1,13 @@
 """tasks/deployable.py on the small plant's campaigns: the exported controller is the one
 scored, and the summary's numbers agree with each other and with the report's words."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from learning.export import OutputFeedback, load_controller
-from learning.learners import PolicyDesign
+from learning.learners import DEPLOYABLE_KALMAN, PolicyDesign
 from plants.model import get_model
 from tasks.baselines import usable_scenarios
 from tasks.deployable import build_deployable, deployable_markdown, runtime_step_seconds
@@ -15,7 +17,9 @@ from tasks.deployable import build_deployable, deployable_markdown, runtime_step
 def deployable(validation_stores, tmp_path_factory):
     directory = tmp_path_factory.mktemp("deployable") / "deployable"
     stores = validation_stores
-    design = PolicyDesign(trees=5, leaves=50)
+    # A MAP restart at step 5, which the C library's default budget ends within the 20 steps
+    # (the design's own, from step 15 on, do not fit): the restarts run in every runtime.
+    design = PolicyDesign(trees=5, leaves=50, kalman=replace(DEPLOYABLE_KALMAN, anchor_steps=(5,)))
     summary = build_deployable(stores["train"], stores["ideal"], stores["nominal"], directory, design=design)
     return summary, directory, stores
 
@@ -83,3 +87,50 @@ def test_the_c_library_carries_the_footprints_forest_and_the_python_runtime_the_
     assert len(load_controller(directory).estimator.estimators_) == 5  # the design's
     text = "\n".join(deployable_markdown(summary))
     assert f"its forest {NATIVE_TREES} trees of {native['forest']['leaves']} leaves in all" in text
+
+
+def test_the_report_states_the_c_librarys_own_worst_step_against_its_median(deployable):
+    summary, _directory, _stores = deployable
+    native = summary["native"]
+    if "skipped" in native:
+        pytest.skip(native["skipped"])
+    times = native["step_seconds"]
+    assert 0 < times["least_cpu_median_s"] <= times["least_cpu_max_s"] <= times["cpu_max_s"]
+    ratio = times["least_cpu_max_s"] / times["least_cpu_median_s"]
+    text = "\n".join(deployable_markdown(summary))
+    assert f"least CPU time of {times['repeats']} runs from the same state" in text
+    assert f"({ratio:.1f}x the median;" in text
+
+
+def test_the_bounded_python_runtime_runs_the_c_librarys_restarts_within_its_budget(deployable):
+    """bounded_runtime: the exported directory in Python with native.json's schedule; no step
+    calls the rollout's chunk more than the budget allows, and its inputs stay in U."""
+    import json
+
+    from learning.native import bounded_runtime
+
+    summary, directory, _stores = deployable
+    if "skipped" in summary["native"]:
+        pytest.skip(summary["native"]["skipped"])
+    recorded = json.loads((directory / "native" / "native.json").read_text())
+    runtime = bounded_runtime(directory)
+    assert list(runtime.filter.kalman.anchor_steps) == recorded["kalman"]["anchor_steps"] != []
+    assert runtime.filter.restart.describe() == recorded["restart"]
+    calls = []
+    chunk = runtime.filter.functions["nat_map_chunk"]
+
+    class Counted:
+        def call(self, arguments):
+            calls.append(1)
+            return chunk.call(arguments)
+
+    runtime.filter.functions["nat_map_chunk"] = Counted()
+    plant = get_model("van_der_pol")
+    lower, upper = np.asarray(plant.input_lower), np.asarray(plant.input_upper)
+    per_step = []
+    for k in range(recorded["horizon"]):
+        before = len(calls)
+        u = runtime.step(np.full(plant.n_y, 0.1 + 0.01 * np.sin(k)))
+        per_step.append(len(calls) - before)
+        assert np.all(u >= lower - 1e-12) and np.all(u <= upper + 1e-12)
+    assert max(per_step) == recorded["restart"]["budget"]
