@@ -36,7 +36,8 @@ def prefect_server(tmp_path_factory):
 def _drain_prefect_services() -> None:
     """Send what this process still buffers for the API (logs, events) while the server is up:
     drained at exit instead, they went to a stopped server ("All connection attempts failed").
-    (A "Stopping temporary server" line at the suite's end comes from elsewhere: not found.)"""
+    A flow run from another thread must carry this context (contextvars.copy_context), or it
+    starts an ephemeral server of its own (the "Stopping temporary server" line at the end)."""
     from prefect.events.worker import EventsWorker
     from prefect.logging.handlers import APILogWorker
 

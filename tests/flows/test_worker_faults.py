@@ -4,6 +4,7 @@ and the store ends equal to a clean run's, every chunk finished exactly once."""
 
 from __future__ import annotations
 
+import contextvars
 import os
 import signal
 import time
@@ -75,7 +76,10 @@ def test_sigkilled_worker_mid_campaign_leaves_the_store_of_a_clean_run(victim, p
         pids = client.run(os.getpid)  # worker address -> worker process
         nannies = client.run(os.getppid)  # -> the `dask worker` process that started it
         with ThreadPoolExecutor(1) as pool:
-            run = pool.submit(generate, config, return_state=True)
+            # The flow's thread reports to the session's server: Prefect's settings live in a context
+            # variable, which a pool thread does not inherit (without the copy it started an
+            # ephemeral server of its own, stopped at exit after pytest's output had closed).
+            run = pool.submit(contextvars.copy_context().run, generate, config, return_state=True)
             deadline = time.monotonic() + 120
             while _written(path) < KILL_AFTER_SCENARIOS:
                 assert not run.done(), run.result()
