@@ -451,6 +451,8 @@ def export_native(
     description = {
         "format": NATIVE_FORMAT,
         "model": model_name,
+        "n_y": model.n_y,
+        "n_u": model.n_u,
         "kalman": kalman.describe(),
         "design_anchor_steps": list(feature_map.kalman.anchor_steps),
         "restart": restart.describe(),
@@ -506,8 +508,13 @@ class NativeController:
         self._copy = tempfile.TemporaryDirectory(prefix="mpc-native-")
         private = Path(self._copy.name) / f"controller-{self.description['files'][LIBRARY][:16]}.so"
         private.write_bytes(content)
-        model = get_model(self.description["model"])
-        self.n_y, self.n_u = model.n_y, model.n_u
+        # The library's sizes, recorded at export: a user's module:attr plant need not be
+        # imported (nor trusted) to step its C library; older exports name a registered plant.
+        if "n_y" in self.description and "n_u" in self.description:
+            self.n_y, self.n_u = int(self.description["n_y"]), int(self.description["n_u"])
+        else:
+            model = get_model(self.description["model"])
+            self.n_y, self.n_u = model.n_y, model.n_u
         library = ctypes.CDLL(str(private))
         library.mpc_controller_bytes.restype = ctypes.c_ulong
         library.mpc_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]

@@ -314,3 +314,20 @@ def test_the_bounded_restart_reaches_scipys_map_from_the_prior(reactor):
         reached = float(bounded.best[1].item())
         assert reached <= 1.01 * scipy
         assert reached == pytest.approx(_map_cost(anchor, y, u, bounded.best[0].reshape(-1)), rel=1e-9)
+
+
+@pytest.mark.slow  # the export
+def test_the_c_library_steps_without_importing_its_plant(exported, tmp_path):
+    """native.json records the library's sizes: a plant that is not registered here (a user's
+    module:attr, untrusted) does not stop its C library from loading and stepping."""
+    import json
+
+    _, directory, _ = exported
+    copy = tmp_path / "copy"
+    shutil.copytree(directory, copy)
+    recorded = copy / NATIVE_DIRECTORY / "native.json"
+    description = json.loads(recorded.read_text())
+    recorded.write_text(json.dumps({**description, "model": "someones_plant_not_registered_here"}))
+    steps = [[0.1 + 0.001 * k] for k in range(HORIZON)]
+    original, moved = NativeController(directory), NativeController(copy)
+    assert [moved.step(y)[0] for y in steps] == [original.step(y)[0] for y in steps]
