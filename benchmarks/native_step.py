@@ -262,7 +262,7 @@ def report(
             print(line, flush=True)
 
 
-def main() -> None:
+def arguments() -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--train")
     parser.add_argument("--ideal")
@@ -293,8 +293,47 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error(f"--repeats: must be an integer >= 1, got {args.repeats}")
+    return parser, args
+
+
+def grid(args: argparse.Namespace, cloud: dict, scratch: Path) -> None:
+    """Every family x filter (anchors, MAP σ) x evaluations x budget of the arguments, one row each."""
     evaluations = [tuple(int(v) for v in e.split("/")) for e in args.evaluations.split(",")]
     budgets = [int(b) for b in args.budgets.split(",")]
+    filters = [
+        (None if a is None else tuple(int(v) for v in a.split("/")), sigma)
+        for a in (args.anchors.split(",") if args.anchors else [None])
+        for sigma in ([float(v) for v in args.anchor_sigmas.split(",")] if args.anchor_sigmas else [None])
+    ]
+    for index, family in enumerate(args.families.split(",")):
+        trees, leaves = (int(v) for v in family.split("x"))
+        forest = fitted(args.train, trees, leaves, cloud["horizon"])
+        for anchors, sigma in filters:
+            controller = with_filter(forest, cloud["horizon"], anchors, sigma)
+            label = f"forest {family}" + (
+                "" if anchors is None and sigma is None else f", MAP σ {controller.feature_map.kalman.anchor_sigma_y:g}"
+            )
+            if args.scipy_gap:
+                print(f"{label}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
+            if args.scipy_only:
+                continue
+            for count in evaluations:
+                for budget in budgets:
+                    first = index == 0 and count == evaluations[0] and budget == budgets[0]
+                    restart = BoundedRestart(evaluations=count, budget=budget)
+                    report(
+                        controller if anchors is not None else as_exported(controller, restart, cloud["horizon"]),
+                        cloud,
+                        restart,
+                        scratch,
+                        label,
+                        args.python_scenarios if first and (anchors, sigma) == filters[0] else 0,
+                        args.repeats,
+                    )
+
+
+def main() -> None:
+    parser, args = arguments()
     with tempfile.TemporaryDirectory() as scratch:
         if args.smoke:
             cloud, controller = smoke_cloud()
@@ -302,39 +341,7 @@ def main() -> None:
             return
         if not (args.train and args.ideal and args.nominal):
             parser.error("--train, --ideal and --nominal: all three stores are needed (or --smoke)")
-        cloud = store_cloud(args.ideal, args.nominal, args.scenarios)
-        filters = [
-            (None if a is None else tuple(int(v) for v in a.split("/")), sigma)
-            for a in (args.anchors.split(",") if args.anchors else [None])
-            for sigma in ([float(v) for v in args.anchor_sigmas.split(",")] if args.anchor_sigmas else [None])
-        ]
-        for index, family in enumerate(args.families.split(",")):
-            trees, leaves = (int(v) for v in family.split("x"))
-            forest = fitted(args.train, trees, leaves, cloud["horizon"])
-            for anchors, sigma in filters:
-                controller = with_filter(forest, cloud["horizon"], anchors, sigma)
-                label = f"forest {family}" + (
-                    ""
-                    if anchors is None and sigma is None
-                    else f", MAP σ {controller.feature_map.kalman.anchor_sigma_y:g}"
-                )
-                if args.scipy_gap:
-                    print(f"{label}: Python runtime (SciPy MAP) gap {scipy_gap(controller, cloud)}", flush=True)
-                if args.scipy_only:
-                    continue
-                for count in evaluations:
-                    for budget in budgets:
-                        first = index == 0 and count == evaluations[0] and budget == budgets[0]
-                        restart = BoundedRestart(evaluations=count, budget=budget)
-                        report(
-                            controller if anchors is not None else as_exported(controller, restart, cloud["horizon"]),
-                            cloud,
-                            restart,
-                            Path(scratch),
-                            label,
-                            args.python_scenarios if first and (anchors, sigma) == filters[0] else 0,
-                            args.repeats,
-                        )
+        grid(args, store_cloud(args.ideal, args.nominal, args.scenarios), Path(scratch))
 
 
 if __name__ == "__main__":

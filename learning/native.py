@@ -37,8 +37,11 @@ from sklearn.ensemble import RandomForestRegressor
 
 from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter
 from closed_loop.controllers import Controller, Knowledge
+from learning.controller_schema import FeatureMapField
+from learning.export import load_controller
 from learning.learners import FittedController
 from learning.onnx_export import OnnxPolicy, checked_bytes, export_onnx
+from learning.sealed_directory import read_sealed_directory
 from optimal_control.compiled import compiler
 from plants.model import PlantModel, get_model
 
@@ -571,10 +574,6 @@ def bounded_runtime(directory: str | Path, *, trust_plant: str | None = None) ->
     ``OutputFeedback`` instead solves each restart by SciPy to convergence within one step,
     milliseconds at a late restart; this runtime trades that for a bounded worst step
     (docs/deployable.md).  ``trust_plant``: as for ``load_controller``."""
-    from learning.controller_schema import FeatureMapField
-    from learning.export import load_controller
-    from learning.sealed_directory import read_sealed_directory
-
     controller = load_controller(directory, trust_plant=trust_plant)
     files = read_sealed_directory(directory)
     recorded = files.get(f"{NATIVE_DIRECTORY}/native.json")

@@ -49,8 +49,9 @@ MODULE_ORDER = {
         "safe_estimator",
         "controller_schema",
         "onnx_export",
-        "native",
         "export",
+        "native",
+        "native_timing",
     ],
 }
 
