@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from learning.native import HEADERS, LIBRARY, NATIVE_DIRECTORY, SOURCES, read_description, verified_files
+from learning.onnx_export import checked_bytes
 from optimal_control.compiled import compiler
 
 TIMER = r"""
@@ -38,7 +39,7 @@ int main(int argc, char **argv) {
   mpc_controller *c = malloc(bytes), *saved = malloc(bytes);
   struct timespec t0, t1, c0, c1;
   FILE *f = fopen(argv[1], "rb");
-  if (repeats < 1 || fread(y, sizeof(double), n * MPC_N_Y, f) != n * MPC_N_Y) return 2;
+  if (f == NULL || repeats < 1 || fread(y, sizeof(double), n * MPC_N_Y, f) != n * MPC_N_Y) return 2;
   fclose(f);
   mpc_init(c);
   for (b = 0; b < batch; ++b) {
@@ -65,8 +66,10 @@ int main(int argc, char **argv) {
       ns[2 * n + j] = least;
     }
   }
-  f = fopen(argv[4], "wb"); fwrite(ns, sizeof(double), n * 3, f); fclose(f);
-  f = fopen(argv[5], "wb"); fwrite(u, sizeof(double), n * MPC_N_U, f); fclose(f);
+  if ((f = fopen(argv[4], "wb")) == NULL) return 3;
+  fwrite(ns, sizeof(double), n * 3, f); fclose(f);
+  if ((f = fopen(argv[5], "wb")) == NULL) return 3;
+  fwrite(u, sizeof(double), n * MPC_N_U, f); fclose(f);
   return 0;
 }
 """
@@ -101,27 +104,24 @@ def time_steps_in_c(directory: str | Path, y: np.ndarray, repeats: int = 5) -> S
     if isinstance(repeats, bool) or not isinstance(repeats, (int, np.integer)) or repeats < 1:
         raise ValueError(f"repeats: must be an integer >= 1, got {repeats!r}")
     native = Path(directory) / NATIVE_DIRECTORY
-    verified_files(native, read_description(directory), [*HEADERS, *SOURCES, LIBRARY])
+    description = read_description(directory)
+    verified_files(native, description, [*HEADERS, *SOURCES])
     y = np.ascontiguousarray(y, dtype=float)
     batch, steps = y.shape[:2]
     with tempfile.TemporaryDirectory(prefix="mpc-timer-") as scratch:
         work = Path(scratch)
+        # The timer links a private copy of the very bytes checked, as NativeController loads one.
+        (work / LIBRARY).write_bytes(checked_bytes(native / LIBRARY, description["files"].get(LIBRARY)))
+        for header in HEADERS:
+            (work / header).write_bytes((native / header).read_bytes())
         (work / "timer.c").write_text(TIMER)
         program = work / "timer"
         cc = compiler() or "gcc"
-        command = [cc, "-O2", str(work / "timer.c"), f"-I{native}", str(native / LIBRARY), "-o", str(program), "-lm"]
+        command = [cc, "-O2", str(work / "timer.c"), f"-I{work}", str(work / LIBRARY), "-o", str(program), "-lm"]
         subprocess.run(command, check=True, capture_output=True)
         y.tofile(work / "y.bin")
-        arguments = [
-            str(program),
-            str(work / "y.bin"),
-            str(batch),
-            str(steps),
-            str(work / "ns.bin"),
-            str(work / "u.bin"),
-        ]
-        arguments.append(str(repeats))
-        subprocess.run(arguments, check=True)
+        files = [str(work / name) for name in ("y.bin", "ns.bin", "u.bin")]
+        subprocess.run([str(program), files[0], str(batch), str(steps), *files[1:], str(repeats)], check=True)
         wall, cpu, least = np.fromfile(work / "ns.bin").reshape(3, batch, steps) * 1e-9
         u = np.fromfile(work / "u.bin").reshape(batch, steps, -1)
     return StepTimes(wall=wall, cpu=cpu, least_cpu=least, u=u, repeats=int(repeats))
