@@ -95,18 +95,16 @@ def native_row(controller, cloud, restart: BoundedRestart, scratch: Path, label:
     )
     y = runs["c"].y[:, : cloud["horizon"]]
     times = time_steps_in_c(directory, y, repeats)
-    in_c, cpu_in_c, least_cpu, u_replayed = times.wall, times.cpu, times.least_cpu, times.u
     through_ctypes, _, _ = timed_steps(NativeController(directory), y)
-    assert np.array_equal(u_replayed, runs["c"].u), "the C replay must give the closed loop's inputs"
+    assert np.array_equal(times.u, runs["c"].u), "the C replay must give the closed loop's inputs"
     return {
         "label": label,
         "bytes": description["library_bytes"],
         "policy_source_bytes": (directory / NATIVE_DIRECTORY / "policy.c").stat().st_size,
         "gap": gap_text(runs["c"].cost, cloud["j_star"]),
-        "in_c": in_c,
-        "cpu_in_c": cpu_in_c,
-        "least_cpu": least_cpu,
-        "repeats": repeats,
+        "in_c": times.wall,
+        "cpu_in_c": times.cpu,
+        "least_cpu": times.least_cpu,
         "ctypes": through_ctypes,
         "u": runs["c"].u,
         "directory": directory,
@@ -207,7 +205,7 @@ def with_filter(controller, horizon: int, anchors: tuple[int, ...] | None, sigma
         kalman = replace(kalman, anchor_steps=tuple(a for a in anchors if a < horizon))
     if sigma is not None:
         kalman = replace(kalman, anchor_sigma_y=sigma)
-    return replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
+    return controller.with_filter(kalman)
 
 
 def scipy_gap(controller, cloud) -> str:
@@ -235,8 +233,7 @@ def markdown_row(controller, row: dict, restart: BoundedRestart, label: str) -> 
 
 def as_exported(controller, restart: BoundedRestart, horizon: int):
     """``controller`` with the restarts the export keeps at ``restart``'s schedule."""
-    kalman = fitted_schedule(controller.feature_map.kalman, restart, horizon)
-    return replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
+    return controller.with_filter(fitted_schedule(controller.feature_map.kalman, restart, horizon))
 
 
 def report(

@@ -258,13 +258,13 @@ def reporting_to_prefect(command: str, say, warn) -> Iterator[None]:
             yield
     finally:
         if server.running():
-            _drain_to(server)
+            drain_prefect_senders()
         server.stop()
 
 
-def _drain_to(server: TemporaryServer) -> None:
-    """The run's last logs and events go to the server before it stops: Prefect's senders
-    would otherwise retry a dead server for a minute at exit."""
+def drain_prefect_senders() -> None:
+    """This process's last logs and events go to the API while its server is still up: Prefect's
+    senders would otherwise retry a stopped server at exit ("All connection attempts failed")."""
     try:
         from prefect.events.worker import EventsWorker
         from prefect.logging.handlers import APILogWorker

@@ -145,7 +145,12 @@ def load_controller(directory, *, trust_plant: str | None = None) -> ExportedCon
 
     ``trust_plant``: the ``module:attr`` of a user's plant the controller was built on
     (or list it in ``MPC_FACTORY_TRUSTED_MODELS``); its file must hash as at export."""
-    files = read_sealed_directory(directory)
+    return controller_from_files(read_sealed_directory(directory), trust_plant=trust_plant)
+
+
+def controller_from_files(files: dict[str, bytes], *, trust_plant: str | None = None) -> ExportedController:
+    """:func:`load_controller` on the files :func:`read_sealed_directory` returned, for a caller
+    that reads other files of the same directory from the same verified read."""
     for name in ("controller.json", "model.skops"):
         if name not in files:
             raise ControllerRefused(f"{name}: missing from the manifest")

@@ -169,6 +169,13 @@ class FittedController:
             self._predict = predictor(self.estimator)
         return self._predict(np.asarray(features, dtype=float))
 
+    def with_filter(self, kalman: KalmanSettings) -> FittedController:
+        """The same policy read through another filter (other MAP restarts, another MAP σ): a
+        forest of (x, w, k) does not depend on the estimator that feeds it."""
+        if self.feature_map is None:
+            raise ValueError("feature_map: a window controller has no filter to change")
+        return replace(self, feature_map=replace(self.feature_map, kalman=kalman))
+
     def __call__(self, windows: np.ndarray) -> np.ndarray:
         prediction = self.predict(np.asarray(windows, dtype=float))
         if self.target_kind != "classes":

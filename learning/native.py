@@ -28,7 +28,6 @@ import hashlib
 import json
 import subprocess
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import casadi as ca
@@ -38,7 +37,7 @@ from sklearn.ensemble import RandomForestRegressor
 from closed_loop.bounded_restart import BoundedRestart, BoundedRestartFilter
 from closed_loop.controllers import Controller, Knowledge
 from learning.controller_schema import FeatureMapField
-from learning.export import load_controller
+from learning.export import controller_from_files
 from learning.learners import FittedController
 from learning.onnx_export import OnnxPolicy, checked_bytes, export_onnx
 from learning.sealed_directory import read_sealed_directory
@@ -483,7 +482,11 @@ def verified_files(directory: Path, description: dict, names) -> None:
 
 def read_description(directory: str | Path) -> dict:
     """``native.json`` of a controller directory, its format checked."""
-    description = json.loads((Path(directory) / NATIVE_DIRECTORY / "native.json").read_text())
+    return _checked_description((Path(directory) / NATIVE_DIRECTORY / "native.json").read_bytes())
+
+
+def _checked_description(text: bytes) -> dict:
+    description = json.loads(text)
     if description.get("format") != NATIVE_FORMAT:
         raise ValueError(f"format: expected {NATIVE_FORMAT}, got {description.get('format')!r}")
     return description
@@ -574,19 +577,15 @@ def bounded_runtime(directory: str | Path, *, trust_plant: str | None = None) ->
     ``OutputFeedback`` instead solves each restart by SciPy to convergence within one step,
     milliseconds at a late restart; this runtime trades that for a bounded worst step
     (docs/deployable.md).  ``trust_plant``: as for ``load_controller``."""
-    controller = load_controller(directory, trust_plant=trust_plant)
-    files = read_sealed_directory(directory)
+    files = read_sealed_directory(directory)  # one verified read for the controller and its schedule
+    controller = controller_from_files(files, trust_plant=trust_plant)
     recorded = files.get(f"{NATIVE_DIRECTORY}/native.json")
     if recorded is None:
         raise ValueError(f"{NATIVE_DIRECTORY}/native.json: missing; the controller was exported without its C library")
-    description = json.loads(recorded)
-    if description.get("format") != NATIVE_FORMAT:
-        raise ValueError(f"format: expected {NATIVE_FORMAT}, got {description.get('format')!r}")
+    description = _checked_description(recorded)
     kalman = FeatureMapField(name="estimate+clock", M=0, kalman=description["kalman"]).settings()
     restart = BoundedRestart(**description["restart"])
-    assert controller.feature_map is not None  # load_controller refused a policy without one
-    kept = replace(controller, feature_map=replace(controller.feature_map, kalman=kalman))
-    return PythonRuntime(kept, restart, horizon=int(description["horizon"]))
+    return PythonRuntime(controller.with_filter(kalman), restart, horizon=int(description["horizon"]))
 
 
 class SteppedController(Controller):

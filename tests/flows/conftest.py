@@ -9,7 +9,7 @@ import pytest
 import xarray as xr
 
 from flows.prefect_server import PROGRAMS as BIN
-from flows.prefect_server import TemporaryServer, free_port, stop_process_group
+from flows.prefect_server import TemporaryServer, drain_prefect_senders, free_port, stop_process_group
 from tests.storage.conftest import without_chunking
 
 #: A campaign that solves in milliseconds per scenario: 24 scenarios, 3 chunks of 8.
@@ -30,19 +30,9 @@ def prefect_server(tmp_path_factory):
     server = TemporaryServer(home, services=True, ui=True, log_path=home / "server.log", stop_timeout=20)
     with server, temporary_settings(updates={PREFECT_API_URL: server.api_url}):
         yield server.api_url
-        _drain_prefect_services()
-
-
-def _drain_prefect_services() -> None:
-    """Send what this process still buffers for the API (logs, events) while the server is up:
-    drained at exit instead, they went to a stopped server ("All connection attempts failed").
-    A flow run from another thread must carry this context (contextvars.copy_context), or it
-    starts an ephemeral server of its own (the "Stopping temporary server" line at the end)."""
-    from prefect.events.worker import EventsWorker
-    from prefect.logging.handlers import APILogWorker
-
-    for service in (APILogWorker, EventsWorker):
-        service.drain_all(timeout=10)
+        # A flow run from another thread must carry this context (contextvars.copy_context), or
+        # it starts an ephemeral server of its own (a "Stopping temporary server" line at exit).
+        drain_prefect_senders()
 
 
 @pytest.fixture(scope="session")
